@@ -1,0 +1,1 @@
+"""The api room: FastAPI app, scheduler, dashboard. Never imports torch, pybullet or the workers."""

@@ -1,0 +1,57 @@
+"""The `feudalnav` console command.
+
+Each room contributes its subcommands through a `cli` module with `register(subparsers)`; rooms are
+found by name so that this room imports none of them, and a subcommand imports its heavy dependencies
+(pybullet, torch) only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli")
+
+
+def register_modules(sub: "argparse._SubParsersAction[argparse.ArgumentParser]", names: Sequence[str]) -> None:
+    """Let each named module add its subcommands; a module that does not exist yet is skipped."""
+    for name in names:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:
+                continue
+            raise
+        module.register(sub)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="feudalnav",
+        description="Evaluate FeudalNav image-goal navigation agents in procedurally built pybullet houses.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    register_modules(sub, ROOM_CLIS)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"feudalnav {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
