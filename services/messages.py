@@ -1,0 +1,233 @@
+"""Typed, versioned messages of the bus, and their binary encoding.
+
+Wire format of every message (little endian):
+
+    b"FNAV" | u16 schema version | u32 header length N | N bytes of UTF-8 JSON header | binary body
+
+The JSON header holds `kind` and the message's fields. A message that carries an observation (StepRequest)
+describes it in the header as `obs = {"h": H, "w": W, "rgb": "u1", "depth": "<f4"}` and the body is the raw
+RGB bytes (H*W*3, uint8, row-major HWC) followed by the raw depth bytes (H*W float32 little endian, metres).
+Depth travels losslessly as float32, so that the agent on the far side sees bit for bit the observation that
+an in-process agent sees, and service results equal in-process results.
+
+Decoding rejects, with a MessageError naming the problem: a wrong magic, an unknown schema version, an unknown
+or unexpected kind, a missing / extra / mistyped field, an observation whose body does not match its header.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from services.nav_types import Action, Observation
+
+MAGIC = b"FNAV"
+SCHEMA_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+_PREFIX = struct.Struct("<4sHI")
+MAX_HEADER_BYTES = 4 << 20
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected kind; the text says why."""
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=False, arbitrary_types_allowed=True, frozen=True)
+    KIND: ClassVar[str] = ""
+
+
+# ---------------------------------------------------------------------------------------------- api <-> sim
+class LeaseRequest(Message):
+    """Sim worker -> api (get on Keys.LEASE): give me an episode to run."""
+
+    KIND: ClassVar[str] = "lease_request"
+    sim_worker_id: str = Field(min_length=1)
+    free_slots: int = Field(default=1, ge=1)
+
+
+class LeaseReply(Message):
+    """Api -> sim worker: a lease, or no work (lease_id None) with a hint when to ask again."""
+
+    KIND: ClassVar[str] = "lease_reply"
+    lease_id: str | None = None
+    job_id: str | None = None
+    episode_key: str | None = None
+    episode: dict[str, Any] | None = None  # Episode.to_record()
+    agent_name: str | None = None
+    agent_options: dict[str, Any] = Field(default_factory=dict)
+    agent_worker_id: str | None = None  # None when the agent is privileged and runs inside the sim worker
+    seed: int = 0
+    max_steps: int = Field(default=500, ge=1)
+    options: dict[str, Any] = Field(default_factory=dict)  # job options: human-feedback mode, ...
+    retry_after_s: float = Field(default=0.5, ge=0.0)
+
+
+class ResultReport(Message):
+    """Sim worker -> api (get on Keys.RESULT), repeated until a ResultAck with stored=True comes back."""
+
+    KIND: ClassVar[str] = "result_report"
+    lease_id: str = Field(min_length=1)
+    job_id: str = Field(min_length=1)
+    episode_key: str = Field(min_length=1)
+    sim_worker_id: str = Field(min_length=1)
+    metrics: dict[str, Any]
+    trajectory: list[dict[str, Any]]
+    cancelled: bool = False
+
+
+class FailureReport(Message):
+    """Sim worker -> api (get on Keys.FAILURE): the lease could not be completed, and why."""
+
+    KIND: ClassVar[str] = "failure_report"
+    lease_id: str = Field(min_length=1)
+    job_id: str = ""
+    episode_key: str = ""
+    sim_worker_id: str = Field(min_length=1)
+    reason: str = Field(min_length=1)
+
+
+class ResultAck(Message):
+    """Api -> sim worker: stored=True once the result (or failure) is in the database (again, if a duplicate)."""
+
+    KIND: ClassVar[str] = "result_ack"
+    lease_id: str
+    stored: bool
+    duplicate: bool = False
+    message: str = ""
+
+
+class Intervention(Message):
+    """Api or simulated human -> sim worker running the lease (Keys.episode_intervention)."""
+
+    KIND: ClassVar[str] = "intervention"
+    lease_id: str = Field(min_length=1)
+    intervention_id: str = Field(min_length=1)
+    landmark: int = Field(ge=0)
+    direction: Literal["toward", "away"]
+    source: str = "api"
+    at_step: int | None = None
+
+
+class Cancel(Message):
+    """Api -> sim worker running the lease (Keys.episode_cancel): stop the episode."""
+
+    KIND: ClassVar[str] = "cancel"
+    lease_id: str = Field(min_length=1)
+    reason: str = "cancelled"
+
+
+# ---------------------------------------------------------------------------------------------- sim <-> agent
+class StepRequest(Message):
+    """Sim worker -> agent worker (get on Keys.agent_step).
+
+    op "reset": start episode `episode_id` (the lease id) with agent `agent_name`/`agent_options`/`seed`;
+    `observation` is the goal image. op "step": `observation` is the current view; the reply is the action.
+    op "end": forget the episode. `step_index` counts steps from 0 (reset is -1); a repeated request with the
+    index already answered gets the same reply again, so the sender may retry safely.
+    """
+
+    KIND: ClassVar[str] = "step_request"
+    op: Literal["reset", "step", "end", "intervention"]
+    episode_id: str = Field(min_length=1)
+    step_index: int = Field(ge=-1)
+    agent_name: str | None = None
+    agent_options: dict[str, Any] = Field(default_factory=dict)
+    seed: int = 0
+    intervention: dict[str, Any] | None = None
+    observation: Observation | None = Field(default=None, exclude=True)
+
+
+class StepReply(Message):
+    """Agent worker -> sim worker: the action (an Action value), or an error text."""
+
+    KIND: ClassVar[str] = "step_reply"
+    episode_id: str
+    step_index: int
+    action: int | None = None
+    error: str | None = None
+
+    def to_action(self) -> Action:
+        if self.error is not None or self.action is None:
+            raise MessageError(f"agent worker error for episode {self.episode_id} step {self.step_index}: {self.error}")
+        return Action.parse(self.action)
+
+
+KINDS: dict[str, type[Message]] = {
+    cls.KIND: cls
+    for cls in (LeaseRequest, LeaseReply, ResultReport, FailureReport, ResultAck, Intervention, Cancel, StepRequest, StepReply)
+}
+
+
+# ---------------------------------------------------------------------------------------------- codec
+def encode(msg: Message) -> bytes:
+    header = msg.model_dump(mode="json")
+    header["kind"] = msg.KIND
+    body: list[bytes] = []
+    obs = getattr(msg, "observation", None)
+    if obs is not None:
+        header["obs"] = {"h": obs.height, "w": obs.width, "rgb": "u1", "depth": "<f4"}
+        body.append(np.ascontiguousarray(obs.rgb, dtype=np.uint8).tobytes())
+        body.append(np.ascontiguousarray(obs.depth, dtype="<f4").tobytes())
+    head = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
+    return b"".join((_PREFIX.pack(MAGIC, SCHEMA_VERSION, len(head)), head, *body))
+
+
+def _decode_observation(desc: Any, body: memoryview) -> Observation:
+    if not isinstance(desc, dict) or set(desc) != {"h", "w", "rgb", "depth"}:
+        raise MessageError(f"field 'obs' must be an object with h, w, rgb, depth, got {desc!r}")
+    h, w = desc["h"], desc["w"]
+    if not (isinstance(h, int) and isinstance(w, int) and 0 < h <= 8192 and 0 < w <= 8192):
+        raise MessageError(f"field 'obs': h and w must be integers in 1..8192, got {h!r} x {w!r}")
+    if desc["rgb"] != "u1" or desc["depth"] != "<f4":
+        raise MessageError(f"field 'obs': unsupported dtypes rgb={desc['rgb']!r} depth={desc['depth']!r} (expected 'u1', '<f4')")
+    n_rgb, n_depth = h * w * 3, h * w * 4
+    if len(body) != n_rgb + n_depth:
+        raise MessageError(f"observation body is {len(body)} bytes, header says {h}x{w} needs {n_rgb + n_depth}")
+    rgb = np.frombuffer(body, dtype=np.uint8, count=n_rgb).reshape(h, w, 3).copy()
+    depth = np.frombuffer(body, dtype="<f4", count=h * w, offset=n_rgb).reshape(h, w).astype(np.float32, copy=True)
+    return Observation(rgb=rgb, depth=depth)
+
+
+def decode(data: bytes | bytearray | memoryview, expected: type[Message] | tuple[type[Message], ...] | None = None) -> Message:
+    """Parse one message; `expected` restricts the kinds accepted. Raises MessageError with the reason."""
+    view = memoryview(data)
+    if len(view) < _PREFIX.size:
+        raise MessageError(f"payload of {len(view)} bytes is too short for a message header")
+    magic, version, n_head = _PREFIX.unpack_from(view)
+    if magic != MAGIC:
+        raise MessageError(f"not a feudalnav message (magic {bytes(magic)!r}, expected {MAGIC!r})")
+    if version not in SUPPORTED_VERSIONS:
+        raise MessageError(f"unsupported schema version {version} (this build speaks {list(SUPPORTED_VERSIONS)})")
+    if n_head > MAX_HEADER_BYTES or _PREFIX.size + n_head > len(view):
+        raise MessageError(f"header length {n_head} exceeds the payload of {len(view)} bytes")
+    try:
+        header = json.loads(bytes(view[_PREFIX.size : _PREFIX.size + n_head]))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise MessageError(f"header is not JSON: {err}") from None
+    if not isinstance(header, dict):
+        raise MessageError("header must be a JSON object")
+    kind = header.pop("kind", None)
+    cls = KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r} (known: {sorted(KINDS)})")
+    allowed = (expected,) if isinstance(expected, type) else expected
+    if allowed is not None and cls not in allowed:
+        raise MessageError(f"unexpected message kind {kind!r} here (expected {[c.KIND for c in allowed]})")
+    body = view[_PREFIX.size + n_head :]
+    obs_desc = header.pop("obs", None)
+    if obs_desc is not None:
+        if "observation" not in cls.model_fields:
+            raise MessageError(f"a {kind} message carries no observation")
+        header["observation"] = _decode_observation(obs_desc, body)
+    elif len(body):
+        raise MessageError(f"{kind} message has {len(body)} unexpected body bytes")
+    try:
+        return cls.model_validate(header)
+    except ValidationError as err:
+        problems = "; ".join(f"field {'.'.join(str(p) for p in e['loc']) or '?'}: {e['msg']}" for e in err.errors())
+        raise MessageError(f"invalid {kind} message: {problems}") from None
