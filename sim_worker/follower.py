@@ -74,17 +74,23 @@ class ShortestPathFollower:
         if not grid.in_bounds(i, j) or not math.isfinite(self.field[i, j]):
             return None
         nx = grid.shape[1]
-        chain: list[tuple[float, float]] = []
+        flat: list[int] = []
+        reached_goal_cell = False
         k = i * nx + j
         for _ in range(2 if near_only else self._lookahead_cells):
-            k_next = int(self._next[k])
-            if k_next < 0:  # reached the goal's cell
-                chain.append(self.goal)
+            k = int(self._next[k])
+            if k < 0:
+                reached_goal_cell = True
                 break
-            k = k_next
-            chain.append(grid.cell_to_world(*divmod(k, nx)))
+            flat.append(k)
+        ij = np.array([divmod(k, nx) for k in flat], dtype=np.int64).reshape(-1, 2)
+        chain = [tuple(p) for p in grid.cells_to_world(ij)]
+        if reached_goal_cell:
+            chain.append(self.goal)
+        if not chain:
+            return self.goal
         if near_only:
-            return chain[0] if chain else self.goal
+            return chain[0]
         # farthest visible chain point; the chain is free, so its first point is always a fallback
         lo, hi = 0, len(chain) - 1
         if grid.segment_is_free((pose.x, pose.y), chain[hi]):
@@ -95,7 +101,7 @@ class ShortestPathFollower:
                 lo = mid
             else:
                 hi = mid
-        return chain[lo] if chain else self.goal
+        return chain[lo]
 
 
 def _descent_pointers(field: np.ndarray) -> np.ndarray:

@@ -20,8 +20,14 @@ _SEED_RADIUS_CELLS = 1.5
 
 
 
-def distance_field(grid: NavGrid, source_xy: tuple[float, float]) -> np.ndarray:
-    """Geodesic distance (m) from `source_xy` to every cell centre; +inf where not free or unreachable."""
+def distance_field(
+    grid: NavGrid, source_xy: tuple[float, float], max_distance: float | None = None
+) -> np.ndarray:
+    """Geodesic distance (m) from `source_xy` to every cell centre; +inf where not free or unreachable.
+
+    With `max_distance` the front stops there (FMM's narrow band): cells farther away hold +inf, and the
+    values below it are the same as without the limit, since FMM fixes values in increasing order.
+    """
     sx, sy = float(source_xy[0]), float(source_xy[1])
     if not grid.is_free(sx, sy):
         raise ValueError(f"source {source_xy} is not on free space of house {grid.house_name!r}")
@@ -36,7 +42,8 @@ def distance_field(grid: NavGrid, source_xy: tuple[float, float]) -> np.ndarray:
         phi = np.ma.MaskedArray(np.ones_like(euclid), mask=~grid.free)
         phi[i, j] = -1.0
         r0 = 0.0
-    d = skfmm.distance(phi, dx=grid.cell, order=2)
+    narrow = 0.0 if max_distance is None else max(float(max_distance) - r0, grid.cell)
+    d = skfmm.distance(phi, dx=grid.cell, order=2, narrow=narrow)
     out = np.asarray(np.ma.filled(d.astype(float), np.inf)) + r0
     inside = grid.free & (euclid <= r0)
     out[inside] = euclid[inside]  # within the seed circle the straight line is the geodesic

@@ -108,10 +108,15 @@ class NavGrid:
 
     def segment_is_free(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
         """Line of sight for the body: every point of segment a-b, sampled at <= cell/2, is free."""
-        n = max(1, int(math.ceil(math.dist(a, b) / (0.5 * self.cell))))
-        t = np.linspace(0.0, 1.0, n + 1)[:, None]
-        pts = (1 - t) * np.asarray(a, float) + t * np.asarray(b, float)
-        return bool(self.are_free(pts).all())
+        ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+        n = max(1, int(math.ceil(math.hypot(bx - ax, by - ay) / (0.5 * self.cell))))
+        t = np.arange(n + 1) / n
+        j = np.floor((ax + t * (bx - ax) - self.origin[0]) / self.cell).astype(np.int64)
+        i = np.floor((ay + t * (by - ay) - self.origin[1]) / self.cell).astype(np.int64)
+        ny, nx = self.free.shape
+        if i.min() < 0 or j.min() < 0 or i.max() >= ny or j.max() >= nx:
+            return False
+        return bool(self.free[i, j].all())
 
     def sample_free(self, rng: np.random.Generator) -> tuple[float, float]:
         """A uniform random navigable point: a uniform free cell, then uniform within the cell.
