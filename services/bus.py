@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 import queue
 import threading
 import time
@@ -133,6 +135,11 @@ def router_config(listen: Sequence[str], *, shared_memory: bool = True) -> zenoh
 def client_config(connect: Sequence[str], *, shared_memory: bool = True) -> zenoh.Config:
     """A client (workers, a remote api): connects to the router endpoints, no scouting."""
     return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory)
+
+
+def default_worker_id(kind: str) -> str:
+    """kind-HOST-PID: unique per process, readable in logs and in GET /workers."""
+    return f"{kind}-{socket.gethostname().split('.')[0]}-{os.getpid()}"
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -4,7 +4,7 @@ Wire format of every message (little endian):
 
     b"FNAV" | u16 schema version | u32 header length N | N bytes of UTF-8 JSON header | binary body
 
-The JSON header holds `kind` and the message's fields. A message that carries an observation (StepRequest)
+The JSON header holds `type` (the message kind) and the message's fields. A message that carries an observation (StepRequest)
 describes it in the header as `obs = {"h": H, "w": W, "rgb": "u1", "depth": "<f4"}` and the body is the raw
 RGB bytes (H*W*3, uint8, row-major HWC) followed by the raw depth bytes (H*W float32 little endian, metres).
 Depth travels losslessly as float32, so that the agent on the far side sees bit for bit the observation that
@@ -55,15 +55,17 @@ class LeaseReply(Message):
 
     KIND: ClassVar[str] = "lease_reply"
     lease_id: str | None = None
-    job_id: str | None = None
+    job_id: int | None = None
     episode_key: str | None = None
     episode: dict[str, Any] | None = None  # Episode.to_record()
     agent_name: str | None = None
     agent_options: dict[str, Any] = Field(default_factory=dict)
     agent_worker_id: str | None = None  # None when the agent is privileged and runs inside the sim worker
-    seed: int = 0
+    seed: int = 0  # the run's seed: the episode's own seed plus the job's seed
     max_steps: int = Field(default=500, ge=1)
-    options: dict[str, Any] = Field(default_factory=dict)  # job options: human-feedback mode, ...
+    hf_mode: str = "none"  # human-feedback mode of the job: none | simulated | human
+    attempt: int = Field(default=1, ge=1)
+    options: dict[str, Any] = Field(default_factory=dict)  # run options (camera width/height, ...)
     retry_after_s: float = Field(default=0.5, ge=0.0)
 
 
@@ -72,7 +74,7 @@ class ResultReport(Message):
 
     KIND: ClassVar[str] = "result_report"
     lease_id: str = Field(min_length=1)
-    job_id: str = Field(min_length=1)
+    job_id: int
     episode_key: str = Field(min_length=1)
     sim_worker_id: str = Field(min_length=1)
     metrics: dict[str, Any]
@@ -85,7 +87,7 @@ class FailureReport(Message):
 
     KIND: ClassVar[str] = "failure_report"
     lease_id: str = Field(min_length=1)
-    job_id: str = ""
+    job_id: int | None = None
     episode_key: str = ""
     sim_worker_id: str = Field(min_length=1)
     reason: str = Field(min_length=1)
@@ -96,8 +98,9 @@ class ResultAck(Message):
 
     KIND: ClassVar[str] = "result_ack"
     lease_id: str
-    stored: bool
+    stored: bool  # the api has it (stored now, or already stored: duplicate); the worker stops resending
     duplicate: bool = False
+    rejected: bool = False  # not storable; the worker stops resending too, `message` says why
     message: str = ""
 
 
@@ -107,10 +110,9 @@ class Intervention(Message):
     KIND: ClassVar[str] = "intervention"
     lease_id: str = Field(min_length=1)
     intervention_id: str = Field(min_length=1)
-    landmark: int = Field(ge=0)
-    direction: Literal["toward", "away"]
-    source: str = "api"
-    at_step: int | None = None
+    node_id: int = Field(ge=0)  # the landmark-graph node the person (or simulated human) points at
+    kind: Literal["toward", "away"]  # toward: explore there again (MPM points removed); away: fill it in
+    source: str = "human"  # human | simulated
 
 
 class Cancel(Message):
@@ -166,7 +168,7 @@ KINDS: dict[str, type[Message]] = {
 # ---------------------------------------------------------------------------------------------- codec
 def encode(msg: Message) -> bytes:
     header = msg.model_dump(mode="json")
-    header["kind"] = msg.KIND
+    header["type"] = msg.KIND
     body: list[bytes] = []
     obs = getattr(msg, "observation", None)
     if obs is not None:
@@ -211,7 +213,7 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | tuple
         raise MessageError(f"header is not JSON: {err}") from None
     if not isinstance(header, dict):
         raise MessageError("header must be a JSON object")
-    kind = header.pop("kind", None)
+    kind = header.pop("type", None)
     cls = KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r} (known: {sorted(KINDS)})")

@@ -1,0 +1,31 @@
+"""`feudalnav agent-worker`: serve agents to sim workers over the Zenoh bus."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("agent-worker", help="serve agent steps to sim workers over Zenoh")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/HOST:7447 (repeatable)")
+    p.add_argument("--id", dest="worker_id", help="worker id (default agent-HOST-PID)")
+    p.add_argument("--max-episodes", type=int, help="episodes served at once (default 64)")
+    p.add_argument("--batch-window-ms", type=float, help="how long to wait for more steps to batch (default 2)")
+    p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="forget an idle episode after SECONDS")
+    p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agent_worker.worker import AgentWorkerSettings, main
+
+    overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "idle_timeout_s") if getattr(args, k) is not None}
+    if args.no_shm:
+        overrides["shared_memory"] = False
+    settings = AgentWorkerSettings(**overrides)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    return main(settings, stop)

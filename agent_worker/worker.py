@@ -1,0 +1,280 @@
+"""The agent worker: serves reset/step requests for many episodes at once over Zenoh.
+
+It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on Keys.agent_step(id). Each
+episode (named by its lease id) gets its own Agent, built at reset by services.agents.make_agent; requests that
+arrive together are answered together, and agents whose class offers
+`act_batch(agents, observations) -> list[Action]` (a classmethod or staticmethod) get their networks run once
+across all the episodes waiting. A malformed request gets an error reply and a logged error; the worker keeps
+serving. An episode is forgotten at "end" or after `idle_timeout_s` without requests.
+
+A request repeating the step index last answered gets the same reply again (the sender may retry after a
+timeout without advancing the agent twice).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+from pydantic import Field
+
+from services import bus
+from services import messages as m
+from services.agents import Agent, make_agent
+from services.nav_types import Action
+
+log = logging.getLogger(__name__)
+
+
+class AgentWorkerSettings(bus.BusSettings):
+    worker_id: str = Field(default_factory=lambda: bus.default_worker_id("agent"))
+    max_episodes: int = Field(default=64, ge=1, description="episodes served at once")
+    batch_window_ms: float = Field(default=2.0, ge=0.0, description="how long to wait for more steps to batch")
+    idle_timeout_s: float = Field(default=300.0, gt=0.0, description="forget an episode after this long without requests")
+
+
+@dataclass
+class _Episode:
+    agent: Agent
+    last_index: int = -1  # the step index last answered (reset is -1)
+    last_reply: bytes = b""
+    last_seen: float = field(default_factory=time.monotonic)
+    interventions: set[str] = field(default_factory=set)
+
+
+@dataclass
+class _Pending:
+    req: m.StepRequest
+    reply: bytes | None = None
+
+
+class AgentServer:
+    """The worker's logic without the bus: a batch of request payloads in, one reply payload each out."""
+
+    def __init__(
+        self,
+        *,
+        max_episodes: int = 64,
+        idle_timeout_s: float = 300.0,
+        factory: Callable[[str, Mapping[str, Any]], Agent] = make_agent,
+    ) -> None:
+        self.max_episodes = max_episodes
+        self.idle_timeout_s = idle_timeout_s
+        self._factory = factory
+        self.episodes: dict[str, _Episode] = {}
+        self.rejected = 0
+        self.steps = 0
+        self.batches = 0
+        self._duplicates: list[tuple[int, _Episode]] = []
+
+    # -------------------------------------------------------------------------------------- helpers
+    def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None) -> bytes:
+        return m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action), error=error))
+
+    def _error(self, req: m.StepRequest, text: str) -> bytes:
+        self.rejected += 1
+        log.error("rejected %s request for episode %s step %d: %s", req.op, req.episode_id, req.step_index, text)
+        return self._reply(req, error=text)
+
+    def evict_idle(self, now: float | None = None) -> list[str]:
+        now = time.monotonic() if now is None else now
+        gone = [k for k, e in self.episodes.items() if now - e.last_seen > self.idle_timeout_s]
+        for k in gone:
+            log.info("forgetting idle episode %s", k)
+            del self.episodes[k]
+        return gone
+
+    def wants_more(self, pending: int) -> bool:
+        """Whether waiting a little could batch more: some batchable agent has episodes not yet in this batch."""
+        batchable = sum(1 for e in self.episodes.values() if hasattr(type(e.agent), "act_batch"))
+        return batchable > 1 and pending < batchable
+
+    # -------------------------------------------------------------------------------------- one batch
+    def handle(self, payloads: list[bytes]) -> list[bytes | str]:
+        """A reply payload per request; a str is a reply error (the request was not a StepRequest at all)."""
+        self.batches += 1
+        out: list[bytes | str | None] = [None] * len(payloads)
+        steps: list[tuple[int, m.StepRequest, _Episode]] = []
+        now = time.monotonic()
+        for i, payload in enumerate(payloads):
+            try:
+                req = m.decode(payload, m.StepRequest)
+            except m.MessageError as err:
+                self.rejected += 1
+                log.error("rejected malformed step request (%d bytes): %s", len(payload), err)
+                out[i] = f"malformed step request: {err}"
+                continue
+            assert isinstance(req, m.StepRequest)
+            out[i] = self._handle_one(i, req, now, steps)
+        self._run_steps(steps, out)
+        for slot, ep in self._duplicates:
+            out[slot] = ep.last_reply or None
+        self._duplicates.clear()
+        return [o if o is not None else "internal error: no reply" for o in out]
+
+    def _handle_one(self, slot: int, req: m.StepRequest, now: float, steps: list[tuple[int, m.StepRequest, _Episode]]) -> bytes | None:
+        ep = self.episodes.get(req.episode_id)
+        if req.op == "end":
+            self.episodes.pop(req.episode_id, None)
+            return self._reply(req)
+        if req.op == "reset":
+            if ep is not None and ep.last_index == -1 and ep.last_reply:
+                ep.last_seen = now
+                return ep.last_reply  # a retried reset
+            if req.observation is None:
+                return self._error(req, "reset needs the goal observation")
+            if not req.agent_name:
+                return self._error(req, "reset needs agent_name")
+            if req.step_index != -1:
+                return self._error(req, f"reset must have step_index -1, got {req.step_index}")
+            if req.episode_id not in self.episodes and len(self.episodes) >= self.max_episodes:
+                self.evict_idle(now)
+                if len(self.episodes) >= self.max_episodes:
+                    return self._error(req, f"worker at capacity ({self.max_episodes} episodes)")
+            try:
+                agent = self._factory(req.agent_name, req.agent_options)
+                agent.reset(req.observation, seed=req.seed)
+            except Exception as err:
+                return self._error(req, f"cannot start agent {req.agent_name!r}: {err}")
+            reply = self._reply(req)
+            self.episodes[req.episode_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now)
+            return reply
+        if ep is None:
+            return self._error(req, f"unknown episode {req.episode_id!r} (not reset here, ended, or forgotten)")
+        ep.last_seen = now
+        if req.op == "intervention":
+            if req.intervention is None:
+                return self._error(req, "intervention request without its intervention")
+            iid = str(req.intervention.get("intervention_id", ""))
+            if iid and iid in ep.interventions:
+                return self._reply(req)
+            intervene = getattr(ep.agent, "intervene", None)
+            if intervene is None:
+                log.info("agent of episode %s takes no interventions; ignoring %s", req.episode_id, iid)
+            else:
+                try:
+                    intervene(req.intervention)
+                except Exception as err:
+                    return self._error(req, f"intervention failed: {err}")
+            ep.interventions.add(iid)
+            return self._reply(req)
+        # op == "step"
+        if req.step_index == ep.last_index:
+            return ep.last_reply  # a retried step: same answer, agent not advanced
+        if req.step_index != ep.last_index + 1:
+            return self._error(req, f"step {req.step_index} out of order (last answered {ep.last_index})")
+        if req.observation is None:
+            return self._error(req, "step needs an observation")
+        for _, other, other_ep in steps:
+            if other_ep is ep and other.step_index == req.step_index:
+                self._duplicates.append((slot, ep))  # a retry that arrived with the original
+                return None
+        steps.append((slot, req, ep))
+        return None
+
+    def _run_steps(self, steps: list[tuple[int, m.StepRequest, _Episode]], out: list[Any]) -> None:
+        if not steps:
+            return
+        groups: dict[type, list[tuple[int, m.StepRequest, _Episode]]] = {}
+        for slot, req, ep in steps:
+            groups.setdefault(type(ep.agent), []).append((slot, req, ep))
+        for cls, members in groups.items():
+            batch = getattr(cls, "act_batch", None)
+            actions: list[Action | Exception]
+            if batch is not None and len(members) > 1:
+                try:
+                    actions = list(batch([ep.agent for _, _, ep in members], [req.observation for _, req, _ in members]))
+                    if len(actions) != len(members):
+                        raise RuntimeError(f"act_batch returned {len(actions)} actions for {len(members)} episodes")
+                except Exception as err:
+                    actions = [err] * len(members)
+            else:
+                actions = []
+                for _, req, ep in members:
+                    try:
+                        actions.append(ep.agent.act(req.observation))
+                    except Exception as err:
+                        actions.append(err)
+            for (slot, req, ep), action in zip(members, actions):
+                if isinstance(action, Exception):
+                    reply = self._error(req, f"agent failed: {action}")
+                else:
+                    reply = self._reply(req, Action.parse(action))
+                    ep.last_index, ep.last_reply = req.step_index, reply
+                    self.steps += 1
+                out[slot] = reply
+
+
+def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading.Event, server: AgentServer | None = None) -> AgentServer:
+    """Answer step requests until `stop` is set."""
+    server = server or AgentServer(max_episodes=settings.max_episodes, idle_timeout_s=settings.idle_timeout_s)
+    key = bus.Keys.agent_step(settings.worker_id)
+    callback, inbox = bus.queue_handler()
+    queryable = session.declare_queryable(key, callback)
+    window = settings.batch_window_ms / 1000.0
+    last_evict = time.monotonic()
+    try:
+        while not stop.is_set():
+            try:
+                first = inbox.get(timeout=0.2)
+            except queue.Empty:
+                first = None
+            now = time.monotonic()
+            if now - last_evict > min(30.0, server.idle_timeout_s / 2):
+                server.evict_idle(now)
+                last_evict = now
+            if first is None:
+                continue
+            queries = [first]
+            deadline = time.monotonic() + window
+            while True:
+                try:
+                    queries.append(inbox.get_nowait())
+                    continue
+                except queue.Empty:
+                    pass
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not server.wants_more(len(queries)):
+                    break
+                try:
+                    queries.append(inbox.get(timeout=remaining))
+                except queue.Empty:
+                    break
+            payloads = []
+            for q in queries:
+                p = q.payload
+                payloads.append(p.to_bytes() if p is not None else b"")
+            replies = server.handle(payloads)
+            for q, reply in zip(queries, replies):
+                with q:
+                    try:
+                        if isinstance(reply, str):
+                            q.reply_err(reply)
+                        else:
+                            q.reply(key, reply)
+                    except Exception as err:  # the asker may be gone
+                        log.warning("could not reply on %s: %s", key, err)
+    finally:
+        queryable.undeclare()
+    return server
+
+
+def main(settings: AgentWorkerSettings, stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
+    log.info("agent worker %s connecting to %s", settings.worker_id, ", ".join(settings.connect))
+    with zenoh.open(conf) as session:
+        token = bus.declare_worker_token(session, "agent", settings.worker_id)
+        try:
+            log.info("agent worker %s serving on %s", settings.worker_id, bus.Keys.agent_step(settings.worker_id))
+            server = serve(session, settings, stop)
+            log.info("agent worker %s stopping: %d steps in %d batches, %d rejected", settings.worker_id, server.steps, server.batches, server.rejected)
+        finally:
+            token.undeclare()
+    return 0

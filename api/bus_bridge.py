@@ -1,0 +1,246 @@
+"""The api's side of the Zenoh bus: the embedded router, the lease/result/failure queryables, liveliness.
+
+`BusBridge(scheduler, settings).start()` opens a Zenoh session in the api process: a router listening on
+`settings.zenoh_listen` (the embedded default), or a client of `settings.zenoh_connect` when an external router
+is deployed. It then
+- answers LeaseRequest on Keys.LEASE with Scheduler.request_lease (the agent workers passed are those whose
+  liveliness tokens it sees), ResultReport on Keys.RESULT with Scheduler.report_result and FailureReport on
+  Keys.FAILURE with Scheduler.report_failure; each in its own thread, draining a channel (no work in callbacks);
+- calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go;
+- publishes Cancel on Keys.episode_cancel(lease) once a lease it granted is no longer current (job cancelled,
+  lease revoked or timed out), and each intervention on Keys.episode_intervention(lease) (at once through the
+  scheduler's intervention listener, and again every second while undelivered: the sim worker drops repeats).
+`stop()` undeclares everything and closes the session. Malformed messages get a reply error and a logged error.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from services import bus
+from services import messages as m
+from services.episodes import episode_seed
+from services.nav_types import MAX_EPISODE_STEPS
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Tracked:
+    sim_worker_id: str
+    hf_mode: str
+    granted_at: float
+    last_intervention_check: float = 0.0
+
+
+class BusBridge:
+    def __init__(
+        self,
+        scheduler: Any,
+        settings: Any,
+        *,
+        max_steps: int = MAX_EPISODE_STEPS,
+        run_options: dict[str, Any] | None = None,
+        sweep_interval_s: float = 0.2,
+    ) -> None:
+        self.scheduler = scheduler
+        self.listen: list[str] = list(getattr(settings, "zenoh_listen", None) or [bus.DEFAULT_ENDPOINT])
+        self.connect: list[str] = list(getattr(settings, "zenoh_connect", None) or [])
+        self.shared_memory = bool(getattr(settings, "shared_memory", True))
+        self.max_steps = max_steps
+        self.run_options = dict(run_options or {})
+        self.sweep_interval_s = sweep_interval_s
+        self.session: zenoh.Session | None = None
+        self.watcher: bus.LivelinessWatcher | None = None
+        self._queryables: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._leases: dict[str, _Tracked] = {}
+        self._lock = threading.Lock()
+        self.rejected = 0
+
+    @property
+    def embedded_router(self) -> bool:
+        return not self.connect
+
+    # ------------------------------------------------------------------------------------ life cycle
+    def start(self) -> "BusBridge":
+        if self.embedded_router:
+            conf = bus.router_config(self.listen, shared_memory=self.shared_memory)
+            log.info("embedded Zenoh router listening on %s", ", ".join(self.listen))
+        else:
+            conf = bus.client_config(self.connect, shared_memory=self.shared_memory)
+            log.info("api connecting to the Zenoh router at %s", ", ".join(self.connect))
+        self.session = zenoh.open(conf)
+        self._stop.clear()
+        self.watcher = bus.LivelinessWatcher(self.session, self._on_worker).start()
+        for key, handler in ((bus.Keys.LEASE, self._lease), (bus.Keys.RESULT, self._result), (bus.Keys.FAILURE, self._failure)):
+            callback, inbox = bus.queue_handler()
+            self._queryables.append(self.session.declare_queryable(key, callback))
+            self._spawn(f"bridge-{key.rsplit('/', 1)[-1]}", self._serve, key, inbox, handler)
+        self._spawn("bridge-sweeper", self._sweep)
+        add_listener = getattr(self.scheduler, "add_intervention_listener", None)
+        if add_listener is not None:
+            add_listener(self._on_intervention)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+        if self.watcher is not None:
+            self.watcher.stop()
+            self.watcher = None
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._queryables.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> "BusBridge":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
+        t = threading.Thread(target=target, args=args, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    # ------------------------------------------------------------------------------------ liveliness
+    def _on_worker(self, event: bus.WorkerEvent) -> None:
+        if event.alive:
+            self.scheduler.worker_alive(event.worker_id, event.kind)
+        else:
+            released = self.scheduler.worker_gone(event.worker_id)
+            if released:
+                log.warning("%s worker %s vanished: %d leases back in the queue", event.kind, event.worker_id, released)
+
+    # ------------------------------------------------------------------------------------ queryables
+    def _serve(self, key: str, inbox: "queue.Queue[Any]", handler: Callable[[m.Message], m.Message]) -> None:
+        expected = {bus.Keys.LEASE: m.LeaseRequest, bus.Keys.RESULT: m.ResultReport, bus.Keys.FAILURE: m.FailureReport}[key]
+        while not self._stop.is_set():
+            try:
+                query = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            with query:
+                payload = query.payload
+                try:
+                    msg = m.decode(payload.to_bytes() if payload is not None else b"", expected)
+                except m.MessageError as err:
+                    self.rejected += 1
+                    log.error("rejected malformed message on %s: %s", key, err)
+                    query.reply_err(f"malformed {expected.KIND}: {err}")
+                    continue
+                try:
+                    reply = handler(msg)
+                except Exception as err:  # the database is down, ...: the worker retries
+                    log.exception("scheduler failed on %s", key)
+                    query.reply_err(f"api error: {type(err).__name__}: {err}")
+                    continue
+                query.reply(key, m.encode(reply))
+
+    def _lease(self, msg: m.Message) -> m.LeaseReply:
+        assert isinstance(msg, m.LeaseRequest)
+        agents = self.watcher.alive("agent") if self.watcher is not None else None
+        grant = self.scheduler.request_lease(msg.sim_worker_id, agents)
+        if grant is None:
+            return m.LeaseReply(retry_after_s=0.5)
+        options = dict(grant.agent_options)
+        if getattr(grant, "checkpoint", None):
+            options.setdefault("checkpoint", grant.checkpoint)
+        with self._lock:
+            self._leases[grant.lease_id] = _Tracked(msg.sim_worker_id, getattr(grant, "hf_mode", "none"), time.monotonic())
+        return m.LeaseReply(
+            lease_id=grant.lease_id,
+            job_id=int(grant.job_id),
+            episode_key=grant.episode_key,
+            episode=dict(grant.episode),
+            agent_name=grant.agent,
+            agent_options=options,
+            agent_worker_id=grant.agent_worker_id,
+            seed=episode_seed(int(grant.seed), grant.episode_key),
+            max_steps=self.max_steps,
+            hf_mode=getattr(grant, "hf_mode", "none"),
+            attempt=int(getattr(grant, "attempt", 1)),
+            options=dict(self.run_options),
+        )
+
+    def _result(self, msg: m.Message) -> m.ResultAck:
+        assert isinstance(msg, m.ResultReport)
+        if self._tracked(msg.lease_id) and self._tracked(msg.lease_id).hf_mode != "none":  # type: ignore[union-attr]
+            self.scheduler.pending_interventions(msg.lease_id, mark_delivered=True)
+        ack = self.scheduler.report_result(msg.lease_id, msg.job_id, msg.episode_key, msg.metrics, msg.trajectory)
+        self._forget(msg.lease_id)
+        if ack.rejected:
+            log.error("result of lease %s (job %s, %s) rejected: %s", msg.lease_id, msg.job_id, msg.episode_key, ack.reason)
+        return m.ResultAck(lease_id=msg.lease_id, stored=bool(ack.stored or ack.duplicate), duplicate=bool(ack.duplicate), rejected=bool(ack.rejected), message=ack.reason or "")
+
+    def _failure(self, msg: m.Message) -> m.ResultAck:
+        assert isinstance(msg, m.FailureReport)
+        fack = self.scheduler.report_failure(msg.lease_id, msg.reason)
+        self._forget(msg.lease_id)
+        state = getattr(fack, "task_state", None)
+        return m.ResultAck(lease_id=msg.lease_id, stored=True, duplicate=not getattr(fack, "current", True), message=f"episode now {state}" if state else "")
+
+    def _tracked(self, lease_id: str) -> _Tracked | None:
+        with self._lock:
+            return self._leases.get(lease_id)
+
+    def _forget(self, lease_id: str) -> None:
+        with self._lock:
+            self._leases.pop(lease_id, None)
+
+    # ------------------------------------------------------------------------------------ cancel, interventions
+    def publish_cancel(self, lease_id: str, reason: str = "cancelled") -> None:
+        if self.session is not None:
+            self.session.put(bus.Keys.episode_cancel(lease_id), m.encode(m.Cancel(lease_id=lease_id, reason=reason)))
+
+    def publish_intervention(self, lease_id: str, note: Any) -> None:
+        if self.session is None:
+            return
+        msg = m.Intervention(lease_id=lease_id, intervention_id=str(note.id), node_id=int(note.node_id), kind=note.kind, source=str(note.source))
+        self.session.put(bus.Keys.episode_intervention(lease_id), m.encode(msg))
+
+    def _on_intervention(self, note: Any, lease_id: str | None) -> None:
+        # Called by the scheduler from a REST handler's thread (not a Zenoh callback): publishing here is fine.
+        if lease_id is not None:
+            self.publish_intervention(lease_id, note)
+
+    def _sweep(self) -> None:
+        while not self._stop.wait(self.sweep_interval_s):
+            now = time.monotonic()
+            with self._lock:
+                leases = list(self._leases.items())
+            for lease_id, tracked in leases:
+                try:
+                    if self.scheduler.is_cancelled(lease_id):
+                        self._forget(lease_id)
+                        log.info("lease %s is no longer current: telling sim worker %s to stop", lease_id, tracked.sim_worker_id)
+                        self.publish_cancel(lease_id, "lease no longer current (job cancelled, lease revoked or timed out)")
+                    elif tracked.hf_mode != "none" and now - tracked.last_intervention_check >= 1.0:
+                        tracked.last_intervention_check = now
+                        for note in self.scheduler.pending_interventions(lease_id, mark_delivered=False):
+                            self.publish_intervention(lease_id, note)
+                except Exception:
+                    log.exception("sweeping lease %s failed", lease_id)
+
+
+def create_bridge(scheduler: Any, settings: Any) -> BusBridge:
+    """What the api's lifespan calls: a bridge to start() on startup and stop() on shutdown."""
+    return BusBridge(scheduler, settings)

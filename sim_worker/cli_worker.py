@@ -1,0 +1,37 @@
+"""`feudalnav sim-worker`: pull episodes from the api over the Zenoh bus and run them."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("sim-worker", help="run episodes leased by the api, over Zenoh")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/HOST:7447 (repeatable)")
+    p.add_argument("--id", dest="worker_id", help="worker id (default sim-HOST-PID)")
+    p.add_argument("--concurrency", "-k", type=int, help="episodes run at once (default 2)")
+    p.add_argument("--width", type=int, help="camera width (default 160)")
+    p.add_argument("--height", type=int, help="camera height (default 120)")
+    p.add_argument("--renderer", choices=("tiny", "egl"), help="pybullet renderer (default tiny)")
+    p.add_argument("--houses", type=Path, dest="houses_path", help="houses folder (default DATA_DIR/houses)")
+    p.add_argument("--data-dir", type=Path, help="data folder")
+    p.add_argument("--step-timeout", type=float, dest="step_timeout_s", help="seconds to wait for an agent reply")
+    p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim_worker.worker import SimWorkerSettings, main
+
+    keys = ("connect", "worker_id", "concurrency", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s")
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    if args.no_shm:
+        overrides["shared_memory"] = False
+    settings = SimWorkerSettings(**overrides)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    return main(settings, stop)

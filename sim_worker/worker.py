@@ -1,0 +1,325 @@
+"""The sim worker: pulls leases from the api over Zenoh and runs their episodes, K at a time.
+
+Each of the K runner threads owns its own EnvCache (pybullet clients are not shared between threads) and loops:
+ask the api for a lease (a get on Keys.LEASE, so that idle workers pull work and the load balances itself),
+run the episode through sim_worker.runner.run_episode against a RemoteAgent (the agent worker the lease names)
+or the privileged agent built locally (oracle), then deliver the result: ResultReport on Keys.RESULT, repeated
+with backoff until the api answers stored=True. A result is never dropped; a lease that cannot be completed is
+reported on Keys.FAILURE with its reason, and the api decides whether to retry it elsewhere.
+
+While an episode runs, the thread listens on Keys.episode_all(lease_id): a Cancel stops the episode (reported as
+a failure with reason "cancelled"), an Intervention is handed to the agent (forwarded to the agent worker).
+With K > 1 the threads overlap simulation and agent work across the two processes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from pydantic import Field
+
+from services import bus
+from services import messages as m
+from services.agents import agent_spec
+from services.episodes import Episode
+from services.nav_types import Action, Observation
+
+log = logging.getLogger(__name__)
+
+
+class SimWorkerSettings(bus.BusSettings):
+    worker_id: str = Field(default_factory=lambda: bus.default_worker_id("sim"))
+    concurrency: int = Field(default=2, ge=1, le=256, description="episodes run at once (threads)")
+    width: int | None = Field(default=None, ge=8, description="camera width in pixels (default: the renderer's)")
+    height: int | None = Field(default=None, ge=8, description="camera height in pixels (default: the renderer's)")
+    renderer: str = Field(default="tiny", description="pybullet renderer: tiny (CPU, deterministic) or egl")
+    houses_path: Path | None = Field(default=None, description="houses folder (default DATA_DIR/houses)")
+    step_timeout_s: float = Field(default=30.0, gt=0, description="wait this long for an agent worker's reply")
+    step_retries: int = Field(default=2, ge=0, description="retries of a step that got no reply")
+    lease_timeout_s: float = Field(default=5.0, gt=0)
+    idle_poll_s: float = Field(default=0.5, gt=0, description="wait between lease requests when there is no work")
+    report_timeout_s: float = Field(default=5.0, gt=0)
+    drain_timeout_s: float = Field(default=120.0, ge=0, description="after a stop, keep delivering unacknowledged results this long")
+
+
+class AgentWorkerError(RuntimeError):
+    """The agent worker failed a request or did not answer."""
+
+
+class RemoteAgent:
+    """An Agent whose decisions come from an agent worker over the bus (one request-reply per step)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        worker_id: str,
+        episode_id: str,
+        agent_name: str,
+        agent_options: dict[str, Any],
+        *,
+        timeout_s: float = 30.0,
+        retries: int = 2,
+        writer: bus.ShmWriter | None = None,
+    ) -> None:
+        self._session = session
+        self.worker_id = worker_id
+        self._key = bus.Keys.agent_step(worker_id)
+        self.episode_id = episode_id
+        self.agent_name = agent_name
+        self.agent_options = dict(agent_options)
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._writer = writer or bus.ShmWriter(enabled=False)
+        self._index = 0
+        self.round_trips: list[float] = []
+
+    def _call(self, req: m.StepRequest) -> m.StepReply:
+        data = m.encode(req)
+        for attempt in range(self.retries + 1):
+            if attempt:
+                time.sleep(min(0.2 * attempt, 1.0))
+            t0 = time.perf_counter()
+            raw = bus.get_one(self._session, self._key, self._writer.payload(data), self.timeout_s)
+            if raw is None:
+                log.warning("no reply from agent worker %s to %s of %s (try %d)", self.worker_id, req.op, self.episode_id, attempt + 1)
+                continue
+            self.round_trips.append(time.perf_counter() - t0)
+            try:
+                reply = m.decode(raw, m.StepReply)
+            except m.MessageError as err:
+                raise AgentWorkerError(f"agent worker {self.worker_id} sent a bad reply: {err}") from None
+            assert isinstance(reply, m.StepReply)
+            if reply.error is not None:
+                raise AgentWorkerError(f"agent worker {self.worker_id}: {reply.error}")
+            return reply
+        raise AgentWorkerError(f"agent worker {self.worker_id} did not answer {req.op} of {self.episode_id} after {self.retries + 1} tries")
+
+    def reset(self, goal: Observation, *, seed: int) -> None:
+        self._index = 0
+        self._call(m.StepRequest(op="reset", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
+
+    def act(self, observation: Observation) -> Action:
+        reply = self._call(m.StepRequest(op="step", episode_id=self.episode_id, step_index=self._index, observation=observation))
+        self._index += 1
+        return reply.to_action()
+
+    def intervene(self, intervention: dict[str, Any]) -> None:
+        self._call(m.StepRequest(op="intervention", episode_id=self.episode_id, step_index=max(self._index - 1, -1), intervention=intervention))
+
+    def end(self) -> None:
+        try:
+            bus.get_one(self._session, self._key, m.encode(m.StepRequest(op="end", episode_id=self.episode_id, step_index=max(self._index - 1, -1))), 2.0)
+        except Exception as err:
+            log.debug("end of %s on %s not delivered: %s", self.episode_id, self.worker_id, err)
+
+
+def _jsonable(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return asdict(obj)
+    return obj
+
+
+class SimWorker:
+    """K runner threads sharing one session."""
+
+    def __init__(self, session: zenoh.Session, settings: SimWorkerSettings, stop: threading.Event) -> None:
+        self.session = session
+        self.settings = settings
+        self.stop = stop
+        self.writer = bus.ShmWriter(enabled=settings.shared_memory)
+        # pybullet comes in with these; imported here so that RemoteAgent alone needs none of it
+        from sim_worker.env import EnvCache
+        from sim_worker.runner import build_agent, run_episode
+
+        self._env_cache, self._build_agent, self._run_episode = EnvCache, build_agent, run_episode
+        self.houses_dir = settings.houses_path or settings.houses_dir
+        self.completed = 0
+        self.failed = 0
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------------ api calls
+    def _ask(self, key: str, msg: m.Message, expected: type[m.Message], timeout: float) -> m.Message | None:
+        raw = bus.get_one(self.session, key, m.encode(msg), timeout)
+        if raw is None:
+            return None
+        try:
+            return m.decode(raw, expected)
+        except m.MessageError as err:
+            log.error("bad reply on %s: %s", key, err)
+            return None
+
+    def request_lease(self) -> m.LeaseReply | None:
+        reply = self._ask(bus.Keys.LEASE, m.LeaseRequest(sim_worker_id=self.settings.worker_id), m.LeaseReply, self.settings.lease_timeout_s)
+        return reply if isinstance(reply, m.LeaseReply) else None
+
+    def deliver(self, key: str, msg: m.ResultReport | m.FailureReport) -> bool:
+        """Send until the api acknowledges it stored the message; False only if stopped past the drain time."""
+        delay, stopped_at = 0.1, None
+        while True:
+            ack = self._ask(key, msg, m.ResultAck, self.settings.report_timeout_s)
+            if isinstance(ack, m.ResultAck) and ack.rejected:
+                log.error("api rejected %s of lease %s: %s", msg.KIND, msg.lease_id, ack.message)
+                return True
+            if isinstance(ack, m.ResultAck) and ack.stored:
+                return True
+            if self.stop.is_set():
+                stopped_at = stopped_at or time.monotonic()
+                if time.monotonic() - stopped_at > self.settings.drain_timeout_s:
+                    log.error("giving up delivering %s of lease %s after the drain time", msg.KIND, msg.lease_id)
+                    return False
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+    def report_failure(self, lease: m.LeaseReply, reason: str) -> None:
+        log.warning("lease %s (%s) failed: %s", lease.lease_id, lease.episode_key, reason)
+        with self._lock:
+            self.failed += 1
+        self.deliver(
+            bus.Keys.FAILURE,
+            m.FailureReport(lease_id=lease.lease_id or "?", job_id=lease.job_id, episode_key=lease.episode_key or "", sim_worker_id=self.settings.worker_id, reason=reason[:2000]),
+        )
+
+    # ------------------------------------------------------------------------------------ one lease
+    def run_lease(self, lease: m.LeaseReply, cache: Any) -> None:
+        assert lease.lease_id is not None
+        inbox: "queue.Queue[Any]" = queue.Queue()
+        sub = self.session.declare_subscriber(bus.Keys.episode_all(lease.lease_id), inbox.put)
+        cancelled = threading.Event()
+        seen: set[str] = set()
+        agent: Any = None
+        try:
+            try:
+                if lease.episode is None or not lease.agent_name:
+                    raise ValueError("lease carries no episode or no agent name")
+                episode = Episode.from_record(lease.episode, f"lease {lease.lease_id}")
+                width = lease.options.get("width", self.settings.width)
+                height = lease.options.get("height", self.settings.height)
+                env = cache(width, height).env(episode.scene_id)
+                if agent_spec(lease.agent_name).privileged:
+                    agent = self._build_agent(lease.agent_name, lease.agent_options, env, episode)
+                elif lease.agent_worker_id:
+                    agent = RemoteAgent(
+                        self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
+                        timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
+                    )
+                else:
+                    raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
+            except Exception as err:
+                self.report_failure(lease, f"cannot start episode: {type(err).__name__}: {err}")
+                return
+
+            def drain() -> None:
+                while True:
+                    try:
+                        sample = inbox.get_nowait()
+                    except queue.Empty:
+                        return
+                    try:
+                        msg = m.decode(sample.payload.to_bytes(), (m.Cancel, m.Intervention))
+                    except m.MessageError as err:
+                        log.error("rejected message on %s: %s", sample.key_expr, err)
+                        continue
+                    if msg.lease_id != lease.lease_id:
+                        log.error("rejected %s for lease %s on the key of lease %s", msg.KIND, msg.lease_id, lease.lease_id)
+                    elif isinstance(msg, m.Cancel):
+                        log.info("lease %s cancelled: %s", lease.lease_id, msg.reason)
+                        cancelled.set()
+                    elif isinstance(msg, m.Intervention) and msg.intervention_id not in seen:
+                        seen.add(msg.intervention_id)
+                        intervene = getattr(agent, "intervene", None)
+                        if intervene is None:
+                            log.info("agent %s takes no interventions; ignoring %s", lease.agent_name, msg.intervention_id)
+                        else:
+                            intervene(msg.model_dump(mode="json"))
+
+            def should_stop() -> bool:
+                drain()
+                return cancelled.is_set() or self.stop.is_set()
+
+            def on_step(index: int, observation: Observation) -> None:
+                drain()
+
+            try:
+                run = self._run_episode(
+                    env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop, on_step=on_step
+                )
+            except Exception as err:
+                self.report_failure(lease, f"{type(err).__name__}: {err}")
+                return
+            if run.cancelled or cancelled.is_set():
+                self.report_failure(lease, "cancelled" if cancelled.is_set() else "sim worker stopping")
+                return
+            report = m.ResultReport(
+                lease_id=lease.lease_id,
+                job_id=lease.job_id if lease.job_id is not None else -1,
+                episode_key=lease.episode_key or episode.key,
+                sim_worker_id=self.settings.worker_id,
+                metrics=run.metrics.as_dict(),
+                trajectory=[_jsonable(s) for s in run.trajectory],
+            )
+            if self.deliver(bus.Keys.RESULT, report):
+                with self._lock:
+                    self.completed += 1
+        finally:
+            if isinstance(agent, RemoteAgent):
+                agent.end()
+            sub.undeclare()
+
+    # ------------------------------------------------------------------------------------ threads
+    def runner_loop(self, slot: int) -> None:
+        caches: dict[tuple[int | None, int | None], Any] = {}
+
+        def cache(width: int | None, height: int | None) -> Any:
+            if (width, height) not in caches:
+                caches[(width, height)] = self._env_cache(self.houses_dir, width, height, renderer=self.settings.renderer)
+            return caches[(width, height)]
+
+        while not self.stop.is_set():
+            try:
+                lease = self.request_lease()
+            except Exception as err:
+                log.warning("lease request failed: %s", err)
+                lease = None
+            if lease is None or lease.lease_id is None:
+                self.stop.wait(lease.retry_after_s if lease is not None else self.settings.idle_poll_s)
+                continue
+            log.info("slot %d: lease %s episode %s agent %s on %s", slot, lease.lease_id, lease.episode_key, lease.agent_name, lease.agent_worker_id or "local")
+            try:
+                self.run_lease(lease, cache)
+            except Exception:
+                log.exception("lease %s crashed the runner thread's loop", lease.lease_id)
+        for c in caches.values():
+            c.close()
+
+    def run(self) -> None:
+        threads = [threading.Thread(target=self.runner_loop, args=(i,), name=f"sim-slot-{i}", daemon=True) for i in range(self.settings.concurrency)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():
+                t.join(timeout=0.5)
+
+
+def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_ready: Callable[[SimWorker], None] | None = None) -> int:
+    stop = stop or threading.Event()
+    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
+    log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
+    with zenoh.open(conf) as session:
+        token = bus.declare_worker_token(session, "sim", settings.worker_id)
+        try:
+            worker = SimWorker(session, settings, stop)
+            if on_ready is not None:
+                on_ready(worker)
+            worker.run()
+            log.info("sim worker %s stopping: %d results delivered, %d failures", settings.worker_id, worker.completed, worker.failed)
+        finally:
+            token.undeclare()
+    return 0

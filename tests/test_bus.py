@@ -1,0 +1,118 @@
+"""Keyspace, Zenoh configuration and liveliness, on loopback in one process."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import pytest
+import zenoh
+
+from services import bus
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_keys() -> None:
+    assert bus.Keys.agent_step("a1") == "feudalnav/agent/a1/step"
+    assert bus.Keys.episode_intervention("L1") == "feudalnav/episode/L1/intervention"
+    assert bus.Keys.episode_cancel("L1") == "feudalnav/episode/L1/cancel"
+    assert bus.Keys.liveliness("sim", "s1") == "feudalnav/liveliness/sim/s1"
+    assert bus.Keys.parse_liveliness("feudalnav/liveliness/agent/x") == ("agent", "x")
+    assert bus.Keys.parse_liveliness("feudalnav/liveliness/robot/x") is None
+    assert bus.Keys.parse_episode("feudalnav/episode/L1/cancel") == ("L1", "cancel")
+    for bad in ("", "a/b", "*", "a b", "x$", "q?"):
+        with pytest.raises(ValueError, match="must be 1-128 characters"):
+            bus.Keys.agent_step(bad)
+    with pytest.raises(ValueError, match="worker kind"):
+        bus.Keys.liveliness("robot", "x")
+    for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE, bus.Keys.agent_step("a"), bus.Keys.episode_all("l")):
+        zenoh.KeyExpr(key)  # valid key expressions
+
+
+def test_configs() -> None:
+    def get(conf: zenoh.Config, key: str):
+        return json.loads(conf.get_json(key))
+
+    r = bus.router_config(["tcp/127.0.0.1:7447"])
+    assert get(r, "mode") == "router"
+    assert get(r, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(r, "scouting/multicast/enabled") is False
+    c = bus.client_config(["tcp/10.0.0.2:7447"])
+    assert get(c, "mode") == "client" and get(c, "connect/endpoints") == ["tcp/10.0.0.2:7447"]
+    assert get(c, "scouting/multicast/enabled") is False
+    with pytest.raises(ValueError, match="at least one endpoint"):
+        bus.client_config([])
+    with pytest.raises(ValueError, match="must look like tcp/HOST:PORT"):
+        bus.client_config(["localhost:7447"])
+
+
+def _wait(pred, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def test_liveliness_watcher_sees_workers_come_and_go() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    events: list[bus.WorkerEvent] = []
+    with zenoh.open(bus.router_config([ep])) as router:
+        with zenoh.open(bus.client_config([ep])) as early:
+            token = bus.declare_worker_token(early, "agent", "early")
+            time.sleep(0.2)
+            with bus.watching(router, events.append) as watcher:  # history=True: the early token is reported
+                assert _wait(lambda: watcher.alive("agent") == ["early"])
+                with zenoh.open(bus.client_config([ep])) as late:
+                    late_token = bus.declare_worker_token(late, "sim", "late")  # noqa: F841 (a dropped token is undeclared)
+                    assert _wait(lambda: watcher.alive("sim") == ["late"])
+                assert _wait(lambda: watcher.alive("sim") == [])  # session closed: token gone
+                token.undeclare()
+                assert _wait(lambda: watcher.alive("agent") == [])
+    assert [(e.kind, e.worker_id, e.alive) for e in events] == [
+        ("agent", "early", True), ("sim", "late", True), ("sim", "late", False), ("agent", "early", False),
+    ]
+
+
+def test_get_one_and_shared_memory_payloads() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(bus.router_config([ep])) as router, zenoh.open(bus.client_config([ep])) as client:
+        callback, inbox = bus.queue_handler()
+        q = router.declare_queryable("test/echo", callback)
+        import threading
+
+        stop = threading.Event()
+
+        def serve() -> None:
+            while not stop.is_set():
+                try:
+                    query = inbox.get(timeout=0.1)
+                except Exception:
+                    continue
+                with query:
+                    data = query.payload.to_bytes()
+                    if data == b"fail":
+                        query.reply_err("no")
+                    else:
+                        query.reply("test/echo", data[::-1])
+
+        t = threading.Thread(target=serve, daemon=True)
+        t.start()
+        try:
+            writer = bus.ShmWriter(pool_bytes=8 << 20, threshold=1024)
+            big = bytes(range(256)) * 4096
+            assert bus.get_one(client, "test/echo", writer.payload(big), 5.0) == big[::-1]
+            assert bus.get_one(client, "test/echo", writer.payload(b"abc"), 5.0) == b"cba"
+            assert bus.get_one(client, "test/echo", b"fail", 5.0) is None
+            assert bus.get_one(client, "test/nobody", b"x", 1.0) is None
+        finally:
+            stop.set()
+            t.join()
+            q.undeclare()

@@ -1,0 +1,181 @@
+"""Agent worker logic and the RemoteAgent <-> agent worker round trip over a loopback router."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from agent_worker.worker import AgentServer, AgentWorkerSettings, serve
+from services import bus
+from services import messages as m
+from services.agents import RandomAgent, make_agent
+from services.nav_types import Action, Observation
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def obs(seed: int = 0, h: int = 6, w: int = 8) -> Observation:
+    rng = np.random.default_rng(seed)
+    return Observation(rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8), depth=rng.uniform(0, 10, (h, w)).astype(np.float32))
+
+
+def reset(ep: str, seed: int = 1, agent: str = "random", **options) -> bytes:
+    return m.encode(m.StepRequest(op="reset", episode_id=ep, step_index=-1, agent_name=agent, agent_options=options, seed=seed, observation=obs(99)))
+
+
+def step(ep: str, i: int) -> bytes:
+    return m.encode(m.StepRequest(op="step", episode_id=ep, step_index=i, observation=obs(i)))
+
+
+def reply(data: bytes | str) -> m.StepReply:
+    assert isinstance(data, bytes), data
+    r = m.decode(data, m.StepReply)
+    assert isinstance(r, m.StepReply)
+    return r
+
+
+def reference_actions(seed: int, n: int, **options) -> list[int]:
+    agent = make_agent("random", options)
+    agent.reset(obs(99), seed=seed)
+    return [int(agent.act(obs(i))) for i in range(n)]
+
+
+def test_server_matches_in_process_agent_and_serves_many_episodes() -> None:
+    server = AgentServer()
+    assert reply(server.handle([reset("a", seed=1), reset("b", seed=2, stop_probability=0.2)])[0]).error is None
+    got: dict[str, list[int]] = {"a": [], "b": []}
+    for i in range(30):
+        for ep, r in zip("ab", server.handle([step("a", i), step("b", i)])):
+            got[ep].append(reply(r).to_action())
+    assert got["a"] == reference_actions(1, 30)
+    assert got["b"] == reference_actions(2, 30, stop_probability=0.2)
+
+
+def test_retried_step_gets_the_same_reply_and_does_not_advance() -> None:
+    server = AgentServer()
+    server.handle([reset("a", seed=5)])
+    first = server.handle([step("a", 0)])[0]
+    assert server.handle([step("a", 0)])[0] == first
+    both = server.handle([step("a", 1), step("a", 1)])  # a retry that arrives with the original
+    assert both[0] == both[1]
+    assert [reply(first).action, reply(both[0]).action] == reference_actions(5, 2)
+
+
+def test_errors_are_replies_and_logged(caplog: pytest.LogCaptureFixture) -> None:
+    server = AgentServer(max_episodes=1)
+    caplog.set_level(logging.ERROR)
+    out = server.handle([b"garbage", step("nobody", 0), reset("x", agent="no-such-agent"), reset("y", agent="oracle")])
+    assert isinstance(out[0], str) and "malformed step request" in out[0]
+    assert "unknown episode" in reply(out[1]).error
+    assert "unknown agent" in reply(out[2]).error
+    assert "ground truth" in reply(out[3]).error
+    server.handle([reset("a")])
+    assert "capacity" in reply(server.handle([reset("b")])[0]).error
+    assert "out of order" in reply(server.handle([step("a", 3)])[0]).error
+    assert server.rejected == 6
+    assert "rejected malformed step request" in caplog.text
+    assert reply(server.handle([step("a", 0)])[0]).error is None  # still serving
+
+
+def test_end_and_idle_timeout_forget_episodes() -> None:
+    server = AgentServer(idle_timeout_s=10.0)
+    server.handle([reset("a"), reset("b")])
+    server.handle([m.encode(m.StepRequest(op="end", episode_id="a", step_index=0))])
+    assert set(server.episodes) == {"b"}
+    assert server.evict_idle(time.monotonic() + 11.0) == ["b"]
+    assert server.episodes == {}
+
+
+class BatchAgent(RandomAgent):
+    batches: list[int] = []
+
+    @classmethod
+    def act_batch(cls, agents: list["BatchAgent"], observations: list[Observation]) -> list[Action]:
+        cls.batches.append(len(agents))
+        return [a.act(o) for a, o in zip(agents, observations)]
+
+
+def test_act_batch_runs_once_across_episodes() -> None:
+    BatchAgent.batches = []
+    server = AgentServer(factory=lambda name, options: BatchAgent())
+    server.handle([reset(e) for e in "abc"])
+    server.handle([step(e, 0) for e in "abc"])
+    assert BatchAgent.batches == [3]
+    assert server.wants_more(1) and not server.wants_more(3)
+
+
+def test_intervention_reaches_agent_once() -> None:
+    seen: list[dict] = []
+
+    class Listening(RandomAgent):
+        def intervene(self, note: dict) -> None:
+            seen.append(note)
+
+    server = AgentServer(factory=lambda name, options: Listening())
+    server.handle([reset("a")])
+    note = m.encode(m.StepRequest(op="intervention", episode_id="a", step_index=-1, intervention={"intervention_id": "7", "node_id": 2, "kind": "away"}))
+    assert reply(server.handle([note])[0]).error is None
+    server.handle([note])
+    assert seen == [{"intervention_id": "7", "node_id": 2, "kind": "away"}]
+
+
+# ------------------------------------------------------------------------------------------------ over the bus
+@pytest.fixture
+def agent_bus():
+    """A router session, an agent worker serving in a thread, and a client session for the sim side."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    settings = AgentWorkerSettings(connect=[ep], worker_id="aw-test")
+    stop = threading.Event()
+    with zenoh.open(bus.router_config([ep])) as router, zenoh.open(bus.client_config([ep])) as worker_session, zenoh.open(bus.client_config([ep])) as sim:
+        server = AgentServer()
+        t = threading.Thread(target=serve, args=(worker_session, settings, stop, server), daemon=True)
+        t.start()
+        time.sleep(0.3)
+        try:
+            yield sim, server
+        finally:
+            stop.set()
+            t.join(timeout=5)
+
+
+def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
+    from sim_worker.worker import RemoteAgent
+
+    sim, server = agent_bus
+    agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, timeout_s=5.0, writer=bus.ShmWriter(threshold=16)) for k in range(3)]
+    for k, a in enumerate(agents):
+        a.reset(obs(99), seed=k)
+    got = [[int(a.act(obs(i))) for i in range(20)] for a in agents]
+    assert got == [reference_actions(k, 20) for k in range(3)]
+    for a in agents:
+        a.end()
+    assert server.episodes == {}
+    rt = sorted(agents[0].round_trips)
+    assert rt[len(rt) // 2] < 0.05
+
+
+def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pytest.LogCaptureFixture) -> None:
+    sim, server = agent_bus
+    caplog.set_level(logging.ERROR)
+    key = bus.Keys.agent_step("aw-test")
+    for junk in (b"", b"junk", m.encode(m.Cancel(lease_id="x")), step("nobody", 0)):
+        replies = list(sim.get(key, payload=junk, timeout=5.0))
+        assert len(replies) == 1
+        r = replies[0]
+        if r.ok is not None:
+            assert m.decode(r.ok.payload.to_bytes(), m.StepReply).error
+        else:
+            assert "malformed" in r.err.payload.to_string()
+    assert server.rejected == 4
+    assert bus.get_one(sim, key, reset("fine"), 5.0) is not None
+    assert m.decode(bus.get_one(sim, key, step("fine", 0), 5.0), m.StepReply).error is None
