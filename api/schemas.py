@@ -1,0 +1,181 @@
+"""Request and response models of the REST api (they are also its OpenAPI documentation)."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from api.episode_selection import NAME_PATTERN
+from services.agents import AGENTS
+
+Curvature = Literal["straight", "curved"]
+Difficulty = Literal["easy", "medium", "hard"]
+TaskState = Literal["queued", "leased", "done", "failed", "cancelled"]
+JobState = Literal["queued", "running", "done", "cancelled", "failed"]
+FlagValue = bool | int | float | str
+
+
+class JobIn(BaseModel):
+    """A job: an agent (name, variant flags, checkpoint) x a set of episodes (split, subset, filters) x options."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    agent: str = Field(description=f"agent name, one of {sorted(AGENTS)}", examples=["random"])
+    variant: dict[str, FlagValue] = Field(
+        default_factory=dict, max_length=64, description="agent variant flags, passed to the agent as options"
+    )
+    checkpoint: str | None = Field(default=None, max_length=1024, description="checkpoint path on the agent workers")
+    split: str = Field(pattern=NAME_PATTERN.pattern, description="episode split (a folder of <data_dir>/episodes)")
+    subset: str | None = Field(
+        default=None, pattern=NAME_PATTERN.pattern, description="named subset of the split (<split>/subsets/<name>.json)"
+    )
+    curvatures: list[Curvature] | None = Field(default=None, min_length=1, description="only these curvatures")
+    difficulties: list[Difficulty] | None = Field(default=None, min_length=1, description="only these difficulties")
+    max_episodes: int | None = Field(default=None, ge=1, le=1_000_000, description="cap on the number of episodes")
+    hf_mode: Literal["none", "simulated", "human"] = Field(default="none", description="human-feedback mode")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed passed to the agent")
+    priority: int = Field(default=0, ge=-100, le=100, description="higher runs first; equal priorities share fairly")
+
+    @field_validator("agent")
+    @classmethod
+    def _known_agent(cls, value: str) -> str:
+        if value not in AGENTS:
+            raise ValueError(f"unknown agent {value!r}: expected one of {sorted(AGENTS)}")
+        return value
+
+
+class JobOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    state: JobState
+    agent: str
+    variant: dict[str, Any]
+    checkpoint: str | None
+    split: str
+    subset: str | None
+    filters: dict[str, Any]
+    max_episodes: int | None
+    hf_mode: str
+    seed: int
+    priority: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    total: int = Field(description="episodes in the job")
+    counts: dict[str, int] = Field(description="episodes per state: queued, leased, done, failed, cancelled")
+    progress: float = Field(description="finished episodes / total, 0..1")
+    eta_s: float | None = Field(description="seconds until done at the rate so far; null until an episode finished")
+
+
+class EpisodeOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    job_id: int
+    episode_key: str
+    scene_id: str
+    curvature: str
+    difficulty: str
+    state: TaskState
+    attempts: int
+    last_error: str | None
+    sim_worker: str | None
+    agent_worker: str | None
+    lease_expires_at: datetime | None
+    finished_at: datetime | None
+    success: float | None
+    spl: float | None
+
+
+class EpisodePageOut(BaseModel):
+    items: list[EpisodeOut]
+    total: int
+    limit: int
+    offset: int
+    next_offset: int | None = Field(description="offset of the next page; null on the last page")
+
+
+class EpisodeDetailOut(BaseModel):
+    episode: EpisodeOut
+    record: dict[str, Any] = Field(description="the episode in the habitat layout")
+    metrics: dict[str, Any] | None = Field(description="the stored result's metrics; null until done")
+    trajectory: list[Any] | None
+
+
+class CellOut(BaseModel):
+    """One cell of Table 1: percentages for success/SPL/soft-SPL, means for the rest."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    curvature: str
+    difficulty: str = Field(description="easy, medium, hard, or average (mean of the difficulty cells)")
+    episodes: int
+    success: float | None
+    spl: float | None
+    soft_spl: float | None
+    distance_to_goal: float | None
+    num_steps: float | None
+    collisions: float | None
+
+    @field_validator("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions", mode="before")
+    @classmethod
+    def _finite(cls, value: Any) -> Any:
+        return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+class ResultsOut(BaseModel):
+    job_id: int
+    state: JobState
+    episodes: int = Field(description="results included (after filters)")
+    filters: dict[str, list[str] | None]
+    table: list[CellOut] = Field(description="Table 1 layout: per curvature, easy/medium/hard then average")
+    text: str = Field(description="the same table as text")
+
+
+class WorkerOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    kind: str
+    host: str | None
+    first_seen: datetime
+    last_seen: datetime
+    alive: bool
+    leases: int = Field(description="episodes it holds now")
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok", "degraded"]
+    database: str
+    bridge: str = Field(description="'none' when the api runs without a bus bridge, else running/stopped")
+
+
+class InterventionIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    episode_key: str = Field(min_length=1, max_length=256, description="the episode, 'scene/episode_id'")
+    node_id: int = Field(ge=0, description="landmark / graph node the person points at")
+    kind: Literal["toward", "away"]
+    source: Literal["human", "simulated"] = "human"
+
+
+class InterventionOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    job_id: int
+    episode_key: str
+    node_id: int
+    kind: str
+    source: str
+    created_at: datetime
+    delivered: bool
+
+
+class ErrorOut(BaseModel):
+    detail: Any
+    message: str = Field(description="one line naming the field at fault")

@@ -1,0 +1,80 @@
+"""Settings of the api process (environment FEUDALNAV_*, or .env): database, HTTP and Zenoh endpoints, token, leases.
+
+There is no default token: when FEUDALNAV_API_TOKEN is unset the api uses the token in <data_dir>/api_token,
+creating it (random, mode 0600) on first start, and logs where it is; clients such as `feudalnav submit` read
+that file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+
+from services.db import default_database_url
+from services.settings import CommonSettings
+
+log = logging.getLogger(__name__)
+
+API_TOKEN_FILE_NAME = "api_token"
+
+
+class ApiSettings(CommonSettings):
+    database_url: str | None = Field(
+        default=None, description="any SQLAlchemy URL; unset: SQLite file <data_dir>/feudalnav.sqlite"
+    )
+    host: str = Field(default="127.0.0.1", description="HTTP listen address")
+    port: int = Field(default=8000, ge=0, le=65535, description="HTTP listen port (0: any free port)")
+    zenoh_listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="endpoints the embedded Zenoh router listens on",
+    )
+    zenoh_connect: list[str] = Field(
+        default_factory=list, description="endpoints of an external Zenoh router; set: no embedded router"
+    )
+    api_token: SecretStr | None = Field(
+        default=None, description="bearer token of mutating endpoints; unset: <data_dir>/api_token (created 0600)"
+    )
+    lease_timeout_s: float = Field(default=900.0, gt=0, description="a lease not finished by then goes back to the queue")
+    max_attempts: int = Field(default=3, ge=1, description="leases per episode before it is marked failed")
+    lease_check_interval_s: float = Field(default=5.0, gt=0, description="how often expired leases are swept")
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or default_database_url(self.data_dir)
+
+    @property
+    def api_token_file(self) -> Path:
+        return self.data_dir / API_TOKEN_FILE_NAME
+
+
+def ensure_api_token(settings: ApiSettings) -> tuple[str, Path | None]:
+    """The token to require and the file it lives in (None when it came from the settings).
+
+    An existing token file is reused so that clients keep working across api restarts; a new one is written
+    atomically with mode 0600 before anyone can read it.
+    """
+    if settings.api_token is not None:
+        token = settings.api_token.get_secret_value()
+        if not token:
+            raise ValueError("api_token: must not be empty (unset it to use a generated token file)")
+        return token, None
+    path = settings.api_token_file
+    if path.is_file():
+        token = path.read_text().strip()
+        if token:
+            if path.stat().st_mode & 0o077:
+                os.chmod(path, 0o600)
+            return token, path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(32)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(token + "\n")
+    os.replace(tmp, path)
+    log.info("generated an api token in %s (mode 0600); send it as 'Authorization: Bearer <token>'", path)
+    return token, path

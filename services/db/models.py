@@ -1,0 +1,188 @@
+"""SQLAlchemy 2 models of the evaluation service: jobs, their episode tasks (leases), results, workers, interventions.
+
+States are plain strings (portable across SQLite and PostgreSQL, readable in the database); their allowed
+values are the tuples below. Times are timezone-aware UTC in Python and stored as UTC.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.engine import Dialect
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+JOB_STATES = ("queued", "running", "done", "cancelled", "failed")
+JOB_TERMINAL = ("done", "cancelled", "failed")
+TASK_STATES = ("queued", "leased", "done", "failed", "cancelled")
+TASK_TERMINAL = ("done", "failed", "cancelled")
+WORKER_KINDS = ("sim", "agent")
+HF_MODES = ("none", "simulated", "human")
+INTERVENTION_KINDS = ("toward", "away")
+INTERVENTION_SOURCES = ("human", "simulated")
+
+# Named constraints so that Alembic migrations (and batch mode on SQLite) can refer to them.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class UtcDateTime(TypeDecorator[datetime]):
+    """Aware UTC datetimes in Python whatever the backend (SQLite drops the zone, so it is put back on read)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: pass timezone-aware UTC times")
+        value = value.astimezone(timezone.utc)
+        # SQLite stores text: keep it zone-free and uniform so that comparisons in SQL order correctly.
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=timezone.utc) if value.tzinfo is None else value.astimezone(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map = {datetime: UtcDateTime(), float: Float(), dict[str, Any]: JSON(), list[Any]: JSON()}
+
+
+class Job(Base):
+    """An agent x a set of episodes x options; expanded into one EpisodeTask per episode at creation."""
+
+    __tablename__ = "jobs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+    state: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    agent: Mapped[str] = mapped_column(String(64))
+    variant: Mapped[dict[str, Any]] = mapped_column(default=dict)  # agent variant flags / options
+    checkpoint: Mapped[str | None] = mapped_column(String(1024))
+    split: Mapped[str] = mapped_column(String(128))
+    subset: Mapped[str | None] = mapped_column(String(128))
+    filters: Mapped[dict[str, Any]] = mapped_column(default=dict)  # {"curvatures": [...], "difficulties": [...]}
+    max_episodes: Mapped[int | None]
+    hf_mode: Mapped[str] = mapped_column(String(16), default="none")
+    seed: Mapped[int] = mapped_column(default=0)
+    priority: Mapped[int] = mapped_column(default=0)
+    total_episodes: Mapped[int] = mapped_column(default=0)
+    # Fairness: the job served longest ago gets the next lease (a global, monotonically increasing counter).
+    last_served_seq: Mapped[int] = mapped_column(default=0)
+
+
+class EpisodeTask(Base):
+    """One episode of one job, and its current lease when a sim worker holds it."""
+
+    __tablename__ = "episode_tasks"
+    __table_args__ = (
+        UniqueConstraint("job_id", "episode_key"),
+        Index("ix_episode_tasks_job_state", "job_id", "state"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    position: Mapped[int]  # order within the job: leases go out in this order
+    episode_key: Mapped[str] = mapped_column(String(256))
+    scene_id: Mapped[str] = mapped_column(String(128))
+    curvature: Mapped[str] = mapped_column(String(16))
+    difficulty: Mapped[str] = mapped_column(String(16))
+    record: Mapped[dict[str, Any]]  # the habitat-layout episode record, as read from the episode file
+    state: Mapped[str] = mapped_column(String(16), default="queued")
+    attempts: Mapped[int] = mapped_column(default=0)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    lease_id: Mapped[str | None] = mapped_column(String(64), unique=True)
+    sim_worker: Mapped[str | None] = mapped_column(String(256))
+    agent_worker: Mapped[str | None] = mapped_column(String(256))
+    leased_at: Mapped[datetime | None]
+    lease_expires_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+
+
+class Result(Base):
+    """The stored outcome of one (job, episode); unique, so a re-sent result changes nothing."""
+
+    __tablename__ = "results"
+    __table_args__ = (UniqueConstraint("job_id", "episode_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    task_id: Mapped[int] = mapped_column(ForeignKey("episode_tasks.id", ondelete="CASCADE"), unique=True)
+    episode_key: Mapped[str] = mapped_column(String(256))
+    scene_id: Mapped[str] = mapped_column(String(128))
+    curvature: Mapped[str] = mapped_column(String(16))
+    difficulty: Mapped[str] = mapped_column(String(16))
+    success: Mapped[float]
+    spl: Mapped[float]
+    soft_spl: Mapped[float]
+    distance_to_goal: Mapped[float | None]  # NULL when not finite (goal unreachable)
+    euclidean_to_goal: Mapped[float | None]
+    num_steps: Mapped[int]
+    collisions: Mapped[int]
+    path_length: Mapped[float]
+    length_shortest: Mapped[float]
+    stopped: Mapped[bool] = mapped_column(Boolean)
+    trajectory: Mapped[list[Any]] = mapped_column(default=list)
+    lease_id: Mapped[str | None] = mapped_column(String(64))
+    sim_worker: Mapped[str | None] = mapped_column(String(256))
+    agent_worker: Mapped[str | None] = mapped_column(String(256))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Worker(Base):
+    """A sim or agent worker seen on the bus (liveliness); `alive` flips off when its token disappears."""
+
+    __tablename__ = "workers"
+
+    id: Mapped[str] = mapped_column(String(256), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    host: Mapped[str | None] = mapped_column(String(256))
+    first_seen: Mapped[datetime] = mapped_column(default=utcnow)
+    last_seen: Mapped[datetime] = mapped_column(default=utcnow)
+    alive: Mapped[bool] = mapped_column(Boolean, default=True)
+
+
+class Intervention(Base):
+    """A human (or simulated-human) nudge toward or away from a landmark node, delivered to the episode's run."""
+
+    __tablename__ = "interventions"
+    __table_args__ = (Index("ix_interventions_job_episode", "job_id", "episode_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    episode_key: Mapped[str] = mapped_column(String(256))
+    node_id: Mapped[int]
+    kind: Mapped[str] = mapped_column(String(16))
+    source: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    delivered: Mapped[bool] = mapped_column(Boolean, default=False)
+    delivered_at: Mapped[datetime | None]

@@ -1,0 +1,382 @@
+"""The scheduler without HTTP: leases, results, retries, fairness, cancellation, restart, episode selection."""
+
+from __future__ import annotations
+
+import threading
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings as hyp_settings, strategies as st
+
+from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
+from api.scheduler import JobSpec, Scheduler, UnknownEpisode, UnknownJob
+from tests.test_api_support import FakeClock, api_settings, make_scheduler, make_split, metrics
+
+
+@pytest.fixture
+def env(tmp_path: Path) -> tuple[Scheduler, FakeClock, Path]:
+    settings = api_settings(tmp_path)
+    make_split(settings.episodes_dir)
+    clock = FakeClock()
+    return make_scheduler(settings, clock), clock, tmp_path
+
+
+def drain(s: Scheduler, sim: str = "sim-1", agents: list[str] | None = None) -> int:
+    """Lease and finish everything runnable; returns how many results were stored."""
+    stored = 0
+    while (grant := s.request_lease(sim, agents if agents is not None else ["agent-1"])) is not None:
+        stored += s.report_result(grant.lease_id, grant.job_id, grant.episode_key, metrics(), [[0, 0, 0]]).stored
+    return stored
+
+
+def test_lease_result_flow(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, clock, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", variant={"stop_probability": 0.1}, seed=7))
+    status = s.job_status(job)
+    assert (status.state, status.total, status.counts["queued"], status.eta_s) == ("queued", 12, 12, None)
+
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    assert (grant.job_id, grant.agent, grant.agent_worker_id, grant.attempt, grant.seed) == (job, "random", "agent-1", 1, 7)
+    assert grant.agent_options == {"stop_probability": 0.1} and not grant.privileged
+    assert grant.episode["scene_id"] + "/" + grant.episode["episode_id"] == grant.episode_key
+    assert (grant.deadline - clock.now).total_seconds() == 60
+    assert not s.is_cancelled(grant.lease_id)
+    assert s.job_status(job).state == "running"
+
+    clock.advance(10)
+    ack = s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]])
+    assert ack.stored and not ack.duplicate and not ack.rejected
+    assert s.is_cancelled(grant.lease_id)  # finished: no longer a current lease
+    status = s.job_status(job)
+    assert status.counts["done"] == 1 and status.counts["queued"] == 11
+    assert status.eta_s == pytest.approx(11 * 10.0)  # one episode per 10 s so far
+    assert drain(s) == 11
+    status = s.job_status(job)
+    assert (status.state, status.progress, status.eta_s) == ("done", 1.0, 0.0)
+    assert len(s.result_rows(job)) == 12
+
+
+def test_duplicate_result_changes_nothing(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    assert s.report_result(grant.lease_id, job, grant.episode_key, metrics(success=1.0), [[1, 2, 3]]).stored
+    again = s.report_result(grant.lease_id, job, grant.episode_key, metrics(success=0.0, spl=0.0), [])
+    assert again.duplicate and not again.stored and not again.rejected
+    rows = s.result_rows(job)
+    assert len(rows) == 1 and rows[0]["success"] == 1.0 and rows[0]["spl"] == 0.8
+    assert s.episode_detail(s.list_episodes(job).items[0].id).trajectory == [[1, 2, 3]]
+    assert s.job_status(job).state == "done"
+
+
+def test_fair_between_concurrent_jobs(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    a = s.create_job(JobSpec(agent="random", split="test"))
+    b = s.create_job(JobSpec(agent="random", split="test", max_episodes=3))
+    served = [s.request_lease("sim-1", ["agent-1"]) for _ in range(8)]
+    jobs = [g.job_id for g in served if g is not None]
+    assert jobs[:6] == [a, b, a, b, a, b]  # round robin while both have work
+    assert jobs[6:] == [a, a]  # b has no more queued episodes
+    # A later, higher-priority job goes first.
+    c = s.create_job(JobSpec(agent="random", split="test", priority=5, max_episodes=1))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None and grant.job_id == c
+
+
+def test_agent_worker_choice(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    s.create_job(JobSpec(agent="random", split="test"))
+    assert s.request_lease("sim-1", []) is None  # a learned agent needs an agent worker
+    picks = [s.request_lease("sim-1", ["agent-b", "agent-a"]) for _ in range(4)]
+    assert [g.agent_worker_id for g in picks if g] == ["agent-a", "agent-b", "agent-a", "agent-b"]
+    # None: the agent workers registered alive.
+    s.worker_alive("agent-z", "agent")
+    grant = s.request_lease("sim-2")
+    assert grant is not None and grant.agent_worker_id == "agent-z"
+    oracle = s.create_job(JobSpec(agent="oracle", split="test", max_episodes=1, priority=1))
+    grant = s.request_lease("sim-1", [])
+    assert grant is not None and grant.job_id == oracle and grant.privileged and grant.agent_worker_id is None
+    workers = {w.id: w for w in s.list_workers()}
+    assert workers["sim-1"].kind == "sim" and workers["sim-1"].alive and workers["sim-1"].leases == 5
+
+
+def test_worker_gone_requeues_with_attempts(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2))
+    s.worker_alive("agent-1", "agent")
+    g1 = s.request_lease("sim-1", ["agent-1"])
+    g2 = s.request_lease("sim-2", ["agent-1"])
+    assert g1 and g2
+    assert s.worker_gone("sim-1") == 1
+    assert s.is_cancelled(g1.lease_id) and not s.is_cancelled(g2.lease_id)
+    page = s.list_episodes(job, state="queued")
+    assert [(e.episode_key, e.attempts, e.last_error) for e in page.items] == [
+        (g1.episode_key, 1, "sim worker sim-1 disappeared")
+    ]
+    assert s.worker_gone("agent-1") == 1  # the other lease used that agent worker
+    assert s.is_cancelled(g2.lease_id)
+    retry = s.request_lease("sim-2", ["agent-2"])
+    assert retry is not None and retry.episode_key == g1.episode_key and retry.attempt == 2
+    assert not {w.id: w for w in s.list_workers()}["agent-1"].alive
+
+
+def test_bounded_retries_then_failed_with_reason(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    states = []
+    for i in range(3):
+        grant = s.request_lease("sim-1", ["agent-1"])
+        assert grant is not None and grant.attempt == i + 1
+        states.append(s.report_failure(grant.lease_id, f"pybullet crashed #{i}").task_state)
+    assert states == ["queued", "queued", "failed"]
+    assert s.request_lease("sim-1", ["agent-1"]) is None
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.attempts, episode.last_error) == ("failed", 3, "pybullet crashed #2")
+    assert s.job_status(job).state == "failed"
+    assert not s.report_failure("no-such-lease", "x").current
+
+
+def test_lease_timeout(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, clock, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2))
+    g1 = s.request_lease("sim-1", ["agent-1"])
+    clock.advance(30)
+    g2 = s.request_lease("sim-1", ["agent-1"])
+    assert g1 and g2
+    assert s.renew_lease(g2.lease_id) == clock.now + timedelta(seconds=60)
+    clock.advance(35)  # g1 is 65 s old, g2 was renewed 35 s ago
+    assert s.expire_leases() == 1
+    assert s.is_cancelled(g1.lease_id) and not s.is_cancelled(g2.lease_id)
+    assert s.renew_lease(g1.lease_id) is None
+    queued = s.list_episodes(job, state="queued").items
+    assert len(queued) == 1 and queued[0].last_error is not None and "timed out" in queued[0].last_error
+
+
+def test_cancel_keeps_results_and_stops_leases(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=4))
+    done = s.request_lease("sim-1", ["agent-1"])
+    running = s.request_lease("sim-1", ["agent-1"])
+    assert done and running
+    assert s.report_result(done.lease_id, job, done.episode_key, metrics(), []).stored
+    status = s.cancel_job(job)
+    assert status.state == "cancelled"
+    assert status.counts == {"queued": 0, "leased": 0, "done": 1, "failed": 0, "cancelled": 3}
+    assert s.is_cancelled(running.lease_id)
+    assert s.request_lease("sim-1", ["agent-1"]) is None
+    # The running episode finished before it heard of the cancel: its result is kept, the job stays cancelled.
+    late = s.report_result(running.lease_id, job, running.episode_key, metrics(success=0.0, spl=0.0), [])
+    assert late.stored
+    status = s.job_status(job)
+    assert status.state == "cancelled" and status.counts["done"] == 2 and len(s.result_rows(job)) == 2
+    with pytest.raises(UnknownJob):
+        s.cancel_job(999)
+
+
+def test_restart_resumes_unfinished_jobs(tmp_path: Path) -> None:
+    settings = api_settings(tmp_path)
+    make_split(settings.episodes_dir)
+    first = make_scheduler(settings)
+    job = first.create_job(JobSpec(agent="random", split="test", max_episodes=5))
+    g1 = first.request_lease("sim-1", ["agent-1"])
+    g2 = first.request_lease("sim-1", ["agent-1"])
+    assert g1 and g2
+    assert first.report_result(g1.lease_id, job, g1.episode_key, metrics(), []).stored
+    del first  # the api dies with g2 outstanding
+
+    second = make_scheduler(settings)
+    assert not second.is_cancelled(g2.lease_id)  # still current until resume() runs
+    assert second.resume() == 1
+    assert second.is_cancelled(g2.lease_id)
+    episode = next(e for e in second.list_episodes(job).items if e.episode_key == g2.episode_key)
+    assert (episode.state, episode.attempts) == ("queued", 0)  # the api's death costs no attempt
+    assert drain(second) == 4
+    # g2's worker, reconnected, still resends its result: acknowledged as a duplicate.
+    assert second.report_result(g2.lease_id, job, g2.episode_key, metrics(), []).duplicate
+    status = second.job_status(job)
+    assert status.state == "done" and status.counts["done"] == 5 and len(second.result_rows(job)) == 5
+
+
+def test_late_result_from_superseded_lease(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, clock, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    old = s.request_lease("sim-1", ["agent-1"])
+    clock.advance(61)
+    assert s.expire_leases() == 1
+    new = s.request_lease("sim-2", ["agent-1"])
+    assert old and new and new.episode_key == old.episode_key
+    assert s.report_result(old.lease_id, job, old.episode_key, metrics(), []).stored
+    assert s.is_cancelled(new.lease_id)  # the episode is done: the newer run stops
+    assert s.report_result(new.lease_id, job, new.episode_key, metrics(), []).duplicate
+    assert s.job_status(job).state == "done"
+
+
+def test_rejected_results(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    unknown = s.report_result(grant.lease_id, job, "nope/0", metrics(), [])
+    assert unknown.rejected and unknown.reason is not None and "nope/0" in unknown.reason
+    bad = dict(metrics())
+    del bad["spl"]
+    ack = s.report_result(grant.lease_id, job, grant.episode_key, bad, [])
+    assert ack.rejected and not ack.stored and ack.reason is not None and "metrics.spl" in ack.reason
+    episode = s.list_episodes(job).items[0]
+    assert episode.state == "queued" and episode.last_error is not None and "metrics.spl" in episode.last_error
+    inf = s.request_lease("sim-1", ["agent-1"])
+    assert inf is not None
+    assert s.report_result(inf.lease_id, job, inf.episode_key, metrics(distance_to_goal=float("inf")), []).stored
+    assert s.result_rows(job)[0]["distance_to_goal"] == float("inf")
+
+
+def test_interventions(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2, hf_mode="human"))
+    heard: list[tuple[int, str | None]] = []
+    s.add_intervention_listener(lambda note, lease: heard.append((note.node_id, lease)))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    note = s.add_intervention(job, grant.episode_key, 4, "toward")
+    s.add_intervention(job, grant.episode_key, 9, "away", source="simulated")
+    assert heard == [(4, grant.lease_id), (9, grant.lease_id)]
+    pending = s.pending_interventions(grant.lease_id)
+    assert [(p.node_id, p.kind, p.source) for p in pending] == [(4, "toward", "human"), (9, "away", "simulated")]
+    assert pending[0].id == note.id
+    assert s.pending_interventions(grant.lease_id) == []  # delivered once
+    with pytest.raises(UnknownEpisode):
+        s.add_intervention(job, "no/such", 1, "toward")
+    with pytest.raises(ValueError, match="kind"):
+        s.add_intervention(job, grant.episode_key, 1, "sideways")
+
+
+def test_concurrent_leases_never_share_an_episode(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    s.create_job(JobSpec(agent="random", split="test"))
+    s.create_job(JobSpec(agent="oracle", split="test"))
+    grants: list[tuple[int, str]] = []
+    lock = threading.Lock()
+
+    def worker(name: str) -> None:
+        while (g := s.request_lease(name, ["agent-1"])) is not None:
+            with lock:
+                grants.append((g.job_id, g.episode_key))
+            s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [])
+
+    threads = [threading.Thread(target=worker, args=(f"sim-{i}",)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert len(grants) == 24 and len(set(grants)) == 24
+
+
+# ---- episode selection -----------------------------------------------------------------------------------
+
+
+def test_selection_filters_subset_and_cap(tmp_path: Path) -> None:
+    make_split(tmp_path, per_cell=3, subsets={"smoke": ["sceneA/se0", "sceneB/ch1", "sceneA/ch2"]})
+    keys = [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", max_episodes=7))]
+    # interleaved across the six cells in Table 1 order, so a cap keeps every cell
+    assert keys == ["sceneA/se0", "sceneA/sm0", "sceneA/sh0", "sceneA/ce0", "sceneA/cm0", "sceneA/ch0", "sceneB/se1"]
+    chosen = select_episodes(tmp_path, EpisodeSelection("test", curvatures=["curved"], difficulties=["hard", "easy"]))
+    assert {(e.curvature, e.difficulty) for e in chosen} == {("curved", "hard"), ("curved", "easy")} and len(chosen) == 6
+    assert [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", subset="smoke"))] == [
+        "sceneA/se0",
+        "sceneB/ch1",
+        "sceneA/ch2",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("selection", "field", "text"),
+    [
+        (EpisodeSelection("nope"), "split", "unknown split 'nope'"),
+        (EpisodeSelection("../etc"), "split", "not a valid name"),
+        (EpisodeSelection("test", subset="missing"), "subset", "unknown subset 'missing'"),
+        (EpisodeSelection("test", curvatures=["wiggly"]), "curvatures", "wiggly"),
+        (EpisodeSelection("test", curvatures=["curved"]), "curvatures", "no episode file for 'curved'"),
+        (EpisodeSelection("test", max_episodes=0), "max_episodes", ">= 1"),
+        (EpisodeSelection("empty"), "split", "no episode files"),
+    ],
+)
+def test_selection_errors_name_the_field(tmp_path: Path, selection: EpisodeSelection, field: str, text: str) -> None:
+    make_split(tmp_path, cells=[("straight", "easy")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SelectionError) as err:
+        select_episodes(tmp_path, selection)
+    assert err.value.field == field and text in err.value.message
+
+
+def test_create_job_rejects_unknown_agent(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    with pytest.raises(SelectionError) as err:
+        s.create_job(JobSpec(agent="wizard", split="test"))
+    assert err.value.field == "agent" and "random" in err.value.message
+
+
+# ---- property: any interleaving keeps one result per episode and loses none ---------------------------------
+
+OPS = st.lists(
+    st.one_of(
+        st.tuples(st.just("lease"), st.sampled_from(["sim-1", "sim-2"]), st.sampled_from(["agent-1", "agent-2"])),
+        st.tuples(st.just("result"), st.integers(0, 20), st.booleans()),
+        st.tuples(st.just("fail"), st.integers(0, 20)),
+        st.tuples(st.just("gone"), st.sampled_from(["sim-1", "sim-2", "agent-1", "agent-2"])),
+        st.tuples(st.just("expire"), st.integers(1, 90)),
+        st.tuples(st.just("restart")),
+    ),
+    max_size=40,
+)
+
+
+@hyp_settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ops=OPS)
+def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.TempPathFactory, ops: list[tuple]) -> None:
+    data_dir = tmp_path_factory.mktemp("prop")
+    settings = api_settings(data_dir, database_url="sqlite://", max_attempts=2)
+    make_split(settings.episodes_dir, per_cell=1, cells=[("straight", "easy"), ("curved", "hard")], scenes=("a", "b", "c"))
+    clock = FakeClock()
+    s = make_scheduler(settings, clock, migrate=False)
+    sessions = s._sessions  # noqa: SLF001 - a restart reopens the same in-memory database
+    jobs = [s.create_job(JobSpec(agent="random", split="test")), s.create_job(JobSpec(agent="oracle", split="test"))]
+    grants = []
+    for op in ops:
+        if op[0] == "lease":
+            grant = s.request_lease(op[1], [op[2]])
+            if grant is not None:
+                grants.append(grant)
+        elif op[0] == "result" and grants:
+            g = grants[op[1] % len(grants)]
+            ack = s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(success=float(op[2])), [])
+            assert ack.stored or ack.duplicate
+        elif op[0] == "fail" and grants:
+            s.report_failure(grants[op[1] % len(grants)].lease_id, "boom")
+        elif op[0] == "gone":
+            s.worker_gone(op[1])
+        elif op[0] == "expire":
+            clock.advance(op[1])
+            s.expire_leases()
+        elif op[0] == "restart":
+            s = Scheduler(sessions, settings, clock=clock)
+            s.resume()
+    # Then the silent leases time out and the workers run everything left to completion.
+    clock.advance(settings.lease_timeout_s + 1)
+    s.expire_leases()
+    for _ in range(100):
+        grant = s.request_lease("sim-9", ["agent-9"])
+        if grant is None:
+            break
+        assert s.report_result(grant.lease_id, grant.job_id, grant.episode_key, metrics(), []).stored
+    for job in jobs:
+        status = s.job_status(job)
+        episodes = s.list_episodes(job, limit=100).items
+        results = s.result_rows(job)
+        assert status.total == len(episodes) == 2  # no task lost
+        assert len({r["episode_key"] for r in results}) == len(results)  # at most one result each
+        assert all(e.state in ("done", "failed") for e in episodes)
+        assert {e.episode_key for e in episodes if e.state == "done"} == {r["episode_key"] for r in results}
+        assert status.state == ("failed" if any(e.state == "failed" for e in episodes) else "done")
