@@ -8,6 +8,7 @@ with z up), converted here and only here.
 from __future__ import annotations
 
 import gzip
+import hashlib
 import json
 import math
 from collections.abc import Iterable, Sequence
@@ -157,3 +158,9 @@ def read_episode_file(path: Path) -> list[Episode]:
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise EpisodeFormatError(f"{path}: top level must be an object with an 'episodes' list")
     return [Episode.from_record(rec, str(path)) for rec in data["episodes"]]
+
+
+def episode_seed(base_seed: int, episode_key: str) -> int:
+    """Per-episode seed from a job seed and the episode key: stable across processes (never `hash()`)."""
+    digest = hashlib.sha256(f"{int(base_seed)}:{episode_key}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")

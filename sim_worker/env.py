@@ -1,0 +1,134 @@
+"""A house as an environment: the navigable grid (motion, collisions, geodesics) plus the camera.
+
+Motion and collisions are decided on the inflated navigation grid, not by pybullet physics: that makes
+every step deterministic and cheap, and guarantees the agent never ends up inside an obstacle. pybullet is
+used only to render what the camera sees from the current pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from services.nav_types import Action, Observation, Pose
+from sim_worker.geodesic import distance_field, sample_field
+from sim_worker.house.schema import House, load_house
+from sim_worker.motion import MoveOutcome, apply_action
+from sim_worker.navgrid import NavGrid
+from sim_worker.render import DEFAULT_RESOLUTION, HouseRenderer
+
+
+class Camera(Protocol):
+    def render(self, pose: Pose) -> Observation: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    pose: Pose
+    collided: bool
+    moved: float  # metres actually travelled by this action
+
+
+class HouseEnv:
+    """One house, one camera, one agent pose. Not thread-safe: use one per thread."""
+
+    def __init__(
+        self,
+        house: House,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        renderer: str = "tiny",
+        grid: NavGrid | None = None,
+        camera: Camera | None = None,
+    ) -> None:
+        w, h = DEFAULT_RESOLUTION
+        self.house = house
+        self.grid = grid if grid is not None else NavGrid.from_house(house)
+        self.camera: Camera = camera or HouseRenderer(house, width=width or w, height=height or h, renderer=renderer)
+        self._pose: Pose | None = None
+        self._fields: dict[tuple[float, float], np.ndarray] = {}
+
+    @property
+    def pose(self) -> Pose:
+        if self._pose is None:
+            raise RuntimeError("HouseEnv.reset(pose) must be called before the agent acts")
+        return self._pose
+
+    def reset(self, pose: Pose) -> None:
+        if not self.grid.is_free(pose.x, pose.y):
+            raise ValueError(f"start pose {pose} is not on the navigable floor of house {self.house.name!r}")
+        self._pose = pose
+
+    def step(self, action: Action) -> StepOutcome:
+        out: MoveOutcome = apply_action(self.grid, self.pose, action)
+        self._pose = out.pose
+        return StepOutcome(out.pose, out.collided, out.moved)
+
+    def observe(self, pose: Pose | None = None) -> Observation:
+        return self.camera.render(self.pose if pose is None else pose)
+
+    def field_to(self, xy: tuple[float, float]) -> np.ndarray:
+        """Geodesic distance field to a point, cached (an episode asks for its goal's field repeatedly)."""
+        key = (round(float(xy[0]), 4), round(float(xy[1]), 4))
+        if key not in self._fields:
+            if len(self._fields) > 8:
+                self._fields.pop(next(iter(self._fields)))
+            self._fields[key] = distance_field(self.grid, key)
+        return self._fields[key]
+
+    def geodesic_to(self, xy: tuple[float, float], pose: Pose | None = None) -> float:
+        p = self.pose if pose is None else pose
+        return sample_field(self.grid, self.field_to(xy), (p.x, p.y))
+
+    def close(self) -> None:
+        self.camera.close()
+
+    def __enter__(self) -> "HouseEnv":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def house_file(houses_dir: Path, scene_id: str) -> Path:
+    """The file of a house by scene id: <houses_dir>/<split>/<scene>.json (or directly in houses_dir)."""
+    houses_dir = Path(houses_dir)
+    matches = sorted(houses_dir.glob(f"*/{scene_id}.json")) + sorted(houses_dir.glob(f"{scene_id}.json"))
+    if not matches:
+        raise FileNotFoundError(f"no house file for scene {scene_id!r} under {houses_dir}")
+    return matches[0]
+
+
+class EnvCache:
+    """Keeps the most recently used house environments of one thread (building one costs ~a second)."""
+
+    def __init__(
+        self, houses_dir: Path, width: int | None = None, height: int | None = None,
+        renderer: str = "tiny", capacity: int = 2,
+    ) -> None:
+        self.houses_dir = Path(houses_dir)
+        self.width, self.height, self.renderer = width, height, renderer
+        self.capacity = max(1, capacity)
+        self._envs: dict[str, HouseEnv] = {}
+
+    def env(self, scene_id: str) -> HouseEnv:
+        if scene_id in self._envs:
+            self._envs[scene_id] = self._envs.pop(scene_id)  # most recent last
+            return self._envs[scene_id]
+        while len(self._envs) >= self.capacity:
+            oldest = next(iter(self._envs))
+            self._envs.pop(oldest).close()
+        env = HouseEnv(load_house(house_file(self.houses_dir, scene_id)), width=self.width, height=self.height, renderer=self.renderer)
+        self._envs[scene_id] = env
+        return env
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
