@@ -1,0 +1,32 @@
+"""`feudalnav train`: every FeudalNav network from demonstrations in the LAVN layout."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _run(args: argparse.Namespace) -> int:
+    from agent_worker.train import TimeBudgetExceeded, train
+
+    try:
+        out = train(args.preset, Path(args.demos), Path(args.out), resume=args.resume, seed=args.seed,
+                    max_minutes=args.max_minutes, progress=not args.no_progress)
+    except TimeBudgetExceeded as err:
+        print(f"feudalnav train: {err}")
+        return 3
+    print(f"weights and REPORT.md in {out}")
+    return 0
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser("train", help="train the FeudalNav networks from LAVN-layout demonstrations")
+    p.add_argument("--preset", choices=("tiny", "full"), default="tiny")
+    p.add_argument("--demos", required=True, help="folder holding traj_<SCENE>/worker_graph.json trajectories")
+    p.add_argument("--out", required=True, help="output folder: weights, manifest.json, REPORT.md (+ _work/)")
+    p.add_argument("--resume", action="store_true", help="continue from the last finished stage or epoch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop at the next checkpoint after this long (exit 3); continue later with --resume")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run)

@@ -1,0 +1,1 @@
+"""The FeudalNav agent (inference loop) behind the registry name `feudalnav`."""

@@ -1,0 +1,278 @@
+"""The FeudalNav agent: HLM (encoder -> imitator -> MPM), MLM (WayNet + goal matching), LLW (classifier or Det).
+
+One step: the observation is embedded (SMoG encoder, 128-d) and placed in 2-D by the isomap imitator; the visit
+is added to the memory proxy map; WayNet reads RGB-D (or RGB, or 3 frames) plus the MPM crop and proposes a
+waypoint. The current view is matched to the goal image: with confidence >= alpha_k the mean of the matched
+keypoints replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or
+matched area fraction >= psi) the agent stops. Otherwise the worker turns the waypoint (+ depth) into an action.
+
+Per-episode state (MPM, frame history, goal features) lives in the agent instance; networks are shared by all
+agents built from the same checkpoint and variant, and ``act_batch`` runs them once for many episodes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from agent_worker.det import det_action
+from agent_worker.isomap import Imitator
+from agent_worker.lavn import rgbd_tensor_array
+from agent_worker.matching import Calibration, Features, Matcher, MatchResult
+from agent_worker.mpm import MemoryProxyMap, MpmConfig
+from agent_worker.nn.smog import Encoder
+from agent_worker.nn.waynet import INPUTS, WayNet, WayNetVariant
+from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
+from services.nav_types import DEPTH_MAX_M, Action, Observation
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
+WORKERS = ("classifier", "det")
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    checkpoint: str | None = None  # folder written by `feudalnav train`; None = the packaged weights
+    mpm: bool = True  # feed the memory proxy map to WayNet ("no MPM" ablation: False)
+    waynet_input: str = "rgbd"  # rgb | rgbd | 3rgbd
+    worker: str = "classifier"  # classifier | det
+    goal_matching: bool = True
+    alpha_k: float = 0.7  # goal-match confidence that overrides the waypoint
+    alpha_m: float = 0.7  # goal-match confidence needed to stop
+    psi: float = 0.85  # matched area fraction that allows a stop
+    stop_depth_m: float = 1.0  # median depth at the matched keypoints that allows a stop
+    threads: int = 0  # torch threads; 0 = leave torch's default
+
+    def __post_init__(self) -> None:
+        if self.waynet_input not in INPUTS:
+            raise ValueError(f"waynet_input must be one of {INPUTS}, got {self.waynet_input!r}")
+        if self.worker not in WORKERS:
+            raise ValueError(f"worker must be one of {WORKERS}, got {self.worker!r}")
+        for name in ("alpha_k", "alpha_m", "psi"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+    @property
+    def variant(self) -> WayNetVariant:
+        return WayNetVariant(self.waynet_input, self.mpm)
+
+
+@dataclass
+class Models:
+    """Networks and settings loaded from one checkpoint folder (shared across agents)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    encoder: Encoder
+    imitator: Imitator
+    waynet: WayNet
+    worker: WorkerNet | None
+    calibration: Calibration
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        w, h = self.manifest["image_size"]
+        return int(w), int(h)
+
+    @property
+    def mpm_config(self) -> MpmConfig:
+        return MpmConfig(**self.manifest["mpm"])
+
+
+def _load_state(model: torch.nn.Module, path: Path) -> None:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: the checkpoint is incomplete, rerun `feudalnav train`")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    model.eval()
+
+
+@lru_cache(maxsize=8)
+def load_models(path: Path, variant_name: str, need_worker: bool) -> Models:
+    manifest_path = path / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(
+            f"no FeudalNav weights at {path} (missing manifest.json): run `feudalnav train --preset full "
+            f"--demos DIR --out {path}` first, or pass checkpoint=<folder written by feudalnav train>"
+        )
+    manifest = json.loads(manifest_path.read_text())
+    if variant_name not in manifest.get("waynet_variants", []):
+        raise ValueError(f"checkpoint {path} has no WayNet variant {variant_name!r}; it holds "
+                         f"{manifest.get('waynet_variants')} (train a preset that includes it)")
+    width = int(manifest["width"])
+    enc = Encoder(3, width)
+    _load_state(enc, path / "encoder.pt")
+    imitator = Imitator(128, int(manifest.get("imitator_hidden", 256)))
+    _load_state(imitator, path / "imitator.pt")
+    waynet = WayNet(WayNetVariant.from_name(variant_name), width)
+    _load_state(waynet, path / f"waynet_{variant_name}.pt")
+    worker = None
+    if need_worker:
+        worker = WorkerNet(tuple(manifest["depth_grid"]))  # type: ignore[arg-type]
+        _load_state(worker, path / "worker.pt")
+    cal_path = path / "matcher_calibration.json"
+    cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
+    return Models(path, manifest, enc, imitator, waynet, worker, cal)
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What the last step decided, for logging, dashboards and human feedback."""
+
+    latent_xy: tuple[float, float]
+    waynet_waypoint: tuple[float, float]  # normalised (x, y)
+    waypoint: tuple[float, float]  # after goal matching
+    goal_confidence: float
+    goal_area_fraction: float
+    goal_depth_m: float | None
+    action: Action
+
+
+@dataclass
+class FeudalNavAgent:
+    options: AgentOptions
+    models: Models
+    mpm: MemoryProxyMap = field(init=False)
+    last: StepInfo | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        self.mpm = MemoryProxyMap(self.models.mpm_config)
+        self.matcher = Matcher(self.models.calibration, max_side=int(self.models.manifest.get("match_side", 320)))
+        self._history: deque[np.ndarray] = deque(maxlen=3)
+        self._goal: Features | None = None
+        if self.options.threads > 0:
+            torch.set_num_threads(self.options.threads)
+
+    # ---- Agent protocol ---------------------------------------------------------------------------------
+    def reset(self, goal: Observation, *, seed: int) -> None:
+        torch.manual_seed(seed)  # nothing here samples today; kept so future stochastic parts stay seeded
+        self.mpm.reset()
+        self._history.clear()
+        self._goal = self.matcher.features(goal.rgb)
+        self.last = None
+
+    def act(self, observation: Observation) -> Action:
+        return act_batch([self], [observation])[0]
+
+    # ---- human feedback ---------------------------------------------------------------------------------
+    def feedback(self, kind: str, latent_xy: tuple[float, float], radius_px: float = 3.0) -> None:
+        """"toward": forget visits around a landmark (explore it again); "away": fill it in (avoid it)."""
+        if kind == "toward":
+            self.mpm.remove_region(latent_xy, radius_px)
+        elif kind == "away":
+            self.mpm.fill_region(latent_xy, radius_px)
+        else:
+            raise ValueError(f"feedback kind must be 'toward' or 'away', got {kind!r}")
+
+    # ---- one step, split so that act_batch can batch the networks ---------------------------------------
+    def _prepare(self, obs: Observation) -> np.ndarray:
+        if self._goal is None:
+            raise RuntimeError("FeudalNavAgent.act called before reset(goal, seed=...)")
+        arr = rgbd_tensor_array(obs.rgb, obs.depth, self.models.image_size)
+        self._history.appendleft(arr)
+        return arr
+
+    def _waynet_input(self) -> np.ndarray:
+        v = self.options.variant
+        cur = self._history[0]
+        if v.inputs == "rgb":
+            parts = [cur[:3]]
+        elif v.inputs == "rgbd":
+            parts = [cur]
+        else:
+            hist = list(self._history) + [self._history[-1]] * (3 - len(self._history))
+            parts = hist[:3]
+        if v.mpm:
+            parts.append(self.mpm.render_crop(self.models.image_size))
+        return np.concatenate(parts, axis=0)
+
+    def _goal_match(self, obs: Observation) -> MatchResult | None:
+        if not self.options.goal_matching or self._goal is None:
+            return None
+        return self.matcher.match_features(self.matcher.features(obs.rgb), self._goal)
+
+
+def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observation]) -> list[Action]:
+    """One step for each (agent, observation) pair, the networks run once per shared checkpoint."""
+    if len(agents) != len(observations):
+        raise ValueError(f"{len(agents)} agents but {len(observations)} observations")
+    actions: list[Action | None] = [None] * len(agents)
+    groups: dict[int, list[int]] = {}
+    for i, a in enumerate(agents):
+        groups.setdefault(id(a.models), []).append(i)
+    for idx in groups.values():
+        models = agents[idx[0]].models
+        arrs = np.stack([agents[i]._prepare(observations[i]) for i in idx])
+        with torch.no_grad():
+            feats = models.encoder(torch.from_numpy(arrs[:, :3].copy()))
+            latent = models.imitator(feats).numpy()
+            for k, i in enumerate(idx):
+                agents[i].mpm.add((float(latent[k, 0]), float(latent[k, 1])))
+            way = models.waynet(torch.from_numpy(np.stack([agents[i]._waynet_input() for i in idx]))).numpy()
+        pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
+        for k, i in enumerate(idx):
+            a, obs = agents[i], observations[i]
+            m = a._goal_match(obs)
+            wp = (float(way[k, 0]), float(way[k, 1]))
+            final = wp
+            conf, area, gdepth = 0.0, 0.0, None
+            if m is not None:
+                conf, area = m.confidence, m.matched_area_fraction
+                if m.n_inliers > 0:
+                    pts = m.keypoints_a[m.inliers].round().astype(int)
+                    pts[:, 0] = pts[:, 0].clip(0, obs.width - 1)
+                    pts[:, 1] = pts[:, 1].clip(0, obs.height - 1)
+                    gdepth = float(np.median(obs.depth[pts[:, 1], pts[:, 0]]))
+                centre = m.mean_inlier_a()
+                if conf >= a.options.alpha_k and centre is not None:
+                    final = (centre[0] / obs.width, centre[1] / obs.height)
+                if conf >= a.options.alpha_m and (
+                    (gdepth is not None and gdepth <= a.options.stop_depth_m) or area >= a.options.psi
+                ):
+                    actions[i] = Action.STOP
+            if actions[i] is None and a.options.worker == "det":
+                actions[i] = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
+            if actions[i] is None:
+                pending.append((i, final, _depth_grid(obs.depth, tuple(models.manifest["depth_grid"]))))
+            a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, conf, area, gdepth,
+                              actions[i] if actions[i] is not None else Action.STOP)
+        if pending:
+            assert models.worker is not None  # built with need_worker for the classifier worker
+            with torch.no_grad():
+                logits = models.worker(torch.from_numpy(np.stack([p[2] for p in pending])),
+                                       torch.tensor([p[1] for p in pending], dtype=torch.float32))
+            for (i, _, _), c in zip(pending, logits.argmax(1).tolist()):
+                actions[i] = WORKER_ACTIONS[c]
+                agents[i].last = _replace_action(agents[i].last, actions[i])
+    return [a if a is not None else Action.STOP for a in actions]
+
+
+def _replace_action(info: StepInfo | None, action: Action) -> StepInfo | None:
+    if info is None:
+        return None
+    return StepInfo(info.latent_xy, info.waynet_waypoint, info.waypoint, info.goal_confidence,
+                    info.goal_area_fraction, info.goal_depth_m, action)
+
+
+def _depth_grid(depth: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    return (cv2.resize(depth.astype(np.float32), grid, interpolation=cv2.INTER_AREA) / DEPTH_MAX_M).astype(np.float32)
+
+
+def make_agent(**options: Any) -> FeudalNavAgent:
+    """Build a FeudalNav agent; options are the fields of AgentOptions (unknown names are an error)."""
+    known = {f.name for f in fields(AgentOptions)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"unknown FeudalNav options {unknown}: expected some of {sorted(known)}")
+    opts = AgentOptions(**options)
+    path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
+    models = load_models(path, opts.variant.name, opts.worker == "classifier")
+    return FeudalNavAgent(opts, models)

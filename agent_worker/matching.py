@@ -1,0 +1,201 @@
+"""Keypoint matching with OpenCV in place of SuperGlue, and the calibrated confidence used for alpha_c/k/m.
+
+Pipeline: ORB keypoints (on a grey copy resized to at most ``max_side`` px) -> brute-force Hamming kNN with
+Lowe's ratio test -> RANSAC homography (OpenCV USAC_FAST: ~15x faster than plain RANSAC at low inlier ratios, and
+deterministic); its inliers are the matches.
+
+Confidence: ``sigmoid(w0 + w1 * log1p(inliers) + w2 * inlier_ratio)`` where inlier_ratio = inliers / ratio-test
+matches. Meaning: once calibrated (``calibrate``), it estimates the probability that the two views show the same
+place, i.e. were taken within ``radius_m`` metres and ``max_yaw_deg`` degrees of heading of each other in the
+demonstrations. The default weights (before calibration) put 0.7 at about 25 inliers at a 0.5 ratio.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+MIN_INLIERS = 8  # fewer RANSAC inliers than this is treated as no match at all
+
+
+@dataclass(frozen=True)
+class Calibration:
+    w0: float = -6.0
+    w1: float = 1.85
+    w2: float = 1.5
+    radius_m: float = 1.0
+    max_yaw_deg: float = 45.0
+    n_pairs: int = 0  # pairs used to fit; 0 = defaults, not fitted
+
+    def confidence(self, inliers: int, ratio: float) -> float:
+        if inliers < MIN_INLIERS:
+            return 0.0
+        z = self.w0 + self.w1 * math.log1p(inliers) + self.w2 * ratio
+        return float(1.0 / (1.0 + math.exp(-z)))
+
+    def save(self, path: Path) -> None:
+        Path(path).write_text(json.dumps(asdict(self), indent=2))
+
+    @classmethod
+    def load(cls, path: Path) -> "Calibration":
+        try:
+            return cls(**json.loads(Path(path).read_text()))
+        except (TypeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{path}: not a matcher calibration: {err}") from None
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints (N, 2) in the original image's pixels, ORB descriptors (N, 32) uint8, the image size (W, H)."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray | None
+    image_size: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    confidence: float  # in [0, 1]; see the module docstring
+    keypoints_a: np.ndarray  # (M, 2) matched points in image a, original pixels
+    keypoints_b: np.ndarray  # (M, 2) the corresponding points in image b
+    inliers: np.ndarray  # (M,) bool, RANSAC inliers
+    matched_area_fraction: float  # convex hull of the inliers in a / area of a
+    n_inliers: int = 0
+    inlier_ratio: float = 0.0
+
+    def mean_inlier_a(self) -> tuple[float, float] | None:
+        if self.n_inliers == 0:
+            return None
+        p = self.keypoints_a[self.inliers].mean(axis=0)
+        return float(p[0]), float(p[1])
+
+
+@dataclass
+class Matcher:
+    calibration: Calibration = field(default_factory=Calibration)
+    max_side: int = 320
+    n_features: int = 500
+    ratio: float = 0.8
+
+    def __post_init__(self) -> None:
+        # small patches so that low-resolution frames (80x60 and up) still yield keypoints
+        self._orb = cv2.ORB_create(nfeatures=self.n_features, scaleFactor=1.2, nlevels=4,
+                                   edgeThreshold=11, patchSize=11, fastThreshold=7)
+        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+
+    def features(self, rgb: np.ndarray) -> Features:
+        h, w = rgb.shape[:2]
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+        scale = min(1.0, self.max_side / max(h, w))
+        if scale < 1.0:
+            grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+        kps, desc = self._orb.detectAndCompute(grey, None)
+        pts = np.asarray([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) / scale
+        return Features(pts, desc, (w, h))
+
+    def match_features(self, fa: Features, fb: Features) -> MatchResult:
+        empty = np.zeros((0, 2), np.float32)
+        none = MatchResult(0.0, empty, empty, np.zeros(0, bool), 0.0)
+        if fa.descriptors is None or fb.descriptors is None or len(fa.keypoints) < 2 or len(fb.keypoints) < 2:
+            return none
+        pairs = self._bf.knnMatch(fa.descriptors, fb.descriptors, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < self.ratio * p[1].distance]
+        if len(good) < MIN_INLIERS:  # cannot reach MIN_INLIERS: skip RANSAC
+            return none
+        pa = fa.keypoints[[m.queryIdx for m in good]]
+        pb = fb.keypoints[[m.trainIdx for m in good]]
+        _, mask = cv2.findHomography(pa, pb, cv2.USAC_FAST, ransacReprojThreshold=0.02 * max(fa.image_size))
+        inl = np.zeros(len(good), bool) if mask is None else mask.ravel().astype(bool)
+        n = int(inl.sum())
+        ratio = n / len(good)
+        area = 0.0
+        if n >= 3:
+            hull = cv2.convexHull(pa[inl].astype(np.float32))
+            area = float(cv2.contourArea(hull)) / float(fa.image_size[0] * fa.image_size[1])
+        return MatchResult(self.calibration.confidence(n, ratio), pa, pb, inl, min(1.0, area), n, ratio)
+
+    def match(self, img_a: np.ndarray, img_b: np.ndarray) -> MatchResult:
+        return self.match_features(self.features(img_a), self.features(img_b))
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    calibration: Calibration
+    # rows: (distance bin upper edge m, pairs, mean confidence, fraction >= 0.7)
+    table: list[dict[str, float]]
+    positive_rate: float
+
+
+def _yaw_diff_deg(a: float, b: float) -> float:
+    d = (a - b + math.pi) % (2 * math.pi) - math.pi
+    return abs(math.degrees(d))
+
+
+def calibrate(
+    features: Sequence[Features],
+    locations: np.ndarray,
+    yaws: np.ndarray,
+    groups: Sequence[int],
+    matcher: Matcher,
+    *,
+    n_pairs: int = 2000,
+    radius_m: float = 1.0,
+    max_yaw_deg: float = 45.0,
+    seed: int = 0,
+) -> CalibrationReport:
+    """Fit the logistic weights so that confidence ~ P(same place) on pairs from the same trajectory group.
+
+    Pairs are sampled half near in time (where positives are) and half uniformly, within a group (a trajectory
+    or environment: locations of different houses are not comparable).
+    """
+    from sklearn.linear_model import LogisticRegression
+
+    rng = np.random.default_rng(seed)
+    groups_arr = np.asarray(groups)
+    by_group: dict[int, np.ndarray] = {g: np.flatnonzero(groups_arr == g) for g in np.unique(groups_arr)}
+    usable = [g for g, idx in by_group.items() if len(idx) >= 2]
+    if not usable:
+        raise ValueError("calibrate needs at least one group with two frames")
+    xs, ys, dists, raw = [], [], [], []
+    for k in range(n_pairs):
+        idx = by_group[usable[int(rng.integers(len(usable)))]]
+        i = int(rng.integers(len(idx)))
+        if k % 2 == 0:
+            j = int(np.clip(i + rng.integers(-12, 13), 0, len(idx) - 1))
+        else:
+            j = int(rng.integers(len(idx)))
+        if i == j:
+            continue
+        a, b = int(idx[i]), int(idx[j])
+        m = matcher.match_features(features[a], features[b])
+        d = float(np.linalg.norm(locations[a] - locations[b]))
+        same = d <= radius_m and _yaw_diff_deg(float(yaws[a]), float(yaws[b])) <= max_yaw_deg
+        xs.append([math.log1p(m.n_inliers) if m.n_inliers >= MIN_INLIERS else 0.0,
+                   m.inlier_ratio if m.n_inliers >= MIN_INLIERS else 0.0])
+        ys.append(int(same))
+        dists.append(d)
+        raw.append((m.n_inliers, m.inlier_ratio))
+    x, y = np.asarray(xs), np.asarray(ys)
+    if y.min() == y.max():
+        raise ValueError(f"calibration pairs are all {'positive' if y[0] else 'negative'}: need both kinds")
+    lr = LogisticRegression(C=10.0).fit(x, y)
+    cal = Calibration(float(lr.intercept_[0]), float(lr.coef_[0, 0]), float(lr.coef_[0, 1]),
+                      radius_m, max_yaw_deg, len(y))
+    conf = np.asarray([cal.confidence(n, r) for n, r in raw])
+    dist_arr = np.asarray(dists)
+    table = []
+    edges = [0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, float("inf")]
+    lo = 0.0
+    for hi in edges:
+        sel = (dist_arr > lo) & (dist_arr <= hi) if lo > 0 else (dist_arr <= hi)
+        if sel.any():
+            table.append({"dist_lo": lo, "dist_hi": hi, "pairs": int(sel.sum()),
+                          "mean_conf": float(conf[sel].mean()), "frac_ge_0.7": float((conf[sel] >= 0.7).mean())})
+        lo = hi
+    return CalibrationReport(cal, table, float(y.mean()))

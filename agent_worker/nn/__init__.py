@@ -1,0 +1,1 @@
+"""Networks of FeudalNav, written on plain torch (no torchvision)."""

@@ -1,0 +1,136 @@
+"""The training report: REPORT.md plus PNG plots, written next to the exported weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from agent_worker.train import Preset, TrainState
+
+
+def _plot_losses(out: Path, losses: dict[str, list[float]]) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k, v in losses.items() if v]
+    fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.2 * max(1, len(names)), 2.8))
+    for ax, k in zip(np.atleast_1d(axes), names):
+        ax.plot(np.arange(1, len(losses[k]) + 1), losses[k], marker="." if len(losses[k]) < 30 else None)
+        ax.set_title(k, fontsize=9)
+        ax.set_xlabel("epoch", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "losses.png", dpi=90)
+    plt.close(fig)
+    return "losses.png"
+
+
+def _plot_figure5(out: Path, f5: dict[str, Any]) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    true = np.asarray(f5["true_dist"])
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    bins = np.quantile(true, np.linspace(0, 1, 11))
+    centres = 0.5 * (bins[1:] + bins[:-1])
+    for kind, m in f5["models"].items():
+        lat = np.asarray(m["latent_dist"])
+        means = [lat[(true >= lo) & (true <= hi)].mean() if ((true >= lo) & (true <= hi)).any() else np.nan
+                 for lo, hi in zip(bins[:-1], bins[1:])]
+        ax.plot(centres, means, marker="o", label=f"{kind} (r={m['pearson']:.2f})")
+    ax.set_xlabel("true distance between views (m)")
+    ax.set_ylabel("feature distance (binned mean)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "figure5_latent_vs_true.png", dpi=90)
+    plt.close(fig)
+    return "figure5_latent_vs_true.png"
+
+
+def _plot_matcher(out: Path, table: list[dict[str, float]]) -> str | None:
+    if not table:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3))
+    x = [f"{r['dist_lo']:g}-{r['dist_hi']:g}" for r in table]
+    ax.bar(x, [r["mean_conf"] for r in table])
+    ax.axhline(0.7, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("true distance between views (m)")
+    ax.set_ylabel("mean match confidence")
+    ax.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "matcher_confidence_vs_distance.png", dpi=90)
+    plt.close(fig)
+    return "matcher_confidence_vs_distance.png"
+
+
+def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
+    m = state.metrics
+    lines = [f"# FeudalNav training report (preset `{preset.name}`)", ""]
+    data = m.get("data", {})
+    lines += ["## Data", "", *(f"- {k}: {v}" for k, v in data.items()), ""]
+    cl = m.get("clusters", {})
+    if cl:
+        lines += ["## Clusters (alpha_c = 0.7)", "",
+                  f"- clusters: {cl['clusters']:.0f}; per trajectory mean {cl['per_traj_mean']:.1f}, "
+                  f"median {cl['per_traj_median']:.0f} (paper: 23 / 25 on LAVN)", "",
+                  "| trajectory | clusters |", "| --- | --- |",
+                  *(f"| {k} | {v} |" for k, v in list(cl["per_trajectory"].items())[:200]), ""]
+    mt = m.get("matcher", {})
+    if mt:
+        c = mt["calibration"]
+        lines += ["## Matcher confidence (ORB + ratio test + RANSAC homography)", "",
+                  f"confidence = sigmoid({c['w0']:.3f} + {c['w1']:.3f} * log1p(inliers) + {c['w2']:.3f} * inlier_ratio)"
+                  f", fitted on {c['n_pairs']} train pairs so that it estimates P(views within {c['radius_m']} m and "
+                  f"{c['max_yaw_deg']} deg of heading).", "",
+                  "| true distance (m) | pairs | mean confidence | fraction >= 0.7 |", "| --- | --- | --- | --- |",
+                  *(f"| {r['dist_lo']:g}-{r['dist_hi']:g} | {r['pairs']} | {r['mean_conf']:.3f} | {r['frac_ge_0.7']:.3f} |"
+                    for r in mt["distance_table"]), ""]
+        img = _plot_matcher(out, mt["distance_table"])
+        if img:
+            lines += [f"![matcher]({img})", ""]
+    f5 = m.get("figure5", {})
+    if f5.get("pairs"):
+        img = _plot_figure5(out, f5)
+        rows = [(k, v["pearson"], v["spearman"]) for k, v in f5["models"].items()]
+        smog = f5["models"]["smog"]["pearson"]
+        unt = f5["models"]["untrained"]["pearson"]
+        lines += ["## Latent distance vs true distance (Figure 5 style)", "",
+                  f"{f5['pairs']} pairs of views from the same trajectory ({f5['source']} environments); "
+                  "true distance is the Euclidean distance between the recorded locations (geodesic distance is not "
+                  "in the LAVN data).", "", "| encoder | Pearson r | Spearman rho |", "| --- | --- | --- |",
+                  *(f"| {k} | {p:.3f} | {s:.3f} |" for k, p, s in rows), "",
+                  f"SMoG minus untrained ResNet-18: {smog - unt:+.3f} Pearson.", "", f"![figure5]({img})", ""]
+    wn = m.get("waynet", {})
+    if wn:
+        lines += ["## WayNet (click-point regression)", "",
+                  "| variant | frames | held-out envs | median px error | mean px | mean-click baseline median px |",
+                  "| --- | --- | --- | --- | --- | --- |",
+                  *(f"| {k} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | {v['mean_px']:.1f} | "
+                    f"{v['baseline_mean_click_median_px']:.1f} |" for k, v in wn.items()), "",
+                  "Errors are in pixels of the original demonstration images.", ""]
+    wk = m.get("worker", {})
+    if wk:
+        lines += ["## Low-level worker (held-out actions)", "",
+                  f"- frames: {wk['frames']} (held-out envs: {wk['held_out']})",
+                  f"- classifier accuracy: {wk['accuracy']:.3f}",
+                  f"- Det rule on the same clicks: {wk['det_rule_accuracy']:.3f}",
+                  f"- majority class: {wk['majority_accuracy']:.3f}", ""]
+    if m.get("losses"):
+        lines += ["## Losses", "", f"![losses]({_plot_losses(out, m['losses'])})", ""]
+    lines += ["## Stage times (s)", "", "| stage | seconds |", "| --- | --- |",
+              *(f"| {k} | {v:.1f} |" for k, v in state.seconds.items()),
+              f"| total so far | {sum(state.seconds.values()):.1f} |", ""]
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines))
+    return path

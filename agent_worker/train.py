@@ -1,0 +1,598 @@
+"""`feudalnav train`: demonstrations (LAVN layout) -> every FeudalNav network, resumable stage by stage.
+
+Stages, each marked done in ``<out>/_work/state.json`` (epoch loops also checkpoint after every epoch):
+  index      read the demonstrations, split environments into train/val, decode frames at the preset size
+  clusters   ORB features, matcher calibration against true locations, per-environment clusters (alpha_c)
+  smog       SMoG on same-cluster pairs; then the plain contrastive baseline (stage ``contrastive``)
+  features   128-d features of every frame; isomap of the train features; the imitator; Figure-5 evaluation
+  mpm        memory proxy map crops along every trajectory (imitator positions, in demonstration order)
+  waynet_*   one stage per WayNet variant of the preset
+  worker     the low-level classifier (human actions from depth + human click)
+  export     fp16 weights, manifest.json, matcher calibration, REPORT.md and plots into ``<out>``
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from agent_worker.clusters import ALPHA_C, build_clusters
+from agent_worker.det import det_action
+from agent_worker.isomap import Imitator, isomap_embed, train_imitator
+from agent_worker.lavn import FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
+from agent_worker.matching import Calibration, Matcher, calibrate
+from agent_worker.mpm import MemoryProxyMap, MpmConfig
+from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
+from agent_worker.nn.waynet import WayNet, WayNetVariant
+from agent_worker.nn.worker import WorkerNet, action_to_class
+from services.nav_types import DEPTH_MAX_M
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+WORK = "_work"
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    image_size: tuple[int, int]  # (W, H) every network sees
+    width: int  # ResNet-18 first-stage channels (64 = the paper's)
+    frame_stride: int  # keep every k-th frame of each trajectory
+    max_train_frames: int
+    max_val_frames: int
+    match_side: int  # matcher's longest image side
+    calib_pairs: int
+    smog_epochs: int
+    smog_batch: int
+    contrastive_epochs: int
+    n_groups: int
+    lr: float
+    isomap_max_fit: int
+    imitator_epochs: int
+    waynet_variants: tuple[str, ...]
+    waynet_epochs: int
+    waynet_batch: int
+    worker_epochs: int
+    worker_batch: int
+    mpm: MpmConfig = field(default_factory=MpmConfig)
+    depth_grid: tuple[int, int] = (16, 12)
+    figure5_pairs: int = 3000
+
+
+PRESETS: dict[str, Preset] = {
+    # CI: seconds per stage on the synthetic fixture
+    "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 160, 400, 2, 16, 2, 16, 1e-3, 400, 60,
+                   ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0)),
+    # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
+    "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,
+                   ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128),
+}
+
+
+class TimeBudgetExceeded(RuntimeError):
+    """Training stopped at a checkpoint because --max-minutes ran out; rerun with --resume to continue."""
+
+
+@dataclass
+class TrainState:
+    preset: str
+    done: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, path: Path) -> "TrainState":
+        return cls(**json.loads(path.read_text()))
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=1, default=float))
+        tmp.replace(path)
+
+
+@dataclass
+class Data:
+    """What every stage after ``index`` works on."""
+
+    trajectories: list[Trajectory]
+    train_envs: list[str]
+    val_envs: list[str]
+    cache: FrameCache  # train frames first, then val frames, each in trajectory order
+    is_val: np.ndarray  # (N,) bool
+
+    def traj_name(self, k: int) -> str:
+        return self.trajectories[self.cache.refs[k].traj].name
+
+    def env(self, k: int) -> str:
+        return self.trajectories[self.cache.refs[k].traj].env_name
+
+    def frame(self, k: int):  # noqa: ANN201 - a lavn.Frame
+        r = self.cache.refs[k]
+        return self.trajectories[r.traj].frames[r.frame]
+
+
+def _select(trajs: Sequence[Trajectory], idx: Sequence[int], stride: int, cap: int) -> list[FrameRef]:
+    refs = [FrameRef(i, j) for i in idx for j in range(0, len(trajs[i].frames), stride)]
+    if len(refs) > cap:  # thin evenly rather than dropping whole trajectories
+        keep = np.linspace(0, len(refs) - 1, cap).round().astype(int)
+        refs = [refs[k] for k in np.unique(keep)]
+    return refs
+
+
+def _seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+
+
+def _fp16_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+
+
+class Trainer:
+    def __init__(self, preset: Preset, demos: Path, out: Path, *, resume: bool = False, seed: int = 0,
+                 max_minutes: float | None = None, progress: bool = True) -> None:
+        self.p, self.demos, self.out, self.seed = preset, Path(demos), Path(out), seed
+        self.work = self.out / WORK
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.state_path = self.work / "state.json"
+        self.progress = progress
+        self.deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
+        if resume and self.state_path.is_file():
+            self.state = TrainState.load(self.state_path)
+            if self.state.preset != preset.name:
+                raise ValueError(f"{self.state_path}: was trained with preset {self.state.preset!r}, "
+                                 f"not {preset.name!r}; use another --out or drop --resume")
+        else:
+            for f in self.work.glob("*"):
+                f.unlink()
+            self.state = TrainState(preset.name)
+        self.data: Data | None = None
+        torch.set_num_threads(max(1, torch.get_num_threads()))
+
+    # ---- bookkeeping -------------------------------------------------------------------------------------
+    def _check_time(self) -> None:
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            self.state.save(self.state_path)
+            raise TimeBudgetExceeded(f"time budget reached; continue with --resume (done: {self.state.done})")
+
+    def _stage(self, name: str, fn: Callable[[], None]) -> None:
+        if name in self.state.done:
+            return
+        self._check_time()
+        t0 = time.monotonic()
+        log.info("stage %s", name)
+        fn()
+        self.state.seconds[name] = self.state.seconds.get(name, 0.0) + time.monotonic() - t0
+        self.state.done.append(name)
+        self.state.save(self.state_path)
+
+    def run(self) -> Path:
+        _seed_all(self.seed)
+        self._stage("index", self.stage_index)
+        self._stage("clusters", self.stage_clusters)
+        self._stage("smog", lambda: self.stage_encoder("smog"))
+        self._stage("contrastive", lambda: self.stage_encoder("contrastive"))
+        self._stage("features", self.stage_features)
+        self._stage("mpm", self.stage_mpm)
+        for v in self.p.waynet_variants:
+            self._stage(f"waynet_{v}", lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
+        self._stage("worker", self.stage_worker)
+        self._stage("export", self.stage_export)
+        return self.out
+
+    # ---- data -------------------------------------------------------------------------------------------
+    def stage_index(self) -> None:
+        trajs = read_demonstrations(self.demos)
+        train_envs, val_envs = split_envs(trajs)
+        tr_idx = [i for i, t in enumerate(trajs) if t.env_name in train_envs]
+        va_idx = [i for i, t in enumerate(trajs) if t.env_name in val_envs]
+        tr = _select(trajs, tr_idx, self.p.frame_stride, self.p.max_train_frames)
+        va = _select(trajs, va_idx, self.p.frame_stride, self.p.max_val_frames)
+        cache = FrameCache.decode(trajs, tr + va, self.p.image_size, progress=self.progress)
+        cache.save(self.work / "frames.npz")
+        (self.work / "split.json").write_text(json.dumps({"train": train_envs, "val": val_envs, "n_train": len(tr)}))
+        self.state.metrics["data"] = {"trajectories": len(trajs), "frames_total": sum(len(t.frames) for t in trajs),
+                                      "train_envs": len(train_envs), "val_envs": len(val_envs),
+                                      "train_frames_used": len(tr), "val_frames_used": len(va)}
+
+    def _data(self) -> Data:
+        if self.data is None:
+            trajs = read_demonstrations(self.demos)
+            split = json.loads((self.work / "split.json").read_text())
+            cache = FrameCache.load(self.work / "frames.npz")
+            is_val = np.zeros(len(cache), bool)
+            is_val[split["n_train"] :] = True
+            self.data = Data(trajs, split["train"], split["val"], cache, is_val)
+        return self.data
+
+    # ---- clusters ---------------------------------------------------------------------------------------
+    def stage_clusters(self) -> None:
+        d = self._data()
+        matcher = Matcher(max_side=self.p.match_side)
+        feats = [matcher.features(d.frame(k).load_rgb())
+                 for k in tqdm(range(len(d.cache)), desc="keypoints", disable=not self.progress, leave=False)]
+        locs = np.asarray([d.frame(k).location for k in range(len(d.cache))])
+        yaws = np.asarray([d.frame(k).yaw for k in range(len(d.cache))])
+        traj_ids = [d.cache.refs[k].traj for k in range(len(d.cache))]
+        train = np.flatnonzero(~d.is_val)
+        try:
+            rep = calibrate([feats[k] for k in train], locs[train], yaws[train], [traj_ids[k] for k in train],
+                            matcher, n_pairs=self.p.calib_pairs, seed=self.seed)
+            cal, table = rep.calibration, rep.table
+        except ValueError as err:  # too little data to fit: keep the documented defaults
+            log.warning("matcher calibration skipped: %s", err)
+            cal, table = Calibration(), []
+        cal.save(self.work / "matcher_calibration.json")
+        matcher = Matcher(cal, max_side=self.p.match_side)
+        with tqdm(total=len(train), desc="clusters", disable=not self.progress, leave=False) as bar:
+            res = build_clusters([feats[k] for k in train], [d.env(k) for k in train],
+                                 [d.traj_name(k) for k in train], matcher, alpha_c=ALPHA_C, progress=bar.update)
+        np.save(self.work / "clusters.npy", res.labels)
+        self.state.metrics["matcher"] = {"calibration": asdict(cal), "distance_table": table}
+        self.state.metrics["clusters"] = {**res.summary(), "per_trajectory": res.per_trajectory}
+
+    # ---- encoders ---------------------------------------------------------------------------------------
+    def _pairs(self, labels: np.ndarray, rng: np.random.Generator, batch: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """An epoch of batches: each batch takes two different frames from each of ``batch`` distinct clusters."""
+        members = [np.flatnonzero(labels == c) for c in range(int(labels.max()) + 1)]
+        multi = [m for m in members if len(m) >= 2]
+        pool = multi if len(multi) >= 2 else [m for m in members if len(m)]
+        n_batches = max(1, len(labels) // (2 * batch))
+        out = []
+        for _ in range(n_batches):
+            cs = rng.choice(len(pool), size=min(batch, len(pool)), replace=False)
+            a, b = [], []
+            for c in cs:
+                m = pool[c]
+                i, j = rng.choice(len(m), size=2, replace=len(m) < 2)
+                a.append(m[i])
+                b.append(m[j])
+            out.append((np.asarray(a), np.asarray(b)))
+        return out
+
+    def _images(self, idx: np.ndarray) -> torch.Tensor:
+        d = self._data()
+        return torch.from_numpy(d.cache.rgb[idx].astype(np.float32) / 255.0)
+
+    def _new_encoder(self) -> Encoder:
+        torch.manual_seed(self.seed)
+        return Encoder(3, self.p.width)
+
+    def stage_encoder(self, kind: str) -> None:
+        labels = np.load(self.work / "clusters.npy")
+        enc = self._new_encoder()
+        model: SMoG | Contrastive
+        if kind == "smog":
+            model = SMoG(enc, SMoGConfig(n_groups=min(self.p.n_groups, max(2, int(labels.max()) + 1)),
+                                         instance_epochs=1, reset_every=5))
+            epochs = self.p.smog_epochs
+        else:
+            model = Contrastive(enc)
+            epochs = self.p.contrastive_epochs
+        opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=self.p.lr)
+        ck = self.work / f"{kind}.ckpt"
+        start, losses = 0, []
+        if ck.is_file():
+            s = torch.load(ck, weights_only=False)
+            model.load_state_dict(s["model"])
+            opt.load_state_dict(s["opt"])
+            start, losses = s["epoch"], s["losses"]
+            if kind == "smog":
+                model.groups_ready = s["groups_ready"]  # type: ignore[union-attr]
+        rng = np.random.default_rng(self.seed + 17)
+        for _ in range(start):  # replay the sampler so a resumed run sees the same batches
+            self._pairs(labels, rng, self.p.smog_batch)
+        model.train()
+        for epoch in range(start, epochs):
+            self._check_time()
+            if isinstance(model, SMoG) and epoch >= model.config.instance_epochs and (
+                not model.groups_ready or (epoch - model.config.instance_epochs) % model.config.reset_every == 0
+            ):
+                model.reset_groups(self.seed + epoch)
+            group_phase = isinstance(model, SMoG) and epoch >= model.config.instance_epochs
+            total, n = 0.0, 0
+            batches = self._pairs(labels, rng, self.p.smog_batch)
+            for a, b in tqdm(batches, desc=f"{kind} {epoch + 1}/{epochs}", disable=not self.progress, leave=False):
+                loss = model.loss(self._images(a), self._images(b), group_phase)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                model.momentum_update()
+                total += float(loss)
+                n += 1
+            losses.append(total / max(n, 1))
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses,
+                        "groups_ready": getattr(model, "groups_ready", False)}, ck)
+        torch.save(enc.state_dict(), self.work / f"{kind}_encoder.pt")
+        self.state.metrics.setdefault("losses", {})[kind] = losses
+
+    # ---- features, isomap, imitator, figure 5 ----------------------------------------------------------
+    @torch.no_grad()
+    def _encode(self, enc: Encoder) -> np.ndarray:
+        enc.eval()
+        n = len(self._data().cache)
+        out = np.zeros((n, 128), np.float32)
+        for s in range(0, n, 128):
+            idx = np.arange(s, min(n, s + 128))
+            out[idx] = enc(self._images(idx)).numpy()
+        return out
+
+    def stage_features(self) -> None:
+        d = self._data()
+        feats: dict[str, np.ndarray] = {}
+        for kind in ("smog", "contrastive", "untrained"):
+            enc = self._new_encoder()
+            if kind != "untrained":
+                enc.load_state_dict(torch.load(self.work / f"{kind}_encoder.pt"))
+            feats[kind] = self._encode(enc)
+        np.save(self.work / "features.npy", feats["smog"])
+        train = np.flatnonzero(~d.is_val)
+        iso = isomap_embed(feats["smog"][train], max_fit=self.p.isomap_max_fit, seed=self.seed)
+        imitator, im_losses = train_imitator(feats["smog"][train], iso.embedding, epochs=self.p.imitator_epochs,
+                                             seed=self.seed)
+        torch.save(imitator.state_dict(), self.work / "imitator.pt")
+        with torch.no_grad():
+            pos = imitator(torch.from_numpy(feats["smog"])).numpy()
+        np.save(self.work / "latent2d.npy", pos)
+        np.save(self.work / "isomap_train.npy", iso.embedding)
+        self.state.metrics.setdefault("losses", {})["imitator"] = im_losses
+        self.state.metrics["figure5"] = self._figure5(feats)
+
+    def _figure5(self, feats: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Latent distance vs true distance between views of the same trajectory (held-out envs if any)."""
+        from scipy.stats import pearsonr, spearmanr
+
+        d = self._data()
+        pool = np.flatnonzero(d.is_val) if d.is_val.any() else np.arange(len(d.cache))
+        trajs = np.asarray([d.cache.refs[k].traj for k in pool])
+        rng = np.random.default_rng(self.seed + 5)
+        pa, pb = [], []
+        for _ in range(self.p.figure5_pairs * 3):
+            i, j = rng.choice(len(pool), size=2, replace=False)
+            if trajs[i] == trajs[j]:
+                pa.append(pool[i])
+                pb.append(pool[j])
+            if len(pa) >= self.p.figure5_pairs:
+                break
+        if len(pa) < 3:
+            return {"pairs": 0}
+        a, b = np.asarray(pa), np.asarray(pb)
+        locs = np.asarray([d.frame(k).location for k in range(len(d.cache))])
+        true = np.linalg.norm(locs[a] - locs[b], axis=1)
+        out: dict[str, Any] = {"pairs": len(a), "source": "val" if d.is_val.any() else "train",
+                               "true_dist": true.tolist(), "models": {}}
+        for kind, f in feats.items():
+            lat = np.linalg.norm(f[a] - f[b], axis=1)
+            out["models"][kind] = {"pearson": float(pearsonr(lat, true)[0]), "spearman": float(spearmanr(lat, true)[0]),
+                                   "latent_dist": lat.tolist()}
+        return out
+
+    # ---- memory proxy maps ------------------------------------------------------------------------------
+    def stage_mpm(self) -> None:
+        d = self._data()
+        pos = np.load(self.work / "latent2d.npy")
+        c = self.p.mpm
+        crops = np.zeros((len(d.cache), 3, c.crop, c.crop), np.uint8)
+        mpm = MemoryProxyMap(c)
+        prev_traj = None
+        for k, ref in enumerate(d.cache.refs):
+            if ref.traj != prev_traj:
+                mpm.reset()
+                prev_traj = ref.traj
+            # each kept frame stands for frame_stride executed steps: stamp it that many times
+            for _ in range(self.p.frame_stride):
+                mpm.add((float(pos[k, 0]), float(pos[k, 1])))
+            crops[k] = (mpm.render_crop() * 255).round().astype(np.uint8)
+        np.save(self.work / "mpm_crops.npy", crops)
+
+    # ---- WayNet -----------------------------------------------------------------------------------------
+    def _clicks(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self._data()
+        clicks = np.zeros((len(d.cache), 2), np.float32)
+        has = np.zeros(len(d.cache), bool)
+        for k in range(len(d.cache)):
+            cp = d.frame(k).click_point
+            if cp is not None:
+                w, h = d.cache.image_sizes[k]
+                clicks[k] = (cp[0] / w, cp[1] / h)
+                has[k] = True
+        return np.clip(clicks, 0, 1), has
+
+    def _history(self) -> np.ndarray:
+        """(N, 3) cache indices of the frame, the previous one and the one before, within its trajectory."""
+        d = self._data()
+        hist = np.zeros((len(d.cache), 3), np.int64)
+        for k, ref in enumerate(d.cache.refs):
+            prev = [k]
+            for _ in range(2):
+                j = prev[-1] - 1
+                prev.append(j if j >= 0 and d.cache.refs[j].traj == ref.traj else prev[-1])
+            hist[k] = prev
+        return hist
+
+    def waynet_input(self, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray, hist: np.ndarray) -> torch.Tensor:
+        import cv2
+
+        d = self._data()
+        w, h = self.p.image_size
+        parts = []
+        if variant.inputs == "rgb":
+            parts.append(d.cache.rgbd(idx)[:, :3])
+        elif variant.inputs == "rgbd":
+            parts.append(d.cache.rgbd(idx))
+        else:
+            parts += [d.cache.rgbd(hist[idx, t]) for t in range(3)]
+        if variant.mpm:
+            m = crops[idx].astype(np.float32) / 255.0
+            m = np.stack([np.stack([cv2.resize(ch, (w, h), interpolation=cv2.INTER_LINEAR) for ch in x]) for x in m])
+            parts.append(m)
+        return torch.from_numpy(np.concatenate(parts, axis=1))
+
+    def stage_waynet(self, variant: WayNetVariant) -> None:
+        d = self._data()
+        crops = np.load(self.work / "mpm_crops.npy")
+        clicks, has = self._clicks()
+        hist = self._history()
+        train = np.flatnonzero(~d.is_val & has)
+        val = np.flatnonzero(d.is_val & has)
+        if len(train) == 0:
+            raise ValueError("no training frames with a click_point: WayNet cannot be trained")
+        torch.manual_seed(self.seed)
+        net = WayNet(variant, self.p.width)
+        opt = torch.optim.Adam(net.parameters(), lr=self.p.lr)
+        ck = self.work / f"waynet_{variant.name}.ckpt"
+        start, losses = 0, []
+        if ck.is_file():
+            s = torch.load(ck, weights_only=False)
+            net.load_state_dict(s["model"])
+            opt.load_state_dict(s["opt"])
+            start, losses = s["epoch"], s["losses"]
+        rng = np.random.default_rng(self.seed + 3)
+        for _ in range(start):
+            rng.permutation(train)
+        y_all = torch.from_numpy(clicks)
+        for epoch in range(start, self.p.waynet_epochs):
+            self._check_time()
+            net.train()
+            perm = rng.permutation(train)
+            total, n = 0.0, 0
+            batches = [perm[s : s + self.p.waynet_batch] for s in range(0, len(perm), self.p.waynet_batch)]
+            for b in tqdm(batches, desc=f"waynet {variant.name} {epoch + 1}/{self.p.waynet_epochs}",
+                          disable=not self.progress, leave=False):
+                if len(b) < 2:
+                    continue  # BatchNorm needs two samples
+                loss = F.smooth_l1_loss(net(self.waynet_input(variant, b, crops, hist)), y_all[b], beta=0.05)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss)
+                n += 1
+            losses.append(total / max(n, 1))
+            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses}, ck)
+        torch.save(net.state_dict(), self.work / f"waynet_{variant.name}.pt")
+        ev = self._eval_waynet(net, variant, val if len(val) else train, crops, hist, clicks, train)
+        self.state.metrics.setdefault("losses", {})[f"waynet_{variant.name}"] = losses
+        self.state.metrics.setdefault("waynet", {})[variant.name] = ev
+
+    @torch.no_grad()
+    def _eval_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray,
+                     hist: np.ndarray, clicks: np.ndarray, train: np.ndarray) -> dict[str, Any]:
+        d = self._data()
+        net.eval()
+        preds = np.concatenate([net(self.waynet_input(variant, idx[s : s + 64], crops, hist)).numpy()
+                                for s in range(0, len(idx), 64)])
+        sizes = d.cache.image_sizes[idx]
+        err = np.linalg.norm((preds - clicks[idx]) * sizes, axis=1)
+        mean_click = clicks[train].mean(axis=0)
+        base = np.linalg.norm((mean_click[None] - clicks[idx]) * sizes, axis=1)
+        return {"frames": len(idx), "held_out": bool(d.is_val.any()), "median_px": float(np.median(err)),
+                "mean_px": float(err.mean()), "baseline_mean_click_median_px": float(np.median(base)),
+                "image_size": [float(x) for x in np.median(sizes, axis=0)]}
+
+    # ---- worker -----------------------------------------------------------------------------------------
+    def _worker_inputs(self, idx: np.ndarray) -> torch.Tensor:
+        import cv2
+
+        d = self._data()
+        dw = np.stack([cv2.resize(d.cache.depth[k].astype(np.float32), self.p.depth_grid, interpolation=cv2.INTER_AREA)
+                       for k in idx]) / DEPTH_MAX_M
+        return torch.from_numpy(dw.astype(np.float32))
+
+    def stage_worker(self) -> None:
+        d = self._data()
+        clicks, has = self._clicks()
+        labels = np.asarray([action_to_class(d.frame(k).action) for k in range(len(d.cache))])
+        ok = has & (labels >= 0)
+        train = np.flatnonzero(~d.is_val & ok)
+        val = np.flatnonzero(d.is_val & ok)
+        if len(val) == 0:
+            val = train
+        torch.manual_seed(self.seed)
+        net = WorkerNet(self.p.depth_grid)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        depth_all = self._worker_inputs(np.arange(len(d.cache)))
+        y = torch.from_numpy(labels)
+        wp = torch.from_numpy(clicks)
+        counts = np.bincount(labels[train], minlength=3).astype(np.float32)
+        weight = torch.from_numpy(counts.sum() / np.maximum(counts, 1) / 3)  # balance turns against forward
+        rng = np.random.default_rng(self.seed + 9)
+        losses = []
+        for _ in range(self.p.worker_epochs):
+            net.train()
+            perm = rng.permutation(train)
+            total, n = 0.0, 0
+            for s in range(0, len(perm), self.p.worker_batch):
+                b = perm[s : s + self.p.worker_batch]
+                loss = F.cross_entropy(net(depth_all[b], wp[b]), y[b], weight=weight)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss)
+                n += 1
+            losses.append(total / max(n, 1))
+        torch.save(net.state_dict(), self.work / "worker.pt")
+        net.eval()
+        with torch.no_grad():
+            pred = net(depth_all[val], wp[val]).argmax(1).numpy()
+        w, h = self.p.image_size
+        det = np.asarray([action_to_class(det_action((clicks[k, 0] * w, clicks[k, 1] * h),
+                                                     d.cache.depth[k].astype(np.float32), w, h)) for k in val])
+        majority = int(np.bincount(labels[train], minlength=3).argmax())
+        self.state.metrics.setdefault("losses", {})["worker"] = losses
+        self.state.metrics["worker"] = {
+            "frames": len(val), "held_out": bool(d.is_val.any()), "accuracy": float((pred == labels[val]).mean()),
+            "det_rule_accuracy": float((det == labels[val]).mean()),
+            "majority_accuracy": float((labels[val] == majority).mean()),
+        }
+
+    # ---- export -----------------------------------------------------------------------------------------
+    def stage_export(self) -> None:
+        from agent_worker.report import write_report
+
+        p = self.p
+        enc = self._new_encoder()
+        enc.load_state_dict(torch.load(self.work / "smog_encoder.pt"))
+        torch.save(_fp16_state(enc), self.out / "encoder.pt")
+        imitator = Imitator()
+        imitator.load_state_dict(torch.load(self.work / "imitator.pt"))
+        torch.save(_fp16_state(imitator), self.out / "imitator.pt")
+        for v in p.waynet_variants:
+            net = WayNet(WayNetVariant.from_name(v), p.width)
+            net.load_state_dict(torch.load(self.work / f"waynet_{v}.pt"))
+            torch.save(_fp16_state(net), self.out / f"waynet_{v}.pt")
+        worker = WorkerNet(p.depth_grid)
+        worker.load_state_dict(torch.load(self.work / "worker.pt"))
+        torch.save(_fp16_state(worker), self.out / "worker.pt")
+        cal = Calibration.load(self.work / "matcher_calibration.json")
+        cal.save(self.out / "matcher_calibration.json")
+        manifest = {
+            "format_version": FORMAT_VERSION, "preset": p.name, "image_size": list(p.image_size), "width": p.width,
+            "match_side": p.match_side, "mpm": asdict(p.mpm), "depth_grid": list(p.depth_grid),
+            "waynet_variants": list(p.waynet_variants), "imitator_hidden": imitator.net[0].out_features,
+            "frame_stride": p.frame_stride, "seed": self.seed,
+        }
+        (self.out / MANIFEST).write_text(json.dumps(manifest, indent=2))
+        write_report(self.out, p, self.state)
+        self.state.metrics["weights_mb"] = sum(f.stat().st_size for f in self.out.glob("*.pt")) / 2**20
+
+
+def train(preset: str, demos: Path, out: Path, *, resume: bool = False, seed: int = 0,
+          max_minutes: float | None = None, progress: bool = True) -> Path:
+    """Run (or continue) every stage; returns the output folder that make_agent(checkpoint=...) loads."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
+    t = Trainer(PRESETS[preset], demos, out, resume=resume, seed=seed, max_minutes=max_minutes, progress=progress)
+    return t.run()
+
