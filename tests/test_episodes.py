@@ -1,0 +1,148 @@
+"""NRNS episode generation: the protocol's rules, determinism, subsets, resumption, file errors."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from services.episodes import EpisodeFormatError, read_episode_file
+from sim_worker.episode_gen import (
+    CELLS,
+    DIFFICULTY_BINS_M,
+    FOLLOWER_GOAL_RADIUS_M,
+    HouseEpisodes,
+    classify_curvature,
+    classify_difficulty,
+    generate_house_episodes,
+    rotation_deg,
+)
+from sim_worker.episode_splits import generate_split_episodes, interleave, load_episodes
+from sim_worker.follower import follow
+from sim_worker.geodesic import geodesic_distance
+from sim_worker.navgrid import NavGrid
+from tests.house_fixtures import apartment
+
+HOUSES = [apartment(f"apt{i}", seed=100 + i) for i in range(3)]
+GRIDS = {h.name: NavGrid.from_house(h) for h in HOUSES}
+PER_CELL = 3
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("episodes")
+    report = generate_split_episodes(HOUSES, "test", out, per_cell=PER_CELL, workers=1)
+    assert report.shortfall == {}
+    assert {c: s.count for c, s in report.cells.items()} == {c: PER_CELL for c in CELLS}
+    return out
+
+
+def test_classifiers_follow_nrns() -> None:
+    assert classify_difficulty(1.49) is None and classify_difficulty(1.5) == "easy"
+    assert classify_difficulty(3.0) == "medium" and classify_difficulty(5.0) == "hard"
+    assert classify_difficulty(10.0) is None
+    assert classify_curvature(5.0, 4.5, 0.0, math.radians(34.99)) == "straight"
+    assert classify_curvature(5.0, 4.5, 0.0, math.radians(36)) == "curved"
+    assert classify_curvature(6.1, 5.0, 0.0, 0.0) == "curved"  # ratio above 1.2
+    assert rotation_deg(math.radians(170), math.radians(-170)) == pytest.approx(20.0)
+
+
+def test_every_episode_satisfies_its_rules(built: Path) -> None:
+    episodes = load_episodes("test", episodes_dir=built)
+    assert len(episodes) == 6 * PER_CELL
+    assert len({e.key for e in episodes}) == len(episodes)
+    for e in episodes:
+        grid = GRIDS[e.scene_id]
+        assert grid.is_free(e.start.x, e.start.y) and grid.is_free(e.goal.x, e.goal.y)
+        geo = geodesic_distance(grid, (e.start.x, e.start.y), (e.goal.x, e.goal.y))
+        euc = math.hypot(e.goal.x - e.start.x, e.goal.y - e.start.y)
+        assert geo == pytest.approx(e.geodesic_distance, rel=1e-6)
+        assert e.length_shortest == e.geodesic_distance
+        assert euc == pytest.approx(e.euclidean_distance, abs=1e-6)
+        assert euc > 1.0  # degenerate pairs are rejected
+        lo, hi = DIFFICULTY_BINS_M[e.difficulty]
+        assert lo <= geo < hi
+        rot = rotation_deg(e.start.yaw, e.goal.yaw)
+        straight = geo / (euc + 1e-5) < 1.2 and rot <= 35.0
+        assert e.curvature == ("straight" if straight else "curved"), (e.key, geo, euc, rot)
+        assert e.info["house_seed"] is not None and e.info["follower_steps"] > 0
+
+
+def test_goal_is_the_followers_final_pose(built: Path) -> None:
+    for e in load_episodes("test", curvatures=["curved"], difficulties=["hard"], episodes_dir=built):
+        grid = GRIDS[e.scene_id]
+        run = follow(grid, e.start, tuple(e.info["target"]), goal_radius=FOLLOWER_GOAL_RADIUS_M)
+        assert run.reached and run.num_steps == e.info["follower_steps"]
+        end = run.final_pose
+        assert (end.x, end.y) == pytest.approx((e.goal.x, e.goal.y), abs=1e-9)
+        assert math.cos(end.yaw - e.goal.yaw) == pytest.approx(1.0)
+
+
+def test_generation_is_deterministic_to_the_byte(built: Path, tmp_path: Path) -> None:
+    generate_split_episodes(HOUSES, "test", tmp_path, per_cell=PER_CELL, workers=1)
+    for name in sorted(p.name for p in (built / "test").glob("*.json.gz")):
+        assert (tmp_path / "test" / name).read_bytes() == (built / "test" / name).read_bytes(), name
+
+
+def test_subset_built_alone_equals_subset_of_full_build(built: Path, tmp_path: Path) -> None:
+    report = generate_split_episodes(HOUSES, "test", tmp_path, subset="smoke", workers=1)
+    assert {c: s.count for c, s in report.cells.items()} == {c: 2 for c in CELLS}
+    for name in sorted(p.name for p in (built / "test" / "subsets" / "smoke").iterdir()):
+        alone = (tmp_path / "test" / "subsets" / "smoke" / name).read_bytes()
+        assert alone == (built / "test" / "subsets" / "smoke" / name).read_bytes(), name
+    full = load_episodes("test", episodes_dir=built)
+    smoke = load_episodes("test", subset="smoke", episodes_dir=tmp_path)
+    assert len(smoke) == 12
+    for cell_eps in (smoke[i : i + 2] for i in range(0, 12, 2)):
+        assert cell_eps[0].scene_id != cell_eps[1].scene_id  # spread over houses
+    keys = {e.key for e in full}
+    assert all(e.key in keys for e in smoke)
+
+
+def test_resumed_generation_equals_fresh() -> None:
+    house, grid = HOUSES[0], GRIDS[HOUSES[0].name]
+    small = generate_house_episodes(house, "test", {c: 1 for c in CELLS}, grid=grid)
+    resumed = HouseEpisodes.from_json(json.loads(json.dumps(small.to_json())))
+    resumed = generate_house_episodes(house, "test", {c: 3 for c in CELLS}, state=resumed, grid=grid)
+    fresh = generate_house_episodes(house, "test", {c: 3 for c in CELLS}, grid=grid)
+    for c in CELLS:
+        assert resumed.episodes[c] == fresh.episodes[c]
+        assert [e.episode_id for e in interleave([small], c, 1)] == [fresh.episodes[c][0].episode_id]
+
+
+def test_load_episodes_filters_and_errors(built: Path, tmp_path: Path) -> None:
+    hard = load_episodes("test", difficulties=["hard"], episodes_dir=built)
+    assert len(hard) == 2 * PER_CELL and {e.difficulty for e in hard} == {"hard"}
+    with pytest.raises(ValueError, match="difficulties"):
+        load_episodes("test", difficulties=["extreme"], episodes_dir=built)
+    with pytest.raises(ValueError, match="subset"):
+        load_episodes("test", subset="huge", episodes_dir=built)
+    with pytest.raises(FileNotFoundError, match="feudalnav episodes"):
+        load_episodes("val", episodes_dir=built)
+
+
+def _write_raw(path: Path, data: object) -> Path:
+    path.write_bytes(gzip.compress(json.dumps(data).encode()))
+    return path
+
+
+def test_bad_episode_files_name_the_field(built: Path, tmp_path: Path) -> None:
+    rec = json.loads(gzip.decompress((built / "test" / "straight_easy.json.gz").read_bytes()))["episodes"][0]
+    cases = {
+        "goals": {k: v for k, v in rec.items() if k != "goals"},
+        "start_position": {**rec, "start_position": [1.0, 2.0]},
+        "info.curvature": {**rec, "info": {**rec["info"], "curvature": "wiggly"}},
+        "length_shortest": {**rec, "length_shortest": -1.0},
+    }
+    for field_name, bad in cases.items():
+        path = _write_raw(tmp_path / f"bad_{field_name}.json.gz", {"episodes": [bad]})
+        with pytest.raises(EpisodeFormatError, match=field_name.replace(".", r"\.")):
+            read_episode_file(path)
+    with pytest.raises(EpisodeFormatError, match="'episodes' list"):
+        read_episode_file(_write_raw(tmp_path / "top.json.gz", {"eps": []}))
+    (tmp_path / "plain.json.gz").write_text("not gzip")
+    with pytest.raises(EpisodeFormatError, match="not a gzipped JSON"):
+        read_episode_file(tmp_path / "plain.json.gz")
