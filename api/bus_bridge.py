@@ -241,6 +241,19 @@ class BusBridge:
                     log.exception("sweeping lease %s failed", lease_id)
 
 
-def create_bridge(scheduler: Any, settings: Any) -> BusBridge:
-    """What the api's lifespan calls: a bridge to start() on startup and stop() on shutdown."""
-    return BusBridge(scheduler, settings)
+def add_arguments(parser: Any) -> None:
+    """Options of `feudalnav api` that belong to the bus."""
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect to an external Zenoh router (repeatable); no embedded router")
+    parser.add_argument("--max-steps", type=int, help=f"actions per episode before it ends (default {MAX_EPISODE_STEPS})")
+    parser.add_argument("--width", type=int, help="camera width the sim workers render (default: theirs)")
+    parser.add_argument("--height", type=int, help="camera height the sim workers render (default: theirs)")
+
+
+def make_bridge(scheduler: Any, settings: Any, args: Any = None) -> BusBridge:
+    """What `feudalnav api` calls: a bridge that the app's lifespan starts and stops."""
+    connect = getattr(args, "connect", None)
+    if connect:
+        settings = settings.model_copy(update={"zenoh_connect": list(connect)})
+    run_options = {k: getattr(args, k) for k in ("width", "height") if getattr(args, k, None) is not None}
+    max_steps = getattr(args, "max_steps", None) or MAX_EPISODE_STEPS
+    return BusBridge(scheduler, settings, max_steps=max_steps, run_options=run_options)

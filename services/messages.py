@@ -78,7 +78,7 @@ class ResultReport(Message):
     episode_key: str = Field(min_length=1)
     sim_worker_id: str = Field(min_length=1)
     metrics: dict[str, Any]
-    trajectory: list[dict[str, Any]]
+    trajectory: list[Any]  # EpisodeRun.result_dict()["trajectory"]: [x, y, yaw, action, collided] per step
     cancelled: bool = False
 
 

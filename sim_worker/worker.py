@@ -19,7 +19,6 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -119,12 +118,6 @@ class RemoteAgent:
             bus.get_one(self._session, self._key, m.encode(m.StepRequest(op="end", episode_id=self.episode_id, step_index=max(self._index - 1, -1))), 2.0)
         except Exception as err:
             log.debug("end of %s on %s not delivered: %s", self.episode_id, self.worker_id, err)
-
-
-def _jsonable(obj: Any) -> Any:
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return asdict(obj)
-    return obj
 
 
 class SimWorker:
@@ -257,13 +250,14 @@ class SimWorker:
             if run.cancelled or cancelled.is_set():
                 self.report_failure(lease, "cancelled" if cancelled.is_set() else "sim worker stopping")
                 return
+            result = run.result_dict()
             report = m.ResultReport(
                 lease_id=lease.lease_id,
                 job_id=lease.job_id if lease.job_id is not None else -1,
                 episode_key=lease.episode_key or episode.key,
                 sim_worker_id=self.settings.worker_id,
-                metrics=run.metrics.as_dict(),
-                trajectory=[_jsonable(s) for s in run.trajectory],
+                metrics=result["metrics"],
+                trajectory=result["trajectory"],
             )
             if self.deliver(bus.Keys.RESULT, report):
                 with self._lock:

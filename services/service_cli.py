@@ -1,0 +1,278 @@
+"""`feudalnav up` (the embedded service on one machine) and `feudalnav submit` (a job over REST).
+
+`up` starts a process tree: the api with its embedded Zenoh router, then sim and agent workers connected to it,
+each as `python -m services.cli <command>`; Ctrl-C or SIGTERM stops the whole tree (workers first, so that
+they can deliver what they hold, then the api). A worker that crashes is restarted (a few times).
+`submit` posts a job, and with --wait follows it and prints the paper's Table 1 layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.agents import AGENTS
+from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, format_table
+from services.settings import CommonSettings
+
+log = logging.getLogger(__name__)
+
+DEFAULT_API = "http://127.0.0.1:8000"
+TERMINAL = ("done", "failed", "cancelled")
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    up = sub.add_parser("up", help="run the whole service on this machine (api + router, sim and agent workers)")
+    up.add_argument("--data-dir", type=Path, help="houses, episodes, SQLite database, token (default: FEUDALNAV_DATA_DIR or ./data)")
+    up.add_argument("--host", default="127.0.0.1", help="HTTP address of the api (default 127.0.0.1)")
+    up.add_argument("--port", type=int, default=8000, help="HTTP port of the api (default 8000)")
+    up.add_argument("--zenoh-port", type=int, default=7447, help="port of the embedded Zenoh router (default 7447)")
+    up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes (default 1)")
+    up.add_argument("--agent-workers", type=int, default=1, help="agent worker processes (default 1)")
+    up.add_argument("--concurrency", "-k", type=int, default=2, help="episodes each sim worker runs at once (default 2)")
+    up.add_argument("--width", type=int, help="camera width (default: the renderer's)")
+    up.add_argument("--height", type=int, help="camera height (default: the renderer's)")
+    up.add_argument("--startup-timeout", type=float, default=120.0, help="seconds to wait for the api to answer")
+    up.set_defaults(func=run_up)
+
+    s = sub.add_parser("submit", help="submit an evaluation job to the api; --wait prints the results table")
+    s.add_argument("--agent", required=True, choices=sorted(AGENTS), help="agent to evaluate")
+    s.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="agent variant flag (repeatable)")
+    s.add_argument("--checkpoint", help="checkpoint path on the agent workers")
+    s.add_argument("--split", default="test", help="episode split (default test)")
+    s.add_argument("--subset", help="named subset of the split, e.g. smoke")
+    s.add_argument("--curvature", action="append", choices=CURVATURES, help="only this curvature (repeatable)")
+    s.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="only this difficulty (repeatable)")
+    s.add_argument("--max-episodes", type=int, help="cap on the number of episodes")
+    s.add_argument("--hf-mode", choices=("none", "simulated", "human"), default="none", help="human-feedback mode")
+    s.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
+    s.add_argument("--priority", type=int, default=0, help="higher runs first")
+    s.add_argument("--api", default=os.environ.get("FEUDALNAV_API_URL", DEFAULT_API), help=f"api base URL (default {DEFAULT_API})")
+    s.add_argument("--token", help="bearer token (default: FEUDALNAV_API_TOKEN, else DATA_DIR/api_token)")
+    s.add_argument("--data-dir", type=Path, help="where to find the api_token file")
+    s.add_argument("--wait", action="store_true", help="follow the job and print the table when it ends")
+    s.add_argument("--timeout", type=float, default=0.0, help="with --wait: give up after SECONDS (0: never)")
+    s.add_argument("--json", action="store_true", help="print the results as JSON instead of the table")
+    s.set_defaults(func=run_submit)
+
+
+# ------------------------------------------------------------------------------------------------ up
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    env: dict[str, str] = field(default_factory=dict)
+
+    def start(self) -> None:
+        env = {**os.environ, **self.env}
+        self.proc = subprocess.Popen(self.argv, env=env)
+        log.info("started %s (pid %d)", self.name, self.proc.pid)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+def cli_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], list[tuple[str, list[str]]]]:
+    """The api command and the (name, command) of each worker that `up` starts."""
+    endpoint = f"tcp/127.0.0.1:{args.zenoh_port}"
+    camera = [*(["--width", str(args.width)] if args.width else []), *(["--height", str(args.height)] if args.height else [])]
+    api = cli_argv("api", "--data-dir", str(data_dir), "--host", args.host, "--port", str(args.port), "--listen", endpoint, *camera)
+    workers = [
+        (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}"))
+        for i in range(args.agent_workers)
+    ] + [
+        (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), *camera))
+        for i in range(args.sim_workers)
+    ]
+    return api, workers
+
+
+def wait_healthy(url: str, timeout: float, proc: subprocess.Popen[bytes] | None = None) -> bool:
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            return False
+        try:
+            if httpx.get(f"{url}/health", timeout=2.0).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.25)
+    return False
+
+
+def stop_children(children: Sequence[Child], grace_s: float = 15.0) -> None:
+    for c in children:
+        if c.alive():
+            c.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s; killing it", c.name, grace_s)
+            c.proc.kill()
+            c.proc.wait()
+
+
+def run_up(args: argparse.Namespace) -> int:
+    data_dir = (args.data_dir or CommonSettings().data_dir).resolve()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    url = f"http://{args.host}:{args.port}"
+    api_argv, worker_argv = up_commands(args, data_dir)
+    api = Child("api", api_argv)
+    workers = [Child(name, argv) for name, argv in worker_argv]
+    stopping = False
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        api.start()
+        if not wait_healthy(url, args.startup_timeout, api.proc):
+            print(f"feudalnav up: the api did not come up at {url}", file=sys.stderr)
+            stop_children([api])
+            return 1
+        for w in workers:
+            w.start()
+        token_file = data_dir / "api_token"
+        print(f"feudalnav up: api at {url} (docs {url}/docs), Zenoh router at tcp/127.0.0.1:{args.zenoh_port}", flush=True)
+        print(f"feudalnav up: bearer token in {token_file}; data in {data_dir}; Ctrl-C stops everything", flush=True)
+        if not (data_dir / "episodes").is_dir():
+            print(f"feudalnav up: no episodes under {data_dir / 'episodes'} yet: build them before submitting", flush=True)
+        while not stopping:
+            time.sleep(0.5)
+            if not api.alive():
+                print(f"feudalnav up: the api exited ({api.proc.returncode if api.proc else '?'}); stopping", file=sys.stderr)
+                break
+            for w in workers:
+                if not w.alive() and not stopping:
+                    if w.restarts >= 5:
+                        continue
+                    w.restarts += 1
+                    log.warning("%s exited with %s; restarting (%d)", w.name, w.proc.returncode if w.proc else "?", w.restarts)
+                    w.start()
+    finally:
+        stop_children(workers)
+        stop_children([api])
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ submit
+def parse_variant(items: Sequence[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--variant {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def job_body(args: argparse.Namespace) -> dict[str, Any]:
+    body: dict[str, Any] = {"agent": args.agent, "split": args.split, "hf_mode": args.hf_mode, "seed": args.seed, "priority": args.priority}
+    variant = parse_variant(args.variant)
+    if variant:
+        body["variant"] = variant
+    for key, value in (("checkpoint", args.checkpoint), ("subset", args.subset), ("curvatures", args.curvature),
+                       ("difficulties", args.difficulty), ("max_episodes", args.max_episodes)):
+        if value is not None:
+            body[key] = value
+    return body
+
+
+def resolve_token(args: argparse.Namespace) -> str:
+    if args.token:
+        return str(args.token)
+    if os.environ.get("FEUDALNAV_API_TOKEN"):
+        return os.environ["FEUDALNAV_API_TOKEN"]
+    path = (args.data_dir or CommonSettings().data_dir) / "api_token"
+    if path.is_file():
+        return path.read_text().strip()
+    raise ValueError(f"no api token: pass --token, set FEUDALNAV_API_TOKEN, or point --data-dir at the api's data folder ({path} not found)")
+
+
+def table_text(results: dict[str, Any]) -> str:
+    def num(v: Any) -> float:
+        return float(v) if v is not None else math.nan
+
+    cells = [
+        CellSummary(
+            curvature=c["curvature"], difficulty=c["difficulty"], episodes=int(c["episodes"]),
+            success=num(c.get("success")), spl=num(c.get("spl")), soft_spl=num(c.get("soft_spl")),
+            distance_to_goal=num(c.get("distance_to_goal")), num_steps=num(c.get("num_steps")), collisions=num(c.get("collisions")),
+        )
+        for c in results.get("table", [])
+    ]
+    return format_table(cells, title=f"job {results.get('job_id')} ({results.get('state')}), {results.get('episodes')} episodes")
+
+
+def run_submit(args: argparse.Namespace) -> int:
+    import httpx
+
+    token = resolve_token(args)
+    base = args.api.rstrip("/")
+    headers = {"Authorization": f"Bearer {token}"}
+    with httpx.Client(base_url=base, timeout=30.0) as client:
+        try:
+            r = client.post("/jobs", json=job_body(args), headers=headers)
+        except httpx.HTTPError as err:
+            raise ValueError(f"cannot reach the api at {base}: {err}") from None
+        if r.status_code >= 400:
+            try:
+                detail = r.json().get("message") or r.json().get("detail")
+            except ValueError:
+                detail = r.text
+            print(f"feudalnav submit: the api refused the job ({r.status_code}): {detail}", file=sys.stderr)
+            return 2
+        job = r.json()
+        print(f"job {job['id']}: {job['total']} episodes, state {job['state']}", flush=True)
+        if not args.wait:
+            return 0
+        deadline = time.monotonic() + args.timeout if args.timeout > 0 else math.inf
+        last = ""
+        while job["state"] not in TERMINAL:
+            if time.monotonic() > deadline:
+                print(f"feudalnav submit: job {job['id']} still {job['state']} after {args.timeout:g} s", file=sys.stderr)
+                return 3
+            time.sleep(1.0)
+            try:
+                job = client.get(f"/jobs/{job['id']}").json()
+            except httpx.HTTPError as err:  # the api restarting: keep following
+                log.warning("api not answering (%s); retrying", err)
+                continue
+            line = f"job {job['id']}: {job['state']}, {100 * job['progress']:.0f}% {job['counts']}"
+            if line != last:
+                print(line, flush=True)
+                last = line
+        results = client.get(f"/jobs/{job['id']}/results").json()
+        print(json.dumps(results, indent=2) if args.json else table_text(results))
+        return 0 if job["state"] == "done" else 1

@@ -1,0 +1,54 @@
+"""The service end to end, real processes on loopback: results equal the in-process loop, episode by episode."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from tests.test_service_support import Service, in_process_results, make_data
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
+    d = tmp_path_factory.mktemp("svc-data")
+    return d, make_data(d, houses=2, per_cell=1)
+
+
+@pytest.fixture
+def service(data, tmp_path: Path):
+    data_dir, _ = data
+    svc = Service(data_dir=data_dir, log_dir=tmp_path)
+    try:
+        yield svc
+    finally:
+        svc.stop()
+
+
+def _same(a: float, b: float) -> bool:
+    return (math.isnan(a) and math.isnan(b)) or a == b or (math.isinf(a) and math.isinf(b))
+
+
+@pytest.mark.parametrize("agent", ["random", "oracle"])
+def test_service_results_equal_in_process(agent: str, data, service: Service) -> None:
+    data_dir, episodes = data
+    service.start_api()
+    service.start_agent()
+    service.start_sim(concurrency=2)
+    job = service.submit(agent=agent, seed=3)
+    assert job["total"] == len(episodes)
+    done = service.wait_job(job["id"], timeout=180)
+    assert done["state"] == "done", service.logs()
+    reference = in_process_results(data_dir, episodes, agent, seed=3)
+    rows = service.episodes(job["id"])
+    assert sorted(r["episode_key"] for r in rows) == sorted(reference)
+    for row in rows:
+        detail = service.episode_detail(row["id"])
+        ref = reference[row["episode_key"]]
+        got = detail["metrics"]
+        for name, value in ref["metrics"].items():
+            g = got[name]
+            g = math.inf if g is None else g  # JSON has no inf: an unreachable goal reads null
+            assert _same(float(g), float(value)), (row["episode_key"], name, g, value)
+        assert detail["trajectory"] == ref["trajectory"], row["episode_key"]

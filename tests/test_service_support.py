@@ -1,0 +1,196 @@
+"""Shared harness of the service integration tests: a tiny data set and a real process tree on loopback.
+
+The api runs under uvicorn (`feudalnav api`) with its embedded Zenoh router; sim and agent workers run as
+`feudalnav sim-worker` / `agent-worker` subprocesses. Ports are unique per service, every process is stopped
+(and killed if it lingers) at the end, and its log is kept for the test's failure report.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from services.episodes import Episode, episode_file_name, write_episode_file
+
+ROOT = Path(__file__).resolve().parents[1]
+SPLIT = "svc"
+TOKEN = "test-token-0123456789"
+WIDTH, HEIGHT = 64, 48
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_data(data_dir: Path, houses: int = 2, per_cell: int = 1) -> list[Episode]:
+    """`houses` generated houses and `per_cell` episodes per (curvature, difficulty) cell each, on disk."""
+    from sim_worker.episode_gen import CELLS, generate_house_episodes
+    from sim_worker.house.generator import generate_house
+    from sim_worker.house.schema import save_house
+
+    cells: dict[str, list[Episode]] = {c: [] for c in CELLS}
+    for i in range(houses):
+        house = generate_house(f"svc{i}", 100 + i, "test")
+        save_house(house, data_dir / "houses" / SPLIT / f"{house.name}.json")
+        state = generate_house_episodes(house, "test", {c: per_cell for c in CELLS if not c.endswith("hard")})
+        for c in CELLS:
+            cells[c].extend(state.episodes[c][:per_cell])
+    out: list[Episode] = []
+    for c, eps in cells.items():
+        if eps:
+            curvature, difficulty = c.split("_")
+            write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)
+            out.extend(eps)
+    return out
+
+
+@dataclass
+class Proc:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, env: dict[str, str]) -> None:
+        fh = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+        fh.close()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)  # type: ignore[union-attr]
+
+    def stop(self, grace: float = 10.0) -> None:
+        if self.proc is None:
+            return
+        self.signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+
+@dataclass
+class Service:
+    data_dir: Path
+    log_dir: Path
+    http_port: int = field(default_factory=free_port)
+    zenoh_port: int = field(default_factory=free_port)
+    procs: dict[str, Proc] = field(default_factory=dict)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http_port}"
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def env(self) -> dict[str, str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+        env.update(FEUDALNAV_API_TOKEN=TOKEN, FEUDALNAV_DATA_DIR=str(self.data_dir), PYTHONUNBUFFERED="1",
+                   FEUDALNAV_LEASE_CHECK_INTERVAL_S="1", OMP_NUM_THREADS="1")
+        return env
+
+    def _spawn(self, name: str, *args: str) -> Proc:
+        p = Proc(name, [sys.executable, "-m", "services.cli", *args], self.log_dir / f"{name}.log")
+        p.start(self.env())
+        self.procs[name] = p
+        return p
+
+    def start_api(self, timeout: float = 60.0) -> Proc:
+        p = self._spawn("api", "api", "--data-dir", str(self.data_dir), "--port", str(self.http_port), "--listen", self.endpoint,
+                        "--width", str(WIDTH), "--height", str(HEIGHT))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not p.alive():
+                raise RuntimeError(f"api exited:\n{p.log()}")
+            try:
+                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                    return p
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"api did not come up:\n{p.log()}")
+
+    def start_sim(self, name: str = "sim-0", concurrency: int = 2, *extra: str) -> Proc:
+        return self._spawn(name, "sim-worker", "--connect", self.endpoint, "--id", name, "--data-dir", str(self.data_dir),
+                           "--concurrency", str(concurrency), "--step-timeout", "5", *extra)
+
+    def start_agent(self, name: str = "agent-0", *extra: str) -> Proc:
+        return self._spawn(name, "agent-worker", "--connect", self.endpoint, "--id", name, *extra)
+
+    def stop(self) -> None:
+        for name in [n for n in self.procs if n != "api"] + (["api"] if "api" in self.procs else []):
+            self.procs[name].stop()
+
+    def logs(self) -> str:
+        return "\n".join(f"===== {n} =====\n{p.log()[-6000:]}" for n, p in self.procs.items())
+
+    # ---------------------------------------------------------------------------------------- REST
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"})
+
+    def submit(self, **body: Any) -> dict[str, Any]:
+        body.setdefault("split", SPLIT)
+        with self.client() as c:
+            r = c.post("/jobs", json=body)
+            assert r.status_code in (200, 201), r.text
+            return r.json()
+
+    def job(self, job_id: int) -> dict[str, Any]:
+        with self.client() as c:
+            return c.get(f"/jobs/{job_id}").json()
+
+    def wait_job(self, job_id: int, timeout: float = 120.0, until: tuple[str, ...] = ("done", "failed", "cancelled")) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        job: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            try:
+                job = self.job(job_id)
+                if job["state"] in until:
+                    return job
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise AssertionError(f"job {job_id} not finished in {timeout} s: {job}\n{self.logs()}")
+
+    def episodes(self, job_id: int) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        offset: int | None = 0
+        with self.client() as c:
+            while offset is not None:
+                page = c.get(f"/jobs/{job_id}/episodes", params={"limit": 100, "offset": offset}).json()
+                out.extend(page["items"])
+                offset = page["next_offset"]
+        return out
+
+    def episode_detail(self, episode_id: int) -> dict[str, Any]:
+        with self.client() as c:
+            return c.get(f"/episodes/{episode_id}").json()
+
+
+def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Reference: the in-process loop (what `feudalnav eval` runs) on the same episodes, keyed by episode key."""
+    from sim_worker.evaluate import EvalConfig, evaluate
+
+    config = EvalConfig(agent=agent, options={}, houses_dir=data_dir / "houses", width=WIDTH, height=HEIGHT, seed=seed)
+    return {run.episode.key: run.result_dict() for run in evaluate(episodes, config)}
