@@ -146,3 +146,40 @@ def test_bad_episode_files_name_the_field(built: Path, tmp_path: Path) -> None:
     (tmp_path / "plain.json.gz").write_text("not gzip")
     with pytest.raises(EpisodeFormatError, match="not a gzipped JSON"):
         read_episode_file(tmp_path / "plain.json.gz")
+
+
+def test_cli_builds_smoke_and_prints_the_cells(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import sys
+    import types
+
+    import sim_worker.house
+    from services.cli import main
+
+    built_houses: list[str] = []
+    fake = types.ModuleType("sim_worker.house.splits")
+
+    def load_split(split: str, houses_dir: Path) -> list:
+        if not built_houses:
+            raise FileNotFoundError(f"no houses in {houses_dir}")
+        return HOUSES
+
+    def build_split(split: str, houses_dir: Path) -> None:
+        built_houses.append(split)
+
+    fake.load_split = load_split  # type: ignore[attr-defined]
+    fake.build_split = build_split  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "sim_worker.house.splits", fake)
+    monkeypatch.setattr(sim_worker.house, "splits", fake, raising=False)
+
+    argv = ["episodes", "--split", "test", "--subset", "smoke", "--data-dir", str(tmp_path), "--workers", "1"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert built_houses == ["test"]
+    for cell in CELLS:
+        assert cell in out
+    assert "total" in out and "time taken" in out
+    assert len(load_episodes("test", subset="smoke", episodes_dir=tmp_path / "episodes")) == 12
+    assert main(argv) == 0  # second time: files kept
+    assert "nothing generated" in capsys.readouterr().out
