@@ -6,8 +6,8 @@ started after the scheduler resumed and stopped on shutdown. Mutating endpoints 
 `Authorization: Bearer <token>` (ApiSettings.api_token, else the token file in the data folder).
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: FastAPI reads the route signatures, whose annotations name
+# dependencies local to create_app.
 import asyncio
 import contextlib
 import csv

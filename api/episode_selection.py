@@ -1,7 +1,8 @@
 """Which episodes a job runs: split, subset, curvature/difficulty filters and a cap, read from the episode files.
 
-All the reading of `<episodes_dir>/<split>/` happens in `select_episodes`, so that when the sim side settles
-how it names subsets (sim_worker/episode_splits.py) only this function follows.
+All the reading of `<episodes_dir>/<split>/` happens in `select_episodes`. It follows the layout and order of
+sim_worker/episode_splits.py (which the api room may not import), so that a job runs the same episodes, in the
+same order, as `feudalnav eval` with the same options; a test compares the two.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from services.metrics import CURVATURES, DIFFICULTIES
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")  # split and subset names: no path separators
 SUBSETS_DIR = "subsets"
+# The fixed subsets of sim_worker.episode_splits.SUBSETS (first n per cell); a test keeps the two equal.
+SUBSET_SIZES = {"smoke": 2, "standard": 100}
 
 
 class SelectionError(ValueError):
@@ -37,16 +40,17 @@ class EpisodeSelection:
     max_episodes: int | None = None  # None: no cap
 
 
-def _available(directory: Path, suffix: str) -> list[str]:
-    return sorted(p.name.removesuffix(suffix) for p in directory.glob(f"*{suffix}")) if directory.is_dir() else []
+def _subset_files(split_dir: Path, subset: str) -> Path | None:
+    """The folder of a subset's own cell files (`<split>/subsets/<subset>/`), when the sim side wrote them."""
+    d = split_dir / SUBSETS_DIR / subset
+    return d if d.is_dir() and any(d.glob("*.json.gz")) else None
 
 
-def _read_subset(split_dir: Path, subset: str) -> set[str]:
-    """A subset file is a JSON list of episode keys ("scene/episode_id"), or {"episodes": [...]} of them."""
+def _read_subset_keys(split_dir: Path, subset: str) -> set[str] | None:
+    """A key-list subset: `<split>/subsets/<subset>.json`, a JSON list of episode keys (or {"episodes": [...]})."""
     path = split_dir / SUBSETS_DIR / f"{subset}.json"
     if not path.is_file():
-        known = _available(split_dir / SUBSETS_DIR, ".json")
-        raise SelectionError("subset", f"unknown subset {subset!r} of split {split_dir.name!r}: expected one of {known}")
+        return None
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
@@ -58,10 +62,13 @@ def _read_subset(split_dir: Path, subset: str) -> set[str]:
 
 
 def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Episode]:
-    """The episodes of `selection`, in a stable order; raises SelectionError naming the field at fault.
+    """The episodes of `selection`, in the order of the in-process evaluator; SelectionError names the field.
 
-    Order: cells in Table 1 order (straight easy/medium/hard, then curved), file order within a cell, then
-    interleaved across cells so that a cap (`max_episodes`, a total) keeps every selected cell represented.
+    Order: cell by cell in Table 1 order (straight easy/medium/hard, then curved), file order within a cell;
+    `max_episodes` keeps the first n of that order (as `feudalnav eval --max-episodes` does). A subset is, in
+    this order of preference: its own cell files `<split>/subsets/<subset>/` (sim_worker.episode_splits
+    writes them), the first SUBSET_SIZES[subset] episodes of each full cell file (the same episodes, by that
+    module's construction), or a key list `<split>/subsets/<subset>.json`.
     """
     for field, name in (("split", selection.split), ("subset", selection.subset)):
         if name is not None and not NAME_PATTERN.match(name):
@@ -79,48 +86,58 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
     if selection.max_episodes is not None and selection.max_episodes < 1:
         raise SelectionError("max_episodes", f"must be >= 1, got {selection.max_episodes}")
 
-    split_dir = Path(episodes_dir) / selection.split
+    root = Path(episodes_dir)
+    split_dir = root / selection.split
     if not split_dir.is_dir():
-        known = sorted(p.name for p in Path(episodes_dir).iterdir() if p.is_dir()) if Path(episodes_dir).is_dir() else []
+        known = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         raise SelectionError("split", f"unknown split {selection.split!r} (no folder {split_dir}): expected one of {known}")
-    curvatures = list(selection.curvatures or CURVATURES)
-    difficulties = list(selection.difficulties or DIFFICULTIES)
-    files = {(c, d): split_dir / episode_file_name(c, d) for c in curvatures for d in difficulties}
-    in_split = {(c, d) for c in CURVATURES for d in DIFFICULTIES if (split_dir / episode_file_name(c, d)).is_file()}
-    if not in_split:
-        raise SelectionError("split", f"split {selection.split!r} has no episode files (*_*.json.gz) in {split_dir}")
+
+    directory, per_cell, members = split_dir, None, None
+    if selection.subset is not None:
+        own = _subset_files(split_dir, selection.subset)
+        if own is not None:
+            directory = own
+        elif selection.subset in SUBSET_SIZES:
+            per_cell = SUBSET_SIZES[selection.subset]
+        else:
+            members = _read_subset_keys(split_dir, selection.subset)
+            if members is None:
+                known = sorted({p.name.removesuffix(".json") for p in (split_dir / SUBSETS_DIR).glob("*")} | set(SUBSET_SIZES))
+                raise SelectionError("subset", f"unknown subset {selection.subset!r} of split {selection.split!r}: expected one of {known}")
+
+    in_dir = {(c, d) for c in CURVATURES for d in DIFFICULTIES if (directory / episode_file_name(c, d)).is_file()}
+    if not in_dir:
+        raise SelectionError("subset" if directory != split_dir else "split", f"no episode files (*_*.json.gz) in {directory}")
     # An explicitly requested value must have at least one file, else the request is silently narrower.
     for field, values, index in (("curvatures", selection.curvatures, 0), ("difficulties", selection.difficulties, 1)):
         for value in values or ():
-            if not any(cell[index] == value for cell in in_split):
-                raise SelectionError(field, f"split {selection.split!r} has no episode file for {value!r} in {split_dir}")
-    present = {cell: path for cell, path in files.items() if cell in in_split}
-    if not present:
-        raise SelectionError("split", f"split {selection.split!r} has no episode file for the combination of filters")
+            if not any(cell[index] == value for cell in in_dir):
+                raise SelectionError(field, f"no episode file for {value!r} in {directory}")
+    cells = [
+        (c, d)
+        for c in CURVATURES
+        for d in DIFFICULTIES
+        if (c, d) in in_dir and c in (selection.curvatures or CURVATURES) and d in (selection.difficulties or DIFFICULTIES)
+    ]
+    if not cells:
+        raise SelectionError("difficulties", f"no episode file for the combination of filters in {directory}")
 
-    members = _read_subset(split_dir, selection.subset) if selection.subset is not None else None
-    cells: list[list[Episode]] = []
-    for cell in files:
-        if cell not in present:
-            continue
+    out: list[Episode] = []
+    seen: set[str] = set()
+    for cell in cells:
         try:
-            episodes = read_episode_file(present[cell])
+            episodes = read_episode_file(directory / episode_file_name(*cell))
         except EpisodeFormatError as err:
             raise SelectionError("split", str(err)) from None
+        if per_cell is not None:
+            episodes = episodes[:per_cell]
         if members is not None:
             episodes = [e for e in episodes if e.key in members]
-        cells.append(episodes)
-    ordered: list[Episode] = []
-    for i in range(max((len(c) for c in cells), default=0)):
-        ordered.extend(c[i] for c in cells if i < len(c))
-    seen: set[str] = set()
-    unique = []
-    for episode in ordered:
-        if episode.key in seen:
-            raise SelectionError("split", f"episode key {episode.key!r} appears twice in split {selection.split!r}")
-        seen.add(episode.key)
-        unique.append(episode)
-    if not unique:
-        where = f"subset {selection.subset!r} of " if selection.subset else ""
-        raise SelectionError("subset" if selection.subset else "split", f"{where}split {selection.split!r}: no episode matches the filters")
-    return unique[: selection.max_episodes] if selection.max_episodes is not None else unique
+        for episode in episodes:
+            if episode.key in seen:
+                raise SelectionError("split", f"episode key {episode.key!r} appears twice in {directory}")
+            seen.add(episode.key)
+            out.append(episode)
+    if not out:
+        raise SelectionError("subset" if selection.subset else "split", f"no episode of {directory} matches the filters")
+    return out[: selection.max_episodes] if selection.max_episodes is not None else out

@@ -278,17 +278,30 @@ def test_concurrent_leases_never_share_an_episode(env: tuple[Scheduler, FakeCloc
 
 
 def test_selection_filters_subset_and_cap(tmp_path: Path) -> None:
-    make_split(tmp_path, per_cell=3, subsets={"smoke": ["sceneA/se0", "sceneB/ch1", "sceneA/ch2"]})
-    keys = [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", max_episodes=7))]
-    # interleaved across the six cells in Table 1 order, so a cap keeps every cell
-    assert keys == ["sceneA/se0", "sceneA/sm0", "sceneA/sh0", "sceneA/ce0", "sceneA/cm0", "sceneA/ch0", "sceneB/se1"]
+    make_split(tmp_path, per_cell=3, subsets={"picked": ["sceneA/se0", "sceneB/ch1", "sceneA/ch2"]})
+    keys = [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", max_episodes=4))]
+    assert keys == ["sceneA/se0", "sceneB/se1", "sceneA/se2", "sceneA/sm0"]  # cell by cell, first n
     chosen = select_episodes(tmp_path, EpisodeSelection("test", curvatures=["curved"], difficulties=["hard", "easy"]))
-    assert {(e.curvature, e.difficulty) for e in chosen} == {("curved", "hard"), ("curved", "easy")} and len(chosen) == 6
-    assert [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", subset="smoke"))] == [
-        "sceneA/se0",
-        "sceneB/ch1",
-        "sceneA/ch2",
-    ]
+    assert [(e.curvature, e.difficulty) for e in chosen] == [("curved", "easy")] * 3 + [("curved", "hard")] * 3
+    picked = select_episodes(tmp_path, EpisodeSelection("test", subset="picked"))
+    assert [e.key for e in picked] == ["sceneA/se0", "sceneB/ch1", "sceneA/ch2"]
+    smoke = select_episodes(tmp_path, EpisodeSelection("test", subset="smoke"))  # cut: first 2 per cell
+    assert len(smoke) == 12 and all(e.episode_id[-1] in "01" for e in smoke)
+    # A subset's own files win over the cut.
+    make_split(tmp_path / "test" / "subsets", split="smoke", per_cell=1, cells=[("straight", "hard")])
+    assert [e.key for e in select_episodes(tmp_path, EpisodeSelection("test", subset="smoke"))] == ["sceneA/sh0"]
+
+
+def test_selection_matches_the_in_process_evaluator(tmp_path: Path) -> None:
+    splits = pytest.importorskip("sim_worker.episode_splits")
+    from api.episode_selection import SUBSET_SIZES
+
+    assert SUBSET_SIZES == splits.SUBSETS
+    make_split(tmp_path, per_cell=3)
+    for subset, curvatures, difficulties in [(None, None, None), ("smoke", None, None), (None, ["curved"], ["hard", "easy"])]:
+        ours = select_episodes(tmp_path, EpisodeSelection("test", subset, curvatures, difficulties))
+        theirs = splits.load_episodes("test", subset, curvatures, difficulties, episodes_dir=tmp_path)
+        assert [e.key for e in ours] == [e.key for e in theirs]
 
 
 @pytest.mark.parametrize(
@@ -299,6 +312,7 @@ def test_selection_filters_subset_and_cap(tmp_path: Path) -> None:
         (EpisodeSelection("test", subset="missing"), "subset", "unknown subset 'missing'"),
         (EpisodeSelection("test", curvatures=["wiggly"]), "curvatures", "wiggly"),
         (EpisodeSelection("test", curvatures=["curved"]), "curvatures", "no episode file for 'curved'"),
+        (EpisodeSelection("test", curvatures=["straight"], difficulties=["hard"]), "difficulties", "'hard'"),
         (EpisodeSelection("test", max_episodes=0), "max_episodes", ">= 1"),
         (EpisodeSelection("empty"), "split", "no episode files"),
     ],
