@@ -37,6 +37,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     parser.add_argument("--db-url", help="SQLAlchemy database URL (default: SQLite in the data folder)")
     parser.add_argument("--data-dir", type=Path, help="houses, episodes, database, token")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+    parser.add_argument("--no-bus", action="store_true", help="REST only: no Zenoh bridge (workers cannot connect)")
     bridge = _bridge_module()
     if bridge is not None and hasattr(bridge, "add_arguments"):
         bridge.add_arguments(parser)
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     from api.app import serve
 
     settings = settings_from_args(args)
-    bridge = _bridge_module()
+    bridge = None if args.no_bus else _bridge_module()
     factory = None
     if bridge is not None:
         def factory(scheduler: Any, api_settings: Any) -> Any:

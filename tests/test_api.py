@@ -7,6 +7,7 @@ import io
 import os
 import re
 import stat
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -269,3 +270,18 @@ def test_generated_token_file(tmp_path: Path) -> None:
         body = {"agent": "random", "split": "test"}
         assert c.post("/jobs", json=body, headers={"Authorization": f"Bearer {token}"}).status_code == 201
         assert c.post("/jobs", json=body, headers=AUTH).status_code == 403
+
+
+def test_background_sweep_requeues_expired_leases(tmp_path: Path) -> None:
+    settings = api_settings(tmp_path, lease_timeout_s=0.05, lease_check_interval_s=0.05)
+    make_split(settings.episodes_dir, per_cell=1, cells=[("straight", "easy")])
+    with TestClient(create_app(settings)) as c:
+        job = submit(c)
+        grant = scheduler_of(c).request_lease("sim-1", ["agent-1"])
+        assert grant is not None
+        deadline = time.monotonic() + 10
+        while not scheduler_of(c).is_cancelled(grant.lease_id):
+            assert time.monotonic() < deadline, "the lease never expired"
+            time.sleep(0.05)
+        episode = c.get(f"/jobs/{job['id']}/episodes").json()["items"][0]
+        assert episode["state"] == "queued" and "timed out" in episode["last_error"]

@@ -7,7 +7,8 @@ start), and a test keeps the revisions equal to the models.
 
 from __future__ import annotations
 
-import importlib.resources
+import importlib.util
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -89,8 +90,16 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
 
 
 def migrations_dir() -> Path:
-    """The Alembic environment shipped in the `migrations` package (found by package, not by cwd)."""
-    return Path(str(importlib.resources.files("migrations")))
+    """The Alembic environment shipped in the `migrations` package (found through the import system, not cwd).
+
+    The package's search locations are scanned rather than its `__file__`: an editable install may present
+    it as a namespace package.
+    """
+    spec = importlib.util.find_spec("migrations")
+    for entry in (spec.submodule_search_locations or []) if spec is not None else []:
+        if (Path(entry) / "alembic.ini").is_file():
+            return Path(entry)
+    raise FileNotFoundError("the feudalnav `migrations` package (with alembic.ini) is not installed")
 
 
 def alembic_config(engine: Engine | None = None) -> Any:
@@ -110,6 +119,9 @@ def upgrade_to_head(target: str | Engine) -> None:
     from alembic import command
 
     engine = make_engine(target) if isinstance(target, str) else target
+    alembic_log = logging.getLogger("alembic")
+    if alembic_log.level == logging.NOTSET:
+        alembic_log.setLevel(logging.WARNING)  # its INFO lines (plugins, each revision) drown the api's own log
     try:
         command.upgrade(alembic_config(engine), "head")
     finally:
