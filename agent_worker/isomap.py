@@ -70,6 +70,6 @@ def train_imitator(features: np.ndarray, targets: np.ndarray, *, epochs: int, ba
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
         losses.append(total / len(x))
     return model.eval(), losses

@@ -7,7 +7,7 @@ deterministic); its inliers are the matches.
 Confidence: ``sigmoid(w0 + w1 * log1p(inliers) + w2 * inlier_ratio)`` where inlier_ratio = inliers / ratio-test
 matches. Meaning: once calibrated (``calibrate``), it estimates the probability that the two views show the same
 place, i.e. were taken within ``radius_m`` metres and ``max_yaw_deg`` degrees of heading of each other in the
-demonstrations. The default weights (before calibration) put 0.7 at about 25 inliers at a 0.5 ratio.
+demonstrations. The default weights (before calibration) put 0.7 at about 45 inliers at a 0.6 ratio.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ MIN_INLIERS = 8  # fewer RANSAC inliers than this is treated as no match at all
 
 @dataclass(frozen=True)
 class Calibration:
-    w0: float = -6.0
-    w1: float = 1.85
-    w2: float = 1.5
+    w0: float = -8.0
+    w1: float = 1.5
+    w2: float = 5.0  # a strong ratio weight: unrelated views still reach 10-18 spurious inliers, at low ratios
     radius_m: float = 1.0
     max_yaw_deg: float = 45.0
     n_pairs: int = 0  # pairs used to fit; 0 = defaults, not fitted

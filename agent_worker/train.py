@@ -310,7 +310,7 @@ class Trainer:
                 loss.backward()
                 opt.step()
                 model.momentum_update()
-                total += float(loss)
+                total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses,
@@ -477,7 +477,7 @@ class Trainer:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                total += float(loss)
+                total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
             torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses}, ck)
@@ -539,7 +539,7 @@ class Trainer:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                total += float(loss)
+                total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
         torch.save(net.state_dict(), self.work / "worker.pt")

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+
+from agent_worker.clusters import build_clusters
+from agent_worker.lavn import read_demonstrations
+from agent_worker.matching import Calibration, Matcher, calibrate
+from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lavn")
+    write_synthetic_lavn(root, SyntheticSpec(n_envs=2, trajs_per_env=2, frames_per_traj=30, seed=1))
+    return read_demonstrations(root)
+
+
+def test_identical_high_unrelated_low(demos):
+    m = Matcher()
+    a = demos[0].frames[0].load_rgb()
+    other_env = next(t for t in demos if t.env_name != demos[0].env_name)
+    same = m.match(a, a)
+    unrelated = m.match(a, other_env.frames[0].load_rgb())
+    noise = m.match(a, np.random.default_rng(0).integers(0, 256, a.shape, dtype=np.uint8))
+    assert same.confidence > 0.9 and same.n_inliers >= 50
+    assert unrelated.confidence < 0.2 and noise.confidence < 0.2
+    for r in (same, unrelated, noise):
+        assert 0.0 <= r.confidence <= 1.0 and 0.0 <= r.matched_area_fraction <= 1.0
+        assert len(r.keypoints_a) == len(r.keypoints_b) == len(r.inliers)
+    assert same.mean_inlier_a() is not None
+    flat = np.full_like(a, 128)
+    assert m.match(flat, flat).confidence == 0.0  # no keypoints at all
+
+
+def test_confidence_is_monotone_and_bounded():
+    cal = Calibration()
+    values = [cal.confidence(n, 0.6) for n in range(0, 400, 10)]
+    assert all(0.0 <= v <= 1.0 for v in values)
+    assert values == sorted(values)
+    assert cal.confidence(45, 0.6) == pytest.approx(0.7, abs=0.05)  # the documented default operating point
+
+
+def test_calibration_confidence_falls_with_distance(demos, tmp_path):
+    m = Matcher(max_side=160)
+    frames = [(ti, f) for ti, t in enumerate(demos) for f in t.frames]
+    feats = [m.features(f.load_rgb()) for _, f in frames]
+    locs = np.asarray([f.location for _, f in frames])
+    yaws = np.asarray([f.yaw for _, f in frames])
+    rep = calibrate(feats, locs, yaws, [ti for ti, _ in frames], m, n_pairs=300)
+    assert rep.calibration.n_pairs > 200 and 0 < rep.positive_rate < 1
+    near = [r["mean_conf"] for r in rep.table if r["dist_hi"] <= 1.0]
+    far = [r["mean_conf"] for r in rep.table if r["dist_lo"] >= 2.0]
+    assert near and far and min(near) > max(far)
+    rep.calibration.save(tmp_path / "cal.json")
+    assert Calibration.load(tmp_path / "cal.json") == rep.calibration
+
+
+def test_clusters_per_environment(demos):
+    m = Matcher(max_side=160)
+    frames = [(t, f) for t in demos for f in t.frames]
+    feats = [m.features(f.load_rgb()) for _, f in frames]
+    res = build_clusters(feats, [t.env_name for t, _ in frames], [t.name for t, _ in frames], m)
+    assert res.labels.shape == (len(frames),) and res.labels.min() == 0
+    assert res.labels[0] == 0 and res.centres[0] == 0  # the first image starts the first centre
+    # a cluster never spans two environments, and every centre belongs to its own cluster
+    for c, centre in enumerate(res.centres):
+        assert res.labels[centre] == c
+        members = np.flatnonzero(res.labels == c)
+        assert {frames[k][0].env_name for k in members} == {res.env_of_cluster[c]}
+    assert 1 < res.n_clusters < len(frames)  # consecutive views group together, distant ones do not
+    assert set(res.per_trajectory) == {t.name for t in demos}
+    assert all(1 <= v <= 30 for v in res.per_trajectory.values())
+
+
+def test_cluster_threshold_extremes(demos):
+    m = Matcher(max_side=160)
+    t = demos[0]
+    feats = [m.features(f.load_rgb()) for f in t.frames]
+    envs, names = [t.env_name] * len(feats), [t.name] * len(feats)
+    assert build_clusters(feats, envs, names, m, alpha_c=1.01).n_clusters == len(feats)
+    assert build_clusters(feats, envs, names, m, alpha_c=0.0).n_clusters == 1

@@ -1,0 +1,102 @@
+"""`feudalnav train --preset tiny` end to end on a synthetic LAVN-layout folder, then the agent it feeds."""
+
+import json
+
+import numpy as np
+import pytest
+
+from agent_worker.feudalnav.agent import act_batch, make_agent
+from agent_worker.lavn import read_demonstrations
+from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from services.cli import main
+from services.nav_types import Action, Observation
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    demos = tmp_path_factory.mktemp("demos")
+    out = tmp_path_factory.mktemp("weights")
+    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3,
+                                              lossless_depth=True))
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]) == 0
+    return demos, out
+
+
+def _obs(frame):
+    return Observation(frame.load_rgb(), frame.load_depth())
+
+
+def test_outputs_and_report(trained):
+    _, out = trained
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["preset"] == "tiny" and manifest["waynet_variants"] == ["rgbd_mpm"]
+    for name in ("encoder.pt", "imitator.pt", "waynet_rgbd_mpm.pt", "worker.pt", "matcher_calibration.json",
+                 "REPORT.md", "losses.png", "figure5_latent_vs_true.png"):
+        assert (out / name).is_file(), name
+    assert sum(f.stat().st_size for f in out.glob("*.pt")) < 60 * 2**20
+    report = (out / "REPORT.md").read_text()
+    for section in ("Clusters", "Matcher confidence", "Figure 5", "median px error", "classifier accuracy"):
+        assert section in report
+    state = json.loads((out / "_work" / "state.json").read_text())
+    assert state["done"][-1] == "export"
+    assert set(state["metrics"]["figure5"]["models"]) == {"smog", "contrastive", "untrained"}
+    assert 0.0 <= state["metrics"]["worker"]["accuracy"] <= 1.0
+
+
+def test_resume_after_completion_is_a_no_op(trained):
+    demos, out = trained
+    before = (out / "encoder.pt").stat().st_mtime_ns
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--resume",
+                 "--no-progress"]) == 0
+    assert (out / "encoder.pt").stat().st_mtime_ns == before
+
+
+def test_agent_loads_and_acts(trained):
+    demos, out = trained
+    traj = read_demonstrations(demos)[0]
+    for options in ({}, {"worker": "det"}, {"goal_matching": False}):
+        agent = make_agent(checkpoint=str(out), **options)
+        agent.reset(_obs(traj.frames[-1]), seed=0)
+        actions = [agent.act(_obs(f)) for f in traj.frames[:6]]
+        assert all(isinstance(a, Action) for a in actions)
+        assert agent.mpm.steps == 6 and agent.mpm.density.sum() > 0
+        assert agent.last is not None and 0 <= agent.last.goal_confidence <= 1
+    # the goal view itself is matched with high confidence and overrides WayNet's waypoint
+    agent = make_agent(checkpoint=str(out))
+    goal = _obs(traj.frames[3])
+    agent.reset(goal, seed=0)
+    agent.act(goal)
+    assert agent.last.goal_confidence >= 0.7
+    assert agent.last.waypoint != agent.last.waynet_waypoint
+    # it stops there once the goal fills the view (a near goal: depth under 1 m)
+    near = Observation(goal.rgb, np.full_like(goal.depth, 0.5))
+    agent.reset(near, seed=0)
+    assert agent.act(near) == Action.STOP
+
+
+def test_act_batch_matches_single_steps(trained):
+    demos, out = trained
+    traj = read_demonstrations(demos)[1]
+    agents = [make_agent(checkpoint=str(out), goal_matching=False) for _ in range(3)]
+    singles = [make_agent(checkpoint=str(out), goal_matching=False) for _ in range(3)]
+    goal = _obs(traj.frames[-1])
+    for a in agents + singles:
+        a.reset(goal, seed=0)
+    obs = [_obs(traj.frames[i]) for i in range(3)]
+    batched = act_batch(agents, obs)
+    assert batched == [s.act(o) for s, o in zip(singles, obs)]
+
+
+def test_option_and_checkpoint_errors(trained, tmp_path):
+    _, out = trained
+    with pytest.raises(ValueError, match="unknown FeudalNav options"):
+        make_agent(checkpoint=str(out), colour="blue")
+    with pytest.raises(ValueError, match="no WayNet variant '3rgbd_mpm'"):
+        make_agent(checkpoint=str(out), waynet_input="3rgbd")
+    with pytest.raises(FileNotFoundError, match="feudalnav train"):
+        make_agent(checkpoint=str(tmp_path / "nothing"))
+    agent = make_agent(checkpoint=str(out))
+    with pytest.raises(RuntimeError, match="before reset"):
+        agent.act(_obs(read_demonstrations(trained[0])[0].frames[0]))
