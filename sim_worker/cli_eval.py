@@ -42,10 +42,10 @@ def settings_from(args: argparse.Namespace) -> CommonSettings:
 
 
 def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[Any]:
-    from sim_worker.episode_splits import ensure_episodes, load_episodes
+    from sim_worker.episode_splits import build_episodes, load_episodes
 
     subset = None if args.subset == "all" else args.subset
-    ensure_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=subset)
+    build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=subset)
     episodes = load_episodes(
         args.split, subset=subset, curvatures=args.curvature, difficulties=args.difficulty,
         episodes_dir=settings.episodes_dir,
