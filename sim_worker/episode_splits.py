@@ -274,6 +274,8 @@ def build_episodes(
     episodes_dir = Path(episodes_dir)
     if not force and episodes_exist(split, episodes_dir, subset):
         return summarize_existing(split, episodes_dir, subset)
+    if not force and subset is not None and episodes_exist(split, episodes_dir):
+        return summarize_existing(split, episodes_dir, subset)  # cut from the full files, same episodes
     if force:
         for p in (split_dir(episodes_dir, split) / ".work").glob("*.json.gz"):
             p.unlink()
@@ -295,14 +297,19 @@ def _load_or_build_houses(splits_module: object, split: str, houses_dir: Path) -
 
 
 def summarize_existing(split: str, episodes_dir: Path, subset: str | None = None) -> BuildReport:
-    """A report of episode files already on disk (nothing generated)."""
+    """A report of episode files already on disk (nothing generated); a subset may be cut from the full files."""
     t0 = time.perf_counter()
-    d = split_dir(episodes_dir, split) if subset is None else subset_dir(episodes_dir, split, subset)
+    limit: int | None = None
+    d = split_dir(episodes_dir, split)
+    if subset is not None:
+        limit = _subset_size(subset)
+        if episodes_exist(split, episodes_dir, subset):
+            d = subset_dir(episodes_dir, split, subset)
     report = BuildReport(split=split, per_cell=0, subset=subset)
     scenes: set[str] = set()
     for cell in CELLS:
         path = d / episode_file_name(*cell.split("_", 1))
-        eps = read_episode_file(path)
+        eps = read_episode_file(path)[:limit]
         report.files.append(path)
         scenes |= {e.scene_id for e in eps}
         report.cells[cell] = CellSummary(
