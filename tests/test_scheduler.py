@@ -342,6 +342,7 @@ OPS = st.lists(
         st.tuples(st.just("gone"), st.sampled_from(["sim-1", "sim-2", "agent-1", "agent-2"])),
         st.tuples(st.just("expire"), st.integers(1, 90)),
         st.tuples(st.just("restart")),
+        st.tuples(st.just("cancel"), st.integers(0, 1)),
     ),
     max_size=40,
 )
@@ -358,6 +359,7 @@ def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.
     sessions = s._sessions  # noqa: SLF001 - a restart reopens the same in-memory database
     jobs = [s.create_job(JobSpec(agent="random", split="test")), s.create_job(JobSpec(agent="oracle", split="test"))]
     grants = []
+    cancelled: set[int] = set()
     for op in ops:
         if op[0] == "lease":
             grant = s.request_lease(op[1], [op[2]])
@@ -377,6 +379,9 @@ def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.
         elif op[0] == "restart":
             s = Scheduler(sessions, settings, clock=clock)
             s.resume()
+        elif op[0] == "cancel":
+            s.cancel_job(jobs[op[1]])
+            cancelled.add(jobs[op[1]])
     # Then the silent leases time out and the workers run everything left to completion.
     clock.advance(settings.lease_timeout_s + 1)
     s.expire_leases()
@@ -391,6 +396,9 @@ def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.
         results = s.result_rows(job)
         assert status.total == len(episodes) == 2  # no task lost
         assert len({r["episode_key"] for r in results}) == len(results)  # at most one result each
-        assert all(e.state in ("done", "failed") for e in episodes)
         assert {e.episode_key for e in episodes if e.state == "done"} == {r["episode_key"] for r in results}
-        assert status.state == ("failed" if any(e.state == "failed" for e in episodes) else "done")
+        if job in cancelled:
+            assert status.state == "cancelled" and all(e.state in ("done", "failed", "cancelled") for e in episodes)
+        else:
+            assert all(e.state in ("done", "failed") for e in episodes)
+            assert status.state == ("failed" if any(e.state == "failed" for e in episodes) else "done")
