@@ -39,8 +39,8 @@ class Material(_Strict):
     """A procedural surface appearance; the renderer turns it into a texture deterministically."""
 
     kind: Literal[
-        "wood", "tiles", "paint", "wallpaper", "carpet", "stone", "fabric", "metal", "picture", "plain"
-    ]
+        "wood", "tiles", "paint", "wallpaper", "carpet", "stone", "fabric", "metal", "picture", "books", "plain"
+    ] = Field(description="pattern family; 'picture' and 'books' are decals, mapped once onto each face")
     color: Color = Field(description="base colour, RGB in [0, 1]")
     accent: Color = Field(default=[0.5, 0.5, 0.5], description="second colour (grain, grout, pattern)")
     scale: float = Field(default=1.0, gt=0, description="texture repeats per metre")
@@ -101,6 +101,9 @@ class Door(_Strict):
     frame_material: str | None = None
 
 
+FACE_NAMES = ("front", "back", "left", "right", "top", "bottom")  # local +x, -x, +y, -y, +z, -z
+
+
 class HouseObject(_Strict):
     """Furniture, clutter and wall decorations. Boxes are oriented by yaw; cylinders ignore it."""
 
@@ -111,8 +114,17 @@ class HouseObject(_Strict):
     yaw: float = 0.0
     material: str
     faces_material: dict[str, str] = Field(
-        default_factory=dict, description="optional per-face material ('front' = +local x face)"
+        default_factory=dict,
+        description="optional per-face material: front/back = +/- local x, left/right = +/- local y, top/bottom",
     )
+
+    @field_validator("faces_material")
+    @classmethod
+    def _face_names(cls, v: dict[str, str]) -> dict[str, str]:
+        unknown = sorted(set(v) - set(FACE_NAMES))
+        if unknown:
+            raise ValueError(f"unknown face names {unknown}: expected some of {list(FACE_NAMES)}")
+        return v
 
     @field_validator("size")
     @classmethod
