@@ -19,7 +19,7 @@ from typing import Any
 
 import httpx
 
-from services.episodes import Episode, episode_file_name, write_episode_file
+from services.episodes import Episode, episode_file_name, read_episode_file, write_episode_file
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "svc"
@@ -50,8 +50,8 @@ def make_data(data_dir: Path, houses: int = 2, per_cell: int = 1) -> list[Episod
     for c, eps in cells.items():
         if eps:
             curvature, difficulty = c.split("_")
-            write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)
-            out.extend(eps)
+            path = write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)
+            out.extend(read_episode_file(path))  # as every reader sees them (poses via the habitat record)
     return out
 
 
