@@ -24,11 +24,12 @@ Decisions the workers can rely on:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from datetime import datetime, timedelta
 from typing import Any, Protocol
@@ -299,12 +300,27 @@ class Scheduler:
         self._clock = clock
         self._lock = threading.RLock()
         self._listeners: list[InterventionListener] = []
+        self._active: dict[str, int] = {}  # current lease id -> task id, so that is_cancelled needs no query
+        self._load_memory()
+
+    def _load_memory(self) -> None:
         with self._sessions() as s:
-            # Current leases, so that is_cancelled needs no query; the database says which they are.
-            self._active: dict[str, int] = dict(
+            self._active = dict(
                 s.execute(select(EpisodeTask.lease_id, EpisodeTask.id).where(EpisodeTask.state == "leased")).all()  # type: ignore[arg-type]
             )
             self._serve_seq = int(s.scalar(select(func.max(Job.last_served_seq))) or 0)
+
+    @contextlib.contextmanager
+    def _tx(self) -> Iterator[Session]:
+        """One locked transaction; if it does not commit, the in-memory lease set is reloaded from the database."""
+        with self._lock:
+            try:
+                with self._sessions.begin() as s:
+                    yield s
+            except BaseException:
+                with contextlib.suppress(Exception):  # the original error is the one to report
+                    self._load_memory()
+                raise
 
     def ping(self) -> None:
         """Raise if the database cannot be reached."""
@@ -327,7 +343,7 @@ class Scheduler:
             "curvatures": list(spec.curvatures) if spec.curvatures else None,
             "difficulties": list(spec.difficulties) if spec.difficulties else None,
         }
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             job = Job(
                 created_at=self._clock(),
                 state="queued",
@@ -366,7 +382,7 @@ class Scheduler:
 
     def cancel_job(self, job_id: int) -> JobStatus:
         """Cancel queued and leased episodes (their leases become is_cancelled); stored results stay."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             job = self._job(s, job_id)
             if job.state not in JOB_TERMINAL:
                 now = self._clock()
@@ -400,7 +416,7 @@ class Scheduler:
         `alive_agent_workers`: the agent workers the caller sees alive; None means those registered alive
         through worker_alive. Jobs of non-privileged agents wait while there is none.
         """
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             now = self._clock()
             self._touch_worker(s, sim_worker_id, "sim", None, now)
             agents = list(alive_agent_workers) if alive_agent_workers is not None else list(
@@ -459,7 +475,7 @@ class Scheduler:
 
     def renew_lease(self, lease_id: str) -> datetime | None:
         """Push a current lease's deadline lease_timeout_s from now; None when the lease is not current."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             task = self._current_task(s, lease_id)
             if task is None:
                 return None
@@ -481,7 +497,7 @@ class Scheduler:
 
         with self._lock:
             try:
-                with self._sessions.begin() as s:
+                with self._tx() as s:
                     task = s.scalars(
                         select(EpisodeTask).where(EpisodeTask.job_id == job_id, EpisodeTask.episode_key == episode_key)
                     ).first()
@@ -529,7 +545,7 @@ class Scheduler:
 
     def report_failure(self, lease_id: str, reason: str) -> FailureAck:
         """The sim worker could not finish the lease: retry the episode, or fail it when out of attempts."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             task = self._current_task(s, lease_id)
             if task is None:
                 return FailureAck(lease_id, current=False, task_state=None)
@@ -539,7 +555,7 @@ class Scheduler:
 
     def expire_leases(self, now: datetime | None = None) -> int:
         """Leases past their deadline go back to the queue (an attempt used); returns how many."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             now = now or self._clock()
             tasks = s.scalars(
                 select(EpisodeTask).where(EpisodeTask.state == "leased", EpisodeTask.lease_expires_at < now)
@@ -556,7 +572,7 @@ class Scheduler:
         Workers are marked not alive until they announce themselves again; jobs left unfinalised are
         finalised. Returns how many leases were re-queued.
         """
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             tasks = s.scalars(select(EpisodeTask).where(EpisodeTask.state == "leased")).all()
             for task in tasks:
                 self._clear_lease(task)
@@ -575,12 +591,12 @@ class Scheduler:
     def worker_alive(self, worker_id: str, kind: str, host: str | None = None) -> None:
         if kind not in WORKER_KINDS:
             raise ValueError(f"kind: must be one of {list(WORKER_KINDS)}, got {kind!r}")
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             self._touch_worker(s, worker_id, kind, host, self._clock())
 
     def worker_gone(self, worker_id: str) -> int:
         """The worker's liveliness token vanished: its leases (as sim or agent worker) go back to the queue."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             worker = s.get(Worker, worker_id)
             if worker is not None:
                 worker.alive = False
@@ -688,7 +704,7 @@ class Scheduler:
             raise ValueError(f"kind: must be one of {list(INTERVENTION_KINDS)}, got {kind!r}")
         if source not in INTERVENTION_SOURCES:
             raise ValueError(f"source: must be one of {list(INTERVENTION_SOURCES)}, got {source!r}")
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             self._job(s, job_id)
             task = s.scalars(
                 select(EpisodeTask).where(EpisodeTask.job_id == job_id, EpisodeTask.episode_key == episode_key)
@@ -717,7 +733,7 @@ class Scheduler:
 
     def pending_interventions(self, lease_id: str, mark_delivered: bool = True) -> list[InterventionNote]:
         """Undelivered interventions for the episode of a current lease (oldest first)."""
-        with self._lock, self._sessions.begin() as s:
+        with self._tx() as s:
             task = self._current_task(s, lease_id)
             if task is None:
                 return []

@@ -402,3 +402,22 @@ def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.
         else:
             assert all(e.state in ("done", "failed") for e in episodes)
             assert status.state == ("failed" if any(e.state == "failed" for e in episodes) else "done")
+
+
+def test_failed_commit_leaves_no_phantom_lease(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    from sqlalchemy import event
+
+    s, _, _ = env
+    s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    fail = {"once": True}
+
+    def boom(session: object) -> None:
+        if fail.pop("once", False):
+            raise RuntimeError("disk full")
+
+    event.listen(s._sessions, "before_commit", boom)  # noqa: SLF001
+    with pytest.raises(RuntimeError, match="disk full"):
+        s.request_lease("sim-1", ["agent-1"])
+    assert s._active == {}  # noqa: SLF001 - the lease it was about to grant was rolled back
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None and grant.attempt == 1 and not s.is_cancelled(grant.lease_id)
