@@ -1,0 +1,84 @@
+"""`feudalnav up` starts the whole tree, `feudalnav submit --wait` prints Table 1, SIGTERM stops everything."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.cli import build_parser
+from services.service_cli import job_body, parse_variant, table_text, up_commands
+from tests.test_service_support import ROOT, SPLIT, free_port, make_data
+
+pytestmark = pytest.mark.slow
+
+
+def test_up_commands_parse_with_the_cli(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["up", "--data-dir", str(tmp_path), "--sim-workers", "2", "--agent-workers", "3", "--width", "64"])
+    api, workers = up_commands(args, tmp_path)
+    assert len(workers) == 5
+    for argv in [api, *(w for _, w in workers)]:
+        assert argv[:3] == [sys.executable, "-m", "services.cli"]
+        parsed = build_parser().parse_args(argv[3:])
+        assert parsed.command == "agent-worker" or parsed.width == 64
+        if parsed.command != "api":
+            assert parsed.connect == ["tcp/127.0.0.1:7447"]
+    assert build_parser().parse_args(api[3:]).listen == ["tcp/127.0.0.1:7447"]
+
+
+def test_submit_body_and_table() -> None:
+    args = build_parser().parse_args(["submit", "--agent", "oracle", "--subset", "smoke", "--curvature", "curved", "--difficulty", "easy",
+                                      "--max-episodes", "5", "--variant", "mpm=true", "--variant", "waynet=rgbd", "--wait"])
+    assert job_body(args) == {"agent": "oracle", "split": "test", "hf_mode": "none", "seed": 0, "priority": 0, "subset": "smoke",
+                              "curvatures": ["curved"], "difficulties": ["easy"], "max_episodes": 5, "variant": {"mpm": True, "waynet": "rgbd"}}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_variant(["novalue"])
+    text = table_text({"job_id": 1, "state": "done", "episodes": 2, "table": [
+        {"curvature": "straight", "difficulty": "easy", "episodes": 2, "success": 50.0, "spl": 40.0, "soft_spl": None,
+         "distance_to_goal": 1.0, "num_steps": 10.0, "collisions": 0.0}]})
+    assert "Straight" in text and "50.0" in text and "40.0" in text
+
+
+def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    make_data(data, houses=1, per_cell=1)
+    port, zport = free_port(), free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    log = open(tmp_path / "up.log", "wb")
+    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port), "--zenoh-port", str(zport),
+                           "--width", "64", "--height", "48"], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while "bearer token in" not in (tmp_path / "up.log").read_text():
+            assert up.poll() is None and time.monotonic() < deadline, (tmp_path / "up.log").read_text()
+            time.sleep(0.2)
+        out = (tmp_path / "up.log").read_text()
+        assert f"http://127.0.0.1:{port}" in out and str(data / "api_token") in out
+        sub = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "oracle", "--split", SPLIT, "--api", f"http://127.0.0.1:{port}",
+                              "--data-dir", str(data), "--wait", "--timeout", "120"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
+        assert sub.returncode == 0, sub.stdout + sub.stderr + (tmp_path / "up.log").read_text()
+        assert "Succ" in sub.stdout and "Straight" in sub.stdout and "episodes:" in sub.stdout
+        bad = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "random", "--split", SPLIT, "--api", f"http://127.0.0.1:{port}",
+                              "--token", "wrong"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
+        assert bad.returncode == 2 and "wrong bearer token" in bad.stderr
+        workers = httpx.get(f"http://127.0.0.1:{port}/workers", timeout=10).json()
+        assert sorted(w["kind"] for w in workers if w["alive"]) == ["agent", "sim"]
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            rc = up.wait(timeout=60)
+        finally:
+            if up.poll() is None:
+                os.killpg(up.pid, signal.SIGKILL)
+        log.close()
+    assert rc == 0
+    time.sleep(0.5)
+    ps = subprocess.run(["ps", "-o", "pid=", "-g", str(up.pid)], capture_output=True, text=True).stdout.split()
+    assert ps == [], f"children left behind: {ps}"
