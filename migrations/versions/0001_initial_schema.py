@@ -76,7 +76,7 @@ def upgrade() -> None:
     sa.UniqueConstraint('lease_id', name=op.f('uq_episode_tasks_lease_id'))
     )
     with op.batch_alter_table('episode_tasks', schema=None) as batch_op:
-        batch_op.create_index('ix_episode_tasks_job_state', ['job_id', 'state'], unique=False)
+        batch_op.create_index('ix_episode_tasks_job_state', ['job_id', 'state', 'position'], unique=False)
 
     op.create_table('interventions',
     sa.Column('id', sa.Integer(), autoincrement=True, nullable=False),

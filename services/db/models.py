@@ -106,7 +106,7 @@ class EpisodeTask(Base):
     __tablename__ = "episode_tasks"
     __table_args__ = (
         UniqueConstraint("job_id", "episode_key"),
-        Index("ix_episode_tasks_job_state", "job_id", "state"),
+        Index("ix_episode_tasks_job_state", "job_id", "state", "position"),  # the next queued task of a job
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
