@@ -95,7 +95,11 @@ def create_app(
     resume_on_start: bool = True,
 ) -> FastAPI:
     """The api app. `on_startup` hooks run after the scheduler resumed and before the bridge starts."""
-    scheduler = scheduler or build_scheduler(settings)
+    owned_engine = None
+    if scheduler is None:
+        owned_engine = make_engine(settings.resolved_database_url)
+        upgrade_to_head(owned_engine)
+        scheduler = Scheduler(session_factory(owned_engine), settings)
     token, token_file = ensure_api_token(settings)
     if token_file is not None:
         log.info("api token: %s", token_file)
@@ -122,6 +126,8 @@ def create_app(
                 app.state.bridge = None
             for hook in on_shutdown:
                 hook(app)
+            if owned_engine is not None:
+                owned_engine.dispose()
 
     app = FastAPI(
         title="feudalnav",
