@@ -25,8 +25,10 @@ from __future__ import annotations
 import functools
 import importlib.util
 import math
+import shutil
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 from dataclasses import dataclass, field
@@ -330,6 +332,7 @@ class HouseRenderer:
         # zero alpha hides a body only in TinyRenderer; EGL draws everything
         self.culling = culling and renderer == "tiny"
         self._texture_dir = Path(texture_dir) if texture_dir is not None else default_texture_dir()
+        self._obj_dir: Path | None = None
         self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise RuntimeError("could not open a pybullet DIRECT client")
@@ -341,7 +344,7 @@ class HouseRenderer:
                     raise RuntimeError("renderer 'egl': the EGL plugin did not load in this process")
             self.triangles = self._build()
         except BaseException:
-            pybullet.disconnect(self._client)
+            self.close()
             raise
         aspect = width / height
         self._proj = pybullet.computeProjectionMatrixFOV(vertical_fov_deg(width, height), aspect, NEAR_M, FAR_M)
@@ -367,8 +370,13 @@ class HouseRenderer:
         rank.update({r.ceiling: 3 for r in h.rooms})
         for group, name in sorted(meshes, key=lambda k: (rank.get(k[1], 0), sorted(k[0]), k[1])):
             mesh = meshes[(group, name)]
-            vs = pybullet.createVisualShape(pybullet.GEOM_MESH, vertices=mesh.vertices, indices=mesh.indices,
-                                            uvs=mesh.uvs, normals=mesh.normals, physicsClientId=cid)
+            if self.renderer == "egl":
+                # the EGL plugin cannot take meshes given as vertex lists (it crashes): hand it OBJ files
+                vs = pybullet.createVisualShape(pybullet.GEOM_MESH, fileName=str(self._write_obj(mesh, len(self._bodies))),
+                                                physicsClientId=cid)
+            else:
+                vs = pybullet.createVisualShape(pybullet.GEOM_MESH, vertices=mesh.vertices, indices=mesh.indices,
+                                                uvs=mesh.uvs, normals=mesh.normals, physicsClientId=cid)
             if vs < 0:
                 raise RuntimeError(f"pybullet refused the mesh of material {name!r} ({mesh.triangles} triangles)")
             body = pybullet.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=cid)
@@ -381,6 +389,18 @@ class HouseRenderer:
             triangles += mesh.triangles
         self._shown = [True] * len(self._bodies)
         return triangles
+
+    def _write_obj(self, mesh: _Mesh, k: int) -> Path:
+        if self._obj_dir is None:
+            self._obj_dir = Path(tempfile.mkdtemp(prefix="feudalnav-meshes-"))
+        lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
+        lines += [f"vt {u:.6f} {v:.6f}" for u, v in mesh.uvs]
+        lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.normals]
+        idx = mesh.indices
+        lines += ["f " + " ".join(f"{i + 1}/{i + 1}/{i + 1}" for i in idx[t : t + 3]) for t in range(0, len(idx), 3)]
+        path = self._obj_dir / f"mesh_{k:04d}.obj"
+        path.write_text("\n".join(lines) + "\n")
+        return path
 
     def _cull(self, pose: Pose) -> None:
         """Hide the bodies of rooms that cannot be seen (TinyRenderer skips zero-alpha bodies)."""
@@ -414,6 +434,9 @@ class HouseRenderer:
         if self._client is not None:
             pybullet.disconnect(self._client)
             self._client = None  # type: ignore[assignment]
+        if getattr(self, "_obj_dir", None) is not None:
+            shutil.rmtree(self._obj_dir, ignore_errors=True)
+            self._obj_dir = None
 
     def __enter__(self) -> "HouseRenderer":
         return self
