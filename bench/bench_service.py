@@ -1,0 +1,321 @@
+"""The distributed service against the in-process loop, the bus's own cost per step, stage rates, scaling.
+
+All measured in one run, on the same generated episodes and the same agent (random: its compute is ~nothing,
+so the agent worker's time is the bus's), at the renderer's default resolution unless --width/--height:
+- in-process: sim_worker.evaluate.evaluate (sequential: render, act, step) -> steps/s;
+- stage rates alone: sim (render + step, no agent) and agent (act on a fixed observation) steps/s;
+- bus cost per step: RemoteAgent round trip to an agent worker process through a router process, minus the
+  agent's own compute, median and p90, at the default resolution and at 640x480;
+- service: `feudalnav api` (embedded router) + agent worker + sim worker(s) as processes, job submitted over
+  REST, steps/s from submit to done; ratio to the in-process loop; scaling with sim workers x concurrency.
+Prints a table; records the machine and figures in bench/results/service.json.
+Run: python bench/bench_service.py [--houses 2] [--per-cell 2] [--max-steps 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services import bus  # noqa: E402
+from services.agents import make_agent  # noqa: E402
+from services.episodes import Episode, episode_file_name, read_episode_file, write_episode_file  # noqa: E402
+from services.nav_types import Action  # noqa: E402
+
+SPLIT = "bench"
+TOKEN = "bench-token-0123456789"
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
+    from sim_worker.episode_gen import CELLS, generate_house_episodes
+    from sim_worker.house.generator import generate_house
+    from sim_worker.house.schema import save_house
+
+    cells: dict[str, list[Episode]] = {c: [] for c in CELLS}
+    for i in range(houses):
+        house = generate_house(f"bench{i}", 500 + i, "test")
+        save_house(house, data_dir / "houses" / SPLIT / f"{house.name}.json")
+        state = generate_house_episodes(house, "test", {c: per_cell for c in CELLS if not c.endswith("hard")})
+        for c in CELLS:
+            cells[c].extend(state.episodes[c][:per_cell])
+    out: list[Episode] = []
+    for c, eps in cells.items():
+        if eps:
+            curvature, difficulty = c.split("_")
+            out.extend(read_episode_file(write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ in-process
+def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int) -> dict[str, Any]:
+    from sim_worker.evaluate import EvalConfig, evaluate
+
+    config = EvalConfig(agent="random", options={}, houses_dir=data_dir / "houses", width=width, height=height, max_steps=max_steps)
+    t0 = time.perf_counter()
+    runs = evaluate(episodes, config)
+    wall = time.perf_counter() - t0
+    steps = sum(r.metrics.num_steps for r in runs)
+    return {"episodes": len(runs), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
+
+
+def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, n: int = 300) -> dict[str, Any]:
+    from sim_worker.env import EnvCache
+
+    cache = EnvCache(data_dir / "houses", width, height)
+    try:
+        env = cache.env(episodes[0].scene_id)
+        env.reset(episodes[0].start)
+        rng = np.random.default_rng(0)
+        obs = env.observe()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            obs = env.observe()
+            env.step(Action(int(rng.integers(1, 4))))
+        sim = n / (time.perf_counter() - t0)
+        agent = make_agent("random", {})
+        agent.reset(obs, seed=0)
+        t0 = time.perf_counter()
+        for _ in range(n * 10):
+            agent.act(obs)
+        act_s = (time.perf_counter() - t0) / (n * 10)
+        return {"sim_steps_per_s": sim, "agent_steps_per_s": 1.0 / act_s, "agent_act_ms": 1000 * act_s,
+                "resolution": [obs.width, obs.height], "obs_bytes": obs.rgb.nbytes + obs.depth.nbytes}
+    finally:
+        cache.close()
+
+
+# ------------------------------------------------------------------------------------------------ processes
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as fh:
+        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+
+
+def stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+ROUTER_SCRIPT = """
+import signal, sys, threading, zenoh
+from services import bus
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+with zenoh.open(bus.router_config([sys.argv[1]])):
+    stop.wait()
+"""
+
+
+def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, n: int = 300) -> list[dict[str, Any]]:
+    """RemoteAgent round trips through a router process to an agent worker process."""
+    import zenoh
+
+    from services.nav_types import Observation
+    from sim_worker.worker import RemoteAgent
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [spawn([sys.executable, "-c", ROUTER_SCRIPT, ep], logs / "router.log", env)]
+    time.sleep(1.0)
+    procs.append(spawn(cli("agent-worker", "--connect", ep, "--id", "bench-agent"), logs / "bench-agent.log", env))
+    out = []
+    try:
+        with zenoh.open(bus.client_config([ep])) as session:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:  # the worker answers even junk (with an error) once it serves
+                if list(session.get(bus.Keys.agent_step("bench-agent"), payload=b"", timeout=1.0)):
+                    break
+                time.sleep(0.2)
+            rng = np.random.default_rng(0)
+            for w, h in obs_sizes:
+                frames = [Observation(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), rng.uniform(0, 10, (h, w)).astype(np.float32)) for _ in range(4)]
+                for shm in (True, False):
+                    agent = RemoteAgent(session, "bench-agent", f"bench-{w}x{h}-{shm}", "random", {}, timeout_s=10.0, writer=bus.ShmWriter(enabled=shm))
+                    agent.reset(frames[0], seed=0)
+                    agent.round_trips.clear()
+                    for i in range(n):
+                        agent.act(frames[i % 4])
+                    agent.end()
+                    local = make_agent("random", {})
+                    local.reset(frames[0], seed=0)
+                    t0 = time.perf_counter()
+                    for i in range(n):
+                        local.act(frames[i % 4])
+                    compute = (time.perf_counter() - t0) / n
+                    rt = sorted(agent.round_trips[10:])
+                    med, p90 = rt[len(rt) // 2], rt[int(0.9 * len(rt))]
+                    out.append({"resolution": [w, h], "payload_bytes": frames[0].rgb.nbytes + frames[0].depth.nbytes, "shared_memory": shm,
+                                "round_trip_median_ms": 1000 * med, "round_trip_p90_ms": 1000 * p90, "agent_compute_ms": 1000 * compute,
+                                "bus_cost_median_ms": 1000 * (med - compute), "bus_cost_p90_ms": 1000 * (p90 - compute)})
+    finally:
+        stop(procs)
+    return out
+
+
+def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
+                width: int | None, height: int | None, max_steps: int) -> dict[str, Any]:
+    port, zport = free_port(), free_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
+    procs = [spawn(cli("api", "--data-dir", str(data_dir), "--port", str(port), "--listen", ep, "--max-steps", str(max_steps), *camera),
+                   logs / f"api-{sims}x{concurrency}.log", env)]
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("api did not start")
+            time.sleep(0.2)
+        for i in range(agents):
+            procs.append(spawn(cli("agent-worker", "--connect", ep, "--id", f"a{i}"), logs / f"agent{i}-{sims}x{concurrency}.log", env))
+        for i in range(sims):
+            procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency)),
+                               logs / f"sim{i}-{sims}x{concurrency}.log", env))
+        headers = {"Authorization": f"Bearer {TOKEN}"}
+        with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
+            deadline = time.monotonic() + 60
+            while sum(1 for w in c.get("/workers").json() if w["alive"]) < sims + agents:  # workers up (houses load lazily)
+                if time.monotonic() > deadline:
+                    raise RuntimeError("workers did not come up")
+                time.sleep(0.2)
+            t0 = time.perf_counter()
+            job = c.post("/jobs", json={"agent": "random", "split": SPLIT}).json()
+            while True:
+                state = c.get(f"/jobs/{job['id']}").json()
+                if state["state"] in ("done", "failed", "cancelled"):
+                    break
+                time.sleep(0.1)
+            wall = time.perf_counter() - t0
+            rows, offset = [], 0
+            while offset is not None:
+                page = c.get(f"/jobs/{job['id']}/episodes", params={"limit": 100, "offset": offset}).json()
+                rows.extend(page["items"])
+                offset = page["next_offset"]
+            steps = 0
+            for r in rows:
+                steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
+        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "state": state["state"],
+                "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
+    finally:
+        stop(procs)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--houses", type=int, default=2)
+    ap.add_argument("--per-cell", type=int, default=2)
+    ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
+    ap.add_argument("--width", type=int)
+    ap.add_argument("--height", type=int)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "service.json")
+    args = ap.parse_args()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir, logs = Path(tmp) / "data", Path(tmp) / "logs"
+        logs.mkdir()
+        episodes = make_data(data_dir, args.houses, args.per_cell)
+        env["FEUDALNAV_DATA_DIR"] = str(data_dir)
+        print(f"{len(episodes)} episodes, max {args.max_steps} steps, agent random", flush=True)
+        stages = stage_rates(data_dir, episodes, args.width, args.height)
+        print(f"stages alone: sim {stages['sim_steps_per_s']:.0f} steps/s, agent {stages['agent_steps_per_s']:.0f} steps/s at {stages['resolution']}", flush=True)
+        sequential = in_process(data_dir, episodes, args.width, args.height, args.max_steps)
+        print(f"in-process: {sequential['steps_per_s']:.0f} steps/s", flush=True)
+        costs = bus_cost([tuple(stages["resolution"]), (640, 480)], env, logs)
+        runs = []
+        for sims, k in ((1, 1), (1, 2), (1, 4), (2, 2)):
+            r = service_run(data_dir, env, logs, sims, k, 1, args.width, args.height, args.max_steps)
+            runs.append(r)
+            print(f"service {sims} sim x {k}: {r['steps_per_s']:.0f} steps/s ({r['state']})", flush=True)
+    slower_stage = min(stages["sim_steps_per_s"], stages["agent_steps_per_s"])
+    best = max(runs, key=lambda r: r["steps_per_s"])
+    one_by_two = next(r for r in runs if r["sim_workers"] == 1 and r["concurrency"] == 2)
+    summary = {
+        "service_over_in_process_1x2": one_by_two["steps_per_s"] / sequential["steps_per_s"],
+        "service_1x2_over_slower_stage": one_by_two["steps_per_s"] / slower_stage,
+        "best_service_over_in_process": best["steps_per_s"] / sequential["steps_per_s"],
+        "bus_cost_median_ms_default_resolution_shm": next(c["bus_cost_median_ms"] for c in costs if c["resolution"] == stages["resolution"] and c["shared_memory"]),
+    }
+    record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
+              "max_steps": args.max_steps, "agent": "random", "stages": stages, "in_process": sequential, "bus_cost": costs,
+              "service": runs, "summary": summary}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(record, indent=2) + "\n")
+
+    print()
+    print(f"{'measure':48} {'value':>12}")
+    print("-" * 61)
+    print(f"{'sim stage alone (steps/s)':48} {stages['sim_steps_per_s']:12.1f}")
+    print(f"{'agent stage alone (steps/s)':48} {stages['agent_steps_per_s']:12.1f}")
+    print(f"{'in-process loop (steps/s)':48} {sequential['steps_per_s']:12.1f}")
+    for c in costs:
+        label = f"bus cost/step {c['resolution'][0]}x{c['resolution'][1]} shm={'on' if c['shared_memory'] else 'off'} (ms, med/p90)"
+        print(f"{label:48} {c['bus_cost_median_ms']:6.2f}/{c['bus_cost_p90_ms']:5.2f}")
+    for r in runs:
+        label = f"service {r['sim_workers']} sim x{r['concurrency']}, {r['agent_workers']} agent (steps/s)"
+        print(f"{label:48} {r['steps_per_s']:12.1f}")
+    for k, v in summary.items():
+        print(f"{k:48} {v:12.2f}")
+    print(f"machine: {record['machine']['cpu']}, {record['machine']['cores_usable']} usable cores, load {record['machine']['load_average_1min']:.1f}")
+    print(f"recorded in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
