@@ -11,7 +11,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         out = train(args.preset, Path(args.demos), Path(args.out), resume=args.resume, seed=args.seed,
-                    max_minutes=args.max_minutes, progress=not args.no_progress)
+                    max_minutes=args.max_minutes, progress=not args.no_progress,
+                    threads=args.threads)
     except TimeBudgetExceeded as err:
         print(f"feudalnav train: {err}")
         return 3
@@ -28,5 +29,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop at the next checkpoint after this long (exit 3); continue later with --resume")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: the preset's; tiny uses 1, full torch's default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)

@@ -69,12 +69,15 @@ class Preset:
     mpm: MpmConfig = field(default_factory=MpmConfig)
     depth_grid: tuple[int, int] = (16, 12)
     figure5_pairs: int = 3000
+    # torch threads; 0 = torch's default. OpenMP threads spin-wait, so on a shared or busy CPU one thread can
+    # be many times faster than two (measured here: 1.8 s vs 13 s per WayNet step under load)
+    threads: int = 0
 
 
 PRESETS: dict[str, Preset] = {
     # CI: seconds per stage on the synthetic fixture
     "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 160, 400, 2, 16, 2, 16, 1e-3, 400, 60,
-                   ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0)),
+                   ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,
                    ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128),
@@ -142,7 +145,7 @@ def _fp16_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 class Trainer:
     def __init__(self, preset: Preset, demos: Path, out: Path, *, resume: bool = False, seed: int = 0,
-                 max_minutes: float | None = None, progress: bool = True) -> None:
+                 max_minutes: float | None = None, progress: bool = True, threads: int | None = None) -> None:
         self.p, self.demos, self.out, self.seed = preset, Path(demos), Path(out), seed
         self.work = self.out / WORK
         self.work.mkdir(parents=True, exist_ok=True)
@@ -159,7 +162,9 @@ class Trainer:
                 f.unlink()
             self.state = TrainState(preset.name)
         self.data: Data | None = None
-        torch.set_num_threads(max(1, torch.get_num_threads()))
+        n_threads = preset.threads if threads is None else threads
+        if n_threads > 0:
+            torch.set_num_threads(n_threads)
 
     # ---- bookkeeping -------------------------------------------------------------------------------------
     def _check_time(self) -> None:
@@ -589,10 +594,11 @@ class Trainer:
 
 
 def train(preset: str, demos: Path, out: Path, *, resume: bool = False, seed: int = 0,
-          max_minutes: float | None = None, progress: bool = True) -> Path:
+          max_minutes: float | None = None, progress: bool = True, threads: int | None = None) -> Path:
     """Run (or continue) every stage; returns the output folder that make_agent(checkpoint=...) loads."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
-    t = Trainer(PRESETS[preset], demos, out, resume=resume, seed=seed, max_minutes=max_minutes, progress=progress)
+    t = Trainer(PRESETS[preset], demos, out, resume=resume, seed=seed, max_minutes=max_minutes, progress=progress,
+                threads=threads)
     return t.run()
 

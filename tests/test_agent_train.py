@@ -20,7 +20,11 @@ def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("weights")
     write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3,
                                               lossless_depth=True))
-    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]) == 0
+    args = ["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]
+    # a zero time budget stops at the first checkpoint (exit 3); --resume then finishes the run
+    assert main([*args, "--max-minutes", "0"]) == 3
+    assert json.loads((out / "_work" / "state.json").read_text())["done"] == []
+    assert main([*args, "--resume"]) == 0
     return demos, out
 
 

@@ -146,7 +146,9 @@ class FeudalNavAgent:
     def __post_init__(self) -> None:
         self.mpm = MemoryProxyMap(self.models.mpm_config)
         self.matcher = Matcher(self.models.calibration, max_side=int(self.models.manifest.get("match_side", 320)))
-        self._history: deque[np.ndarray] = deque(maxlen=3)
+        # WayNet "3rgbd" was trained on frames frame_stride steps apart: keep enough history to match that
+        self._stride = max(1, int(self.models.manifest.get("frame_stride", 1)))
+        self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
@@ -188,8 +190,8 @@ class FeudalNavAgent:
         elif v.inputs == "rgbd":
             parts = [cur]
         else:
-            hist = list(self._history) + [self._history[-1]] * (3 - len(self._history))
-            parts = hist[:3]
+            hist = list(self._history)
+            parts = [hist[min(t * self._stride, len(hist) - 1)] for t in range(3)]
         if v.mpm:
             parts.append(self.mpm.render_crop(self.models.image_size))
         return np.concatenate(parts, axis=0)
