@@ -173,7 +173,7 @@ class ShmWriter:
     def active(self) -> bool:
         return self._provider is not None
 
-    def payload(self, data: bytes) -> Any:
+    def payload(self, data: bytes | bytearray) -> Any:
         if self._provider is None or len(data) < self.threshold:
             return data
         try:

@@ -166,17 +166,25 @@ KINDS: dict[str, type[Message]] = {
 
 
 # ---------------------------------------------------------------------------------------------- codec
-def encode(msg: Message) -> bytes:
+def encode(msg: Message) -> bytes | bytearray:
+    """The message's wire bytes; an observation is copied once, straight into the output buffer."""
     header = msg.model_dump(mode="json")
     header["type"] = msg.KIND
-    body: list[bytes] = []
     obs = getattr(msg, "observation", None)
-    if obs is not None:
-        header["obs"] = {"h": obs.height, "w": obs.width, "rgb": "u1", "depth": "<f4"}
-        body.append(np.ascontiguousarray(obs.rgb, dtype=np.uint8).tobytes())
-        body.append(np.ascontiguousarray(obs.depth, dtype="<f4").tobytes())
+    if obs is None:
+        head = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
+        return _PREFIX.pack(MAGIC, SCHEMA_VERSION, len(head)) + head
+    h, w = obs.height, obs.width
+    header["obs"] = {"h": h, "w": w, "rgb": "u1", "depth": "<f4"}
     head = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
-    return b"".join((_PREFIX.pack(MAGIC, SCHEMA_VERSION, len(head)), head, *body))
+    start = _PREFIX.size + len(head)
+    n_rgb = h * w * 3
+    out = bytearray(start + n_rgb + h * w * 4)
+    _PREFIX.pack_into(out, 0, MAGIC, SCHEMA_VERSION, len(head))
+    out[_PREFIX.size : start] = head
+    np.frombuffer(out, dtype=np.uint8, count=n_rgb, offset=start).reshape(h, w, 3)[...] = obs.rgb
+    np.frombuffer(out, dtype="<f4", count=h * w, offset=start + n_rgb).reshape(h, w)[...] = obs.depth
+    return out
 
 
 def _decode_observation(desc: Any, body: memoryview) -> Observation:
