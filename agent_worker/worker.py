@@ -4,7 +4,8 @@ It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on
 episode (named by its lease id) gets its own Agent, built at reset by services.agents.make_agent; requests that
 arrive together are answered together, and agents whose class offers
 `act_batch(agents, observations) -> list[Action]` (a classmethod or staticmethod) get their networks run once
-across all the episodes waiting. A malformed request gets an error reply and a logged error; the worker keeps
+across all the episodes waiting (a module-level `act_batch` beside the agent class counts too, as in
+agent_worker/feudalnav/agent.py). A malformed request gets an error reply and a logged error; the worker keeps
 serving. An episode is forgotten at "end" or after `idle_timeout_s` without requests.
 
 A request repeating the step index last answered gets the same reply again (the sender may retry after a
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -37,6 +39,14 @@ class AgentWorkerSettings(bus.BusSettings):
     max_episodes: int = Field(default=64, ge=1, description="episodes served at once")
     batch_window_ms: float = Field(default=2.0, ge=0.0, description="how long to wait for more steps to batch")
     idle_timeout_s: float = Field(default=300.0, gt=0.0, description="forget an episode after this long without requests")
+
+
+def batch_function(cls: type) -> Callable[[list[Any], list[Any]], list[Any]] | None:
+    """The class's act_batch, or the act_batch of the module that defines the class; None if neither."""
+    fn = getattr(cls, "act_batch", None)
+    if fn is None:
+        fn = getattr(sys.modules.get(cls.__module__), "act_batch", None)
+    return fn if callable(fn) else None
 
 
 @dataclass
@@ -92,7 +102,7 @@ class AgentServer:
 
     def wants_more(self, pending: int) -> bool:
         """Whether waiting a little could batch more: some batchable agent has episodes not yet in this batch."""
-        batchable = sum(1 for e in self.episodes.values() if hasattr(type(e.agent), "act_batch"))
+        batchable = sum(1 for e in self.episodes.values() if batch_function(type(e.agent)) is not None)
         return batchable > 1 and pending < batchable
 
     # -------------------------------------------------------------------------------------- one batch
@@ -185,7 +195,7 @@ class AgentServer:
         for slot, req, ep in steps:
             groups.setdefault(type(ep.agent), []).append((slot, req, ep))
         for cls, members in groups.items():
-            batch = getattr(cls, "act_batch", None)
+            batch = batch_function(cls)
             actions: list[Action | Exception]
             if batch is not None and len(members) > 1:
                 try:

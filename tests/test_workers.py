@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import sys
 import threading
 import time
 
@@ -112,6 +113,21 @@ def test_act_batch_runs_once_across_episodes() -> None:
     server.handle([step(e, 0) for e in "abc"])
     assert BatchAgent.batches == [3]
     assert server.wants_more(1) and not server.wants_more(3)
+
+
+def test_module_level_act_batch_is_found() -> None:
+    from agent_worker.worker import batch_function
+
+    assert batch_function(RandomAgent) is None
+    assert batch_function(BatchAgent) is not None
+    mod = type(sys.modules[__name__])("fake_agents")
+    exec("class A:\n    pass\ndef act_batch(agents, observations):\n    return []\n", mod.__dict__)
+    mod.A.__module__ = "fake_agents"
+    sys.modules["fake_agents"] = mod
+    try:
+        assert batch_function(mod.A) is mod.act_batch
+    finally:
+        del sys.modules["fake_agents"]
 
 
 def test_intervention_reaches_agent_once() -> None:
