@@ -49,6 +49,7 @@ DEFAULT_RESOLUTION = (160, 120)  # (width, height); see the module docstring for
 MAX_RESOLUTION = (640, 480)
 RENDERERS = ("tiny", "egl")
 DECAL_KINDS = ("picture", "books")
+_EYE_NUDGE_M = ((3.1e-6, 1.7e-6), (-2.3e-5, 4.1e-5), (7.3e-4, -5.9e-4))  # see view_matrix
 _UV_OFFSET = 64.0  # TinyRenderer wraps uv with modf, which misbehaves below 0: keep uvs positive
 _LIGHT = dict(lightDirection=[0.45, 0.3, 1.0], lightColor=[1.0, 1.0, 1.0], lightAmbientCoeff=0.72,
               lightDiffuseCoeff=0.34, lightSpecularCoeff=0.0, shadow=0)
@@ -77,7 +78,12 @@ class _Mesh:
     indices: list[int] = field(default_factory=list)
 
     def quad(self, corners: np.ndarray, normal: np.ndarray, uv: np.ndarray) -> None:
-        """Corners (4, 3) counter-clockwise seen from the side the normal points to."""
+        """Corners (4, 3) counter-clockwise seen from the side the normal points to.
+
+        Faces stay whole: cutting big faces into tiles saved only ~5 % of TinyRenderer's time and put
+        vertices on grid lines where a camera can stand exactly in their plane, which its near-plane
+        clipping turns into NaN depth.
+        """
         base = len(self.vertices)
         self.vertices += corners.tolist()
         self.normals += [normal.tolist()] * 4
@@ -411,9 +417,13 @@ class HouseRenderer:
                 pybullet.changeVisualShape(body, -1, rgbaColor=[1, 1, 1, 1 if show else 0], physicsClientId=self._client)
                 self._shown[k] = show
 
-    def view_matrix(self, pose: Pose) -> list[float]:
-        eye = [pose.x, pose.y, CAMERA_HEIGHT_M]
-        target = [pose.x + math.cos(pose.yaw), pose.y + math.sin(pose.yaw), CAMERA_HEIGHT_M]
+    def view_matrix(self, pose: Pose, nudge: int = 0) -> list[float]:
+        # TinyRenderer's near-plane clipping yields NaN when a vertex lies exactly in the camera's plane,
+        # which happens for axis-aligned views from round coordinates: shift the eye by a few micrometres
+        x = pose.x + _EYE_NUDGE_M[nudge][0]
+        y = pose.y + _EYE_NUDGE_M[nudge][1]
+        eye = [x, y, CAMERA_HEIGHT_M]
+        target = [x + math.cos(pose.yaw), y + math.sin(pose.yaw), CAMERA_HEIGHT_M]
         return list(pybullet.computeViewMatrix(eye, target, [0.0, 0.0, 1.0]))
 
     def render(self, pose: Pose) -> Observation:
@@ -423,11 +433,16 @@ class HouseRenderer:
         if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.yaw)):
             raise ValueError(f"pose must be finite, got {pose}")
         self._cull(pose)
-        _, _, rgba, depth, _ = pybullet.getCameraImage(
-            self.width, self.height, self.view_matrix(pose), self._proj, renderer=self._flag,
-            flags=pybullet.ER_NO_SEGMENTATION_MASK, physicsClientId=self._client, **_LIGHT)
+        for nudge in range(len(_EYE_NUDGE_M)):
+            _, _, rgba, depth, _ = pybullet.getCameraImage(
+                self.width, self.height, self.view_matrix(pose, nudge), self._proj, renderer=self._flag,
+                flags=pybullet.ER_NO_SEGMENTATION_MASK, physicsClientId=self._client, **_LIGHT)
+            metres = np.minimum(linearize_depth(np.asarray(depth).reshape(self.height, self.width)), np.float32(DEPTH_MAX_M))
+            if not np.isnan(metres).any():
+                break
+        else:
+            raise RuntimeError(f"renderer produced NaN depth at {pose} (is the camera inside a wall?)")
         rgb = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[:, :, :3])
-        metres = np.minimum(linearize_depth(np.asarray(depth).reshape(self.height, self.width)), np.float32(DEPTH_MAX_M))
         return Observation(rgb=rgb, depth=metres)
 
     def close(self) -> None:

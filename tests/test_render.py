@@ -191,3 +191,19 @@ def test_bad_arguments(texdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 def test_probe_egl_answers_without_killing_us() -> None:
     assert isinstance(probe_egl(), bool)
     assert probe_egl() is probe_egl()  # cached
+
+
+def test_camera_in_the_plane_of_vertices_gives_finite_depth(texdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A wall split at x = 4 (as at a doorway): a camera at x = 4 looking along +x has wall corners in its plane."""
+    house = _box_house(8.0, 4.0)
+    walls = [Wall(start=[0, 0], end=[4, 0], thickness=WALL_T, material="wall"),
+             Wall(start=[4, 0], end=[8, 0], thickness=WALL_T, material="wall")] + list(house.walls[1:])
+    split = house.model_copy(update={"walls": walls})
+    pose = Pose(4.0, 2.0, 0.0)
+    with HouseRenderer(split, 160, 120, texture_dir=texdir) as r:
+        obs = r.render(pose)
+        assert np.isfinite(obs.depth).all()
+        assert abs(float(obs.depth[60, 80]) - (8.0 - WALL_T / 2 - 4.0)) < 0.02
+        monkeypatch.setattr(render_mod, "_EYE_NUDGE_M", ((0.0, 0.0),))
+        with pytest.raises(RuntimeError, match="NaN"):  # what the eye nudge protects against
+            r.render(pose)
