@@ -185,6 +185,9 @@ def calibrate(
     if y.min() == y.max():
         raise ValueError(f"calibration pairs are all {'positive' if y[0] else 'negative'}: need both kinds")
     lr = LogisticRegression(C=10.0).fit(x, y)
+    if lr.coef_[0, 0] <= 0 or lr.coef_[0, 1] < 0:
+        # confidence must grow with evidence; anything else means the labels do not follow the matches
+        raise ValueError(f"degenerate calibration fit (weights {lr.coef_[0].tolist()}): keeping the defaults")
     cal = Calibration(float(lr.intercept_[0]), float(lr.coef_[0, 0]), float(lr.coef_[0, 1]),
                       radius_m, max_yaw_deg, len(y))
     conf = np.asarray([cal.confidence(n, r) for n, r in raw])

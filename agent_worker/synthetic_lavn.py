@@ -1,8 +1,8 @@
 """Synthetic demonstrations in the LAVN layout, for tests and for smoke-testing training without the simulator.
 
-Each environment is a large random texture (gradient plus shapes) seen from a camera looking down at it: the
-view is the crop around the agent's position, rotated by its heading. Consecutive views are related by a rigid
-image transform, so keypoints match between them and fall off with distance, as in real walk-throughs.
+Each environment is a large random texture (gradient plus shapes); the view is the patch of it a little ahead
+of the agent along its heading. Consecutive views are shifted copies of each other, so keypoints match between
+them and matches fall off with distance and with heading change, as in real walk-throughs.
 Depth is a smooth per-environment field, so the worker has something to read. Not a stand-in for real data.
 """
 
@@ -57,13 +57,18 @@ def _depth_field(rng: np.random.Generator, side: int) -> np.ndarray:
     return cv2.resize(small, (side, side), interpolation=cv2.INTER_CUBIC).clip(0.2, DEPTH_MAX_M)
 
 
+LOOK_AHEAD_M = 2.0  # the view shows the floor this far ahead of the agent
+
+
 def _view(img: np.ndarray, x_m: float, y_m: float, yaw: float, w: int, h: int, interp: int) -> np.ndarray:
-    """Crop centred on the agent, rotated so that its heading points up in the image."""
-    cx, cy = x_m * PX_PER_M, y_m * PX_PER_M
-    ang = math.degrees(yaw) + 90.0
-    m = cv2.getRotationMatrix2D((cx, cy), -ang, 1.0)
-    m[0, 2] += w / 2 - cx
-    m[1, 2] += h / 2 - cy
+    """The patch of the world centred LOOK_AHEAD_M ahead of the agent (no image rotation).
+
+    Like a forward-facing camera, what is seen depends on the heading as much as on the position: a 15 deg turn
+    slides the view by about a quarter of its width, a 90 deg turn shows a different place.
+    """
+    cx = (x_m + LOOK_AHEAD_M * math.cos(yaw)) * PX_PER_M
+    cy = (y_m + LOOK_AHEAD_M * math.sin(yaw)) * PX_PER_M
+    m = np.float32([[1, 0, w / 2 - cx], [0, 1, h / 2 - cy]])
     return cv2.warpAffine(img, m, (w, h), flags=interp, borderMode=cv2.BORDER_REFLECT)
 
 

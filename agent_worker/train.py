@@ -29,7 +29,7 @@ from tqdm import tqdm
 from agent_worker.clusters import ALPHA_C, build_clusters
 from agent_worker.det import det_action
 from agent_worker.isomap import Imitator, isomap_embed, train_imitator
-from agent_worker.lavn import FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
+from agent_worker.lavn import Frame, FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
 from agent_worker.matching import Calibration, Matcher, calibrate
 from agent_worker.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
@@ -121,7 +121,7 @@ class Data:
     def env(self, k: int) -> str:
         return self.trajectories[self.cache.refs[k].traj].env_name
 
-    def frame(self, k: int):  # noqa: ANN201 - a lavn.Frame
+    def frame(self, k: int) -> Frame:
         r = self.cache.refs[k]
         return self.trajectories[r.traj].frames[r.frame]
 

@@ -47,9 +47,12 @@ def test_calibration_confidence_falls_with_distance(demos, tmp_path):
     yaws = np.asarray([f.yaw for _, f in frames])
     rep = calibrate(feats, locs, yaws, [ti for ti, _ in frames], m, n_pairs=300)
     assert rep.calibration.n_pairs > 200 and 0 < rep.positive_rate < 1
-    near = [r["mean_conf"] for r in rep.table if r["dist_hi"] <= 1.0]
-    far = [r["mean_conf"] for r in rep.table if r["dist_lo"] >= 2.0]
-    assert near and far and min(near) > max(far)
+    def pooled(rows):
+        return sum(r["mean_conf"] * r["pairs"] for r in rows) / sum(r["pairs"] for r in rows)
+
+    near = [r for r in rep.table if r["dist_hi"] <= 1.0]
+    far = [r for r in rep.table if r["dist_lo"] >= 2.0]
+    assert near and far and pooled(near) > 1.5 * pooled(far)
     rep.calibration.save(tmp_path / "cal.json")
     assert Calibration.load(tmp_path / "cal.json") == rep.calibration
 
