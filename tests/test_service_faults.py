@@ -77,7 +77,8 @@ def test_sigkill_sim_worker_mid_job(data, service: Service) -> None:
     done = service.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
-    assert "sim worker sim-victim disappeared" in service.procs["api"].log() or "sim worker sim-victim left" in service.procs["api"].log()
+    assert "sim worker sim-victim left" in service.procs["api"].log()
+    assert any(r["attempts"] >= 2 for r in service.episodes(job["id"])), "the kill hit no running episode"
 
 
 def test_sigkill_agent_worker_mid_job(data, service: Service) -> None:
@@ -93,6 +94,7 @@ def test_sigkill_agent_worker_mid_job(data, service: Service) -> None:
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
     assert "agent worker agent-victim left" in service.procs["api"].log()
+    assert any(r["attempts"] >= 2 for r in service.episodes(job["id"])), "the kill hit no running episode"
 
 
 def test_api_restart_mid_job(data, service: Service) -> None:
@@ -109,6 +111,7 @@ def test_api_restart_mid_job(data, service: Service) -> None:
     done = service.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
+    assert "outstanding leases back in the queue" in service.procs["api"].log()  # the restart hit running episodes
 
 
 def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(data, service: Service) -> None:
