@@ -33,7 +33,9 @@ from services.nav_types import MAX_EPISODE_STEPS, Pose
 from sim_worker.camera_model import PinholeCamera
 from sim_worker.demos_teleop import REASONS, Teleoperator, TeleopConfig
 from sim_worker.demos_writer import GRAPH_FILE, LavnTrajectoryWriter, NodeRecord, mm_to_depth, depth_to_mm
+from sim_worker.env import HouseEnv
 from sim_worker.house.schema import House
+from sim_worker.navgrid import NavGrid
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +44,7 @@ FORMAT_VERSION = 1
 DATASET_DIR = Path("Virtual") / "Sim"  # LAVN: Virtual/{Gibson,Matterport}/traj_<SCENE>
 PARTIAL_DIR = ".partial"
 MANIFEST = "manifest.json"
+LOCK = ".lock"
 PAPER_TRAJECTORIES = 117  # LAVN: 117 trajectories, 36,834 frames (REFERENCE.md section 2)
 PAPER_FRAMES = 36834
 MIN_FRAMES = 40  # the shortest budget a trajectory gets when the total is below N x cap
@@ -187,7 +190,7 @@ def plan_trajectories(house_names: Sequence[str], n_trajectories: int, max_frame
 
 
 # --- one trajectory ----------------------------------------------------------------------------------------
-def _start_pose(grid: Any, rng: np.random.Generator) -> Pose:
+def _start_pose(grid: NavGrid, rng: np.random.Generator) -> Pose:
     """A uniform free point, preferring ones with 0.25 m of clearance (not wedged against furniture)."""
     from scipy import ndimage
 
@@ -201,7 +204,7 @@ def _start_pose(grid: Any, rng: np.random.Generator) -> Pose:
     return Pose(float(xy[0]), float(xy[1]), float(rng.uniform(-math.pi, math.pi)))
 
 
-def generate_trajectory(env: Any, spec: TrajectorySpec, cfg: DemoConfig, folder: Path,
+def generate_trajectory(env: HouseEnv, spec: TrajectorySpec, cfg: DemoConfig, folder: Path,
                         deadline: float | None = None, on_frame: Callable[[], None] | None = None) -> TrajectoryResult:
     """Run the teleoperator in `env` (a HouseEnv of spec.house) for spec.frames frames, writing into `folder`.
 
@@ -291,9 +294,8 @@ def _existing(folder: Path, spec: TrajectorySpec, cfg: DemoConfig) -> bool:
 _WORKER_ENV: dict[str, Any] = {}
 
 
-def _worker_env(house: House, cfg: DemoConfig, texture_dir: Path | None) -> Any:
+def _worker_env(house: House, cfg: DemoConfig, texture_dir: Path | None) -> HouseEnv:
     """One HouseEnv per process, kept while consecutive trajectories share its house."""
-    from sim_worker.env import HouseEnv
     from sim_worker.render import HouseRenderer
 
     env = _WORKER_ENV.get("env")
@@ -372,9 +374,7 @@ def run_demos(
     processes: int = 1, max_seconds: float | None = None, progress: bool = True, texture_dir: Path | None = None,
 ) -> DemoReport:
     """Make every planned trajectory not yet complete under `out`; stop starting (and abandon) trajectories
-    once `max_seconds` have passed. Safe to rerun: finished trajectories are skipped."""
-    from tqdm import tqdm
-
+    once `max_seconds` have passed. Safe to rerun: finished trajectories are skipped. One run per folder."""
     check_train_houses(houses)
     by_name = {h.name: h for h in houses}
     missing = sorted({s.house for s in specs} - set(by_name))
@@ -383,6 +383,54 @@ def run_demos(
     if processes < 1:
         raise ValueError(f"processes must be >= 1, got {processes}")
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with _OutputLock(out):
+        return _run_locked(out, by_name, specs, cfg, processes, max_seconds, progress, texture_dir)
+
+
+class _OutputLock:
+    """One run per output folder: <out>/.lock holds the owner's pid; a dead owner's lock is taken over."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / LOCK
+
+    def __enter__(self) -> "_OutputLock":
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.path.read_text().strip() or "0")
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and _alive(pid):
+                    raise ValueError(f"{self.path.parent} is being written by another run (pid {pid}); "
+                                     f"wait for it, or delete {self.path} if that process is gone") from None
+                self.path.unlink(missing_ok=True)  # stale: its owner died
+                continue
+            with os.fdopen(fd, "w") as fh:
+                fh.write(str(os.getpid()))
+            return self
+        raise ValueError(f"could not take the lock {self.path}")
+
+    def __exit__(self, *exc: object) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _run_locked(out: Path, by_name: dict[str, House], specs: Sequence[TrajectorySpec], cfg: DemoConfig,
+                processes: int, max_seconds: float | None, progress: bool, texture_dir: Path | None) -> DemoReport:
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
     deadline = None if max_seconds is None else time.time() + float(max_seconds)
     shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # leftovers of an interrupted run

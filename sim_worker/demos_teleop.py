@@ -187,6 +187,7 @@ class Teleoperator:
         return list(self.state.targets)
 
     def decide(self, pose: Pose, depth: np.ndarray) -> Decision:
+        """The click on this frame (depth: metres, as stored) and the action it leads to."""
         st, cfg = self.state, self.cfg
         landmark = self._track_places(pose)
         reason_override: str | None = None
@@ -229,27 +230,26 @@ class Teleoperator:
         return Decision(px, action, reason, det, target_xy, aim, landmark)
 
     # --- clicks ------------------------------------------------------------------------------------------
-    def _jitter(self, u: float, v: float, keep_above_row: bool) -> tuple[float, float]:
+    def _jitter(self, u: float, v: float) -> tuple[float, float]:
+        """Human pixel noise; it may move a click sideways, but never below the 0.6 H line: every click here
+        means "go there" (or "turn"), and noise must not turn it into "stay"."""
         w, h = self.camera.width, self.camera.height
         u = u + float(self.rng.normal(0.0, self._sigma_px))
         v = v + float(self.rng.normal(0.0, self._sigma_px))
         margin = self.cfg.fov_margin_frac * w * 0.5
         u = min(max(u, margin), w - margin)
-        v = min(max(v, 0.5), h - 0.5)
-        if keep_above_row:  # the noise may move a click sideways, but never turn "go there" into "stay"
-            v = min(v, DET_FORWARD_ROW * h - 1.0)
-        return u, v
+        return u, min(max(v, 0.5), DET_FORWARD_ROW * h - 1.0)
 
     def _glance_click(self, side: int) -> tuple[float, float]:
         w = self.camera.width
         off = float(self.rng.uniform(0.2, 0.42)) * w
-        return self._jitter(self.camera.cx - side * off, self.camera.cy, keep_above_row=True)
+        return self._jitter(self.camera.cx - side * off, self.camera.cy)
 
     def _border_click(self, bearing: float) -> tuple[float, float]:
         w = self.camera.width
         x = self.cfg.fov_margin_frac * w + abs(float(self.rng.normal(0.0, self._sigma_px)))
         u = x if bearing > 0 else w - x
-        return self._jitter(u, self.camera.cy, keep_above_row=True)
+        return self._jitter(u, self.camera.cy)
 
     def _path_click(self, pose: Pose, depth: np.ndarray) -> tuple[tuple[float, float], tuple[float, float, float] | None, str]:
         """Click toward the detour point or along the path to the target; see the module docstring."""
@@ -260,7 +260,7 @@ class Teleoperator:
             p = cam.project_point(pose, aim)
             if p is not None and self.grid.segment_is_free((pose.x, pose.y), st.detour) and self._in_fov(p[0]):
                 u, v, _ = p
-                return self._jitter(u, v, keep_above_row=True), aim, "detour"
+                return self._jitter(u, v), aim, "detour"
             st.detour = None  # lost sight of it: back to the target
         chain = self._chain(pose)
         visible = self._visible_prefix(pose, chain)
@@ -274,7 +274,7 @@ class Teleoperator:
                 u, v, z = float(pr.u[k]), float(pr.v[k]), float(pr.depth[k])
                 if self._depth_agrees(depth, u, v, z):
                     aim = (float(visible[k, 0]), float(visible[k, 1]), self.cfg.click_height_m)
-                    return self._jitter(u, v, keep_above_row=True), aim, "path"
+                    return self._jitter(u, v), aim, "path"
         # Nothing far enough in view: steer by the path's direction about a metre ahead. When that is straight
         # ahead (the path bends soon after), a person still clicks "over there": just above the 0.6 H line,
         # so the click means "forward"; otherwise a click near the border turns toward the path.
@@ -283,7 +283,7 @@ class Teleoperator:
         half_band = math.atan2(DET_TURN_BAND * cam.width, cam.fx) * 0.8
         if abs(bearing) <= half_band:
             aim = (steer[0], steer[1], self.cfg.click_height_m)
-            return self._jitter(cam.bearing_to_u(bearing), DET_FORWARD_ROW * cam.height - 2.0, keep_above_row=True), aim, "path"
+            return self._jitter(cam.bearing_to_u(bearing), DET_FORWARD_ROW * cam.height - 2.0), aim, "path"
         return self._border_click(bearing), None, "turn_to_target"
 
     def _steer_point(self, pose: Pose, chain: np.ndarray, visible: np.ndarray, ahead_m: float = 1.0) -> tuple[float, float]:
@@ -534,8 +534,6 @@ class Teleoperator:
             if first_visit:
                 r = self.house.rooms[room]
                 mark = Landmark("room", r.name, here)
-        elif st.room is None and room is not None:
-            st.room = room
         return mark
 
 

@@ -310,3 +310,14 @@ def test_other_settings_are_not_mixed_in(run_a: Path, houses: list, specs: list,
     shutil.copytree(run_a, out)
     with pytest.raises(ValueError, match="other settings"):
         run_demos(out, houses, specs, DemoConfig(W, H, seed=7, teleop=TeleopConfig(jitter_frac=0.05)), progress=False)
+
+
+def test_one_run_per_output_folder(houses: list, specs: list, cfg: DemoConfig, tmp_path: Path) -> None:
+    import os
+
+    (tmp_path / ".lock").write_text(str(os.getppid()))  # a live process holds it
+    with pytest.raises(ValueError, match="another run"):
+        run_demos(tmp_path, houses, specs, cfg, max_seconds=1e-6, progress=False)
+    (tmp_path / ".lock").write_text("999999999")  # its owner is gone: taken over, and released after
+    run_demos(tmp_path, houses, specs, cfg, max_seconds=1e-6, progress=False)
+    assert not (tmp_path / ".lock").exists()
