@@ -28,6 +28,10 @@ class Agent(Protocol):
         """Choose the next action from the current observation."""
 
 
+# An agent class may set `uses_observations = False` (it ignores images): the episode loop then skips
+# rendering and passes None, which changes no action and no metric.
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     name: str
@@ -68,6 +72,8 @@ def make_agent(name: str, options: Mapping[str, Any] | None = None) -> Agent:
 
 class RandomAgent:
     """NRNS-style random baseline: uniform over the three motion actions, stop with small probability."""
+
+    uses_observations = False
 
     def __init__(self, stop_probability: float = 0.01) -> None:
         if not 0.0 <= stop_probability <= 1.0:

@@ -19,6 +19,8 @@ class OracleAgent:
     failures can only come from the follower (a bug) rather than from where it chooses to stop.
     """
 
+    uses_observations = False  # the episode loop need not render for it
+
     def __init__(self, env: HouseEnv, episode: Episode, goal_radius: float = FORWARD_STEP_M) -> None:
         self.env = env
         self.follower = ShortestPathFollower(

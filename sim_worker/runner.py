@@ -80,7 +80,9 @@ def run_episode(
     if env.house.name != episode.scene_id:
         raise ValueError(f"episode {episode.key} is for scene {episode.scene_id!r}, env holds {env.house.name!r}")
     goal_xy = (episode.goal.x, episode.goal.y)
-    agent.reset(env.observe(episode.goal), seed=seed)
+    # Agents that ignore images (oracle, random) say so; rendering is most of a step's cost.
+    observes = bool(getattr(agent, "uses_observations", True))
+    agent.reset(env.observe(episode.goal) if observes else None, seed=seed)  # type: ignore[arg-type]
     env.reset(episode.start)
     trajectory = [StepRecord(episode.start.x, episode.start.y, episode.start.yaw, -1, False)]
     path_length, collisions, steps, stopped, cancelled = 0.0, 0, 0, False, False
@@ -88,10 +90,10 @@ def run_episode(
         if should_stop is not None and should_stop():
             cancelled = True
             break
-        obs = env.observe()
+        obs = env.observe() if observes or on_step is not None else None
         if on_step is not None:
-            on_step(steps, obs)
-        action = Action.parse(agent.act(obs))
+            on_step(steps, obs)  # type: ignore[arg-type]
+        action = Action.parse(agent.act(obs))  # type: ignore[arg-type]
         steps += 1
         if action == Action.STOP:
             stopped = True
