@@ -52,6 +52,7 @@ MAX_CANDIDATES_PER_DIFFICULTY = 6000
 HOPELESS_AFTER_CANDIDATES = 1500
 
 _FOLLOWER_FIELD_MARGIN_M = 2.0
+_START_FIELD_REACH_M = max(hi for _, hi in DIFFICULTY_BINS_M.values()) + 1.0
 
 SPLIT_CODES = {"train": 1, "val": 2, "test": 3, "custom": 4}
 
@@ -117,7 +118,8 @@ def make_start(grid: NavGrid, split: str, house: House, candidate: int) -> Start
     x, y = grid.sample_free(rng)
     yaw = float(rng.uniform(0.0, 2.0 * math.pi))
     pose = Pose(x, y, math.atan2(math.sin(yaw), math.cos(yaw)))
-    return Start(pose=pose, field=distance_field(grid, (x, y)))
+    # no bin reaches beyond 10 m: stopping the front a little past it changes no value that is used
+    return Start(pose=pose, field=distance_field(grid, (x, y), max_distance=_START_FIELD_REACH_M))
 
 
 @dataclass(frozen=True)
