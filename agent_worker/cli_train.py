@@ -20,6 +20,15 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _synthetic(args: argparse.Namespace) -> int:
+    from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+
+    spec = SyntheticSpec(n_envs=args.envs, trajs_per_env=args.trajs, frames_per_traj=args.frames, seed=args.seed)
+    folders = write_synthetic_lavn(Path(args.out), spec)
+    print(f"{len(folders)} synthetic trajectories in {args.out}")
+    return 0
+
+
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("train", help="train the FeudalNav networks from LAVN-layout demonstrations")
     p.add_argument("--preset", choices=("tiny", "full"), default="tiny")
@@ -33,3 +42,11 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="torch CPU threads (default: the preset's; tiny uses 1, full torch's default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
+
+    q = sub.add_parser("synthetic-demos", help="write synthetic LAVN-layout demonstrations (tests, smoke runs)")
+    q.add_argument("--out", required=True)
+    q.add_argument("--envs", type=int, default=3)
+    q.add_argument("--trajs", type=int, default=2, help="trajectories per environment")
+    q.add_argument("--frames", type=int, default=40, help="frames per trajectory")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_synthetic)

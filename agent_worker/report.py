@@ -95,7 +95,9 @@ def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
                   f"{c['max_yaw_deg']} deg of heading).", "",
                   "| true distance (m) | pairs | mean confidence | fraction >= 0.7 |", "| --- | --- | --- | --- |",
                   *(f"| {r['dist_lo']:g}-{r['dist_hi']:g} | {r['pairs']} | {r['mean_conf']:.3f} | {r['frac_ge_0.7']:.3f} |"
-                    for r in mt["distance_table"]), ""]
+                    for r in mt["distance_table"]), "",
+                  "Pairs in the nearest bin are mostly turns in place (same position, another heading), which "
+                  "show other things and so rightly score lower than short forward moves.", ""]
         img = _plot_matcher(out, mt["distance_table"])
         if img:
             lines += [f"![matcher]({img})", ""]
@@ -127,7 +129,9 @@ def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
                   f"- Det rule on the same clicks: {wk['det_rule_accuracy']:.3f}",
                   f"- majority class: {wk['majority_accuracy']:.3f}", ""]
     if m.get("losses"):
-        lines += ["## Losses", "", f"![losses]({_plot_losses(out, m['losses'])})", ""]
+        lines += ["## Losses", "", "SMoG trains instance-level for its first epoch, then group-level (the loss "
+                  "jumps at the switch: it is a classification over the group features).", "",
+                  f"![losses]({_plot_losses(out, m['losses'])})", ""]
     lines += ["## Stage times (s)", "", "| stage | seconds |", "| --- | --- |",
               *(f"| {k} | {v:.1f} |" for k, v in state.seconds.items()),
               f"| total so far | {sum(state.seconds.values()):.1f} |", ""]

@@ -4,10 +4,12 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from agent_worker.feudalnav.agent import act_batch, make_agent
 from agent_worker.lavn import read_demonstrations
 from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.train import TimeBudgetExceeded, Trainer
 from services.cli import main
 from services.nav_types import Action, Observation
 
@@ -24,7 +26,24 @@ def trained(tmp_path_factory):
     # a zero time budget stops at the first checkpoint (exit 3); --resume then finishes the run
     assert main([*args, "--max-minutes", "0"]) == 3
     assert json.loads((out / "_work" / "state.json").read_text())["done"] == []
+    # interrupted inside SMoG's second epoch, a resumed run continues from the first epoch's checkpoint
+    calls = {"n": 0}
+    original = Trainer._check_time
+
+    def stop_on_fifth(self):  # calls: index, clusters, smog stage, smog epoch 1, smog epoch 2
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise TimeBudgetExceeded("test interruption")
+        original(self)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Trainer, "_check_time", stop_on_fifth)
+        assert main([*args, "--resume"]) == 3
+    first_epoch = torch.load(out / "_work" / "smog.ckpt", weights_only=False)
+    assert first_epoch["epoch"] == 1
     assert main([*args, "--resume"]) == 0
+    losses = json.loads((out / "_work" / "state.json").read_text())["metrics"]["losses"]["smog"]
+    assert len(losses) == 2 and losses[0] == pytest.approx(first_epoch["losses"][0])
     return demos, out
 
 

@@ -155,7 +155,7 @@ class FeudalNavAgent:
 
     # ---- Agent protocol ---------------------------------------------------------------------------------
     def reset(self, goal: Observation, *, seed: int) -> None:
-        torch.manual_seed(seed)  # nothing here samples today; kept so future stochastic parts stay seeded
+        self.seed = seed  # the agent is deterministic; kept for logs and any future sampling
         self.mpm.reset()
         self._history.clear()
         self._goal = self.matcher.features(goal.rgb)

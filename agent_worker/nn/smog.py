@@ -75,7 +75,9 @@ class SMoG(nn.Module):
         for p in self.momentum_encoder.parameters():
             p.requires_grad_(False)
         self.register_buffer("groups", F.normalize(torch.randn(config.n_groups, dim), dim=1))
-        self.register_buffer("bank", torch.zeros(0, dim))
+        # fixed-size ring buffer (fixed so that checkpoints reload into a fresh model)
+        self.register_buffer("bank", torch.zeros(config.bank_size, dim))
+        self.register_buffer("bank_count", torch.zeros((), dtype=torch.long))
         self.groups_ready = False
 
     @torch.no_grad()
@@ -88,7 +90,10 @@ class SMoG(nn.Module):
 
     @torch.no_grad()
     def _push_bank(self, k: torch.Tensor) -> None:
-        self.bank = torch.cat([k.detach(), self.bank])[: self.config.bank_size]
+        k = k.detach()[: self.config.bank_size]
+        self.bank.copy_(torch.roll(self.bank, k.shape[0], dims=0))
+        self.bank[: k.shape[0]] = k
+        self.bank_count.add_(k.shape[0]).clamp_(max=self.config.bank_size)
 
     @torch.no_grad()
     def reset_groups(self, seed: int = 0) -> None:
@@ -96,9 +101,10 @@ class SMoG(nn.Module):
         from sklearn.cluster import KMeans
 
         n = self.config.n_groups
-        if self.bank.shape[0] < n:
+        filled = int(self.bank_count)
+        if filled < n:
             return
-        km = KMeans(n_clusters=n, n_init=1, max_iter=50, random_state=seed).fit(self.bank.cpu().numpy())
+        km = KMeans(n_clusters=n, n_init=1, max_iter=50, random_state=seed).fit(self.bank[:filled].cpu().numpy())
         self.groups.copy_(F.normalize(torch.from_numpy(km.cluster_centers_.astype(np.float32)), dim=1))
         self.groups_ready = True
 
