@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     for cell, s in report.cells.items():
         mean = "-" if math.isnan(s.mean_geodesic) else f"{s.mean_geodesic:.2f}"
         print(f"{cell:<17}{s.count:>9}{s.houses:>8}{mean:>19}")
-    print(f"{'total':<17}{report.episodes:>9}{report.houses:>8}")
+    of_split = f"   (of the split's {report.houses} houses)" if report.houses != report.houses_used else ""
+    print(f"{'total':<17}{report.episodes:>9}{report.houses_used:>8}{of_split}")
     if report.houses_generated:
         per_ep = report.generation_seconds / max(1, report.episodes)
         print(

@@ -57,7 +57,8 @@ class BuildReport:
     cells: dict[str, CellSummary] = field(default_factory=dict)
     files: list[Path] = field(default_factory=list)
     seconds: float = 0.0
-    houses: int = 0
+    houses: int = 0  # houses of the split
+    houses_used: int = 0  # distinct houses in the written cells
     houses_generated: int = 0  # houses whose streams had to be extended this time
     candidates_run: int = 0  # follower runs this time
     generation_seconds: float = 0.0  # summed over houses (CPU seconds across workers)
@@ -199,12 +200,15 @@ def _run_jobs(
 def _write_cells(
     directory: Path, states: Sequence[HouseEpisodes], n: int, report: BuildReport, record: bool
 ) -> None:
+    scenes: set[str] = set()
     for cell in CELLS:
         curvature, difficulty = cell.split("_", 1)
         eps = interleave(states, cell, n)
         path = write_episode_file(directory / episode_file_name(curvature, difficulty), eps)
         report.files.append(path)
         if record:
+            scenes |= {e.scene_id for e in eps}
+            report.houses_used = len(scenes)
             report.cells[cell] = CellSummary(
                 count=len(eps),
                 mean_geodesic=float(sum(e.geodesic_distance for e in eps) / len(eps)) if eps else math.nan,
@@ -318,7 +322,7 @@ def summarize_existing(split: str, episodes_dir: Path, subset: str | None = None
             houses=len({e.scene_id for e in eps}),
         )
     report.per_cell = max((c.count for c in report.cells.values()), default=0)
-    report.houses = len(scenes)
+    report.houses = report.houses_used = len(scenes)
     report.seconds = time.perf_counter() - t0
     return report
 
