@@ -43,6 +43,7 @@ class ShortestPathFollower:
         self._tolerance = math.radians(TURN_STEP_DEG / 2)
         self._next = _descent_pointers(self.field)
         self._last: tuple[Pose, Action] | None = None
+        self._target_cache: tuple[tuple[float, float, bool], tuple[float, float] | None] | None = None
 
     def distance_to_goal(self, pose: Pose) -> float:
         return math.hypot(pose.x - self.goal[0], pose.y - self.goal[1])
@@ -54,7 +55,10 @@ class ShortestPathFollower:
         # A forward move that did not move (pinned on a corner): aim at the very next chain cell instead,
         # which is adjacent and free, so the next move makes progress.
         pinned = self._last is not None and self._last[1] == Action.MOVE_FORWARD and self._last[0] == pose
-        target = self._waypoint(pose, near_only=pinned)
+        key = (pose.x, pose.y, pinned)
+        if self._target_cache is None or self._target_cache[0] != key:  # a turn keeps the same waypoint
+            self._target_cache = (key, self._waypoint(pose, near_only=pinned))
+        target = self._target_cache[1]
         if target is None:  # not reachable from here (cannot happen on a connected grid): give up
             return self._remember(pose, Action.STOP)
         err = wrap_angle(math.atan2(target[1] - pose.y, target[0] - pose.x) - pose.yaw)
