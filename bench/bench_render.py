@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-RESOLUTIONS = [(160, 120), (320, 240), (640, 480)]
+RESOLUTIONS = [(128, 96), (160, 120), (320, 240), (640, 480)]
 
 
 def pin_one_core() -> int | None:
@@ -71,8 +71,8 @@ def _dist_version(name: str) -> str | None:
 def reference_scene_cpu_ms(texture: Path, frames: int = 60) -> float:
     """TinyRenderer 160x120 on a fixed scene of 71 textured boxes, in thread CPU ms per frame.
 
-    REFERENCE.md section 4 measured this kind of scene at 5.9 ms on an idle core of these machines; the ratio
-    tells how much a shared machine slows the figures above.
+    A yardstick that does not depend on the house generator, for comparing runs and machines (REFERENCE.md
+    section 4 quotes 5.9 ms for a scene of 71 textured boxes, not necessarily this one).
     """
     import math
 
@@ -206,7 +206,7 @@ def main() -> int:
         print(f"{row['renderer']:<9}{str(row['width']) + 'x' + str(row['height']):>11}{row['render_ms_mean']:>12.2f}"
               f"{row['render_ms_p95']:>7.1f}{row['step_ms_mean']:>10.2f}{row['render_cpu_ms_mean']:>11.2f}{row['step_cpu_ms_mean']:>9.2f}"
               f"{row['build_s_mean']:>8.2f}{row['triangles_mean']:>6.0f}{row['rooms_drawn_mean']:>6.1f}")
-    print(f"reference scene (71 textured boxes, tiny 160x120): {ref_ms:.2f} cpu ms per frame (REFERENCE.md: 5.9 ms idle)")
+    print(f"reference scene (71 textured boxes, tiny 160x120): {ref_ms:.2f} cpu ms per frame")
     print(f"-> {args.out}")
     return 0
 

@@ -1,9 +1,10 @@
 """First-person RGB and metric depth from a house, with pybullet's renderers.
 
-The house's static geometry is merged into one textured triangle mesh per material (floors, ceilings, walls,
-furniture): TinyRenderer's cost grows with the number of draw calls and triangles, and a merged mesh with
-texture coordinates in metres repeats each texture `Material.scale` times per metre instead of stretching
-it over a face. Decal materials ("picture", "books") are mapped once onto each face instead.
+The house's static geometry is merged into one textured triangle mesh per (room, material): few draw calls,
+texture coordinates in metres so that each texture repeats `Material.scale` times per metre instead of
+stretching over a face, and decals ("picture", "books") mapped once onto each face. TinyRenderer's cost is
+mostly pixels scanned per triangle, occluded or not, so rooms that cannot be seen are hidden before each
+frame by 2D portal culling through the doorways (`visible_rooms`; exact: it changes no pixel).
 
 Camera (NRNS / habitat defaults, REFERENCE.md section 1): 1.25 m above the floor, looking horizontally
 along the pose's yaw, horizontal FOV 120 deg; pybullet takes the vertical FOV, computed from the aspect.
@@ -13,11 +14,15 @@ DEPTH_MAX_M. The far plane lies beyond that clip so that far walls still show in
 TinyRenderer (CPU, deterministic: the same house and pose give the same bits) is the default. EGL is
 optional: its plugin calls exit() when it cannot start, so `probe_egl()` tries it in a subprocess first.
 
-DEFAULT_RESOLUTION is 160x120: measured with bench/bench_render.py (one pinned core, TinyRenderer, test
-houses), render+step costs about 5-6 ms at 160x120 against about 20 ms at 320x240 and 80 ms at
-640x480 (bench/results/render.json holds the figures and the machine), and only 160x120 meets the
-<= 8 ms per step target. It is also the input size of the agent's image encoders, so nothing is lost that
-the agent would use; higher resolutions stay available for goal images, pictures and the README.
+DEFAULT_RESOLUTION is 160x120. bench/bench_render.py (motion step + render, one pinned core, 3 test houses x
+40 free-floor poses, figures and machine in bench/results/render.json) measured, as thread CPU time per step
+on this project's shared 2-vCPU Xeon VM at load 6-8 (wall-clock was 1.5-2.5x higher from the contention):
+TinyRenderer 128x96 6.1 ms, 160x120 9.7 ms, 320x240 36.8 ms, 640x480 148.7 ms; EGL on Mesa llvmpipe
+21 / 26 / 42 ms at 160x120 / 320x240 / 640x480 (EGL only pays off from 320x240 up). 160x120 is the
+largest size near the 8 ms target (REFERENCE.md measured 5.9 ms at 160x120 for 71 textured boxes on an idle
+core; 320x240 is 4x the cost), it is what the matchers and agent networks of this project are sized for,
+and the goal image and README pictures can still be rendered at up to 640x480. On the loaded machine it
+measured above the target; 128x96 is the fallback that meets it there.
 """
 
 from __future__ import annotations
@@ -217,6 +222,23 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def doors_connect_rooms(house: House) -> bool:
+    """Whether the rooms form one graph through `house.doors` (each naming its two rooms)."""
+    index = {r.name: i for i, r in enumerate(house.rooms)}
+    parent = list(range(len(house.rooms)))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for d in house.doors:
+        ids = [index[n] for n in d.rooms if n in index]
+        if len(ids) == 2:
+            parent[find(ids[0])] = find(ids[1])
+    return len({find(i) for i in range(len(house.rooms))}) == 1
+
+
 def visible_rooms(house: House, pose: Pose, hfov_deg: float = HFOV_DEG) -> set[int] | None:
     """Indices of the rooms that can appear in the view, or None when every room must be drawn.
 
@@ -335,8 +357,9 @@ class HouseRenderer:
         self.house = house
         self.width, self.height = width, height
         self.renderer = renderer
-        # zero alpha hides a body only in TinyRenderer; EGL draws everything
-        self.culling = culling and renderer == "tiny"
+        # zero alpha hides a body only in TinyRenderer; EGL draws everything. A house whose rooms the listed
+        # doors do not connect has openings culling would not know of: draw it whole.
+        self.culling = culling and renderer == "tiny" and doors_connect_rooms(house)
         self._texture_dir = Path(texture_dir) if texture_dir is not None else default_texture_dir()
         self._obj_dir: Path | None = None
         self._client = pybullet.connect(pybullet.DIRECT)

@@ -18,6 +18,7 @@ from sim_worker.render import (
     DEFAULT_RESOLUTION,
     HFOV_DEG,
     HouseRenderer,
+    doors_connect_rooms,
     linearize_depth,
     probe_egl,
     vertical_fov_deg,
@@ -159,6 +160,11 @@ def test_portal_culling_changes_no_pixel(texdir: Path) -> None:
         assert hidden > 16  # culling actually hides rooms
     outside = Pose(-50.0, -50.0, 0.0)
     assert visible_rooms(house, outside) is None
+    assert culled.culling and not full.culling
+    no_doors = house.model_copy(update={"doors": []})  # openings nobody listed: culling must switch itself off
+    assert not doors_connect_rooms(no_doors)
+    with HouseRenderer(no_doors, 32, 24, texture_dir=texdir) as r:
+        assert not r.culling
 
 
 @pytest.mark.parametrize("size", [DEFAULT_RESOLUTION, (320, 240), (200, 100), (640, 480)])
