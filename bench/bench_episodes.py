@@ -1,7 +1,7 @@
 """Episode generation cost: grid build, one FMM field, one follower candidate, episodes per house.
 
-Prints a table and records it with the machine in bench/results/episodes.json. Uses procedurally generated
-test-split houses (the house generator) so that the numbers are those of the real build.
+Prints a table and records it with the machine in bench/results/episodes.json. Uses the first houses of the
+test split (generated from their fixed seeds) so that the numbers are those of the real build.
 Run: python bench/bench_episodes.py [--houses 3] [--per-cell 20]
 """
 
@@ -55,15 +55,10 @@ def machine() -> dict[str, object]:
 
 
 def bench_houses(n: int) -> list[House]:
-    from sim_worker.house.generator import generate_house
+    """The first n houses of the real test split."""
+    from sim_worker.house.splits import house_for, split_house_names
 
-    try:
-        from sim_worker.house.splits import split_house_names
-
-        names = list(split_house_names("test"))[:n]
-    except ImportError:
-        names = [f"bench{i}" for i in range(n)]
-    return [generate_house(name, 1000 + i, "test") for i, name in enumerate(names)]
+    return [house_for(name) for name in split_house_names("test")[:n]]
 
 
 def timed(fn, repeat: int) -> float:  # type: ignore[no-untyped-def]
