@@ -110,7 +110,8 @@ def run_view(args: argparse.Namespace) -> int:
     x = args.x if args.x is not None else (room.min[0] + room.max[0]) / 2
     y = args.y if args.y is not None else (room.min[1] + room.max[1]) / 2
     pose = Pose(x, y, args.yaw)
-    with HouseRenderer(house, args.width, args.height, renderer=args.renderer) as r:
+    textures = _settings(args).data_dir / "cache" / "textures"
+    with HouseRenderer(house, args.width, args.height, renderer=args.renderer, texture_dir=textures) as r:
         obs = r.render(pose)
     prefix = args.out_prefix.expanduser().resolve()
     prefix.parent.mkdir(parents=True, exist_ok=True)

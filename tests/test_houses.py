@@ -330,3 +330,32 @@ def test_top_down_map(tmp_path: Path) -> None:
     assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="px_per_m"):
         draw_map(h, px_per_m=0)
+
+
+# --- command line -----------------------------------------------------------------------------------------
+
+
+def test_cli_houses_map_and_view(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from PIL import Image
+
+    from services.cli import main
+
+    assert main(["houses", "--split", "test", "--data-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "14 test houses" in out and "test_013" in out
+    assert len(list((tmp_path / "houses" / "test").glob("test_*.json"))) == 14
+    assert main(["map", "--house", "test_002", "--data-dir", str(tmp_path), "--out", str(tmp_path / "m.png"), "--px-per-m", "10"]) == 0
+    assert Image.open(tmp_path / "m.png").size[0] > 50
+    h = load_house(tmp_path / "houses" / "test" / "test_002.json")
+    r = h.rooms[0]
+    x, y = (r.min[0] + r.max[0]) / 2, (r.min[1] + r.max[1]) / 2
+    args = ["view", "--house", "test_002", "--data-dir", str(tmp_path), "--x", str(x), "--y", str(y), "--yaw", "0.5",
+            "--width", "64", "--height", "48", "--out-prefix", str(tmp_path / "v" / "first")]
+    assert main(args) == 0
+    rgb = np.asarray(Image.open(tmp_path / "v" / "first_rgb.png"))
+    depth = np.asarray(Image.open(tmp_path / "v" / "first_depth.png"))
+    assert rgb.shape == (48, 64, 3) and depth.shape == (48, 64, 3)
+    assert list((tmp_path / "cache" / "textures").glob("*.png"))  # textures cached under --data-dir
+    capsys.readouterr()
+    assert main(["map", "--house", "kitchen_9", "--data-dir", str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert "not a split house name" in capsys.readouterr().err
