@@ -142,7 +142,7 @@ def make_candidate(
         return CandidateResult(None, "no target in bin")
     i, j = divmod(int(flat[int(rng.integers(len(flat)))]), grid.shape[1])
     u, v = rng.random(2)
-    target = (grid.origin[0] + (j + u) * grid.cell, grid.origin[1] + (i + v) * grid.cell)
+    target = (float(grid.origin[0] + (j + u) * grid.cell), float(grid.origin[1] + (i + v) * grid.cell))
     # the follower never needs the field much beyond the start's own distance: stop the front there
     reach = sample_field(grid, start.field, target) + _FOLLOWER_FIELD_MARGIN_M
     to_target = distance_field(grid, target, max_distance=reach)

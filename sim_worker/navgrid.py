@@ -128,7 +128,7 @@ class NavGrid:
             raise ValueError(f"house {self.house_name!r} has no navigable cell")
         i, j = idx[int(rng.integers(len(idx)))]
         u, v = rng.random(2)
-        return self.origin[0] + (j + u) * self.cell, self.origin[1] + (i + v) * self.cell
+        return float(self.origin[0] + (j + u) * self.cell), float(self.origin[1] + (i + v) * self.cell)
 
     def _free_indices(self) -> np.ndarray:
         cached = self.__dict__.get("_free_idx")

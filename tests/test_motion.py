@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from services.nav_types import FORWARD_STEP_M, Action, Pose
 from sim_worker.follower import ShortestPathFollower, follow
 from sim_worker.geodesic import geodesic_distance
+from sim_worker.house.generator import generate_house
 from sim_worker.motion import apply_action
 from sim_worker.navgrid import NavGrid
 from tests.house_fixtures import apartment, empty_room, l_shaped_house, room_with_box, wall_room
@@ -21,6 +22,8 @@ _GRIDS = {
     "box": NavGrid.from_house(room_with_box()),
     "apartment": NavGrid.from_house(apartment()),
     "lshape": NavGrid.from_house(l_shaped_house()),
+    # a procedurally furnished house: clutter, door frames, rotated furniture
+    "generated": NavGrid.from_house(generate_house("motion_test", 4242, "custom")),
 }
 
 
@@ -105,7 +108,7 @@ def test_random_actions_never_leave_free_space(house: str, seed: int, actions: l
         pose = out.pose
 
 
-@pytest.mark.parametrize("house", ["apartment", "box", "lshape"])
+@pytest.mark.parametrize("house", ["apartment", "box", "lshape", "generated"])
 def test_follower_reaches_random_goals(house: str) -> None:
     grid = _GRIDS[house]
     rng = np.random.default_rng(5)
@@ -118,8 +121,8 @@ def test_follower_reaches_random_goals(house: str) -> None:
         assert len(run.poses) == len(run.actions) + 1
         assert run.final_pose.distance_to(b) <= FORWARD_STEP_M
         d = geodesic_distance(grid, a, b)
-        # no detours: at most the geodesic (it stops up to one step short) plus a little
-        assert run.path_length <= d + 0.3
+        # no detours: the geodesic (it stops up to one step short) plus a little for slides along clutter
+        assert run.path_length <= 1.05 * d + 0.3
         assert all(grid.is_free(p.x, p.y) for p in run.poses)
 
 
