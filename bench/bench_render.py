@@ -11,12 +11,14 @@ Run: python bench/bench_render.py [--houses 3] [--poses 40] [--renderers tiny,eg
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import statistics
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +102,21 @@ def reference_scene_cpu_ms(texture: Path, frames: int = 60) -> float:
         pybullet.disconnect(cid)
 
 
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """Silence C-level prints on fd 1 (the EGL plugin prints its GL strings on every load)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--houses", type=int, default=3, help="test houses to sample poses in")
@@ -147,7 +164,8 @@ def main() -> int:
             render_cpu_ms, step_cpu_ms = [], []
             for h in houses:
                 t = time.perf_counter()
-                r = HouseRenderer(h, w, hgt, renderer=renderer)
+                with quiet_stdout():
+                    r = HouseRenderer(h, w, hgt, renderer=renderer)
                 build_s.append(time.perf_counter() - t)
                 tris.append(r.triangles)
                 with r:
