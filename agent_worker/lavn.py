@@ -143,6 +143,9 @@ def _depth_for(folder: Path, graph: Path, node: dict[str, Any], key: str, i: int
     dp = node.get("depth_path")
     if isinstance(dp, str) and dp:
         candidates.append(folder / Path(dp).name)
+    v2 = node.get("depth_v2_path")
+    if isinstance(v2, str) and v2:
+        candidates.append(folder / Path(v2).name)
     candidates.append(folder / f"depth_v2_{i}.jpg")
     if stem_idx is not None:
         candidates.append(folder / f"depth_{stem_idx}.jpg")

@@ -1,6 +1,6 @@
 """Keypoint matching with OpenCV in place of SuperGlue, and the calibrated confidence used for alpha_c/k/m.
 
-Pipeline: ORB keypoints (on a grey copy resized to at most ``max_side`` px) -> brute-force Hamming kNN with
+Pipeline: ORB keypoints (on a grey copy resized so that its longest side is ``max_side`` px, at most 2x up) -> brute-force Hamming kNN with
 Lowe's ratio test -> RANSAC homography (OpenCV USAC_FAST: ~15x faster than plain RANSAC at low inlier ratios, and
 deterministic); its inliers are the matches.
 
@@ -79,22 +79,25 @@ class MatchResult:
 @dataclass
 class Matcher:
     calibration: Calibration = field(default_factory=Calibration)
-    max_side: int = 320
-    n_features: int = 500
+    max_side: int = 320  # images are resized so that their longest side is this (at most 2x up)
+    n_features: int = 1000
     ratio: float = 0.8
 
     def __post_init__(self) -> None:
-        # small patches so that low-resolution frames (80x60 and up) still yield keypoints
-        self._orb = cv2.ORB_create(nfeatures=self.n_features, scaleFactor=1.2, nlevels=4,
-                                   edgeThreshold=11, patchSize=11, fastThreshold=7)
+        # measured on the simulator's 160x120 demonstrations: 2x upsampling, 8 pyramid levels and 15 px patches
+        # give about 2.4x the inliers one step apart (65 vs 27, median) at the same count between unrelated
+        # views (9 vs 8) as 500 features, 4 levels, no upsampling
+        self._orb = cv2.ORB_create(nfeatures=self.n_features, scaleFactor=1.2, nlevels=8,
+                                   edgeThreshold=15, patchSize=15, fastThreshold=7)
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     def features(self, rgb: np.ndarray) -> Features:
         h, w = rgb.shape[:2]
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
-        scale = min(1.0, self.max_side / max(h, w))
-        if scale < 1.0:
-            grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+        scale = min(2.0, self.max_side / max(h, w))
+        if scale != 1.0:
+            interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+            grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=interp)
         kps, desc = self._orb.detectAndCompute(grey, None)
         pts = np.asarray([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) / scale
         return Features(pts, desc, (w, h))
@@ -110,8 +113,10 @@ class Matcher:
             return none
         pa = fa.keypoints[[m.queryIdx for m in good]]
         pb = fb.keypoints[[m.trainIdx for m in good]]
-        _, mask = cv2.findHomography(pa, pb, cv2.USAC_FAST, ransacReprojThreshold=0.02 * max(fa.image_size))
+        hom, mask = cv2.findHomography(pa, pb, cv2.USAC_FAST, ransacReprojThreshold=0.02 * max(fa.image_size))
         inl = np.zeros(len(good), bool) if mask is None else mask.ravel().astype(bool)
+        if hom is None or not _plausible(hom, pa[inl], pb[inl]):
+            inl[:] = False
         n = int(inl.sum())
         ratio = n / len(good)
         area = 0.0
@@ -122,6 +127,14 @@ class Matcher:
 
     def match(self, img_a: np.ndarray, img_b: np.ndarray) -> MatchResult:
         return self.match_features(self.features(img_a), self.features(img_b))
+
+
+def _plausible(hom: np.ndarray, pa: np.ndarray, pb: np.ndarray) -> bool:
+    """Reject degenerate fits: a collapsing or exploding map, or inliers piled on a few points (seen on noise)."""
+    det = float(np.linalg.det(hom[:2, :2]))
+    if not 1 / 8 <= det <= 8:
+        return False
+    return min(len(np.unique(pa.round(), axis=0)), len(np.unique(pb.round(), axis=0))) >= MIN_INLIERS
 
 
 @dataclass(frozen=True)

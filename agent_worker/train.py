@@ -76,7 +76,7 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     # CI: seconds per stage on the synthetic fixture
-    "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 160, 400, 2, 16, 2, 16, 1e-3, 400, 60,
+    "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 320, 400, 2, 16, 2, 16, 1e-3, 400, 60,
                    ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,

@@ -28,7 +28,7 @@ from pydantic import Field
 
 from services import bus
 from services import messages as m
-from services.agents import Agent, make_agent
+from services.agents import Agent, agent_spec, make_agent, resolve_factory
 from services.nav_types import Action
 
 log = logging.getLogger(__name__)
@@ -84,8 +84,17 @@ class AgentServer:
         self._duplicates: list[tuple[int, _Episode]] = []
 
     # -------------------------------------------------------------------------------------- helpers
-    def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None) -> bytes:
-        return m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action), error=error))
+    def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None) -> bytes:
+        return bytes(m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action),
+                                          error=error, uses_observations=uses_observations)))
+
+    def uses_observations(self, agent_name: str) -> bool:
+        """From the agent's factory (a class attribute `uses_observations = False`), without building one."""
+        if agent_spec(agent_name).privileged:
+            raise ValueError(f"agent {agent_name!r} needs ground truth and is built by the sim side, not make_agent")
+        if self._factory is not make_agent:
+            return True
+        return bool(getattr(resolve_factory(agent_name), "uses_observations", True))
 
     def _error(self, req: m.StepRequest, text: str) -> bytes:
         self.rejected += 1
@@ -130,6 +139,13 @@ class AgentServer:
 
     def _handle_one(self, slot: int, req: m.StepRequest, now: float, steps: list[tuple[int, m.StepRequest, _Episode]]) -> bytes | None:
         ep = self.episodes.get(req.episode_id)
+        if req.op == "describe":
+            if not req.agent_name:
+                return self._error(req, "describe needs agent_name")
+            try:
+                return self._reply(req, uses_observations=self.uses_observations(req.agent_name))
+            except Exception as err:
+                return self._error(req, f"cannot describe agent {req.agent_name!r}: {err}")
         if req.op == "end":
             self.episodes.pop(req.episode_id, None)
             return self._reply(req)
@@ -137,8 +153,6 @@ class AgentServer:
             if ep is not None and ep.last_index == -1 and ep.last_reply:
                 ep.last_seen = now
                 return ep.last_reply  # a retried reset
-            if req.observation is None:
-                return self._error(req, "reset needs the goal observation")
             if not req.agent_name:
                 return self._error(req, "reset needs agent_name")
             if req.step_index != -1:
@@ -149,10 +163,13 @@ class AgentServer:
                     return self._error(req, f"worker at capacity ({self.max_episodes} episodes)")
             try:
                 agent = self._factory(req.agent_name, req.agent_options)
-                agent.reset(req.observation, seed=req.seed)
+                uses = bool(getattr(agent, "uses_observations", True))
+                if uses and req.observation is None:
+                    return self._error(req, f"reset needs the goal observation (agent {req.agent_name!r} uses images)")
+                agent.reset(req.observation, seed=req.seed)  # type: ignore[arg-type]
             except Exception as err:
                 return self._error(req, f"cannot start agent {req.agent_name!r}: {err}")
-            reply = self._reply(req)
+            reply = self._reply(req, uses_observations=uses)
             self.episodes[req.episode_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now)
             return reply
         if ep is None:
@@ -179,7 +196,7 @@ class AgentServer:
             return ep.last_reply  # a retried step: same answer, agent not advanced
         if req.step_index != ep.last_index + 1:
             return self._error(req, f"step {req.step_index} out of order (last answered {ep.last_index})")
-        if req.observation is None:
+        if req.observation is None and getattr(ep.agent, "uses_observations", True):
             return self._error(req, "step needs an observation")
         for _, other, other_ep in steps:
             if other_ep is ep and other.step_index == req.step_index:
