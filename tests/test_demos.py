@@ -321,3 +321,23 @@ def test_one_run_per_output_folder(houses: list, specs: list, cfg: DemoConfig, t
     (tmp_path / ".lock").write_text("999999999")  # its owner is gone: taken over, and released after
     run_demos(tmp_path, houses, specs, cfg, max_seconds=1e-6, progress=False)
     assert not (tmp_path / ".lock").exists()
+
+
+def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    from services.cli import main
+    from sim_worker import cli_demos
+
+    monkeypatch.setattr(cli_demos, "_train_houses", lambda houses_dir: houses)  # skip building all 72
+    argv = ["demos", "--out", str(tmp_path / "cli"), "--trajectories", "2", "--max-frames", "6", "--seed", "3",
+            "--processes", "1", "--data-dir", str(tmp_path / "data"), "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["planned"] == summary["complete"] == 2 and summary["frames_made"] == 12
+    m = json.loads((tmp_path / "cli" / MANIFEST).read_text())
+    assert m["resolution"] == [W, H] and m["frames_complete"] == 12 and m["seed"] == 3
+    assert main(argv) == 0  # resumed: nothing to redo
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["frames_made"] == 0
+    assert main([*argv[:-1], "--split", "test"]) == 2  # refused, with the reason on stderr
+    assert "only in the train houses" in capsys.readouterr().err
