@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
             f"{report.generation_seconds:.1f} s of generation ({per_ep * 1e3:.0f} ms per episode written)"
         )
     else:
-        print("nothing generated: files already there (use --force to rebuild)")
+        print("nothing generated: made earlier from the same houses (use --force to rebuild)")
     for cell, missing in report.shortfall.items():
         print(f"warning: {cell} is {missing} short: the houses ran out of such episodes")
     print(f"time taken: {report.seconds:.1f} s")

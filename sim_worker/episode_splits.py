@@ -197,6 +197,37 @@ def _run_jobs(
             yield fut.result()
 
 
+def _manifest_path(directory: Path) -> Path:
+    return directory / "manifest.json"
+
+
+def _write_manifest(directory: Path, houses: Sequence[House], n: int) -> None:
+    """What the files were made from, so that a changed house or generator is noticed and rebuilt."""
+    data = {
+        "generator_version": GENERATOR_VERSION,
+        "per_cell": n,
+        "houses": {h.name: _house_digest(h) for h in sorted(houses, key=lambda h: h.name)},
+    }
+    _manifest_path(directory).write_text(json.dumps(data, indent=1) + "\n")
+
+
+def _up_to_date(directory: Path, houses: Sequence[House], min_per_cell: int, exact_per_cell: int | None) -> bool:
+    if not all((directory / episode_file_name(*c.split("_", 1))).is_file() for c in CELLS):
+        return False
+    try:
+        data = json.loads(_manifest_path(directory).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    per_cell = data.get("per_cell")
+    return (
+        data.get("generator_version") == GENERATOR_VERSION
+        and data.get("houses") == {h.name: _house_digest(h) for h in houses}
+        and isinstance(per_cell, int)
+        and per_cell >= min_per_cell
+        and (exact_per_cell is None or per_cell == exact_per_cell)
+    )
+
+
 def _write_cells(
     directory: Path, states: Sequence[HouseEpisodes], n: int, report: BuildReport, record: bool
 ) -> None:
@@ -246,11 +277,14 @@ def generate_split_episodes(
     states = _fill(houses, split, n, episodes_dir, workers, report)
     if subset is not None:
         _write_cells(subset_dir(episodes_dir, split, subset), states, n, report, record=True)
+        _write_manifest(subset_dir(episodes_dir, split, subset), houses, n)
     else:
         _write_cells(split_dir(episodes_dir, split), states, n, report, record=True)
+        _write_manifest(split_dir(episodes_dir, split), houses, n)
         for name, size in SUBSETS.items():
             if size <= n:
                 _write_cells(subset_dir(episodes_dir, split, name), states, size, report, record=False)
+                _write_manifest(subset_dir(episodes_dir, split, name), houses, size)
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -271,19 +305,27 @@ def build_episodes(
 ) -> BuildReport:
     """Episodes of a split from the split's house files (built first if missing); see generate_split_episodes.
 
-    Files already there are kept unless `force`; `force` also discards the per-house work.
+    Files already there are kept when their manifest says they were made from these very houses by this
+    generator version (and, for the full split, with `per_cell` when given); otherwise they are rebuilt,
+    reusing the per-house work of unchanged houses. `force` discards that work and rebuilds everything.
     """
     from sim_worker.house import splits  # the house generator's module, needed only here
 
     episodes_dir = Path(episodes_dir)
-    if not force and episodes_exist(split, episodes_dir, subset):
-        return summarize_existing(split, episodes_dir, subset)
-    if not force and subset is not None and episodes_exist(split, episodes_dir):
-        return summarize_existing(split, episodes_dir, subset)  # cut from the full files, same episodes
-    if force:
+    houses = _load_or_build_houses(splits, split, Path(houses_dir))
+    if not force:
+        if subset is None:
+            if _up_to_date(split_dir(episodes_dir, split), houses, 1, per_cell):
+                return summarize_existing(split, episodes_dir)
+        else:
+            size = _subset_size(subset)
+            if _up_to_date(subset_dir(episodes_dir, split, subset), houses, size, size):
+                return summarize_existing(split, episodes_dir, subset)
+            if _up_to_date(split_dir(episodes_dir, split), houses, size, None):
+                return summarize_existing(split, episodes_dir, subset)  # cut from the full files, same episodes
+    else:
         for p in (split_dir(episodes_dir, split) / ".work").glob("*.json.gz"):
             p.unlink()
-    houses = _load_or_build_houses(splits, split, Path(houses_dir))
     return generate_split_episodes(houses, split, episodes_dir, per_cell=per_cell, subset=subset, workers=workers)
 
 

@@ -160,10 +160,12 @@ def test_cli_builds_smoke_and_prints_the_cells(
     built_houses: list[str] = []
     fake = types.ModuleType("sim_worker.house.splits")
 
+    served = list(HOUSES)
+
     def load_split(split: str, houses_dir: Path) -> list:
         if not built_houses:
             raise FileNotFoundError(f"no houses in {houses_dir}")
-        return HOUSES
+        return served
 
     def build_split(split: str, houses_dir: Path) -> None:
         built_houses.append(split)
@@ -183,3 +185,9 @@ def test_cli_builds_smoke_and_prints_the_cells(
     assert len(load_episodes("test", subset="smoke", episodes_dir=tmp_path / "episodes")) == 12
     assert main(argv) == 0  # second time: files kept
     assert "nothing generated" in capsys.readouterr().out
+    served[0] = apartment(HOUSES[0].name, seed=999)  # a changed house: only its episodes are rebuilt
+    assert main(argv) == 0
+    assert "generated 1 houses' streams" in capsys.readouterr().out
+    smoke = load_episodes("test", subset="smoke", episodes_dir=tmp_path / "episodes")
+    changed = [e for e in smoke if e.scene_id == HOUSES[0].name]
+    assert changed and all(e.info["house_seed"] == 999 for e in changed)
