@@ -23,7 +23,7 @@ import shutil
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,7 @@ import numpy as np
 
 from services.nav_types import MAX_EPISODE_STEPS, Pose
 from sim_worker.camera_model import PinholeCamera
-from sim_worker.demos_teleop import REASONS, Teleoperator, TeleopConfig
+from sim_worker.demos_teleop import REASONS, TELEOP_VERSION, Teleoperator, TeleopConfig
 from sim_worker.demos_writer import GRAPH_FILE, LavnTrajectoryWriter, NodeRecord, mm_to_depth, depth_to_mm
 from sim_worker.env import HouseEnv
 from sim_worker.house.schema import House
@@ -81,11 +81,14 @@ class DemoConfig:
     seed: int = 0
     teleop: TeleopConfig = field(default_factory=TeleopConfig)
     renderer: str = "tiny"
+    render_probe: str = ""  # renderer_probe(): what this code renders; run_demos fills it in
 
     def fingerprint(self) -> str:
-        """A hash of the settings: trajectories made with another one are not mixed into the same folder."""
+        """A hash of the settings and of the code's behaviour (teleoperator version, renderer output):
+        trajectories made otherwise are never mixed into the same folder."""
         payload = {"format": FORMAT_VERSION, "width": self.width, "height": self.height, "seed": self.seed,
-                   "renderer": self.renderer, "teleop": asdict(self.teleop)}
+                   "renderer": self.renderer, "teleop": asdict(self.teleop), "teleop_version": TELEOP_VERSION,
+                   "render_probe": self.render_probe}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -128,6 +131,25 @@ class DemoReport:
         if self.unfinished:
             line += f"; {len(self.unfinished)} left for a later run (time budget)"
         return line
+
+
+def renderer_probe(renderer: str = "tiny", texture_dir: Path | None = None) -> str:
+    """Hash of a tiny fixed scene rendered at 32x24: it changes exactly when the renderer's output does
+    (a new texture version, lighting, meshing), which a resumed run must not mix with older images."""
+    from sim_worker.house.schema import HouseObject, Material, Room, Wall
+    from sim_worker.render import HouseRenderer
+
+    mats = {"floor": Material(kind="wood", color=[0.6, 0.4, 0.2], seed=1),
+            "wall": Material(kind="wallpaper", color=[0.8, 0.8, 0.7], accent=[0.3, 0.3, 0.5], seed=2),
+            "box": Material(kind="fabric", color=[0.2, 0.3, 0.6], seed=3)}
+    walls = [Wall(start=a, end=b, material="wall") for a, b in
+             (([0, 0], [4, 0]), ([4, 0], [4, 3]), ([4, 3], [0, 3]), ([0, 3], [0, 0]))]
+    house = House(name="render_probe", materials=mats, walls=walls,
+                  rooms=[Room(name="r", min=[0, 0], max=[4, 3], floor="floor", ceiling="wall")],
+                  objects=[HouseObject(position=[2.8, 1.9, 0.0], size=[0.8, 0.6, 0.9], yaw=0.3, material="box")])
+    with HouseRenderer(house, 32, 24, renderer=renderer, texture_dir=texture_dir) as r:
+        obs = r.render(Pose(0.7, 1.2, 0.35))
+    return hashlib.sha256(obs.rgb.tobytes() + depth_to_mm(obs.depth).tobytes()).hexdigest()[:12]
 
 
 # --- planning ----------------------------------------------------------------------------------------------
@@ -248,7 +270,8 @@ def generate_trajectory(env: HouseEnv, spec: TrajectorySpec, cfg: DemoConfig, fo
         "format": FORMAT_NAME, "version": FORMAT_VERSION,
         "house": spec.house, "split": env.house.split, "trajectory": spec.name, "index": spec.index,
         "seed": spec.seed, "base_seed": cfg.seed, "frames": spec.frames, "config": cfg.fingerprint(),
-        "resolution": [cfg.width, cfg.height], "renderer": cfg.renderer, "camera": camera_params,
+        "resolution": [cfg.width, cfg.height], "renderer": cfg.renderer, "render_probe": cfg.render_probe,
+        "teleop_version": TELEOP_VERSION, "camera": camera_params,
         "depth": {"png": "uint16 millimetres, planar (along the optical axis)", "v2": "uint8 depth/10*255",
                   "max_m": 10.0},
         "coordinates": {
@@ -285,7 +308,7 @@ def _existing(folder: Path, spec: TrajectorySpec, cfg: DemoConfig) -> bool:
         raise ValueError(f"{graph}: unreadable ({err}); remove the folder to have it made again") from None
     if meta.get("config") != cfg.fingerprint() or meta.get("frames") != spec.frames or meta.get("seed") != spec.seed:
         raise ValueError(
-            f"{folder} was made with other settings (config {meta.get('config')}, {meta.get('frames')} frames, "
+            f"{folder} was made with other settings or code (config {meta.get('config')}, {meta.get('frames')} frames, "
             f"seed {meta.get('seed')}; this run: config {cfg.fingerprint()}, {spec.frames} frames, seed {spec.seed}): "
             "use another --out, or delete that folder")
     return True
@@ -349,7 +372,8 @@ def write_manifest(out: Path, specs: Sequence[TrajectorySpec], cfg: DemoConfig) 
     data = {
         "format": FORMAT_NAME, "version": FORMAT_VERSION, "layout": "LAVN (REFERENCE.md section 3)",
         "split": "train", "seed": cfg.seed, "config": cfg.fingerprint(), "resolution": [cfg.width, cfg.height],
-        "renderer": cfg.renderer, "teleop": asdict(cfg.teleop),
+        "renderer": cfg.renderer, "render_probe": cfg.render_probe, "teleop_version": TELEOP_VERSION,
+        "teleop": asdict(cfg.teleop),
         "planned": len(specs), "complete": complete, "frames_complete": frames,
         "frames_planned": sum(s.frames for s in specs), "houses": sorted({s.house for s in specs}),
         "trajectories": rows,
@@ -384,6 +408,8 @@ def run_demos(
         raise ValueError(f"processes must be >= 1, got {processes}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if not cfg.render_probe:
+        cfg = replace(cfg, render_probe=renderer_probe(cfg.renderer, texture_dir))
     with _OutputLock(out):
         return _run_locked(out, by_name, specs, cfg, processes, max_seconds, progress, texture_dir)
 

@@ -35,6 +35,7 @@ from sim_worker.house.schema import House
 from sim_worker.motion import apply_action, wrap_angle
 from sim_worker.navgrid import NavGrid
 
+TELEOP_VERSION = 1  # bump when the operator's behaviour changes: demos made before are then not resumed into
 REASONS = ("path", "detour", "avoid", "turn_to_target", "goal", "hesitate")
 DET_TURN_BAND = 0.1  # |x - W/2| > W/10 turns
 DET_FORWARD_ROW = 0.6  # no forward move when the click is below y = 0.6 H

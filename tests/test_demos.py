@@ -16,7 +16,8 @@ from services.episodes import pose_to_habitat
 from services.nav_types import Action, Pose
 from sim_worker.camera_model import PinholeCamera
 from sim_worker.demos import (
-    DATASET_DIR, MANIFEST, PARTIAL_DIR, DemoConfig, check_train_houses, frame_budgets, plan_trajectories, run_demos,
+    DATASET_DIR, MANIFEST, PARTIAL_DIR, DemoConfig, check_train_houses, frame_budgets, plan_trajectories, renderer_probe,
+    run_demos,
 )
 from sim_worker.demos_teleop import TeleopConfig, det_first, det_moves
 from sim_worker.demos_writer import GRAPH_FILE, depth_to_v2, habitat_heading, mm_to_depth
@@ -111,7 +112,7 @@ def specs(houses: list) -> list:
 
 @pytest.fixture(scope="module")
 def cfg() -> DemoConfig:
-    return DemoConfig(width=W, height=H, seed=7)
+    return DemoConfig(width=W, height=H, seed=7, render_probe=renderer_probe())
 
 
 @pytest.fixture(scope="module")
@@ -310,6 +311,13 @@ def test_other_settings_are_not_mixed_in(run_a: Path, houses: list, specs: list,
     shutil.copytree(run_a, out)
     with pytest.raises(ValueError, match="other settings"):
         run_demos(out, houses, specs, DemoConfig(W, H, seed=7, teleop=TeleopConfig(jitter_frac=0.05)), progress=False)
+    with pytest.raises(ValueError, match="other settings or code"):  # what a change of the renderer looks like
+        run_demos(out, houses, specs, DemoConfig(W, H, seed=7, render_probe="0123456789ab"), progress=False)
+    assert run_demos(out, houses, specs, DemoConfig(W, H, seed=7), progress=False).done == []  # probe filled in
+
+
+def test_renderer_probe_is_stable() -> None:
+    assert renderer_probe() == renderer_probe() and len(renderer_probe()) == 12
 
 
 def test_one_run_per_output_folder(houses: list, specs: list, cfg: DemoConfig, tmp_path: Path) -> None:
