@@ -120,7 +120,9 @@ def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
                   "| --- | --- | --- | --- | --- | --- |",
                   *(f"| {k} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | {v['mean_px']:.1f} | "
                     f"{v['baseline_mean_click_median_px']:.1f} |" for k, v in wn.items()), "",
-                  "Errors are in pixels of the original demonstration images.", ""]
+                  "Errors are in pixels of the original demonstration images. Median error after each epoch: "
+                  + "; ".join(f"{k}: " + ", ".join(f"{x:.1f}" for x in v.get("median_px_per_epoch", []))
+                              for k, v in wn.items()), ""]
     wk = m.get("worker", {})
     if wk:
         lines += ["## Low-level worker (held-out actions)", "",

@@ -456,14 +456,21 @@ class Trainer:
             raise ValueError("no training frames with a click_point: WayNet cannot be trained")
         torch.manual_seed(self.seed)
         net = WayNet(variant, self.p.width)
-        opt = torch.optim.Adam(net.parameters(), lr=self.p.lr)
+        with torch.no_grad():
+            # start at the mean training click (a strong baseline: clicks gather near the horizon) so that a short
+            # schedule refines it instead of first having to find it
+            mean = torch.from_numpy(clicks[train].mean(axis=0)).clamp(0.02, 0.98)
+            net.backbone.head.bias.copy_(torch.log(mean / (1 - mean)))
+            net.backbone.head.weight.mul_(0.1)
+        opt = torch.optim.AdamW(net.parameters(), lr=self.p.lr, weight_decay=1e-4)
         ck = self.work / f"waynet_{variant.name}.ckpt"
-        start, losses = 0, []
+        start, losses, curve = 0, [], []
         if ck.is_file():
             s = torch.load(ck, weights_only=False)
             net.load_state_dict(s["model"])
             opt.load_state_dict(s["opt"])
-            start, losses = s["epoch"], s["losses"]
+            start, losses, curve = s["epoch"], s["losses"], s.get("val_median_px", [])
+        eval_idx = val if len(val) else train
         rng = np.random.default_rng(self.seed + 3)
         for _ in range(start):
             rng.permutation(train)
@@ -485,9 +492,13 @@ class Trainer:
                 total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
-            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses}, ck)
+            # tracked for the report only: the exported weights are the last epoch's, never picked on val
+            curve.append(self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)["median_px"])
+            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses,
+                        "val_median_px": curve}, ck)
         torch.save(net.state_dict(), self.work / f"waynet_{variant.name}.pt")
-        ev = self._eval_waynet(net, variant, val if len(val) else train, crops, hist, clicks, train)
+        ev = self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)
+        ev["median_px_per_epoch"] = curve
         self.state.metrics.setdefault("losses", {})[f"waynet_{variant.name}"] = losses
         self.state.metrics.setdefault("waynet", {})[variant.name] = ev
 
