@@ -1,8 +1,12 @@
 """The distributed service against the in-process loop, the bus's own cost per step, stage rates, scaling.
 
 All measured in one run, on the same generated episodes and the same agent (random: its compute is ~nothing,
-so the agent worker's time is the bus's), at the renderer's default resolution unless --width/--height:
-- in-process: sim_worker.evaluate.evaluate (sequential: render, act, step) -> steps/s;
+so the agent worker's time is the bus's), at the renderer's default resolution unless --width/--height.
+The random agent ignores images, and the episode loop then skips rendering; to measure the service as an image
+agent (FeudalNav) uses it, the main figures make every step render and carry its RGB-D ("images": the
+in-process agent declares uses_observations, the sim workers run with --always-render). One pair of runs
+without images shows the bus alone against a loop that does almost nothing.
+- in-process: sim_worker.runner.run_episode over the episodes in order (render, act, step) -> steps/s;
 - stage rates alone: sim (render + step, no agent) and agent (act on a fixed observation) steps/s;
 - bus cost per step: RemoteAgent round trip to an agent worker process through a router process, minus the
   agent's own compute, median and p90, at the default resolution and at 640x480;
@@ -89,15 +93,39 @@ def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
 
 
 # ------------------------------------------------------------------------------------------------ in-process
-def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int) -> dict[str, Any]:
-    from sim_worker.evaluate import EvalConfig, evaluate
+class ObservingRandom:
+    """The random agent, declared as looking at images: the loop renders every step, as for FeudalNav."""
 
-    config = EvalConfig(agent="random", options={}, houses_dir=data_dir / "houses", width=width, height=height, max_steps=max_steps)
+    uses_observations = True
+
+    def __init__(self) -> None:
+        self.inner = make_agent("random", {})
+
+    def reset(self, goal: Any, *, seed: int) -> None:
+        self.inner.reset(goal, seed=seed)
+
+    def act(self, observation: Any) -> Action:
+        return self.inner.act(observation)
+
+
+def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int, images: bool = True) -> dict[str, Any]:
+    """The in-process loop (what `feudalnav eval` runs) over the episodes, one after the other."""
+    from services.episodes import episode_seed
+    from sim_worker.env import EnvCache
+    from sim_worker.runner import run_episode
+
+    cache = EnvCache(data_dir / "houses", width, height, capacity=1)
     t0 = time.perf_counter()
-    runs = evaluate(episodes, config)
+    steps = 0
+    try:
+        for ep in sorted(episodes, key=lambda e: e.scene_id):
+            agent = ObservingRandom() if images else make_agent("random", {})
+            run = run_episode(cache.env(ep.scene_id), ep, agent, seed=episode_seed(0, ep.key), max_steps=max_steps)
+            steps += run.metrics.num_steps
+    finally:
+        cache.close()
     wall = time.perf_counter() - t0
-    steps = sum(r.metrics.num_steps for r in runs)
-    return {"episodes": len(runs), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
+    return {"episodes": len(episodes), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall, "images": images}
 
 
 def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, n: int = 300) -> dict[str, Any]:
@@ -204,7 +232,7 @@ def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, 
 
 
 def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
-                width: int | None, height: int | None, max_steps: int) -> dict[str, Any]:
+                width: int | None, height: int | None, max_steps: int, images: bool = True) -> dict[str, Any]:
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -225,7 +253,8 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
         for i in range(agents):
             procs.append(spawn(cli("agent-worker", "--connect", ep, "--id", f"a{i}"), logs / f"agent{i}-{sims}x{concurrency}.log", env))
         for i in range(sims):
-            procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency)),
+            procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency),
+                                   *(["--always-render"] if images else [])),
                                logs / f"sim{i}-{sims}x{concurrency}.log", env))
         headers = {"Authorization": f"Bearer {TOKEN}"}
         with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
@@ -250,7 +279,7 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
             steps = 0
             for r in rows:
                 steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
-        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "state": state["state"],
+        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "images": images, "state": state["state"],
                 "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
     finally:
         stop(procs)
@@ -261,6 +290,7 @@ def main() -> int:
     ap.add_argument("--houses", type=int, default=2)
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
+    ap.add_argument("--repeats", type=int, default=2, help="turns of each measurement; the best counts")
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "service.json")
@@ -273,28 +303,47 @@ def main() -> int:
         episodes = make_data(data_dir, args.houses, args.per_cell)
         env["FEUDALNAV_DATA_DIR"] = str(data_dir)
         print(f"{len(episodes)} episodes, max {args.max_steps} steps, agent random", flush=True)
-        stages = stage_rates(data_dir, episodes, args.width, args.height)
-        print(f"stages alone: sim {stages['sim_steps_per_s']:.0f} steps/s, agent {stages['agent_steps_per_s']:.0f} steps/s at {stages['resolution']}", flush=True)
-        sequential = in_process(data_dir, episodes, args.width, args.height, args.max_steps)
-        print(f"in-process: {sequential['steps_per_s']:.0f} steps/s", flush=True)
-        costs = bus_cost([tuple(stages["resolution"]), (640, 480)], env, logs)
-        runs = []
-        for sims, k in ((1, 1), (1, 2), (1, 4), (2, 2)):
+        # The machine may be shared: the stages, the in-process loop and the service are measured in turns,
+        # `--repeats` times, and each figure is the best of its turns (the run least disturbed by others).
+        stage_runs, seq_runs, runs = [], [], []
+        costs: list[dict[str, Any]] = []
+        for rep in range(args.repeats):
+            stage_runs.append(stage_rates(data_dir, episodes, args.width, args.height))
+            seq_runs.append(in_process(data_dir, episodes, args.width, args.height, args.max_steps))
+            runs.append(service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps))
+            print(f"turn {rep + 1}: sim stage {stage_runs[-1]['sim_steps_per_s']:.0f}, in-process {seq_runs[-1]['steps_per_s']:.0f}, "
+                  f"service 1x2 {runs[-1]['steps_per_s']:.0f} steps/s", flush=True)
+        stages = max(stage_runs, key=lambda r: r["sim_steps_per_s"])
+        sequential = max(seq_runs, key=lambda r: r["steps_per_s"])
+        for _ in range(args.repeats):
+            costs.append(bus_cost([tuple(stages["resolution"]), (640, 480)], env, logs))
+        costs = [min((c[i] for c in costs), key=lambda x: x["bus_cost_median_ms"]) for i in range(len(costs[0]))]
+        for sims, k in ((1, 1), (1, 4), (2, 2)):
             r = service_run(data_dir, env, logs, sims, k, 1, args.width, args.height, args.max_steps)
             runs.append(r)
             print(f"service {sims} sim x {k}: {r['steps_per_s']:.0f} steps/s ({r['state']})", flush=True)
+        no_images = {"in_process": in_process(data_dir, episodes, args.width, args.height, args.max_steps, images=False),
+                     "service_1x2": service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, images=False)}
+    raw = {"stages": stage_runs, "in_process": seq_runs, "service": list(runs)}
+    best: dict[tuple[int, int], dict[str, Any]] = {}
+    for r in runs:
+        key = (r["sim_workers"], r["concurrency"])
+        if key not in best or r["steps_per_s"] > best[key]["steps_per_s"]:
+            best[key] = r
+    runs = [best[k] for k in sorted(best)]
     slower_stage = min(stages["sim_steps_per_s"], stages["agent_steps_per_s"])
-    best = max(runs, key=lambda r: r["steps_per_s"])
+    best_run = max(runs, key=lambda r: r["steps_per_s"])
     one_by_two = next(r for r in runs if r["sim_workers"] == 1 and r["concurrency"] == 2)
     summary = {
         "service_over_in_process_1x2": one_by_two["steps_per_s"] / sequential["steps_per_s"],
         "service_1x2_over_slower_stage": one_by_two["steps_per_s"] / slower_stage,
-        "best_service_over_in_process": best["steps_per_s"] / sequential["steps_per_s"],
+        "best_service_over_in_process": best_run["steps_per_s"] / sequential["steps_per_s"],
+        "best_service_config": [best_run["sim_workers"], best_run["concurrency"]],
         "bus_cost_median_ms_default_resolution_shm": next(c["bus_cost_median_ms"] for c in costs if c["resolution"] == stages["resolution"] and c["shared_memory"]),
     }
     record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
               "max_steps": args.max_steps, "agent": "random", "stages": stages, "in_process": sequential, "bus_cost": costs,
-              "service": runs, "summary": summary}
+              "service": runs, "no_images": no_images, "summary": summary, "repeats": args.repeats, "raw": raw}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")
 
@@ -303,15 +352,17 @@ def main() -> int:
     print("-" * 61)
     print(f"{'sim stage alone (steps/s)':48} {stages['sim_steps_per_s']:12.1f}")
     print(f"{'agent stage alone (steps/s)':48} {stages['agent_steps_per_s']:12.1f}")
-    print(f"{'in-process loop (steps/s)':48} {sequential['steps_per_s']:12.1f}")
+    print(f"{'in-process loop, images (steps/s)':48} {sequential['steps_per_s']:12.1f}")
     for c in costs:
         label = f"bus cost/step {c['resolution'][0]}x{c['resolution'][1]} shm={'on' if c['shared_memory'] else 'off'} (ms, med/p90)"
         print(f"{label:48} {c['bus_cost_median_ms']:6.2f}/{c['bus_cost_p90_ms']:5.2f}")
     for r in runs:
-        label = f"service {r['sim_workers']} sim x{r['concurrency']}, {r['agent_workers']} agent (steps/s)"
+        label = f"service {r['sim_workers']} sim x{r['concurrency']}, {r['agent_workers']} agent, images (steps/s)"
         print(f"{label:48} {r['steps_per_s']:12.1f}")
+    print(f"{'in-process loop, no images (steps/s)':48} {no_images['in_process']['steps_per_s']:12.1f}")
+    print(f"{'service 1 sim x2, no images (steps/s)':48} {no_images['service_1x2']['steps_per_s']:12.1f}")
     for k, v in summary.items():
-        print(f"{k:48} {v:12.2f}")
+        print(f"{k:48} {v!s:>12}" if isinstance(v, list) else f"{k:48} {v:12.2f}")
     print(f"machine: {record['machine']['cpu']}, {record['machine']['cores_usable']} usable cores, load {record['machine']['load_average_1min']:.1f}")
     print(f"recorded in {args.out}")
     return 0

@@ -127,14 +127,16 @@ class Cancel(Message):
 class StepRequest(Message):
     """Sim worker -> agent worker (get on Keys.agent_step).
 
+    op "describe": what agent `agent_name` needs (the reply's uses_observations); no episode state is made.
     op "reset": start episode `episode_id` (the lease id) with agent `agent_name`/`agent_options`/`seed`;
     `observation` is the goal image. op "step": `observation` is the current view; the reply is the action.
+    For an agent that ignores images (uses_observations False) both come without an observation.
     op "end": forget the episode. `step_index` counts steps from 0 (reset is -1); a repeated request with the
     index already answered gets the same reply again, so the sender may retry safely.
     """
 
     KIND: ClassVar[str] = "step_request"
-    op: Literal["reset", "step", "end", "intervention"]
+    op: Literal["describe", "reset", "step", "end", "intervention"]
     episode_id: str = Field(min_length=1)
     step_index: int = Field(ge=-1)
     agent_name: str | None = None
@@ -152,6 +154,7 @@ class StepReply(Message):
     step_index: int
     action: int | None = None
     error: str | None = None
+    uses_observations: bool | None = None  # answer to "describe" (and to "reset"): does the agent look at images
 
     def to_action(self) -> Action:
         if self.error is not None or self.action is None:

@@ -20,6 +20,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--data-dir", type=Path, help="data folder")
     p.add_argument("--step-timeout", type=float, dest="step_timeout_s", help="seconds to wait for an agent reply")
     p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.add_argument("--always-render", action="store_true", help="send images even to agents that ignore them (benchmarks)")
     p.set_defaults(func=run)
 
 
@@ -30,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False
+    if args.always_render:
+        overrides["always_render"] = True
     settings = SimWorkerSettings(**overrides)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

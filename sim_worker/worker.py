@@ -47,6 +47,7 @@ class SimWorkerSettings(bus.BusSettings):
     idle_poll_s: float = Field(default=0.5, gt=0, description="wait between lease requests when there is no work")
     report_timeout_s: float = Field(default=5.0, gt=0)
     drain_timeout_s: float = Field(default=120.0, ge=0, description="after a stop, keep delivering unacknowledged results this long")
+    always_render: bool = Field(default=False, description="render and send images even to agents that ignore them (benchmarks)")
 
 
 class AgentWorkerError(RuntimeError):
@@ -54,7 +55,13 @@ class AgentWorkerError(RuntimeError):
 
 
 class RemoteAgent:
-    """An Agent whose decisions come from an agent worker over the bus (one request-reply per step)."""
+    """An Agent whose decisions come from an agent worker over the bus (one request-reply per step).
+
+    `uses_observations` is True until `describe()` asks the agent worker: an agent that ignores images (random)
+    then gets none, so the episode loop skips rendering exactly as it does in process.
+    """
+
+    uses_observations = True
 
     def __init__(
         self,
@@ -101,11 +108,16 @@ class RemoteAgent:
             return reply
         raise AgentWorkerError(f"agent worker {self.worker_id} did not answer {req.op} of {self.episode_id} after {self.retries + 1} tries")
 
-    def reset(self, goal: Observation, *, seed: int) -> None:
+    def describe(self) -> bool:
+        reply = self._call(m.StepRequest(op="describe", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options))
+        self.uses_observations = bool(reply.uses_observations) if reply.uses_observations is not None else True
+        return self.uses_observations
+
+    def reset(self, goal: Observation | None, *, seed: int) -> None:
         self._index = 0
         self._call(m.StepRequest(op="reset", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
 
-    def act(self, observation: Observation) -> Action:
+    def act(self, observation: Observation | None) -> Action:
         reply = self._call(m.StepRequest(op="step", episode_id=self.episode_id, step_index=self._index, observation=observation))
         self._index += 1
         return reply.to_action()
@@ -203,6 +215,8 @@ class SimWorker:
                         self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
                         timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
                     )
+                    if not self.settings.always_render:
+                        agent.describe()
                 else:
                     raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
             except Exception as err:
@@ -237,12 +251,9 @@ class SimWorker:
                 drain()
                 return cancelled.is_set() or self.stop.is_set()
 
-            def on_step(index: int, observation: Observation) -> None:
-                drain()
-
             try:
                 run = self._run_episode(
-                    env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop, on_step=on_step
+                    env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")

@@ -37,7 +37,7 @@ def wait_log(proc, pattern: str, timeout: float, svc: Service) -> list[str]:
 
 
 def test_cancel_stops_running_episodes_and_keeps_stored_results(service: Service) -> None:
-    sim = service.start_sim("sim-0", concurrency=2)
+    sim = service.start_sim("sim-0", 2, "--always-render")
     job = service.submit(agent="random", seed=2)
     wait_log(sim, r"lease [0-9a-f]{32} episode", 60, service)
     with service.client() as c:
@@ -56,7 +56,7 @@ def test_cancel_stops_running_episodes_and_keeps_stored_results(service: Service
 
 
 def test_intervention_reaches_the_agent_worker(service: Service) -> None:
-    sim = service.start_sim("sim-0", concurrency=1)
+    sim = service.start_sim("sim-0", 1, "--always-render")
     job = service.submit(agent="random", seed=2, hf_mode="human")
     # the random agent takes no interventions: the agent worker says so, for this episode. Retried on a newer
     # lease when the episode ended before the intervention arrived.

@@ -30,12 +30,13 @@ def _same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or a == b or (math.isinf(a) and math.isinf(b))
 
 
-@pytest.mark.parametrize("agent", ["random", "oracle"])
-def test_service_results_equal_in_process(agent: str, data, service: Service) -> None:
+@pytest.mark.parametrize(("agent", "images"), [("random", False), ("random", True), ("oracle", False)])
+def test_service_results_equal_in_process(agent: str, images: bool, data, service: Service) -> None:
+    """images: the sim worker renders and sends every observation over the bus although random ignores them."""
     data_dir, episodes = data
     service.start_api()
     service.start_agent()
-    service.start_sim(concurrency=2)
+    service.start_sim("sim-0", 2, *(["--always-render"] if images else []))
     job = service.submit(agent=agent, seed=3)
     assert job["total"] == len(episodes)
     done = service.wait_job(job["id"], timeout=180)

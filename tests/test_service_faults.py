@@ -1,6 +1,8 @@
 """Failures with real processes on loopback: SIGKILLed workers, a restarted api, malformed messages.
 
 Every episode must end with exactly one result, equal to the in-process result, none lost, none duplicated.
+The sim workers render and send every image (--always-render) although the random agent ignores them, so that
+the faults hit the full step protocol and the episodes last long enough to be hit mid-way.
 """
 
 from __future__ import annotations
@@ -69,11 +71,11 @@ def test_sigkill_sim_worker_mid_job(data, service: Service) -> None:
     _, _, reference = data
     service.start_api()
     service.start_agent()
-    victim = service.start_sim("sim-victim", concurrency=2)
+    victim = service.start_sim("sim-victim", 2, "--always-render")
     job = service.submit(agent="random", seed=1)
     wait_for(lambda: running(service, job["id"]), 120, "the job to be under way", service)
     victim.signal(signal.SIGKILL)
-    service.start_sim("sim-survivor", concurrency=2)
+    service.start_sim("sim-survivor", 2, "--always-render")
     done = service.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
@@ -85,7 +87,7 @@ def test_sigkill_agent_worker_mid_job(data, service: Service) -> None:
     _, _, reference = data
     service.start_api()
     victim = service.start_agent("agent-victim")
-    service.start_sim("sim-0", concurrency=2)
+    service.start_sim("sim-0", 2, "--always-render")
     job = service.submit(agent="random", seed=1)
     wait_for(lambda: running(service, job["id"]), 120, "the job to be under way", service)
     victim.signal(signal.SIGKILL)
@@ -101,7 +103,7 @@ def test_api_restart_mid_job(data, service: Service) -> None:
     _, _, reference = data
     service.start_api()
     service.start_agent()
-    service.start_sim("sim-0", concurrency=2)
+    service.start_sim("sim-0", 2, "--always-render")
     job = service.submit(agent="random", seed=1)
     wait_for(lambda: running(service, job["id"]), 120, "the job to be under way", service)
     service.procs["api"].signal(signal.SIGKILL)
@@ -118,7 +120,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     _, _, reference = data
     service.start_api()
     service.start_agent("agent-0", "--batch-window-ms", "0")
-    sim = service.start_sim("sim-0", concurrency=1)
+    sim = service.start_sim("sim-0", 1, "--always-render")
     job = service.submit(agent="random", seed=1)
     lease = wait_for(lambda: re.findall(r"lease ([0-9a-f]{32}) episode", sim.log()), 120, "a lease", service)[-1]
     junk = [b"", b"\x00garbage", m.encode(m.Cancel(lease_id="someone-else")), m.encode(m.StepReply(episode_id="x", step_index=0, action=1))]

@@ -88,6 +88,26 @@ def test_errors_are_replies_and_logged(caplog: pytest.LogCaptureFixture) -> None
     assert reply(server.handle([step("a", 0)])[0]).error is None  # still serving
 
 
+def test_describe_and_agents_that_ignore_images() -> None:
+    server = AgentServer()
+    describe = m.encode(m.StepRequest(op="describe", episode_id="a", step_index=-1, agent_name="random"))
+    assert reply(server.handle([describe])[0]).uses_observations is False
+    assert server.episodes == {}  # describing builds nothing
+    bare_reset = m.encode(m.StepRequest(op="reset", episode_id="a", step_index=-1, agent_name="random", seed=4))
+    assert reply(server.handle([bare_reset])[0]).uses_observations is False
+    bare_steps = [reply(server.handle([m.encode(m.StepRequest(op="step", episode_id="a", step_index=i))])[0]).action for i in range(10)]
+    assert bare_steps == reference_actions(4, 10)
+
+    class Looking(RandomAgent):
+        uses_observations = True
+
+    looking = AgentServer(factory=lambda name, options: Looking())
+    assert "needs the goal observation" in reply(looking.handle([bare_reset])[0]).error
+    looking.handle([reset("b")])
+    assert "needs an observation" in reply(looking.handle([m.encode(m.StepRequest(op="step", episode_id="b", step_index=0))])[0]).error
+    assert "ground truth" in reply(server.handle([m.encode(m.StepRequest(op="describe", episode_id="x", step_index=-1, agent_name="oracle"))])[0]).error
+
+
 def test_end_and_idle_timeout_forget_episodes() -> None:
     server = AgentServer(idle_timeout_s=10.0)
     server.handle([reset("a"), reset("b")])
@@ -169,6 +189,7 @@ def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
 
     sim, server = agent_bus
     agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, timeout_s=5.0, writer=bus.ShmWriter(threshold=16)) for k in range(3)]
+    assert agents[0].uses_observations is True and agents[0].describe() is False
     for k, a in enumerate(agents):
         a.reset(obs(99), seed=k)
     got = [[int(a.act(obs(i))) for i in range(20)] for a in agents]
