@@ -13,7 +13,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli")
+ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli")
 
 
 def register_modules(sub: "argparse._SubParsersAction[argparse.ArgumentParser]", names: Sequence[str]) -> None:
