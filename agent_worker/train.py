@@ -72,6 +72,8 @@ class Preset:
     # torch threads; 0 = torch's default. OpenMP threads spin-wait, so on a shared or busy CPU one thread can
     # be many times faster than two (measured here: 1.8 s vs 13 s per WayNet step under load)
     threads: int = 0
+    # epochs of the ablation WayNets (every variant after the first); None = waynet_epochs
+    waynet_ablation_epochs: int | None = None
 
 
 PRESETS: dict[str, Preset] = {
@@ -80,7 +82,8 @@ PRESETS: dict[str, Preset] = {
                    ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,
-                   ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128),
+                   ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128,
+                   waynet_ablation_epochs=3),
 }
 
 
@@ -463,6 +466,9 @@ class Trainer:
             net.backbone.head.bias.copy_(torch.log(mean / (1 - mean)))
             net.backbone.head.weight.mul_(0.1)
         opt = torch.optim.AdamW(net.parameters(), lr=self.p.lr, weight_decay=1e-4)
+        epochs = self.p.waynet_epochs
+        if variant.name != self.p.waynet_variants[0] and self.p.waynet_ablation_epochs is not None:
+            epochs = self.p.waynet_ablation_epochs
         ck = self.work / f"waynet_{variant.name}.ckpt"
         start, losses, curve = 0, [], []
         if ck.is_file():
@@ -475,13 +481,13 @@ class Trainer:
         for _ in range(start):
             rng.permutation(train)
         y_all = torch.from_numpy(clicks)
-        for epoch in range(start, self.p.waynet_epochs):
+        for epoch in range(start, epochs):
             self._check_time()
             net.train()
             perm = rng.permutation(train)
             total, n = 0.0, 0
             batches = [perm[s : s + self.p.waynet_batch] for s in range(0, len(perm), self.p.waynet_batch)]
-            for b in tqdm(batches, desc=f"waynet {variant.name} {epoch + 1}/{self.p.waynet_epochs}",
+            for b in tqdm(batches, desc=f"waynet {variant.name} {epoch + 1}/{epochs}",
                           disable=not self.progress, leave=False):
                 if len(b) < 2:
                     continue  # BatchNorm needs two samples
