@@ -227,7 +227,9 @@ def find_trajectories(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"demonstrations folder {root} does not exist")
-    found = sorted(p.parent for p in root.rglob(GRAPH_FILE))
+    # hidden folders hold unfinished work (the sim writer's .partial/): never train on them
+    found = sorted(p.parent for p in root.rglob(GRAPH_FILE)
+                   if not any(part.startswith(".") for part in p.relative_to(root).parts))
     if not found:
         raise FileNotFoundError(f"no {GRAPH_FILE} under {root} (expected <root>/**/traj_<SCENE>/{GRAPH_FILE})")
     return found

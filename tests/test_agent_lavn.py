@@ -43,6 +43,13 @@ def test_reads_hand_made_trajectory(tmp_path):
     assert t.landmarks == [{"point": (10.0, 20.0), "node": 0}]
 
 
+def test_hidden_partial_folders_are_skipped(tmp_path):
+    _write(tmp_path / "Virtual" / "Sim" / "traj_Hand")
+    _write(tmp_path / ".partial" / "traj_Hand..123", nodes=1)
+    trajs = read_demonstrations(tmp_path)
+    assert [t.name for t in trajs] == ["traj_Hand"]
+
+
 def test_lossy_depth_encoding(tmp_path):
     t = read_trajectory(_write(tmp_path / "traj_Lossy", depth="jpg"))
     assert t.frames[0].load_depth().mean() == pytest.approx(51 / 255 * 10, abs=0.05)

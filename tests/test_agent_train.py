@@ -13,9 +13,6 @@ from agent_worker.train import TimeBudgetExceeded, Trainer
 from services.cli import main
 from services.nav_types import Action, Observation
 
-pytestmark = pytest.mark.slow
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     demos = tmp_path_factory.mktemp("demos")
