@@ -11,7 +11,9 @@ without images shows the bus alone against a loop that does almost nothing.
 - bus cost per step: RemoteAgent round trip to an agent worker process through a router process, minus the
   agent's own compute, median and p90, at the default resolution and at 640x480;
 - service: `feudalnav api` (embedded router) + agent worker + sim worker(s) as processes, job submitted over
-  REST, steps/s from submit to done; ratio to the in-process loop; scaling with sim workers x concurrency.
+  REST, steps/s from submit to done; ratio to the in-process loop; scaling with sim workers x concurrency;
+- pipelining: the same with an agent that spends --agent-compute-ms of CPU per step (a stand-in for a network),
+  in process (render + compute in turn) and through the service with 1 sim worker x K = 1, 2, 3 threads.
 Prints a table; records the machine and figures in bench/results/service.json.
 Run: python bench/bench_service.py [--houses 2] [--per-cell 2] [--max-steps 200]
 """
@@ -108,7 +110,8 @@ class ObservingRandom:
         return self.inner.act(observation)
 
 
-def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int, images: bool = True) -> dict[str, Any]:
+def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int, images: bool = True,
+               compute_ms: float = 0.0) -> dict[str, Any]:
     """The in-process loop (what `feudalnav eval` runs) over the episodes, one after the other."""
     from services.episodes import episode_seed
     from sim_worker.env import EnvCache
@@ -119,13 +122,13 @@ def in_process(data_dir: Path, episodes: list[Episode], width: int | None, heigh
     steps = 0
     try:
         for ep in sorted(episodes, key=lambda e: e.scene_id):
-            agent = ObservingRandom() if images else make_agent("random", {})
+            agent = BusyRandom(compute_ms) if compute_ms > 0 else ObservingRandom() if images else make_agent("random", {})
             run = run_episode(cache.env(ep.scene_id), ep, agent, seed=episode_seed(0, ep.key), max_steps=max_steps)
             steps += run.metrics.num_steps
     finally:
         cache.close()
     wall = time.perf_counter() - t0
-    return {"episodes": len(episodes), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall, "images": images}
+    return {"episodes": len(episodes), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall, "images": images, "agent_compute_ms": compute_ms}
 
 
 def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, n: int = 300) -> dict[str, Any]:
@@ -231,8 +234,38 @@ def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, 
     return out
 
 
+BUSY_AGENT_WORKER = """
+import signal, sys, threading, zenoh
+from agent_worker.worker import AgentServer, AgentWorkerSettings, serve
+from services import bus
+sys.path.insert(0, sys.argv[4])
+from bench_service import BusyRandom
+settings = AgentWorkerSettings(connect=[sys.argv[1]], worker_id=sys.argv[2])
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+with zenoh.open(bus.client_config(settings.connect)) as session:
+    token = bus.declare_worker_token(session, "agent", settings.worker_id)
+    serve(session, settings, stop, AgentServer(factory=lambda name, options: BusyRandom(float(sys.argv[3]))))
+"""
+
+
+class BusyRandom(ObservingRandom):
+    """The random agent looking at images, plus `compute_ms` of CPU work per step: an agent with a network."""
+
+    def __init__(self, compute_ms: float) -> None:
+        super().__init__()
+        self.compute_s = compute_ms / 1000.0
+
+    def act(self, observation: Any) -> Action:
+        end = time.perf_counter() + self.compute_s
+        acc = 0.0
+        while time.perf_counter() < end:
+            acc += float(observation.depth[0, 0]) if observation is not None else 0.0
+        return self.inner.act(observation)
+
+
 def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
-                width: int | None, height: int | None, max_steps: int, images: bool = True) -> dict[str, Any]:
+                width: int | None, height: int | None, max_steps: int, images: bool = True, compute_ms: float = 0.0) -> dict[str, Any]:
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -251,7 +284,9 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
                 raise RuntimeError("api did not start")
             time.sleep(0.2)
         for i in range(agents):
-            procs.append(spawn(cli("agent-worker", "--connect", ep, "--id", f"a{i}"), logs / f"agent{i}-{sims}x{concurrency}.log", env))
+            argv = ([sys.executable, "-c", BUSY_AGENT_WORKER, ep, f"a{i}", str(compute_ms), str(Path(__file__).resolve().parent)]
+                    if compute_ms > 0 else cli("agent-worker", "--connect", ep, "--id", f"a{i}"))
+            procs.append(spawn(argv, logs / f"agent{i}-{sims}x{concurrency}.log", env))
         for i in range(sims):
             procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency),
                                    *(["--always-render"] if images else [])),
@@ -279,7 +314,7 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
             steps = 0
             for r in rows:
                 steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
-        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "images": images, "state": state["state"],
+        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms, "state": state["state"],
                 "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
     finally:
         stop(procs)
@@ -290,6 +325,7 @@ def main() -> int:
     ap.add_argument("--houses", type=int, default=2)
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
+    ap.add_argument("--agent-compute-ms", type=float, default=15.0, help="CPU time per step of the pipelining agent")
     ap.add_argument("--repeats", type=int, default=2, help="turns of each measurement; the best counts")
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
@@ -322,6 +358,13 @@ def main() -> int:
             r = service_run(data_dir, env, logs, sims, k, 1, args.width, args.height, args.max_steps)
             runs.append(r)
             print(f"service {sims} sim x {k}: {r['steps_per_s']:.0f} steps/s ({r['state']})", flush=True)
+        ms = args.agent_compute_ms
+        pipelining = {"agent_compute_ms": ms, "agent_stage_steps_per_s": 1000.0 / ms, "sim_stage_steps_per_s": stages["sim_steps_per_s"],
+                      "in_process": max((in_process(data_dir, episodes, args.width, args.height, args.max_steps, compute_ms=ms) for _ in range(args.repeats)),
+                                        key=lambda r: r["steps_per_s"]),
+                      "service": [service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, args.max_steps, compute_ms=ms) for k in (1, 2, 3)]}
+        print(f"pipelining, agent {ms:g} ms/step: in-process {pipelining['in_process']['steps_per_s']:.0f}, service "
+              + ", ".join(f"1x{r['concurrency']} {r['steps_per_s']:.0f}" for r in pipelining["service"]) + " steps/s", flush=True)
         no_images = {"in_process": in_process(data_dir, episodes, args.width, args.height, args.max_steps, images=False),
                      "service_1x2": service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, images=False)}
     raw = {"stages": stage_runs, "in_process": seq_runs, "service": list(runs)}
@@ -339,11 +382,13 @@ def main() -> int:
         "service_1x2_over_slower_stage": one_by_two["steps_per_s"] / slower_stage,
         "best_service_over_in_process": best_run["steps_per_s"] / sequential["steps_per_s"],
         "best_service_config": [best_run["sim_workers"], best_run["concurrency"]],
+        "pipelined_best_over_slower_stage": max(r["steps_per_s"] for r in pipelining["service"]) / min(pipelining["agent_stage_steps_per_s"], pipelining["sim_stage_steps_per_s"]),
+        "pipelined_best_over_in_process": max(r["steps_per_s"] for r in pipelining["service"]) / pipelining["in_process"]["steps_per_s"],
         "bus_cost_median_ms_default_resolution_shm": next(c["bus_cost_median_ms"] for c in costs if c["resolution"] == stages["resolution"] and c["shared_memory"]),
     }
     record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
               "max_steps": args.max_steps, "agent": "random", "stages": stages, "in_process": sequential, "bus_cost": costs,
-              "service": runs, "no_images": no_images, "summary": summary, "repeats": args.repeats, "raw": raw}
+              "service": runs, "no_images": no_images, "pipelining": pipelining, "summary": summary, "repeats": args.repeats, "raw": raw}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")
 
@@ -359,6 +404,10 @@ def main() -> int:
     for r in runs:
         label = f"service {r['sim_workers']} sim x{r['concurrency']}, {r['agent_workers']} agent, images (steps/s)"
         print(f"{label:48} {r['steps_per_s']:12.1f}")
+    print(f"{'pipelining: agent ' + format(ms, 'g') + ' ms/step, stage (steps/s)':48} {pipelining['agent_stage_steps_per_s']:12.1f}")
+    print(f"{'pipelining: in-process loop (steps/s)':48} {pipelining['in_process']['steps_per_s']:12.1f}")
+    for r in pipelining["service"]:
+        print(f"{'pipelining: service 1 sim x' + str(r['concurrency']) + ' (steps/s)':48} {r['steps_per_s']:12.1f}")
     print(f"{'in-process loop, no images (steps/s)':48} {no_images['in_process']['steps_per_s']:12.1f}")
     print(f"{'service 1 sim x2, no images (steps/s)':48} {no_images['service_1x2']['steps_per_s']:12.1f}")
     for k, v in summary.items():
