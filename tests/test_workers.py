@@ -172,7 +172,7 @@ def agent_bus():
     ep = f"tcp/127.0.0.1:{free_port()}"
     settings = AgentWorkerSettings(connect=[ep], worker_id="aw-test")
     stop = threading.Event()
-    with zenoh.open(bus.router_config([ep])) as router, zenoh.open(bus.client_config([ep])) as worker_session, zenoh.open(bus.client_config([ep])) as sim:
+    with zenoh.open(bus.router_config([ep])), zenoh.open(bus.client_config([ep])) as worker_session, zenoh.open(bus.client_config([ep])) as sim:
         server = AgentServer()
         t = threading.Thread(target=serve, args=(worker_session, settings, stop, server), daemon=True)
         t.start()
