@@ -1,0 +1,53 @@
+"""`feudalnav eval` on the real test houses: the oracle succeeds, random does not, outputs are complete."""
+
+import csv
+import json
+
+import pytest
+
+from services.cli import main
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+def _eval(data_dir, agent, capsys, *extra):
+    out = data_dir / "runs" / agent
+    code = main(["eval", "--agent", agent, "--subset", "smoke", "--data-dir", str(data_dir), "--out", str(out), "--quiet", *extra])
+    assert code == 0
+    return out, capsys.readouterr().out
+
+
+def test_oracle_on_smoke_succeeds_everywhere_and_writes_everything(data_dir, capsys):
+    out, printed = _eval(data_dir, "oracle", capsys)
+    assert "Straight" in printed and "Curved" in printed
+    with open(out / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 12  # smoke: 2 per curvature x difficulty cell
+    assert {(r["curvature"], r["difficulty"]) for r in rows} == {
+        (c, d) for c in ("straight", "curved") for d in ("easy", "medium", "hard")
+    }
+    assert all(float(r["success"]) == 1.0 for r in rows)
+    assert all(float(r["spl"]) > 0.9 for r in rows)
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 12 and all(json.loads(line)["trajectory"] for line in lines)
+    assert len(list((out / "trajectories").glob("*.png"))) == 12
+    summary = json.loads((out / "summary.json").read_text())
+    assert {s["difficulty"] for s in summary} == {"easy", "medium", "hard", "average"}
+
+
+def test_random_on_smoke_mostly_fails(data_dir, capsys):
+    out, _ = _eval(data_dir, "random", capsys, "--no-pictures")
+    with open(out / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 12
+    assert sum(float(r["success"]) for r in rows) <= 1  # the standard subset's figure is in bench/results
+    assert not (out / "trajectories").exists()
+
+
+def test_bad_selection_is_refused_with_the_flag_named(data_dir, capsys):
+    code = main(["eval", "--agent", "oracle", "--subset", "smoke", "--data-dir", str(data_dir), "--max-episodes", "0"])
+    assert code == 2
+    assert "--max-episodes" in capsys.readouterr().err
