@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import socket
 import subprocess
@@ -38,10 +37,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from benchlib import machine_info  # noqa: E402
 
 from services import bus  # noqa: E402
 from services.agents import make_agent  # noqa: E402
-from services.episodes import Episode, episode_file_name, read_episode_file, write_episode_file  # noqa: E402
+from services.episodes import Episode  # noqa: E402
 from services.nav_types import Action  # noqa: E402
 
 SPLIT = "bench"
@@ -49,22 +51,7 @@ TOKEN = "bench-token-0123456789"
 
 
 def machine() -> dict[str, Any]:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
+    return machine_info(("numpy", "pybullet", "eclipse-zenoh"))
 
 
 def free_port() -> int:
@@ -74,23 +61,9 @@ def free_port() -> int:
 
 
 def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
-    from sim_worker.episode_gen import CELLS, generate_house_episodes
-    from sim_worker.house.generator import generate_house
-    from sim_worker.house.schema import save_house
+    from sim_worker.episode_splits import make_custom_split
 
-    cells: dict[str, list[Episode]] = {c: [] for c in CELLS}
-    for i in range(houses):
-        house = generate_house(f"bench{i}", 500 + i, "test")
-        save_house(house, data_dir / "houses" / SPLIT / f"{house.name}.json")
-        state = generate_house_episodes(house, "test", {c: per_cell for c in CELLS if not c.endswith("hard")})
-        for c in CELLS:
-            cells[c].extend(state.episodes[c][:per_cell])
-    out: list[Episode] = []
-    for c, eps in cells.items():
-        if eps:
-            curvature, difficulty = c.split("_")
-            out.extend(read_episode_file(write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)))
-    return out
+    return make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="bench", first_seed=500)
 
 
 # ------------------------------------------------------------------------------------------------ in-process

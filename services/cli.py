@@ -9,11 +9,27 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli")
+
+
+def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:
+    """`KEY=VALUE` options (agent variant flags): values are JSON when they parse as JSON, else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def register_modules(sub: "argparse._SubParsersAction[argparse.ArgumentParser]", names: Sequence[str]) -> None:

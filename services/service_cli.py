@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from services.agents import AGENTS
+from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, format_table
 from services.settings import CommonSettings
 
@@ -185,16 +186,7 @@ def run_up(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------------------ submit
 def parse_variant(items: Sequence[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--variant {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    return parse_key_values(items, "--variant")
 
 
 def job_body(args: argparse.Namespace) -> dict[str, Any]:

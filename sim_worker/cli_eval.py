@@ -3,29 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from services.agents import AGENTS
+from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES
 from services.settings import CommonSettings
-
-
-def parse_options(pairs: list[str]) -> dict[str, Any]:
-    """`key=value` pairs; values are JSON when they parse as JSON (numbers, booleans), else strings."""
-    options: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--option expects key=value, got {pair!r}")
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
-    return options
 
 
 def add_episode_selection(p: argparse.ArgumentParser) -> None:
@@ -63,7 +49,7 @@ def run_eval(args: argparse.Namespace) -> int:
     settings = settings_from(args)
     episodes = select_episodes(args, settings)
     config = EvalConfig(
-        agent=args.agent, options=parse_options(args.option or []), houses_dir=settings.houses_dir,
+        agent=args.agent, options=parse_key_values(args.option or [], "--option"), houses_dir=settings.houses_dir,
         width=args.width, height=args.height, renderer=args.renderer, seed=args.seed,
     )
     t0 = time.perf_counter()

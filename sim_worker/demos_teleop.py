@@ -33,6 +33,7 @@ from services.nav_types import TURN_STEP_DEG, Action, Pose
 from sim_worker.camera_model import PinholeCamera
 from sim_worker.house.schema import House
 from sim_worker.motion import apply_action, wrap_angle
+from sim_worker.follower import descent_pointers
 from sim_worker.navgrid import NavGrid
 
 TELEOP_VERSION = 1  # bump when the operator's behaviour changes: demos made before are then not resumed into
@@ -426,7 +427,7 @@ class Teleoperator:
             choice = (self._far_point(from_here), "far")
         xy, kind = choice
         fld = comfort_field(self.grid, xy, self._clearance, cfg.comfort_clearance_m)
-        self.target = _Target(xy=(float(xy[0]), float(xy[1])), kind=kind, field=fld, pointers=_descent_pointers(fld),
+        self.target = _Target(xy=(float(xy[0]), float(xy[1])), kind=kind, field=fld, pointers=descent_pointers(fld),
                               best=self._field_at(fld, pose), best_frame=self.state.frame)
         self.state.targets.append((float(xy[0]), float(xy[1]), kind))
 
@@ -564,22 +565,3 @@ def comfort_field(grid: NavGrid, xy: tuple[float, float], clearance: np.ndarray,
     out[inside] = euclid[inside] * 1e-3  # the seed disc: descend straight onto the target
     out[~grid.free] = np.inf
     return out
-
-
-def _descent_pointers(fld: np.ndarray) -> np.ndarray:
-    """For every cell, the flat index of its least 8-neighbour when lower than itself, else -1."""
-    ny, nx = fld.shape
-    padded = np.pad(fld, 1, constant_values=np.inf)
-    best = fld.copy()
-    arg = np.full(fld.shape, -1, dtype=np.int64)
-    ii, jj = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            if di == 0 and dj == 0:
-                continue
-            shifted = padded[1 + di:1 + di + ny, 1 + dj:1 + dj + nx]
-            better = shifted < best
-            best = np.where(better, shifted, best)
-            arg = np.where(better, (ii + di) * nx + (jj + dj), arg)
-    arg[~np.isfinite(fld)] = -1
-    return arg.ravel()

@@ -428,3 +428,33 @@ __all__ = [
     "subset_dir",
     "summarize_existing",
 ]
+
+
+def make_custom_split(
+    data_dir: Path, split: str, *, houses: int, per_cell: int, name_prefix: str, first_seed: int,
+    skip_hard: bool = True,
+) -> list[Episode]:
+    """A small split of freshly generated houses and episodes on disk (tests, benchmarks).
+
+    Writes `<data_dir>/houses/<split>/` and `<data_dir>/episodes/<split>/` in the usual layout and returns
+    the episodes as every reader sees them (read back from the files). `skip_hard` leaves out the hard
+    cells, which small houses often cannot fill.
+    """
+    from sim_worker.house.generator import generate_house
+    from sim_worker.house.schema import save_house
+
+    wanted = [c for c in CELLS if not (skip_hard and c.endswith("hard"))]
+    cells: dict[str, list[Episode]] = {c: [] for c in CELLS}
+    for i in range(houses):
+        house = generate_house(f"{name_prefix}{i}", first_seed + i, "test")
+        save_house(house, Path(data_dir) / "houses" / split / f"{house.name}.json")
+        state = generate_house_episodes(house, "test", {c: per_cell for c in wanted})
+        for c in CELLS:
+            cells[c].extend(state.episodes[c][:per_cell])
+    out: list[Episode] = []
+    for c, eps in cells.items():
+        if eps:
+            curvature, difficulty = c.split("_")
+            path = write_episode_file(Path(data_dir) / "episodes" / split / episode_file_name(curvature, difficulty), eps)
+            out.extend(read_episode_file(path))
+    return out

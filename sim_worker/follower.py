@@ -41,7 +41,7 @@ class ShortestPathFollower:
         self.field = distance_field(grid, self.goal) if field_to_goal is None else field_to_goal
         self._lookahead_cells = max(2, int(round(lookahead_m / grid.cell)))
         self._tolerance = math.radians(TURN_STEP_DEG / 2)
-        self._next = _descent_pointers(self.field)
+        self._next = descent_pointers(self.field)
         self._last: tuple[Pose, Action] | None = None
         self._target_cache: tuple[tuple[float, float, bool], tuple[float, float] | None] | None = None
 
@@ -108,7 +108,7 @@ class ShortestPathFollower:
         return chain[lo]
 
 
-def _descent_pointers(field: np.ndarray) -> np.ndarray:
+def descent_pointers(field: np.ndarray) -> np.ndarray:
     """For every cell, the flat index of its least 8-neighbour if lower than itself, else -1."""
     ny, nx = field.shape
     padded = np.pad(field, 1, constant_values=np.inf)

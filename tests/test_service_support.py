@@ -19,7 +19,7 @@ from typing import Any
 
 import httpx
 
-from services.episodes import Episode, episode_file_name, read_episode_file, write_episode_file
+from services.episodes import Episode
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "svc"
@@ -35,24 +35,9 @@ def free_port() -> int:
 
 def make_data(data_dir: Path, houses: int = 2, per_cell: int = 1) -> list[Episode]:
     """`houses` generated houses and `per_cell` episodes per (curvature, difficulty) cell each, on disk."""
-    from sim_worker.episode_gen import CELLS, generate_house_episodes
-    from sim_worker.house.generator import generate_house
-    from sim_worker.house.schema import save_house
+    from sim_worker.episode_splits import make_custom_split
 
-    cells: dict[str, list[Episode]] = {c: [] for c in CELLS}
-    for i in range(houses):
-        house = generate_house(f"svc{i}", 100 + i, "test")
-        save_house(house, data_dir / "houses" / SPLIT / f"{house.name}.json")
-        state = generate_house_episodes(house, "test", {c: per_cell for c in CELLS if not c.endswith("hard")})
-        for c in CELLS:
-            cells[c].extend(state.episodes[c][:per_cell])
-    out: list[Episode] = []
-    for c, eps in cells.items():
-        if eps:
-            curvature, difficulty = c.split("_")
-            path = write_episode_file(data_dir / "episodes" / SPLIT / episode_file_name(curvature, difficulty), eps)
-            out.extend(read_episode_file(path))  # as every reader sees them (poses via the habitat record)
-    return out
+    return make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="svc", first_seed=100)
 
 
 @dataclass
