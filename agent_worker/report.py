@@ -115,21 +115,29 @@ def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
                   f"SMoG minus untrained ResNet-18: {smog - unt:+.3f} Pearson.", "", f"![figure5]({img})", ""]
     wn = m.get("waynet", {})
     if wn:
-        lines += ["## WayNet (click-point regression)", "",
-                  "| variant | frames | held-out envs | median px error | mean px | mean-click baseline median px |",
-                  "| --- | --- | --- | --- | --- | --- |",
-                  *(f"| {k} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | {v['mean_px']:.1f} | "
-                    f"{v['baseline_mean_click_median_px']:.1f} |" for k, v in wn.items()), "",
+        lines += ["## WayNet (click-point prediction)", "",
+                  "| variant | head | frames | held-out envs | median px error | median x px | mean px | "
+                  "mean-click baseline median px | Det action agrees with the click's |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+                  *(f"| {k} | {v.get('head', 'regression')} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | "
+                    f"{v.get('median_x_px', float('nan')):.1f} | {v['mean_px']:.1f} | "
+                    f"{v['baseline_mean_click_median_px']:.1f} | {v.get('det_agreement', float('nan')):.3f} |"
+                    for k, v in wn.items()), "",
                   "Errors are in pixels of the original demonstration images. Median error after each epoch: "
                   + "; ".join(f"{k}: " + ", ".join(f"{x:.1f}" for x in v.get("median_px_per_epoch", []))
                               for k, v in wn.items()), ""]
     wk = m.get("worker", {})
     if wk:
         lines += ["## Low-level worker (held-out actions)", "",
-                  f"- frames: {wk['frames']} (held-out envs: {wk['held_out']})",
-                  f"- classifier accuracy: {wk['accuracy']:.3f}",
+                  f"- frames: {wk['frames']} (held-out envs: {wk['held_out']}); trained "
+                  f"{wk.get('steps', '?')} steps on the human click (teacher forcing)",
+                  f"- classifier accuracy, human click as waypoint: {wk['accuracy']:.3f}",
                   f"- Det rule on the same clicks: {wk['det_rule_accuracy']:.3f}",
-                  f"- majority class: {wk['majority_accuracy']:.3f}", ""]
+                  f"- majority class: {wk['majority_accuracy']:.3f}"]
+        if "accuracy_waynet_waypoint" in wk:
+            lines += [f"- with WayNet's waypoint ({wk['waynet_variant']}) instead of the click: classifier "
+                      f"{wk['accuracy_waynet_waypoint']:.3f}, Det {wk['det_rule_accuracy_waynet_waypoint']:.3f}"]
+        lines += [""]
     if m.get("losses"):
         lines += ["## Losses", "", "SMoG trains instance-level for its first epoch, then group-level (the loss "
                   "jumps at the switch: it is a classification over the group features).", "",

@@ -7,8 +7,11 @@ Stages, each marked done in ``<out>/_work/state.json`` (epoch loops also checkpo
   features   128-d features of every frame; isomap of the train features; the imitator; Figure-5 evaluation
   mpm        memory proxy map crops along every trajectory (imitator positions, in demonstration order)
   waynet_*   one stage per WayNet variant of the preset
-  worker     the low-level classifier (human actions from depth + human click)
+  worker     the low-level classifier (human actions from depth + the human click, teacher-forced)
   export     fp16 weights, manifest.json, matcher calibration, REPORT.md and plots into ``<out>``
+
+The WayNet, worker and export stages carry a version (``STAGE_VERSION``) in their stage names and checkpoint file
+names: a run started by older code resumes into the current ones, redoing only those stages.
 """
 
 from __future__ import annotations
@@ -33,15 +36,23 @@ from agent_worker.lavn import Frame, FrameCache, FrameRef, Trajectory, read_demo
 from agent_worker.matching import Calibration, Matcher, calibrate
 from agent_worker.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
-from agent_worker.nn.waynet import WayNet, WayNetVariant
+from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WorkerNet, action_to_class
 from services.nav_types import DEPTH_MAX_M
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
+# 2: WayNet bins head over the flattened last feature map (manifest "waynet_head"), worker waypoint in [-1, 1]
+FORMAT_VERSION = 2
 WORK = "_work"
+# stages whose state format changed with FORMAT_VERSION 2; their markers and checkpoints carry the version so that
+# --resume of a run begun by older code redoes exactly these (the earlier stages' state is unchanged)
+STAGE_VERSION = 2
+
+
+def versioned(stage: str) -> str:
+    return f"{stage}_v{STAGE_VERSION}"
 
 
 @dataclass(frozen=True)
@@ -74,12 +85,18 @@ class Preset:
     threads: int = 0
     # epochs of the ablation WayNets (every variant after the first); None = waynet_epochs
     waynet_ablation_epochs: int | None = None
+    waynet_head: str = "bins"  # bins | regression (agent_worker.nn.waynet)
+    waynet_lr: float = 1e-3  # peak of the one-cycle schedule (warm-up then cosine decay)
+    waynet_flip: bool = True  # mirror half of each batch (image, depth, MPM crop, click x)
+    worker_lr: float = 3e-3  # peak of the one-cycle schedule
+    worker_min_steps: int = 4000  # the worker is cheap: at least this many optimiser steps whatever worker_epochs
 
 
 PRESETS: dict[str, Preset] = {
     # CI: seconds per stage on the synthetic fixture
     "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 320, 400, 2, 16, 2, 16, 1e-3, 400, 60,
-                   ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1),
+                   ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1,
+                   worker_min_steps=100),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,
                    ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128,
@@ -186,8 +203,23 @@ class Trainer:
         self.state.done.append(name)
         self.state.save(self.state_path)
 
+    def _drop_superseded(self) -> None:
+        """Forget the markers (and times) of WayNet/worker/export stages done by older code: they are redone."""
+        current = {versioned(f"waynet_{v}") for v in self.p.waynet_variants} | {versioned("worker"), versioned("export")}
+        stale = [n for n in self.state.done if (n.startswith("waynet_") or n.startswith("worker") or
+                                                n.startswith("export")) and n not in current]
+        if not stale:
+            return
+        log.info("redoing stages from an older format: %s", stale)
+        superseded = self.state.metrics.setdefault("superseded_stage_seconds", {})
+        for n in stale:
+            self.state.done.remove(n)
+            superseded[n] = self.state.seconds.pop(n, 0.0)
+        self.state.save(self.state_path)
+
     def run(self) -> Path:
         _seed_all(self.seed)
+        self._drop_superseded()
         self._stage("index", self.stage_index)
         self._stage("clusters", self.stage_clusters)
         self._stage("smog", lambda: self.stage_encoder("smog"))
@@ -195,9 +227,9 @@ class Trainer:
         self._stage("features", self.stage_features)
         self._stage("mpm", self.stage_mpm)
         for v in self.p.waynet_variants:
-            self._stage(f"waynet_{v}", lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
-        self._stage("worker", self.stage_worker)
-        self._stage("export", self.stage_export)
+            self._stage(versioned(f"waynet_{v}"), lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
+        self._stage(versioned("worker"), self.stage_worker)
+        self._stage(versioned("export"), self.stage_export)
         return self.out
 
     # ---- data -------------------------------------------------------------------------------------------
@@ -448,6 +480,18 @@ class Trainer:
             parts.append(m)
         return torch.from_numpy(np.concatenate(parts, axis=1))
 
+    def _new_waynet(self, variant: WayNetVariant) -> WayNet:
+        return WayNet(variant, self.p.width, head=self.p.waynet_head, image_size=self.p.image_size)
+
+    @staticmethod
+    def _flip(x: torch.Tensor, y: torch.Tensor, widths: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mirror the masked samples left-right: every image channel (RGB, depth, MPM crop) and the click x
+        (pixel column c of a W-wide image -> W - 1 - c, i.e. x -> 1 - x - 1/W normalised)."""
+        x = torch.where(mask[:, None, None, None], x.flip(3), x)
+        y = y.clone()
+        y[:, 0] = torch.where(mask, (1 - y[:, 0] - 1 / widths).clamp(0, 1), y[:, 0])
+        return x, y
+
     def stage_waynet(self, variant: WayNetVariant) -> None:
         d = self._data()
         crops = np.load(self.work / "mpm_crops.npy")
@@ -458,29 +502,37 @@ class Trainer:
         if len(train) == 0:
             raise ValueError("no training frames with a click_point: WayNet cannot be trained")
         torch.manual_seed(self.seed)
-        net = WayNet(variant, self.p.width)
-        with torch.no_grad():
-            # start at the mean training click (a strong baseline: clicks gather near the horizon) so that a short
-            # schedule refines it instead of first having to find it
-            mean = torch.from_numpy(clicks[train].mean(axis=0)).clamp(0.02, 0.98)
-            net.backbone.head.bias.copy_(torch.log(mean / (1 - mean)))
-            net.backbone.head.weight.mul_(0.1)
-        opt = torch.optim.AdamW(net.parameters(), lr=self.p.lr, weight_decay=1e-4)
+        net = self._new_waynet(variant)
+        if self.p.waynet_head == "regression":
+            with torch.no_grad():  # start at the mean training click so that a short schedule refines it
+                mean = torch.from_numpy(clicks[train].mean(axis=0)).clamp(0.02, 0.98)
+                net.backbone.head.bias.copy_(torch.log(mean / (1 - mean)))
+                net.backbone.head.weight.mul_(0.1)
+        opt = torch.optim.AdamW(net.parameters(), lr=self.p.waynet_lr, weight_decay=1e-4)
         epochs = self.p.waynet_epochs
         if variant.name != self.p.waynet_variants[0] and self.p.waynet_ablation_epochs is not None:
             epochs = self.p.waynet_ablation_epochs
-        ck = self.work / f"waynet_{variant.name}.ckpt"
+        batches_per_epoch = sum(1 for s in range(0, len(train), self.p.waynet_batch)
+                                if len(train) - s >= 2)  # BatchNorm needs two samples
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.p.waynet_lr, total_steps=max(1, epochs * batches_per_epoch),
+                                                    pct_start=0.15)
+        ck = self.work / f"{versioned('waynet_' + variant.name)}.ckpt"
         start, losses, curve = 0, [], []
         if ck.is_file():
             s = torch.load(ck, weights_only=False)
             net.load_state_dict(s["model"])
             opt.load_state_dict(s["opt"])
+            sched.load_state_dict(s["sched"])
             start, losses, curve = s["epoch"], s["losses"], s.get("val_median_px", [])
         eval_idx = val if len(val) else train
         rng = np.random.default_rng(self.seed + 3)
-        for _ in range(start):
-            rng.permutation(train)
+        flip_gen = torch.Generator().manual_seed(self.seed + 4)
+        for _ in range(start):  # replay the samplers so a resumed run sees the same batches
+            perm = rng.permutation(train)
+            for s0 in range(0, len(perm), self.p.waynet_batch):
+                torch.rand(len(perm[s0 : s0 + self.p.waynet_batch]), generator=flip_gen)
         y_all = torch.from_numpy(clicks)
+        widths = torch.from_numpy(d.cache.image_sizes[:, 0].astype(np.float32))
         for epoch in range(start, epochs):
             self._check_time()
             net.train()
@@ -489,38 +541,58 @@ class Trainer:
             batches = [perm[s : s + self.p.waynet_batch] for s in range(0, len(perm), self.p.waynet_batch)]
             for b in tqdm(batches, desc=f"waynet {variant.name} {epoch + 1}/{epochs}",
                           disable=not self.progress, leave=False):
+                mask = torch.rand(len(b), generator=flip_gen) < 0.5
                 if len(b) < 2:
                     continue  # BatchNorm needs two samples
-                loss = F.smooth_l1_loss(net(self.waynet_input(variant, b, crops, hist)), y_all[b], beta=0.05)
+                x, y = self.waynet_input(variant, b, crops, hist), y_all[b]
+                if self.p.waynet_flip:
+                    x, y = self._flip(x, y, widths[b], mask)
+                loss = net.loss(net.logits(x), y)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                sched.step()
                 total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
             # tracked for the report only: the exported weights are the last epoch's, never picked on val
             curve.append(self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)["median_px"])
-            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses,
-                        "val_median_px": curve}, ck)
-        torch.save(net.state_dict(), self.work / f"waynet_{variant.name}.pt")
+            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "epoch": epoch + 1, "losses": losses, "val_median_px": curve}, ck)
+        torch.save(net.state_dict(), self.work / f"{versioned('waynet_' + variant.name)}.pt")
         ev = self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)
         ev["median_px_per_epoch"] = curve
+        ev["head"] = self.p.waynet_head
         self.state.metrics.setdefault("losses", {})[f"waynet_{variant.name}"] = losses
         self.state.metrics.setdefault("waynet", {})[variant.name] = ev
+
+    @torch.no_grad()
+    def _predict_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray,
+                        hist: np.ndarray) -> np.ndarray:
+        net.eval()
+        if len(idx) == 0:
+            return np.zeros((0, 2), np.float32)
+        return np.concatenate([net(self.waynet_input(variant, idx[s : s + 64], crops, hist)).numpy()
+                               for s in range(0, len(idx), 64)])
 
     @torch.no_grad()
     def _eval_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray,
                      hist: np.ndarray, clicks: np.ndarray, train: np.ndarray) -> dict[str, Any]:
         d = self._data()
-        net.eval()
-        preds = np.concatenate([net(self.waynet_input(variant, idx[s : s + 64], crops, hist)).numpy()
-                                for s in range(0, len(idx), 64)])
+        preds = self._predict_waynet(net, variant, idx, crops, hist)
         sizes = d.cache.image_sizes[idx]
         err = np.linalg.norm((preds - clicks[idx]) * sizes, axis=1)
         mean_click = clicks[train].mean(axis=0)
         base = np.linalg.norm((mean_click[None] - clicks[idx]) * sizes, axis=1)
+        # does the waypoint say the same thing to the Det rule as the human click (turn left/right, forward)?
+        w, h = self.p.image_size
+        agree = np.mean([det_action((preds[j, 0] * w, preds[j, 1] * h), d.cache.depth[k].astype(np.float32), w, h)
+                         == det_action((clicks[k, 0] * w, clicks[k, 1] * h), d.cache.depth[k].astype(np.float32), w, h)
+                         for j, k in enumerate(idx)]) if len(idx) else float("nan")
         return {"frames": len(idx), "held_out": bool(d.is_val.any()), "median_px": float(np.median(err)),
-                "mean_px": float(err.mean()), "baseline_mean_click_median_px": float(np.median(base)),
+                "mean_px": float(err.mean()), "median_x_px": float(np.median(np.abs(preds[:, 0] - clicks[idx, 0])
+                                                                            * sizes[:, 0])),
+                "baseline_mean_click_median_px": float(np.median(base)), "det_agreement": float(agree),
                 "image_size": [float(x) for x in np.median(sizes, axis=0)]}
 
     # ---- worker -----------------------------------------------------------------------------------------
@@ -543,41 +615,61 @@ class Trainer:
             val = train
         torch.manual_seed(self.seed)
         net = WorkerNet(self.p.depth_grid)
-        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
         depth_all = self._worker_inputs(np.arange(len(d.cache)))
         y = torch.from_numpy(labels)
-        wp = torch.from_numpy(clicks)
-        counts = np.bincount(labels[train], minlength=3).astype(np.float32)
-        weight = torch.from_numpy(counts.sum() / np.maximum(counts, 1) / 3)  # balance turns against forward
+        wp = torch.from_numpy(clicks)  # teacher forcing: the human click is the waypoint input
+        # the action is a nearly deterministic function of (click, depth): plain cross-entropy (class weights
+        # trade accuracy for balance), and enough steps for the MLP to learn the rule's sharp thresholds
+        per_epoch = max(1, -(-len(train) // self.p.worker_batch))
+        epochs = max(self.p.worker_epochs, -(-self.p.worker_min_steps // per_epoch))
+        opt = torch.optim.Adam(net.parameters(), lr=self.p.worker_lr)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.p.worker_lr, total_steps=epochs * per_epoch)
         rng = np.random.default_rng(self.seed + 9)
         losses = []
-        for _ in range(self.p.worker_epochs):
+        for _ in range(epochs):
             net.train()
             perm = rng.permutation(train)
             total, n = 0.0, 0
             for s in range(0, len(perm), self.p.worker_batch):
                 b = perm[s : s + self.p.worker_batch]
-                loss = F.cross_entropy(net(depth_all[b], wp[b]), y[b], weight=weight)
+                loss = F.cross_entropy(net(depth_all[b], wp[b]), y[b])
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                sched.step()
                 total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
-        torch.save(net.state_dict(), self.work / "worker.pt")
+        torch.save(net.state_dict(), self.work / f"{versioned('worker')}.pt")
         net.eval()
-        with torch.no_grad():
-            pred = net(depth_all[val], wp[val]).argmax(1).numpy()
         w, h = self.p.image_size
-        det = np.asarray([action_to_class(det_action((clicks[k, 0] * w, clicks[k, 1] * h),
-                                                     d.cache.depth[k].astype(np.float32), w, h)) for k in val])
+
+        def accuracies(points: np.ndarray) -> tuple[float, float]:
+            with torch.no_grad():
+                pred = net(depth_all[val], torch.from_numpy(points.astype(np.float32))).argmax(1).numpy()
+            det = np.asarray([action_to_class(det_action((points[j, 0] * w, points[j, 1] * h),
+                                                         d.cache.depth[k].astype(np.float32), w, h))
+                              for j, k in enumerate(val)])
+            return float((pred == labels[val]).mean()), float((det == labels[val]).mean())
+
+        acc, det_acc = accuracies(clicks[val])
         majority = int(np.bincount(labels[train], minlength=3).argmax())
-        self.state.metrics.setdefault("losses", {})["worker"] = losses
-        self.state.metrics["worker"] = {
-            "frames": len(val), "held_out": bool(d.is_val.any()), "accuracy": float((pred == labels[val]).mean()),
-            "det_rule_accuracy": float((det == labels[val]).mean()),
+        metrics: dict[str, Any] = {
+            "frames": len(val), "held_out": bool(d.is_val.any()), "epochs": epochs, "steps": epochs * per_epoch,
+            "accuracy": acc, "det_rule_accuracy": det_acc,
             "majority_accuracy": float((labels[val] == majority).mean()),
         }
+        # the same, with the waypoint WayNet (the preset's first variant) predicts instead of the human click
+        first = WayNetVariant.from_name(self.p.waynet_variants[0])
+        wn_path = self.work / f"{versioned('waynet_' + first.name)}.pt"
+        if wn_path.is_file():
+            wn = self._new_waynet(first)
+            wn.load_state_dict(torch.load(wn_path))
+            pred_wp = self._predict_waynet(wn, first, val, np.load(self.work / "mpm_crops.npy"), self._history())
+            metrics["waynet_variant"] = first.name
+            metrics["accuracy_waynet_waypoint"], metrics["det_rule_accuracy_waynet_waypoint"] = accuracies(pred_wp)
+        self.state.metrics.setdefault("losses", {})["worker"] = losses
+        self.state.metrics["worker"] = metrics
 
     # ---- export -----------------------------------------------------------------------------------------
     def stage_export(self) -> None:
@@ -591,11 +683,11 @@ class Trainer:
         imitator.load_state_dict(torch.load(self.work / "imitator.pt"))
         torch.save(_fp16_state(imitator), self.out / "imitator.pt")
         for v in p.waynet_variants:
-            net = WayNet(WayNetVariant.from_name(v), p.width)
-            net.load_state_dict(torch.load(self.work / f"waynet_{v}.pt"))
+            net = self._new_waynet(WayNetVariant.from_name(v))
+            net.load_state_dict(torch.load(self.work / f"{versioned('waynet_' + v)}.pt"))
             torch.save(_fp16_state(net), self.out / f"waynet_{v}.pt")
         worker = WorkerNet(p.depth_grid)
-        worker.load_state_dict(torch.load(self.work / "worker.pt"))
+        worker.load_state_dict(torch.load(self.work / f"{versioned('worker')}.pt"))
         torch.save(_fp16_state(worker), self.out / "worker.pt")
         cal = Calibration.load(self.work / "matcher_calibration.json")
         cal.save(self.out / "matcher_calibration.json")
@@ -604,6 +696,8 @@ class Trainer:
             "match_side": p.match_side, "mpm": asdict(p.mpm), "depth_grid": list(p.depth_grid),
             "waynet_variants": list(p.waynet_variants), "imitator_hidden": imitator.net[0].out_features,
             "frame_stride": p.frame_stride, "seed": self.seed,
+            "waynet_head": {"kind": p.waynet_head, "x_bins": X_BINS, "y_bins": Y_BINS},
+            "worker_waypoint": "pm1",
         }
         (self.out / MANIFEST).write_text(json.dumps(manifest, indent=2))
         write_report(self.out, p, self.state)

@@ -4,7 +4,7 @@ import torch
 from agent_worker.isomap import Imitator
 from agent_worker.nn.resnet import ResNet18
 from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
-from agent_worker.nn.waynet import WayNet, WayNetVariant
+from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant, bin_targets, feature_grid
 from agent_worker.nn.worker import WorkerNet
 
 
@@ -57,8 +57,43 @@ def test_contrastive_baseline_loss():
 def test_waynet_variants(name, channels):
     v = WayNetVariant.from_name(name)
     assert v.in_channels == channels and v.name == name
-    out = WayNet(v, width=8).eval()(torch.rand(2, channels, 48, 64))
-    assert out.shape == (2, 2) and bool(((out >= 0) & (out <= 1)).all())
+    for head in ("bins", "regression"):
+        net = WayNet(v, width=8, head=head, image_size=(64, 48)).eval()
+        out = net(torch.rand(2, channels, 48, 64))
+        assert out.shape == (2, 2) and bool(((out >= 0) & (out <= 1)).all())
+        logits = net.logits(torch.rand(2, channels, 48, 64))
+        assert logits.shape == ((2, X_BINS + Y_BINS) if head == "bins" else (2, 2))
+        assert torch.isfinite(net.loss(logits, torch.rand(2, 2)))
+
+
+def test_waynet_bins_decode_and_targets():
+    net = WayNet(WayNetVariant(), width=8, image_size=(64, 48)).eval()
+    assert feature_grid((128, 96)) == (4, 3) and net.grid == (2, 2)
+    xy = torch.tensor([[0.1, 0.55], [0.83, 0.6], [0.999, 0.0]])
+    tx, ty = bin_targets(xy)
+    assert torch.allclose(tx.sum(1), torch.ones(3)) and torch.allclose(ty.sum(1), torch.ones(3))
+    # logits that are the log of the smoothed targets decode back to (about) the click
+    dec = net.decode(torch.cat([tx.log(), ty.log()], 1))
+    assert torch.allclose(dec, xy, atol=1 / Y_BINS)  # within a bin (edges decode to the outer bin centres)
+    # a two-sided distribution (left or right border) decodes to one side, not to the middle
+    two = torch.full((1, X_BINS), -10.0)
+    two[0, 1], two[0, -2] = 2.0, 1.9
+    x = net.decode(torch.cat([two, torch.zeros(1, Y_BINS)], 1))[0, 0]
+    assert x < 0.1
+
+
+def test_waynet_loss_learns_a_click():
+    torch.manual_seed(0)
+    net = WayNet(WayNetVariant("rgbd", False), width=8, image_size=(64, 48))
+    x, y = torch.rand(4, 4, 48, 64), torch.tensor([[0.2, 0.5], [0.8, 0.55], [0.5, 0.6], [0.3, 0.52]])
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss = net.loss(net.logits(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    assert (net(x) - y).abs().max() < 0.1
 
 
 def test_waynet_variant_name_errors():
@@ -71,6 +106,15 @@ def test_waynet_variant_name_errors():
 def test_worker_and_imitator_shapes():
     w = WorkerNet((16, 12))
     assert w(torch.rand(5, 12, 16), torch.rand(5, 2)).shape == (5, 3)
+    # format 2 feeds the waypoint in [-1, 1]; format 1 ("centred") in [-0.5, 0.5]
+    seen = {}
+    for scale in ("pm1", "centred"):
+        net = WorkerNet((16, 12), waypoint_scale=scale)
+        net.waypoint_head[0].register_forward_hook(lambda m, i, o, scale=scale: seen.__setitem__(scale, i[0]))
+        net(torch.rand(1, 12, 16), torch.tensor([[1.0, 0.0]]))
+    assert seen["pm1"].tolist() == [[1.0, -1.0]] and seen["centred"].tolist() == [[0.5, -0.5]]
+    with pytest.raises(ValueError):
+        WorkerNet((16, 12), waypoint_scale="raw")
     assert sum(isinstance(m, torch.nn.Linear) for m in w.trunk) == 4
     assert sum(isinstance(m, torch.nn.PReLU) for m in w.modules()) >= 4
     imi = Imitator(128, 32)

@@ -9,7 +9,7 @@ import torch
 from agent_worker.feudalnav.agent import act_batch, make_agent
 from agent_worker.lavn import read_demonstrations
 from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-from agent_worker.train import TimeBudgetExceeded, Trainer
+from agent_worker.train import TimeBudgetExceeded, Trainer, versioned
 from services.cli import main
 from services.nav_types import Action, Observation
 
@@ -60,7 +60,7 @@ def test_outputs_and_report(trained):
     for section in ("Clusters", "Matcher confidence", "Figure 5", "median px error", "classifier accuracy"):
         assert section in report
     state = json.loads((out / "_work" / "state.json").read_text())
-    assert state["done"][-1] == "export"
+    assert state["done"][-1] == versioned("export")
     assert set(state["metrics"]["figure5"]["models"]) == {"smog", "contrastive", "untrained"}
     assert 0.0 <= state["metrics"]["worker"]["accuracy"] <= 1.0
 
@@ -120,3 +120,57 @@ def test_option_and_checkpoint_errors(trained, tmp_path):
     agent = make_agent(checkpoint=str(out))
     with pytest.raises(RuntimeError, match="before reset"):
         agent.act(_obs(read_demonstrations(trained[0])[0].frames[0]))
+
+
+def test_resume_of_an_older_format_redoes_only_waynet_worker_export(trained, tmp_path):
+    import shutil
+
+    demos, out = trained
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    work = old / "_work"
+    # what format-1 code left: unversioned markers and checkpoints of the WayNet, worker and export stages
+    state = json.loads((work / "state.json").read_text())
+    rename = {versioned("waynet_rgbd_mpm"): "waynet_rgbd_mpm", versioned("worker"): "worker",
+              versioned("export"): "export"}
+    state["done"] = [rename.get(n, n) for n in state["done"]]
+    state["seconds"] = {rename.get(k, k): v for k, v in state["seconds"].items()}
+    (work / "state.json").write_text(json.dumps(state))
+    for f in work.glob(f"*_v{2}.*"):
+        f.rename(work / f.name.replace("_v2.", "."))
+    kept = {f: (work / f).stat().st_mtime_ns for f in ("frames.npz", "clusters.npy", "smog_encoder.pt",
+                                                        "features.npy", "mpm_crops.npy")}
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(old), "--resume",
+                 "--no-progress"]) == 0
+    state = json.loads((work / "state.json").read_text())
+    assert state["done"][:6] == ["index", "clusters", "smog", "contrastive", "features", "mpm"]
+    assert state["done"][6:] == [versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
+    assert set(state["metrics"]["superseded_stage_seconds"]) == {"waynet_rgbd_mpm", "worker", "export"}
+    assert all((work / f).stat().st_mtime_ns == t for f, t in kept.items())  # earlier stages were not redone
+    assert json.loads((old / "manifest.json").read_text())["format_version"] == 2
+    assert "accuracy_waynet_waypoint" in state["metrics"]["worker"]
+    make_agent(checkpoint=str(old))
+
+
+def test_agent_loads_a_format_1_checkpoint(trained, tmp_path):
+    """Weights written before the bins head (format 1: regression WayNet, worker waypoint - 0.5) still load."""
+    import shutil
+
+    from agent_worker.nn.waynet import WayNet, WayNetVariant
+    from agent_worker.nn.worker import WorkerNet
+
+    demos, out = trained
+    old = tmp_path / "fmt1"
+    shutil.copytree(out, old, ignore=shutil.ignore_patterns("_work"))
+    manifest = json.loads((old / "manifest.json").read_text())
+    for key in ("waynet_head", "worker_waypoint"):
+        manifest.pop(key)
+    manifest["format_version"] = 1
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    torch.save(WayNet(WayNetVariant(), manifest["width"], head="regression").state_dict(), old / "waynet_rgbd_mpm.pt")
+    torch.save(WorkerNet(tuple(manifest["depth_grid"])).state_dict(), old / "worker.pt")
+    agent = make_agent(checkpoint=str(old))
+    assert agent.models.waynet.head_kind == "regression" and agent.models.worker.waypoint_scale == "centred"
+    traj = read_demonstrations(demos)[0]
+    agent.reset(_obs(traj.frames[-1]), seed=0)
+    assert act_batch([agent], [_obs(traj.frames[0])])[0] in tuple(Action)

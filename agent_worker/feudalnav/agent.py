@@ -30,7 +30,7 @@ from agent_worker.lavn import rgbd_tensor_array
 from agent_worker.matching import Calibration, Features, Matcher, MatchResult
 from agent_worker.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.smog import Encoder
-from agent_worker.nn.waynet import INPUTS, WayNet, WayNetVariant
+from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
 from services.nav_types import DEPTH_MAX_M, Action, Observation
 
@@ -112,11 +112,16 @@ def load_models(path: Path, variant_name: str, need_worker: bool) -> Models:
     _load_state(enc, path / "encoder.pt")
     imitator = Imitator(128, int(manifest.get("imitator_hidden", 256)))
     _load_state(imitator, path / "imitator.pt")
-    waynet = WayNet(WayNetVariant.from_name(variant_name), width)
+    # format 1 checkpoints (no "waynet_head"/"worker_waypoint"): regression WayNet, worker waypoint - 0.5
+    head = manifest.get("waynet_head", {"kind": "regression"})
+    w_img, h_img = manifest["image_size"]
+    waynet = WayNet(WayNetVariant.from_name(variant_name), width, head=head["kind"], image_size=(int(w_img), int(h_img)),
+                    nx=int(head.get("x_bins", X_BINS)), ny=int(head.get("y_bins", Y_BINS)))
     _load_state(waynet, path / f"waynet_{variant_name}.pt")
     worker = None
     if need_worker:
-        worker = WorkerNet(tuple(manifest["depth_grid"]))  # type: ignore[arg-type]
+        worker = WorkerNet(tuple(manifest["depth_grid"]),  # type: ignore[arg-type]
+                           waypoint_scale=manifest.get("worker_waypoint", "centred"))
         _load_state(worker, path / "worker.pt")
     cal_path = path / "matcher_calibration.json"
     cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
