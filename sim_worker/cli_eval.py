@@ -10,7 +10,7 @@ from typing import Any
 
 from services.agents import AGENTS
 from services.cli import parse_key_values
-from services.metrics import CURVATURES, DIFFICULTIES
+from services.metrics import CURVATURES, DIFFICULTIES, format_table
 from services.settings import CommonSettings
 
 
@@ -64,8 +64,6 @@ def run_eval(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     out = args.out or settings.runs_dir / f"eval_{args.agent}_{args.split}_{args.subset}"
     title = f"agent={args.agent} split={args.split} subset={args.subset} ({len(runs)} episodes, {elapsed:.1f} s)"
-    from services.metrics import format_table
-
     summary = write_results(runs, out, houses_dir=None if args.no_pictures else settings.houses_dir, title=title)
     print(format_table(summary, title))
     print(f"per-episode results: {out / 'results.csv'} and {out / 'results.jsonl'}; pictures: {out / 'trajectories'}")

@@ -34,6 +34,7 @@ from sim_worker.camera_model import PinholeCamera
 from sim_worker.house.schema import House
 from sim_worker.motion import apply_action, wrap_angle
 from sim_worker.follower import descent_pointers
+from sim_worker.geodesic import fmm_seed
 from sim_worker.navgrid import NavGrid
 
 TELEOP_VERSION = 1  # bump when the operator's behaviour changes: demos made before are then not resumed into
@@ -545,19 +546,7 @@ def comfort_field(grid: NavGrid, xy: tuple[float, float], clearance: np.ndarray,
     Like geodesic.distance_field, but the front moves at 0.3 m/s against an obstacle rising to 1 m/s at
     `full_speed_m` clearance, so descending it follows the middle of passages rather than their edges.
     """
-    sx, sy = float(xy[0]), float(xy[1])
-    if not grid.is_free(sx, sy):
-        raise ValueError(f"target {xy} is not on free space of house {grid.house_name!r}")
-    ny, nx = grid.shape
-    xs = grid.origin[0] + (np.arange(nx) + 0.5) * grid.cell
-    ys = grid.origin[1] + (np.arange(ny) + 0.5) * grid.cell
-    euclid = np.hypot(xs[None, :] - sx, ys[:, None] - sy)
-    r0 = 1.5 * grid.cell
-    phi = np.ma.MaskedArray(euclid - r0, mask=~grid.free)
-    if not (phi < 0).any():
-        i, j = grid.world_to_cell(sx, sy)
-        phi = np.ma.MaskedArray(np.ones_like(euclid), mask=~grid.free)
-        phi[i, j] = -1.0
+    euclid, phi, r0 = fmm_seed(grid, xy, "target")
     speed = 0.3 + 0.7 * np.clip((clearance - grid.radius) / max(full_speed_m - grid.radius, 1e-6), 0.0, 1.0)
     t = skfmm.travel_time(phi, np.maximum(speed, 0.05), dx=grid.cell, order=1)
     out = np.asarray(np.ma.filled(np.abs(t).astype(float), np.inf))

@@ -20,6 +20,27 @@ _SEED_RADIUS_CELLS = 1.5
 
 
 
+def fmm_seed(grid: NavGrid, xy: tuple[float, float], what: str = "source") -> tuple[np.ndarray, np.ma.MaskedArray, float]:
+    """The start of a front at a sub-cell point: (Euclidean distance to every cell centre, the masked level
+    set whose zero is the seed circle, the circle's radius). Where no free cell centre lies inside the circle
+    the front starts from the point's own cell, with radius 0."""
+    sx, sy = float(xy[0]), float(xy[1])
+    if not grid.is_free(sx, sy):
+        raise ValueError(f"{what} {xy} is not on free space of house {grid.house_name!r}")
+    ny, nx = grid.shape
+    xs = grid.origin[0] + (np.arange(nx) + 0.5) * grid.cell
+    ys = grid.origin[1] + (np.arange(ny) + 0.5) * grid.cell
+    euclid = np.hypot(xs[None, :] - sx, ys[:, None] - sy)
+    r0 = _SEED_RADIUS_CELLS * grid.cell
+    phi = np.ma.MaskedArray(euclid - r0, mask=~grid.free)
+    if not (phi < 0).any():
+        i, j = grid.world_to_cell(sx, sy)
+        phi = np.ma.MaskedArray(np.ones_like(euclid), mask=~grid.free)
+        phi[i, j] = -1.0
+        r0 = 0.0
+    return euclid, phi, r0
+
+
 def distance_field(
     grid: NavGrid, source_xy: tuple[float, float], max_distance: float | None = None
 ) -> np.ndarray:
@@ -28,20 +49,7 @@ def distance_field(
     With `max_distance` the front stops there (FMM's narrow band): cells farther away hold +inf, and the
     values below it are the same as without the limit, since FMM fixes values in increasing order.
     """
-    sx, sy = float(source_xy[0]), float(source_xy[1])
-    if not grid.is_free(sx, sy):
-        raise ValueError(f"source {source_xy} is not on free space of house {grid.house_name!r}")
-    ny, nx = grid.shape
-    xs = grid.origin[0] + (np.arange(nx) + 0.5) * grid.cell
-    ys = grid.origin[1] + (np.arange(ny) + 0.5) * grid.cell
-    euclid = np.hypot(xs[None, :] - sx, ys[:, None] - sy)
-    r0 = _SEED_RADIUS_CELLS * grid.cell
-    phi = np.ma.MaskedArray(euclid - r0, mask=~grid.free)
-    if not (phi < 0).any():  # the seed circle holds no free cell centre: start from the source's own cell
-        i, j = grid.world_to_cell(sx, sy)
-        phi = np.ma.MaskedArray(np.ones_like(euclid), mask=~grid.free)
-        phi[i, j] = -1.0
-        r0 = 0.0
+    euclid, phi, r0 = fmm_seed(grid, source_xy, "source")
     narrow = 0.0 if max_distance is None else max(float(max_distance) - r0, grid.cell)
     d = skfmm.distance(phi, dx=grid.cell, order=2, narrow=narrow)
     out = np.asarray(np.ma.filled(d.astype(float), np.inf)) + r0
