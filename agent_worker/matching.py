@@ -150,6 +150,81 @@ def _yaw_diff_deg(a: float, b: float) -> float:
     return abs(math.degrees(d))
 
 
+@dataclass(frozen=True)
+class CalibrationPairs:
+    """Matched frame pairs with their ground truth, sampled once and fitted for any notion of "same place"."""
+
+    n_inliers: np.ndarray  # (P,) int
+    inlier_ratio: np.ndarray  # (P,) float
+    dist_m: np.ndarray  # (P,) true distance between the two views
+    yaw_diff_deg: np.ndarray  # (P,) absolute heading difference
+
+
+def sample_calibration_pairs(
+    features: Sequence[Features],
+    locations: np.ndarray,
+    yaws: np.ndarray,
+    groups: Sequence[int],
+    matcher: Matcher,
+    *,
+    n_pairs: int = 2000,
+    seed: int = 0,
+) -> CalibrationPairs:
+    """Pairs are sampled half near in time (where positives are) and half uniformly, within a group (a trajectory
+    or environment: locations of different houses are not comparable)."""
+    rng = np.random.default_rng(seed)
+    groups_arr = np.asarray(groups)
+    by_group: dict[int, np.ndarray] = {g: np.flatnonzero(groups_arr == g) for g in np.unique(groups_arr)}
+    usable = [g for g, idx in by_group.items() if len(idx) >= 2]
+    if not usable:
+        raise ValueError("calibrate needs at least one group with two frames")
+    rows = []
+    for k in range(n_pairs):
+        idx = by_group[usable[int(rng.integers(len(usable)))]]
+        i = int(rng.integers(len(idx)))
+        if k % 2 == 0:
+            j = int(np.clip(i + rng.integers(-12, 13), 0, len(idx) - 1))
+        else:
+            j = int(rng.integers(len(idx)))
+        if i == j:
+            continue
+        a, b = int(idx[i]), int(idx[j])
+        m = matcher.match_features(features[a], features[b])
+        rows.append((m.n_inliers, m.inlier_ratio, float(np.linalg.norm(locations[a] - locations[b])),
+                     _yaw_diff_deg(float(yaws[a]), float(yaws[b]))))
+    arr = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    return CalibrationPairs(arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 2], arr[:, 3])
+
+
+def fit_calibration(pairs: CalibrationPairs, *, radius_m: float = 1.0, max_yaw_deg: float = 45.0) -> CalibrationReport:
+    """Fit the logistic weights so that confidence ~ P(views within radius_m and max_yaw_deg of each other)."""
+    from sklearn.linear_model import LogisticRegression
+
+    ok = pairs.n_inliers >= MIN_INLIERS
+    x = np.stack([np.where(ok, np.log1p(pairs.n_inliers), 0.0), np.where(ok, pairs.inlier_ratio, 0.0)], axis=1)
+    y = ((pairs.dist_m <= radius_m) & (pairs.yaw_diff_deg <= max_yaw_deg)).astype(int)
+    if len(y) == 0 or y.min() == y.max():
+        kind = "no" if len(y) == 0 else ("all positive" if y[0] else "all negative")
+        raise ValueError(f"calibration pairs: {kind} pairs within {radius_m} m / {max_yaw_deg} deg: need both kinds")
+    lr = LogisticRegression(C=10.0).fit(x, y)
+    if lr.coef_[0, 0] <= 0 or lr.coef_[0, 1] < 0:
+        # confidence must grow with evidence; anything else means the labels do not follow the matches
+        raise ValueError(f"degenerate calibration fit (weights {lr.coef_[0].tolist()}): keeping the defaults")
+    cal = Calibration(float(lr.intercept_[0]), float(lr.coef_[0, 0]), float(lr.coef_[0, 1]),
+                      radius_m, max_yaw_deg, len(y))
+    conf = np.asarray([cal.confidence(int(n), float(r)) for n, r in zip(pairs.n_inliers, pairs.inlier_ratio)])
+    table = []
+    edges = [0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, float("inf")]
+    lo = 0.0
+    for hi in edges:
+        sel = (pairs.dist_m > lo) & (pairs.dist_m <= hi) if lo > 0 else (pairs.dist_m <= hi)
+        if sel.any():
+            table.append({"dist_lo": lo, "dist_hi": hi, "pairs": int(sel.sum()),
+                          "mean_conf": float(conf[sel].mean()), "frac_ge_0.7": float((conf[sel] >= 0.7).mean())})
+        lo = hi
+    return CalibrationReport(cal, table, float(y.mean()))
+
+
 def calibrate(
     features: Sequence[Features],
     locations: np.ndarray,
@@ -162,56 +237,6 @@ def calibrate(
     max_yaw_deg: float = 45.0,
     seed: int = 0,
 ) -> CalibrationReport:
-    """Fit the logistic weights so that confidence ~ P(same place) on pairs from the same trajectory group.
-
-    Pairs are sampled half near in time (where positives are) and half uniformly, within a group (a trajectory
-    or environment: locations of different houses are not comparable).
-    """
-    from sklearn.linear_model import LogisticRegression
-
-    rng = np.random.default_rng(seed)
-    groups_arr = np.asarray(groups)
-    by_group: dict[int, np.ndarray] = {g: np.flatnonzero(groups_arr == g) for g in np.unique(groups_arr)}
-    usable = [g for g, idx in by_group.items() if len(idx) >= 2]
-    if not usable:
-        raise ValueError("calibrate needs at least one group with two frames")
-    xs, ys, dists, raw = [], [], [], []
-    for k in range(n_pairs):
-        idx = by_group[usable[int(rng.integers(len(usable)))]]
-        i = int(rng.integers(len(idx)))
-        if k % 2 == 0:
-            j = int(np.clip(i + rng.integers(-12, 13), 0, len(idx) - 1))
-        else:
-            j = int(rng.integers(len(idx)))
-        if i == j:
-            continue
-        a, b = int(idx[i]), int(idx[j])
-        m = matcher.match_features(features[a], features[b])
-        d = float(np.linalg.norm(locations[a] - locations[b]))
-        same = d <= radius_m and _yaw_diff_deg(float(yaws[a]), float(yaws[b])) <= max_yaw_deg
-        xs.append([math.log1p(m.n_inliers) if m.n_inliers >= MIN_INLIERS else 0.0,
-                   m.inlier_ratio if m.n_inliers >= MIN_INLIERS else 0.0])
-        ys.append(int(same))
-        dists.append(d)
-        raw.append((m.n_inliers, m.inlier_ratio))
-    x, y = np.asarray(xs), np.asarray(ys)
-    if y.min() == y.max():
-        raise ValueError(f"calibration pairs are all {'positive' if y[0] else 'negative'}: need both kinds")
-    lr = LogisticRegression(C=10.0).fit(x, y)
-    if lr.coef_[0, 0] <= 0 or lr.coef_[0, 1] < 0:
-        # confidence must grow with evidence; anything else means the labels do not follow the matches
-        raise ValueError(f"degenerate calibration fit (weights {lr.coef_[0].tolist()}): keeping the defaults")
-    cal = Calibration(float(lr.intercept_[0]), float(lr.coef_[0, 0]), float(lr.coef_[0, 1]),
-                      radius_m, max_yaw_deg, len(y))
-    conf = np.asarray([cal.confidence(n, r) for n, r in raw])
-    dist_arr = np.asarray(dists)
-    table = []
-    edges = [0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, float("inf")]
-    lo = 0.0
-    for hi in edges:
-        sel = (dist_arr > lo) & (dist_arr <= hi) if lo > 0 else (dist_arr <= hi)
-        if sel.any():
-            table.append({"dist_lo": lo, "dist_hi": hi, "pairs": int(sel.sum()),
-                          "mean_conf": float(conf[sel].mean()), "frac_ge_0.7": float((conf[sel] >= 0.7).mean())})
-        lo = hi
-    return CalibrationReport(cal, table, float(y.mean()))
+    """sample_calibration_pairs then fit_calibration: confidence ~ P(same place) on pairs from the same group."""
+    pairs = sample_calibration_pairs(features, locations, yaws, groups, matcher, n_pairs=n_pairs, seed=seed)
+    return fit_calibration(pairs, radius_m=radius_m, max_yaw_deg=max_yaw_deg)

@@ -29,11 +29,18 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent_worker.clusters import ALPHA_C, build_clusters
+from agent_worker.clusters import (
+    ALPHA_C,
+    CLUSTER_MAX_YAW_DEG,
+    CLUSTER_RADIUS_M,
+    CLUSTER_SHORTLIST,
+    build_clusters,
+    thumbnail_descriptor,
+)
 from agent_worker.det import det_action
 from agent_worker.isomap import Imitator, isomap_embed, train_imitator
 from agent_worker.lavn import Frame, FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
-from agent_worker.matching import Calibration, Matcher, calibrate
+from agent_worker.matching import Calibration, Matcher, fit_calibration, sample_calibration_pairs
 from agent_worker.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
 from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant
@@ -261,27 +268,41 @@ class Trainer:
     def stage_clusters(self) -> None:
         d = self._data()
         matcher = Matcher(max_side=self.p.match_side)
-        feats = [matcher.features(d.frame(k).load_rgb())
-                 for k in tqdm(range(len(d.cache)), desc="keypoints", disable=not self.progress, leave=False)]
-        locs = np.asarray([d.frame(k).location for k in range(len(d.cache))])
-        yaws = np.asarray([d.frame(k).yaw for k in range(len(d.cache))])
-        traj_ids = [d.cache.refs[k].traj for k in range(len(d.cache))]
         train = np.flatnonzero(~d.is_val)
+        feats, thumbs = [], []
+        for k in tqdm(train, desc="keypoints", disable=not self.progress, leave=False):
+            rgb = d.frame(int(k)).load_rgb()
+            feats.append(matcher.features(rgb))
+            thumbs.append(thumbnail_descriptor(rgb))
+        locs = np.asarray([d.frame(int(k)).location for k in train])
+        yaws = np.asarray([d.frame(int(k)).yaw for k in train])
+        traj_ids = [d.cache.refs[int(k)].traj for k in train]
+        # one sample of matched pairs, two fits: the 1 m / 45 deg confidence of goal matching and stopping
+        # (alpha_k, alpha_m), and the looser one whose alpha_c gives clusters of the paper's size
+        cal, cluster_cal, table, cluster_table = Calibration(), Calibration(), [], []
         try:
-            rep = calibrate([feats[k] for k in train], locs[train], yaws[train], [traj_ids[k] for k in train],
-                            matcher, n_pairs=self.p.calib_pairs, seed=self.seed)
-            cal, table = rep.calibration, rep.table
+            pairs = sample_calibration_pairs(feats, locs, yaws, traj_ids, matcher, n_pairs=self.p.calib_pairs,
+                                             seed=self.seed)
+            rep = fit_calibration(pairs)
+            crep = fit_calibration(pairs, radius_m=CLUSTER_RADIUS_M, max_yaw_deg=CLUSTER_MAX_YAW_DEG)
+            cal, table, cluster_cal, cluster_table = rep.calibration, rep.table, crep.calibration, crep.table
         except ValueError as err:  # too little data to fit: keep the documented defaults
             log.warning("matcher calibration skipped: %s", err)
-            cal, table = Calibration(), []
         cal.save(self.work / "matcher_calibration.json")
-        matcher = Matcher(cal, max_side=self.p.match_side)
+        cluster_cal.save(self.work / "cluster_calibration.json")
+        cmatcher = Matcher(cluster_cal, max_side=self.p.match_side)
         with tqdm(total=len(train), desc="clusters", disable=not self.progress, leave=False) as bar:
-            res = build_clusters([feats[k] for k in train], [d.env(k) for k in train],
-                                 [d.traj_name(k) for k in train], matcher, alpha_c=ALPHA_C, progress=bar.update)
+            res = build_clusters(feats, [d.env(int(k)) for k in train], [d.traj_name(int(k)) for k in train],
+                                 cmatcher, alpha_c=ALPHA_C, descriptors=np.stack(thumbs),
+                                 shortlist=CLUSTER_SHORTLIST, progress=bar.update)
         np.save(self.work / "clusters.npy", res.labels)
-        self.state.metrics["matcher"] = {"calibration": asdict(cal), "distance_table": table}
-        self.state.metrics["clusters"] = {**res.summary(), "per_trajectory": res.per_trajectory}
+        self.state.metrics["matcher"] = {"calibration": asdict(cal), "distance_table": table,
+                                         "cluster_calibration": asdict(cluster_cal),
+                                         "cluster_distance_table": cluster_table}
+        sizes = np.bincount(res.labels)
+        self.state.metrics["clusters"] = {**res.summary(), "per_trajectory": res.per_trajectory,
+                                          "alpha_c": ALPHA_C, "shortlist": CLUSTER_SHORTLIST,
+                                          "frames_in_multi_member_clusters": float((sizes[res.labels] >= 2).mean())}
 
     # ---- encoders ---------------------------------------------------------------------------------------
     def _pairs(self, labels: np.ndarray, rng: np.random.Generator, batch: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from agent_worker.clusters import build_clusters
+from agent_worker.clusters import build_clusters, thumbnail_descriptor
 from agent_worker.lavn import read_demonstrations
-from agent_worker.matching import Calibration, Matcher, calibrate
+from agent_worker.matching import Calibration, CalibrationPairs, Matcher, calibrate, fit_calibration
 from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
 
 
@@ -81,3 +81,48 @@ def test_cluster_threshold_extremes(demos):
     envs, names = [t.env_name] * len(feats), [t.name] * len(feats)
     assert build_clusters(feats, envs, names, m, alpha_c=1.01).n_clusters == len(feats)
     assert build_clusters(feats, envs, names, m, alpha_c=0.0).n_clusters == 1
+
+
+class CountingMatcher(Matcher):
+    calls = 0
+
+    def match_features(self, fa, fb):
+        CountingMatcher.calls += 1
+        return super().match_features(fa, fb)
+
+
+def test_shortlist_bounds_matches_per_frame(demos):
+    m = CountingMatcher(max_side=160)
+    frames = [(t, f) for t in demos for f in t.frames]
+    imgs = [f.load_rgb() for _, f in frames]
+    feats = [m.features(x) for x in imgs]
+    desc = np.stack([thumbnail_descriptor(x) for x in imgs])
+    assert np.allclose(np.linalg.norm(desc, axis=1), 1.0)
+    envs, names = [t.env_name for t, _ in frames], [t.name for t, _ in frames]
+    CountingMatcher.calls = 0
+    # alpha_c above 1: every frame fails and becomes a centre, the worst case for the bank search
+    res = build_clusters(feats, envs, names, m, alpha_c=1.01, descriptors=desc, shortlist=2)
+    assert res.n_clusters == len(frames)
+    assert CountingMatcher.calls <= 3 * len(frames)  # the previous frame's centre + 2 shortlisted
+    CountingMatcher.calls = 0
+    build_clusters(feats, envs, names, m, alpha_c=1.01)
+    assert CountingMatcher.calls > 3 * len(frames)  # without descriptors the whole bank is searched
+    with pytest.raises(ValueError, match="descriptors"):
+        build_clusters(feats, envs, names, m, descriptors=desc[:3])
+    with pytest.raises(ValueError, match="shortlist"):
+        build_clusters(feats, envs, names, m, descriptors=desc, shortlist=0)
+
+
+def test_fit_calibration_radius_changes_the_question():
+    rng = np.random.default_rng(0)
+    dist = rng.uniform(0, 6, 2000)
+    ratio = np.clip(0.9 - 0.15 * dist + rng.normal(0, 0.05, dist.size), 0, 1)  # evidence fades with distance
+    inliers = (10 + 90 * ratio + rng.normal(0, 5, dist.size)).round().clip(0).astype(int)
+    pairs = CalibrationPairs(inliers, ratio, dist, np.zeros(dist.size))
+    tight = fit_calibration(pairs, radius_m=1.0).calibration
+    loose = fit_calibration(pairs, radius_m=3.0).calibration
+    assert tight.radius_m == 1.0 and loose.radius_m == 3.0 and tight.n_pairs == 2000
+    # the same match is more likely to be "within 3 m" than "within 1 m"
+    assert loose.confidence(60, 0.5) > tight.confidence(60, 0.5)
+    with pytest.raises(ValueError, match="within 100.0 m"):
+        fit_calibration(pairs, radius_m=100.0)
