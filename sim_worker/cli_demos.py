@@ -31,8 +31,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--total-frames", type=int, default=None,
                    help="total frames to spread over the trajectories (default: the preset's; 0 = all at the cap)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=None, help="image width (default: the renderer's default)")
-    p.add_argument("--height", type=int, default=None, help="image height (default: the renderer's default)")
+    p.add_argument("--width", type=int, default=None, help="image width (default 160, sim_worker.demos.DEMO_RESOLUTION)")
+    p.add_argument("--height", type=int, default=None, help="image height (default 120, sim_worker.demos.DEMO_RESOLUTION)")
     p.add_argument("--max-seconds", type=float, default=None,
                    help="stop after this long; unfinished trajectories are made by the next run")
     p.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (default 2)")
@@ -60,8 +60,7 @@ def _train_houses(houses_dir: Path) -> list[Any]:
 
 
 def run_demos_cli(args: argparse.Namespace) -> int:
-    from sim_worker.demos import PRESETS, DemoConfig, plan_trajectories, run_demos
-    from sim_worker.render import DEFAULT_RESOLUTION
+    from sim_worker.demos import DEMO_RESOLUTION, PRESETS, DemoConfig, plan_trajectories, run_demos
 
     if args.split != "train":
         raise ValueError(f"--split {args.split!r}: demonstrations are made only in the train houses "
@@ -80,8 +79,8 @@ def run_demos_cli(args: argparse.Namespace) -> int:
             raise ValueError(f"{name} must be >= 1, got {v}")
     if args.max_seconds is not None and args.max_seconds <= 0:
         raise ValueError(f"--max-seconds must be > 0, got {args.max_seconds}")
-    width = args.width or DEFAULT_RESOLUTION[0]
-    height = args.height or DEFAULT_RESOLUTION[1]
+    width = args.width or DEMO_RESOLUTION[0]
+    height = args.height or DEMO_RESOLUTION[1]
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     houses = _train_houses(settings.houses_dir)
     specs = plan_trajectories([h.name for h in houses], n, cap, total, seed=args.seed)

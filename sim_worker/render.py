@@ -14,15 +14,14 @@ DEPTH_MAX_M. The far plane lies beyond that clip so that far walls still show in
 TinyRenderer (CPU, deterministic: the same house and pose give the same bits) is the default. EGL is
 optional: its plugin calls exit() when it cannot start, so `probe_egl()` tries it in a subprocess first.
 
-DEFAULT_RESOLUTION is 160x120. bench/bench_render.py (motion step + render, one pinned core, 3 test houses x
-40 free-floor poses, figures and machine in bench/results/render.json) measured, as thread CPU time per step
-on this project's shared 2-vCPU Xeon VM at load 6-8 (wall-clock was 1.5-2.5x higher from the contention):
-TinyRenderer 128x96 6.1 ms, 160x120 9.7 ms, 320x240 36.8 ms, 640x480 148.7 ms; EGL on Mesa llvmpipe
-21 / 26 / 42 ms at 160x120 / 320x240 / 640x480 (EGL only pays off from 320x240 up). 160x120 is the
-largest size near the 8 ms target (REFERENCE.md measured 5.9 ms at 160x120 for 71 textured boxes on an idle
-core; 320x240 is 4x the cost), it is what the matchers and agent networks of this project are sized for,
-and the goal image and README pictures can still be rendered at up to 640x480. On the loaded machine it
-measured above the target; 128x96 is the fallback that meets it there.
+DEFAULT_RESOLUTION is 128x96, the size every FeudalNav network of this project consumes (agent_worker's `full`
+preset), so the default renders no pixel the agent throws away. bench/bench_render.py (motion step + render,
+one pinned core, 3 test houses x 40 free-floor poses; figures and machine in bench/results/render.json) is the
+measurement behind it: TinyRenderer costs about 0.6 us per pixel here (floor, walls and ceiling fill every
+pixel, and the cost is per pixel scanned), so 160x120 (~1.56x the pixels) misses the 8 ms target on this
+project's 2-vCPU Xeon and 128x96 meets it; see the README's "Measured" table for the current figures. Any size
+up to 640x480 can be asked for (goal images and README pictures included); demonstrations are recorded at
+160x120 (sim_worker.demos.DEMO_RESOLUTION).
 """
 
 from __future__ import annotations
@@ -50,7 +49,7 @@ CAMERA_HEIGHT_M = 1.25
 HFOV_DEG = 120.0
 NEAR_M = 0.05
 FAR_M = 30.0  # RGB keeps far geometry; depth is clipped at DEPTH_MAX_M
-DEFAULT_RESOLUTION = (160, 120)  # (width, height); see the module docstring for the measurement
+DEFAULT_RESOLUTION = (128, 96)  # (width, height); see the module docstring for the measurement
 MAX_RESOLUTION = (640, 480)
 RENDERERS = ("tiny", "egl")
 DECAL_KINDS = ("picture", "books")
