@@ -106,27 +106,22 @@ def in_process(data_dir: Path, episodes: list[Episode], width: int | None, heigh
 def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, n: int = 300) -> dict[str, Any]:
     from sim_worker.env import EnvCache
 
+    sim = n / _sim_stage_loop((str(data_dir / "houses"), episodes[0], width, height, n))
     cache = EnvCache(data_dir / "houses", width, height)
     try:
         env = cache.env(episodes[0].scene_id)
         env.reset(episodes[0].start)
-        rng = np.random.default_rng(0)
         obs = env.observe()
-        t0 = time.perf_counter()
-        for _ in range(n):
-            obs = env.observe()
-            env.step(Action(int(rng.integers(1, 4))))
-        sim = n / (time.perf_counter() - t0)
-        agent = make_agent("random", {})
-        agent.reset(obs, seed=0)
-        t0 = time.perf_counter()
-        for _ in range(n * 10):
-            agent.act(obs)
-        act_s = (time.perf_counter() - t0) / (n * 10)
-        return {"sim_steps_per_s": sim, "agent_steps_per_s": 1.0 / act_s, "agent_act_ms": 1000 * act_s,
-                "resolution": [obs.width, obs.height], "obs_bytes": obs.rgb.nbytes + obs.depth.nbytes}
     finally:
         cache.close()
+    agent = make_agent("random", {})
+    agent.reset(obs, seed=0)
+    t0 = time.perf_counter()
+    for _ in range(n * 10):
+        agent.act(obs)
+    act_s = (time.perf_counter() - t0) / (n * 10)
+    return {"sim_steps_per_s": sim, "agent_steps_per_s": 1.0 / act_s, "agent_act_ms": 1000 * act_s,
+            "resolution": [obs.width, obs.height], "obs_bytes": obs.rgb.nbytes + obs.depth.nbytes}
 
 
 # ------------------------------------------------------------------------------------------------ processes
@@ -217,27 +212,68 @@ stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with zenoh.open(bus.client_config(settings.connect)) as session:
     token = bus.declare_worker_token(session, "agent", settings.worker_id)
-    serve(session, settings, stop, AgentServer(factory=lambda name, options: BusyRandom(float(sys.argv[3]))))
+    serve(session, settings, stop, AgentServer(factory=lambda name, options: BusyRandom(float(sys.argv[3]), sys.argv[5])))
 """
 
 
 class BusyRandom(ObservingRandom):
-    """The random agent looking at images, plus `compute_ms` of CPU work per step: an agent with a network."""
+    """The random agent looking at images, plus `compute_ms` of CPU work per step: an agent with a network.
 
-    def __init__(self, compute_ms: float) -> None:
+    kind "python": a pure-Python loop, which holds the GIL throughout (the worst case for a Python server);
+    kind "native": float32 matrix products in NumPy, which release the GIL while they run, as torch's kernels do.
+    """
+
+    def __init__(self, compute_ms: float, kind: str = "native") -> None:
         super().__init__()
-        self.compute_s = compute_ms / 1000.0
+        if kind not in ("python", "native"):
+            raise ValueError(f"compute kind must be python or native, got {kind!r}")
+        self.compute_s, self.kind = compute_ms / 1000.0, kind
+        self._a = np.random.default_rng(0).standard_normal((96, 96)).astype(np.float32)
 
     def act(self, observation: Any) -> Action:
         end = time.perf_counter() + self.compute_s
         acc = 0.0
         while time.perf_counter() < end:
-            acc += float(observation.depth[0, 0]) if observation is not None else 0.0
+            if self.kind == "native":
+                acc += float((self._a @ self._a @ self._a)[0, 0])
+            else:
+                acc += float(observation.depth[0, 0]) if observation is not None else 0.0
         return self.inner.act(observation)
 
 
+def _sim_stage_loop(args: tuple[str, Episode, int | None, int | None, int]) -> float:
+    """One process's render + step loop (the sim stage alone); returns its wall seconds."""
+    houses, episode, width, height, n = args
+    from sim_worker.env import EnvCache
+
+    cache = EnvCache(Path(houses), width, height)
+    try:
+        env = cache.env(episode.scene_id)
+        env.reset(episode.start)
+        rng = np.random.default_rng(0)
+        env.observe()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            env.observe()
+            env.step(Action(int(rng.integers(1, 4))))
+        return time.perf_counter() - t0
+    finally:
+        cache.close()
+
+
+def sim_stage_parallel(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, processes: int,
+                       n: int = 300) -> float:
+    """Steps/s of `processes` sim-stage loops at once (spawned processes, each on its own house client)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        walls = pool.map(_sim_stage_loop, [(str(data_dir / "houses"), episodes[0], width, height, n)] * processes)
+    return processes * n / max(walls)
+
+
 def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
-                width: int | None, height: int | None, max_steps: int, images: bool = True, compute_ms: float = 0.0) -> dict[str, Any]:
+                width: int | None, height: int | None, max_steps: int, images: bool = True, compute_ms: float = 0.0,
+                processes: int = 1, compute_kind: str = "native") -> dict[str, Any]:
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -256,17 +292,17 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
                 raise RuntimeError("api did not start")
             time.sleep(0.2)
         for i in range(agents):
-            argv = ([sys.executable, "-c", BUSY_AGENT_WORKER, ep, f"a{i}", str(compute_ms), str(Path(__file__).resolve().parent)]
+            argv = ([sys.executable, "-c", BUSY_AGENT_WORKER, ep, f"a{i}", str(compute_ms), str(Path(__file__).resolve().parent), compute_kind]
                     if compute_ms > 0 else cli("agent-worker", "--connect", ep, "--id", f"a{i}"))
             procs.append(spawn(argv, logs / f"agent{i}-{sims}x{concurrency}.log", env))
         for i in range(sims):
             procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency),
-                                   *(["--always-render"] if images else [])),
-                               logs / f"sim{i}-{sims}x{concurrency}.log", env))
+                                   "--processes", str(processes), *(["--always-render"] if images else [])),
+                               logs / f"sim{i}-{sims}x{concurrency}p{processes}.log", env))
         headers = {"Authorization": f"Bearer {TOKEN}"}
         with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
             deadline = time.monotonic() + 60
-            while sum(1 for w in c.get("/workers").json() if w["alive"]) < sims + agents:  # workers up (houses load lazily)
+            while sum(1 for w in c.get("/workers").json() if w["alive"]) < sims * processes + agents:  # workers up (houses load lazily)
                 if time.monotonic() > deadline:
                     raise RuntimeError("workers did not come up")
                 time.sleep(0.2)
@@ -286,7 +322,8 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
             steps = 0
             for r in rows:
                 steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
-        return {"sim_workers": sims, "concurrency": concurrency, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms, "state": state["state"],
+        return {"sim_workers": sims, "concurrency": concurrency, "processes": processes, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms,
+                "compute_kind": compute_kind if compute_ms > 0 else None, "state": state["state"],
                 "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
     finally:
         stop(procs)
@@ -298,6 +335,7 @@ def main() -> int:
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
     ap.add_argument("--agent-compute-ms", type=float, default=15.0, help="CPU time per step of the pipelining agent")
+    ap.add_argument("--processes", type=int, default=2, help="runner processes of the multi-process sim worker runs")
     ap.add_argument("--repeats", type=int, default=2, help="turns of each measurement; the best counts")
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
@@ -313,53 +351,70 @@ def main() -> int:
         print(f"{len(episodes)} episodes, max {args.max_steps} steps, agent random", flush=True)
         # The machine may be shared: the stages, the in-process loop and the service are measured in turns,
         # `--repeats` times, and each figure is the best of its turns (the run least disturbed by others).
-        stage_runs, seq_runs, runs = [], [], []
+        P = args.processes
+        stage_runs, par_runs, seq_runs, runs = [], [], [], []
         costs: list[dict[str, Any]] = []
         for rep in range(args.repeats):
             stage_runs.append(stage_rates(data_dir, episodes, args.width, args.height))
+            par_runs.append(sim_stage_parallel(data_dir, episodes, args.width, args.height, P))
             seq_runs.append(in_process(data_dir, episodes, args.width, args.height, args.max_steps))
             runs.append(service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps))
-            print(f"turn {rep + 1}: sim stage {stage_runs[-1]['sim_steps_per_s']:.0f}, in-process {seq_runs[-1]['steps_per_s']:.0f}, "
-                  f"service 1x2 {runs[-1]['steps_per_s']:.0f} steps/s", flush=True)
+            runs.append(service_run(data_dir, env, logs, 1, 1, 1, args.width, args.height, args.max_steps, processes=P))
+            print(f"turn {rep + 1}: sim stage {stage_runs[-1]['sim_steps_per_s']:.0f} (x{P} processes {par_runs[-1]:.0f}), "
+                  f"in-process {seq_runs[-1]['steps_per_s']:.0f}, service 1x2 {runs[-2]['steps_per_s']:.0f}, "
+                  f"1x1 x{P} processes {runs[-1]['steps_per_s']:.0f} steps/s", flush=True)
         stages = max(stage_runs, key=lambda r: r["sim_steps_per_s"])
+        sim_parallel = max(par_runs)
         sequential = max(seq_runs, key=lambda r: r["steps_per_s"])
         for _ in range(args.repeats):
             costs.append(bus_cost([tuple(stages["resolution"]), (640, 480)], env, logs))
         costs = [min((c[i] for c in costs), key=lambda x: x["bus_cost_median_ms"]) for i in range(len(costs[0]))]
-        for sims, k in ((1, 1), (1, 4), (2, 2)):
-            r = service_run(data_dir, env, logs, sims, k, 1, args.width, args.height, args.max_steps)
+        for sims, k, procs in ((1, 1, 1), (1, 4, 1), (2, 2, 1), (1, 2, P)):
+            r = service_run(data_dir, env, logs, sims, k, 1, args.width, args.height, args.max_steps, processes=procs)
             runs.append(r)
-            print(f"service {sims} sim x {k}: {r['steps_per_s']:.0f} steps/s ({r['state']})", flush=True)
+            print(f"service {sims} sim x {k} threads x {procs} processes: {r['steps_per_s']:.0f} steps/s ({r['state']})", flush=True)
         ms = args.agent_compute_ms
+        pipe_runs = [service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, args.max_steps, compute_ms=ms, processes=procs)
+                     for k, procs in ((1, 1), (2, 1), (3, 1), (2, P))]
+        pipe_runs.append(service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, compute_ms=ms,
+                                     processes=P, compute_kind="python"))
         pipelining = {"agent_compute_ms": ms, "agent_stage_steps_per_s": 1000.0 / ms, "sim_stage_steps_per_s": stages["sim_steps_per_s"],
                       "in_process": max((in_process(data_dir, episodes, args.width, args.height, args.max_steps, compute_ms=ms) for _ in range(args.repeats)),
                                         key=lambda r: r["steps_per_s"]),
-                      "service": [service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, args.max_steps, compute_ms=ms) for k in (1, 2, 3)]}
+                      "service": pipe_runs}
+        native = [r for r in pipe_runs if r["compute_kind"] == "native"]
         print(f"pipelining, agent {ms:g} ms/step: in-process {pipelining['in_process']['steps_per_s']:.0f}, service "
-              + ", ".join(f"1x{r['concurrency']} {r['steps_per_s']:.0f}" for r in pipelining["service"]) + " steps/s", flush=True)
+              + ", ".join(f"1x{r['concurrency']}p{r['processes']} {r['compute_kind']} {r['steps_per_s']:.0f}" for r in pipe_runs) + " steps/s", flush=True)
         no_images = {"in_process": in_process(data_dir, episodes, args.width, args.height, args.max_steps, images=False),
                      "service_1x2": service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, images=False)}
-    raw = {"stages": stage_runs, "in_process": seq_runs, "service": list(runs)}
-    best: dict[tuple[int, int], dict[str, Any]] = {}
+    raw = {"stages": stage_runs, "sim_stage_parallel": par_runs, "in_process": seq_runs, "service": list(runs)}
+    best: dict[tuple[int, int, int], dict[str, Any]] = {}
     for r in runs:
-        key = (r["sim_workers"], r["concurrency"])
+        key = (r["sim_workers"], r["concurrency"], r["processes"])
         if key not in best or r["steps_per_s"] > best[key]["steps_per_s"]:
             best[key] = r
     runs = [best[k] for k in sorted(best)]
     slower_stage = min(stages["sim_steps_per_s"], stages["agent_steps_per_s"])
     best_run = max(runs, key=lambda r: r["steps_per_s"])
-    one_by_two = next(r for r in runs if r["sim_workers"] == 1 and r["concurrency"] == 2)
+    one_by_two = best[(1, 2, 1)]
+    one_proc_p = best[(1, 1, P)]
+    slower_pipe = min(pipelining["agent_stage_steps_per_s"], pipelining["sim_stage_steps_per_s"])
     summary = {
         "service_over_in_process_1x2": one_by_two["steps_per_s"] / sequential["steps_per_s"],
         "service_1x2_over_slower_stage": one_by_two["steps_per_s"] / slower_stage,
+        f"service_1x1_{P}processes_over_slower_stage": one_proc_p["steps_per_s"] / slower_stage,
+        f"service_1x1_{P}processes_over_sim_stage_{P}processes": one_proc_p["steps_per_s"] / sim_parallel,
+        f"service_1x1_{P}processes_over_in_process": one_proc_p["steps_per_s"] / sequential["steps_per_s"],
         "best_service_over_in_process": best_run["steps_per_s"] / sequential["steps_per_s"],
-        "best_service_config": [best_run["sim_workers"], best_run["concurrency"]],
-        "pipelined_best_over_slower_stage": max(r["steps_per_s"] for r in pipelining["service"]) / min(pipelining["agent_stage_steps_per_s"], pipelining["sim_stage_steps_per_s"]),
-        "pipelined_best_over_in_process": max(r["steps_per_s"] for r in pipelining["service"]) / pipelining["in_process"]["steps_per_s"],
+        "best_service_config": [best_run["sim_workers"], best_run["concurrency"], best_run["processes"]],
+        "pipelined_best_over_slower_stage": max(r["steps_per_s"] for r in native) / slower_pipe,
+        "pipelined_best_over_in_process": max(r["steps_per_s"] for r in native) / pipelining["in_process"]["steps_per_s"],
+        "pipelined_python_compute_over_slower_stage": pipe_runs[-1]["steps_per_s"] / slower_pipe,
         "bus_cost_median_ms_default_resolution_shm": next(c["bus_cost_median_ms"] for c in costs if c["resolution"] == stages["resolution"] and c["shared_memory"]),
     }
     record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
-              "max_steps": args.max_steps, "agent": "random", "stages": stages, "in_process": sequential, "bus_cost": costs,
+              "max_steps": args.max_steps, "agent": "random", "stages": stages, f"sim_stage_{P}_processes_steps_per_s": sim_parallel,
+              "in_process": sequential, "bus_cost": costs,
               "service": runs, "no_images": no_images, "pipelining": pipelining, "summary": summary, "repeats": args.repeats, "raw": raw}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")
@@ -368,18 +423,20 @@ def main() -> int:
     print(f"{'measure':48} {'value':>12}")
     print("-" * 61)
     print(f"{'sim stage alone (steps/s)':48} {stages['sim_steps_per_s']:12.1f}")
+    print(f"{'sim stage alone, ' + str(P) + ' processes (steps/s)':48} {sim_parallel:12.1f}")
     print(f"{'agent stage alone (steps/s)':48} {stages['agent_steps_per_s']:12.1f}")
     print(f"{'in-process loop, images (steps/s)':48} {sequential['steps_per_s']:12.1f}")
     for c in costs:
         label = f"bus cost/step {c['resolution'][0]}x{c['resolution'][1]} shm={'on' if c['shared_memory'] else 'off'} (ms, med/p90)"
         print(f"{label:48} {c['bus_cost_median_ms']:6.2f}/{c['bus_cost_p90_ms']:5.2f}")
     for r in runs:
-        label = f"service {r['sim_workers']} sim x{r['concurrency']}, {r['agent_workers']} agent, images (steps/s)"
+        label = f"service {r['sim_workers']} sim x{r['concurrency']} x{r['processes']}p, {r['agent_workers']} agent (steps/s)"
         print(f"{label:48} {r['steps_per_s']:12.1f}")
     print(f"{'pipelining: agent ' + format(ms, 'g') + ' ms/step, stage (steps/s)':48} {pipelining['agent_stage_steps_per_s']:12.1f}")
     print(f"{'pipelining: in-process loop (steps/s)':48} {pipelining['in_process']['steps_per_s']:12.1f}")
     for r in pipelining["service"]:
-        print(f"{'pipelining: service 1 sim x' + str(r['concurrency']) + ' (steps/s)':48} {r['steps_per_s']:12.1f}")
+        label = f"pipelining: service 1 sim x{r['concurrency']} x{r['processes']}p, {r['compute_kind']} (steps/s)"
+        print(f"{label:48} {r['steps_per_s']:12.1f}")
     print(f"{'in-process loop, no images (steps/s)':48} {no_images['in_process']['steps_per_s']:12.1f}")
     print(f"{'service 1 sim x2, no images (steps/s)':48} {no_images['service_1x2']['steps_per_s']:12.1f}")
     for k, v in summary.items():

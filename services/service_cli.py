@@ -41,7 +41,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--zenoh-port", type=int, default=7447, help="port of the embedded Zenoh router (default 7447)")
     up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes (default 1)")
     up.add_argument("--agent-workers", type=int, default=1, help="agent worker processes (default 1)")
-    up.add_argument("--concurrency", "-k", type=int, default=2, help="episodes each sim worker runs at once (default 2)")
+    up.add_argument("--sim-processes", type=int, default=1, help="runner processes per sim worker, each on its own core (default 1)")
+    up.add_argument("--concurrency", "-k", type=int, default=2, help="episodes each sim runner process runs at once (default 2)")
     up.add_argument("--width", type=int, help="camera width (default: the renderer's)")
     up.add_argument("--height", type=int, help="camera height (default: the renderer's)")
     up.add_argument("--startup-timeout", type=float, default=120.0, help="seconds to wait for the api to answer")
@@ -99,7 +100,7 @@ def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], li
         (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}"))
         for i in range(args.agent_workers)
     ] + [
-        (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), *camera))
+        (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), "--processes", str(args.sim_processes), *camera))
         for i in range(args.sim_workers)
     ]
     return api, workers

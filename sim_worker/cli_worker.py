@@ -3,18 +3,32 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import threading
 from pathlib import Path
+
+
+def _processes(value: str) -> int:
+    if value == "auto":
+        return max(1, len(os.sched_getaffinity(0)))
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--processes must be a positive integer or 'auto', got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--processes must be >= 1, got {n}")
+    return n
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("sim-worker", help="run episodes leased by the api, over Zenoh")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/HOST:7447 (repeatable)")
     p.add_argument("--id", dest="worker_id", help="worker id (default sim-HOST-PID)")
-    p.add_argument("--concurrency", "-k", type=int, help="episodes run at once (default 2)")
-    p.add_argument("--width", type=int, help="camera width (default 160)")
-    p.add_argument("--height", type=int, help="camera height (default 120)")
+    p.add_argument("--concurrency", "-k", type=int, help="episodes run at once per runner process (default 2)")
+    p.add_argument("--processes", "-p", type=_processes, help="runner processes, or 'auto' for one per usable core (default 1)")
+    p.add_argument("--width", type=int, help="camera width (default 128)")
+    p.add_argument("--height", type=int, help="camera height (default 96)")
     p.add_argument("--renderer", choices=("tiny", "egl"), help="pybullet renderer (default tiny)")
     p.add_argument("--houses", type=Path, dest="houses_path", help="houses folder (default DATA_DIR/houses)")
     p.add_argument("--data-dir", type=Path, help="data folder")
@@ -27,7 +41,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 def run(args: argparse.Namespace) -> int:
     from sim_worker.worker import SimWorkerSettings, main
 
-    keys = ("connect", "worker_id", "concurrency", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s")
+    keys = ("connect", "worker_id", "concurrency", "processes", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False

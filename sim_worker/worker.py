@@ -10,6 +10,12 @@ reported on Keys.FAILURE with its reason, and the api decides whether to retry i
 While an episode runs, the thread listens on Keys.episode_all(lease_id): a Cancel stops the episode (reported as
 a failure with reason "cancelled"), an Intervention is handed to the agent (forwarded to the agent worker).
 With K > 1 the threads overlap simulation and agent work across the two processes.
+
+pybullet holds the GIL while it renders, so the threads of one process never render at once, and a reply that
+arrives during another thread's frame waits for it: within one process, K > 1 overlaps the agent's compute but
+not the sim's own work. ``processes`` P > 1 makes this one worker a supervisor of P runner processes (ids
+``<id>.0`` ... ``<id>.P-1``, each with its own session, liveliness token and K threads), which render in parallel
+on P cores; a runner that dies is restarted, and the api requeues its leases when its token goes.
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ log = logging.getLogger(__name__)
 
 class SimWorkerSettings(bus.BusSettings):
     worker_id: str = Field(default_factory=lambda: bus.default_worker_id("sim"))
-    concurrency: int = Field(default=2, ge=1, le=256, description="episodes run at once (threads)")
+    concurrency: int = Field(default=2, ge=1, le=256, description="episodes run at once per runner process (threads)")
+    processes: int = Field(default=1, ge=1, le=64, description="runner processes (each renders on its own core)")
     width: int | None = Field(default=None, ge=8, description="camera width in pixels (default: the renderer's)")
     height: int | None = Field(default=None, ge=8, description="camera height in pixels (default: the renderer's)")
     renderer: str = Field(default="tiny", description="pybullet renderer: tiny (CPU, deterministic) or egl")
@@ -313,8 +320,64 @@ class SimWorker:
                 t.join(timeout=0.5)
 
 
+def _runner_process(settings_json: str) -> None:
+    """Entry point of one runner process (spawned): stops on SIGTERM/SIGINT like the command."""
+    import signal
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    raise SystemExit(main(SimWorkerSettings.model_validate_json(settings_json), stop))
+
+
+def supervise(settings: SimWorkerSettings, stop: threading.Event, restart_delay_s: float = 1.0) -> int:
+    """Run ``settings.processes`` runner processes until ``stop``; restart any that exits on its own."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited zenoh or pybullet state
+    ids = [f"{settings.worker_id}.{i}" for i in range(settings.processes)]
+    child_settings = {wid: settings.model_copy(update={"worker_id": wid, "processes": 1}).model_dump_json() for wid in ids}
+    procs: dict[str, Any] = {}
+    restarts = 0
+
+    def start(wid: str) -> None:
+        procs[wid] = ctx.Process(target=_runner_process, args=(child_settings[wid],), name=f"sim-runner-{wid}", daemon=False)
+        procs[wid].start()
+
+    for wid in ids:
+        start(wid)
+    log.info("sim worker %s: %d runner processes x %d threads", settings.worker_id, settings.processes, settings.concurrency)
+    try:
+        while not stop.wait(0.5):
+            for wid, proc in procs.items():
+                if not proc.is_alive():
+                    restarts += 1
+                    log.error("runner %s exited (code %s); restarting it", wid, proc.exitcode)
+                    stop.wait(restart_delay_s)
+                    if not stop.is_set():
+                        start(wid)
+    finally:
+        for proc in procs.values():
+            if proc.is_alive():
+                proc.terminate()  # SIGTERM: the runner stops taking leases and drains its results
+        deadline = time.monotonic() + settings.drain_timeout_s + 10
+        for proc in procs.values():
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                log.error("runner %s did not stop in time; killing it", proc.name)
+                proc.kill()
+                proc.join()
+    log.info("sim worker %s stopped (%d runner restarts)", settings.worker_id, restarts)
+    return 0
+
+
 def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_ready: Callable[[SimWorker], None] | None = None) -> int:
     stop = stop or threading.Event()
+    if settings.processes > 1:
+        if on_ready is not None:
+            raise ValueError("on_ready needs an in-process worker (processes=1)")
+        return supervise(settings, stop)
     conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
     log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
     with zenoh.open(conf) as session:

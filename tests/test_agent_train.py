@@ -96,6 +96,29 @@ def test_agent_loads_and_acts(trained):
     assert agent.act(near) == Action.STOP
 
 
+def test_interventions_edit_the_mpm_at_a_landmark(trained):
+    demos, out = trained
+    traj = read_demonstrations(demos)[0]
+    agent = make_agent(checkpoint=str(out), goal_matching=False)
+    agent.reset(_obs(traj.frames[-1]), seed=0)
+    for f in traj.frames[:8]:
+        agent.act(_obs(f))
+    assert agent.landmarks.nodes and agent.landmarks.steps == 8
+    node = agent.landmarks.nodes[0]
+    px = [int(round(v)) for v in agent.mpm.to_pixels(node.latent_xy)]
+    before = float(agent.mpm.density[px[1], px[0]])
+    agent.intervene({"node_id": 0, "kind": "away", "intervention_id": "i1"})
+    filled = float(agent.mpm.density[px[1], px[0]])
+    agent.intervene({"node_id": 0, "kind": "toward", "intervention_id": "i2"})
+    assert filled >= before and filled > 0 and float(agent.mpm.density[px[1], px[0]]) == 0.0
+    with pytest.raises(ValueError, match="node_id 99"):
+        agent.intervene({"node_id": 99, "kind": "toward"})
+    with pytest.raises(ValueError, match="node_id"):
+        agent.intervene({"kind": "toward"})
+    with pytest.raises(ValueError, match="toward"):
+        agent.intervene({"node_id": 0, "kind": "sideways"})
+
+
 def test_act_batch_matches_single_steps(trained):
     demos, out = trained
     traj = read_demonstrations(demos)[1]

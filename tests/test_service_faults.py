@@ -7,6 +7,7 @@ the faults hit the full step protocol and the episodes last long enough to be hi
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import time
@@ -153,3 +154,39 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     assert "rejected malformed step request" in agent_log
     assert sim_log.count(f"rejected message on feudalnav/episode/{lease}/") >= 5
     assert f"rejected cancel for lease someone-else on the key of lease {lease}" in sim_log
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:  # field 4 of /proc/PID/stat: the parent's pid
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_runner_processes_serve_and_a_killed_runner_is_replaced(data, service: Service) -> None:
+    _, _, reference = data
+    service.start_api()
+    service.start_agent()
+    sim = service.start_sim("sim-multi", 1, "--always-render", "--processes", "2")
+
+    def runners() -> set[str]:
+        with service.client() as c:
+            return {w["id"] for w in c.get("/workers").json() if w["alive"] and w["kind"] == "sim"}
+
+    assert wait_for(lambda: runners() == {"sim-multi.0", "sim-multi.1"}, 60, "two runner processes", service)
+    job = service.submit(agent="random", seed=1)
+    wait_for(lambda: running(service, job["id"]), 120, "the job to be under way", service)
+    # spawned runners run "from multiprocessing.spawn import spawn_main"; the resource tracker, if any, does not
+    runner_pids = [p for p in _children(sim.proc.pid) if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+    assert len(runner_pids) == 2, runner_pids
+    os.kill(runner_pids[0], signal.SIGKILL)
+    done = service.wait_job(job["id"], timeout=240)
+    assert done["state"] == "done", service.logs()
+    check_exactly_once(service, job["id"], reference)
+    assert "restarting it" in sim.log()
+    assert wait_for(lambda: runners() == {"sim-multi.0", "sim-multi.1"}, 60, "the runner to be back", service)

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from agent_worker.det import det_action
+from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.isomap import Imitator
 from agent_worker.lavn import rgbd_tensor_array
 from agent_worker.matching import Calibration, Features, Matcher, MatchResult
@@ -35,6 +36,8 @@ from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
 from services.nav_types import DEPTH_MAX_M, Action, Observation
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
+# MPM pixels: a landmark node stands for the region this close to it, which is also what toward/away edit
+FEEDBACK_RADIUS_PX = 3.0
 WORKERS = ("classifier", "det")
 
 
@@ -150,6 +153,7 @@ class FeudalNavAgent:
 
     def __post_init__(self) -> None:
         self.mpm = MemoryProxyMap(self.models.mpm_config)
+        self.landmarks = LandmarkGraph(self.models.mpm_config.px_per_unit, FEEDBACK_RADIUS_PX)
         self.matcher = Matcher(self.models.calibration, max_side=int(self.models.manifest.get("match_side", 320)))
         # WayNet "3rgbd" was trained on frames frame_stride steps apart: keep enough history to match that
         self._stride = max(1, int(self.models.manifest.get("frame_stride", 1)))
@@ -162,6 +166,7 @@ class FeudalNavAgent:
     def reset(self, goal: Observation, *, seed: int) -> None:
         self.seed = seed  # the agent is deterministic; kept for logs and any future sampling
         self.mpm.reset()
+        self.landmarks.reset()
         self._history.clear()
         self._goal = self.matcher.features(goal.rgb)
         self.last = None
@@ -170,7 +175,15 @@ class FeudalNavAgent:
         return act_batch([self], [observation])[0]
 
     # ---- human feedback ---------------------------------------------------------------------------------
-    def feedback(self, kind: str, latent_xy: tuple[float, float], radius_px: float = 3.0) -> None:
+    def intervene(self, intervention: dict[str, Any]) -> None:
+        """An Intervention message (services.messages): ``node_id`` of the landmark graph, ``kind`` toward|away."""
+        try:
+            node_id, kind = int(intervention["node_id"]), str(intervention["kind"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"intervention needs an integer node_id and a kind: {err}") from None
+        self.feedback(kind, self.landmarks.node(node_id).latent_xy)
+
+    def feedback(self, kind: str, latent_xy: tuple[float, float], radius_px: float = FEEDBACK_RADIUS_PX) -> None:
         """"toward": forget visits around a landmark (explore it again); "away": fill it in (avoid it)."""
         if kind == "toward":
             self.mpm.remove_region(latent_xy, radius_px)
@@ -223,6 +236,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             latent = models.imitator(feats).numpy()
             for k, i in enumerate(idx):
                 agents[i].mpm.add((float(latent[k, 0]), float(latent[k, 1])))
+                agents[i].landmarks.observe((float(latent[k, 0]), float(latent[k, 1])))
             way = models.waynet(torch.from_numpy(np.stack([agents[i]._waynet_input() for i in idx]))).numpy()
         pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
         for k, i in enumerate(idx):
@@ -259,7 +273,10 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             for (i, _, _), c in zip(pending, logits.argmax(1).tolist()):
                 actions[i] = WORKER_ACTIONS[c]
                 agents[i].last = _replace_action(agents[i].last, actions[i])
-    return [a if a is not None else Action.STOP for a in actions]
+    out = [a if a is not None else Action.STOP for a in actions]
+    for a, act in zip(agents, out):
+        a.landmarks.advance(act)  # dead reckoning from the agent's own actions
+    return out
 
 
 def _replace_action(info: StepInfo | None, action: Action) -> StepInfo | None:
