@@ -56,6 +56,7 @@ class _Episode:
     last_reply: bytes = b""
     last_seen: float = field(default_factory=time.monotonic)
     interventions: set[str] = field(default_factory=set)
+    landmarks_sent: int = 0  # landmark-graph nodes already reported to the sim worker
 
 
 @dataclass
@@ -84,9 +85,22 @@ class AgentServer:
         self._duplicates: list[tuple[int, _Episode]] = []
 
     # -------------------------------------------------------------------------------------- helpers
-    def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None) -> bytes:
+    def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None,
+               landmarks: tuple[list[list[float]], int | None] | None = None) -> bytes:
+        new, current = landmarks if landmarks is not None else (None, None)
         return bytes(m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action),
-                                          error=error, uses_observations=uses_observations)))
+                                          error=error, uses_observations=uses_observations, landmarks=new, landmark_current=current)))
+
+    @staticmethod
+    def _new_landmarks(ep: _Episode) -> tuple[list[list[float]], int | None] | None:
+        """Nodes the agent's landmark graph (FeudalNav's ``landmarks``) made since the last reply, and its current node."""
+        graph = getattr(ep.agent, "landmarks", None)
+        nodes = getattr(graph, "nodes", None)
+        if nodes is None:
+            return None
+        new = [[float(n.node_id), float(n.position_m[0]), float(n.position_m[1])] for n in nodes[ep.landmarks_sent :]]
+        ep.landmarks_sent = len(nodes)
+        return new, getattr(graph, "current", None)
 
     def uses_observations(self, agent_name: str) -> bool:
         """From the agent's factory (a class attribute `uses_observations = False`), without building one."""
@@ -232,7 +246,7 @@ class AgentServer:
                 if isinstance(action, Exception):
                     reply = self._error(req, f"agent failed: {action}")
                 else:
-                    reply = self._reply(req, Action.parse(action))
+                    reply = self._reply(req, Action.parse(action), landmarks=self._new_landmarks(ep))
                     ep.last_index, ep.last_reply = req.step_index, reply
                     self.steps += 1
                 out[slot] = reply

@@ -333,6 +333,7 @@ def create_app(
             record=detail.record,
             metrics={k: _json_float(v) if isinstance(v, float) else v for k, v in detail.metrics.items()} if detail.metrics else None,
             trajectory=detail.trajectory,
+            interventions=[InterventionOut.model_validate(n) for n in detail.interventions],
         )
 
     @app.post(

@@ -204,6 +204,7 @@ class EpisodeDetail:
     metrics: dict[str, Any] | None
     trajectory: list[Any] | None
     result_lease_id: str | None
+    interventions: list[InterventionNote] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -234,6 +235,19 @@ InterventionListener = Callable[[InterventionNote, str | None], None]
 
 def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
+
+
+def parse_simulated_interventions(items: Sequence[Mapping[str, Any]]) -> list[tuple[int, str]]:
+    """(node_id, kind) of each reported simulated-human intervention; ValueError names the one at fault."""
+    out = []
+    for k, item in enumerate(items):
+        node, kind = item.get("node_id") if isinstance(item, Mapping) else None, item.get("kind") if isinstance(item, Mapping) else None
+        if isinstance(node, bool) or not isinstance(node, int) or node < 0:
+            raise ValueError(f"interventions[{k}].node_id: must be a non-negative integer, got {node!r}")
+        if kind not in INTERVENTION_KINDS:
+            raise ValueError(f"interventions[{k}].kind: must be one of {list(INTERVENTION_KINDS)}, got {kind!r}")
+        out.append((node, str(kind)))
+    return out
 
 
 def parse_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
@@ -488,9 +502,14 @@ class Scheduler:
             return lease_id not in self._active
 
     def report_result(
-        self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any]
+        self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any],
+        interventions: Sequence[Mapping[str, Any]] = (),
     ) -> ResultAck:
-        """Store the result of (job, episode) once; every call is acknowledged (see the module notes)."""
+        """Store the result of (job, episode) once; every call is acknowledged (see the module notes).
+
+        ``interventions``: what the sim worker's simulated human did during the run (node_id, kind), stored with
+        the result in one transaction, as delivered interventions of source "simulated".
+        """
 
         def ack(stored: bool = False, duplicate: bool = False, reason: str | None = None) -> ResultAck:
             return ResultAck(lease_id, job_id, episode_key, stored, duplicate, rejected=reason is not None, reason=reason)
@@ -509,6 +528,7 @@ class Scheduler:
                         values = parse_metrics(metrics)
                         if not isinstance(trajectory, (list, tuple)):
                             raise ValueError(f"trajectory: must be a list, got {type(trajectory).__name__}")
+                        simulated = parse_simulated_interventions(interventions)
                     except ValueError as err:
                         if task.state == "leased" and task.lease_id == lease_id:
                             self._release(task, f"invalid result: {err}")
@@ -533,6 +553,10 @@ class Scheduler:
                     )
                     if task.state == "leased" and not current:
                         log.info("job %d %s: result from lease %s supersedes lease %s", job_id, episode_key, lease_id, task.lease_id)
+                    for node_id, kind in simulated:
+                        s.add(Intervention(job_id=job_id, episode_key=episode_key, node_id=node_id, kind=kind,
+                                           source="simulated", created_at=self._clock(), delivered=True,
+                                           delivered_at=self._clock()))
                     self._clear_lease(task)
                     task.state = "done"
                     task.finished_at = self._clock()
@@ -666,6 +690,11 @@ class Scheduler:
                 metrics=metrics,
                 trajectory=list(result.trajectory) if result else None,
                 result_lease_id=result.lease_id if result else None,
+                interventions=[self._note(r) for r in s.scalars(
+                    select(Intervention)
+                    .where(Intervention.job_id == task.job_id, Intervention.episode_key == task.episode_key)
+                    .order_by(Intervention.id)
+                ).all()],
             )
 
     def result_rows(

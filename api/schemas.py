@@ -104,6 +104,7 @@ class EpisodeDetailOut(BaseModel):
     record: dict[str, Any] = Field(description="the episode in the habitat layout")
     metrics: dict[str, Any] | None = Field(description="the stored result's metrics; null until done")
     trajectory: list[Any] | None
+    interventions: list["InterventionOut"] = Field(default_factory=list, description="human or simulated-human nudges, oldest first")
 
 
 class CellOut(BaseModel):

@@ -80,6 +80,7 @@ class ResultReport(Message):
     metrics: dict[str, Any]
     trajectory: list[Any]  # EpisodeRun.result_dict()["trajectory"]: [x, y, yaw, action, collided] per step
     cancelled: bool = False
+    interventions: list[dict[str, Any]] = Field(default_factory=list)  # the simulated human's: node_id, kind, step
 
 
 class FailureReport(Message):
@@ -155,6 +156,10 @@ class StepReply(Message):
     action: int | None = None
     error: str | None = None
     uses_observations: bool | None = None  # answer to "describe" (and to "reset"): does the agent look at images
+    # landmark-graph nodes the agent made since its previous reply, [node_id, x_m, y_m] (dead-reckoned, start
+    # frame), and the node it is at: what a human partner (or the simulated one) sees
+    landmarks: list[list[float]] | None = None
+    landmark_current: int | None = None
 
     def to_action(self) -> Action:
         if self.error is not None or self.action is None:

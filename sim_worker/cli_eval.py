@@ -50,7 +50,7 @@ def run_eval(args: argparse.Namespace) -> int:
     episodes = select_episodes(args, settings)
     config = EvalConfig(
         agent=args.agent, options=parse_key_values(args.option or [], "--option"), houses_dir=settings.houses_dir,
-        width=args.width, height=args.height, renderer=args.renderer, seed=args.seed,
+        width=args.width, height=args.height, renderer=args.renderer, seed=args.seed, hf_mode=args.hf_mode,
     )
     t0 = time.perf_counter()
 
@@ -79,6 +79,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--renderer", default="tiny", choices=("tiny", "egl"))
     p.add_argument("--seed", type=int, default=0, help="job seed; per-episode seeds derive from it")
+    p.add_argument("--hf-mode", default="none", choices=("none", "simulated"),
+                   help="simulated: a simulated human partner nudges the agent through its landmark graph")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: <data>/runs/eval_...)")
     p.add_argument("--no-pictures", action="store_true", help="skip the per-episode top-down pictures")
     p.add_argument("--quiet", action="store_true")

@@ -39,6 +39,7 @@ class EvalConfig:
     renderer: str = "tiny"
     seed: int = 0
     max_steps: int = MAX_EPISODE_STEPS
+    hf_mode: str = "none"  # or "simulated": a SimulatedHuman nudges the agent (sim_worker.simulated_human)
 
 
 def evaluate(
@@ -55,7 +56,8 @@ def evaluate(
             ep = episodes[i]
             env = cache.env(ep.scene_id)
             agent = build_agent(config.agent, config.options, env, ep)
-            run = run_episode(env, ep, agent, seed=episode_seed(config.seed, ep.key), max_steps=config.max_steps)
+            run = run_episode(env, ep, agent, seed=episode_seed(config.seed, ep.key), max_steps=config.max_steps,
+                              hf_mode=config.hf_mode)
             runs[i] = run
             if progress is not None:
                 progress(n, len(episodes), run)

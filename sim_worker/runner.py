@@ -17,6 +17,8 @@ from services.metrics import EpisodeMetrics, episode_metrics
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
 from sim_worker.env import HouseEnv
 
+HF_MODES = ("none", "simulated", "human")
+
 
 @dataclass(frozen=True)
 class StepRecord:
@@ -70,13 +72,30 @@ def run_episode(
     max_steps: int = MAX_EPISODE_STEPS,
     should_stop: Callable[[], bool] | None = None,
     on_step: Callable[[int, Observation], None] | None = None,
+    hf_mode: str = "none",
 ) -> EpisodeRun:
     """Run `agent` from the episode's start until it stops or takes `max_steps` actions.
 
     NRNS counts every action, the final stop included; an episode that reaches the cap fails.
     `should_stop` is polled before each action (job cancelled); `on_step` sees each observation
-    before the agent does (interventions, live views).
+    before the agent does (interventions, live views). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
+    agent (sim_worker.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
+    interventions come from outside (the service forwards them); "none" runs the agent alone.
     """
+    if hf_mode not in HF_MODES:
+        raise ValueError(f"hf_mode must be one of {HF_MODES}, got {hf_mode!r}")
+    human = None
+    if hf_mode == "simulated":
+        from sim_worker.simulated_human import SimulatedHuman
+
+        human = SimulatedHuman(env, episode, agent)
+        outer = on_step
+
+        def on_step(step: int, obs: Observation) -> None:
+            if outer is not None:
+                outer(step, obs)
+            human.on_step(step, obs)
+
     if env.house.name != episode.scene_id:
         raise ValueError(f"episode {episode.key} is for scene {episode.scene_id!r}, env holds {env.house.name!r}")
     goal_xy = (episode.goal.x, episode.goal.y)
@@ -117,7 +136,10 @@ def run_episode(
         max_steps=max_steps,
     )
     info = getattr(agent, "episode_info", None)
-    return EpisodeRun(episode, metrics, trajectory, cancelled, dict(info()) if callable(info) else {})
+    agent_info = dict(info()) if callable(info) else {}
+    if human is not None:
+        agent_info["interventions"] = list(human.log)
+    return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info)
 
 
 def trajectory_from_dict(rows: list[list[float]]) -> list[StepRecord]:

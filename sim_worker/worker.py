@@ -93,6 +93,8 @@ class RemoteAgent:
         self._writer = writer or bus.ShmWriter(enabled=False)
         self._index = 0
         self.round_trips: list[float] = []
+        self._landmarks: dict[int, tuple[float, float]] = {}
+        self._landmark_current: int | None = None
 
     def _call(self, req: m.StepRequest) -> m.StepReply:
         data = m.encode(req)
@@ -122,12 +124,21 @@ class RemoteAgent:
 
     def reset(self, goal: Observation | None, *, seed: int) -> None:
         self._index = 0
+        self._landmarks, self._landmark_current = {}, None
         self._call(m.StepRequest(op="reset", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
 
     def act(self, observation: Observation | None) -> Action:
         reply = self._call(m.StepRequest(op="step", episode_id=self.episode_id, step_index=self._index, observation=observation))
         self._index += 1
+        for node in reply.landmarks or []:
+            self._landmarks[int(node[0])] = (float(node[1]), float(node[2]))
+        if reply.landmark_current is not None:
+            self._landmark_current = reply.landmark_current
         return reply.to_action()
+
+    def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
+        """The agent's landmark graph as its replies told it: node -> dead-reckoned (x, y), and the current node."""
+        return dict(self._landmarks), self._landmark_current
 
     def intervene(self, intervention: dict[str, Any]) -> None:
         self._call(m.StepRequest(op="intervention", episode_id=self.episode_id, step_index=max(self._index - 1, -1), intervention=intervention))
@@ -260,7 +271,8 @@ class SimWorker:
 
             try:
                 run = self._run_episode(
-                    env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop
+                    env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
+                    hf_mode=lease.hf_mode if lease.hf_mode == "simulated" else "none",
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
@@ -276,6 +288,7 @@ class SimWorker:
                 sim_worker_id=self.settings.worker_id,
                 metrics=result["metrics"],
                 trajectory=result["trajectory"],
+                interventions=list(run.agent_info.get("interventions", [])),
             )
             if self.deliver(bus.Keys.RESULT, report):
                 with self._lock:

@@ -253,6 +253,27 @@ def test_interventions(env: tuple[Scheduler, FakeClock, Path]) -> None:
         s.add_intervention(job, grant.episode_key, 1, "sideways")
 
 
+def test_simulated_interventions_are_stored_with_the_result(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2, hf_mode="simulated"))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    bad = s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], [{"node_id": -1, "kind": "toward"}])
+    assert bad.rejected and "interventions[0].node_id" in (bad.reason or "")
+    grant = s.request_lease("sim-1", ["agent-1"])  # the rejected result sent the episode back to the queue
+    assert grant is not None
+    bad = s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], [{"node_id": 2, "kind": "left"}])
+    assert bad.rejected and "interventions[0].kind" in (bad.reason or "")
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    log = [{"step": 40, "node_id": 3, "kind": "toward"}, {"step": 40, "node_id": 0, "kind": "away"}]
+    assert s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], log).stored
+    assert s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], log).duplicate
+    task = next(e for e in s.list_episodes(job, None, 10, 0).items if e.episode_key == grant.episode_key)
+    notes = s.episode_detail(task.id).interventions
+    assert [(n.node_id, n.kind, n.source, n.delivered) for n in notes] == [(3, "toward", "simulated", True), (0, "away", "simulated", True)]
+
+
 def test_concurrent_leases_never_share_an_episode(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, _, _ = env
     s.create_job(JobSpec(agent="random", split="test"))

@@ -165,6 +165,28 @@ def test_intervention_reaches_agent_once() -> None:
     assert seen == [{"intervention_id": "7", "node_id": 2, "kind": "away"}]
 
 
+def test_step_replies_carry_new_landmarks_once() -> None:
+    from agent_worker.feudalnav.landmarks import LandmarkGraph
+
+    class Mapping(RandomAgent):
+        def __init__(self) -> None:
+            super().__init__()
+            self.landmarks = LandmarkGraph(px_per_unit=10.0)
+
+        def act(self, observation):
+            self.landmarks.observe((float(len(self.landmarks.nodes)) if observation.rgb[0, 0, 0] % 2 else 0.0, 0.0))
+            return super().act(observation)
+
+    server = AgentServer(factory=lambda name, options: Mapping())
+    server.handle([reset("a")])
+    replies = [reply(server.handle([step("a", i)])[0]) for i in range(6)]
+    sent = [node for r in replies for node in (r.landmarks or [])]
+    ids = [int(n[0]) for n in sent]
+    assert ids == sorted(set(ids)) and ids[0] == 0  # every node once, in order
+    assert all(r.landmark_current is not None for r in replies)
+    assert reply(server.handle([step("a", 5)])[0]) == replies[5]  # a retried step repeats its reply
+
+
 # ------------------------------------------------------------------------------------------------ over the bus
 @pytest.fixture
 def agent_bus():

@@ -175,6 +175,10 @@ class FeudalNavAgent:
         return act_batch([self], [observation])[0]
 
     # ---- human feedback ---------------------------------------------------------------------------------
+    def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
+        """Node -> dead-reckoned (x, y) in the start frame, and the current node: what the human partner sees."""
+        return {n.node_id: n.position_m for n in self.landmarks.nodes}, self.landmarks.current
+
     def intervene(self, intervention: dict[str, Any]) -> None:
         """An Intervention message (services.messages): ``node_id`` of the landmark graph, ``kind`` toward|away."""
         try:

@@ -1,0 +1,85 @@
+"""The simulated human partner (hf_mode "simulated"): it nudges a stuck agent through its landmark graph, and
+leaves a progressing one alone."""
+
+import math
+
+import pytest
+
+from services.nav_types import Action, Pose
+from sim_worker.baselines import OracleAgent
+from sim_worker.env import HouseEnv
+from sim_worker.runner import run_episode
+from sim_worker.simulated_human import SimulatedHuman
+from tests.house_fixtures import apartment
+from tests.test_runner import StubCamera, _episode
+
+
+@pytest.fixture(scope="module")
+def env():
+    return HouseEnv(apartment(), camera=StubCamera())
+
+
+class Spinner:
+    """Turns forever; its landmark graph holds its start (node 0, where it is) and one node near the goal."""
+
+    uses_observations = False
+
+    def __init__(self, near_goal_start_frame: tuple[float, float]) -> None:
+        self.nodes = {0: (0.0, 0.0), 1: near_goal_start_frame}
+        self.received: list[dict] = []
+
+    def reset(self, goal, *, seed: int) -> None:
+        pass
+
+    def act(self, observation) -> Action:
+        return Action.TURN_LEFT
+
+    def landmark_view(self):
+        return dict(self.nodes), 0
+
+    def intervene(self, intervention: dict) -> None:
+        self.received.append(intervention)
+
+
+class ObservedOracle(OracleAgent):
+    def landmark_view(self):
+        return {0: (0.0, 0.0)}, 0
+
+    def intervene(self, intervention: dict) -> None:
+        raise AssertionError("a progressing agent must be left alone")
+
+
+def _start_frame(start: Pose, xy: tuple[float, float]) -> tuple[float, float]:
+    dx, dy = xy[0] - start.x, xy[1] - start.y
+    c, s = math.cos(start.yaw), math.sin(start.yaw)
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def test_a_stuck_agent_is_sent_toward_the_landmark_nearest_the_goal(env):
+    start = Pose(1.0, 4.0, 0.7)
+    ep = _episode(env, start, (10.5, 3.2))
+    agent = Spinner(_start_frame(start, (10.0, 3.2)))
+    run = run_episode(env, ep, agent, seed=0, max_steps=200, hf_mode="simulated")
+    log = run.agent_info["interventions"]
+    assert log[:2] == [{"step": 40, "node_id": 1, "kind": "toward"}, {"step": 40, "node_id": 0, "kind": "away"}]
+    assert len(log) <= 8 and all(e["step"] % 40 == 0 for e in log)
+    assert [(i["node_id"], i["kind"], i["source"]) for i in agent.received] == [(e["node_id"], e["kind"], "simulated") for e in log]
+    assert len({i["intervention_id"] for i in agent.received}) == len(agent.received)
+
+
+def test_a_progressing_agent_is_left_alone(env):
+    ep = _episode(env, Pose(1.0, 4.0, 0.0), (10.5, 3.2))
+    run = run_episode(env, ep, ObservedOracle(env, ep), seed=0, hf_mode="simulated")
+    assert run.metrics.success == 1.0 and run.agent_info["interventions"] == []
+
+
+def test_agents_without_a_landmark_graph_and_bad_modes(env):
+    ep = _episode(env, Pose(1.0, 4.0, 0.0), (10.5, 3.2))
+    human = SimulatedHuman(env, ep, agent=object())
+    for step in range(0, 200, 40):
+        human.on_step(step)
+    assert human.log == []
+    with pytest.raises(ValueError, match="hf_mode"):
+        run_episode(env, ep, OracleAgent(env, ep), seed=0, hf_mode="sometimes")
+    with pytest.raises(ValueError, match="check_every"):
+        SimulatedHuman(env, ep, agent=object(), check_every=0)
