@@ -101,9 +101,9 @@ class Service:
         self.procs[name] = p
         return p
 
-    def start_api(self, timeout: float = 60.0) -> Proc:
+    def start_api(self, timeout: float = 60.0, *extra: str) -> Proc:
         p = self._spawn("api", "api", "--data-dir", str(self.data_dir), "--port", str(self.http_port), "--listen", self.endpoint,
-                        "--width", str(WIDTH), "--height", str(HEIGHT))
+                        "--width", str(WIDTH), "--height", str(HEIGHT), *extra)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if not p.alive():
@@ -173,9 +173,11 @@ class Service:
             return c.get(f"/episodes/{episode_id}").json()
 
 
-def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed: int = 0) -> dict[str, dict[str, Any]]:
+def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed: int = 0, options: dict[str, Any] | None = None,
+                       **config_fields: Any) -> dict[str, dict[str, Any]]:
     """Reference: the in-process loop (what `feudalnav eval` runs) on the same episodes, keyed by episode key."""
     from sim_worker.evaluate import EvalConfig, evaluate
 
-    config = EvalConfig(agent=agent, options={}, houses_dir=data_dir / "houses", width=WIDTH, height=HEIGHT, seed=seed)
+    config = EvalConfig(agent=agent, options=options or {}, houses_dir=data_dir / "houses", width=WIDTH, height=HEIGHT, seed=seed,
+                        **config_fields)
     return {run.episode.key: run.result_dict() for run in evaluate(episodes, config)}

@@ -1,0 +1,56 @@
+"""FeudalNav through the service (real processes on loopback), with the simulated human partner: the results and
+the simulated interventions equal the in-process loop's, episode by episode.
+
+The weights come from `feudalnav train --preset tiny` on the synthetic LAVN fixture (64x48 networks, the test
+camera's size). One runner thread, so that the agent worker never batches two episodes: batched convolutions
+may round differently from single ones, and this test compares actions bit for bit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from services.cli import main
+from tests.test_service_support import Service, in_process_results, make_data
+
+pytestmark = pytest.mark.slow
+MAX_STEPS = 60  # one look of the simulated human (every 40 steps) per episode
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    demos, out = tmp_path_factory.mktemp("fn-demos"), tmp_path_factory.mktemp("fn-weights")
+    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3, lossless_depth=True))
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_feudalnav_with_simulated_human_through_the_service(weights: Path, tmp_path: Path) -> None:
+    data_dir = tmp_path / "data"
+    episodes = make_data(data_dir, houses=1, per_cell=1)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path)
+    try:
+        svc.start_api(60.0, "--max-steps", str(MAX_STEPS))
+        svc.start_agent()
+        svc.start_sim("sim-0", 1)
+        job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2)
+        done = svc.wait_job(job["id"], timeout=240)
+        assert done["state"] == "done", svc.logs()
+        rows = svc.episodes(job["id"])
+        keys = sorted(r["episode_key"] for r in rows)
+        reference = in_process_results(data_dir, [e for e in episodes if e.key in keys], "feudalnav", seed=2,
+                                       options={"checkpoint": str(weights)}, hf_mode="simulated", max_steps=MAX_STEPS)
+        assert keys == sorted(reference) and len(keys) == 2
+        for row in rows:
+            detail = svc.episode_detail(row["id"])
+            ref = reference[row["episode_key"]]
+            assert detail["trajectory"] == ref["trajectory"], row["episode_key"]
+            assert [(i["node_id"], i["kind"], i["source"]) for i in detail["interventions"]] == [
+                (i["node_id"], i["kind"], "simulated") for i in ref["agent_info"]["interventions"]], row["episode_key"]
+        # the tiny agent does not get far in 40 steps: the partner steps in, so the comparison above is not empty
+        assert any(ref["agent_info"]["interventions"] for ref in reference.values())
+    finally:
+        svc.stop()
