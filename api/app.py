@@ -205,6 +205,7 @@ def create_app(
                 hf_mode=body.hf_mode,
                 seed=body.seed,
                 priority=body.priority,
+                failures_of=body.failures_of,
             )
         )
         response.headers["Location"] = f"/jobs/{job_id}"

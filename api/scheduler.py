@@ -100,6 +100,7 @@ class JobSpec:
     hf_mode: str = "none"
     seed: int = 0
     priority: int = 0
+    failures_of: int | None = None  # only the episodes that job failed (the paper's human-feedback protocol)
 
 
 @dataclass(frozen=True)
@@ -343,6 +344,19 @@ class Scheduler:
 
     # ---- jobs -------------------------------------------------------------------------------------------
 
+    def _failed_keys(self, job_id: int, split: str) -> set[str]:
+        """Episode keys that job ``job_id`` ran to a result without success, or gave up on (state failed)."""
+        with self._lock, self._sessions() as s:
+            job = s.get(Job, job_id)
+            if job is None:
+                raise SelectionError("failures_of", f"no job {job_id}")
+            if job.split != split:
+                raise SelectionError("failures_of", f"job {job_id} ran split {job.split!r}, not {split!r}")
+            unsuccessful = s.scalars(select(Result.episode_key).where(Result.job_id == job_id, Result.success < 1.0))
+            gave_up = s.scalars(select(EpisodeTask.episode_key).where(EpisodeTask.job_id == job_id,
+                                                                       EpisodeTask.state == "failed"))
+            return set(unsuccessful) | set(gave_up)
+
     def create_job(self, spec: JobSpec) -> int:
         """Store a job and one queued task per selected episode; SelectionError names the field at fault."""
         if spec.agent not in AGENTS:
@@ -351,11 +365,18 @@ class Scheduler:
             raise SelectionError("hf_mode", f"must be one of {list(HF_MODES)}, got {spec.hf_mode!r}")
         if AGENTS[spec.agent].privileged and spec.hf_mode != "none":
             raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
-        selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, spec.max_episodes)
+        cap = None if spec.failures_of is not None else spec.max_episodes  # the cap counts the failures kept
+        selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, cap)
         episodes = select_episodes(self._settings.episodes_dir, selection)
+        if spec.failures_of is not None:
+            failed = self._failed_keys(spec.failures_of, spec.split)
+            episodes = [e for e in episodes if e.key in failed][: spec.max_episodes]
+            if not episodes:
+                raise SelectionError("failures_of", f"job {spec.failures_of} failed none of the selected episodes")
         filters = {
             "curvatures": list(spec.curvatures) if spec.curvatures else None,
             "difficulties": list(spec.difficulties) if spec.difficulties else None,
+            **({"failures_of": spec.failures_of} if spec.failures_of is not None else {}),
         }
         with self._tx() as s:
             job = Job(

@@ -38,6 +38,9 @@ class JobIn(BaseModel):
     hf_mode: Literal["none", "simulated", "human"] = Field(default="none", description="human-feedback mode")
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed passed to the agent")
     priority: int = Field(default=0, ge=-100, le=100, description="higher runs first; equal priorities share fairly")
+    failures_of: int | None = Field(
+        default=None, ge=1, description="only the episodes job N did not succeed on (rerun the failures with human feedback)"
+    )
 
     @field_validator("agent")
     @classmethod

@@ -57,6 +57,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     s.add_argument("--curvature", action="append", choices=CURVATURES, help="only this curvature (repeatable)")
     s.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="only this difficulty (repeatable)")
     s.add_argument("--max-episodes", type=int, help="cap on the number of episodes")
+    s.add_argument("--failures-of", type=int, metavar="JOB", help="only the episodes job JOB did not succeed on")
     s.add_argument("--hf-mode", choices=("none", "simulated", "human"), default="none", help="human-feedback mode")
     s.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
     s.add_argument("--priority", type=int, default=0, help="higher runs first")
@@ -196,7 +197,8 @@ def job_body(args: argparse.Namespace) -> dict[str, Any]:
     if variant:
         body["variant"] = variant
     for key, value in (("checkpoint", args.checkpoint), ("subset", args.subset), ("curvatures", args.curvature),
-                       ("difficulties", args.difficulty), ("max_episodes", args.max_episodes)):
+                       ("difficulties", args.difficulty), ("max_episodes", args.max_episodes),
+                       ("failures_of", args.failures_of)):
         if value is not None:
             body[key] = value
     return body

@@ -274,6 +274,27 @@ def test_simulated_interventions_are_stored_with_the_result(env: tuple[Scheduler
     assert [(n.node_id, n.kind, n.source, n.delivered) for n in notes] == [(3, "toward", "simulated", True), (0, "away", "simulated", True)]
 
 
+def test_failures_of_reruns_only_the_failed_episodes(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    first = s.create_job(JobSpec(agent="random", split="test", max_episodes=6))
+    failed = []
+    while (g := s.request_lease("sim-1", ["agent-1"])) is not None:
+        ok = len(failed) >= 2  # the first two episodes fail, the rest succeed
+        if not ok:
+            failed.append(g.episode_key)
+        assert s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(success=1.0 if ok else 0.0, spl=0.8 if ok else 0.0), []).stored
+    rerun = s.create_job(JobSpec(agent="random", split="test", hf_mode="simulated", failures_of=first))
+    keys = [e.episode_key for e in s.list_episodes(rerun, None, 50, 0).items]
+    assert sorted(keys) == sorted(failed)
+    assert s.job_status(rerun).filters["failures_of"] == first
+    capped = s.create_job(JobSpec(agent="random", split="test", failures_of=first, max_episodes=1))
+    assert s.job_status(capped).total == 1
+    with pytest.raises(SelectionError, match="failures_of: no job 999"):
+        s.create_job(JobSpec(agent="random", split="test", failures_of=999))
+    with pytest.raises(SelectionError, match="failed none"):
+        s.create_job(JobSpec(agent="random", split="test", failures_of=first, difficulties=["hard"], curvatures=["curved"]))
+
+
 def test_concurrent_leases_never_share_an_episode(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, _, _ = env
     s.create_job(JobSpec(agent="random", split="test"))
