@@ -22,6 +22,7 @@ import numpy as np
 from services.nav_types import DEPTH_MAX_M, Action
 
 GRAPH_FILE = "worker_graph.json"
+GEODESICS_FILE = "geodesics.npz"  # optional, written by the sim side (sim_worker/demo_geodesics.py)
 _NODE_KEY = re.compile(r"^node(\d+)$")
 
 
@@ -61,6 +62,16 @@ class Trajectory:
     start_location: tuple[float, float, float] | None
     goal_location: tuple[float, float, float] | None
     landmarks: list[dict[str, Any]] = field(default_factory=list)
+    # true geodesic distances between kept views, when the sim side wrote GEODESICS_FILE: node index -> row
+    geodesic_index: dict[int, int] | None = None
+    geodesic_m: np.ndarray | None = None
+
+    def geodesic(self, i: int, j: int) -> float | None:
+        """Geodesic distance (m) between nodes i and j, or None when this trajectory has none for them."""
+        if self.geodesic_index is None or self.geodesic_m is None:
+            return None
+        a, b = self.geodesic_index.get(i), self.geodesic_index.get(j)
+        return None if a is None or b is None else float(self.geodesic_m[a, b])
 
     @property
     def name(self) -> str:
@@ -220,7 +231,23 @@ def read_trajectory(folder: Path) -> Trajectory:
             raise _err(graph, f"landmarks[{j}]", f"expected [[x, y], node_idx], got {lm!r}")
         xy = _vec(graph, f"landmarks[{j}][0]", lm[0], 2)
         landmarks.append({"point": xy, "node": int(lm[1])})
-    return Trajectory(folder, env, frames, _opt_loc("start_location"), _opt_loc("goal_location"), landmarks)
+    index, dist = _read_geodesics(folder / GEODESICS_FILE, len(frames))
+    return Trajectory(folder, env, frames, _opt_loc("start_location"), _opt_loc("goal_location"), landmarks,
+                      index, dist)
+
+
+def _read_geodesics(path: Path, n_frames: int) -> tuple[dict[int, int] | None, np.ndarray | None]:
+    """The optional sidecar of sim_worker.demo_geodesics: frames (node indices) and dist_m (frames x frames)."""
+    if not path.is_file():
+        return None, None
+    try:
+        with np.load(path) as z:
+            frames, dist = z["frames"].astype(np.int64), z["dist_m"].astype(np.float32)
+    except (OSError, KeyError, ValueError) as err:
+        raise LavnFormatError(f"{path}: not a geodesics file ({err})") from None
+    if dist.shape != (len(frames), len(frames)) or (len(frames) and (frames.min() < 0 or frames.max() >= n_frames)):
+        raise LavnFormatError(f"{path}: frames/dist_m do not fit the trajectory's {n_frames} nodes")
+    return {int(f): k for k, f in enumerate(frames)}, dist
 
 
 def find_trajectories(root: Path) -> list[Path]:

@@ -44,7 +44,7 @@ def _plot_figure5(out: Path, f5: dict[str, Any]) -> str:
         means = [lat[(true >= lo) & (true <= hi)].mean() if ((true >= lo) & (true <= hi)).any() else np.nan
                  for lo, hi in zip(bins[:-1], bins[1:])]
         ax.plot(centres, means, marker="o", label=f"{kind} (r={m['pearson']:.2f})")
-    ax.set_xlabel("true distance between views (m)")
+    ax.set_xlabel(f"true {f5.get('distance', 'euclidean')} distance between views (m)")
     ax.set_ylabel("feature distance (binned mean)")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -65,7 +65,7 @@ def _plot_matcher(out: Path, table: list[dict[str, float]]) -> str | None:
     x = [f"{r['dist_lo']:g}-{r['dist_hi']:g}" for r in table]
     ax.bar(x, [r["mean_conf"] for r in table])
     ax.axhline(0.7, color="k", ls="--", lw=0.8)
-    ax.set_xlabel("true distance between views (m)")
+    ax.set_xlabel("Euclidean distance between views (m)")
     ax.set_ylabel("mean match confidence")
     ax.tick_params(axis="x", labelsize=7)
     fig.tight_layout()
@@ -109,8 +109,10 @@ def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
         unt = f5["models"]["untrained"]["pearson"]
         lines += ["## Latent distance vs true distance (Figure 5 style)", "",
                   f"{f5['pairs']} pairs of views from the same trajectory ({f5['source']} environments); "
-                  "true distance is the Euclidean distance between the recorded locations (geodesic distance is not "
-                  "in the LAVN data).", "", "| encoder | Pearson r | Spearman rho |", "| --- | --- | --- |",
+                  + ("true distance is the geodesic distance between the two views on the house's navigation grid "
+                     "(geodesics.npz, written by the sim side)." if f5.get("distance") == "geodesic" else
+                     "true distance is the Euclidean distance between the recorded locations (these demonstrations "
+                     "carry no geodesics.npz; `feudalnav demo-geodesics` writes them for simulator data)."), "", "| encoder | Pearson r | Spearman rho |", "| --- | --- | --- |",
                   *(f"| {k} | {p:.3f} | {s:.3f} |" for k, p, s in rows), "",
                   f"SMoG minus untrained ResNet-18: {smog - unt:+.3f} Pearson.", "", f"![figure5]({img})", ""]
     wn = m.get("waynet", {})

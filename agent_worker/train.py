@@ -232,6 +232,7 @@ class Trainer:
         self._stage("smog", lambda: self.stage_encoder("smog"))
         self._stage("contrastive", lambda: self.stage_encoder("contrastive"))
         self._stage("features", self.stage_features)
+        self._stage(versioned("figure5"), self.stage_figure5)
         self._stage("mpm", self.stage_mpm)
         for v in self.p.waynet_variants:
             self._stage(versioned(f"waynet_{v}"), lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
@@ -381,23 +382,18 @@ class Trainer:
 
     # ---- features, isomap, imitator, figure 5 ----------------------------------------------------------
     @torch.no_grad()
-    def _encode(self, enc: Encoder) -> np.ndarray:
+    def _encode(self, enc: Encoder, frames: np.ndarray | None = None) -> np.ndarray:
+        """128-d features of ``frames`` (cache indices; default all), row k for frames[k]."""
         enc.eval()
-        n = len(self._data().cache)
-        out = np.zeros((n, 128), np.float32)
-        for s in range(0, n, 128):
-            idx = np.arange(s, min(n, s + 128))
-            out[idx] = enc(self._images(idx)).numpy()
+        frames = np.arange(len(self._data().cache)) if frames is None else np.asarray(frames)
+        out = np.zeros((len(frames), 128), np.float32)
+        for s in range(0, len(frames), 128):
+            out[s : s + 128] = enc(self._images(frames[s : s + 128])).numpy()
         return out
 
     def stage_features(self) -> None:
         d = self._data()
-        feats: dict[str, np.ndarray] = {}
-        for kind in ("smog", "contrastive", "untrained"):
-            enc = self._new_encoder()
-            if kind != "untrained":
-                enc.load_state_dict(torch.load(self.work / f"{kind}_encoder.pt"))
-            feats[kind] = self._encode(enc)
+        feats = {"smog": self._encode(self._encoder("smog"))}
         np.save(self.work / "features.npy", feats["smog"])
         train = np.flatnonzero(~d.is_val)
         iso = isomap_embed(feats["smog"][train], max_fit=self.p.isomap_max_fit, seed=self.seed)
@@ -409,14 +405,27 @@ class Trainer:
         np.save(self.work / "latent2d.npy", pos)
         np.save(self.work / "isomap_train.npy", iso.embedding)
         self.state.metrics.setdefault("losses", {})["imitator"] = im_losses
-        self.state.metrics["figure5"] = self._figure5(feats)
 
-    def _figure5(self, feats: dict[str, np.ndarray]) -> dict[str, Any]:
-        """Latent distance vs true distance between views of the same trajectory (held-out envs if any)."""
+    def _encoder(self, kind: str) -> Encoder:
+        enc = self._new_encoder()
+        if kind != "untrained":
+            enc.load_state_dict(torch.load(self.work / f"{kind}_encoder.pt"))
+        return enc
+
+    def stage_figure5(self) -> None:
+        d = self._data()
+        pool = np.flatnonzero(d.is_val) if d.is_val.any() else np.arange(len(d.cache))
+        feats = {kind: self._encode(self._encoder(kind), pool) for kind in ("smog", "contrastive", "untrained")}
+        self.state.metrics["figure5"] = self._figure5(pool, feats)
+
+    def _figure5(self, pool: np.ndarray, feats: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Latent distance vs true distance between views of the same trajectory (held-out envs if any).
+
+        ``feats[kind][k]`` is the feature of frame ``pool[k]``. True distance: the geodesic between the two views
+        where the demonstrations carry one (sim_worker/demo_geodesics.py), else the Euclidean distance."""
         from scipy.stats import pearsonr, spearmanr
 
         d = self._data()
-        pool = np.flatnonzero(d.is_val) if d.is_val.any() else np.arange(len(d.cache))
         trajs = np.asarray([d.cache.refs[k].traj for k in pool])
         rng = np.random.default_rng(self.seed + 5)
         pa, pb = [], []
@@ -431,11 +440,23 @@ class Trainer:
             return {"pairs": 0}
         a, b = np.asarray(pa), np.asarray(pb)
         locs = np.asarray([d.frame(k).location for k in range(len(d.cache))])
-        true = np.linalg.norm(locs[a] - locs[b], axis=1)
+        euclid = np.linalg.norm(locs[a] - locs[b], axis=1)
+        geo = [d.trajectories[d.cache.refs[i].traj].geodesic(d.cache.refs[i].frame, d.cache.refs[j].frame)
+               for i, j in zip(a, b)]
+        has_geo = np.asarray([g is not None and np.isfinite(g) for g in geo])
+        geodesic = bool(has_geo.all())
+        if geodesic:
+            true = np.asarray(geo, dtype=np.float64)
+        else:
+            true = euclid
+        row = {int(k): r for r, k in enumerate(pool)}
+        ia, ib = np.asarray([row[int(k)] for k in a]), np.asarray([row[int(k)] for k in b])
         out: dict[str, Any] = {"pairs": len(a), "source": "val" if d.is_val.any() else "train",
+                               "distance": "geodesic" if geodesic else "euclidean",
+                               "geodesic_coverage": float(has_geo.mean()),
                                "true_dist": true.tolist(), "models": {}}
         for kind, f in feats.items():
-            lat = np.linalg.norm(f[a] - f[b], axis=1)
+            lat = np.linalg.norm(f[ia] - f[ib], axis=1)
             out["models"][kind] = {"pearson": float(pearsonr(lat, true)[0]), "spearman": float(spearmanr(lat, true)[0]),
                                    "latent_dist": lat.tolist()}
         return out

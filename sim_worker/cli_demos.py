@@ -12,6 +12,7 @@ from typing import Any
 from services.settings import CommonSettings
 
 log = logging.getLogger(__name__)
+GEODESIC_STRIDE = 3  # agent_worker.train's full preset keeps every 3rd frame
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -41,6 +42,19 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--data-dir", type=Path, default=None, help="default: FEUDALNAV_DATA_DIR or ./data of the checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_demos_cli)
+
+    g = sub.add_parser(
+        "demo-geodesics",
+        help="write true geodesic distances between the kept views of each demonstration (geodesics.npz)",
+        description="For each trajectory under --demos: an FMM field from every stride-th frame on its house's "
+                    "navigation grid, saved as <traj>/geodesics.npz; `feudalnav train` uses them for Figure 5. "
+                    "`feudalnav demos` does this itself once every trajectory is made.",
+    )
+    g.add_argument("--demos", type=Path, required=True, help="the folder `feudalnav demos --out` wrote")
+    g.add_argument("--stride", type=int, default=GEODESIC_STRIDE,
+                   help=f"every k-th frame (default {GEODESIC_STRIDE}, the full training preset's frame stride)")
+    g.add_argument("--force", action="store_true", help="recompute files that exist")
+    g.set_defaults(func=run_geodesics_cli)
 
 
 def _train_houses(houses_dir: Path) -> list[Any]:
@@ -103,4 +117,17 @@ def run_demos_cli(args: argparse.Namespace) -> int:
                       "frames_per_second": round(report.frames_per_second, 2), "seconds": round(report.seconds, 1)}))
     if not report.complete:
         print(f"run the same command again to make the remaining {len(report.unfinished)} trajectories")
+        return 0
+    from sim_worker.demo_geodesics import write_demo_geodesics
+
+    print("geodesics between kept views (Figure 5 of the training report):",
+          json.dumps(write_demo_geodesics(out, GEODESIC_STRIDE)))
+    return 0
+
+
+def run_geodesics_cli(args: argparse.Namespace) -> int:
+    from sim_worker.demo_geodesics import write_demo_geodesics
+
+    root = Path(args.demos).expanduser().resolve()
+    print(json.dumps(write_demo_geodesics(root, args.stride, force=args.force)))
     return 0

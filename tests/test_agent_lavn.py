@@ -43,6 +43,17 @@ def test_reads_hand_made_trajectory(tmp_path):
     assert t.landmarks == [{"point": (10.0, 20.0), "node": 0}]
 
 
+def test_optional_geodesics_sidecar(tmp_path):
+    folder = _write(tmp_path / "traj_Hand")
+    assert read_trajectory(folder).geodesic(0, 1) is None  # real LAVN data has none
+    np.savez(folder / "geodesics.npz", frames=np.array([0, 1]), dist_m=np.array([[0, 0.7], [0.7, 0]], np.float32))
+    t = read_trajectory(folder)
+    assert t.geodesic(0, 1) == pytest.approx(0.7) and t.geodesic(1, 1) == 0.0
+    np.savez(folder / "geodesics.npz", frames=np.array([0, 5]), dist_m=np.zeros((2, 2), np.float32))
+    with pytest.raises(LavnFormatError, match="geodesics.npz"):
+        read_trajectory(folder)
+
+
 def test_hidden_partial_folders_are_skipped(tmp_path):
     _write(tmp_path / "Virtual" / "Sim" / "traj_Hand")
     _write(tmp_path / ".partial" / "traj_Hand..123", nodes=1)

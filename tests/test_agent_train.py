@@ -166,8 +166,8 @@ def test_resume_of_an_older_format_redoes_only_waynet_worker_export(trained, tmp
     assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(old), "--resume",
                  "--no-progress"]) == 0
     state = json.loads((work / "state.json").read_text())
-    assert state["done"][:6] == ["index", "clusters", "smog", "contrastive", "features", "mpm"]
-    assert state["done"][6:] == [versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
+    assert state["done"][:7] == ["index", "clusters", "smog", "contrastive", "features", versioned("figure5"), "mpm"]
+    assert state["done"][7:] == [versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
     assert set(state["metrics"]["superseded_stage_seconds"]) == {"waynet_rgbd_mpm", "worker", "export"}
     assert all((work / f).stat().st_mtime_ns == t for f, t in kept.items())  # earlier stages were not redone
     assert json.loads((old / "manifest.json").read_text())["format_version"] == 2

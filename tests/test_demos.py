@@ -349,3 +349,28 @@ def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["frames_made"] == 0
     assert main([*argv[:-1], "--split", "test"]) == 2  # refused, with the reason on stderr
     assert "only in the train houses" in capsys.readouterr().err
+
+
+def test_geodesics_between_kept_views(run_a: Path, houses: list, tmp_path: Path) -> None:
+    from sim_worker.demo_geodesics import GEODESICS_FILE, write_demo_geodesics
+    from sim_worker.geodesic import geodesic_distance
+    from sim_worker.navgrid import NavGrid
+
+    root = tmp_path / "demos"
+    shutil.copytree(run_a, root)
+    by_name = {h.name: h for h in houses}
+    counts = write_demo_geodesics(root, 4, house=by_name.__getitem__)
+    assert counts["written"] == 3 and counts["unreachable_pairs"] == 0
+    assert write_demo_geodesics(root, 4, house=by_name.__getitem__)["kept"] == 3  # done once, resumable
+    lavn = pytest.importorskip("agent_worker.lavn")
+    for t in lavn.read_demonstrations(root):
+        assert (t.path / GEODESICS_FILE).is_file() and t.geodesic(0, 2) is None  # frame 2 is not a kept view
+        grid = NavGrid.from_house(by_name[t.env_name])
+        g = json.loads((t.path / "worker_graph.json").read_text())
+        a, b = g["node0"]["pose"][:2], g["node8"]["pose"][:2]
+        assert t.geodesic(0, 8) == pytest.approx(geodesic_distance(grid, tuple(a), tuple(b)), abs=1e-4)
+        assert t.geodesic(0, 8) >= math.dist(a, b) - 1e-3 and t.geodesic(4, 4) == 0.0
+    with pytest.raises(ValueError, match="env_name"):
+        write_demo_geodesics(root, 2, house={}.__getitem__)
+    with pytest.raises(FileNotFoundError, match="worker_graph.json"):
+        write_demo_geodesics(tmp_path / "nothing-here")
