@@ -25,6 +25,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from api.dashboard import router as dashboard_router
 from api.episode_selection import SelectionError
 from api.scheduler import RESULT_FIELDS, JobSpec, Scheduler, UnknownEpisode, UnknownJob
 from api.schemas import (
@@ -367,6 +368,7 @@ def create_app(
         bridge_state = "none" if bridge_factory is None else ("running" if bridge is not None else "stopped")
         return HealthOut(status="ok" if database == "ok" else "degraded", database=database, bridge=bridge_state)
 
+    app.include_router(dashboard_router(scheduler))
     return app
 
 

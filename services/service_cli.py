@@ -162,7 +162,7 @@ def run_up(args: argparse.Namespace) -> int:
         for w in workers:
             w.start()
         token_file = data_dir / "api_token"
-        print(f"feudalnav up: api at {url} (docs {url}/docs), Zenoh router at tcp/127.0.0.1:{args.zenoh_port}", flush=True)
+        print(f"feudalnav up: api at {url} (dashboard {url}/dashboard, docs {url}/docs), Zenoh router at tcp/127.0.0.1:{args.zenoh_port}", flush=True)
         print(f"feudalnav up: bearer token in {token_file}; data in {data_dir}; Ctrl-C stops everything", flush=True)
         if not (data_dir / "episodes").is_dir():
             print(f"feudalnav up: no episodes under {data_dir / 'episodes'} yet: build them before submitting", flush=True)
