@@ -83,7 +83,7 @@ class ObservingRandom:
 
 
 def in_process(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, max_steps: int, images: bool = True,
-               compute_ms: float = 0.0) -> dict[str, Any]:
+               compute_ms: float = 0.0, agent_name: str | None = None) -> dict[str, Any]:
     """The in-process loop (what `feudalnav eval` runs) over the episodes, one after the other."""
     from services.episodes import episode_seed
     from sim_worker.env import EnvCache
@@ -94,7 +94,10 @@ def in_process(data_dir: Path, episodes: list[Episode], width: int | None, heigh
     steps = 0
     try:
         for ep in sorted(episodes, key=lambda e: e.scene_id):
-            agent = BusyRandom(compute_ms) if compute_ms > 0 else ObservingRandom() if images else make_agent("random", {})
+            if agent_name is not None:
+                agent = make_agent(agent_name, {})
+            else:
+                agent = BusyRandom(compute_ms) if compute_ms > 0 else ObservingRandom() if images else make_agent("random", {})
             run = run_episode(cache.env(ep.scene_id), ep, agent, seed=episode_seed(0, ep.key), max_steps=max_steps)
             steps += run.metrics.num_steps
     finally:
@@ -273,7 +276,8 @@ def sim_stage_parallel(data_dir: Path, episodes: list[Episode], width: int | Non
 
 def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
                 width: int | None, height: int | None, max_steps: int, images: bool = True, compute_ms: float = 0.0,
-                processes: int = 1, compute_kind: str = "native") -> dict[str, Any]:
+                processes: int = 1, compute_kind: str = "native", agent_name: str = "random",
+                max_episodes: int | None = None) -> dict[str, Any]:
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -307,7 +311,10 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
                     raise RuntimeError("workers did not come up")
                 time.sleep(0.2)
             t0 = time.perf_counter()
-            job = c.post("/jobs", json={"agent": "random", "split": SPLIT}).json()
+            body: dict[str, Any] = {"agent": agent_name, "split": SPLIT}
+            if max_episodes:
+                body["max_episodes"] = max_episodes
+            job = c.post("/jobs", json=body).json()
             while True:
                 state = c.get(f"/jobs/{job['id']}").json()
                 if state["state"] in ("done", "failed", "cancelled"):
@@ -322,11 +329,41 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
             steps = 0
             for r in rows:
                 steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
-        return {"sim_workers": sims, "concurrency": concurrency, "processes": processes, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms,
+        return {"agent": agent_name, "sim_workers": sims, "concurrency": concurrency, "processes": processes, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms,
                 "compute_kind": compute_kind if compute_ms > 0 else None, "state": state["state"],
                 "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
     finally:
         stop(procs)
+
+
+def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str, str], logs: Path, args: Any,
+                         processes: int) -> dict[str, Any]:
+    """The real agent: its stage alone (act on rendered views, one torch thread), the in-process loop, and the
+    service with one agent worker (which batches the episodes in flight) and one sim worker."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_feudalnav import agent_step_ms
+
+    eps = sorted(episodes, key=lambda e: e.key)[: args.feudalnav_episodes]
+    cap = args.feudalnav_max_steps
+    step_ms = agent_step_ms(eps[0], {}, data_dir / "houses")
+    seq = in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav")
+    runs = []
+    for k, procs in ((1, 1), (2, 1), (3, 1), (2, processes)):
+        runs.append(service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, cap, agent_name="feudalnav",
+                                processes=procs, max_episodes=len(eps)))
+        print(f"feudalnav service 1 sim x{k} x{procs}p: {runs[-1]['steps_per_s']:.1f} steps/s ({runs[-1]['state']})", flush=True)
+    agent_stage = 1000.0 / step_ms
+    sim_stage = stage_rates(data_dir, eps, args.width, args.height)["sim_steps_per_s"]
+    best = max(runs, key=lambda r: r["steps_per_s"])
+    out = {"episodes": len(eps), "max_steps": cap, "agent_step_ms": step_ms, "agent_stage_steps_per_s": agent_stage,
+           "sim_stage_steps_per_s": sim_stage, "in_process": seq, "service": runs,
+           "best_over_slower_stage": best["steps_per_s"] / min(agent_stage, sim_stage),
+           "best_over_in_process": best["steps_per_s"] / seq["steps_per_s"],
+           "best_config": [best["concurrency"], best["processes"]]}
+    print(f"feudalnav: agent {step_ms:.1f} ms/step ({agent_stage:.1f} steps/s), sim {sim_stage:.1f} steps/s, "
+          f"in-process {seq['steps_per_s']:.1f}, best service {best['steps_per_s']:.1f} steps/s "
+          f"= {out['best_over_slower_stage']:.2f} of the slower stage, {out['best_over_in_process']:.2f}x in-process", flush=True)
+    return out
 
 
 def main() -> int:
@@ -335,6 +372,9 @@ def main() -> int:
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
     ap.add_argument("--agent-compute-ms", type=float, default=15.0, help="CPU time per step of the pipelining agent")
+    ap.add_argument("--feudalnav", action="store_true", help="also pipeline the real FeudalNav agent (committed weights)")
+    ap.add_argument("--feudalnav-episodes", type=int, default=8, help="episodes of the FeudalNav runs")
+    ap.add_argument("--feudalnav-max-steps", type=int, default=100, help="step cap of the FeudalNav runs")
     ap.add_argument("--processes", type=int, default=2, help="runner processes of the multi-process sim worker runs")
     ap.add_argument("--repeats", type=int, default=2, help="turns of each measurement; the best counts")
     ap.add_argument("--width", type=int)
@@ -385,6 +425,9 @@ def main() -> int:
         native = [r for r in pipe_runs if r["compute_kind"] == "native"]
         print(f"pipelining, agent {ms:g} ms/step: in-process {pipelining['in_process']['steps_per_s']:.0f}, service "
               + ", ".join(f"1x{r['concurrency']}p{r['processes']} {r['compute_kind']} {r['steps_per_s']:.0f}" for r in pipe_runs) + " steps/s", flush=True)
+        feudalnav = None
+        if args.feudalnav:
+            feudalnav = feudalnav_pipelining(data_dir, episodes, env, logs, args, P)
         no_images = {"in_process": in_process(data_dir, episodes, args.width, args.height, args.max_steps, images=False),
                      "service_1x2": service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, images=False)}
     raw = {"stages": stage_runs, "sim_stage_parallel": par_runs, "in_process": seq_runs, "service": list(runs)}
@@ -415,7 +458,8 @@ def main() -> int:
     record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
               "max_steps": args.max_steps, "agent": "random", "stages": stages, f"sim_stage_{P}_processes_steps_per_s": sim_parallel,
               "in_process": sequential, "bus_cost": costs,
-              "service": runs, "no_images": no_images, "pipelining": pipelining, "summary": summary, "repeats": args.repeats, "raw": raw}
+              "service": runs, "no_images": no_images, "pipelining": pipelining, "feudalnav": feudalnav, "summary": summary,
+              "repeats": args.repeats, "raw": raw}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")
 
