@@ -112,16 +112,17 @@ def run_demos_cli(args: argparse.Namespace) -> int:
         shares = ", ".join(f"{k} {v / frames:.1%}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1]))
         collisions = sum(r.collisions for r in report.done)
         print(f"reasons: {shares}; collisions {collisions} ({collisions / frames:.2%} of actions)")
+    geodesics = None
+    if report.complete:  # the Figure-5 distances between kept views (sim_worker/demo_geodesics.py)
+        from sim_worker.demo_geodesics import write_demo_geodesics
+
+        geodesics = write_demo_geodesics(out, GEODESIC_STRIDE, house={h.name: h for h in houses}.__getitem__)
+    else:
+        print(f"run the same command again to make the remaining {len(report.unfinished)} trajectories")
     print(json.dumps({"out": str(out), "manifest": str(out / "manifest.json"), "planned": report.planned,
                       "complete": len(report.done) + len(report.skipped), "frames_made": report.frames_made,
-                      "frames_per_second": round(report.frames_per_second, 2), "seconds": round(report.seconds, 1)}))
-    if not report.complete:
-        print(f"run the same command again to make the remaining {len(report.unfinished)} trajectories")
-        return 0
-    from sim_worker.demo_geodesics import write_demo_geodesics
-
-    print("geodesics between kept views (Figure 5 of the training report):",
-          json.dumps(write_demo_geodesics(out, GEODESIC_STRIDE)))
+                      "frames_per_second": round(report.frames_per_second, 2), "seconds": round(report.seconds, 1),
+                      "geodesics": geodesics}))
     return 0
 
 

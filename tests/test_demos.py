@@ -343,6 +343,8 @@ def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest
     out = capsys.readouterr().out
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["planned"] == summary["complete"] == 2 and summary["frames_made"] == 12
+    assert summary["geodesics"]["written"] == 2  # complete: the Figure-5 geodesics are written too
+    assert len(list((tmp_path / "cli").rglob("geodesics.npz"))) == 2
     m = json.loads((tmp_path / "cli" / MANIFEST).read_text())
     assert m["resolution"] == [W, H] and m["frames_complete"] == 12 and m["seed"] == 3
     assert main(argv) == 0  # resumed: nothing to redo
