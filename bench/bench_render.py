@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import machine_info  # noqa: E402
 
-RESOLUTIONS = [(128, 96), (160, 120), (320, 240), (640, 480)]
+RESOLUTIONS = [(120, 90), (128, 96), (160, 120), (320, 240), (640, 480)]  # 120x90 is the default
 
 
 def pin_one_core() -> int | None:

@@ -14,14 +14,13 @@ DEPTH_MAX_M. The far plane lies beyond that clip so that far walls still show in
 TinyRenderer (CPU, deterministic: the same house and pose give the same bits) is the default. EGL is
 optional: its plugin calls exit() when it cannot start, so `probe_egl()` tries it in a subprocess first.
 
-DEFAULT_RESOLUTION is 128x96, the size every FeudalNav network of this project consumes (agent_worker's `full`
-preset), so the default renders no pixel the agent throws away. bench/bench_render.py (motion step + render,
-one pinned core, 3 test houses x 40 free-floor poses; figures and machine in bench/results/render.json) is the
-measurement behind it: TinyRenderer costs about 0.6 us per pixel here (floor, walls and ceiling fill every
-pixel, and the cost is per pixel scanned), so 160x120 (~1.56x the pixels) misses the 8 ms target on this
-project's 2-vCPU Xeon and 128x96 meets it; see the README's "Measured" table for the current figures. Any size
-up to 640x480 can be asked for (goal images and README pictures included); demonstrations are recorded at
-160x120 (sim_worker.demos.DEMO_RESOLUTION).
+DEFAULT_RESOLUTION is 120x90: the largest 4:3 size that meets the 8 ms per step target on this project's
+2-vCPU Xeon. bench/bench_render.py (motion step + render, one pinned core, 3 test houses x 40 free-floor poses;
+figures and machine in bench/results/render.json) measured TinyRenderer at about 0.6 us per pixel scanned
+(floor, walls and ceiling fill every pixel): 7.9 ms per step at 120x90, 8.4-8.5 ms at 128x96 (the size the
+FeudalNav networks of agent_worker's `full` preset consume; the agent resizes 120x90 up to it), 12.2 ms at
+160x120. Any size up to 640x480 can be asked for (goal images and README pictures included); demonstrations are
+recorded at 160x120 (sim_worker.demos.DEMO_RESOLUTION).
 """
 
 from __future__ import annotations
@@ -49,7 +48,7 @@ CAMERA_HEIGHT_M = 1.25
 HFOV_DEG = 120.0
 NEAR_M = 0.05
 FAR_M = 30.0  # RGB keeps far geometry; depth is clipped at DEPTH_MAX_M
-DEFAULT_RESOLUTION = (128, 96)  # (width, height); see the module docstring for the measurement
+DEFAULT_RESOLUTION = (120, 90)  # (width, height); see the module docstring for the measurement
 MAX_RESOLUTION = (640, 480)
 RENDERERS = ("tiny", "egl")
 DECAL_KINDS = ("picture", "books")
