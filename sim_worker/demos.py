@@ -47,7 +47,7 @@ MANIFEST = "manifest.json"
 LOCK = ".lock"
 PAPER_TRAJECTORIES = 117  # LAVN: 117 trajectories, 36,834 frames (REFERENCE.md section 2)
 PAPER_FRAMES = 36834
-# demonstrations are recorded at 160x120, above the evaluation default (render.DEFAULT_RESOLUTION, 128x96): the
+# demonstrations are recorded at 160x120, above the evaluation default (render.DEFAULT_RESOLUTION, 120x90): the
 # networks see 128x96 either way, and the OpenCV matcher finds more keypoints in the larger training images.
 # Pinned here so that the committed weights' dataset stays reproducible whatever the evaluation default.
 DEMO_RESOLUTION = (160, 120)
