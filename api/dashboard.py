@@ -116,7 +116,8 @@ def router(scheduler: Scheduler) -> APIRouter:
     @r.get("/dashboard", response_class=HTMLResponse)
     def jobs_page() -> HTMLResponse:
         rows = []
-        for job in scheduler.list_jobs(limit=200):
+        jobs_list = scheduler.list_jobs(limit=200)
+        for job in jobs_list:
             succ, spl, n = _overall(summarize(scheduler.result_rows(job.id)))
             eta = "-" if job.eta_s is None else f"{job.eta_s:.0f} s"
             variant = ", ".join(f"{k}={v}" for k, v in job.variant.items())
@@ -134,7 +135,7 @@ def router(scheduler: Scheduler) -> APIRouter:
                         f"</td><td>{w.leases}</td><td class=l>{_e(w.last_seen)}</td></tr>" for w in workers)
         wtable = ("<table><tr><th class=l>worker</th><th class=l>kind</th><th class=l>state</th><th>leases</th>"
                   f"<th class=l>last seen</th></tr>{wrows}</table>") if workers else "<p class=muted>no workers seen</p>"
-        running = any(j.state in ("queued", "running") for j in scheduler.list_jobs(limit=200))
+        running = any(j.state in ("queued", "running") for j in jobs_list)
         return _page("jobs", f"{jobs}<h2>workers</h2>{wtable}", refresh_s=5 if running else None)
 
     @r.get("/dashboard/jobs/{job_id}", response_class=HTMLResponse)

@@ -242,7 +242,9 @@ def parse_simulated_interventions(items: Sequence[Mapping[str, Any]]) -> list[tu
     """(node_id, kind) of each reported simulated-human intervention; ValueError names the one at fault."""
     out = []
     for k, item in enumerate(items):
-        node, kind = item.get("node_id") if isinstance(item, Mapping) else None, item.get("kind") if isinstance(item, Mapping) else None
+        if not isinstance(item, Mapping):
+            raise ValueError(f"interventions[{k}]: must be an object with node_id and kind, got {item!r}")
+        node, kind = item.get("node_id"), item.get("kind")
         if isinstance(node, bool) or not isinstance(node, int) or node < 0:
             raise ValueError(f"interventions[{k}].node_id: must be a non-negative integer, got {node!r}")
         if kind not in INTERVENTION_KINDS:

@@ -7,12 +7,16 @@ import sys
 from pathlib import Path
 
 
+# the arguments the README's figures were recorded with
+ARGS = {"bench_service.py": ["--feudalnav"]}
+
+
 def main() -> int:
     here = Path(__file__).resolve().parent
     failed = []
     for script in sorted(here.glob("bench_*.py")):
         print(f"== {script.name}", flush=True)
-        if subprocess.run([sys.executable, str(script)], cwd=here.parent).returncode != 0:
+        if subprocess.run([sys.executable, str(script), *ARGS.get(script.name, [])], cwd=here.parent).returncode != 0:
             failed.append(script.name)
     if failed:
         print(f"failed: {', '.join(failed)}", file=sys.stderr)

@@ -25,6 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.nav_types import Action, Observation
 
+HF_MODES = ("none", "simulated", "human")  # a job's human-feedback mode (LeaseReply.hf_mode)
+
 MAGIC = b"FNAV"
 SCHEMA_VERSION = 1
 SUPPORTED_VERSIONS = (1,)

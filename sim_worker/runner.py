@@ -13,11 +13,10 @@ from typing import Any
 
 from services.agents import Agent, agent_spec, make_agent
 from services.episodes import Episode
+from services.messages import HF_MODES
 from services.metrics import EpisodeMetrics, episode_metrics
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
 from sim_worker.env import HouseEnv
-
-HF_MODES = ("none", "simulated", "human")
 
 
 @dataclass(frozen=True)
@@ -88,13 +87,7 @@ def run_episode(
     if hf_mode == "simulated":
         from sim_worker.simulated_human import SimulatedHuman
 
-        human = SimulatedHuman(env, episode, agent)
-        outer = on_step
-
-        def on_step(step: int, obs: Observation) -> None:
-            if outer is not None:
-                outer(step, obs)
-            human.on_step(step, obs)
+        human = SimulatedHuman(env, episode, agent)  # looks at poses and the landmark graph, never at images
 
     if env.house.name != episode.scene_id:
         raise ValueError(f"episode {episode.key} is for scene {episode.scene_id!r}, env holds {env.house.name!r}")
@@ -112,6 +105,8 @@ def run_episode(
         obs = env.observe() if observes or on_step is not None else None
         if on_step is not None:
             on_step(steps, obs)  # type: ignore[arg-type]
+        if human is not None:
+            human.on_step(steps)
         action = Action.parse(agent.act(obs))  # type: ignore[arg-type]
         steps += 1
         if action == Action.STOP:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.episodes import Episode
+from services.nav_types import Pose
 from sim_worker.env import HouseEnv
 
 
@@ -51,12 +52,10 @@ class SimulatedHuman:
         return s.x + c * xy[0] - si * xy[1], s.y + si * xy[0] + c * xy[1]
 
     def _distance_from(self, xy: tuple[float, float]) -> float:
-        from services.nav_types import Pose
-
         return self.env.geodesic_to(self._goal, Pose(xy[0], xy[1], 0.0))
 
-    def on_step(self, step: int, _observation: Any = None) -> None:
-        """Called before each action (run_episode's on_step)."""
+    def on_step(self, step: int) -> None:
+        """Called by run_episode before each action."""
         view = getattr(self.agent, "landmark_view", None)
         if step == 0 or step % self.check_every or view is None or len(self.log) >= self.max_interventions:
             return

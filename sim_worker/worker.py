@@ -272,7 +272,7 @@ class SimWorker:
             try:
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
-                    hf_mode=lease.hf_mode if lease.hf_mode == "simulated" else "none",
+                    hf_mode=lease.hf_mode,
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")

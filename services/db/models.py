@@ -26,12 +26,13 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
+from services.messages import HF_MODES  # noqa: F401  (re-exported: the jobs table stores one of them)
+
 JOB_STATES = ("queued", "running", "done", "cancelled", "failed")
 JOB_TERMINAL = ("done", "cancelled", "failed")
 TASK_STATES = ("queued", "leased", "done", "failed", "cancelled")
 TASK_TERMINAL = ("done", "failed", "cancelled")
 WORKER_KINDS = ("sim", "agent")
-HF_MODES = ("none", "simulated", "human")
 INTERVENTION_KINDS = ("toward", "away")
 INTERVENTION_SOURCES = ("human", "simulated")
 
