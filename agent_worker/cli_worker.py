@@ -13,6 +13,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--id", dest="worker_id", help="worker id (default agent-HOST-PID)")
     p.add_argument("--max-episodes", type=int, help="episodes served at once (default 64)")
     p.add_argument("--batch-window-ms", type=float, help="how long to wait for more steps to batch (default 2)")
+    p.add_argument("--max-batch", type=int, help="requests handled together (default 0 = half the batchable episodes, rounded up)")
     p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="forget an idle episode after SECONDS")
     p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
     p.set_defaults(func=run)
@@ -21,7 +22,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 def run(args: argparse.Namespace) -> int:
     from agent_worker.worker import AgentWorkerSettings, main
 
-    overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "idle_timeout_s") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "max_batch", "idle_timeout_s") if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False
     settings = AgentWorkerSettings(**overrides)

@@ -38,6 +38,7 @@ class AgentWorkerSettings(bus.BusSettings):
     worker_id: str = Field(default_factory=lambda: bus.default_worker_id("agent"))
     max_episodes: int = Field(default=64, ge=1, description="episodes served at once")
     batch_window_ms: float = Field(default=2.0, ge=0.0, description="how long to wait for more steps to batch")
+    max_batch: int = Field(default=0, ge=0, description="requests handled together; 0 = half the batchable episodes, rounded up")
     idle_timeout_s: float = Field(default=300.0, gt=0.0, description="forget an episode after this long without requests")
 
 
@@ -82,6 +83,7 @@ class AgentServer:
         self.rejected = 0
         self.steps = 0
         self.batches = 0
+        self.busy_s = 0.0  # time spent handling batches (serve adds it): busy_s / wall is the worker's utilisation
         self._duplicates: list[tuple[int, _Episode]] = []
 
     # -------------------------------------------------------------------------------------- helpers
@@ -123,10 +125,22 @@ class AgentServer:
             del self.episodes[k]
         return gone
 
-    def wants_more(self, pending: int) -> bool:
-        """Whether waiting a little could batch more: some batchable agent has episodes not yet in this batch."""
-        batchable = sum(1 for e in self.episodes.values() if batch_function(type(e.agent)) is not None)
-        return batchable > 1 and pending < batchable
+    def batchable(self) -> int:
+        return sum(1 for e in self.episodes.values() if batch_function(type(e.agent)) is not None)
+
+    def batch_cap(self, max_batch: int = 0) -> int:
+        """How many requests one batch takes. Auto (0): half the batchable episodes, rounded up. A batch of every
+        episode would put them in lockstep (all wait for the networks, then the networks wait for all the renders);
+        two halves alternate, so one half renders on the sim side while the networks run on the other."""
+        if max_batch > 0:
+            return max_batch
+        return max(1, (self.batchable() + 1) // 2)
+
+    def wants_more(self, pending: int, cap: int | None = None) -> bool:
+        """Whether waiting a little could batch more: some batchable episode is not in this batch, under the cap."""
+        batchable = self.batchable()
+        cap = self.batch_cap() if cap is None else cap
+        return batchable > 1 and pending < min(batchable, cap)
 
     # -------------------------------------------------------------------------------------- one batch
     def handle(self, payloads: list[bytes]) -> list[bytes | str]:
@@ -273,20 +287,22 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
             if first is None:
                 continue
             queries = [first]
+            cap = server.batch_cap(settings.max_batch)
             deadline = time.monotonic() + window
-            while True:
+            while len(queries) < cap:  # what stays in the inbox starts the next batch
                 try:
                     queries.append(inbox.get_nowait())
                     continue
                 except queue.Empty:
                     pass
                 remaining = deadline - time.monotonic()
-                if remaining <= 0 or not server.wants_more(len(queries)):
+                if remaining <= 0 or not server.wants_more(len(queries), cap):
                     break
                 try:
                     queries.append(inbox.get(timeout=remaining))
                 except queue.Empty:
                     break
+            t_busy = time.perf_counter()
             payloads = []
             for q in queries:
                 p = q.payload
@@ -301,6 +317,7 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
                             q.reply(key, reply)
                     except Exception as err:  # the asker may be gone
                         log.warning("could not reply on %s: %s", key, err)
+            server.busy_s += time.perf_counter() - t_busy
     finally:
         queryable.undeclare()
     return server
@@ -314,8 +331,10 @@ def main(settings: AgentWorkerSettings, stop: threading.Event | None = None) -> 
         token = bus.declare_worker_token(session, "agent", settings.worker_id)
         try:
             log.info("agent worker %s serving on %s", settings.worker_id, bus.Keys.agent_step(settings.worker_id))
+            t0 = time.perf_counter()
             server = serve(session, settings, stop)
-            log.info("agent worker %s stopping: %d steps in %d batches, %d rejected", settings.worker_id, server.steps, server.batches, server.rejected)
+            log.info("agent worker %s stopping: %d steps in %d batches, %d rejected, busy %.1f s of %.1f s",
+                     settings.worker_id, server.steps, server.batches, server.rejected, server.busy_s, time.perf_counter() - t0)
         finally:
             token.undeclare()
     return 0

@@ -42,6 +42,8 @@ from api.schemas import (
     JobIn,
     JobOut,
     JobState,
+    LandmarkOut,
+    LiveViewOut,
     ResultsOut,
     TaskState,
     WorkerOut,
@@ -338,6 +340,33 @@ def create_app(
             interventions=[InterventionOut.model_validate(n) for n in detail.interventions],
         )
 
+    @app.get(
+        "/episodes/{episode_id}/live",
+        response_model=LiveViewOut,
+        responses={**errors, 409: {"model": ErrorOut, "description": "the episode is not running with a human partner"}},
+        summary="What the human partner sees of a running episode",
+        description="For a job with hf_mode 'human': the newest first-person view, the goal image and the agent's "
+                    "landmark graph (the node ids POST /jobs/{id}/interventions takes). 409 while the episode does "
+                    "not run (queued or ended) or its job takes no human; 404 until its sim worker sent a first view.",
+    )
+    def get_live(episode_id: Annotated[int, Path(ge=1)]) -> Any:
+        lease_id, hf_mode = scheduler.current_lease(episode_id)
+        if hf_mode != "human":
+            return _error(409, None, f"episode {episode_id} belongs to a job with hf_mode {hf_mode!r}; only 'human' jobs have a live view")
+        if lease_id is None:
+            return _error(409, None, f"episode {episode_id} is not running now (queued, or ended: see GET /episodes/{episode_id})")
+        bridge = app.state.bridge
+        got = bridge.live_view(lease_id) if bridge is not None and hasattr(bridge, "live_view") else None
+        if got is None:
+            return _error(404, None, f"episode {episode_id} is running but its sim worker has sent no live view yet")
+        age, view = got
+        info = scheduler.episode_detail(episode_id).info
+        return LiveViewOut(
+            episode_id=episode_id, job_id=info.job_id, episode_key=info.episode_key, step_index=view.step_index,
+            age_s=age, landmarks=[LandmarkOut(node_id=int(n[0]), x_m=n[1], y_m=n[2]) for n in view.landmarks],
+            current_node=view.landmark_current, view_jpeg=view.view_jpeg, goal_jpeg=view.goal_jpeg,
+        )
+
     @app.post(
         "/jobs/{job_id}/interventions",
         response_model=InterventionOut,
@@ -350,6 +379,13 @@ def create_app(
     def post_intervention(job_id: JobId, body: InterventionIn) -> Any:
         if scheduler.job_status(job_id).hf_mode == "none":
             return _error(409, "hf_mode", f"job {job_id} was submitted with hf_mode 'none' and takes no interventions")
+        lease_id, _ = scheduler.current_lease(job_id=job_id, episode_key=body.episode_key)
+        bridge = app.state.bridge
+        got = bridge.live_view(lease_id) if lease_id and bridge is not None and hasattr(bridge, "live_view") else None
+        if got is not None:  # the partner sees the graph: a node it does not hold is a mistake to name at once
+            nodes = sorted(int(n[0]) for n in got[1].landmarks)
+            if body.node_id not in nodes:
+                return _error(422, "node_id", f"node {body.node_id} is not in the agent's landmark graph (it holds {nodes})")
         note = scheduler.add_intervention(job_id, body.episode_key, body.node_id, body.kind, body.source)
         return InterventionOut.model_validate(note)
 

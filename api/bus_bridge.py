@@ -7,6 +7,8 @@ is deployed. It then
   liveliness tokens it sees), ResultReport on Keys.RESULT with Scheduler.report_result and FailureReport on
   Keys.FAILURE with Scheduler.report_failure; each in its own thread, draining a channel (no work in callbacks);
 - calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go;
+- keeps the newest LiveView of each human-feedback episode (Keys.LIVE_ALL, published by the sim worker running
+  it) for the dashboard: `live_view(lease_id)`; a view is dropped when its lease ends or after LIVE_TTL_S silent;
 - publishes Cancel on Keys.episode_cancel(lease) once a lease it granted is no longer current (job cancelled,
   lease revoked or timed out), and each intervention on Keys.episode_intervention(lease) (at once through the
   scheduler's intervention listener, and again every second while undelivered: the sim worker drops repeats).
@@ -31,6 +33,9 @@ from services.episodes import episode_seed
 from services.nav_types import MAX_EPISODE_STEPS
 
 log = logging.getLogger(__name__)
+
+LIVE_TTL_S = 120.0  # a live view this old is forgotten (its sim worker went quiet)
+MAX_LIVE_VIEWS = 1024  # live views kept at once (the oldest go first)
 
 
 @dataclass
@@ -64,6 +69,7 @@ class BusBridge:
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._leases: dict[str, _Tracked] = {}
+        self._live: dict[str, tuple[float, m.LiveView]] = {}
         self._lock = threading.Lock()
         self.rejected = 0
 
@@ -86,6 +92,9 @@ class BusBridge:
             callback, inbox = bus.queue_handler()
             self._queryables.append(self.session.declare_queryable(key, callback))
             self._spawn(f"bridge-{key.rsplit('/', 1)[-1]}", self._serve, key, inbox, handler)
+        callback, live_inbox = bus.queue_handler()
+        self._queryables.append(self.session.declare_subscriber(bus.Keys.LIVE_ALL, callback))
+        self._spawn("bridge-live", self._serve_live, live_inbox)
         self._spawn("bridge-sweeper", self._sweep)
         add_listener = getattr(self.scheduler, "add_intervention_listener", None)
         if add_listener is not None:
@@ -206,6 +215,43 @@ class BusBridge:
     def _forget(self, lease_id: str) -> None:
         with self._lock:
             self._leases.pop(lease_id, None)
+            self._live.pop(lease_id, None)
+
+    # ------------------------------------------------------------------------------------ live views
+    def _serve_live(self, inbox: "queue.Queue[Any]") -> None:
+        while not self._stop.is_set():
+            try:
+                sample = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.store_live(str(sample.key_expr), sample.payload.to_bytes())
+
+    def store_live(self, key: str, payload: bytes) -> bool:
+        """Keep a LiveView published on `key`; a malformed one, or one for another lease's key, is logged and dropped."""
+        parts = key.split("/")
+        try:
+            msg = m.decode(payload, m.LiveView)
+        except m.MessageError as err:
+            self.rejected += 1
+            log.error("rejected malformed message on %s: %s", key, err)
+            return False
+        assert isinstance(msg, m.LiveView)
+        if parts[-1] != msg.lease_id:
+            self.rejected += 1
+            log.error("rejected live view of lease %s on the key %s", msg.lease_id, key)
+            return False
+        with self._lock:
+            self._live.pop(msg.lease_id, None)
+            self._live[msg.lease_id] = (time.monotonic(), msg)
+            while len(self._live) > MAX_LIVE_VIEWS:
+                self._live.pop(next(iter(self._live)))
+        return True
+
+    def live_view(self, lease_id: str) -> tuple[float, m.LiveView] | None:
+        """(age in seconds, the newest LiveView) of a lease, or None."""
+        with self._lock:
+            got = self._live.get(lease_id)
+        return None if got is None else (time.monotonic() - got[0], got[1])
 
     # ------------------------------------------------------------------------------------ cancel, interventions
     def publish_cancel(self, lease_id: str, reason: str = "cancelled") -> None:
@@ -227,6 +273,9 @@ class BusBridge:
         while not self._stop.wait(self.sweep_interval_s):
             now = time.monotonic()
             with self._lock:
+                for lease_id in [k for k, (t, _) in self._live.items() if now - t > LIVE_TTL_S]:
+                    del self._live[lease_id]
+            with self._lock:
                 leases = list(self._leases.items())
             for lease_id, tracked in leases:
                 try:
@@ -242,12 +291,26 @@ class BusBridge:
                     log.exception("sweeping lease %s failed", lease_id)
 
 
+def _step_ms(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--human-step-ms must be a number of milliseconds, got {text!r}") from None
+    if not 0.0 <= value <= 60_000.0:
+        raise argparse.ArgumentTypeError(f"--human-step-ms must be within 0..60000 ms, got {text}")
+    return value
+
+
 def add_arguments(parser: Any) -> None:
     """Options of `feudalnav api` that belong to the bus."""
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect to an external Zenoh router (repeatable); no embedded router")
     parser.add_argument("--max-steps", type=int, help=f"actions per episode before it ends (default {MAX_EPISODE_STEPS})")
     parser.add_argument("--width", type=int, help="camera width the sim workers render (default: theirs)")
     parser.add_argument("--height", type=int, help="camera height the sim workers render (default: theirs)")
+    parser.add_argument("--human-step-ms", type=_step_ms, help="in human-feedback jobs, run at most one step per MS so that the "
+                        "partner can follow (default 200)")
 
 
 def make_bridge(scheduler: Any, settings: Any, args: Any = None) -> BusBridge:
@@ -255,6 +318,6 @@ def make_bridge(scheduler: Any, settings: Any, args: Any = None) -> BusBridge:
     connect = getattr(args, "connect", None)
     if connect:
         settings = settings.model_copy(update={"zenoh_connect": list(connect)})
-    run_options = {k: getattr(args, k) for k in ("width", "height") if getattr(args, k, None) is not None}
+    run_options = {k: getattr(args, k) for k in ("width", "height", "human_step_ms") if getattr(args, k, None) is not None}
     max_steps = getattr(args, "max_steps", None) or MAX_EPISODE_STEPS
     return BusBridge(scheduler, settings, max_steps=max_steps, run_options=run_options)

@@ -4,13 +4,17 @@
 - ``/dashboard/jobs/{id}``: the job's Table 1 (success/SPL per curvature x difficulty, and the average), its
   per-state counts and its episodes (metrics, state, last error), refreshing itself while the job runs;
 - ``/dashboard/episodes/{id}``: one episode's metrics, its trajectory drawn in the floor plane (start, goal,
-  path, collisions) and the interventions it received.
-No JavaScript and no template engine: plain HTML with escaped values, so it works from any browser or curl.
+  path, collisions) and the interventions it received; while an episode of a human-feedback job runs, the live
+  partner panel: the robot's view, the goal, the agent's landmark graph, and toward/away buttons that POST
+  /jobs/{id}/interventions with the bearer token the person types in.
+No template engine: plain HTML with escaped values, so the result pages work from any browser or curl; only the
+live partner panel needs JavaScript (it polls GET /episodes/{id}/live twice a second).
 """
 
 from __future__ import annotations
 
 import html
+import json
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -102,6 +106,68 @@ def trajectory_svg(trajectory: Sequence[Sequence[float]], goal: tuple[float, flo
     return "".join(parts)
 
 
+LIVE_PANEL = """
+<h2>live: you are the human partner</h2>
+<p id=live-status class=muted>waiting for the episode to start...</p>
+<div style="display:flex;gap:1em;flex-wrap:wrap">
+<figure><img id=live-view width=320 height=240 alt="robot's view"><figcaption>the robot's view</figcaption></figure>
+<figure><img id=live-goal width=320 height=240 alt="goal"><figcaption>the goal</figcaption></figure>
+<figure><svg id=live-graph width=320 height=240 style="border:1px solid #ccc"></svg>
+<figcaption>its landmark graph (dead reckoning; click a node)</figcaption></figure></div>
+<p>token <input id=live-token type=password size=28 placeholder="data/api_token"> node <select id=live-node></select>
+<button onclick="send('toward')">toward (explore there again)</button> <button onclick="send('away')">away (avoid it)</button>
+<span id=live-msg></span></p>
+<script>
+const EP=__EP__, JOB=__JOB__, KEY=__KEY__;
+const $=id=>document.getElementById(id);
+$('live-token').value=sessionStorage.getItem('feudalnav_token')||'';
+let running=false;
+function draw(nodes,current){
+  const svg=$('live-graph'), sel=$('live-node'), keep=sel.value;
+  if(!nodes.length){svg.innerHTML='';return;}
+  const xs=nodes.map(n=>n.x_m), ys=nodes.map(n=>n.y_m);
+  const x0=Math.min(...xs), x1=Math.max(...xs), y0=Math.min(...ys), y1=Math.max(...ys);
+  const sc=Math.min(280/Math.max(x1-x0,1), 200/Math.max(y1-y0,1));
+  const px=n=>[20+(n.x_m-x0)*sc, 220-(n.y_m-y0)*sc];
+  let g='';
+  for(let i=1;i<nodes.length;i++){const [a,b]=px(nodes[i-1]),[c,d]=px(nodes[i]);g+=`<line x1=${a} y1=${b} x2=${c} y2=${d} stroke=#bbb />`;}
+  for(const n of nodes){const [a,b]=px(n);const cur=n.node_id===current;
+    g+=`<g style="cursor:pointer" onclick="$('live-node').value=${n.node_id}"><circle cx=${a} cy=${b} r=9 fill=${cur?'#d33':'#48c'} />`
+      +`<text x=${a} y=${b+4} font-size=10 text-anchor=middle fill=#fff>${n.node_id}</text></g>`;}
+  svg.innerHTML=g;
+  sel.innerHTML=nodes.map(n=>`<option value=${n.node_id}>${n.node_id}${n.node_id===current?' (here)':''}</option>`).join('');
+  if(keep!=='' && nodes.some(n=>String(n.node_id)===keep)) sel.value=keep;
+}
+async function poll(){
+  try{
+    const r=await fetch(`/episodes/${EP}/live`); const v=await r.json();
+    if(r.ok){ running=true;
+      $('live-status').textContent=`step ${v.step_index} · ${v.landmarks.length} landmark nodes · at node ${v.current_node ?? '-'}`;
+      $('live-view').src='data:image/jpeg;base64,'+v.view_jpeg; $('live-goal').src='data:image/jpeg;base64,'+v.goal_jpeg;
+      draw(v.landmarks, v.current_node);
+    } else { $('live-status').textContent=v.message||r.statusText; if(running && r.status===409){location.reload();return;} }
+  }catch(e){ $('live-status').textContent='api unreachable: '+e; }
+  setTimeout(poll,500);
+}
+async function send(kind){
+  const token=$('live-token').value.trim(); sessionStorage.setItem('feudalnav_token',token);
+  const node=$('live-node').value; if(node===''){ $('live-msg').textContent='no landmark node yet'; return; }
+  const r=await fetch(`/jobs/${JOB}/interventions`,{method:'POST',headers:{'Authorization':'Bearer '+token,'Content-Type':'application/json'},
+    body:JSON.stringify({episode_key:KEY,node_id:Number(node),kind:kind})});
+  const j=await r.json().catch(()=>({}));
+  $('live-msg').textContent=r.ok?`sent: ${kind} node ${j.node_id}`:`refused (${r.status}): ${j.message||JSON.stringify(j)}`;
+}
+poll();
+</script>
+"""
+
+
+def live_panel(episode_id: int, job_id: int, episode_key: str) -> str:
+    """The human partner's panel of one episode (values are JSON literals in the script, '</' escaped)."""
+    key = json.dumps(episode_key).replace("</", "<\\/")
+    return LIVE_PANEL.replace("__EP__", str(int(episode_id))).replace("__JOB__", str(int(job_id))).replace("__KEY__", key)
+
+
 def _overall(summary: Sequence[CellSummary]) -> tuple[float | None, float | None, int]:
     cells = [c for c in summary if c.difficulty != "average"]
     n = sum(c.episodes for c in cells)
@@ -182,6 +248,9 @@ def router(scheduler: Scheduler) -> APIRouter:
                 + (trajectory_svg(d.trajectory, goal) if d.trajectory else "")
                 + (f"<h2>interventions</h2><table><tr><th>node</th><th class=l>kind</th><th class=l>source</th>"
                    f"<th class=l>at</th></tr>{notes}</table>" if notes else ""))
+        _, hf_mode = scheduler.current_lease(episode_id)
+        if hf_mode == "human" and d.info.state in ("queued", "leased"):
+            body += live_panel(episode_id, d.info.job_id, d.info.episode_key)
         return _page(f"episode {episode_id}", body)
 
     return r

@@ -720,6 +720,20 @@ class Scheduler:
                 ).all()],
             )
 
+    def current_lease(self, episode_id: int | None = None, *, job_id: int | None = None, episode_key: str | None = None
+                      ) -> tuple[str | None, str]:
+        """The current lease id of an episode (by id, or by job and key; None unless it is running) and its job's
+        human-feedback mode."""
+        with self._lock, self._sessions() as s:
+            if episode_id is not None:
+                task = s.get(EpisodeTask, episode_id)
+            else:
+                task = s.scalars(select(EpisodeTask).where(EpisodeTask.job_id == job_id, EpisodeTask.episode_key == episode_key)).first()
+            if task is None:
+                raise UnknownEpisode(f"no episode {episode_id}" if episode_id is not None else f"job {job_id} has no episode {episode_key!r}")
+            job = s.get(Job, task.job_id)
+            return (task.lease_id if task.state == "leased" else None), (job.hf_mode if job is not None else "none")
+
     def result_rows(
         self,
         job_id: int,

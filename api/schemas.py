@@ -110,6 +110,26 @@ class EpisodeDetailOut(BaseModel):
     interventions: list["InterventionOut"] = Field(default_factory=list, description="human or simulated-human nudges, oldest first")
 
 
+class LandmarkOut(BaseModel):
+    node_id: int
+    x_m: float = Field(description="dead-reckoned position in the start frame (the agent's own estimate), metres")
+    y_m: float
+
+
+class LiveViewOut(BaseModel):
+    """What the human partner sees of a running human-feedback episode."""
+
+    episode_id: int
+    job_id: int
+    episode_key: str
+    step_index: int = Field(description="steps taken before this view")
+    age_s: float = Field(description="seconds since the sim worker published it")
+    landmarks: list[LandmarkOut] = Field(description="the agent's landmark graph: the nodes an intervention may name")
+    current_node: int | None
+    view_jpeg: str = Field(description="the current first-person RGB view, JPEG, base64")
+    goal_jpeg: str = Field(description="the goal image, JPEG, base64")
+
+
 class CellOut(BaseModel):
     """One cell of Table 1: percentages for success/SPL/soft-SPL, means for the rest."""
 

@@ -277,7 +277,8 @@ def sim_stage_parallel(data_dir: Path, episodes: list[Episode], width: int | Non
 def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, concurrency: int, agents: int,
                 width: int | None, height: int | None, max_steps: int, images: bool = True, compute_ms: float = 0.0,
                 processes: int = 1, compute_kind: str = "native", agent_name: str = "random",
-                max_episodes: int | None = None) -> dict[str, Any]:
+                max_episodes: int | None = None, agent_args: list[str] | None = None,
+                sim_args: list[str] | None = None) -> dict[str, Any]:
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -297,11 +298,11 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
             time.sleep(0.2)
         for i in range(agents):
             argv = ([sys.executable, "-c", BUSY_AGENT_WORKER, ep, f"a{i}", str(compute_ms), str(Path(__file__).resolve().parent), compute_kind]
-                    if compute_ms > 0 else cli("agent-worker", "--connect", ep, "--id", f"a{i}"))
+                    if compute_ms > 0 else cli("agent-worker", "--connect", ep, "--id", f"a{i}", *(agent_args or [])))
             procs.append(spawn(argv, logs / f"agent{i}-{sims}x{concurrency}.log", env))
         for i in range(sims):
             procs.append(spawn(cli("sim-worker", "--connect", ep, "--id", f"s{i}", "--data-dir", str(data_dir), "--concurrency", str(concurrency),
-                                   "--processes", str(processes), *(["--always-render"] if images else [])),
+                                   "--processes", str(processes), *(["--always-render"] if images else []), *(sim_args or [])),
                                logs / f"sim{i}-{sims}x{concurrency}p{processes}.log", env))
         headers = {"Authorization": f"Bearer {TOKEN}"}
         with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
@@ -336,33 +337,123 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
         stop(procs)
 
 
+def feudalnav_views(houses: Path, eps: list[Episode], n: int) -> list[tuple[Any, list[Any]]]:
+    """Per episode its goal view and n views rendered along a random walk from its start."""
+    from sim_worker.env import EnvCache
+
+    cache = EnvCache(houses)
+    out = []
+    try:
+        for ep in eps:
+            env = cache.env(ep.scene_id)
+            goal = env.observe(ep.goal)
+            env.reset(ep.start)
+            rng = np.random.default_rng(0)
+            views = []
+            for _ in range(n):
+                views.append(env.observe())
+                env.step(Action(int(rng.integers(1, 4))))
+            out.append((goal, views))
+    finally:
+        cache.close()
+    return out
+
+
+def feudalnav_stage_ms(streams: list[tuple[Any, list[Any]]], batch: int) -> float:
+    """The FeudalNav agent stage alone (no bus, nothing else running), one torch thread: ms per step of
+    act_batch over groups of `batch` episodes (batch 1 = the agent's act, one step at a time)."""
+    import torch
+
+    from agent_worker.feudalnav.agent import act_batch, make_agent
+
+    torch.set_num_threads(1)
+    agents = [make_agent() for _ in streams]
+    for a, (goal, _) in zip(agents, streams):
+        a.reset(goal, seed=0)
+    act_batch(agents[:1], [streams[0][1][0]])  # warm-up
+    n = len(streams[0][1])
+    t0 = time.perf_counter()
+    for t in range(n):
+        for g in range(0, len(agents), batch):
+            act_batch(agents[g : g + batch], [views[t] for _, views in streams[g : g + batch]])
+    return 1000 * (time.perf_counter() - t0) / (n * len(agents))
+
+
+def feudalnav_stage_beside_sim_ms(data_dir: Path, eps: list[Episode], width: int | None, height: int | None,
+                                  streams: list[tuple[Any, list[Any]]]) -> float:
+    """The agent stage (batch 1) while a sim-stage loop renders in another process: what two busy cores cost each
+    other on this machine (shared caches, memory bandwidth, or vCPUs that are one physical core's threads)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        pending = pool.apply_async(_sim_stage_loop, ((str(data_dir / "houses"), eps[0], width, height, 100_000),))
+        time.sleep(3.0)  # the loop is rendering
+        ms = feudalnav_stage_ms(streams, 1)
+        pool.terminate()
+        del pending
+    return ms
+
+
 def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str, str], logs: Path, args: Any,
                          processes: int) -> dict[str, Any]:
-    """The real agent: its stage alone (act on rendered views, one torch thread), the in-process loop, and the
-    service with one agent worker (which batches the episodes in flight) and one sim worker."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_feudalnav import agent_step_ms
-
+    """The real agent: its stage alone, the in-process loop, and the service with one agent worker (which
+    batches the episodes in flight, half of them at a time unless --max-batch says otherwise) and one sim worker.
+    Measured in --repeats turns; each figure is the best of its turns."""
     eps = sorted(episodes, key=lambda e: e.key)[: args.feudalnav_episodes]
     cap = args.feudalnav_max_steps
-    step_ms = agent_step_ms(eps[0], {}, data_dir / "houses")
-    seq = in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav")
-    runs = []
-    for k, procs in ((1, 1), (2, 1), (3, 1), (2, processes)):
-        runs.append(service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, cap, agent_name="feudalnav",
-                                processes=procs, max_episodes=len(eps)))
-        print(f"feudalnav service 1 sim x{k} x{procs}p: {runs[-1]['steps_per_s']:.1f} steps/s ({runs[-1]['state']})", flush=True)
-    agent_stage = 1000.0 / step_ms
+    streams = feudalnav_views(data_dir / "houses", eps, 30)
+    # (threads K per runner, runner processes, agent worker --max-batch (0 = auto: half the episodes in flight),
+    # sim worker --nice)
+    configs = [(1, 1, 0, 0), (2, 1, 0, 0), (2, processes, 0, 0), (3, processes, 0, 0), (2, processes, 64, 0), (2, processes, 0, 10)]
+    batches = sorted({1, 2, 4} | {max(1, (k * p + 1) // 2) for k, p, _, _ in configs})
+    stage_turns: list[dict[int, float]] = []
+    beside_turns: list[float] = []
+    seq_turns, runs = [], []
+    for rep in range(args.repeats):
+        stage_turns.append({b: feudalnav_stage_ms(streams, b) for b in batches})
+        beside_turns.append(feudalnav_stage_beside_sim_ms(data_dir, eps, args.width, args.height, streams))
+        seq_turns.append(in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav"))
+        for k, procs, mb, nice in configs:
+            r = service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, cap, agent_name="feudalnav",
+                            processes=procs, max_episodes=len(eps), agent_args=["--max-batch", str(mb)] if mb else [],
+                            sim_args=["--nice", str(nice)] if nice else [])
+            r["max_batch"], r["sim_nice"] = mb, nice
+            runs.append(r)
+            print(f"turn {rep + 1}: feudalnav service 1 sim x{k} x{procs}p max-batch {mb or 'auto'} nice {nice}: "
+                  f"{r['steps_per_s']:.1f} steps/s ({r['state']})", flush=True)
+        print(f"turn {rep + 1}: feudalnav stage alone, ms/step by batch size: "
+              + ", ".join(f"{b}: {ms:.1f}" for b, ms in stage_turns[-1].items())
+              + f"; batch 1 beside a sim-stage loop on the other core: {beside_turns[-1]:.1f}", flush=True)
+    stage_ms = {b: min(t[b] for t in stage_turns) for b in batches}
+    best_by_config: dict[tuple[int, int, int, int], dict[str, Any]] = {}
+    for r in runs:
+        key = (r["concurrency"], r["processes"], r["max_batch"], r["sim_nice"])
+        if key not in best_by_config or r["steps_per_s"] > best_by_config[key]["steps_per_s"]:
+            best_by_config[key] = r
+    service = [best_by_config[c] for c in configs]
+    seq = max(seq_turns, key=lambda r: r["steps_per_s"])
+    agent_stage = 1000.0 / stage_ms[1]
     sim_stage = stage_rates(data_dir, eps, args.width, args.height)["sim_steps_per_s"]
-    best = max(runs, key=lambda r: r["steps_per_s"])
-    out = {"episodes": len(eps), "max_steps": cap, "agent_step_ms": step_ms, "agent_stage_steps_per_s": agent_stage,
-           "sim_stage_steps_per_s": sim_stage, "in_process": seq, "service": runs,
+    best = max(service, key=lambda r: r["steps_per_s"])
+    in_flight = best["concurrency"] * best["processes"]
+    best_batch = best["max_batch"] or max(1, (in_flight + 1) // 2)
+    batched_stage = 1000.0 / stage_ms[min(best_batch, in_flight)] if min(best_batch, in_flight) in stage_ms else None
+    out = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "repeats": args.repeats,
+           "episodes": len(eps), "max_steps": cap, "stage_ms_by_batch": {str(b): v for b, v in stage_ms.items()},
+           "agent_step_ms": stage_ms[1], "agent_stage_steps_per_s": agent_stage,
+           "agent_step_ms_beside_sim": min(beside_turns),
+           "sim_stage_steps_per_s": sim_stage, "in_process": seq, "service": service,
            "best_over_slower_stage": best["steps_per_s"] / min(agent_stage, sim_stage),
+           "best_over_agent_stage_at_its_batch": None if batched_stage is None else best["steps_per_s"] / min(batched_stage, sim_stage),
            "best_over_in_process": best["steps_per_s"] / seq["steps_per_s"],
-           "best_config": [best["concurrency"], best["processes"]]}
-    print(f"feudalnav: agent {step_ms:.1f} ms/step ({agent_stage:.1f} steps/s), sim {sim_stage:.1f} steps/s, "
+           "best_config": [best["concurrency"], best["processes"], best["max_batch"], best["sim_nice"]],
+           "raw": {"stage_ms_by_batch": [{str(b): v for b, v in t.items()} for t in stage_turns], "beside_sim_ms": beside_turns,
+                   "in_process": seq_turns, "service": runs}}
+    print(f"feudalnav: agent {stage_ms[1]:.1f} ms/step alone ({agent_stage:.1f} steps/s), sim {sim_stage:.1f} steps/s, "
           f"in-process {seq['steps_per_s']:.1f}, best service {best['steps_per_s']:.1f} steps/s "
-          f"= {out['best_over_slower_stage']:.2f} of the slower stage, {out['best_over_in_process']:.2f}x in-process", flush=True)
+          f"= {out['best_over_slower_stage']:.2f} of the slower stage"
+          + ("" if batched_stage is None else f" ({out['best_over_agent_stage_at_its_batch']:.2f} of the agent alone at batch {best_batch})")
+          + f", {out['best_over_in_process']:.2f}x in-process", flush=True)
     return out
 
 
@@ -373,6 +464,8 @@ def main() -> int:
     ap.add_argument("--max-steps", type=int, default=200, help="cap per episode (keeps the run short)")
     ap.add_argument("--agent-compute-ms", type=float, default=15.0, help="CPU time per step of the pipelining agent")
     ap.add_argument("--feudalnav", action="store_true", help="also pipeline the real FeudalNav agent (committed weights)")
+    ap.add_argument("--feudalnav-only", action="store_true",
+                    help="run only the FeudalNav section and replace it in --out (the other sections are kept as recorded)")
     ap.add_argument("--feudalnav-episodes", type=int, default=8, help="episodes of the FeudalNav runs")
     ap.add_argument("--feudalnav-max-steps", type=int, default=100, help="step cap of the FeudalNav runs")
     ap.add_argument("--processes", type=int, default=2, help="runner processes of the multi-process sim worker runs")
@@ -388,6 +481,13 @@ def main() -> int:
         logs.mkdir()
         episodes = make_data(data_dir, args.houses, args.per_cell)
         env["FEUDALNAV_DATA_DIR"] = str(data_dir)
+        if args.feudalnav_only:
+            record = json.loads(args.out.read_text()) if args.out.is_file() else {}
+            record["feudalnav"] = feudalnav_pipelining(data_dir, episodes, env, logs, args, args.processes)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(record, indent=2) + "\n")
+            print(f"recorded the feudalnav section in {args.out}")
+            return 0
         print(f"{len(episodes)} episodes, max {args.max_steps} steps, agent random", flush=True)
         # The machine may be shared: the stages, the in-process loop and the service are measured in turns,
         # `--repeats` times, and each figure is the best of its turns (the run least disturbed by others).

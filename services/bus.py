@@ -41,6 +41,7 @@ class Keys:
     RESULT = f"{ROOT}/api/result"  # queryable (api): ResultReport -> ResultAck
     FAILURE = f"{ROOT}/api/failure"  # queryable (api): FailureReport -> ResultAck
     LIVELINESS_ALL = f"{ROOT}/liveliness/*/*"  # liveliness tokens of every worker
+    LIVE_ALL = f"{ROOT}/live/*"  # live views of every human-feedback episode (the api subscribes)
 
     @staticmethod
     def check_id(value: str, what: str = "id") -> str:
@@ -62,6 +63,12 @@ class Keys:
     def episode_cancel(cls, lease_id: str) -> str:
         """Publication (api) -> subscriber (sim worker running the lease): Cancel."""
         return f"{ROOT}/episode/{cls.check_id(lease_id, 'lease id')}/cancel"
+
+    @classmethod
+    def live_view(cls, lease_id: str) -> str:
+        """Publication (sim worker running a human-feedback lease) -> subscriber (api): LiveView. Outside
+        episode/<lease>/*, which the sim worker itself listens to."""
+        return f"{ROOT}/live/{cls.check_id(lease_id, 'lease id')}"
 
     @classmethod
     def episode_all(cls, lease_id: str) -> str:

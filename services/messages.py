@@ -126,6 +126,22 @@ class Cancel(Message):
     reason: str = "cancelled"
 
 
+class LiveView(Message):
+    """Sim worker -> api (put on Keys.live_view), each step of a human-feedback episode: what the partner sees.
+
+    The current first-person view and the goal image (JPEG, base64), the agent's landmark graph so far as
+    ``[node_id, x_m, y_m]`` (dead-reckoned from the start, the agent's own estimate) and the node it is at.
+    """
+
+    KIND: ClassVar[str] = "live_view"
+    lease_id: str = Field(min_length=1)
+    step_index: int = Field(ge=0)
+    landmarks: list[list[float]] = Field(default_factory=list)
+    landmark_current: int | None = None
+    view_jpeg: str = Field(min_length=1, max_length=1 << 20)
+    goal_jpeg: str = Field(min_length=1, max_length=1 << 20)
+
+
 # ---------------------------------------------------------------------------------------------- sim <-> agent
 class StepRequest(Message):
     """Sim worker -> agent worker (get on Keys.agent_step).
@@ -171,7 +187,8 @@ class StepReply(Message):
 
 KINDS: dict[str, type[Message]] = {
     cls.KIND: cls
-    for cls in (LeaseRequest, LeaseReply, ResultReport, FailureReport, ResultAck, Intervention, Cancel, StepRequest, StepReply)
+    for cls in (LeaseRequest, LeaseReply, ResultReport, FailureReport, ResultAck, Intervention, Cancel, LiveView, StepRequest,
+                StepReply)
 }
 
 

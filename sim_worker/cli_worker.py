@@ -34,6 +34,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--data-dir", type=Path, help="data folder")
     p.add_argument("--step-timeout", type=float, dest="step_timeout_s", help="seconds to wait for an agent reply")
     p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.add_argument("--nice", type=int, help="lower the runner processes' CPU priority by N (0-19), so that an agent worker on the same machine keeps its core")
     p.add_argument("--always-render", action="store_true", help="send images even to agents that ignore them (benchmarks)")
     p.set_defaults(func=run)
 
@@ -41,7 +42,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 def run(args: argparse.Namespace) -> int:
     from sim_worker.worker import SimWorkerSettings, main
 
-    keys = ("connect", "worker_id", "concurrency", "processes", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s")
+    keys = ("connect", "worker_id", "concurrency", "processes", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s", "nice")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False

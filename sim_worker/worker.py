@@ -9,6 +9,7 @@ reported on Keys.FAILURE with its reason, and the api decides whether to retry i
 
 While an episode runs, the thread listens on Keys.episode_all(lease_id): a Cancel stops the episode (reported as
 a failure with reason "cancelled"), an Intervention is handed to the agent (forwarded to the agent worker).
+In human-feedback mode it also publishes what the partner sees each step (sim_worker.live_view), at their pace.
 With K > 1 the threads overlap simulation and agent work across the two processes.
 
 pybullet holds the GIL while it renders, so the threads of one process never render at once, and a reply that
@@ -55,6 +56,7 @@ class SimWorkerSettings(bus.BusSettings):
     report_timeout_s: float = Field(default=5.0, gt=0)
     drain_timeout_s: float = Field(default=120.0, ge=0, description="after a stop, keep delivering unacknowledged results this long")
     always_render: bool = Field(default=False, description="render and send images even to agents that ignore them (benchmarks)")
+    nice: int = Field(default=0, ge=0, le=19, description="lower the runners' CPU priority by this much (an agent worker on the same cores keeps them)")
 
 
 class AgentWorkerError(RuntimeError):
@@ -263,16 +265,25 @@ class SimWorker:
                         if intervene is None:
                             log.info("agent %s takes no interventions; ignoring %s", lease.agent_name, msg.intervention_id)
                         else:
-                            intervene(msg.model_dump(mode="json"))
+                            try:
+                                intervene(msg.model_dump(mode="json"))
+                            except (AgentWorkerError, ValueError, KeyError) as err:  # e.g. a node the graph lacks
+                                log.warning("intervention %s of lease %s refused, episode goes on: %s", msg.intervention_id, lease.lease_id, err)
 
             def should_stop() -> bool:
                 drain()
                 return cancelled.is_set() or self.stop.is_set()
 
+            on_step = None
+            if lease.hf_mode == "human":  # the partner watches on the dashboard: publish each step, at their pace
+                from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
+
+                pace_ms = float(lease.options.get("human_step_ms", DEFAULT_HUMAN_STEP_MS))
+                on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
             try:
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
-                    hf_mode=lease.hf_mode,
+                    on_step=on_step, hf_mode=lease.hf_mode,
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
@@ -391,6 +402,10 @@ def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_re
         if on_ready is not None:
             raise ValueError("on_ready needs an in-process worker (processes=1)")
         return supervise(settings, stop)
+    if settings.nice:
+        import os
+
+        os.nice(settings.nice)  # the runner's process (each supervised runner comes through here too)
     conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
     log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
     with zenoh.open(conf) as session:

@@ -55,6 +55,8 @@ def test_observation_round_trip_any_shape(h: int, w: int, seed: int) -> None:
         m.ResultAck(lease_id="l", stored=True, duplicate=True),
         m.Intervention(lease_id="l", intervention_id="i1", node_id=2, kind="away"),
         m.Cancel(lease_id="l"),
+        m.LiveView(lease_id="l", step_index=3, landmarks=[[0.0, 0.0, 0.0], [1.0, 1.25, -0.5]], landmark_current=1,
+                   view_jpeg="/9j/4AAQ", goal_jpeg="/9j/4AAQ"),
         m.StepReply(episode_id="l", step_index=0, action=int(Action.TURN_LEFT)),
         m.StepReply(episode_id="l", step_index=0, error="boom"),
     ],

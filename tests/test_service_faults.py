@@ -145,12 +145,16 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
             if f"rejected cancel for lease someone-else on the key of lease {lease}" in sim.log():
                 break
             lease = re.findall(r"lease ([0-9a-f]{32}) episode", sim.log())[-1]
+        # the api's live-view subscription (human-feedback episodes)
+        for payload in junk:
+            s.put(bus.Keys.live_view(lease), payload)
     done = service.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
     api_log, agent_log, sim_log = (service.procs[n].log() for n in ("api", "agent-0", "sim-0"))
     for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE):
         assert f"rejected malformed message on {key}" in api_log
+    assert api_log.count(f"rejected malformed message on {bus.Keys.live_view(lease)}") == len(junk)
     assert "rejected malformed step request" in agent_log
     assert sim_log.count(f"rejected message on feudalnav/episode/{lease}/") >= 5
     assert f"rejected cancel for lease someone-else on the key of lease {lease}" in sim_log

@@ -54,3 +54,41 @@ def test_feudalnav_with_simulated_human_through_the_service(weights: Path, tmp_p
         assert any(ref["agent_info"]["interventions"] for ref in reference.values())
     finally:
         svc.stop()
+
+
+def test_human_partner_sees_the_episode_and_steps_in(weights: Path, tmp_path: Path) -> None:
+    """hf_mode human: the sim worker publishes the live view, paced; the partner reads it over REST, names a node
+    of the graph it shows, and the intervention reaches the agent and is stored with the episode."""
+    import time
+
+    data_dir = tmp_path / "data"
+    make_data(data_dir, houses=1, per_cell=1)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path)
+    try:
+        svc.start_api(60.0, "--max-steps", str(MAX_STEPS), "--human-step-ms", "60")
+        svc.start_agent()
+        svc.start_sim("sim-0", 1)
+        job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1)
+        episode = svc.episodes(job["id"])[0]
+        live: dict = {}
+        with svc.client() as c:
+            deadline = time.monotonic() + 120
+            while not live.get("landmarks"):
+                assert time.monotonic() < deadline, f"no live view with landmarks: {live}\n{svc.logs()}"
+                r = c.get(f"/episodes/{episode['id']}/live")
+                live = r.json() if r.status_code == 200 else {}
+                time.sleep(0.1)
+            assert live["episode_key"] == episode["episode_key"] and live["step_index"] < MAX_STEPS
+            assert "live-graph" in c.get(f"/dashboard/episodes/{episode['id']}").text
+            node = live["landmarks"][0]["node_id"]
+            bad = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": 999, "kind": "away"})
+            assert bad.status_code == 422 and "node_id" in bad.json()["message"]
+            sent = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": node, "kind": "toward"})
+            assert sent.status_code == 201, sent.text
+        done = svc.wait_job(job["id"], timeout=120)
+        assert done["state"] == "done", svc.logs()
+        detail = svc.episode_detail(episode["id"])
+        assert [(i["node_id"], i["kind"], i["source"], i["delivered"]) for i in detail["interventions"]] == [(node, "toward", "human", True)]
+        assert "refused" not in svc.procs["sim-0"].log()  # the agent took it
+    finally:
+        svc.stop()

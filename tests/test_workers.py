@@ -135,6 +135,18 @@ def test_act_batch_runs_once_across_episodes() -> None:
     assert server.wants_more(1) and not server.wants_more(3)
 
 
+def test_batch_cap_splits_the_episodes_in_two_halves() -> None:
+    server = AgentServer(factory=lambda name, options: BatchAgent())
+    assert server.batch_cap() == 1  # nothing served yet
+    server.handle([reset(e) for e in "abcde"])
+    assert server.batch_cap() == 3  # 5 batchable episodes: halves of 3 and 2
+    assert server.wants_more(2) and not server.wants_more(3)
+    assert server.batch_cap(max_batch=8) == 8 and server.wants_more(4, cap=8)
+    plain = AgentServer(factory=lambda name, options: RandomAgent())
+    plain.handle([reset(e) for e in "ab"])
+    assert plain.batch_cap() == 1 and not plain.wants_more(1)  # agents without act_batch are not batched
+
+
 def test_module_level_act_batch_is_found() -> None:
     from agent_worker.worker import batch_function
 
