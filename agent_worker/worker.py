@@ -2,7 +2,8 @@
 
 It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on Keys.agent_step(id). Each
 episode (named by its lease id) gets its own Agent, built at reset by services.agents.make_agent; requests that
-arrive together are answered together, and agents whose class offers
+arrive together are answered together, up to a cap of half the batchable episodes (so that the episodes form two
+halves that alternate between the networks and the renderer, see AgentServer.batch_cap), and agents whose class offers
 `act_batch(agents, observations) -> list[Action]` (a classmethod or staticmethod) get their networks run once
 across all the episodes waiting (a module-level `act_batch` beside the agent class counts too, as in
 agent_worker/feudalnav/agent.py). A malformed request gets an error reply and a logged error; the worker keeps

@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from benchlib import machine_info  # noqa: E402
+from benchlib import cpu_times, machine_info, steal_fraction  # noqa: E402
 
 from services import bus  # noqa: E402
 from services.agents import make_agent  # noqa: E402
@@ -279,6 +279,7 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
                 processes: int = 1, compute_kind: str = "native", agent_name: str = "random",
                 max_episodes: int | None = None, agent_args: list[str] | None = None,
                 sim_args: list[str] | None = None) -> dict[str, Any]:
+    times0 = cpu_times()
     port, zport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     camera = [*(["--width", str(width)] if width else []), *(["--height", str(height)] if height else [])]
@@ -332,7 +333,8 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
                 steps += int(c.get(f"/episodes/{r['id']}").json()["metrics"]["num_steps"])
         return {"agent": agent_name, "sim_workers": sims, "concurrency": concurrency, "processes": processes, "agent_workers": agents, "images": images, "agent_compute_ms": compute_ms,
                 "compute_kind": compute_kind if compute_ms > 0 else None, "state": state["state"],
-                "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall}
+                "episodes": len(rows), "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
+                "cpu_steal": steal_fraction(times0, cpu_times())}
     finally:
         stop(procs)
 
@@ -409,8 +411,11 @@ def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str,
     stage_turns: list[dict[int, float]] = []
     beside_turns: list[float] = []
     seq_turns, runs = [], []
+    stage_steal: list[float | None] = []
     for rep in range(args.repeats):
+        t0 = cpu_times()
         stage_turns.append({b: feudalnav_stage_ms(streams, b) for b in batches})
+        stage_steal.append(steal_fraction(t0, cpu_times()))
         beside_turns.append(feudalnav_stage_beside_sim_ms(data_dir, eps, args.width, args.height, streams))
         seq_turns.append(in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav"))
         for k, procs, mb, nice in configs:
@@ -420,10 +425,11 @@ def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str,
             r["max_batch"], r["sim_nice"] = mb, nice
             runs.append(r)
             print(f"turn {rep + 1}: feudalnav service 1 sim x{k} x{procs}p max-batch {mb or 'auto'} nice {nice}: "
-                  f"{r['steps_per_s']:.1f} steps/s ({r['state']})", flush=True)
+                  f"{r['steps_per_s']:.1f} steps/s ({r['state']}, cpu steal {100 * (r['cpu_steal'] or 0):.0f} %)", flush=True)
         print(f"turn {rep + 1}: feudalnav stage alone, ms/step by batch size: "
               + ", ".join(f"{b}: {ms:.1f}" for b, ms in stage_turns[-1].items())
-              + f"; batch 1 beside a sim-stage loop on the other core: {beside_turns[-1]:.1f}", flush=True)
+              + f"; batch 1 beside a sim-stage loop on the other core: {beside_turns[-1]:.1f} (cpu steal "
+              f"{100 * (stage_steal[-1] or 0):.0f} %)", flush=True)
     stage_ms = {b: min(t[b] for t in stage_turns) for b in batches}
     best_by_config: dict[tuple[int, int, int, int], dict[str, Any]] = {}
     for r in runs:
@@ -447,7 +453,8 @@ def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str,
            "best_over_agent_stage_at_its_batch": None if batched_stage is None else best["steps_per_s"] / min(batched_stage, sim_stage),
            "best_over_in_process": best["steps_per_s"] / seq["steps_per_s"],
            "best_config": [best["concurrency"], best["processes"], best["max_batch"], best["sim_nice"]],
-           "raw": {"stage_ms_by_batch": [{str(b): v for b, v in t.items()} for t in stage_turns], "beside_sim_ms": beside_turns,
+           "raw": {"stage_ms_by_batch": [{str(b): v for b, v in t.items()} for t in stage_turns], "stage_cpu_steal": stage_steal,
+                   "beside_sim_ms": beside_turns,
                    "in_process": seq_turns, "service": runs}}
     print(f"feudalnav: agent {stage_ms[1]:.1f} ms/step alone ({agent_stage:.1f} steps/s), sim {sim_stage:.1f} steps/s, "
           f"in-process {seq['steps_per_s']:.1f}, best service {best['steps_per_s']:.1f} steps/s "
@@ -517,6 +524,9 @@ def main() -> int:
         pipe_runs = [service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, args.max_steps, compute_ms=ms, processes=procs)
                      for k, procs in ((1, 1), (2, 1), (3, 1), (2, P))]
         pipe_runs.append(service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, compute_ms=ms,
+                                     processes=P, sim_args=["--nice", "10"]))
+        pipe_runs[-1]["sim_nice"] = 10
+        pipe_runs.append(service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, compute_ms=ms,
                                      processes=P, compute_kind="python"))
         pipelining = {"agent_compute_ms": ms, "agent_stage_steps_per_s": 1000.0 / ms, "sim_stage_steps_per_s": stages["sim_steps_per_s"],
                       "in_process": max((in_process(data_dir, episodes, args.width, args.height, args.max_steps, compute_ms=ms) for _ in range(args.repeats)),
@@ -524,7 +534,8 @@ def main() -> int:
                       "service": pipe_runs}
         native = [r for r in pipe_runs if r["compute_kind"] == "native"]
         print(f"pipelining, agent {ms:g} ms/step: in-process {pipelining['in_process']['steps_per_s']:.0f}, service "
-              + ", ".join(f"1x{r['concurrency']}p{r['processes']} {r['compute_kind']} {r['steps_per_s']:.0f}" for r in pipe_runs) + " steps/s", flush=True)
+              + ", ".join(f"1x{r['concurrency']}p{r['processes']}{' nice' if r.get('sim_nice') else ''} {r['compute_kind']} {r['steps_per_s']:.0f}"
+                          for r in pipe_runs) + " steps/s", flush=True)
         feudalnav = None
         if args.feudalnav:
             feudalnav = feudalnav_pipelining(data_dir, episodes, env, logs, args, P)
@@ -579,7 +590,8 @@ def main() -> int:
     print(f"{'pipelining: agent ' + format(ms, 'g') + ' ms/step, stage (steps/s)':48} {pipelining['agent_stage_steps_per_s']:12.1f}")
     print(f"{'pipelining: in-process loop (steps/s)':48} {pipelining['in_process']['steps_per_s']:12.1f}")
     for r in pipelining["service"]:
-        label = f"pipelining: service 1 sim x{r['concurrency']} x{r['processes']}p, {r['compute_kind']} (steps/s)"
+        label = (f"pipelining: service 1 sim x{r['concurrency']} x{r['processes']}p{' nice ' + str(r['sim_nice']) if r.get('sim_nice') else ''}, "
+                 f"{r['compute_kind']} (steps/s)")
         print(f"{label:48} {r['steps_per_s']:12.1f}")
     print(f"{'in-process loop, no images (steps/s)':48} {no_images['in_process']['steps_per_s']:12.1f}")
     print(f"{'service 1 sim x2, no images (steps/s)':48} {no_images['service_1x2']['steps_per_s']:12.1f}")

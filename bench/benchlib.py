@@ -50,3 +50,21 @@ def record(name: str, payload: dict[str, Any], results_dir: Path = RESULTS_DIR) 
     body = {"benchmark": name, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **payload}
     path.write_text(json.dumps(body, indent=1) + "\n")
     return path
+
+
+def cpu_times() -> tuple[float, float] | None:
+    """(total, steal) jiffies of all CPUs since boot, from /proc/stat; None where there is none."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    except (OSError, IndexError):
+        return None
+    values = [float(v) for v in fields[:8]]
+    return sum(values), values[7] if len(values) > 7 else 0.0
+
+
+def steal_fraction(before: tuple[float, float] | None, after: tuple[float, float] | None) -> float | None:
+    """Share of CPU time the hypervisor gave to other guests between two cpu_times() readings: a VM's figures
+    taken while this is high say more about the neighbours than about the code."""
+    if before is None or after is None or after[0] <= before[0]:
+        return None
+    return (after[1] - before[1]) / (after[0] - before[0])
