@@ -57,26 +57,36 @@ def run_variant(episodes: list[Episode], options: dict[str, Any], houses_dir: Pa
     return [by_key[e.key] for e in episodes], seconds
 
 
-def agent_step_ms(episode: Episode, options: dict[str, Any], houses_dir: Path, n: int = 60) -> float:
-    """The agent alone: act() on n rendered views along a random walk from the episode's start."""
+def walk_views(houses_dir: Path, episodes: list[Episode], n: int) -> list[tuple[Any, list[Any]]]:
+    """Per episode its goal view and n views rendered along a random walk from its start."""
     import numpy as np
 
-    from agent_worker.feudalnav.agent import make_agent
     from services.nav_types import Action
     from sim_worker.env import EnvCache
 
     cache = EnvCache(houses_dir)
+    out = []
     try:
-        env = cache.env(episode.scene_id)
-        goal = env.observe(episode.goal)
-        env.reset(episode.start)
-        rng = np.random.default_rng(0)
-        views = []
-        for _ in range(n):
-            views.append(env.observe())
-            env.step(Action(int(rng.integers(1, 4))))
+        for ep in episodes:
+            env = cache.env(ep.scene_id)
+            goal = env.observe(ep.goal)
+            env.reset(ep.start)
+            rng = np.random.default_rng(0)
+            views = []
+            for _ in range(n):
+                views.append(env.observe())
+                env.step(Action(int(rng.integers(1, 4))))
+            out.append((goal, views))
     finally:
         cache.close()
+    return out
+
+
+def agent_step_ms(episode: Episode, options: dict[str, Any], houses_dir: Path, n: int = 60) -> float:
+    """The agent alone: act() on n rendered views along a random walk from the episode's start."""
+    from agent_worker.feudalnav.agent import make_agent
+
+    [(goal, views)] = walk_views(houses_dir, [episode], n)
     agent = make_agent(**options, threads=1)
     agent.reset(goal, seed=0)
     agent.act(views[0])  # warm-up

@@ -13,9 +13,14 @@ without images shows the bus alone against a loop that does almost nothing.
 - service: `feudalnav api` (embedded router) + agent worker + sim worker(s) as processes, job submitted over
   REST, steps/s from submit to done; ratio to the in-process loop; scaling with sim workers x concurrency;
 - pipelining: the same with an agent that spends --agent-compute-ms of CPU per step (a stand-in for a network),
-  in process (render + compute in turn) and through the service with 1 sim worker x K = 1, 2, 3 threads.
-Prints a table; records the machine and figures in bench/results/service.json.
-Run: python bench/bench_service.py [--houses 2] [--per-cell 2] [--max-steps 200]
+  in process (render + compute in turn) and through the service with 1 sim worker x K = 1, 2, 3 threads;
+- --feudalnav: the real agent (committed weights): its stage alone at batch sizes 1..4 and beside a sim-stage
+  loop on the other core, the in-process loop, and the service in several shapes (threads x runner processes,
+  the agent worker's batch cap, a niced sim worker).
+Each service run records the CPU steal time of the VM during it (the hypervisor serving other guests), since on a
+shared host that, not the code, can dominate a figure. Prints a table; records the machine and figures in
+bench/results/service.json (--feudalnav-only reruns just that section and keeps the rest of the file).
+Run: python bench/bench_service.py [--houses 2] [--per-cell 2] [--max-steps 200] [--feudalnav]
 """
 
 from __future__ import annotations
@@ -339,28 +344,6 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
         stop(procs)
 
 
-def feudalnav_views(houses: Path, eps: list[Episode], n: int) -> list[tuple[Any, list[Any]]]:
-    """Per episode its goal view and n views rendered along a random walk from its start."""
-    from sim_worker.env import EnvCache
-
-    cache = EnvCache(houses)
-    out = []
-    try:
-        for ep in eps:
-            env = cache.env(ep.scene_id)
-            goal = env.observe(ep.goal)
-            env.reset(ep.start)
-            rng = np.random.default_rng(0)
-            views = []
-            for _ in range(n):
-                views.append(env.observe())
-                env.step(Action(int(rng.integers(1, 4))))
-            out.append((goal, views))
-    finally:
-        cache.close()
-    return out
-
-
 def feudalnav_stage_ms(streams: list[tuple[Any, list[Any]]], batch: int) -> float:
     """The FeudalNav agent stage alone (no bus, nothing else running), one torch thread: ms per step of
     act_batch over groups of `batch` episodes (batch 1 = the agent's act, one step at a time)."""
@@ -400,67 +383,83 @@ def feudalnav_pipelining(data_dir: Path, episodes: list[Episode], env: dict[str,
                          processes: int) -> dict[str, Any]:
     """The real agent: its stage alone, the in-process loop, and the service with one agent worker (which
     batches the episodes in flight, half of them at a time unless --max-batch says otherwise) and one sim worker.
-    Measured in --repeats turns; each figure is the best of its turns."""
+
+    The shared VM's speed drifts by tens of percent within minutes, so a rate measured minutes away from another
+    makes a poor ratio. Each service run is therefore bracketed: the agent stage alone (batch 1, and at the batch
+    the run's worker uses) just before and just after it, and the run's ratio is to the mean of the two; the
+    in-process loop runs beside the best shape the same way. Figures: per shape, the median over --repeats turns."""
+    from statistics import median
+
+    from bench_feudalnav import walk_views
+
     eps = sorted(episodes, key=lambda e: e.key)[: args.feudalnav_episodes]
     cap = args.feudalnav_max_steps
-    streams = feudalnav_views(data_dir / "houses", eps, 30)
+    streams = walk_views(data_dir / "houses", eps, 20)
     # (threads K per runner, runner processes, agent worker --max-batch (0 = auto: half the episodes in flight),
     # sim worker --nice)
     configs = [(1, 1, 0, 0), (2, 1, 0, 0), (2, processes, 0, 0), (3, processes, 0, 0), (2, processes, 64, 0), (2, processes, 0, 10)]
-    batches = sorted({1, 2, 4} | {max(1, (k * p + 1) // 2) for k, p, _, _ in configs})
-    stage_turns: list[dict[int, float]] = []
-    beside_turns: list[float] = []
-    seq_turns, runs = [], []
-    stage_steal: list[float | None] = []
+
+    def batch_of(k: int, p: int, mb: int) -> int:
+        return min(mb, k * p) if mb else max(1, (k * p + 1) // 2)
+
+    def stage(batch: int) -> tuple[float, float]:
+        """(batch-1 ms, batch ms) per step now."""
+        return feudalnav_stage_ms(streams, 1), feudalnav_stage_ms(streams, batch)
+
+    runs: list[dict[str, Any]] = []
+    seq_runs: list[dict[str, Any]] = []
+    beside: list[float] = []
     for rep in range(args.repeats):
-        t0 = cpu_times()
-        stage_turns.append({b: feudalnav_stage_ms(streams, b) for b in batches})
-        stage_steal.append(steal_fraction(t0, cpu_times()))
-        beside_turns.append(feudalnav_stage_beside_sim_ms(data_dir, eps, args.width, args.height, streams))
-        seq_turns.append(in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav"))
+        beside.append(feudalnav_stage_beside_sim_ms(data_dir, eps, args.width, args.height, streams))
         for k, procs, mb, nice in configs:
+            b = batch_of(k, procs, mb)
+            before = stage(b)
             r = service_run(data_dir, env, logs, 1, k, 1, args.width, args.height, cap, agent_name="feudalnav",
                             processes=procs, max_episodes=len(eps), agent_args=["--max-batch", str(mb)] if mb else [],
                             sim_args=["--nice", str(nice)] if nice else [])
-            r["max_batch"], r["sim_nice"] = mb, nice
+            after = stage(b)
+            one_ms, b_ms = (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
+            r.update(turn=rep + 1, max_batch=mb, sim_nice=nice, batch=b, agent_step_ms=one_ms, agent_batch_ms=b_ms,
+                     over_agent_step=r["steps_per_s"] * one_ms / 1000, over_agent_at_batch=r["steps_per_s"] * b_ms / 1000)
             runs.append(r)
             print(f"turn {rep + 1}: feudalnav service 1 sim x{k} x{procs}p max-batch {mb or 'auto'} nice {nice}: "
-                  f"{r['steps_per_s']:.1f} steps/s ({r['state']}, cpu steal {100 * (r['cpu_steal'] or 0):.0f} %)", flush=True)
-        print(f"turn {rep + 1}: feudalnav stage alone, ms/step by batch size: "
-              + ", ".join(f"{b}: {ms:.1f}" for b, ms in stage_turns[-1].items())
-              + f"; batch 1 beside a sim-stage loop on the other core: {beside_turns[-1]:.1f} (cpu steal "
-              f"{100 * (stage_steal[-1] or 0):.0f} %)", flush=True)
-    stage_ms = {b: min(t[b] for t in stage_turns) for b in batches}
-    best_by_config: dict[tuple[int, int, int, int], dict[str, Any]] = {}
-    for r in runs:
-        key = (r["concurrency"], r["processes"], r["max_batch"], r["sim_nice"])
-        if key not in best_by_config or r["steps_per_s"] > best_by_config[key]["steps_per_s"]:
-            best_by_config[key] = r
-    service = [best_by_config[c] for c in configs]
-    seq = max(seq_turns, key=lambda r: r["steps_per_s"])
-    agent_stage = 1000.0 / stage_ms[1]
+                  f"{r['steps_per_s']:.1f} steps/s = {r['over_agent_step']:.2f} of the agent step alone ({one_ms:.1f} ms around it), "
+                  f"{r['over_agent_at_batch']:.2f} of the agent alone at batch {b} ({b_ms:.1f} ms/step); "
+                  f"cpu steal {100 * (r['cpu_steal'] or 0):.0f} %", flush=True)
+        # the in-process loop, bracketed by the turn's best shape
+        best_k, best_p, best_mb, best_nice = max(configs, key=lambda c: next(r["steps_per_s"] for r in runs[::-1] if
+                                                                             (r["concurrency"], r["processes"], r["max_batch"], r["sim_nice"]) == c))
+        seq = in_process(data_dir, eps, args.width, args.height, cap, agent_name="feudalnav")
+        r = service_run(data_dir, env, logs, 1, best_k, 1, args.width, args.height, cap, agent_name="feudalnav", processes=best_p,
+                        max_episodes=len(eps), agent_args=["--max-batch", str(best_mb)] if best_mb else [],
+                        sim_args=["--nice", str(best_nice)] if best_nice else [])
+        seq.update(turn=rep + 1, service_beside=r["steps_per_s"], service_shape=[best_k, best_p, best_mb, best_nice],
+                   service_over_in_process=r["steps_per_s"] / seq["steps_per_s"])
+        seq_runs.append(seq)
+        print(f"turn {rep + 1}: in-process {seq['steps_per_s']:.1f} steps/s, service 1x{best_k}x{best_p}p right after it "
+              f"{r['steps_per_s']:.1f} = {seq['service_over_in_process']:.2f}x; agent beside a sim loop {beside[-1]:.1f} ms/step", flush=True)
+    shapes = []
+    for c in configs:
+        mine = [r for r in runs if (r["concurrency"], r["processes"], r["max_batch"], r["sim_nice"]) == c]
+        shapes.append({"concurrency": c[0], "processes": c[1], "max_batch": c[2], "sim_nice": c[3], "batch": mine[0]["batch"],
+                       "steps_per_s_median": median(r["steps_per_s"] for r in mine),
+                       "over_agent_step_median": median(r["over_agent_step"] for r in mine),
+                       "over_agent_at_batch_median": median(r["over_agent_at_batch"] for r in mine)})
+    best = max(shapes, key=lambda x: x["over_agent_step_median"])
     sim_stage = stage_rates(data_dir, eps, args.width, args.height)["sim_steps_per_s"]
-    best = max(service, key=lambda r: r["steps_per_s"])
-    in_flight = best["concurrency"] * best["processes"]
-    best_batch = best["max_batch"] or max(1, (in_flight + 1) // 2)
-    batched_stage = 1000.0 / stage_ms[min(best_batch, in_flight)] if min(best_batch, in_flight) in stage_ms else None
     out = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "repeats": args.repeats,
-           "episodes": len(eps), "max_steps": cap, "stage_ms_by_batch": {str(b): v for b, v in stage_ms.items()},
-           "agent_step_ms": stage_ms[1], "agent_stage_steps_per_s": agent_stage,
-           "agent_step_ms_beside_sim": min(beside_turns),
-           "sim_stage_steps_per_s": sim_stage, "in_process": seq, "service": service,
-           "best_over_slower_stage": best["steps_per_s"] / min(agent_stage, sim_stage),
-           "best_over_agent_stage_at_its_batch": None if batched_stage is None else best["steps_per_s"] / min(batched_stage, sim_stage),
-           "best_over_in_process": best["steps_per_s"] / seq["steps_per_s"],
-           "best_config": [best["concurrency"], best["processes"], best["max_batch"], best["sim_nice"]],
-           "raw": {"stage_ms_by_batch": [{str(b): v for b, v in t.items()} for t in stage_turns], "stage_cpu_steal": stage_steal,
-                   "beside_sim_ms": beside_turns,
-                   "in_process": seq_turns, "service": runs}}
-    print(f"feudalnav: agent {stage_ms[1]:.1f} ms/step alone ({agent_stage:.1f} steps/s), sim {sim_stage:.1f} steps/s, "
-          f"in-process {seq['steps_per_s']:.1f}, best service {best['steps_per_s']:.1f} steps/s "
-          f"= {out['best_over_slower_stage']:.2f} of the slower stage"
-          + ("" if batched_stage is None else f" ({out['best_over_agent_stage_at_its_batch']:.2f} of the agent alone at batch {best_batch})")
-          + f", {out['best_over_in_process']:.2f}x in-process", flush=True)
+           "episodes": len(eps), "max_steps": cap, "sim_stage_steps_per_s": sim_stage,
+           "agent_step_ms_median": median(r["agent_step_ms"] for r in runs),
+           "agent_step_ms_beside_sim_median": median(beside),
+           "shapes": shapes, "best_shape": best,
+           "best_over_agent_step": best["over_agent_step_median"], "best_over_agent_at_batch": best["over_agent_at_batch_median"],
+           "service_over_in_process_median": median(x["service_over_in_process"] for x in seq_runs),
+           "raw": {"service": runs, "in_process": seq_runs, "beside_sim_ms": beside}}
+    print(f"feudalnav (medians over {args.repeats} turns): best shape 1x{best['concurrency']}x{best['processes']}p "
+          f"max-batch {best['max_batch'] or 'auto'}: {best['steps_per_s_median']:.1f} steps/s = {best['over_agent_step_median']:.2f} of the "
+          f"agent step alone, {best['over_agent_at_batch_median']:.2f} of the agent alone at batch {best['batch']}; "
+          f"{out['service_over_in_process_median']:.2f}x the in-process loop; agent step {out['agent_step_ms_median']:.1f} ms alone, "
+          f"{out['agent_step_ms_beside_sim_median']:.1f} ms beside a sim loop; sim stage {sim_stage:.0f} steps/s", flush=True)
     return out
 
 
@@ -483,6 +482,7 @@ def main() -> int:
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
     env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    times_start = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         data_dir, logs = Path(tmp) / "data", Path(tmp) / "logs"
         logs.mkdir()
@@ -566,7 +566,8 @@ def main() -> int:
         "pipelined_python_compute_over_slower_stage": pipe_runs[-1]["steps_per_s"] / slower_pipe,
         "bus_cost_median_ms_default_resolution_shm": next(c["bus_cost_median_ms"] for c in costs if c["resolution"] == stages["resolution"] and c["shared_memory"]),
     }
-    record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": len(episodes),
+    record = {"machine": machine(), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+              "cpu_steal_whole_run": steal_fraction(times_start, cpu_times()), "episodes": len(episodes),
               "max_steps": args.max_steps, "agent": "random", "stages": stages, f"sim_stage_{P}_processes_steps_per_s": sim_parallel,
               "in_process": sequential, "bus_cost": costs,
               "service": runs, "no_images": no_images, "pipelining": pipelining, "feudalnav": feudalnav, "summary": summary,
@@ -597,7 +598,8 @@ def main() -> int:
     print(f"{'service 1 sim x2, no images (steps/s)':48} {no_images['service_1x2']['steps_per_s']:12.1f}")
     for k, v in summary.items():
         print(f"{k:48} {v!s:>12}" if isinstance(v, list) else f"{k:48} {v:12.2f}")
-    print(f"machine: {record['machine']['cpu']}, {record['machine']['cores_usable']} usable cores, load {record['machine']['load_average_1min']:.1f}")
+    print(f"machine: {record['machine']['cpu']}, {record['machine']['cores_usable']} usable cores, load {record['machine']['load_average_1min']:.1f}, "
+          f"cpu steal over the run {100 * (record['cpu_steal_whole_run'] or 0):.0f} %")
     print(f"recorded in {args.out}")
     return 0
 

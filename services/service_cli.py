@@ -45,6 +45,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--concurrency", "-k", type=int, default=2, help="episodes each sim runner process runs at once (default 2)")
     up.add_argument("--width", type=int, help="camera width (default: the renderer's)")
     up.add_argument("--height", type=int, help="camera height (default: the renderer's)")
+    up.add_argument("--human-step-ms", type=float, help="hf_mode human jobs: at most one step per MS, so the partner can follow (default 200)")
     up.add_argument("--startup-timeout", type=float, default=120.0, help="seconds to wait for the api to answer")
     up.set_defaults(func=run_up)
 
@@ -96,7 +97,8 @@ def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], li
     """The api command and the (name, command) of each worker that `up` starts."""
     endpoint = f"tcp/127.0.0.1:{args.zenoh_port}"
     camera = [*(["--width", str(args.width)] if args.width else []), *(["--height", str(args.height)] if args.height else [])]
-    api = cli_argv("api", "--data-dir", str(data_dir), "--host", args.host, "--port", str(args.port), "--listen", endpoint, *camera)
+    pace = ["--human-step-ms", str(args.human_step_ms)] if getattr(args, "human_step_ms", None) is not None else []
+    api = cli_argv("api", "--data-dir", str(data_dir), "--host", args.host, "--port", str(args.port), "--listen", endpoint, *camera, *pace)
     workers = [
         (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}"))
         for i in range(args.agent_workers)

@@ -30,6 +30,10 @@ def test_up_commands_parse_with_the_cli(tmp_path: Path) -> None:
         if parsed.command != "api":
             assert parsed.connect == ["tcp/127.0.0.1:7447"]
     assert build_parser().parse_args(api[3:]).listen == ["tcp/127.0.0.1:7447"]
+    paced = up_commands(build_parser().parse_args(["up", "--human-step-ms", "50"]), tmp_path)[0]
+    assert build_parser().parse_args(paced[3:]).human_step_ms == 50.0
+    with pytest.raises(SystemExit):  # argparse names the option and exits
+        build_parser().parse_args(["api", "--human-step-ms", "-5"])
 
 
 def test_submit_body_and_table() -> None:

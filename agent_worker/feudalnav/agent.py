@@ -96,7 +96,7 @@ def _load_state(model: torch.nn.Module, path: Path) -> None:
     state = torch.load(path, map_location="cpu", weights_only=True)
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     model.eval()
-    # channels-last convolutions (and above all max pooling) run 20-30 % faster on CPU than NCHW in torch 2.13
+    # inference only: torch 2.13's CPU max pooling and convolutions are slower on NCHW than on channels-last
     model.to(memory_format=torch.channels_last)
 
 
