@@ -274,13 +274,13 @@ class SimWorker:
                 drain()
                 return cancelled.is_set() or self.stop.is_set()
 
-            on_step = None
-            if lease.hf_mode == "human":  # the partner watches on the dashboard: publish each step, at their pace
-                from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
-
-                pace_ms = float(lease.options.get("human_step_ms", DEFAULT_HUMAN_STEP_MS))
-                on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
             try:
+                on_step = None
+                if lease.hf_mode == "human":  # the partner watches on the dashboard: publish each step, at their pace
+                    from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
+
+                    pace_ms = float(lease.options.get("human_step_ms", DEFAULT_HUMAN_STEP_MS))
+                    on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
                     on_step=on_step, hf_mode=lease.hf_mode,
