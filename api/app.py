@@ -340,6 +340,11 @@ def create_app(
             interventions=[InterventionOut.model_validate(n) for n in detail.interventions],
         )
 
+    def live_view(lease_id: str | None) -> Any:
+        """The bridge's newest (age, LiveView) of a running lease; None without a lease, a bridge or a view."""
+        bridge = app.state.bridge
+        return bridge.live_view(lease_id) if lease_id and bridge is not None and hasattr(bridge, "live_view") else None
+
     @app.get(
         "/episodes/{episode_id}/live",
         response_model=LiveViewOut,
@@ -355,8 +360,7 @@ def create_app(
             return _error(409, None, f"episode {episode_id} belongs to a job with hf_mode {hf_mode!r}; only 'human' jobs have a live view")
         if lease_id is None:
             return _error(409, None, f"episode {episode_id} is not running now (queued, or ended: see GET /episodes/{episode_id})")
-        bridge = app.state.bridge
-        got = bridge.live_view(lease_id) if bridge is not None and hasattr(bridge, "live_view") else None
+        got = live_view(lease_id)
         if got is None:
             return _error(404, None, f"episode {episode_id} is running but its sim worker has sent no live view yet")
         age, view = got
@@ -379,9 +383,7 @@ def create_app(
     def post_intervention(job_id: JobId, body: InterventionIn) -> Any:
         if scheduler.job_status(job_id).hf_mode == "none":
             return _error(409, "hf_mode", f"job {job_id} was submitted with hf_mode 'none' and takes no interventions")
-        lease_id, _ = scheduler.current_lease(job_id=job_id, episode_key=body.episode_key)
-        bridge = app.state.bridge
-        got = bridge.live_view(lease_id) if lease_id and bridge is not None and hasattr(bridge, "live_view") else None
+        got = live_view(scheduler.current_lease(job_id=job_id, episode_key=body.episode_key)[0])
         if got is not None:  # the partner sees the graph: a node it does not hold is a mistake to name at once
             nodes = sorted(int(n[0]) for n in got[1].landmarks)
             if body.node_id not in nodes:

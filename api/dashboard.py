@@ -1,4 +1,4 @@
-"""The results dashboard: server-rendered HTML over the same scheduler the REST api uses (read-only, no token).
+"""The results dashboard: server-rendered HTML over the same scheduler the REST api uses (pages need no token).
 
 - ``/dashboard``: every job (state, progress, ETA, overall success/SPL) and the workers on the bus;
 - ``/dashboard/jobs/{id}``: the job's Table 1 (success/SPL per curvature x difficulty, and the average), its
