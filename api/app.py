@@ -355,18 +355,17 @@ def create_app(
                     "not run (queued or ended) or its job takes no human; 404 until its sim worker sent a first view.",
     )
     def get_live(episode_id: Annotated[int, Path(ge=1)]) -> Any:
-        lease_id, hf_mode = scheduler.current_lease(episode_id)
-        if hf_mode != "human":
-            return _error(409, None, f"episode {episode_id} belongs to a job with hf_mode {hf_mode!r}; only 'human' jobs have a live view")
-        if lease_id is None:
+        current = scheduler.current_lease(episode_id)
+        if current.hf_mode != "human":
+            return _error(409, None, f"episode {episode_id} belongs to a job with hf_mode {current.hf_mode!r}; only 'human' jobs have a live view")
+        if current.lease_id is None:
             return _error(409, None, f"episode {episode_id} is not running now (queued, or ended: see GET /episodes/{episode_id})")
-        got = live_view(lease_id)
+        got = live_view(current.lease_id)
         if got is None:
             return _error(404, None, f"episode {episode_id} is running but its sim worker has sent no live view yet")
         age, view = got
-        info = scheduler.episode_detail(episode_id).info
         return LiveViewOut(
-            episode_id=episode_id, job_id=info.job_id, episode_key=info.episode_key, step_index=view.step_index,
+            episode_id=episode_id, job_id=current.job_id, episode_key=current.episode_key, step_index=view.step_index,
             age_s=age, landmarks=[LandmarkOut(node_id=int(n[0]), x_m=n[1], y_m=n[2]) for n in view.landmarks],
             current_node=view.landmark_current, view_jpeg=view.view_jpeg, goal_jpeg=view.goal_jpeg,
         )
@@ -383,7 +382,7 @@ def create_app(
     def post_intervention(job_id: JobId, body: InterventionIn) -> Any:
         if scheduler.job_status(job_id).hf_mode == "none":
             return _error(409, "hf_mode", f"job {job_id} was submitted with hf_mode 'none' and takes no interventions")
-        got = live_view(scheduler.current_lease(job_id=job_id, episode_key=body.episode_key)[0])
+        got = live_view(scheduler.current_lease(job_id=job_id, episode_key=body.episode_key).lease_id)
         if got is not None:  # the partner sees the graph: a node it does not hold is a mistake to name at once
             nodes = sorted(int(n[0]) for n in got[1].landmarks)
             if body.node_id not in nodes:

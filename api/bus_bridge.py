@@ -65,7 +65,7 @@ class BusBridge:
         self.sweep_interval_s = sweep_interval_s
         self.session: zenoh.Session | None = None
         self.watcher: bus.LivelinessWatcher | None = None
-        self._queryables: list[Any] = []
+        self._declared: list[Any] = []  # queryables and the live-view subscriber, undeclared at stop
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._leases: dict[str, _Tracked] = {}
@@ -90,10 +90,10 @@ class BusBridge:
         self.watcher = bus.LivelinessWatcher(self.session, self._on_worker).start()
         for key, handler in ((bus.Keys.LEASE, self._lease), (bus.Keys.RESULT, self._result), (bus.Keys.FAILURE, self._failure)):
             callback, inbox = bus.queue_handler()
-            self._queryables.append(self.session.declare_queryable(key, callback))
+            self._declared.append(self.session.declare_queryable(key, callback))
             self._spawn(f"bridge-{key.rsplit('/', 1)[-1]}", self._serve, key, inbox, handler)
         callback, live_inbox = bus.queue_handler()
-        self._queryables.append(self.session.declare_subscriber(bus.Keys.LIVE_ALL, callback))
+        self._declared.append(self.session.declare_subscriber(bus.Keys.LIVE_ALL, callback))
         self._spawn("bridge-live", self._serve_live, live_inbox)
         self._spawn("bridge-sweeper", self._sweep)
         add_listener = getattr(self.scheduler, "add_intervention_listener", None)
@@ -109,12 +109,12 @@ class BusBridge:
         if self.watcher is not None:
             self.watcher.stop()
             self.watcher = None
-        for q in self._queryables:
+        for q in self._declared:
             try:
                 q.undeclare()
             except Exception:
                 pass
-        self._queryables.clear()
+        self._declared.clear()
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -248,8 +248,7 @@ def router(scheduler: Scheduler) -> APIRouter:
                 + (trajectory_svg(d.trajectory, goal) if d.trajectory else "")
                 + (f"<h2>interventions</h2><table><tr><th>node</th><th class=l>kind</th><th class=l>source</th>"
                    f"<th class=l>at</th></tr>{notes}</table>" if notes else ""))
-        _, hf_mode = scheduler.current_lease(episode_id)
-        if hf_mode == "human" and d.info.state in ("queued", "leased"):
+        if scheduler.current_lease(episode_id).hf_mode == "human" and d.info.state in ("queued", "leased"):
             body += live_panel(episode_id, d.info.job_id, d.info.episode_key)
         return _page(f"episode {episode_id}", body)
 

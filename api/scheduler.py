@@ -199,6 +199,14 @@ class EpisodePage:
 
 
 @dataclass(frozen=True)
+class CurrentLease:
+    lease_id: str | None  # None unless the episode is running
+    hf_mode: str
+    job_id: int
+    episode_key: str
+
+
+@dataclass(frozen=True)
 class EpisodeDetail:
     info: EpisodeInfo
     record: dict[str, Any]
@@ -721,9 +729,9 @@ class Scheduler:
             )
 
     def current_lease(self, episode_id: int | None = None, *, job_id: int | None = None, episode_key: str | None = None
-                      ) -> tuple[str | None, str]:
-        """The current lease id of an episode (by id, or by job and key; None unless it is running) and its job's
-        human-feedback mode."""
+                      ) -> CurrentLease:
+        """An episode (by id, or by job and key): its current lease id (None unless it is running), its job's
+        human-feedback mode, its job and key."""
         with self._lock, self._sessions() as s:
             if episode_id is not None:
                 task = s.get(EpisodeTask, episode_id)
@@ -732,7 +740,8 @@ class Scheduler:
             if task is None:
                 raise UnknownEpisode(f"no episode {episode_id}" if episode_id is not None else f"job {job_id} has no episode {episode_key!r}")
             job = s.get(Job, task.job_id)
-            return (task.lease_id if task.state == "leased" else None), (job.hf_mode if job is not None else "none")
+            return CurrentLease(task.lease_id if task.state == "leased" else None, job.hf_mode if job is not None else "none",
+                                task.job_id, task.episode_key)
 
     def result_rows(
         self,
