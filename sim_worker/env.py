@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from services.nav_types import Action, Observation, Pose
-from sim_worker.geodesic import distance_field, sample_field
+from sim_worker.geodesic import distance_field, geodesic_at
 from sim_worker.house.schema import House, load_house
 from sim_worker.motion import MoveOutcome, apply_action
 from sim_worker.navgrid import NavGrid
@@ -83,8 +83,9 @@ class HouseEnv:
         return self._fields[key]
 
     def geodesic_to(self, xy: tuple[float, float], pose: Pose | None = None) -> float:
+        """Geodesic distance (m) from the pose (default: the agent's) to xy, never below the straight line."""
         p = self.pose if pose is None else pose
-        return sample_field(self.grid, self.field_to(xy), (p.x, p.y))
+        return geodesic_at(self.grid, self.field_to(xy), xy, (p.x, p.y))
 
     def close(self) -> None:
         self.camera.close()

@@ -7,7 +7,8 @@ For candidate `a` of difficulty `d` in a house:
   this is NRNS's "sample a navigable point, reject it if outside the bin", without the rejected draws;
 - goal: the final pose of the shortest-path follower run from the start pose to the target, so the goal
   image looks along the path's last heading; rejected if the follower does not reach the target;
-- geodesic = length_shortest = FMM distance from the start to the goal's final position; rejected when
+- geodesic = length_shortest = FMM distance from the start field interpolated at the goal's exact final
+  position, bounded below by the start-goal straight line (geodesic.geodesic_at); rejected when
   unreachable, when outside d's bin (the follower stops up to goal_radius short of the target), when the
   start is within 1.0 m (Euclidean) of the goal, or when the floors differ by more than 0.35 m;
 - straight iff geodesic / (euclidean + 1e-5) < 1.2 and the rotation between the start and goal headings is
@@ -33,11 +34,13 @@ from services.episodes import Episode
 from services.metrics import CURVATURES, DIFFICULTIES
 from services.nav_types import FORWARD_STEP_M, MAX_EPISODE_STEPS, Pose
 from sim_worker.follower import follow
-from sim_worker.geodesic import distance_field, sample_field
+from sim_worker.geodesic import distance_field, geodesic_at, sample_field
 from sim_worker.house.schema import House
 from sim_worker.navgrid import NavGrid
 
-GENERATOR_VERSION = 1  # bump when the candidate stream changes: cached work files are then rebuilt
+# Bump when the candidate stream changes: cached work files and episode files of another version are then
+# rebuilt by `feudalnav episodes`, and readers refuse them. 2: the geodesic is never below the straight line.
+GENERATOR_VERSION = 2
 
 DIFFICULTY_BINS_M: dict[str, tuple[float, float]] = {"easy": (1.5, 3.0), "medium": (3.0, 5.0), "hard": (5.0, 10.0)}
 STRAIGHT_MAX_RATIO = 1.2
@@ -152,7 +155,7 @@ def make_candidate(
     if not run.reached:
         return CandidateResult(None, "follower did not reach the target")
     goal = run.final_pose
-    geodesic = sample_field(grid, start.field, (goal.x, goal.y))
+    geodesic = geodesic_at(grid, start.field, (start.pose.x, start.pose.y), (goal.x, goal.y))
     if not math.isfinite(geodesic):
         return CandidateResult(None, "goal unreachable")
     euclidean = start.pose.distance_to(goal)

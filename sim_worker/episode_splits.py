@@ -211,6 +211,29 @@ def _write_manifest(directory: Path, houses: Sequence[House], n: int) -> None:
     _manifest_path(directory).write_text(json.dumps(data, indent=1) + "\n")
 
 
+def _manifest_version(directory: Path) -> object:
+    """The generator version a folder's manifest records (None without a readable manifest)."""
+    try:
+        return json.loads(_manifest_path(directory).read_text()).get("generator_version")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+
+
+def check_generator_version(episodes: Sequence[Episode], path: Path, split: str, subset: str | None = None) -> None:
+    """Refuse episodes that an older (or newer) generator made: their geodesics differ from this checkout's.
+
+    Episodes without `info.generator_version` (hand-made or converted files) are taken as they are.
+    """
+    for e in episodes:
+        version = e.info.get("generator_version")
+        if version is not None and version != GENERATOR_VERSION:
+            what = split + (f" --subset {subset}" if subset else "")
+            raise ValueError(
+                f"{path}: episode {e.key} was made by episode generator version {version}, this checkout's is "
+                f"{GENERATOR_VERSION} (its geodesics differ): rebuild with `feudalnav episodes --split {what}`"
+            )
+
+
 def _up_to_date(directory: Path, houses: Sequence[House], min_per_cell: int, exact_per_cell: int | None) -> bool:
     if not all((directory / episode_file_name(*c.split("_", 1))).is_file() for c in CELLS):
         return False
@@ -313,6 +336,12 @@ def build_episodes(
 
     episodes_dir = Path(episodes_dir)
     houses = _load_or_build_houses(splits, split, Path(houses_dir))
+    target = split_dir(episodes_dir, split) if subset is None else subset_dir(episodes_dir, split, subset)
+    old = _manifest_version(target)
+    if old is not None and old != GENERATOR_VERSION:
+        log.warning(
+            "%s was made by episode generator version %s; this checkout's is %s: rebuilding it", target, old, GENERATOR_VERSION
+        )
     if not force:
         if subset is None:
             if _up_to_date(split_dir(episodes_dir, split), houses, 1, per_cell):
@@ -321,7 +350,8 @@ def build_episodes(
             size = _subset_size(subset)
             if _up_to_date(subset_dir(episodes_dir, split, subset), houses, size, size):
                 return summarize_existing(split, episodes_dir, subset)
-            if _up_to_date(split_dir(episodes_dir, split), houses, size, None):
+            own_files = episodes_exist(split, episodes_dir, subset)  # stale ones: readers prefer them, so rebuild
+            if not own_files and _up_to_date(split_dir(episodes_dir, split), houses, size, None):
                 return summarize_existing(split, episodes_dir, subset)  # cut from the full files, same episodes
     else:
         for p in (split_dir(episodes_dir, split) / ".work").glob("*.json.gz"):
@@ -409,7 +439,9 @@ def load_episodes(
                 what = f"{split}" + (f" --subset {subset}" if subset else "")
                 raise FileNotFoundError(f"episode file {path} is missing: run `feudalnav episodes --split {what}`")
             eps = read_episode_file(path)
-            out.extend(eps if limit is None else eps[:limit])
+            eps = eps if limit is None else eps[:limit]
+            check_generator_version(eps, path, split, subset)
+            out.extend(eps)
     return out
 
 
@@ -420,6 +452,7 @@ __all__ = [
     "SUBSETS",
     "build_episodes",
     "cell_name",
+    "check_generator_version",
     "episodes_exist",
     "generate_split_episodes",
     "interleave",

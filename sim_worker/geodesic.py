@@ -83,11 +83,25 @@ def sample_field(grid: NavGrid, field: np.ndarray, xy: tuple[float, float]) -> f
     return total / weight if weight > 0 else float(field[i, j])
 
 
+def geodesic_at(grid: NavGrid, field: np.ndarray, source_xy: tuple[float, float], xy: tuple[float, float]) -> float:
+    """Geodesic distance (m) from the source of `field` (distance_field(grid, source_xy)) to the exact point xy.
+
+    The field interpolated at the point (sample_field), bounded below by the straight line: FMM's values at
+    the cell centres are within about 1.5 cm of the true distance either way (the seed circle's sub-cell
+    start), so in the open they can fall below the Euclidean distance, which no path can. +inf when xy is not
+    reachable from the source.
+    """
+    d = sample_field(grid, field, xy)
+    if not math.isfinite(d):
+        return math.inf
+    return max(d, math.hypot(float(xy[0]) - float(source_xy[0]), float(xy[1]) - float(source_xy[1])))
+
+
 def geodesic_distance(grid: NavGrid, a: tuple[float, float], b: tuple[float, float]) -> float:
-    """Shortest obstacle-free path length (m) from a to b; +inf when b cannot be reached from a."""
+    """Shortest obstacle-free path length (m) from a to b, never below |ab|; +inf when b cannot be reached."""
     if not grid.is_free(*b):
         return math.inf
-    return sample_field(grid, distance_field(grid, a), b)
+    return geodesic_at(grid, distance_field(grid, a), a, b)
 
 
 def descent_cells(field: np.ndarray, start_ij: tuple[int, int]) -> np.ndarray:

@@ -2,27 +2,35 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import math
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from services.episodes import EpisodeFormatError, read_episode_file
+from services.episodes import EpisodeFormatError, read_episode_file, write_episode_file
+from services.metrics import DIFFICULTIES
 from sim_worker.episode_gen import (
     CELLS,
     DIFFICULTY_BINS_M,
     FOLLOWER_GOAL_RADIUS_M,
+    GENERATOR_VERSION,
     HouseEpisodes,
     classify_curvature,
     classify_difficulty,
     generate_house_episodes,
+    make_candidate,
+    make_start,
     rotation_deg,
 )
 from sim_worker.episode_splits import generate_split_episodes, interleave, load_episodes
 from sim_worker.follower import follow
-from sim_worker.geodesic import geodesic_distance
+from sim_worker.geodesic import geodesic_distance, sample_field
+from sim_worker.house.splits import house_for
 from sim_worker.navgrid import NavGrid
 from tests.house_fixtures import apartment
 
@@ -69,6 +77,87 @@ def test_every_episode_satisfies_its_rules(built: Path) -> None:
         straight = geo / (euc + 1e-5) < 1.2 and rot <= 35.0
         assert e.curvature == ("straight" if straight else "curved"), (e.key, geo, euc, rot)
         assert e.info["house_seed"] is not None and e.info["follower_steps"] > 0
+
+
+# Real test houses, where generator version 1 wrote length_shortest up to 1.3 cm below the straight line
+# (FMM's value at the goal, unbounded).
+_REAL = {name: house_for(name) for name in ("test_005", "test_006", "test_012")}
+_REAL_GRIDS = {name: NavGrid.from_house(h) for name, h in _REAL.items()}
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    house=st.sampled_from(sorted(_REAL) + [h.name for h in HOUSES]),
+    candidate=st.integers(0, 5000),
+    difficulty=st.sampled_from(DIFFICULTIES),
+)
+def test_length_shortest_is_never_below_the_straight_line(house: str, candidate: int, difficulty: str) -> None:
+    h = _REAL.get(house) or next(x for x in HOUSES if x.name == house)
+    grid = _REAL_GRIDS.get(house) or GRIDS[house]
+    start = make_start(grid, "test", h, candidate)
+    result = make_candidate(grid, h, "test", start, candidate, difficulty)
+    if result.episode is None:
+        return
+    e = result.episode
+    assert e.length_shortest == e.geodesic_distance
+    assert e.length_shortest >= e.euclidean_distance == math.dist((e.start.x, e.start.y), (e.goal.x, e.goal.y))
+
+
+def test_every_generated_episode_is_at_least_its_straight_line(built: Path) -> None:
+    for e in load_episodes("test", episodes_dir=built):
+        assert e.length_shortest >= e.euclidean_distance, e.key
+
+
+def test_the_goal_field_below_the_straight_line_is_lifted() -> None:
+    # test_012 easy candidate 42: FMM puts the goal 1.29 cm closer than the straight line (generator version 1
+    # wrote that as length_shortest)
+    house, grid = _REAL["test_012"], _REAL_GRIDS["test_012"]
+    start = make_start(grid, "test", house, 42)
+    e = make_candidate(grid, house, "test", start, 42, "easy").episode
+    assert e is not None and e.episode_id == "test_012-easy-00042"
+    fmm = sample_field(grid, start.field, (e.goal.x, e.goal.y))
+    assert fmm < e.euclidean_distance - 0.01
+    assert e.length_shortest == e.geodesic_distance == e.euclidean_distance
+    assert e.info["generator_version"] == GENERATOR_VERSION
+
+
+def test_episodes_of_another_generator_version_are_refused(built: Path, tmp_path: Path) -> None:
+    for path in (built / "test").glob("*.json.gz"):
+        eps = read_episode_file(path)
+        if path.name.startswith("curved_hard"):
+            eps = [dataclasses.replace(e, info={**e.info, "generator_version": GENERATOR_VERSION - 1}) for e in eps]
+        write_episode_file(tmp_path / "test" / path.name, eps)
+    assert len(load_episodes("test", curvatures=["straight"], episodes_dir=tmp_path)) == 3 * PER_CELL
+    with pytest.raises(ValueError, match=f"generator version {GENERATOR_VERSION - 1}.*feudalnav episodes --split test"):
+        load_episodes("test", episodes_dir=tmp_path)
+
+
+def test_stale_subset_files_are_rebuilt_even_beside_fresh_full_files(
+    built: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+    import sys
+    import types
+
+    import sim_worker.house
+    from sim_worker.episode_splits import build_episodes, subset_dir
+
+    fake = types.ModuleType("sim_worker.house.splits")
+    fake.load_split = lambda split, houses_dir: list(HOUSES)  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "sim_worker.house.splits", fake)
+    monkeypatch.setattr(sim_worker.house, "splits", fake, raising=False)
+    shutil.copytree(built, tmp_path / "episodes")
+    smoke = subset_dir(tmp_path / "episodes", "test", "smoke")
+    for path in smoke.glob("*.json.gz"):
+        write_episode_file(path, [dataclasses.replace(e, info={**e.info, "generator_version": 1}) for e in read_episode_file(path)])
+    manifest = json.loads((smoke / "manifest.json").read_text())
+    (smoke / "manifest.json").write_text(json.dumps({**manifest, "generator_version": 1}))
+    with pytest.raises(ValueError, match="generator version 1"):
+        load_episodes("test", subset="smoke", episodes_dir=tmp_path / "episodes")
+    build_episodes("test", tmp_path / "houses", tmp_path / "episodes", subset="smoke", workers=1)
+    assert load_episodes("test", subset="smoke", episodes_dir=tmp_path / "episodes") == load_episodes(
+        "test", subset="smoke", episodes_dir=built
+    )
 
 
 def test_goal_is_the_followers_final_pose(built: Path) -> None:

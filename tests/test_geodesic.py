@@ -6,8 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from sim_worker.geodesic import distance_field, geodesic_distance, path_length, sample_field, shortest_path
+from sim_worker.geodesic import distance_field, geodesic_at, geodesic_distance, path_length, sample_field, shortest_path
 from sim_worker.navgrid import NavGrid
 from tests.house_fixtures import apartment, closed_pocket_room, empty_room, wall_room
 
@@ -82,3 +84,25 @@ def test_shortest_path_unreachable_raises() -> None:
     grid = NavGrid.from_house(closed_pocket_room())
     with pytest.raises(ValueError):
         shortest_path(grid, (1.0, 1.0), (3.75, 3.75))
+
+
+_APT = NavGrid.from_house(apartment())
+_SOURCES = [(1.0, 1.0), (5.13, 2.27), (10.52, 6.04)]
+_FIELDS = [distance_field(_APT, src) for src in _SOURCES]
+
+
+@settings(max_examples=200, deadline=None)
+@given(source=st.integers(0, len(_SOURCES) - 1), seed=st.integers(0, 2**32 - 1))
+def test_geodesic_at_a_point_is_never_below_the_straight_line(source: int, seed: int) -> None:
+    src, field = _SOURCES[source], _FIELDS[source]
+    xy = _APT.sample_free(np.random.default_rng(seed))  # any sub-cell point, not a cell centre
+    d = geodesic_at(_APT, field, src, xy)
+    e = math.dist(src, xy)
+    if not math.isfinite(sample_field(_APT, field, xy)):
+        assert d == math.inf
+        return
+    assert d >= e
+    assert d <= max(e, sample_field(_APT, field, xy))  # the bound only ever lifts FMM's value
+    if _APT.segment_is_free(src, xy):
+        assert d <= e + 0.02  # in sight: the straight line, to grid accuracy
+    assert geodesic_distance(_APT, src, xy) == d
