@@ -21,6 +21,27 @@ from services.nav_types import Pose
 
 EPISODE_FILE_KEYS = ("scene_id", "episode_id", "start_position", "start_rotation", "goals", "length_shortest")
 
+# The fixed subsets of a split: the first n episodes of each curvature x difficulty cell in the house-interleaved
+# order of sim_worker.episode_splits. `smoke` and `standard` exist in every split; `dev` only in val, where
+# thresholds and design choices are made, so that test is used for final numbers only.
+SUBSET_SIZES: dict[str, int] = {"smoke": 2, "standard": 100}
+SPLIT_SUBSET_SIZES: dict[str, dict[str, int]] = {"val": {"dev": 10}}
+
+
+def subset_sizes(split: str) -> dict[str, int]:
+    """The fixed subsets of `split` and their sizes (episodes per cell)."""
+    return {**SUBSET_SIZES, **SPLIT_SUBSET_SIZES.get(split, {})}
+
+
+def subset_size(split: str, subset: str) -> int:
+    """Episodes per cell of a fixed subset; ValueError naming the subsets of the split otherwise."""
+    sizes = subset_sizes(split)
+    if subset not in sizes:
+        others = sorted(s for s, subs in SPLIT_SUBSET_SIZES.items() if subset in subs)
+        where = f" (`{subset}` is a subset of {', '.join(others)} only)" if others else ""
+        raise ValueError(f"subset of split {split!r} must be one of {sorted(sizes)}, got {subset!r}{where}")
+    return sizes[subset]
+
 
 class EpisodeFormatError(ValueError):
     """An episode file or record that cannot be used; the message names the file, episode and field."""

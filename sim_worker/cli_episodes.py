@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 SPLITS = ("train", "val", "test")
-SUBSET_NAMES = ("smoke", "standard")  # sizes live in sim_worker.episode_splits.SUBSETS
+SUBSET_NAMES = ("smoke", "standard", "dev")  # sizes live in services.episodes (dev: val only)
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -16,7 +16,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         help="build the image-goal episodes of a split (NRNS protocol) and print what was made",
         description=(
             "Generate start/goal episodes by the NRNS protocol into DATA_DIR/episodes/SPLIT/ "
-            "({straight|curved}_{easy|medium|hard}.json.gz, plus subsets/smoke and subsets/standard). "
+            "({straight|curved}_{easy|medium|hard}.json.gz, plus subsets/smoke and subsets/standard, and for val "
+            "subsets/dev). "
             "Houses of the split are built first when missing. Existing files are kept unless --force; "
             "interrupted builds resume from DATA_DIR/episodes/SPLIT/.work/."
         ),
@@ -26,8 +27,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         "--subset",
         choices=SUBSET_NAMES,
         default=None,
-        help="build only this fixed subset of the split (smoke: 2 per cell, standard: 100 per cell); "
-        "the same episodes as in the full split",
+        help="build only this fixed subset of the split (smoke: 2 per cell, standard: 100 per cell; "
+        "dev, of val only: 10 per cell, for thresholds and design choices); the same episodes as in the full split",
     )
     p.add_argument("--per-cell", type=int, default=None, help="episodes per cell for the full split "
                    "(default: test 1000, val 100, train 100)")

@@ -1,17 +1,18 @@
 """Episode files of whole splits, and the fixed subsets of them.
 
 Layout under `episodes_dir`:
-    <split>/{straight|curved}_{easy|medium|hard}.json.gz              the full split
-    <split>/subsets/<smoke|standard>/{curvature}_{difficulty}.json.gz  its fixed subsets
-    <split>/.work/<house>.json.gz                                     per-house generation state (resumable)
+    <split>/{straight|curved}_{easy|medium|hard}.json.gz                   the full split
+    <split>/subsets/<smoke|standard|dev>/{curvature}_{difficulty}.json.gz  its fixed subsets (dev: val only)
+    <split>/.work/<house>.json.gz                                          per-house generation state (resumable)
 
 Order inside a cell file, which also defines the subsets: houses are sorted by name and rotated by two per
 cell (cell k starts at house 2k mod H), then taken round-robin, one episode of each house per round, each
-house's episodes in its generation order. A subset of size n (`smoke` 2 per cell, `standard` 100 per cell) is
-the first n episodes of each cell in that order, so it is spread over the houses (smoke's 12 episodes come
-from 12 different houses when there are 14) and is exactly the first n of the full file. Because each house's
-stream does not depend on the quota (see episode_gen), a subset built alone, quickly, holds the same
-episodes, byte for byte, as the same subset cut from a full build.
+house's episodes in its generation order. A subset of size n (`smoke` 2 per cell, `standard` 100 per cell,
+and in val only `dev` 10 per cell: services.episodes.subset_sizes) is the first n episodes of each cell in
+that order, so it is spread over the houses (smoke's 12 episodes come from 12 different houses when there are
+14) and is exactly the first n of the full file. Because each house's stream does not depend on the quota
+(see episode_gen), a subset built alone, quickly, holds the same episodes, byte for byte, as the same subset
+cut from a full build.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.episodes import Episode, episode_file_name, read_episode_file, write_episode_file
+from services.episodes import SUBSET_SIZES, Episode, episode_file_name, read_episode_file, subset_size, subset_sizes, write_episode_file
 from services.metrics import CURVATURES, DIFFICULTIES
 from sim_worker.episode_gen import CELLS, GENERATOR_VERSION, HouseEpisodes, cell_name, generate_house_episodes
 from sim_worker.house.schema import House
@@ -36,7 +37,7 @@ from sim_worker.house.schema import House
 log = logging.getLogger(__name__)
 
 DEFAULT_PER_CELL = {"test": 1000, "val": 100, "train": 100}
-SUBSETS = {"smoke": 2, "standard": 100}
+SUBSETS = SUBSET_SIZES  # the subsets of every split; services.episodes.subset_sizes(split) adds val's `dev`
 _WORK_FORMAT = 1
 
 
@@ -77,10 +78,8 @@ def subset_dir(episodes_dir: Path, split: str, subset: str) -> Path:
     return split_dir(episodes_dir, split) / "subsets" / subset
 
 
-def _subset_size(subset: str) -> int:
-    if subset not in SUBSETS:
-        raise ValueError(f"subset must be one of {sorted(SUBSETS)}, got {subset!r}")
-    return SUBSETS[subset]
+def _subset_size(split: str, subset: str) -> int:
+    return subset_size(split, subset)
 
 
 def interleave(states: Sequence[HouseEpisodes], cell: str, n: int) -> list[Episode]:
@@ -295,7 +294,7 @@ def generate_split_episodes(
     full_n = per_cell if per_cell is not None else DEFAULT_PER_CELL.get(split, 100)
     if full_n <= 0:
         raise ValueError(f"per_cell must be > 0, got {full_n}")
-    n = _subset_size(subset) if subset is not None else full_n
+    n = _subset_size(split, subset) if subset is not None else full_n
     report = BuildReport(split=split, per_cell=n, subset=subset, houses=len(houses))
     states = _fill(houses, split, n, episodes_dir, workers, report)
     if subset is not None:
@@ -304,7 +303,7 @@ def generate_split_episodes(
     else:
         _write_cells(split_dir(episodes_dir, split), states, n, report, record=True)
         _write_manifest(split_dir(episodes_dir, split), houses, n)
-        for name, size in SUBSETS.items():
+        for name, size in subset_sizes(split).items():
             if size <= n:
                 _write_cells(subset_dir(episodes_dir, split, name), states, size, report, record=False)
                 _write_manifest(subset_dir(episodes_dir, split, name), houses, size)
@@ -335,6 +334,8 @@ def build_episodes(
     from sim_worker.house import splits  # the house generator's module, needed only here
 
     episodes_dir = Path(episodes_dir)
+    if subset is not None:
+        _subset_size(split, subset)  # before any house is built
     houses = _load_or_build_houses(splits, split, Path(houses_dir))
     target = split_dir(episodes_dir, split) if subset is None else subset_dir(episodes_dir, split, subset)
     old = _manifest_version(target)
@@ -347,7 +348,7 @@ def build_episodes(
             if _up_to_date(split_dir(episodes_dir, split), houses, 1, per_cell):
                 return summarize_existing(split, episodes_dir)
         else:
-            size = _subset_size(subset)
+            size = _subset_size(split, subset)
             if _up_to_date(subset_dir(episodes_dir, split, subset), houses, size, size):
                 return summarize_existing(split, episodes_dir, subset)
             own_files = episodes_exist(split, episodes_dir, subset)  # stale ones: readers prefer them, so rebuild
@@ -378,7 +379,7 @@ def summarize_existing(split: str, episodes_dir: Path, subset: str | None = None
     limit: int | None = None
     d = split_dir(episodes_dir, split)
     if subset is not None:
-        limit = _subset_size(subset)
+        limit = _subset_size(split, subset)
         if episodes_exist(split, episodes_dir, subset):
             d = subset_dir(episodes_dir, split, subset)
     report = BuildReport(split=split, per_cell=0, subset=subset)
@@ -426,7 +427,7 @@ def load_episodes(
     limit: int | None = None
     directory = split_dir(episodes_dir, split)
     if subset is not None:
-        limit = _subset_size(subset)
+        limit = _subset_size(split, subset)
         if episodes_exist(split, episodes_dir, subset):
             directory = subset_dir(episodes_dir, split, subset)
     out: list[Episode] = []

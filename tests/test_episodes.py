@@ -160,6 +160,34 @@ def test_stale_subset_files_are_rebuilt_even_beside_fresh_full_files(
     )
 
 
+def test_val_dev_subset_is_ten_per_cell_cut_like_the_test_subsets(tmp_path: Path) -> None:
+    from api.episode_selection import EpisodeSelection, select_episodes
+    from services.episodes import subset_size
+
+    assert subset_size("val", "dev") == 10
+    report = generate_split_episodes(HOUSES, "val", tmp_path, subset="dev", workers=1)
+    assert report.shortfall == {} and {c: s.count for c, s in report.cells.items()} == {c: 10 for c in CELLS}
+    dev_dir = tmp_path / "val" / "subsets" / "dev"
+    alone = {p.name: p.read_bytes() for p in dev_dir.glob("*.json.gz")}
+    assert len(alone) == 6
+    dev = load_episodes("val", subset="dev", episodes_dir=tmp_path)
+    assert len(dev) == 60 and len({e.key for e in dev}) == 60
+    for i in range(0, 60, 10):  # spread over the houses, round-robin
+        assert len({e.scene_id for e in dev[i : i + 10]}) == len(HOUSES)
+    generate_split_episodes(HOUSES, "val", tmp_path, per_cell=12, workers=1)  # the full split writes dev too
+    assert {p.name: p.read_bytes() for p in dev_dir.glob("*.json.gz")} == alone
+    full = load_episodes("val", episodes_dir=tmp_path)
+    assert [e.key for e in dev] == [e.key for i in range(0, 72, 12) for e in full[i : i + 10]]
+    # the api reads the same 60 episodes in the same order (`submit --split val --subset dev`)
+    assert [e.key for e in select_episodes(tmp_path, EpisodeSelection(split="val", subset="dev"))] == [e.key for e in dev]
+    # dev is of val only: test gives final numbers, nothing is tuned on it
+    with pytest.raises(ValueError, match="dev.*of val only"):
+        generate_split_episodes(HOUSES, "test", tmp_path, subset="dev", workers=1)
+    with pytest.raises(ValueError, match="dev.*of val only"):
+        load_episodes("test", subset="dev", episodes_dir=tmp_path)
+    assert not (tmp_path / "test" / "subsets" / "dev").exists()
+
+
 def test_goal_is_the_followers_final_pose(built: Path) -> None:
     for e in load_episodes("test", curvatures=["curved"], difficulties=["hard"], episodes_dir=built):
         grid = GRIDS[e.scene_id]
