@@ -31,6 +31,28 @@ log = logging.getLogger(__name__)
 
 DEFAULT_API = "http://127.0.0.1:8000"
 TERMINAL = ("done", "failed", "cancelled")
+# `up`'s default shape follows the machine: one sim runner process per core (pybullet renders under the GIL, so
+# processes, not threads, render in parallel), each with 3 episodes in flight, so that the agent worker's batch
+# always has work while the other half renders; bench_service.py measured 2 processes x 3 as the best FeudalNav
+# shape on 2 cores (README "Measured").
+UP_CONCURRENCY = 3
+
+
+def sim_processes(value: str) -> str:
+    """`--sim-processes`: 'auto' (the sim worker starts one runner per usable core) or a positive integer."""
+    if value == "auto":
+        return value
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sim-processes must be a positive integer or 'auto', got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--sim-processes must be >= 1, got {n}")
+    return str(n)
+
+
+def usable_cores() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -41,8 +63,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--zenoh-port", type=int, default=7447, help="port of the embedded Zenoh router (default 7447)")
     up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes (default 1)")
     up.add_argument("--agent-workers", type=int, default=1, help="agent worker processes (default 1)")
-    up.add_argument("--sim-processes", type=int, default=1, help="runner processes per sim worker, each on its own core (default 1)")
-    up.add_argument("--concurrency", "-k", type=int, default=2, help="episodes each sim runner process runs at once (default 2)")
+    up.add_argument("--sim-processes", type=sim_processes, default="auto",
+                    help="runner processes per sim worker, or 'auto': one per usable core (default auto)")
+    up.add_argument("--concurrency", "-k", type=int, default=UP_CONCURRENCY,
+                    help=f"episodes each sim runner process runs at once (default {UP_CONCURRENCY})")
     up.add_argument("--width", type=int, help="camera width (default: the renderer's)")
     up.add_argument("--height", type=int, help="camera height (default: the renderer's)")
     up.add_argument("--human-step-ms", type=float, help="hf_mode human jobs: at most one step per MS, so the partner can follow (default 200)")
@@ -165,6 +189,9 @@ def run_up(args: argparse.Namespace) -> int:
             w.start()
         token_file = data_dir / "api_token"
         print(f"feudalnav up: api at {url} (dashboard {url}/dashboard, docs {url}/docs), Zenoh router at tcp/127.0.0.1:{args.zenoh_port}", flush=True)
+        procs = args.sim_processes if args.sim_processes != "auto" else f"{usable_cores()} (auto: one per core)"
+        print(f"feudalnav up: {args.sim_workers} sim worker(s) x {procs} runner processes x {args.concurrency} episodes in flight, "
+              f"{args.agent_workers} agent worker(s)", flush=True)
         print(f"feudalnav up: bearer token in {token_file}; data in {data_dir}; Ctrl-C stops everything", flush=True)
         if not (data_dir / "episodes").is_dir():
             print(f"feudalnav up: no episodes under {data_dir / 'episodes'} yet: build them before submitting", flush=True)

@@ -36,6 +36,24 @@ def test_up_commands_parse_with_the_cli(tmp_path: Path) -> None:
         build_parser().parse_args(["api", "--human-step-ms", "-5"])
 
 
+def test_up_defaults_follow_the_machine_and_flags_override(tmp_path: Path) -> None:
+    import os
+
+    def sim_argv(*flags: str) -> list[str]:
+        _, workers = up_commands(build_parser().parse_args(["up", *flags]), tmp_path)
+        return next(argv for name, argv in workers if name.startswith("sim-worker"))
+
+    default = build_parser().parse_args(sim_argv()[3:])
+    assert default.processes == len(os.sched_getaffinity(0))  # one runner per usable core, as `sim-worker -p auto`
+    assert default.concurrency == 3
+    assert "--processes" in (argv := sim_argv()) and argv[argv.index("--processes") + 1] == "auto"
+    shaped = build_parser().parse_args(sim_argv("--sim-processes", "1", "-k", "2")[3:])
+    assert (shaped.processes, shaped.concurrency) == (1, 2)
+    for bad in ("0", "many"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["up", "--sim-processes", bad])
+
+
 def test_submit_body_and_table() -> None:
     args = build_parser().parse_args(["submit", "--agent", "oracle", "--subset", "smoke", "--curvature", "curved", "--difficulty", "easy",
                                       "--max-episodes", "5", "--variant", "mpm=true", "--variant", "waynet=rgbd", "--wait"])
@@ -73,7 +91,8 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
                               "--token", "wrong"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
         assert bad.returncode == 2 and "wrong bearer token" in bad.stderr
         workers = httpx.get(f"http://127.0.0.1:{port}/workers", timeout=10).json()
-        assert sorted(w["kind"] for w in workers if w["alive"]) == ["agent", "sim"]
+        kinds = sorted(w["kind"] for w in workers if w["alive"])
+        assert kinds == ["agent"] + ["sim"] * len(os.sched_getaffinity(0))  # the default: one sim runner per core
     finally:
         up.send_signal(signal.SIGTERM)
         try:
@@ -83,6 +102,13 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
                 os.killpg(up.pid, signal.SIGKILL)
         log.close()
     assert rc == 0
-    time.sleep(0.5)
-    ps = subprocess.run(["ps", "-o", "pid=", "-g", str(up.pid)], capture_output=True, text=True).stdout.split()
-    assert ps == [], f"children left behind: {ps}"
+    # Nothing of the tree may still run. Exited ones are fine: the sim worker's multiprocessing resource
+    # tracker (it supervises runner processes by default) outlives its parent by a moment and is reaped by init.
+    deadline = time.monotonic() + 5.0
+    while True:
+        rows = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(up.pid)], capture_output=True, text=True).stdout
+        running = [row for row in rows.splitlines() if row.split()[1:2] and not row.split()[1].startswith("Z")]
+        if not running or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert running == [], f"children left behind: {running}"
