@@ -10,12 +10,14 @@ agent_worker/feudalnav/agent.py). A malformed request gets an error reply and a 
 serving. An episode is forgotten at "end" or after `idle_timeout_s` without requests.
 
 A request repeating the step index last answered gets the same reply again (the sender may retry after a
-timeout without advancing the agent twice).
+timeout without advancing the agent twice). A step reply carries the agent's `last_goal_confidence` read right
+after the step (None for agents without one), which the sim side records for the goal-confidence AUC.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import sys
 import threading
@@ -89,10 +91,23 @@ class AgentServer:
 
     # -------------------------------------------------------------------------------------- helpers
     def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None,
-               landmarks: tuple[list[list[float]], int | None] | None = None) -> bytes:
+               landmarks: tuple[list[list[float]], int | None] | None = None, goal_confidence: float | None = None) -> bytes:
         new, current = landmarks if landmarks is not None else (None, None)
         return bytes(m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action),
-                                          error=error, uses_observations=uses_observations, landmarks=new, landmark_current=current)))
+                                          error=error, uses_observations=uses_observations, landmarks=new, landmark_current=current,
+                                          goal_confidence=goal_confidence)))
+
+    @staticmethod
+    def _goal_confidence(agent: Agent) -> float | None:
+        """The agent's ``last_goal_confidence`` after its step; None when it has none (or not a finite number)."""
+        value = getattr(agent, "last_goal_confidence", None)
+        if value is None or isinstance(value, bool):
+            return None
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            return None
+        return value if math.isfinite(value) else None
 
     @staticmethod
     def _new_landmarks(ep: _Episode) -> tuple[list[list[float]], int | None] | None:
@@ -261,7 +276,8 @@ class AgentServer:
                 if isinstance(action, Exception):
                     reply = self._error(req, f"agent failed: {action}")
                 else:
-                    reply = self._reply(req, Action.parse(action), landmarks=self._new_landmarks(ep))
+                    reply = self._reply(req, Action.parse(action), landmarks=self._new_landmarks(ep),
+                                        goal_confidence=self._goal_confidence(ep.agent))
                     ep.last_index, ep.last_reply = req.step_index, reply
                     self.steps += 1
                 out[slot] = reply

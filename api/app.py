@@ -50,11 +50,12 @@ from api.schemas import (
 )
 from api.settings import ApiSettings, ensure_api_token
 from services.db import make_engine, session_factory, upgrade_to_head
-from services.metrics import format_table, summarize
+from services.metrics import EPISODE_DIAGNOSTIC_COLUMNS, episode_diagnostics, format_table, pooled_goal_auc, summarize
 
 log = logging.getLogger(__name__)
 
-CSV_COLUMNS = ("episode_key", "scene_id", "curvature", "difficulty", *RESULT_FIELDS, "sim_worker", "agent_worker")
+CSV_COLUMNS = ("episode_key", "scene_id", "curvature", "difficulty", *RESULT_FIELDS,
+               *(c for c in EPISODE_DIAGNOSTIC_COLUMNS if c not in RESULT_FIELDS), "sim_worker", "agent_worker")
 
 
 class Bridge(Protocol):
@@ -252,7 +253,7 @@ def create_app(
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({**row, **episode_diagnostics(row)} for row in rows)
         return Response(
             buffer.getvalue(),
             media_type="text/csv",
@@ -282,13 +283,16 @@ def create_app(
             return _csv(job_id, rows)
         job = scheduler.job_status(job_id)
         table = summarize(rows)
+        goal_auc, goal_steps = pooled_goal_auc(rows)
         return ResultsOut(
             job_id=job_id,
             state=job.state,  # type: ignore[arg-type]
             episodes=len(rows),
             filters={"curvature": curvature, "difficulty": difficulty, "scene": scene},  # type: ignore[dict-item]
             table=[CellOut.model_validate(dataclasses.asdict(c)) for c in table],
-            text=format_table(table, title=f"job {job_id}: {job.agent} on {job.split}"),
+            goal_auc=_json_float(goal_auc),
+            goal_steps=goal_steps,
+            text=format_table(table, title=f"job {job_id}: {job.agent} on {job.split}", goal_auc=goal_auc),
         )
 
     @app.get(
@@ -337,6 +341,7 @@ def create_app(
             record=detail.record,
             metrics={k: _json_float(v) if isinstance(v, float) else v for k, v in detail.metrics.items()} if detail.metrics else None,
             trajectory=detail.trajectory,
+            goal_trace=detail.goal_trace,
             interventions=[InterventionOut.model_validate(n) for n in detail.interventions],
         )
 

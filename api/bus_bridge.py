@@ -195,7 +195,7 @@ class BusBridge:
         if self._tracked(msg.lease_id) and self._tracked(msg.lease_id).hf_mode != "none":  # type: ignore[union-attr]
             self.scheduler.pending_interventions(msg.lease_id, mark_delivered=True)
         ack = self.scheduler.report_result(msg.lease_id, msg.job_id, msg.episode_key, msg.metrics, msg.trajectory,
-                                           msg.interventions)
+                                           msg.interventions, msg.goal_trace)
         self._forget(msg.lease_id)
         if ack.rejected:
             log.error("result of lease %s (job %s, %s) rejected: %s", msg.lease_id, msg.job_id, msg.episode_key, ack.reason)

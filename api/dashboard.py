@@ -1,7 +1,8 @@
 """The results dashboard: server-rendered HTML over the same scheduler the REST api uses (pages need no token).
 
 - ``/dashboard``: every job (state, progress, ETA, overall success/SPL) and the workers on the bus;
-- ``/dashboard/jobs/{id}``: the job's Table 1 (success/SPL per curvature x difficulty, and the average), its
+- ``/dashboard/jobs/{id}``: the job's Table 1 (success/SPL per curvature x difficulty, and the average), the
+  navigation diagnostics on the same grid (reach, stop precision, false-stop rate, goal-confidence AUC), its
   per-state counts and its episodes (metrics, state, last error), refreshing itself while the job runs;
 - ``/dashboard/episodes/{id}``: one episode's metrics, its trajectory drawn in the floor plane (start, goal,
   path, collisions) and the interventions it received; while an episode of a human-feedback job runs, the live
@@ -23,7 +24,7 @@ from fastapi import APIRouter, Path, Query
 from fastapi.responses import HTMLResponse
 
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
-from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, summarize
+from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, pooled_goal_auc, summarize
 
 STYLE = """
 body{font-family:system-ui,sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;margin:.6em 0}
@@ -70,6 +71,33 @@ def table1_html(summary: Sequence[CellSummary]) -> str:
     if not rows:
         return "<p class=muted>no results yet</p>"
     return f"<table><tr><th></th>{head}</tr><tr><th></th>{sub}</tr>{''.join(rows)}</table>"
+
+
+def diagnostics_html(summary: Sequence[CellSummary], goal_auc: float | None = None) -> str:
+    """Reach / stop precision / false-stop rate (%) and goal-confidence AUC, on Table 1's grid; '-': undefined."""
+    cells = {(c.curvature, c.difficulty): c for c in summary}
+    cols = (*DIFFICULTIES, "average")
+    head = "".join(f"<th colspan=4>{c.capitalize()}</th>" for c in cols)
+    sub = "".join("<th>Reach</th><th>StopPrec</th><th>FalseStop</th><th>AUC</th>" for _ in cols)
+    rows = []
+    for curv in CURVATURES:
+        if not any((curv, d) in cells for d in cols):
+            continue
+        tds = []
+        for d in cols:
+            c = cells.get((curv, d))
+            if c is None:
+                tds.append("<td>-</td>" * 4)
+            else:
+                auc = "-" if math.isnan(c.goal_auc) else f"{c.goal_auc:.3f}"
+                tds.append(f"<td>{_pct(c.reach)}</td><td>{_pct(c.stop_precision)}</td><td>{_pct(c.false_stop_rate)}</td><td>{auc}</td>")
+        rows.append(f"<tr><th class=l>{curv.capitalize()}</th>{''.join(tds)}</tr>")
+    if not rows:
+        return ""
+    job = "" if goal_auc is None or math.isnan(goal_auc) else f"<p>goal-confidence AUC over all steps: {goal_auc:.3f}</p>"
+    return (f"<table><tr><th></th>{head}</tr><tr><th></th>{sub}</tr>{''.join(rows)}</table><p class=muted>Reach: the path came "
+            "within 1 m of the goal (% of episodes); StopPrec: stops within 1 m (% of stops); FalseStop: stops beyond 1 m "
+            "(% of episodes); AUC: ROC AUC of the agent's goal-match confidence against being within 1 m, over the steps</p>" + job)
 
 
 def trajectory_svg(trajectory: Sequence[Sequence[float]], goal: tuple[float, float] | None, size: int = 360) -> str:
@@ -210,7 +238,8 @@ def router(scheduler: Scheduler) -> APIRouter:
             job = scheduler.job_status(job_id)
         except UnknownJob:
             return _not_found(f"no job {job_id}")
-        summary = summarize(scheduler.result_rows(job_id))
+        results = scheduler.result_rows(job_id)
+        summary = summarize(results)
         counts = ", ".join(f"{k} {v}" for k, v in sorted(job.counts.items()) if v)
         page = scheduler.list_episodes(job_id, None, 100, offset)
         rows = "".join(
@@ -222,7 +251,7 @@ def router(scheduler: Scheduler) -> APIRouter:
         body = (f"<p>agent <b>{_e(job.agent)}</b> {_e(job.variant or '')} · checkpoint {_e(job.checkpoint or 'default')} · "
                 f"{_e(job.split)}/{_e(job.subset or 'all')} · feedback {_e(job.hf_mode)} · state <b>{_e(job.state)}</b> · "
                 f"{counts} · <a href='/jobs/{job_id}/results.csv'>CSV</a> · <a href='/jobs/{job_id}/results'>JSON</a></p>"
-                f"<h2>Table 1</h2>{table1_html(summary)}<h2>episodes ({page.total})</h2><table><tr><th class=l>episode</th>"
+                f"<h2>Table 1</h2>{table1_html(summary)}{diagnostics_html(summary, pooled_goal_auc(results)[0])}<h2>episodes ({page.total})</h2><table><tr><th class=l>episode</th>"
                 "<th class=l>curvature</th><th class=l>difficulty</th><th class=l>state</th><th>Succ</th><th>SPL</th>"
                 f"<th>attempts</th><th class=l>last error</th></tr>{rows}</table>{more}")
         return _page(f"job {job_id}", body, refresh_s=5 if job.state in ("queued", "running") else None)

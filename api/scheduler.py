@@ -55,13 +55,16 @@ from services.db.models import (
     Worker,
     utcnow,
 )
-from services.metrics import EpisodeMetrics
+from services.metrics import EpisodeMetrics, validate_goal_trace
 
 log = logging.getLogger(__name__)
 
 RESULT_FIELDS = tuple(f.name for f in fields(EpisodeMetrics))
 _INT_FIELDS = {"num_steps", "collisions"}
 _NULLABLE_FIELDS = {"distance_to_goal", "euclidean_to_goal"}  # may be infinite (goal unreachable): NULL
+# diagnostics that sim workers older than them do not report: absent reads as NULL (unknown), never as a rejection
+_OPTIONAL_FIELDS = {"reach", "min_euclidean_to_goal"}
+_UNIT_FIELDS = ("success", "spl", "soft_spl", "reach")  # in [0, 1]
 
 
 class SchedulerSettings(Protocol):
@@ -214,6 +217,7 @@ class EpisodeDetail:
     trajectory: list[Any] | None
     result_lease_id: str | None
     interventions: list[InterventionNote] = field(default_factory=list)
+    goal_trace: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -267,7 +271,10 @@ def parse_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
         raise ValueError(f"metrics must be an object with {list(RESULT_FIELDS)}")
     out: dict[str, Any] = {}
     for name in RESULT_FIELDS:
-        if name not in metrics:
+        if name not in metrics or (name in _OPTIONAL_FIELDS and metrics[name] is None):
+            if name in _OPTIONAL_FIELDS:
+                out[name] = None
+                continue
             raise ValueError(f"metrics.{name}: missing")
         value = metrics[name]
         if name == "stopped":
@@ -289,8 +296,8 @@ def parse_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"metrics.{name}: must be a finite non-negative number, got {value!r}")
             out[name] = float(value)
-    for name in ("success", "spl", "soft_spl"):
-        if out[name] > 1.0:
+    for name in _UNIT_FIELDS:
+        if out[name] is not None and out[name] > 1.0:
             raise ValueError(f"metrics.{name}: must be in [0, 1], got {out[name]!r}")
     return out
 
@@ -307,6 +314,7 @@ def result_row(result: Result) -> dict[str, Any]:
     for name in RESULT_FIELDS:
         value = getattr(result, name)
         row[name] = math.inf if value is None and name in _NULLABLE_FIELDS else value
+    row["goal_trace"] = result.goal_trace
     row["sim_worker"] = result.sim_worker
     row["agent_worker"] = result.agent_worker
     return row
@@ -534,12 +542,13 @@ class Scheduler:
 
     def report_result(
         self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any],
-        interventions: Sequence[Mapping[str, Any]] = (),
+        interventions: Sequence[Mapping[str, Any]] = (), goal_trace: Mapping[str, Any] | None = None,
     ) -> ResultAck:
         """Store the result of (job, episode) once; every call is acknowledged (see the module notes).
 
         ``interventions``: what the sim worker's simulated human did during the run (node_id, kind), stored with
-        the result in one transaction, as delivered interventions of source "simulated".
+        the result in one transaction, as delivered interventions of source "simulated". ``goal_trace``: the
+        run's per-step goal confidences and within-1 m flags (services.metrics.goal_trace), None without any.
         """
 
         def ack(stored: bool = False, duplicate: bool = False, reason: str | None = None) -> ResultAck:
@@ -560,6 +569,7 @@ class Scheduler:
                         if not isinstance(trajectory, (list, tuple)):
                             raise ValueError(f"trajectory: must be a list, got {type(trajectory).__name__}")
                         simulated = parse_simulated_interventions(interventions)
+                        trace = validate_goal_trace(goal_trace)
                     except ValueError as err:
                         if task.state == "leased" and task.lease_id == lease_id:
                             self._release(task, f"invalid result: {err}")
@@ -575,6 +585,7 @@ class Scheduler:
                             curvature=task.curvature,
                             difficulty=task.difficulty,
                             trajectory=list(trajectory),
+                            goal_trace=trace,
                             lease_id=lease_id,
                             sim_worker=task.sim_worker if current else None,
                             agent_worker=task.agent_worker if current else None,
@@ -721,6 +732,7 @@ class Scheduler:
                 metrics=metrics,
                 trajectory=list(result.trajectory) if result else None,
                 result_lease_id=result.lease_id if result else None,
+                goal_trace=result.goal_trace if result else None,
                 interventions=[self._note(r) for r in s.scalars(
                     select(Intervention)
                     .where(Intervention.job_id == task.job_id, Intervention.episode_key == task.episode_key)

@@ -107,6 +107,11 @@ class EpisodeDetailOut(BaseModel):
     record: dict[str, Any] = Field(description="the episode in the habitat layout")
     metrics: dict[str, Any] | None = Field(description="the stored result's metrics; null until done")
     trajectory: list[Any] | None
+    goal_trace: dict[str, Any] | None = Field(
+        default=None,
+        description="per step: the agent's goal-match confidence ('confidence', null where none) and whether the pose the "
+                    "observation was taken at lay within 1 m of the goal ('within', 1/0); null for agents without a confidence",
+    )
     interventions: list["InterventionOut"] = Field(default_factory=list, description="human or simulated-human nudges, oldest first")
 
 
@@ -131,7 +136,7 @@ class LiveViewOut(BaseModel):
 
 
 class CellOut(BaseModel):
-    """One cell of Table 1: percentages for success/SPL/soft-SPL, means for the rest."""
+    """One cell of Table 1: percentages for success/SPL/soft-SPL and the rates, means for the rest; null: undefined."""
 
     model_config = ConfigDict(from_attributes=True)
 
@@ -144,8 +149,20 @@ class CellOut(BaseModel):
     distance_to_goal: float | None
     num_steps: float | None
     collisions: float | None
+    reach: float | None = Field(default=None, description="% of episodes whose path came within 1 m of the goal (any pose)")
+    min_euclidean_to_goal: float | None = Field(default=None, description="mean closest approach to the goal, metres")
+    stop_precision: float | None = Field(default=None, description="% of the episodes that stopped that stopped within 1 m; null: none stopped")
+    false_stop_rate: float | None = Field(default=None, description="% of episodes that stopped farther than 1 m from the goal")
+    goal_auc: float | None = Field(
+        default=None,
+        description="ROC AUC of the per-step goal-match confidence against 'within 1 m of the goal', pooled over the steps "
+                    "of the cell (of the curvature for the average row); null: no confidence, or one class only",
+    )
+    stops: int = Field(default=0, description="episodes that stopped")
+    goal_steps: int = Field(default=0, description="steps with a goal confidence (what goal_auc pools)")
 
-    @field_validator("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions", mode="before")
+    @field_validator("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions", "reach", "min_euclidean_to_goal",
+                     "stop_precision", "false_stop_rate", "goal_auc", mode="before")
     @classmethod
     def _finite(cls, value: Any) -> Any:
         return None if isinstance(value, float) and not math.isfinite(value) else value
@@ -157,6 +174,8 @@ class ResultsOut(BaseModel):
     episodes: int = Field(description="results included (after filters)")
     filters: dict[str, list[str] | None]
     table: list[CellOut] = Field(description="Table 1 layout: per curvature, easy/medium/hard then average")
+    goal_auc: float | None = Field(default=None, description="goal-confidence ROC AUC pooled over every step of the results; null: undefined")
+    goal_steps: int = Field(default=0, description="steps goal_auc pools")
     text: str = Field(description="the same table as text")
 
 

@@ -83,6 +83,8 @@ class ResultReport(Message):
     trajectory: list[Any]  # EpisodeRun.result_dict()["trajectory"]: [x, y, yaw, action, collided] per step
     cancelled: bool = False
     interventions: list[dict[str, Any]] = Field(default_factory=list)  # the simulated human's: node_id, kind, step
+    # per-step goal-match confidence and within-1 m flags (services.metrics.goal_trace); None: the agent gives none
+    goal_trace: dict[str, list[Any]] | None = None
 
 
 class FailureReport(Message):
@@ -178,6 +180,8 @@ class StepReply(Message):
     # frame), and the node it is at: what a human partner (or the simulated one) sees
     landmarks: list[list[float]] | None = None
     landmark_current: int | None = None
+    # the agent's goal-match confidence behind this action (its `last_goal_confidence`); None: it exposes none
+    goal_confidence: float | None = None
 
     def to_action(self) -> Action:
         if self.error is not None or self.action is None:

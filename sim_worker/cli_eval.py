@@ -44,7 +44,8 @@ def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from sim_worker.evaluate import EvalConfig, evaluate, write_results
+    from services.metrics import pooled_goal_auc
+    from sim_worker.evaluate import EvalConfig, evaluate, result_rows, write_results
 
     settings = settings_from(args)
     episodes = select_episodes(args, settings)
@@ -57,7 +58,8 @@ def run_eval(args: argparse.Namespace) -> int:
     def progress(n: int, total: int, run: Any) -> None:
         m = run.metrics
         print(f"[{n}/{total}] {run.episode.key} {run.episode.curvature}/{run.episode.difficulty}: "
-              f"success={int(m.success)} spl={m.spl:.2f} steps={m.num_steps} d={m.euclidean_to_goal:.2f} m",
+              f"success={int(m.success)} spl={m.spl:.2f} steps={m.num_steps} d={m.euclidean_to_goal:.2f} m "
+              f"reach={int(m.reach)} closest={m.min_euclidean_to_goal:.2f} m",
               file=sys.stderr, flush=True)
 
     runs = evaluate(episodes, config, progress=None if args.quiet else progress)
@@ -65,7 +67,7 @@ def run_eval(args: argparse.Namespace) -> int:
     out = args.out or settings.runs_dir / f"eval_{args.agent}_{args.split}_{args.subset}"
     title = f"agent={args.agent} split={args.split} subset={args.subset} ({len(runs)} episodes, {elapsed:.1f} s)"
     summary = write_results(runs, out, houses_dir=None if args.no_pictures else settings.houses_dir, title=title)
-    print(format_table(summary, title))
+    print(format_table(summary, title, goal_auc=pooled_goal_auc(result_rows(runs))[0]))
     print(f"per-episode results: {out / 'results.csv'} and {out / 'results.jsonl'}; pictures: {out / 'trajectories'}")
     return 0
 

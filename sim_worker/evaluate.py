@@ -15,7 +15,15 @@ from pathlib import Path
 from typing import Any
 
 from services.episodes import Episode, episode_seed
-from services.metrics import METRIC_NAMES, CellSummary, format_table, summarize
+from services.metrics import (
+    EPISODE_DIAGNOSTIC_COLUMNS,
+    METRIC_NAMES,
+    CellSummary,
+    episode_diagnostics,
+    format_table,
+    pooled_goal_auc,
+    summarize,
+)
 from services.nav_types import MAX_EPISODE_STEPS
 from sim_worker.env import EnvCache, house_file
 from sim_worker.house.schema import House, load_house
@@ -25,7 +33,7 @@ log = logging.getLogger(__name__)
 
 CSV_COLUMNS = (
     "scene_id", "episode_id", "curvature", "difficulty", *METRIC_NAMES,
-    "euclidean_to_goal", "path_length", "length_shortest", "stopped",
+    "euclidean_to_goal", "path_length", "length_shortest", "stopped", *EPISODE_DIAGNOSTIC_COLUMNS,
 )
 
 
@@ -67,6 +75,7 @@ def evaluate(
 
 
 def result_rows(runs: Sequence[EpisodeRun]) -> list[dict[str, Any]]:
+    """One flat row per run (the metrics and the goal trace): summarize()'s input, as the service's rows."""
     rows = []
     for r in runs:
         row: dict[str, Any] = {
@@ -74,6 +83,7 @@ def result_rows(runs: Sequence[EpisodeRun]) -> list[dict[str, Any]]:
             "curvature": r.episode.curvature, "difficulty": r.episode.difficulty,
         }
         row.update(r.metrics.as_dict())
+        row["goal_trace"] = r.goal_trace
         rows.append(row)
     return rows
 
@@ -81,7 +91,8 @@ def result_rows(runs: Sequence[EpisodeRun]) -> list[dict[str, Any]]:
 def write_results(
     runs: Sequence[EpisodeRun], out_dir: Path, *, houses_dir: Path | None = None, title: str = ""
 ) -> list[CellSummary]:
-    """results.jsonl (with trajectories), results.csv, summary.json, table.txt; with houses_dir, a PNG per episode."""
+    """results.jsonl (with trajectories and goal traces), results.csv, summary.json, table.txt (Table 1 and the
+    diagnostics); with houses_dir, a PNG per episode."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "results.jsonl", "w") as fh:
         for r in runs:
@@ -90,10 +101,10 @@ def write_results(
     with open(out_dir / "results.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS, extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({**row, **episode_diagnostics(row)} for row in rows)
     summary = summarize(rows)
     (out_dir / "summary.json").write_text(json.dumps([c.__dict__ for c in summary], indent=1) + "\n")
-    (out_dir / "table.txt").write_text(format_table(summary, title) + "\n")
+    (out_dir / "table.txt").write_text(format_table(summary, title, goal_auc=pooled_goal_auc(rows)[0]) + "\n")
     if houses_dir is not None:
         draw_trajectories(runs, out_dir / "trajectories", houses_dir)
     return summary

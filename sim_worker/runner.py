@@ -14,7 +14,7 @@ from typing import Any
 from services.agents import Agent, agent_spec, make_agent
 from services.episodes import Episode
 from services.messages import HF_MODES
-from services.metrics import EpisodeMetrics, episode_metrics
+from services.metrics import EpisodeMetrics, episode_metrics, goal_trace
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
 from sim_worker.env import HouseEnv
 
@@ -37,6 +37,8 @@ class EpisodeRun:
     trajectory: list[StepRecord]
     cancelled: bool = False
     agent_info: dict[str, Any] = field(default_factory=dict)
+    # per-step goal-match confidence and within-1 m flags (services.metrics.goal_trace); None: the agent gives none
+    goal_trace: dict[str, list[Any]] | None = None
 
     def result_dict(self) -> dict[str, Any]:
         """JSON-able result, what the service stores and `feudalnav eval` writes."""
@@ -50,6 +52,7 @@ class EpisodeRun:
             "metrics": self.metrics.as_dict(),
             "trajectory": [[r.x, r.y, r.yaw, r.action, int(r.collided)] for r in self.trajectory],
             "agent_info": self.agent_info,
+            "goal_trace": self.goal_trace,
         }
 
 
@@ -80,6 +83,9 @@ def run_episode(
     before the agent does (interventions, live views). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
     agent (sim_worker.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
     interventions come from outside (the service forwards them); "none" runs the agent alone.
+
+    After each action the agent's ``last_goal_confidence`` (None or absent: no confidence) is recorded with the
+    distance to the goal of the pose the observation was taken at: the run's goal trace (AUC diagnostics).
     """
     if hf_mode not in HF_MODES:
         raise ValueError(f"hf_mode must be one of {HF_MODES}, got {hf_mode!r}")
@@ -98,6 +104,8 @@ def run_episode(
     env.reset(episode.start)
     trajectory = [StepRecord(episode.start.x, episode.start.y, episode.start.yaw, -1, False)]
     path_length, collisions, steps, stopped, cancelled = 0.0, 0, 0, False, False
+    confidences: list[float | None] = []
+    seen_from: list[float] = []  # distance to the goal of the pose each step's observation was taken at
     while steps < max_steps:
         if should_stop is not None and should_stop():
             cancelled = True
@@ -107,7 +115,9 @@ def run_episode(
             on_step(steps, obs)  # type: ignore[arg-type]
         if human is not None:
             human.on_step(steps)
+        seen_from.append(math.hypot(env.pose.x - goal_xy[0], env.pose.y - goal_xy[1]))
         action = Action.parse(agent.act(obs))  # type: ignore[arg-type]
+        confidences.append(getattr(agent, "last_goal_confidence", None))
         steps += 1
         if action == Action.STOP:
             stopped = True
@@ -128,13 +138,14 @@ def run_episode(
         num_steps=steps,
         collisions=collisions,
         stopped=stopped,
+        min_euclidean_to_goal=min(math.hypot(r.x - goal_xy[0], r.y - goal_xy[1]) for r in trajectory),
         max_steps=max_steps,
     )
     info = getattr(agent, "episode_info", None)
     agent_info = dict(info()) if callable(info) else {}
     if human is not None:
         agent_info["interventions"] = list(human.log)
-    return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info)
+    return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info, goal_trace(confidences, seen_from))
 
 
 def trajectory_from_dict(rows: list[list[float]]) -> list[StepRecord]:

@@ -67,10 +67,13 @@ class RemoteAgent:
     """An Agent whose decisions come from an agent worker over the bus (one request-reply per step).
 
     `uses_observations` is True until `describe()` asks the agent worker: an agent that ignores images (random)
-    then gets none, so the episode loop skips rendering exactly as it does in process.
+    then gets none, so the episode loop skips rendering exactly as it does in process. `last_goal_confidence` is
+    the remote agent's, as its last step reply told it (None when it exposes none), read by the episode loop
+    after each act as it reads an in-process agent's.
     """
 
     uses_observations = True
+    last_goal_confidence: float | None = None
 
     def __init__(
         self,
@@ -127,11 +130,13 @@ class RemoteAgent:
     def reset(self, goal: Observation | None, *, seed: int) -> None:
         self._index = 0
         self._landmarks, self._landmark_current = {}, None
+        self.last_goal_confidence = None
         self._call(m.StepRequest(op="reset", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
 
     def act(self, observation: Observation | None) -> Action:
         reply = self._call(m.StepRequest(op="step", episode_id=self.episode_id, step_index=self._index, observation=observation))
         self._index += 1
+        self.last_goal_confidence = reply.goal_confidence
         for node in reply.landmarks or []:
             self._landmarks[int(node[0])] = (float(node[1]), float(node[2]))
         if reply.landmark_current is not None:
@@ -300,6 +305,7 @@ class SimWorker:
                 metrics=result["metrics"],
                 trajectory=result["trajectory"],
                 interventions=list(run.agent_info.get("interventions", [])),
+                goal_trace=result["goal_trace"],
             )
             if self.deliver(bus.Keys.RESULT, report):
                 with self._lock:

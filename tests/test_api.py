@@ -77,6 +77,9 @@ def test_submit_follow_and_read_results(client: TestClient) -> None:
     assert first["episodes"] == 2 and first["success"] == 100.0 and first["spl"] == 50.0
     assert first["distance_to_goal"] == 0.5  # the unreachable (infinite) one is left out of the mean
     assert "Straight" in results["text"] and "Succ" in results["text"]
+    assert first["reach"] == 100.0 and first["stop_precision"] == 100.0 and first["false_stop_rate"] == 0.0
+    assert first["goal_auc"] is None and results["goal_auc"] is None  # no goal confidence reported: no AUC
+    assert "Reach" in results["text"] and "FStop" in results["text"]
 
     hard = client.get(f"/jobs/{job['id']}/results", params={"curvature": "curved", "difficulty": ["hard"]}).json()
     assert hard["episodes"] == 2 and [c["difficulty"] for c in hard["table"]] == ["hard", "average"]
@@ -94,6 +97,37 @@ def test_results_csv(client: TestClient) -> None:
         assert [r["episode_key"] for r in rows] == ["sceneA/se0", "sceneB/se1"]
         assert rows[0]["distance_to_goal"] == "inf" and rows[1]["num_steps"] == "11" and rows[1]["stopped"] == "True"
         assert rows[0]["sim_worker"] == "sim-1" and rows[0]["agent_worker"] == "agent-1"
+        # the diagnostics per episode: reach, closest approach, a stop within 1 m, no goal confidence
+        assert (rows[0]["reach"], rows[0]["min_euclidean_to_goal"], rows[0]["stop_precision"], rows[0]["false_stop_rate"]) == (
+            "1.0", "0.4", "1.0", "0.0")
+        assert rows[0]["goal_auc"] == "" and rows[0]["goal_steps"] == "0"
+
+
+def test_results_carry_the_diagnostics(client: TestClient) -> None:
+    """Table 1 JSON, its text and the CSV carry reach, stop precision, false-stop rate and the pooled goal AUC."""
+    job = submit(client, curvatures=["curved"], difficulties=["hard"])
+    s = scheduler_of(client)
+    traces = [{"confidence": [0.9, 0.2, 0.6], "within": [1, 0, 0]}, {"confidence": [0.5, 0.3], "within": [1, 0]}]
+    finals = [(True, 0.5), (True, 2.5)]  # a good stop, a false stop
+    for trace, (stopped, final) in zip(traces, finals):
+        g = s.request_lease("sim-1", ["agent-1"])
+        assert g is not None
+        m = metrics(success=float(final <= 1.0), euclidean_to_goal=final, min_euclidean_to_goal=0.3, stopped=stopped)
+        assert s.report_result(g.lease_id, g.job_id, g.episode_key, m, [], goal_trace=trace).stored
+    results = client.get(f"/jobs/{job['id']}/results").json()
+    hard, avg = results["table"]
+    assert hard["difficulty"] == "hard" and avg["difficulty"] == "average"
+    assert (hard["reach"], hard["stop_precision"], hard["false_stop_rate"], hard["stops"]) == (100.0, 50.0, 50.0, 2)
+    assert hard["goal_steps"] == 5 and hard["goal_auc"] == pytest.approx(5 / 6)  # pooled: 0.5 ranks below 0.6; alone each episode separates
+    assert avg["goal_auc"] == hard["goal_auc"] and results["goal_auc"] == hard["goal_auc"] and results["goal_steps"] == 5
+    assert "StopPr" in results["text"] and "0.833" in results["text"]
+    rows = list(csv.DictReader(io.StringIO(client.get(f"/jobs/{job['id']}/results.csv").text)))
+    assert [r["false_stop_rate"] for r in rows] == ["0.0", "1.0"] and [r["goal_steps"] for r in rows] == ["3", "2"]
+    assert float(rows[0]["goal_auc"]) == 1.0 and float(rows[1]["goal_auc"]) == 1.0  # each episode alone separates
+    detail = client.get(f"/episodes/{s.list_episodes(job['id']).items[0].id}").json()
+    assert detail["goal_trace"] == traces[0] and detail["metrics"]["reach"] == 1.0
+    page = client.get(f"/dashboard/jobs/{job['id']}").text
+    assert "FalseStop" in page and "0.833" in page
 
 
 def test_episodes_paged_and_detail(client: TestClient) -> None:

@@ -73,6 +73,8 @@ def metrics(success: float = 1.0, spl: float = 0.8, num_steps: int = 20, **over:
         path_length=3.0,
         length_shortest=2.4,
         stopped=True,
+        reach=1.0,
+        min_euclidean_to_goal=0.4,
     )
     values.update(over)
     assert set(values) == set(RESULT_FIELDS)

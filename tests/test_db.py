@@ -91,6 +91,14 @@ def test_upgrade_keeps_existing_rows(tmp_path: Path) -> None:
         assert task.record == {"scene_id": "a"}
         result = s.scalars(select(Result)).one()
         assert (result.spl, result.num_steps, result.stopped, result.trajectory) == (0.5, 12, True, [[0, 0, 0]])
+        # the diagnostics (revision 0002) read as unknown in a row stored before them, and summarize copes
+        assert (result.reach, result.min_euclidean_to_goal, result.goal_trace) == (None, None, None)
+        from api.scheduler import result_row
+        from services.metrics import format_table, summarize
+
+        cell = summarize([result_row(result)])[0]
+        assert cell.success == 100.0 and cell.stop_precision == 100.0 and cell.reach != cell.reach  # NaN: unknown
+        assert "Straight" in format_table([cell])
 
 
 def test_sqlite_pragmas_and_foreign_keys(tmp_path: Path) -> None:

@@ -31,11 +31,18 @@ def test_oracle_on_smoke_succeeds_everywhere_and_writes_everything(data_dir, cap
     }
     assert all(float(r["success"]) == 1.0 for r in rows)
     assert all(float(r["spl"]) > 0.9 for r in rows)
+    # diagnostics: every path reaches, every stop is within 1 m, the oracle exposes no goal confidence
+    assert all((r["reach"], r["stop_precision"], r["false_stop_rate"], r["goal_auc"]) == ("1.0", "1.0", "0.0", "") for r in rows)
+    assert all(float(r["min_euclidean_to_goal"]) <= float(r["euclidean_to_goal"]) for r in rows)
+    assert "Reach" in printed and "StopPr" in printed and "all 0 steps: - (the agent gives no goal confidence)" in printed
     lines = (out / "results.jsonl").read_text().splitlines()
     assert len(lines) == 12 and all(json.loads(line)["trajectory"] for line in lines)
     assert len(list((out / "trajectories").glob("*.png"))) == 12
     summary = json.loads((out / "summary.json").read_text())
     assert {s["difficulty"] for s in summary} == {"easy", "medium", "hard", "average"}
+    assert all(s["reach"] == 100.0 and s["stop_precision"] == 100.0 and s["false_stop_rate"] == 0.0 for s in summary)
+    assert all(json.loads(line)["goal_trace"] is None for line in lines)
+    assert "FStop" in (out / "table.txt").read_text()
 
 
 def test_random_on_smoke_mostly_fails(data_dir, capsys):

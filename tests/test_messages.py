@@ -59,6 +59,9 @@ def test_observation_round_trip_any_shape(h: int, w: int, seed: int) -> None:
                    view_jpeg="/9j/4AAQ", goal_jpeg="/9j/4AAQ"),
         m.StepReply(episode_id="l", step_index=0, action=int(Action.TURN_LEFT)),
         m.StepReply(episode_id="l", step_index=0, error="boom"),
+        m.StepReply(episode_id="l", step_index=3, action=int(Action.STOP), goal_confidence=0.8125),
+        m.ResultReport(lease_id="l", job_id=3, episode_key="a/1", sim_worker_id="s", metrics={"reach": 1.0}, trajectory=[],
+                       goal_trace={"confidence": [0.5, None], "within": [1, 0]}),
     ],
 )
 def test_round_trip_every_kind(msg: m.Message) -> None:

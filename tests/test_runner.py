@@ -7,6 +7,7 @@ import pytest
 
 from services.agents import RandomAgent
 from services.episodes import Episode, episode_seed
+from services.metrics import roc_auc, summarize
 from services.nav_types import Action, Observation, Pose
 from sim_worker.baselines import OracleAgent
 from sim_worker.env import HouseEnv
@@ -121,3 +122,56 @@ def test_build_agent_routes_privileged_agents(env):
         build_agent("oracle", {"speed": 2}, env, ep)
     with pytest.raises(ValueError, match="unknown agent"):
         build_agent("nobody", {}, env, ep)
+
+
+class WalkPast:
+    """Walks straight along the corridor for `forwards` steps, then stops; its goal confidence (if it has one)
+    falls off with the distance it will have walked, without looking at the world."""
+
+    def __init__(self, forwards: int, goal_x: float | None = None, start_x: float = 1.0):
+        self.forwards, self.goal_x, self.start_x = forwards, goal_x, start_x
+        self.k = 0
+        self.last_goal_confidence = None
+
+    def reset(self, goal, *, seed):
+        self.k = 0
+        self.last_goal_confidence = None
+
+    def act(self, obs):
+        if self.goal_x is not None:  # the observation of step k is taken at x = start + 0.25 k
+            self.last_goal_confidence = max(0.0, 1.0 - abs(self.start_x + 0.25 * self.k - self.goal_x) / 5.0)
+        self.k += 1
+        return Action.MOVE_FORWARD if self.k <= self.forwards else Action.STOP
+
+
+def test_reach_closest_approach_and_false_stop_from_the_trajectory(env):
+    ep = _episode(env, Pose(1.0, 1.0, 0.0), (4.1, 1.0))  # along the corridor
+    run = run_episode(env, ep, WalkPast(18, goal_x=4.1), seed=0)  # passes 0.1 m from the goal, stops 1.4 m past it
+    m = run.metrics
+    xs = [r.x for r in run.trajectory]
+    assert xs[0] == 1.0 and xs[-1] == pytest.approx(5.5) and m.stopped and m.num_steps == 19
+    assert m.success == 0.0 and m.reach == 1.0
+    assert m.min_euclidean_to_goal == pytest.approx(0.1) and m.euclidean_to_goal == pytest.approx(1.4)
+    # one trace entry per step, labelled by the pose the step's observation was taken at (before its action)
+    trace = run.goal_trace
+    assert trace is not None and len(trace["confidence"]) == len(trace["within"]) == m.num_steps
+    assert trace["within"] == [int(abs(1.0 + 0.25 * k - 4.1) <= 1.0) for k in range(19)]
+    assert trace["confidence"][12] == 0.98 and all(c == round(c, 3) for c in trace["confidence"])
+    assert roc_auc(trace["confidence"], trace["within"]) == 1.0  # this confidence separates the two perfectly
+    assert run.result_dict()["goal_trace"] == trace
+    # reach counts the start: an episode that starts within 1 m and walks away has reached, and stopped falsely
+    near = _episode(env, Pose(3.5, 1.0, 0.0), (2.8, 1.0))
+    away = run_episode(env, near, WalkPast(10), seed=0)
+    assert away.metrics.reach == 1.0 and away.metrics.min_euclidean_to_goal == pytest.approx(0.7)
+    assert away.goal_trace is None  # its confidence stays None: nothing to pool
+    cell = summarize([{**away.result_dict()["metrics"], "curvature": "curved", "difficulty": "hard", "goal_trace": None}])[0]
+    assert (cell.reach, cell.stop_precision, cell.false_stop_rate) == (100.0, 0.0, 100.0)
+
+
+def test_never_near_the_goal_is_no_reach(env):
+    ep = _episode(env, Pose(1.0, 1.0, 0.0), (10.5, 3.2))
+    run = run_episode(env, ep, WalkPast(4), seed=0)
+    assert run.metrics.reach == 0.0 and run.metrics.min_euclidean_to_goal == pytest.approx(math.dist((2.0, 1.0), (10.5, 3.2)))
+    assert not hasattr(OracleAgent, "last_goal_confidence")
+    oracle = run_episode(env, ep, OracleAgent(env, ep), seed=0)
+    assert oracle.metrics.reach == 1.0 and oracle.goal_trace is None

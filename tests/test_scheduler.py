@@ -463,3 +463,40 @@ def test_failed_commit_leaves_no_phantom_lease(env: tuple[Scheduler, FakeClock, 
     assert s._active == {}  # noqa: SLF001 - the lease it was about to grant was rolled back
     grant = s.request_lease("sim-1", ["agent-1"])
     assert grant is not None and grant.attempt == 1 and not s.is_cancelled(grant.lease_id)
+
+
+def test_diagnostics_are_stored_and_validated(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    """Reach, closest approach and the goal trace are stored with the result; a bad trace or reach is refused
+    naming it; a sim worker that reports no diagnostics (older than them) is stored with them unknown."""
+    from services.metrics import pooled_goal_auc, summarize
+
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=3))
+    trace = {"confidence": [0.25, None, 0.75], "within": [0, 0, 1]}
+    first = s.request_lease("sim-1", ["agent-1"])
+    assert first is not None
+    for bad, text in (({"confidence": [0.1], "within": [0, 1]}, "goal_trace"), ({"confidence": ["x"], "within": [1]}, "goal_trace.confidence[0]")):
+        ack = s.report_result(first.lease_id, job, first.episode_key, metrics(), [], goal_trace=bad)
+        assert ack.rejected and ack.reason is not None and text in ack.reason
+    ack = s.report_result(first.lease_id, job, first.episode_key, metrics(reach=2.0), [])
+    assert ack.rejected and ack.reason is not None and "metrics.reach" in ack.reason
+    first = s.request_lease("sim-1", ["agent-1"])  # the first rejection put the episode back in the queue
+    assert first is not None
+    assert s.report_result(first.lease_id, job, first.episode_key, metrics(stopped=False, reach=0.0, min_euclidean_to_goal=1.5,
+                                                                           euclidean_to_goal=2.0), [], goal_trace=trace).stored
+    second = s.request_lease("sim-1", ["agent-1"])
+    assert second is not None
+    old = {k: v for k, v in metrics(euclidean_to_goal=3.0).items() if k not in ("reach", "min_euclidean_to_goal")}
+    assert s.report_result(second.lease_id, job, second.episode_key, old, []).stored
+    third = s.request_lease("sim-1", ["agent-1"])
+    assert third is not None
+    assert s.report_result(third.lease_id, job, third.episode_key, metrics(reach=None, min_euclidean_to_goal=None), []).stored
+    rows = {r["episode_key"]: r for r in s.result_rows(job)}
+    assert rows[first.episode_key]["goal_trace"] == trace and rows[first.episode_key]["reach"] == 0.0
+    assert rows[first.episode_key]["min_euclidean_to_goal"] == 1.5
+    assert rows[second.episode_key]["reach"] is None and rows[second.episode_key]["goal_trace"] is None
+    detail = s.episode_detail(s.list_episodes(job).items[0].id)
+    assert detail.goal_trace == trace and detail.metrics is not None and detail.metrics["reach"] == 0.0
+    assert pooled_goal_auc(rows.values()) == (1.0, 2)  # the None confidence is not pooled
+    cells = summarize(rows.values())
+    assert sum(c.stops for c in cells if c.difficulty != "average") == 2 and sum(c.goal_steps for c in cells if c.difficulty != "average") == 2

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_service_support import Service, in_process_results, make_data
+from tests.test_service_support import Service, assert_table_equals, in_process_results, make_data
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +53,7 @@ def test_service_results_equal_in_process(agent: str, images: bool, data, servic
             g = math.inf if g is None else g  # JSON has no inf: an unreachable goal reads null
             assert _same(float(g), float(value)), (row["episode_key"], name, g, value)
         assert detail["trajectory"] == ref["trajectory"], row["episode_key"]
+        assert detail["goal_trace"] == ref["goal_trace"] is None, row["episode_key"]  # random and oracle give no confidence
+    # Table 1 and the diagnostics (reach, stop precision, false stops; no AUC) as summarised in process
+    results = assert_table_equals(service, job["id"], reference)
+    assert results["goal_auc"] is None and all(c["reach"] is not None for c in results["table"])

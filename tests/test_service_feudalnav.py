@@ -14,7 +14,7 @@ import pytest
 
 from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
 from services.cli import main
-from tests.test_service_support import Service, in_process_results, make_data
+from tests.test_service_support import Service, assert_table_equals, in_process_results, make_data
 
 pytestmark = pytest.mark.slow
 MAX_STEPS = 60  # one look of the simulated human (every 40 steps) per episode
@@ -48,10 +48,16 @@ def test_feudalnav_with_simulated_human_through_the_service(weights: Path, tmp_p
             detail = svc.episode_detail(row["id"])
             ref = reference[row["episode_key"]]
             assert detail["trajectory"] == ref["trajectory"], row["episode_key"]
+            # the agent worker's goal confidence reaches the sim side's episode loop as in process, step for step
+            assert detail["goal_trace"] == ref["goal_trace"], row["episode_key"]
+            assert ref["goal_trace"] is not None and len(ref["goal_trace"]["confidence"]) == ref["metrics"]["num_steps"]
             assert [(i["node_id"], i["kind"], i["source"]) for i in detail["interventions"]] == [
                 (i["node_id"], i["kind"], "simulated") for i in ref["agent_info"]["interventions"]], row["episode_key"]
         # the tiny agent does not get far in 40 steps: the partner steps in, so the comparison above is not empty
         assert any(ref["agent_info"]["interventions"] for ref in reference.values())
+        # Table 1, reach / stop figures and the goal AUC pooled over the steps equal the in-process figures
+        results = assert_table_equals(svc, job["id"], reference)
+        assert results["goal_steps"] == sum(ref["metrics"]["num_steps"] for ref in reference.values())
     finally:
         svc.stop()
 

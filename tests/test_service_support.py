@@ -181,3 +181,34 @@ def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed
     config = EvalConfig(agent=agent, options=options or {}, houses_dir=data_dir / "houses", width=WIDTH, height=HEIGHT, seed=seed,
                         **config_fields)
     return {run.episode.key: run.result_dict() for run in evaluate(episodes, config)}
+
+
+def reference_rows(reference: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """in_process_results as the flat rows summarize() takes (what the api's result_rows gives)."""
+    return [{"curvature": r["curvature"], "difficulty": r["difficulty"], **r["metrics"], "goal_trace": r["goal_trace"]}
+            for r in reference.values()]
+
+
+def assert_table_equals(service: "Service", job_id: int, reference: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """GET /jobs/{id}/results equals Table 1 and the diagnostics summarised from the in-process runs; returns it."""
+    import math
+
+    from services.metrics import pooled_goal_auc, summarize
+
+    with service.client() as c:
+        results = c.get(f"/jobs/{job_id}/results").json()
+    rows = reference_rows(reference)
+    expected = summarize(rows)
+    assert [(c["curvature"], c["difficulty"]) for c in results["table"]] == [(c.curvature, c.difficulty) for c in expected]
+
+    def same(got: Any, want: float) -> bool:
+        got = math.nan if got is None else float(got)
+        return (math.isnan(got) and not math.isfinite(want)) or got == want or abs(got - want) <= 1e-9 * max(1.0, abs(want))
+
+    for cell, want in zip(results["table"], expected):
+        for name in ("success", "spl", "reach", "min_euclidean_to_goal", "stop_precision", "false_stop_rate", "goal_auc",
+                     "stops", "goal_steps"):
+            assert same(cell[name], float(getattr(want, name))), (cell["curvature"], cell["difficulty"], name, cell[name], getattr(want, name))
+    auc, steps = pooled_goal_auc(rows)
+    assert same(results["goal_auc"], auc) and results["goal_steps"] == steps
+    return results

@@ -199,15 +199,41 @@ def test_step_replies_carry_new_landmarks_once() -> None:
     assert reply(server.handle([step("a", 5)])[0]) == replies[5]  # a retried step repeats its reply
 
 
+class Confident(RandomAgent):
+    """A random agent that exposes a goal confidence (a function of its step count), None before its first step."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.k = 0
+        self.last_goal_confidence: float | None = None
+
+    def act(self, observation):
+        self.k += 1
+        self.last_goal_confidence = None if self.k == 2 else (self.k % 7) / 7
+        return super().act(observation)
+
+
+def test_step_replies_carry_the_goal_confidence() -> None:
+    server = AgentServer(factory=lambda name, options: Confident() if name == "feudalnav" else RandomAgent())
+    server.handle([reset("a", agent="feudalnav"), reset("b")])
+    got = [[reply(r).goal_confidence for r in server.handle([step("a", i), step("b", i)])] for i in range(4)]
+    assert [g[0] for g in got] == [1 / 7, None, 3 / 7, 4 / 7]  # None where the agent had none
+    assert [g[1] for g in got] == [None] * 4  # random exposes none
+    assert reply(server.handle([step("a", 3)])[0]).goal_confidence == 4 / 7  # a retry repeats it
+
+
 # ------------------------------------------------------------------------------------------------ over the bus
 @pytest.fixture
-def agent_bus():
-    """A router session, an agent worker serving in a thread, and a client session for the sim side."""
+def agent_bus(request: pytest.FixtureRequest):
+    """A router session, an agent worker serving in a thread, and a client session for the sim side.
+
+    Parametrized indirectly with an agent factory, the worker builds its agents with it."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     settings = AgentWorkerSettings(connect=[ep], worker_id="aw-test")
     stop = threading.Event()
+    factory = getattr(request, "param", None)
     with zenoh.open(bus.router_config([ep])), zenoh.open(bus.client_config([ep])) as worker_session, zenoh.open(bus.client_config([ep])) as sim:
-        server = AgentServer()
+        server = AgentServer(factory=factory) if factory is not None else AgentServer()
         t = threading.Thread(target=serve, args=(worker_session, settings, stop, server), daemon=True)
         t.start()
         time.sleep(0.3)
@@ -250,3 +276,22 @@ def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pyt
     assert server.rejected == 4
     assert bus.get_one(sim, key, reset("fine"), 5.0) is not None
     assert m.decode(bus.get_one(sim, key, step("fine", 0), 5.0), m.StepReply).error is None
+
+
+@pytest.mark.parametrize("agent_bus", [lambda name, options: Confident()], indirect=True)
+def test_remote_agent_exposes_the_goal_confidence(agent_bus) -> None:
+    """The sim side reads `last_goal_confidence` of the proxy after each act, as of an in-process agent."""
+    from sim_worker.worker import RemoteAgent
+
+    sim, _ = agent_bus
+    remote = RemoteAgent(sim, "aw-test", "lease-c", "random", {}, timeout_s=5.0)
+    local = Confident()
+    remote.reset(obs(99), seed=4)
+    local.reset(obs(99), seed=4)
+    assert remote.last_goal_confidence is None
+    for i in range(9):
+        assert int(remote.act(obs(i))) == int(local.act(obs(i)))
+        assert remote.last_goal_confidence == local.last_goal_confidence
+    remote.reset(obs(99), seed=4)
+    assert remote.last_goal_confidence is None  # a new episode starts without one
+    remote.end()

@@ -152,6 +152,10 @@ class Result(Base):
     path_length: Mapped[float]
     length_shortest: Mapped[float]
     stopped: Mapped[bool] = mapped_column(Boolean)
+    # navigation diagnostics (revision 0002; NULL in results stored before it, or reported by older sim workers)
+    reach: Mapped[float | None]
+    min_euclidean_to_goal: Mapped[float | None]
+    goal_trace: Mapped[dict[str, Any] | None]  # {"confidence": [...], "within": [0/1, ...]}; NULL: no confidence
     trajectory: Mapped[list[Any]] = mapped_column(default=list)
     lease_id: Mapped[str | None] = mapped_column(String(64))
     sim_worker: Mapped[str | None] = mapped_column(String(256))
