@@ -1,8 +1,9 @@
 """`feudalnav up` (the embedded service on one machine) and `feudalnav submit` (a job over REST).
 
 `up` starts a process tree: the api with its embedded Zenoh router, then sim and agent workers connected to it,
-each as `python -m services.cli <command>`; Ctrl-C or SIGTERM stops the whole tree (workers first, so that
-they can deliver what they hold, then the api). A worker that crashes is restarted (a few times).
+each as `python -m services.cli <command>` in a session of its own; Ctrl-C or SIGTERM stops the whole tree
+(workers first, so that they can deliver what they hold, then the api). A worker that crashes is restarted (a
+few times).
 `submit` posts a job, and with --wait follows it and prints the paper's Table 1 layout.
 """
 
@@ -17,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,14 +104,51 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     env: dict[str, str] = field(default_factory=dict)
+    # In a session (and process group) of its own, so that a terminal's Ctrl-C reaches only `up`, which stops
+    # the tree in order (workers first, then the api) with one SIGTERM each; a child that does not stop is
+    # killed with everything it started. In the terminal's group every process would get the SIGINT at once:
+    # the api would go while the workers still deliver, and a sim runner would get the SIGINT and then its
+    # supervisor's SIGTERM (a second signal handled inside the first one's handler can hang a worker for good).
+    # On Linux each child also gets SIGTERM if `up` itself dies, so that nothing is left running without it.
+    own_session: bool = True
 
     def start(self) -> None:
         env = {**os.environ, **self.env}
-        self.proc = subprocess.Popen(self.argv, env=env)
+        self.proc = subprocess.Popen(
+            self.argv, env=env, start_new_session=self.own_session, preexec_fn=_parent_death_signal()
+        )
         log.info("started %s (pid %d)", self.name, self.proc.pid)
+
+    def kill(self) -> None:
+        """SIGKILL the child, and with its own session every process left in its group."""
+        if self.proc is None:
+            return
+        if self.own_session:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if self.proc.poll() is None:
+            self.proc.kill()
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+
+def _parent_death_signal() -> Callable[[], None] | None:
+    """A preexec_fn that asks Linux for SIGTERM when the parent dies (prctl PR_SET_PDEATHSIG); None elsewhere.
+
+    libc is looked up here, in the parent, so that the forked child only makes the call before exec.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
 
 
 def cli_argv(*args: str) -> list[str]:
@@ -161,7 +199,7 @@ def stop_children(children: Sequence[Child], grace_s: float = 15.0) -> None:
             c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop in %.0f s; killing it", c.name, grace_s)
-            c.proc.kill()
+            c.kill()
             c.proc.wait()
 
 
@@ -206,6 +244,7 @@ def run_up(args: argparse.Namespace) -> int:
                         continue
                     w.restarts += 1
                     log.warning("%s exited with %s; restarting (%d)", w.name, w.proc.returncode if w.proc else "?", w.restarts)
+                    w.kill()  # what it left behind in its own group (a sim worker's runners) goes with it
                     w.start()
     finally:
         stop_children(workers)

@@ -50,6 +50,16 @@ def run(args: argparse.Namespace) -> int:
         overrides["always_render"] = True
     settings = SimWorkerSettings(**overrides)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signalled = False
+
+    def on_signal(*_: object) -> None:
+        # Event.set() takes a lock: a second signal handled inside the first one's set() would wait on it for
+        # ever (Ctrl-C, then `up`'s SIGTERM), so only the first signal sets the event.
+        nonlocal signalled
+        if not signalled:
+            signalled = True
+            stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
     return main(settings, stop)

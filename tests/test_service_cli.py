@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -102,13 +103,58 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
                 os.killpg(up.pid, signal.SIGKILL)
         log.close()
     assert rc == 0
-    # Nothing of the tree may still run. Exited ones are fine: the sim worker's multiprocessing resource
-    # tracker (it supervises runner processes by default) outlives its parent by a moment and is reaped by init.
-    deadline = time.monotonic() + 5.0
+    assert _still_running(up.pid, (tmp_path / "up.log").read_text()) == []
+
+
+def _still_running(up_pid: int, up_log: str, wait_s: float = 5.0) -> list[str]:
+    """Processes of `up`'s tree still running, after waiting up to wait_s for them.
+
+    Each child runs in a session of its own (Ctrl-C reaches only `up`), so each session is looked at. Exited
+    ones do not count: the sim worker's multiprocessing resource tracker (it supervises runner processes by
+    default) outlives its parent by a moment as a zombie, until init reaps it.
+    """
+    sessions = [str(up_pid), *re.findall(r"started \S+ \(pid (\d+)\)", up_log)]
+    assert len(sessions) >= 4, up_log  # up, the api, a sim worker and an agent worker
+    deadline = time.monotonic() + wait_s
     while True:
-        rows = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(up.pid)], capture_output=True, text=True).stdout
+        rows = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", ",".join(sessions)], capture_output=True, text=True).stdout
         running = [row for row in rows.splitlines() if row.split()[1:2] and not row.split()[1].startswith("Z")]
         if not running or time.monotonic() > deadline:
-            break
+            return running
         time.sleep(0.2)
-    assert running == [], f"children left behind: {running}"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, signum: int) -> None:
+    # A terminal's Ctrl-C is SIGINT to `up`'s whole process group, `kill -TERM -PGID` a SIGTERM to it; the
+    # children, in sessions of their own, must get it from `up` alone, once, workers first (a sim runner
+    # that got the group's signal and then its supervisor's hung on the second one, until killed).
+    data = tmp_path / "data"
+    make_data(data, houses=1, per_cell=1)
+    port, zport = free_port(), free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    with open(tmp_path / "up.log", "wb") as log:
+        up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),
+                               "--zenoh-port", str(zport), "--width", "64", "--height", "48", "--sim-processes", "2"],
+                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 90
+            while True:
+                assert up.poll() is None and time.monotonic() < deadline, (tmp_path / "up.log").read_text()
+                try:
+                    alive = [w for w in httpx.get(f"http://127.0.0.1:{port}/workers", timeout=5).json() if w["alive"]]
+                except httpx.HTTPError:
+                    alive = []
+                if len(alive) == 3:  # the agent worker and both sim runners
+                    break
+                time.sleep(0.3)
+            time.sleep(5.0)  # the runners idle, polling for leases
+            os.killpg(up.pid, signum)
+            rc = up.wait(timeout=60)
+        finally:
+            if up.poll() is None:
+                os.killpg(up.pid, signal.SIGKILL)
+    text = (tmp_path / "up.log").read_text()
+    assert rc == 0 and "did not stop" not in text, text
+    assert _still_running(up.pid, text) == []
