@@ -25,7 +25,7 @@ from typing import Any
 
 from services.agents import AGENTS
 from services.cli import parse_key_values
-from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, format_table
+from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.settings import CommonSettings
 
 log = logging.getLogger(__name__)
@@ -284,18 +284,11 @@ def resolve_token(args: argparse.Namespace) -> str:
 
 
 def table_text(results: dict[str, Any]) -> str:
-    def num(v: Any) -> float:
-        return float(v) if v is not None else math.nan
-
-    cells = [
-        CellSummary(
-            curvature=c["curvature"], difficulty=c["difficulty"], episodes=int(c["episodes"]),
-            success=num(c.get("success")), spl=num(c.get("spl")), soft_spl=num(c.get("soft_spl")),
-            distance_to_goal=num(c.get("distance_to_goal")), num_steps=num(c.get("num_steps")), collisions=num(c.get("collisions")),
-        )
-        for c in results.get("table", [])
-    ]
-    return format_table(cells, title=f"job {results.get('job_id')} ({results.get('state')}), {results.get('episodes')} episodes")
+    """Table 1 and the diagnostics block from the api's results JSON, as `feudalnav eval` prints them."""
+    auc = results.get("goal_auc")
+    return format_table(cells_from_json(results.get("table", [])),
+                        title=f"job {results.get('job_id')} ({results.get('state')}), {results.get('episodes')} episodes",
+                        goal_auc=math.nan if auc is None else float(auc))
 
 
 def run_submit(args: argparse.Namespace) -> int:

@@ -66,6 +66,12 @@ def test_submit_body_and_table() -> None:
         {"curvature": "straight", "difficulty": "easy", "episodes": 2, "success": 50.0, "spl": 40.0, "soft_spl": None,
          "distance_to_goal": 1.0, "num_steps": 10.0, "collisions": 0.0}]})
     assert "Straight" in text and "50.0" in text and "40.0" in text
+    # the diagnostics block shows what the api reports (reach, stop precision, false stops, the goal AUC)
+    text = table_text({"job_id": 1, "state": "done", "episodes": 2, "goal_auc": 0.875, "goal_steps": 40, "table": [
+        {"curvature": "straight", "difficulty": "easy", "episodes": 2, "success": 50.0, "spl": 40.0, "soft_spl": None,
+         "distance_to_goal": 1.0, "num_steps": 10.0, "collisions": 0.0, "reach": 75.0, "stop_precision": 66.7,
+         "false_stop_rate": 12.5, "goal_auc": 0.625, "stops": 1, "goal_steps": 40}]})
+    assert "75.0" in text and "66.7" in text and "12.5" in text and "0.625" in text and "0.875" in text
 
 
 def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
