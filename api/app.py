@@ -155,7 +155,7 @@ def create_app(
 
     @app.exception_handler(SelectionError)
     async def _bad_selection(request: Request, exc: SelectionError) -> JSONResponse:
-        return _error(422, exc.field, exc.message)
+        return _error(exc.status_code, exc.field, exc.message)  # 422, or 409 for episode files to rebuild
 
     @app.exception_handler(UnknownJob)
     async def _no_job(request: Request, exc: UnknownJob) -> JSONResponse:
@@ -191,7 +191,9 @@ def create_app(
         response_model=JobOut,
         status_code=201,
         dependencies=auth,
-        responses=errors,
+        responses={**errors, 409: {"model": ErrorOut, "description": "the selected episode files were made by another "
+                                   "episode generator version; `message` names the `feudalnav episodes` command that "
+                                   "rebuilds them"}},
         summary="Submit a job",
         description="Stores the job and splits it into one task per selected episode; workers pick them up.",
     )

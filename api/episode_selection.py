@@ -2,7 +2,8 @@
 
 All the reading of `<episodes_dir>/<split>/` happens in `select_episodes`. It follows the layout and order of
 sim_worker/episode_splits.py (which the api room may not import), so that a job runs the same episodes, in the
-same order, as `feudalnav eval` with the same options; a test compares the two.
+same order, as `feudalnav eval` with the same options; a test compares the two. What the two sides share, the
+sizes of the fixed subsets of each split and the episode generator's version, lives in services.episodes.
 """
 
 from __future__ import annotations
@@ -13,22 +14,41 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.episodes import Episode, EpisodeFormatError, episode_file_name, read_episode_file
+from services.episodes import (
+    Episode,
+    EpisodeFormatError,
+    StaleEpisodesError,
+    check_generator_version,
+    episode_file_name,
+    read_episode_file,
+    subset_home_splits,
+    subset_sizes,
+)
 from services.metrics import CURVATURES, DIFFICULTIES
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")  # split and subset names: no path separators
 SUBSETS_DIR = "subsets"
-# The fixed subsets of sim_worker.episode_splits.SUBSETS (first n per cell); a test keeps the two equal.
-SUBSET_SIZES = {"smoke": 2, "standard": 100}
 
 
 class SelectionError(ValueError):
-    """A job's episode selection that cannot be honoured; `field` names the request field at fault."""
+    """A job's episode selection that cannot be honoured; `field` names the request field at fault.
+
+    `status_code` is the HTTP status the api answers with: 422 (the request names something that is not there).
+    """
+
+    status_code = 422
 
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
+
+
+class StaleEpisodes(SelectionError):
+    """The selection is valid but its episode files were made by another episode generator version: 409, with
+    the `feudalnav episodes ...` command that rebuilds them in the message."""
+
+    status_code = 409
 
 
 @dataclass(frozen=True)
@@ -61,14 +81,28 @@ def _read_subset_keys(split_dir: Path, subset: str) -> set[str] | None:
     return set(keys)
 
 
+def _unknown_subset(split_dir: Path, split: str, subset: str) -> str:
+    """The message for a subset that `split` does not have, naming the subsets it has."""
+    fixed = subset_sizes(split)
+    on_disk = {p.name.removesuffix(".json") for p in (split_dir / SUBSETS_DIR).glob("*")}  # own folders, key lists
+    known = sorted(set(fixed) | {n for n in on_disk if n in fixed or not subset_home_splits(n)})
+    home = subset_home_splits(subset)
+    where = f" (`{subset}` is a subset of {', '.join(home)} only)" if home else ""
+    return f"unknown subset {subset!r} of split {split!r}: expected one of {known}{where}"
+
+
 def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Episode]:
     """The episodes of `selection`, in the order of the in-process evaluator; SelectionError names the field.
 
     Order: cell by cell in Table 1 order (straight easy/medium/hard, then curved), file order within a cell;
     `max_episodes` keeps the first n of that order (as `feudalnav eval --max-episodes` does). A subset is, in
     this order of preference: its own cell files `<split>/subsets/<subset>/` (sim_worker.episode_splits
-    writes them), the first SUBSET_SIZES[subset] episodes of each full cell file (the same episodes, by that
-    module's construction), or a key list `<split>/subsets/<subset>.json`.
+    writes them; a fixed subset keeps the first n of each, as the in-process reader does), the first
+    n = services.episodes.subset_sizes(split)[subset] episodes of each full cell file (the same episodes, by
+    that module's construction), or a key list `<split>/subsets/<subset>.json`. A fixed subset of another split
+    only (`dev` outside val) is refused whatever files exist, as `feudalnav eval` refuses it. Episodes that
+    record another episode generator version than services.episodes.GENERATOR_VERSION are refused with
+    StaleEpisodes (409), whose message names the `feudalnav episodes` command that rebuilds them.
     """
     for field, name in (("split", selection.split), ("subset", selection.subset)):
         if name is not None and not NAME_PATTERN.match(name):
@@ -92,18 +126,23 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
         known = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         raise SelectionError("split", f"unknown split {selection.split!r} (no folder {split_dir}): expected one of {known}")
 
+    fixed = subset_sizes(selection.split)
     directory, per_cell, members = split_dir, None, None
     if selection.subset is not None:
-        own = _subset_files(split_dir, selection.subset)
+        subset = selection.subset
+        if subset not in fixed and subset_home_splits(subset):  # a fixed subset of another split: `dev` outside val
+            raise SelectionError("subset", _unknown_subset(split_dir, selection.split, subset))
+        own = _subset_files(split_dir, subset)
         if own is not None:
-            directory = own
-        elif selection.subset in SUBSET_SIZES:
-            per_cell = SUBSET_SIZES[selection.subset]
+            directory, per_cell = own, fixed.get(subset)
+        elif subset in fixed:
+            per_cell = fixed[subset]
         else:
-            members = _read_subset_keys(split_dir, selection.subset)
+            members = _read_subset_keys(split_dir, subset)
             if members is None:
-                known = sorted({p.name.removesuffix(".json") for p in (split_dir / SUBSETS_DIR).glob("*")} | set(SUBSET_SIZES))
-                raise SelectionError("subset", f"unknown subset {selection.subset!r} of split {selection.split!r}: expected one of {known}")
+                raise SelectionError("subset", _unknown_subset(split_dir, selection.split, subset))
+    # the command that rebuilds stale files: a fixed subset's own (they are then preferred), else the split's
+    rebuild_subset = selection.subset if selection.subset in fixed else None
 
     in_dir = {(c, d) for c in CURVATURES for d in DIFFICULTIES if (directory / episode_file_name(c, d)).is_file()}
     if not in_dir:
@@ -133,6 +172,10 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
             episodes = episodes[:per_cell]
         if members is not None:
             episodes = [e for e in episodes if e.key in members]
+        try:
+            check_generator_version(episodes, directory / episode_file_name(*cell), selection.split, rebuild_subset)
+        except StaleEpisodesError as err:
+            raise StaleEpisodes("subset" if rebuild_subset else "split", str(err)) from None
         for episode in episodes:
             if episode.key in seen:
                 raise SelectionError("split", f"episode key {episode.key!r} appears twice in {directory}")

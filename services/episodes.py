@@ -33,14 +33,51 @@ def subset_sizes(split: str) -> dict[str, int]:
     return {**SUBSET_SIZES, **SPLIT_SUBSET_SIZES.get(split, {})}
 
 
+def subset_home_splits(subset: str) -> list[str]:
+    """The splits that alone have the fixed subset `subset` (["val"] for `dev`; [] for the subsets of every split)."""
+    return sorted(s for s, subs in SPLIT_SUBSET_SIZES.items() if subset in subs and subset not in SUBSET_SIZES)
+
+
 def subset_size(split: str, subset: str) -> int:
     """Episodes per cell of a fixed subset; ValueError naming the subsets of the split otherwise."""
     sizes = subset_sizes(split)
     if subset not in sizes:
-        others = sorted(s for s, subs in SPLIT_SUBSET_SIZES.items() if subset in subs)
+        others = subset_home_splits(subset)
         where = f" (`{subset}` is a subset of {', '.join(others)} only)" if others else ""
         raise ValueError(f"subset of split {split!r} must be one of {sorted(sizes)}, got {subset!r}{where}")
     return sizes[subset]
+
+
+# The version of the episode generator (sim_worker.episode_gen), recorded in every episode it makes as
+# `info.generator_version` and in each episode folder's manifest. Bump it when the candidate stream changes:
+# `feudalnav episodes` then rebuilds cached work files and episode files of another version, and both readers,
+# sim_worker.episode_splits.load_episodes and the api's episode selection, refuse them (check_generator_version).
+# 2: the geodesic (length_shortest) is never below the straight start-goal line.
+GENERATOR_VERSION = 2
+
+
+class StaleEpisodesError(ValueError):
+    """Episodes made by another version of the episode generator; the message names the command that rebuilds them."""
+
+
+def episodes_command(split: str, subset: str | None = None) -> str:
+    """The command that (re)builds the episode files of a split, or of one of its fixed subsets."""
+    return f"feudalnav episodes --split {split}" + (f" --subset {subset}" if subset else "")
+
+
+def check_generator_version(episodes: Iterable["Episode"], source: object, split: str, subset: str | None = None) -> None:
+    """StaleEpisodesError when an episode was made by another generator version (its geodesics differ).
+
+    Episodes without `info.generator_version` (hand-made or converted files) are taken as they are. `subset`
+    names the fixed subset whose rebuild command the message gives (None: the full split's).
+    """
+    for e in episodes:
+        version = e.info.get("generator_version")
+        if version is not None and version != GENERATOR_VERSION:
+            raise StaleEpisodesError(
+                f"{source}: episode {e.key} was made by episode generator version {version}, this checkout's is "
+                f"{GENERATOR_VERSION} (its geodesics differ): rebuild with `{episodes_command(split, subset)}`"
+            )
 
 
 class EpisodeFormatError(ValueError):

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from services.episodes import Episode
+from services.episodes import GENERATOR_VERSION, Episode
 from services.metrics import CURVATURES, DIFFICULTIES
 from services.nav_types import FORWARD_STEP_M, MAX_EPISODE_STEPS, Pose
 from sim_worker.follower import follow
@@ -38,9 +38,9 @@ from sim_worker.geodesic import distance_field, geodesic_at, sample_field
 from sim_worker.house.schema import House
 from sim_worker.navgrid import NavGrid
 
-# Bump when the candidate stream changes: cached work files and episode files of another version are then
-# rebuilt by `feudalnav episodes`, and readers refuse them. 2: the geodesic is never below the straight line.
-GENERATOR_VERSION = 2
+# GENERATOR_VERSION (services.episodes, so that the api checks the files it serves against it too): bump it when
+# the candidate stream below changes; cached work files and episode files of another version are then rebuilt by
+# `feudalnav episodes`, and readers refuse them.
 
 DIFFICULTY_BINS_M: dict[str, tuple[float, float]] = {"easy": (1.5, 3.0), "medium": (3.0, 5.0), "hard": (5.0, 10.0)}
 STRAIGHT_MAX_RATIO = 1.2

@@ -29,9 +29,19 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.episodes import SUBSET_SIZES, Episode, episode_file_name, read_episode_file, subset_size, subset_sizes, write_episode_file
+from services.episodes import (
+    GENERATOR_VERSION,
+    SUBSET_SIZES,
+    Episode,
+    check_generator_version,
+    episode_file_name,
+    read_episode_file,
+    subset_size,
+    subset_sizes,
+    write_episode_file,
+)
 from services.metrics import CURVATURES, DIFFICULTIES
-from sim_worker.episode_gen import CELLS, GENERATOR_VERSION, HouseEpisodes, cell_name, generate_house_episodes
+from sim_worker.episode_gen import CELLS, HouseEpisodes, cell_name, generate_house_episodes
 from sim_worker.house.schema import House
 
 log = logging.getLogger(__name__)
@@ -216,21 +226,6 @@ def _manifest_version(directory: Path) -> object:
         return json.loads(_manifest_path(directory).read_text()).get("generator_version")
     except (OSError, json.JSONDecodeError, AttributeError):
         return None
-
-
-def check_generator_version(episodes: Sequence[Episode], path: Path, split: str, subset: str | None = None) -> None:
-    """Refuse episodes that an older (or newer) generator made: their geodesics differ from this checkout's.
-
-    Episodes without `info.generator_version` (hand-made or converted files) are taken as they are.
-    """
-    for e in episodes:
-        version = e.info.get("generator_version")
-        if version is not None and version != GENERATOR_VERSION:
-            what = split + (f" --subset {subset}" if subset else "")
-            raise ValueError(
-                f"{path}: episode {e.key} was made by episode generator version {version}, this checkout's is "
-                f"{GENERATOR_VERSION} (its geodesics differ): rebuild with `feudalnav episodes --split {what}`"
-            )
 
 
 def _up_to_date(directory: Path, houses: Sequence[House], min_per_cell: int, exact_per_cell: int | None) -> bool:

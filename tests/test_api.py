@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 import re
@@ -18,6 +19,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from api.scheduler import Scheduler
 from api.settings import ApiSettings, ensure_api_token
+from services.episodes import GENERATOR_VERSION, episode_file_name, read_episode_file, write_episode_file
 from tests.test_api_support import TOKEN, api_settings, make_scheduler, make_split, metrics
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -226,6 +228,7 @@ def test_auth_missing_and_wrong_token(client: TestClient) -> None:
         ({"split": "../../etc"}, "split", "pattern"),
         ({"split": "nofiles"}, "split", "no episode files"),
         ({"subset": "missing"}, "subset", "unknown subset 'missing'"),
+        ({"subset": "dev"}, "subset", "expected one of ['pair', 'smoke', 'standard'] (`dev` is a subset of val only)"),
         ({"difficulties": ["hard"], "split": "partial"}, "difficulties", "no episode file for 'hard'"),
         ({"colour": "red"}, "colour", "Extra inputs"),
         ({"agent": None}, "agent", "string"),
@@ -241,6 +244,39 @@ def test_bad_inputs_name_the_field(
     message = response.json()["message"]
     assert re.match(rf"{field}[.:]", message) and text in message, message  # e.g. "curvatures.0: ..."
     assert any(field in [str(p) for p in d["loc"]] for d in response.json()["detail"])
+
+
+@pytest.mark.parametrize("layout", ["full", "subset"])
+def test_val_dev_job_from_the_full_files_or_the_subset_files(tmp_path: Path, layout: str) -> None:
+    s = api_settings(tmp_path)
+    if layout == "full":  # `feudalnav episodes --split val`: dev is the first 10 of each cell
+        make_split(s.episodes_dir, split="val", per_cell=12)
+    else:  # `feudalnav episodes --split val --subset dev` alone
+        make_split(s.episodes_dir / "val" / "subsets", split="dev", per_cell=10)
+    with TestClient(create_app(s)) as c:
+        response = c.post("/jobs", json={"agent": "random", "split": "val", "subset": "dev"}, headers=AUTH)
+        assert response.status_code == 201, response.text
+        assert (response.json()["total"], response.json()["subset"]) == (60, "dev")
+        bad = c.post("/jobs", json={"agent": "random", "split": "val", "subset": "tuning"}, headers=AUTH)
+        assert bad.status_code == 422
+        assert "expected one of ['dev', 'smoke', 'standard']" in bad.json()["message"], bad.json()
+
+
+def test_stale_episode_files_are_refused_with_409(tmp_path: Path) -> None:
+    s = api_settings(tmp_path)
+    make_split(s.episodes_dir, split="val", per_cell=12)
+    path = s.episodes_dir / "val" / episode_file_name("curved", "easy")
+    write_episode_file(path, [dataclasses.replace(e, info={"generator_version": GENERATOR_VERSION - 1}) for e in read_episode_file(path)])
+    with TestClient(create_app(s)) as c:
+        response = c.post("/jobs", json={"agent": "random", "split": "val", "subset": "dev"}, headers=AUTH)
+        assert response.status_code == 409, response.text
+        message = response.json()["message"]
+        assert message.startswith("subset: ") and str(path) in message
+        assert f"generator version {GENERATOR_VERSION - 1}" in message
+        assert "rebuild with `feudalnav episodes --split val --subset dev`" in message
+        assert c.get("/jobs").json() == []  # nothing stored
+        ok = c.post("/jobs", json={"agent": "random", "split": "val", "subset": "dev", "curvatures": ["straight"]}, headers=AUTH)
+        assert ok.status_code == 201 and ok.json()["total"] == 30  # the stale cell is not selected
 
 
 def test_unknown_job_is_404(client: TestClient) -> None:

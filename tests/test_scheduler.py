@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from datetime import timedelta
 from pathlib import Path
@@ -9,8 +10,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings as hyp_settings, strategies as st
 
-from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
+from api.episode_selection import EpisodeSelection, SelectionError, StaleEpisodes, select_episodes
 from api.scheduler import JobSpec, Scheduler, UnknownEpisode, UnknownJob
+from services.episodes import GENERATOR_VERSION, read_episode_file, subset_size, write_episode_file
 from tests.test_api_support import FakeClock, api_settings, make_scheduler, make_split, metrics
 
 
@@ -336,14 +338,81 @@ def test_selection_filters_subset_and_cap(tmp_path: Path) -> None:
 
 def test_selection_matches_the_in_process_evaluator(tmp_path: Path) -> None:
     splits = pytest.importorskip("sim_worker.episode_splits")
-    from api.episode_selection import SUBSET_SIZES
-
-    assert SUBSET_SIZES == splits.SUBSETS
     make_split(tmp_path, per_cell=3)
-    for subset, curvatures, difficulties in [(None, None, None), ("smoke", None, None), (None, ["curved"], ["hard", "easy"])]:
-        ours = select_episodes(tmp_path, EpisodeSelection("test", subset, curvatures, difficulties))
-        theirs = splits.load_episodes("test", subset, curvatures, difficulties, episodes_dir=tmp_path)
+    make_split(tmp_path, split="val", per_cell=12)
+    for split, subset, curvatures, difficulties in [
+        ("test", None, None, None),
+        ("test", "smoke", None, None),
+        ("test", None, ["curved"], ["hard", "easy"]),
+        ("val", "dev", None, None),
+        ("val", "dev", ["straight"], ["medium"]),
+        ("val", "smoke", None, None),
+    ]:
+        ours = select_episodes(tmp_path, EpisodeSelection(split, subset, curvatures, difficulties))
+        theirs = splits.load_episodes(split, subset, curvatures, difficulties, episodes_dir=tmp_path)
         assert [e.key for e in ours] == [e.key for e in theirs]
+    assert len(select_episodes(tmp_path, EpisodeSelection("val", "dev"))) == 6 * subset_size("val", "dev")
+
+
+def _restamp(directory: Path, version: int | None, only: str | None = None) -> None:
+    """Rewrite the cell files of `directory` (or the one named `only`) as made by episode generator `version`."""
+    for path in sorted(directory.glob("*.json.gz")):
+        if only is None or path.name.startswith(only):
+            info = {} if version is None else {"generator_version": version}
+            write_episode_file(path, [dataclasses.replace(e, info=info) for e in read_episode_file(path)])
+
+
+def test_val_dev_from_the_full_files_or_from_its_own(tmp_path: Path) -> None:
+    full = make_split(tmp_path, split="val", per_cell=12)
+    cut = [e.key for e in select_episodes(tmp_path, EpisodeSelection("val", "dev"))]
+    assert cut == [e.key for i in range(0, 72, 12) for e in full[i : i + 10]]  # the first 10 of each cell
+    only_dev = tmp_path / "only_dev"
+    make_split(only_dev / "val" / "subsets", split="dev", per_cell=10)  # `feudalnav episodes --split val --subset dev`
+    own = select_episodes(only_dev, EpisodeSelection("val", "dev"))
+    assert len(own) == 60 and [e.key for e in own] == cut
+
+
+def test_a_subset_of_another_split_is_refused_naming_this_splits_subsets(tmp_path: Path) -> None:
+    make_split(tmp_path, split="test", per_cell=2, subsets={"picked": ["sceneA/se0"]})
+    make_split(tmp_path / "test" / "subsets", split="dev", per_cell=1)  # even where such files exist
+    make_split(tmp_path, split="val", per_cell=2)
+    with pytest.raises(SelectionError) as err:
+        select_episodes(tmp_path, EpisodeSelection("test", subset="dev"))
+    assert err.value.field == "subset" and err.value.status_code == 422
+    assert "['picked', 'smoke', 'standard']" in err.value.message and "`dev` is a subset of val only" in err.value.message
+    with pytest.raises(SelectionError) as err:
+        select_episodes(tmp_path, EpisodeSelection("val", subset="tuning"))
+    assert "unknown subset 'tuning' of split 'val': expected one of ['dev', 'smoke', 'standard']" in err.value.message
+
+
+@pytest.mark.parametrize(
+    ("subset", "stale_dir", "command"),
+    [
+        (None, "val", "feudalnav episodes --split val`"),
+        ("dev", "val", "feudalnav episodes --split val --subset dev`"),  # cut from stale full files
+        ("dev", "val/subsets/dev", "feudalnav episodes --split val --subset dev`"),  # its own stale files
+        ("picked", "val", "feudalnav episodes --split val`"),  # a key list of the full files
+    ],
+)
+def test_stale_episode_files_are_refused_with_the_command_that_rebuilds_them(
+    tmp_path: Path, subset: str | None, stale_dir: str, command: str
+) -> None:
+    make_split(tmp_path, split="val", per_cell=12, subsets={"picked": ["sceneA/se0", "sceneB/ch1"]})
+    if stale_dir != "val":
+        make_split(tmp_path / "val" / "subsets", split="dev", per_cell=10)
+    _restamp(tmp_path / "val", GENERATOR_VERSION)  # fresh files pass
+    _restamp(tmp_path / stale_dir, GENERATOR_VERSION)
+    assert select_episodes(tmp_path, EpisodeSelection("val", subset))
+    _restamp(tmp_path / stale_dir, GENERATOR_VERSION - 1, only="curved_hard")
+    with pytest.raises(StaleEpisodes) as err:
+        select_episodes(tmp_path, EpisodeSelection("val", subset))
+    assert err.value.status_code == 409 and err.value.field == ("split" if subset in (None, "picked") else "subset")
+    assert f"generator version {GENERATOR_VERSION - 1}, this checkout's is {GENERATOR_VERSION}" in err.value.message
+    assert command in err.value.message and "curved_hard.json.gz" in err.value.message
+    # the cells a job does not select are not read; files that record no version (hand-made) are taken as they are
+    assert select_episodes(tmp_path, EpisodeSelection("val", subset, curvatures=["straight"]))
+    _restamp(tmp_path / stale_dir, None)
+    assert select_episodes(tmp_path, EpisodeSelection("val", subset))
 
 
 @pytest.mark.parametrize(
