@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
+
+from services.signals import stop_on_signals
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -26,7 +26,4 @@ def run(args: argparse.Namespace) -> int:
     if args.no_shm:
         overrides["shared_memory"] = False
     settings = AgentWorkerSettings(**overrides)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    return main(settings, stop)
+    return main(settings, stop_on_signals())  # the first SIGTERM/SIGINT stops it; later ones cannot deadlock it

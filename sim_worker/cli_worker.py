@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import threading
 from pathlib import Path
+
+from services.signals import stop_on_signals
 
 
 def _processes(value: str) -> int:
@@ -49,17 +49,4 @@ def run(args: argparse.Namespace) -> int:
     if args.always_render:
         overrides["always_render"] = True
     settings = SimWorkerSettings(**overrides)
-    stop = threading.Event()
-    signalled = False
-
-    def on_signal(*_: object) -> None:
-        # Event.set() takes a lock: a second signal handled inside the first one's set() would wait on it for
-        # ever (Ctrl-C, then `up`'s SIGTERM), so only the first signal sets the event.
-        nonlocal signalled
-        if not signalled:
-            signalled = True
-            stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    return main(settings, stop)
+    return main(settings, stop_on_signals())  # the first SIGTERM/SIGINT stops it; later ones cannot deadlock it

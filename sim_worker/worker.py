@@ -37,6 +37,7 @@ from services import messages as m
 from services.agents import agent_spec
 from services.episodes import Episode
 from services.nav_types import Action, Observation
+from services.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -351,13 +352,10 @@ class SimWorker:
 
 
 def _runner_process(settings_json: str) -> None:
-    """Entry point of one runner process (spawned): stops on SIGTERM/SIGINT like the command."""
-    import signal
-
+    """Entry point of one runner process (spawned): stops on SIGTERM/SIGINT like the command (a terminal's
+    Ctrl-C reaches the runners too, and the supervisor's SIGTERM follows it: only the first one counts)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     raise SystemExit(main(SimWorkerSettings.model_validate_json(settings_json), stop))
 
 
