@@ -7,7 +7,7 @@ import argparse
 from services.cli import register_modules
 
 # Each module defines register(subparsers); split by topic to keep each small.
-MODULES = ("agent_worker.cli_train", "agent_worker.cli_worker")
+MODULES = ("agent_worker.cli_train", "agent_worker.cli_goal", "agent_worker.cli_worker")
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:

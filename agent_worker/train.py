@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -38,6 +39,7 @@ from agent_worker.clusters import (
     thumbnail_descriptor,
 )
 from agent_worker.det import det_action
+from agent_worker.goal_training import GOAL_MATCHER_CONFIG, GOAL_MATCHER_FILE
 from agent_worker.isomap import Imitator, isomap_embed, train_imitator
 from agent_worker.lavn import Frame, FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
 from agent_worker.matching import Calibration, Matcher, fit_calibration, sample_calibration_pairs
@@ -97,13 +99,14 @@ class Preset:
     waynet_flip: bool = True  # mirror half of each batch (image, depth, MPM crop, click x)
     worker_lr: float = 3e-3  # peak of the one-cycle schedule
     worker_min_steps: int = 4000  # the worker is cheap: at least this many optimiser steps whatever worker_epochs
+    goal_epochs: int = 12  # the learned goal matcher's head (agent_worker.goal_training)
 
 
 PRESETS: dict[str, Preset] = {
     # CI: seconds per stage on the synthetic fixture
     "tiny": Preset("tiny", (64, 48), 8, 1, 400, 200, 320, 400, 2, 16, 2, 16, 1e-3, 400, 60,
                    ("rgbd_mpm",), 2, 16, 15, 64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1,
-                   worker_min_steps=100),
+                   worker_min_steps=100, goal_epochs=2),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset("full", (128, 96), 32, 3, 12000, 2500, 320, 4000, 8, 16, 4, 128, 3e-4, 2500, 300,
                    ("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), 6, 16, 10, 128,
@@ -237,6 +240,7 @@ class Trainer:
         for v in self.p.waynet_variants:
             self._stage(versioned(f"waynet_{v}"), lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
         self._stage(versioned("worker"), self.stage_worker)
+        self._stage("goal_matcher", self.stage_goal_matcher)
         self._stage(versioned("export"), self.stage_export)
         return self.out
 
@@ -714,6 +718,41 @@ class Trainer:
         self.state.metrics["worker"] = metrics
 
     # ---- export -----------------------------------------------------------------------------------------
+    def stage_goal_matcher(self) -> None:
+        """The learned goal matcher on the frozen SMoG encoder, from pairs of demonstration frames with known poses
+        (train environments; judged on the held-out ones). The default weights train it on the sim side's goal views
+        instead (`feudalnav train-goal`), which match the evaluation camera and the protocol's goals."""
+        from agent_worker.goal_training import (GoalTrainConfig, group_features, groups_from_frames, judge,
+                                                lavn_floor_pose, make_pairs, save_goal_matcher, train_goalnet)
+
+        d = self._data()
+        poses = np.array([lavn_floor_pose(d.frame(k).location, d.frame(k).yaw) for k in range(len(d.cache))])
+        envs = [d.env(k) for k in range(len(d.cache))]
+        trajs = [d.cache.refs[k].traj for k in range(len(d.cache))]
+
+        def geo(a: int, b: int) -> float | None:
+            ra, rb = d.cache.refs[a], d.cache.refs[b]
+            return d.trajectories[ra.traj].geodesic(ra.frame, rb.frame) if ra.traj == rb.traj else None
+
+        rgbd = d.cache.rgbd(np.arange(len(d.cache)))
+        enc = self._encoder("smog")
+        out: dict[str, Any] = {}
+        for part, mask in (("train", ~d.is_val), ("val", d.is_val)):
+            idx = np.flatnonzero(mask)
+            groups = groups_from_frames(rgbd[idx], poses[idx], [envs[i] for i in idx], [trajs[i] for i in idx],
+                                        lambda a, b, idx=idx: geo(int(idx[a]), int(idx[b])))
+            feats, offsets = group_features(enc, groups)
+            out[part] = (feats, make_pairs(groups, offsets))
+        feats, pairs = out["train"]
+        net, losses = train_goalnet(feats, pairs, GoalTrainConfig(epochs=self.p.goal_epochs, seed=self.seed))
+        report: dict[str, Any] = {"source": "demonstration frames", "pairs_train": len(pairs), "losses": losses}
+        vfeats, vpairs = out["val"]
+        if len(vpairs):
+            j = judge(net, vfeats, vpairs, 0.5)
+            report.update(auc_val=j["auc"], near_auc_val=j["near_auc"], x_median_px_val=j["x_median_px"])
+        save_goal_matcher(net, self.work, alpha_m=0.5, alpha_k=0.5, report=report)
+        self.state.metrics["goal_matcher"] = report
+
     def stage_export(self) -> None:
         from agent_worker.report import write_report
 
@@ -733,6 +772,8 @@ class Trainer:
         torch.save(_fp16_state(worker), self.out / "worker.pt")
         cal = Calibration.load(self.work / "matcher_calibration.json")
         cal.save(self.out / "matcher_calibration.json")
+        for name in (GOAL_MATCHER_FILE, GOAL_MATCHER_CONFIG):
+            shutil.copyfile(self.work / name, self.out / name)
         manifest = {
             "format_version": FORMAT_VERSION, "preset": p.name, "image_size": list(p.image_size), "width": p.width,
             "match_side": p.match_side, "mpm": asdict(p.mpm), "depth_grid": list(p.depth_grid),

@@ -24,7 +24,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--out", type=Path, required=True, help="output folder (created; resumed if it exists)")
     p.add_argument("--split", choices=("train", "val"), default="train",
                    help="train: the matcher's training data; val: its held-out check (test houses are refused)")
-    p.add_argument("--goals-per-house", type=int, default=None, help="default 16")
+    p.add_argument("--goals-per-house", type=int, default=None, help="default 24")
     p.add_argument("--houses", type=int, default=None, help="only the first N houses of the split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--processes", type=int, default=2)

@@ -6,7 +6,9 @@ teleoperator's routes; evaluation goals are the end poses of shortest-path follo
 anywhere. So this module renders, per house, goals made as the NRNS protocol makes them (a follower's final pose
 from a random start) and views around each goal at the evaluation camera (120x90 by default): views within 1 m
 facing the goal's way (positives), within 1 m facing elsewhere, 1-2 m away facing the same way (the hard
-negatives: the same scene from a little too far), 2-4 m away facing the goal (steering), and anywhere in the house.
+negatives: the same scene from a little too far), 2-4 m away facing the goal (steering), anywhere in the house, and
+close to walls and furniture facing them (where an agent that bumps into things spends many steps, and where a
+matcher trained on open views alone fires on look-alike blank surfaces).
 Every view is labelled against every goal of its house (distance, heading difference, bearing of the goal point
 in the view, line of sight, geodesic), so each render serves many pairs.
 
@@ -25,23 +27,24 @@ import numpy as np
 
 from services.nav_types import Pose
 from sim_worker.follower import follow
-from sim_worker.geodesic import distance_field, sample_field
+from sim_worker.geodesic import distance_field, geodesic_at
 from sim_worker.house.schema import House
 from sim_worker.motion import wrap_angle
 from sim_worker.navgrid import NavGrid
 from sim_worker.render import DEFAULT_RESOLUTION, HouseRenderer
 
-GOAL_VIEWS_VERSION = 1
+GOAL_VIEWS_VERSION = 3  # 2: geodesics bounded below by the straight line (geodesic_at); 3: wall-facing views
 
 
 @dataclass(frozen=True)
 class GoalViewsConfig:
-    goals_per_house: int = 16
+    goals_per_house: int = 24
     positives: int = 4  # within 1 m, heading within 30 deg of the goal's
     turned: int = 2  # within 1 m, heading 30-180 deg off
     behind: int = 3  # 1-2 m away, heading within 30 deg (hard negatives)
     approach: int = 3  # 2-4 m away, facing the goal point within 50 deg
-    anywhere: int = 2  # uniform in the house, any heading
+    anywhere: int = 3  # uniform in the house, any heading
+    walls: int = 3  # facing the nearest obstacle from under 1.5 m: what an agent that bumps around sees
     width: int = DEFAULT_RESOLUTION[0]
     height: int = DEFAULT_RESOLUTION[1]
     seed: int = 0
@@ -81,6 +84,26 @@ def _near_pose(grid: NavGrid, rng: np.random.Generator, goal: Pose, r_lo: float,
     return None
 
 
+def _free_run(grid: NavGrid, x: float, y: float, yaw: float, max_m: float, step_m: float = 0.1) -> float:
+    for k in range(1, int(max_m / step_m) + 1):
+        d = k * step_m
+        if not grid.is_free(x + d * math.cos(yaw), y + d * math.sin(yaw)):
+            return d
+    return max_m
+
+
+def _wall_view(grid: NavGrid, rng: np.random.Generator, max_m: float = 1.5, tries: int = 50) -> Pose | None:
+    """A free point from which some obstacle is under ``max_m`` away, looking at it (within 20 deg)."""
+    for _ in range(tries):
+        x, y = grid.sample_free(rng)
+        yaws = np.linspace(-math.pi, math.pi, 24, endpoint=False)
+        runs = np.array([_free_run(grid, x, y, float(a), max_m) for a in yaws])
+        if runs.min() < max_m:
+            yaw = float(yaws[int(runs.argmin())]) + math.radians(rng.uniform(-20, 20))
+            return Pose(x, y, wrap_angle(yaw))
+    return None
+
+
 def sample_views(grid: NavGrid, config: GoalViewsConfig, rng: np.random.Generator) -> tuple[list[Pose], list[int], list[int]]:
     """Poses to render, the goal each was drawn for (-1: anywhere), and the indices of the goal poses."""
     poses: list[Pose] = []
@@ -117,6 +140,11 @@ def sample_views(grid: NavGrid, config: GoalViewsConfig, rng: np.random.Generato
         x, y = grid.sample_free(rng)
         poses.append(Pose(x, y, float(rng.uniform(-math.pi, math.pi))))
         drawn_for.append(-1)
+    for _ in range(config.walls * len(goal_index)):
+        p = _wall_view(grid, rng)
+        if p is not None:
+            poses.append(p)
+            drawn_for.append(-1)
     return poses, drawn_for, goal_index
 
 
@@ -135,7 +163,7 @@ def pair_labels(grid: NavGrid, poses: list[Pose], goal_index: list[int]) -> dict
     for k, gi in enumerate(goal_index):
         fld = distance_field(grid, (float(gxy[k, 0]), float(gxy[k, 1])))
         for v in range(n):
-            geodesic[v, k] = sample_field(grid, fld, (float(xy[v, 0]), float(xy[v, 1])))
+            geodesic[v, k] = geodesic_at(grid, fld, (float(gxy[k, 0]), float(gxy[k, 1])), (float(xy[v, 0]), float(xy[v, 1])))
             if euclid[v, k] < 6.0:
                 los[v, k] = grid.segment_is_free((float(xy[v, 0]), float(xy[v, 1])), (float(gxy[k, 0]), float(gxy[k, 1])))
     return {"euclid": euclid.astype(np.float32), "dyaw": dyaw.astype(np.float32), "bearing": bearing.astype(np.float32),

@@ -1,6 +1,7 @@
 """`feudalnav train --preset tiny` end to end on a synthetic LAVN-layout folder, then the agent it feeds."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -76,15 +77,15 @@ def test_resume_after_completion_is_a_no_op(trained):
 def test_agent_loads_and_acts(trained):
     demos, out = trained
     traj = read_demonstrations(demos)[0]
-    for options in ({}, {"worker": "det"}, {"goal_matching": False}):
+    for options in ({}, {"worker": "det"}, {"goal_matching": False}, {"matcher": "orb"}):
         agent = make_agent(checkpoint=str(out), **options)
         agent.reset(_obs(traj.frames[-1]), seed=0)
         actions = [agent.act(_obs(f)) for f in traj.frames[:6]]
         assert all(isinstance(a, Action) for a in actions)
         assert agent.mpm.steps == 6 and agent.mpm.density.sum() > 0
         assert agent.last is not None and 0 <= agent.last.goal_confidence <= 1
-    # the goal view itself is matched with high confidence and overrides WayNet's waypoint
-    agent = make_agent(checkpoint=str(out))
+    # ORB (the paper's shape): the goal view itself is matched with high confidence and overrides WayNet's waypoint
+    agent = make_agent(checkpoint=str(out), matcher="orb")
     goal = _obs(traj.frames[3])
     agent.reset(goal, seed=0)
     agent.act(goal)
@@ -94,6 +95,34 @@ def test_agent_loads_and_acts(trained):
     near = Observation(goal.rgb, np.full_like(goal.depth, 0.5))
     agent.reset(near, seed=0)
     assert agent.act(near) == Action.STOP
+
+
+def test_learned_matcher_thresholds_come_from_the_checkpoint(trained, tmp_path):
+    demos, out = trained
+    traj = read_demonstrations(demos)[0]
+    cfg = json.loads((out / "goal_matcher.json").read_text())
+    agent = make_agent(checkpoint=str(out))
+    assert agent.options.matcher == "learned"
+    assert (agent.alpha_m, agent.alpha_k) == (cfg["alpha_m"], cfg["alpha_k"])
+    assert make_agent(checkpoint=str(out), alpha_m=0.25).alpha_m == 0.25  # an explicit option wins
+    # a copy of the checkpoint whose stored alpha_m is 0 stops at once; 1.0 (P < 1) never stops
+    for alpha_m, stops in ((0.0, True), (1.0, False)):
+        ck = tmp_path / f"ck_{alpha_m}"
+        shutil.copytree(out, ck)
+        (ck / "goal_matcher.json").write_text(json.dumps({**cfg, "alpha_m": alpha_m}))
+        agent = make_agent(checkpoint=str(ck))
+        agent.reset(_obs(traj.frames[3]), seed=0)
+        acts = [agent.act(_obs(f)) for f in traj.frames[:4]]
+        assert (acts[0] == Action.STOP) is stops and (Action.STOP in acts) is stops
+        assert 0.0 <= agent.last_goal_confidence <= 1.0
+    with pytest.raises(ValueError, match="matcher must be one of"):
+        make_agent(checkpoint=str(out), matcher="superglue")
+    bare = tmp_path / "no_goal_matcher"
+    shutil.copytree(out, bare)
+    (bare / "goal_matcher.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="train-goal"):
+        make_agent(checkpoint=str(bare))
+    assert make_agent(checkpoint=str(bare), matcher="orb").alpha_m == 0.7  # ORB keeps the paper's thresholds
 
 
 def test_interventions_edit_the_mpm_at_a_landmark(trained):
@@ -167,7 +196,8 @@ def test_resume_of_an_older_format_redoes_only_waynet_worker_export(trained, tmp
                  "--no-progress"]) == 0
     state = json.loads((work / "state.json").read_text())
     assert state["done"][:7] == ["index", "clusters", "smog", "contrastive", "features", versioned("figure5"), "mpm"]
-    assert state["done"][7:] == [versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
+    # the goal matcher reads only the encoder: kept, while the WayNet, worker and export stages are redone
+    assert state["done"][7:] == ["goal_matcher", versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
     assert set(state["metrics"]["superseded_stage_seconds"]) == {"waynet_rgbd_mpm", "worker", "export"}
     assert all((work / f).stat().st_mtime_ns == t for f, t in kept.items())  # earlier stages were not redone
     assert json.loads((old / "manifest.json").read_text())["format_version"] == 2
@@ -197,3 +227,43 @@ def test_agent_loads_a_format_1_checkpoint(trained, tmp_path):
     traj = read_demonstrations(demos)[0]
     agent.reset(_obs(traj.frames[-1]), seed=0)
     assert act_batch([agent], [_obs(traj.frames[0])])[0] in tuple(Action)
+
+
+def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
+    """`feudalnav goal-views` (sim side) feeds `feudalnav train-goal` (agent side); both resume or refuse clearly."""
+    import numpy as np
+
+    _, out = trained
+    data, views = tmp_path / "data", tmp_path / "views"
+    args = ["goal-views", "--split", "val", "--houses", "1", "--goals-per-house", "3", "--processes", "1",
+            "--data-dir", str(data), "--out", str(views)]
+    assert main(args) == 0
+    [npz] = sorted(views.glob("*.npz"))
+    with np.load(npz) as z:
+        poses, gi = z["poses"], z["goal_index"]
+        assert len(gi) == 3 and z["rgb"].shape[1:] == (90, 120, 3)
+        d = np.hypot(*(poses[gi][None, :, :2] - poses[:, None, :2]).transpose(2, 0, 1))
+        assert np.allclose(z["euclid"], d, atol=1e-4)
+        assert (z["geodesic"] >= z["euclid"] - 1e-3).all()  # a geodesic is never shorter than the straight line
+    mtime = npz.stat().st_mtime_ns
+    assert main(args) == 0 and npz.stat().st_mtime_ns == mtime  # a rerun keeps what was written
+    # another seed would mix two datasets in one folder: refused, the file kept
+    with pytest.raises(FileExistsError, match="other settings"):
+        main([*args, "--seed", "1"])
+    assert npz.stat().st_mtime_ns == mtime
+    ck = tmp_path / "ck"
+    shutil.copytree(out, ck)
+    for f in ("goal_matcher.pt", "goal_matcher.json"):
+        (ck / f).unlink()
+    assert main(["train-goal", "--checkpoint", str(ck), "--views", str(views), "--val-views", str(views),
+                 "--epochs", "2", "--orb-pairs", "5", "--alpha-m", "0.6"]) == 0
+    cfg = json.loads((ck / "goal_matcher.json").read_text())
+    assert cfg["alpha_m"] == 0.6 and cfg["report"]["pairs_train"] > 0
+    assert "<!-- goal-matcher:begin -->" in (ck / "REPORT.md").read_text()
+    agent = make_agent(checkpoint=str(ck))
+    assert agent.alpha_m == 0.6
+    traj = read_demonstrations(trained[0])[0]
+    agent.reset(_obs(traj.frames[0]), seed=0)
+    assert isinstance(agent.act(_obs(traj.frames[1])), Action)
+    assert main(["train-goal", "--checkpoint", str(tmp_path / "none"), "--views", str(views),
+                 "--val-views", str(views)]) == 2  # not a checkpoint: a clear error, exit 2

@@ -26,10 +26,12 @@ import torch
 
 from agent_worker.det import det_action
 from agent_worker.feudalnav.landmarks import LandmarkGraph
+from agent_worker.goal_training import load_goal_matcher
 from agent_worker.isomap import Imitator
 from agent_worker.lavn import rgbd_tensor_array
 from agent_worker.matching import Calibration, Features, Matcher, MatchResult
 from agent_worker.mpm import MemoryProxyMap, MpmConfig
+from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
@@ -39,6 +41,10 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
 # MPM pixels: a landmark node stands for the region this close to it, which is also what toward/away edit
 FEEDBACK_RADIUS_PX = 3.0
 WORKERS = ("classifier", "det")
+MATCHERS = ("learned", "orb")
+# the paper's thresholds, for ORB; the learned matcher's come with its weights (chosen on the val houses)
+PAPER_ALPHA = {"alpha_k": 0.7, "alpha_m": 0.7}
+GOAL_WAYPOINT_Y = 0.45  # the learned matcher gives the goal's column; a row above the Det rule's 0.6 H line
 
 
 @dataclass(frozen=True)
@@ -48,10 +54,17 @@ class AgentOptions:
     waynet_input: str = "rgbd"  # rgb | rgbd | 3rgbd
     worker: str = "classifier"  # classifier | det
     goal_matching: bool = True
-    alpha_k: float = 0.7  # goal-match confidence that overrides the waypoint
-    alpha_m: float = 0.7  # goal-match confidence needed to stop
-    psi: float = 0.85  # matched area fraction that allows a stop
-    stop_depth_m: float = 1.0  # median depth at the matched keypoints that allows a stop
+    matcher: str = "learned"  # learned (goal head over the encoder) | orb (keypoints, the paper's shape)
+    alpha_k: float | None = None  # goal-match confidence that overrides the waypoint; None = the matcher's default
+    alpha_m: float | None = None  # goal-match confidence needed to stop; None = the matcher's default
+    psi: float = 0.85  # matched area fraction that allows a stop (orb)
+    stop_depth_m: float = 1.0  # median depth at the matched keypoints that allows a stop (orb)
+    # WayNet's x mode keeps to the previous waypoint's side unless the other side is (1 + this) times as likely
+    # (agent_worker.nn.waynet.side_weights); 0 = the plain mode, as trained. 1.0 measured on val dev: left-right
+    # turn pairs 51 % -> 5 % of consecutive actions, reach 27 -> 42 %, success 18 -> 32 % (bench/results/dev.json)
+    waypoint_hysteresis: float = 1.0
+    # stop once the stop rule has held on this many consecutive steps (1 = the paper: at the first)
+    stop_steps: int = 1
     threads: int = 0  # torch threads; 0 = leave torch's default
 
     def __post_init__(self) -> None:
@@ -59,9 +72,16 @@ class AgentOptions:
             raise ValueError(f"waynet_input must be one of {INPUTS}, got {self.waynet_input!r}")
         if self.worker not in WORKERS:
             raise ValueError(f"worker must be one of {WORKERS}, got {self.worker!r}")
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.stop_steps < 1:
+            raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
+        if self.waypoint_hysteresis < 0:
+            raise ValueError(f"waypoint_hysteresis must be >= 0, got {self.waypoint_hysteresis}")
         for name in ("alpha_k", "alpha_m", "psi"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+            v = getattr(self, name)
+            if v is not None and not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
 
     @property
     def variant(self) -> WayNetVariant:
@@ -79,6 +99,8 @@ class Models:
     waynet: WayNet
     worker: WorkerNet | None
     calibration: Calibration
+    goal_net: GoalNet | None = None
+    goal_alpha: dict[str, float] = field(default_factory=dict)  # thresholds stored with the goal matcher
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -101,7 +123,7 @@ def _load_state(model: torch.nn.Module, path: Path) -> None:
 
 
 @lru_cache(maxsize=8)
-def load_models(path: Path, variant_name: str, need_worker: bool) -> Models:
+def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net: bool = False) -> Models:
     manifest_path = path / "manifest.json"
     if not manifest_path.is_file():
         raise FileNotFoundError(
@@ -130,7 +152,8 @@ def load_models(path: Path, variant_name: str, need_worker: bool) -> Models:
         _load_state(worker, path / "worker.pt")
     cal_path = path / "matcher_calibration.json"
     cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
-    return Models(path, manifest, enc, imitator, waynet, worker, cal)
+    goal_net, goal_alpha = load_goal_matcher(path) if need_goal_net else (None, {})
+    return Models(path, manifest, enc, imitator, waynet, worker, cal, goal_net, goal_alpha)
 
 
 @dataclass(frozen=True)
@@ -157,6 +180,12 @@ class FeudalNavAgent:
         self.mpm = MemoryProxyMap(self.models.mpm_config)
         self.landmarks = LandmarkGraph(self.models.mpm_config.px_per_unit, FEEDBACK_RADIUS_PX)
         self.matcher = Matcher(self.models.calibration, max_side=int(self.models.manifest.get("match_side", 320)))
+        learned = self.options.matcher == "learned" and self.options.goal_matching
+        defaults = self.models.goal_alpha if learned else PAPER_ALPHA
+        self.alpha_k = self.options.alpha_k if self.options.alpha_k is not None else float(defaults["alpha_k"])
+        self.alpha_m = self.options.alpha_m if self.options.alpha_m is not None else float(defaults["alpha_m"])
+        self._goal_view: ViewFeatures | None = None
+        self._stop_run = 0  # consecutive steps on which the stop rule held
         # WayNet "3rgbd" was trained on frames frame_stride steps apart: keep enough history to match that
         self._stride = max(1, int(self.models.manifest.get("frame_stride", 1)))
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
@@ -170,11 +199,23 @@ class FeudalNavAgent:
         self.mpm.reset()
         self.landmarks.reset()
         self._history.clear()
-        self._goal = self.matcher.features(goal.rgb)
         self.last = None
+        self._stop_run = 0
+        if self.options.matcher == "learned":
+            arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
+            with torch.no_grad():
+                self._goal_view = encode_views(self.models.encoder, torch.from_numpy(arr[None]))
+            self._goal = _NO_ORB_FEATURES
+        else:
+            self._goal = self.matcher.features(goal.rgb)
 
     def act(self, observation: Observation) -> Action:
         return act_batch([self], [observation])[0]
+
+    @property
+    def last_goal_confidence(self) -> float | None:
+        """The goal-match confidence behind the last action (None before the first): evaluation diagnostics."""
+        return None if self.last is None or not self.options.goal_matching else float(self.last.goal_confidence)
 
     # ---- human feedback ---------------------------------------------------------------------------------
     def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
@@ -220,10 +261,46 @@ class FeudalNavAgent:
             parts.append(self.mpm.render_crop(self.models.image_size))
         return np.concatenate(parts, axis=0)
 
+    def _prev_waypoint_x(self) -> float | None:
+        return None if self.last is None else self.last.waynet_waypoint[0]
+
     def _goal_match(self, obs: Observation) -> MatchResult | None:
-        if not self.options.goal_matching or self._goal is None:
+        if not self.options.goal_matching or self._goal is None or self.options.matcher != "orb":
             return None
         return self.matcher.match_features(self.matcher.features(obs.rgb), self._goal)
+
+    def _orb_decision(self, m: MatchResult, obs: Observation, wp: tuple[float, float]) -> _GoalDecision:
+        """The paper's rule on keypoints: the matched points' mean steers; confidence + near depth or area stops."""
+        conf, area, gdepth = m.confidence, m.matched_area_fraction, None
+        if m.n_inliers > 0:
+            pts = m.keypoints_a[m.inliers].round().astype(int)
+            pts[:, 0] = pts[:, 0].clip(0, obs.width - 1)
+            pts[:, 1] = pts[:, 1].clip(0, obs.height - 1)
+            gdepth = float(np.median(obs.depth[pts[:, 1], pts[:, 0]]))
+        final = wp
+        centre = m.mean_inlier_a()
+        if conf >= self.alpha_k and centre is not None:
+            final = (centre[0] / obs.width, centre[1] / obs.height)
+        stop = conf >= self.alpha_m and ((gdepth is not None and gdepth <= self.options.stop_depth_m)
+                                         or area >= self.options.psi)
+        return _GoalDecision(final, conf, area, gdepth, stop)
+
+    def _learned_decision(self, p_stop: float, p_near: float, x: float, wp: tuple[float, float]) -> _GoalDecision:
+        """The learned head: P(near) >= alpha_k steers to the goal's column; P(stop) >= alpha_m stops."""
+        final = (x, GOAL_WAYPOINT_Y) if p_near >= self.alpha_k else wp
+        return _GoalDecision(final, p_stop, 0.0, None, p_stop >= self.alpha_m)
+
+
+@dataclass(frozen=True)
+class _GoalDecision:
+    waypoint: tuple[float, float]
+    confidence: float
+    area: float
+    depth_m: float | None
+    stop: bool
+
+
+_NO_ORB_FEATURES = Features(np.zeros((0, 2), np.float32), None, (0, 0))
 
 
 def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observation]) -> list[Action]:
@@ -238,39 +315,46 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
         models = agents[idx[0]].models
         arrs = np.stack([agents[i]._prepare(observations[i]) for i in idx])
         with torch.no_grad():
-            feats = models.encoder(torch.from_numpy(arrs[:, :3].copy()))
-            latent = models.imitator(feats).numpy()
+            views = encode_views(models.encoder, torch.from_numpy(arrs))
+            latent = models.imitator(views.emb).numpy()
             for k, i in enumerate(idx):
                 agents[i].mpm.add((float(latent[k, 0]), float(latent[k, 1])))
                 agents[i].landmarks.observe((float(latent[k, 0]), float(latent[k, 1])))
-            way = models.waynet(torch.from_numpy(np.stack([agents[i]._waynet_input() for i in idx]))).numpy()
+            way_logits = models.waynet.logits(torch.from_numpy(np.stack([agents[i]._waynet_input() for i in idx])))
+            prev = [agents[i]._prev_waypoint_x() for i in idx]
+            hyst = torch.tensor([agents[i].options.waypoint_hysteresis for i in idx])
+            prev_x = torch.tensor([0.5 if p is None else p for p in prev])
+            way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst).numpy()
+            learned = [k for k, i in enumerate(idx) if agents[i].options.goal_matching
+                       and agents[i].options.matcher == "learned" and agents[i]._goal_view is not None]
+            heads: dict[int, tuple[float, float, float]] = {}
+            if learned:
+                assert models.goal_net is not None  # loaded with need_goal_net for the learned matcher
+                cur = views.index(torch.tensor(learned))
+                goal = ViewFeatures.cat([agents[idx[k]]._goal_view for k in learned])  # type: ignore[misc]
+                p_stop, p_near, gx = (t.tolist() for t in GoalNet.decode(models.goal_net(cur, goal)))
+                heads = {k: (p_stop[n], p_near[n], gx[n]) for n, k in enumerate(learned)}
         pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
         for k, i in enumerate(idx):
             a, obs = agents[i], observations[i]
-            m = a._goal_match(obs)
             wp = (float(way[k, 0]), float(way[k, 1]))
-            final = wp
-            conf, area, gdepth = 0.0, 0.0, None
-            if m is not None:
-                conf, area = m.confidence, m.matched_area_fraction
-                if m.n_inliers > 0:
-                    pts = m.keypoints_a[m.inliers].round().astype(int)
-                    pts[:, 0] = pts[:, 0].clip(0, obs.width - 1)
-                    pts[:, 1] = pts[:, 1].clip(0, obs.height - 1)
-                    gdepth = float(np.median(obs.depth[pts[:, 1], pts[:, 0]]))
-                centre = m.mean_inlier_a()
-                if conf >= a.options.alpha_k and centre is not None:
-                    final = (centre[0] / obs.width, centre[1] / obs.height)
-                if conf >= a.options.alpha_m and (
-                    (gdepth is not None and gdepth <= a.options.stop_depth_m) or area >= a.options.psi
-                ):
-                    actions[i] = Action.STOP
+            decision = _GoalDecision(wp, 0.0, 0.0, None, False)
+            if k in heads:
+                decision = a._learned_decision(*heads[k], wp)
+            else:
+                m = a._goal_match(obs)
+                if m is not None:
+                    decision = a._orb_decision(m, obs, wp)
+            final = decision.waypoint
+            a._stop_run = a._stop_run + 1 if decision.stop else 0
+            if a._stop_run >= a.options.stop_steps:
+                actions[i] = Action.STOP
             if actions[i] is None and a.options.worker == "det":
                 actions[i] = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
             if actions[i] is None:
                 pending.append((i, final, _depth_grid(obs.depth, tuple(models.manifest["depth_grid"]))))
-            a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, conf, area, gdepth,
-                              actions[i] if actions[i] is not None else Action.STOP)
+            a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, decision.confidence,
+                              decision.area, decision.depth_m, actions[i] if actions[i] is not None else Action.STOP)
         if pending:
             assert models.worker is not None  # built with need_worker for the classifier worker
             with torch.no_grad():
@@ -304,5 +388,6 @@ def make_agent(**options: Any) -> FeudalNavAgent:
         raise ValueError(f"unknown FeudalNav options {unknown}: expected some of {sorted(known)}")
     opts = AgentOptions(**options)
     path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
-    models = load_models(path, opts.variant.name, opts.worker == "classifier")
+    models = load_models(path, opts.variant.name, opts.worker == "classifier",
+                         opts.goal_matching and opts.matcher == "learned")
     return FeudalNavAgent(opts, models)

@@ -83,11 +83,27 @@ def bin_targets(xy: torch.Tensor, nx: int = X_BINS, ny: int = Y_BINS, sigma: flo
     return out[0], out[1]
 
 
-def _decode_axis(logits: torch.Tensor) -> torch.Tensor:
-    """Most likely bin, refined by the probability-weighted mean over it and its neighbours -> [0, 1]."""
+def side_weights(n: int, prev: torch.Tensor, hysteresis: torch.Tensor | float, dead_zone: float = 0.1) -> torch.Tensor:
+    """(B, n) weights that favour the bins on the side of the previous waypoint ``prev`` (B,) in [0, 1].
+
+    The bins head is often bimodal, one mode at each border ("turn toward a target out of view" is clicked at
+    either side), and a mode that flips between frames makes the worker turn left, right, left. Weighting the
+    previous side by 1 + hysteresis means the other side must be that much more likely before the agent turns
+    back; a previous waypoint within ``dead_zone`` of the centre favours no side.
+    """
+    centres = (torch.arange(n, dtype=prev.dtype, device=prev.device) + 0.5) / n
+    side = torch.sign(prev - 0.5) * (torch.abs(prev - 0.5) > dead_zone)
+    same = torch.sign(centres[None] - 0.5) == side[:, None]
+    h = torch.as_tensor(hysteresis, dtype=prev.dtype).reshape(-1, 1)
+    return 1.0 + h * same.to(prev.dtype)
+
+
+def _decode_axis(logits: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Most likely bin (after ``weights``, if any), refined by the probability-weighted mean over it and its
+    neighbours -> [0, 1]."""
     n = logits.shape[1]
     p = logits.softmax(1)
-    k = p.argmax(1, keepdim=True)
+    k = (p if weights is None else p * weights).argmax(1, keepdim=True)
     idx = (k + torch.arange(-1, 2, device=logits.device)[None]).clamp(0, n - 1)  # (B, 3), edges repeat
     w = p.gather(1, idx)
     w = torch.where(torch.cat([torch.ones_like(k, dtype=torch.bool), idx[:, 1:] != idx[:, :-1]], 1), w,
@@ -123,10 +139,14 @@ class WayNet(nn.Module):
             f = F.adaptive_avg_pool2d(f, (self.grid[1], self.grid[0]))
         return self.bins_head(f)
 
-    def decode(self, logits: torch.Tensor) -> torch.Tensor:
+    def decode(self, logits: torch.Tensor, prev_x: torch.Tensor | None = None,
+               hysteresis: torch.Tensor | float = 0.0) -> torch.Tensor:
+        """Waypoints (B, 2) in [0, 1]; with ``prev_x`` (B,) the x mode keeps to the previous side (side_weights;
+        a previous x of 0.5 favours no side)."""
         if self.head_kind == "regression":
             return torch.sigmoid(logits)
-        return torch.stack([_decode_axis(logits[:, : self.nx]), _decode_axis(logits[:, self.nx :])], dim=1)
+        w = side_weights(self.nx, prev_x, hysteresis) if prev_x is not None else None
+        return torch.stack([_decode_axis(logits[:, : self.nx], w), _decode_axis(logits[:, self.nx :])], dim=1)
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
         """Training loss against normalised clicks (B, 2)."""

@@ -1,0 +1,146 @@
+"""`feudalnav train-goal`: the learned goal matcher of a checkpoint, trained on goal views, judged on held-out ones."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+REPORT_BEGIN, REPORT_END = "<!-- goal-matcher:begin -->", "<!-- goal-matcher:end -->"
+
+
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    p = sub.add_parser(
+        "train-goal",
+        help="train the learned goal matcher of a checkpoint (its frozen encoder) on `feudalnav goal-views` data",
+        description="Trains the goal head over the checkpoint's encoder on the train-house views, judges it on the "
+        "val-house views (ROC AUC against far and hard negatives, beside ORB and the plain SMoG cosine), writes "
+        "goal_matcher.pt / goal_matcher.json into the checkpoint and its section of REPORT.md.",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="folder written by `feudalnav train`")
+    p.add_argument("--views", type=Path, required=True, help="`feudalnav goal-views --split train` output")
+    p.add_argument("--val-views", type=Path, required=True, help="`feudalnav goal-views --split val` output")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--alpha-m", type=float, default=None,
+                   help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
+    p.add_argument("--alpha-k", type=float, default=None, help="waypoint-override threshold (default 0.5)")
+    p.add_argument("--no-flip", action="store_true", help="do not add the mirrored pairs to the training set")
+    p.add_argument("--orb-pairs", type=int, default=300, help="val pairs per class for the ORB comparison (slow)")
+    p.add_argument("--threads", type=int, default=0)
+    p.set_defaults(func=_run)
+
+
+def choose_alpha_m(p_stop: Any, positive: Any, precision: float = 0.8) -> float:
+    """The lowest threshold whose precision on the val pairs within 4 m reaches ``precision`` (rounded to 0.05)."""
+    import numpy as np
+
+    for t in np.arange(0.3, 0.96, 0.05):
+        sel = p_stop >= t
+        if sel.sum() and positive[sel].mean() >= precision:
+            return float(round(t, 2))
+    return 0.95
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from agent_worker.feudalnav.agent import _load_state
+    from agent_worker.goal_training import (GoalTrainConfig, auc_table, balanced_subset, group_features, judge,
+                                            load_goal_views, make_pairs, mirrored, orb_scores,
+                                            save_goal_matcher, train_goalnet)
+    from agent_worker.nn.smog import Encoder
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    ck = args.checkpoint.expanduser().resolve()
+    manifest_path = ck / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"{ck} is not a checkpoint (no manifest.json): run `feudalnav train` first")
+    manifest = json.loads(manifest_path.read_text())
+    size = tuple(int(v) for v in manifest["image_size"])
+    enc = Encoder(3, int(manifest["width"]))
+    _load_state(enc, ck / "encoder.pt")
+    enc.to(memory_format=torch.contiguous_format)
+    t0 = time.perf_counter()
+    train_groups = load_goal_views(args.views, size)  # type: ignore[arg-type]
+    if not args.no_flip:
+        train_groups += [mirrored(g) for g in train_groups]
+    tr_feats, tr_off = group_features(enc, train_groups)
+    tr_pairs = make_pairs(train_groups, tr_off)
+    del train_groups
+    cfg = GoalTrainConfig() if args.epochs is None else GoalTrainConfig(epochs=args.epochs)
+    print(f"train: {len(tr_pairs)} pairs, {int(tr_pairs.stop.sum())} positives; features {time.perf_counter() - t0:.0f} s")
+    t1 = time.perf_counter()
+    net, losses = train_goalnet(tr_feats, tr_pairs, cfg, progress=True)
+    train_s = time.perf_counter() - t1
+    val_groups = load_goal_views(args.val_views, size, keep_rgb=True)  # type: ignore[arg-type]
+    va_feats, va_off = group_features(enc, val_groups)
+    va_pairs = make_pairs(val_groups, va_off)
+    within4 = va_pairs.euclid <= 4.0
+    pos = (va_pairs.stop > 0.5)
+    first = judge(net, va_feats, va_pairs, 0.5)
+    alpha_m = args.alpha_m if args.alpha_m is not None else choose_alpha_m(first["pred"]["stop"][within4], pos[within4])
+    alpha_k = 0.5 if args.alpha_k is None else args.alpha_k
+    j = judge(net, va_feats, va_pairs, alpha_m)
+    sub = balanced_subset(va_pairs, args.orb_pairs)
+    orb = orb_scores(val_groups, va_off, va_pairs, sub, ck / "matcher_calibration.json", int(manifest.get("match_side", 320)))
+    sub_pairs = type(va_pairs)(**{k: getattr(va_pairs, k)[sub] for k in va_pairs.__dataclass_fields__})
+    sub_auc = auc_table({"learned": j["pred"]["stop"][sub], "smog_cosine": j["cos"][sub], "orb": orb}, sub_pairs)
+    report = {
+        "pairs_train": len(tr_pairs), "positives_train": int(tr_pairs.stop.sum()), "pairs_val": len(va_pairs),
+        "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
+        "epochs": cfg.epochs, "mirrored": not args.no_flip, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
+        "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
+        "alpha_m_rule": "lowest threshold with precision >= 0.8 on val pairs within 4 m" if args.alpha_m is None
+        else "given", "views": str(args.views), "val_views": str(args.val_views),
+    }
+    save_goal_matcher(net, ck, alpha_m=alpha_m, alpha_k=alpha_k, report=report)
+    write_report_section(ck, report, alpha_m, alpha_k)
+    print(json.dumps({"auc_val": j["auc"], "auc_orb_subset": sub_auc, "alpha_m": alpha_m, "alpha_k": alpha_k,
+                      "near_auc": j["near_auc"], "x_median_px": j["x_median_px"]}, default=float))
+    del np
+    return 0
+
+
+def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
+    a, s = r["auc_val"], r["auc_val_orb_subset"]
+    lines = [
+        REPORT_BEGIN, "## Learned goal matcher (`matcher=learned`)", "",
+        f"A head over the frozen encoder's features of (current view, goal view) (agent_worker/nn/goalnet.py), trained "
+        f"{r['epochs']} epochs ({r['train_seconds']:.0f} s) on {r['pairs_train']} pairs ({r['positives_train']} positives) "
+        f"of the train houses (`feudalnav goal-views --split train`{', each house also mirrored' if r.get('mirrored') else ''}; "
+        f"{r['houses_train']} groups), judged on {r['pairs_val']} pairs of "
+        f"the {r['houses_val']} val houses, views at the evaluation camera (120x90). Positive: the goal pose within 1 m "
+        "and 30 deg of heading.", "",
+        "| scorer | ROC AUC vs 1.5-6 m, any heading | ROC AUC vs 1-2 m, same heading |", "| --- | --- | --- |",
+        f"| learned head, all val pairs | {a['learned']['far']:.3f} | {a['learned']['hard']:.3f} |",
+        f"| SMoG cosine, all val pairs | {a['smog_cosine']['far']:.3f} | {a['smog_cosine']['hard']:.3f} |",
+    ]
+    for name, label in (("learned", "learned head"), ("smog_cosine", "SMoG cosine"), ("orb", "ORB calibrated confidence")):
+        lines.append(f"| {label}, balanced subset ({r['orb_subset_pairs']} pairs) | {s[name]['far']:.3f} | {s[name]['hard']:.3f} |")
+    lines += [
+        "", f"- `near` head (goal point in sight within 3 m): ROC AUC {r['near_auc_val']:.3f}; goal column error "
+        f"(in-view pairs within 5 m) median {r['x_median_px_val']:.1f} px of 120.",
+        f"- Thresholds stored with the weights: alpha_m = {alpha_m} ({r['alpha_m_rule']}), alpha_k = {alpha_k}.", "",
+        "| distance (same heading) | pairs | mean P(stop) | fraction >= alpha_m |", "| --- | --- | --- | --- |",
+    ]
+    lines += [f"| {b} m | {n} | {m:.3f} | {f:.3f} |" for b, n, m, f in r["stop_by_distance_val"]]
+    lines.append(REPORT_END)
+    return "\n".join(lines)
+
+
+def write_report_section(ck: Path, r: dict[str, Any], alpha_m: float, alpha_k: float) -> None:
+    path = ck / "REPORT.md"
+    text = path.read_text() if path.is_file() else "# FeudalNav training report\n"
+    section = report_section(r, alpha_m, alpha_k)
+    if REPORT_BEGIN in text and REPORT_END in text:
+        head, rest = text.split(REPORT_BEGIN, 1)
+        text = head + section + rest.split(REPORT_END, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    path.write_text(text)

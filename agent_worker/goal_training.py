@@ -1,0 +1,382 @@
+"""Training and judging the learned goal matcher (agent_worker.nn.goalnet) on views with known relative poses.
+
+Two sources give (view, goal) pairs: the sim side's goal views (`feudalnav goal-views`: episode-like goals and
+views around them at the evaluation camera; the default weights use these), and demonstration frames (poses from
+the LAVN nodes; what `feudalnav train` uses when it has nothing else, e.g. the tiny preset of the tests). Either way
+the encoder is frozen: its features are computed once per view and the head trains in a minute on the CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agent_worker.lavn import rgbd_tensor_array
+from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
+from agent_worker.nn.smog import Encoder
+
+log = logging.getLogger(__name__)
+
+GOAL_MATCHER_FILE = "goal_matcher.pt"
+GOAL_MATCHER_CONFIG = "goal_matcher.json"
+HFOV_DEG = 120.0  # the camera's horizontal field of view (services.nav_types / sim_worker.camera_model)
+STOP_RADIUS_M, STOP_YAW_DEG = 1.0, 30.0
+NEAR_RADIUS_M, NEAR_BEARING_DEG = 3.0, 55.0
+
+
+@dataclass
+class PairLabels:
+    """Per (view, goal) pair of one group: Euclidean distance (m), heading difference and bearing (rad), line of sight."""
+
+    euclid: np.ndarray
+    dyaw: np.ndarray
+    bearing: np.ndarray
+    los: np.ndarray
+
+
+@dataclass
+class ViewGroup:
+    """Views of one house (or environment) and the labels of every (view, goal) pair in it."""
+
+    name: str
+    rgbd: np.ndarray  # (N, 4, H, W) float32 network input
+    rgb: np.ndarray | None  # (N, h, w, 3) uint8 original images, for the ORB comparison
+    goal_index: np.ndarray  # (G,) view index of each goal
+    labels: PairLabels  # (N, G) matrices
+
+
+def labels_from_poses(poses: np.ndarray, goal_index: np.ndarray, los: np.ndarray | None = None) -> PairLabels:
+    """poses (N, 3) x, y, yaw -> PairLabels against the goals; without ``los``, line of sight is unknown (False)."""
+    xy, yaw = poses[:, :2].astype(np.float64), poses[:, 2].astype(np.float64)
+    d = xy[goal_index][None] - xy[:, None]
+    euclid = np.hypot(d[..., 0], d[..., 1])
+    dyaw = np.angle(np.exp(1j * (yaw[goal_index][None] - yaw[:, None])))
+    bearing = np.angle(np.exp(1j * (np.arctan2(d[..., 1], d[..., 0]) - yaw[:, None])))
+    los_m = np.zeros_like(euclid, bool) if los is None else los.astype(bool)
+    return PairLabels(euclid.astype(np.float32), dyaw.astype(np.float32), bearing.astype(np.float32), los_m)
+
+
+def mirrored(g: ViewGroup) -> ViewGroup:
+    """The group seen in a mirror: every image flipped left-right, bearings and heading differences negated.
+
+    Flipping both views of a pair is the same pair in a mirrored house, so it doubles the training pairs."""
+    lab = g.labels
+    return ViewGroup(g.name + "~flip", np.ascontiguousarray(g.rgbd[..., ::-1]),
+                     None if g.rgb is None else np.ascontiguousarray(g.rgb[:, :, ::-1]), g.goal_index,
+                     PairLabels(lab.euclid, -lab.dyaw, -lab.bearing, lab.los))
+
+
+def load_goal_views(folder: Path, image_size: tuple[int, int], keep_rgb: bool = False) -> list[ViewGroup]:
+    """The ``<house>.npz`` files `feudalnav goal-views` wrote, as network inputs at ``image_size`` (W, H)."""
+    files = sorted(Path(folder).glob("*.npz"))
+    if not files:
+        raise FileNotFoundError(f"no goal views (*.npz) in {folder}: run `feudalnav goal-views --out {folder}`")
+    groups = []
+    for f in files:
+        with np.load(f) as z:
+            missing = {"rgb", "depth", "goal_index", "euclid", "dyaw", "bearing", "los"} - set(z.files)
+            if missing:
+                raise ValueError(f"{f}: not a goal-views file, it lacks {sorted(missing)}")
+            rgb, depth = z["rgb"], z["depth"].astype(np.float32)
+            rgbd = np.stack([rgbd_tensor_array(rgb[i], depth[i], image_size) for i in range(len(rgb))])
+            labels = PairLabels(z["euclid"], z["dyaw"], z["bearing"], z["los"])
+            groups.append(ViewGroup(f.stem, rgbd, rgb if keep_rgb else None, z["goal_index"].astype(np.int64), labels))
+    return groups
+
+
+def lavn_floor_pose(location: Sequence[float], orientation: float) -> tuple[float, float, float]:
+    """A LAVN node (habitat, y up: position [x, y, z], heading about +y, 0 = looking along -z) -> floor x, y, yaw."""
+    return float(location[0]), -float(location[2]), float(orientation) + math.pi / 2
+
+
+def groups_from_frames(rgbd: np.ndarray, poses: np.ndarray, env: Sequence[str], traj: Sequence[int],
+                       geodesic: Any = None, goal_every: int = 8) -> list[ViewGroup]:
+    """Demonstration frames as view groups, one per environment: every ``goal_every``-th frame is also a goal.
+
+    Line of sight is not recorded in demonstrations: a pair counts as in sight where the sim side's geodesic
+    between the two frames (``geodesic(k, l)``, same trajectory only) is within 10 % + 0.2 m of the straight line.
+    """
+    env_arr = np.asarray(env)
+    groups = []
+    for name in sorted(set(env)):
+        idx = np.flatnonzero(env_arr == name)
+        if len(idx) < 2:
+            continue
+        goal_index = np.arange(0, len(idx), goal_every, dtype=np.int64)
+        labels = labels_from_poses(poses[idx], goal_index)
+        if geodesic is not None:
+            for c, gi in enumerate(goal_index):
+                for v in range(len(idx)):
+                    if traj[idx[v]] == traj[idx[gi]]:
+                        g = geodesic(int(idx[v]), int(idx[gi]))
+                        labels.los[v, c] = g is not None and g <= 1.1 * labels.euclid[v, c] + 0.2
+        groups.append(ViewGroup(name, rgbd[idx], None, goal_index, labels))
+    return groups
+
+
+# ---- features -----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def group_features(encoder: Encoder, groups: Sequence[ViewGroup], batch: int = 128) -> tuple[ViewFeatures, list[int]]:
+    """Every view's features, concatenated over the groups, and each group's offset into them."""
+    encoder.eval()
+    parts, offsets, n = [], [], 0
+    for g in groups:
+        offsets.append(n)
+        for s in range(0, len(g.rgbd), batch):
+            parts.append(encode_views(encoder, torch.from_numpy(np.ascontiguousarray(g.rgbd[s : s + batch]))))
+        n += len(g.rgbd)
+    return ViewFeatures.cat(parts), offsets
+
+
+def x_of_bearing(bearing: np.ndarray) -> np.ndarray:
+    """Normalised image column of a point at ``bearing`` (rad, + = left) for a pinhole camera of HFOV_DEG."""
+    return 0.5 - np.tan(np.clip(bearing, -1.5, 1.5)) / (2.0 * math.tan(math.radians(HFOV_DEG / 2)))
+
+
+@dataclass
+class PairSet:
+    cur: np.ndarray  # global view index of the current view
+    goal: np.ndarray  # global view index of the goal view
+    stop: np.ndarray  # 0/1
+    stop_w: np.ndarray  # weight (0 on the ambiguous band around the boundary)
+    near: np.ndarray
+    near_w: np.ndarray
+    x: np.ndarray
+    x_w: np.ndarray
+    euclid: np.ndarray
+    dyaw_deg: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.cur)
+
+
+def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int]) -> PairSet:
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in PairSet.__dataclass_fields__}
+    for g, off in zip(groups, offsets):
+        lab = g.labels
+        n, k = lab.euclid.shape
+        v_idx, g_idx = np.meshgrid(np.arange(n), np.arange(k), indexing="ij")
+        keep = v_idx != g.goal_index[g_idx]
+        e, dy, b, los = lab.euclid[keep], np.degrees(np.abs(lab.dyaw[keep])), lab.bearing[keep], lab.los[keep]
+        ab = np.degrees(np.abs(b))
+        stop = (e <= STOP_RADIUS_M) & (dy <= STOP_YAW_DEG)
+        stop_amb = ~stop & (e <= STOP_RADIUS_M + 0.25) & (dy <= STOP_YAW_DEG + 15)
+        near = los & (e <= NEAR_RADIUS_M) & (ab <= NEAR_BEARING_DEG)
+        near_amb = ~near & los & (e <= NEAR_RADIUS_M + 0.5) & (ab <= NEAR_BEARING_DEG + 5)
+        cols["cur"].append(off + v_idx[keep])
+        cols["goal"].append(off + g.goal_index[g_idx[keep]])
+        cols["stop"].append(stop.astype(np.float32))
+        cols["stop_w"].append((~stop_amb).astype(np.float32))
+        cols["near"].append(near.astype(np.float32))
+        cols["near_w"].append((~near_amb).astype(np.float32))
+        cols["x"].append(np.clip(x_of_bearing(b), 0.0, 1.0).astype(np.float32))
+        cols["x_w"].append((los & (e >= 0.3) & (e <= 5.0) & (ab <= NEAR_BEARING_DEG)).astype(np.float32))
+        cols["euclid"].append(e.astype(np.float32))
+        cols["dyaw_deg"].append(dy.astype(np.float32))
+    return PairSet(**{k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()})
+
+
+# ---- training -----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GoalTrainConfig:
+    epochs: int = 12
+    batch: int = 512
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    hidden: int = 256
+    seed: int = 0
+
+
+def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_weight: float) -> torch.Tensor:
+    t = lambda a: torch.from_numpy(a[idx])  # noqa: E731
+    out = net(feats.index(t(ps.cur)), feats.index(t(ps.goal)))
+    pw = torch.tensor(pos_weight)
+    stop = F.binary_cross_entropy_with_logits(out[:, 0], t(ps.stop), weight=t(ps.stop_w), pos_weight=pw)
+    near = F.binary_cross_entropy_with_logits(out[:, 1], t(ps.near), weight=t(ps.near_w))
+    xw = t(ps.x_w)
+    x = (F.binary_cross_entropy_with_logits(out[:, 2], t(ps.x), reduction="none") * xw).sum() / xw.sum().clamp_min(1)
+    return stop + near + 2.0 * x
+
+
+def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig = GoalTrainConfig(),
+                  progress: bool = False) -> tuple[GoalNet, list[float]]:
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    net = GoalNet(feats.emb.shape[1], feats.cells.shape[2], config.hidden)
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = max(1, len(pairs) // config.batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch,
+                                                pct_start=0.15)
+    n_pos = float(pairs.stop.sum())
+    pos_weight = float(np.clip((len(pairs) - n_pos) / max(n_pos, 1.0) / 4.0, 1.0, 20.0))
+    losses = []
+    for epoch in range(config.epochs):
+        net.train()
+        order = rng.permutation(len(pairs))
+        total = 0.0
+        for s in range(steps_per_epoch):
+            idx = order[s * config.batch : (s + 1) * config.batch]
+            loss = _loss(net, feats, pairs, idx, pos_weight)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach())
+        losses.append(total / steps_per_epoch)
+        if progress:
+            log.info("goal matcher epoch %d: loss %.4f", epoch + 1, losses[-1])
+    net.eval()
+    return net, losses
+
+
+@torch.no_grad()
+def predict(net: GoalNet, feats: ViewFeatures, pairs: PairSet, batch: int = 4096) -> dict[str, np.ndarray]:
+    net.eval()
+    out = {"stop": [], "near": [], "x": []}
+    for s in range(0, len(pairs), batch):
+        cur = feats.index(torch.from_numpy(pairs.cur[s : s + batch]))
+        goal = feats.index(torch.from_numpy(pairs.goal[s : s + batch]))
+        p_stop, p_near, x = GoalNet.decode(net(cur, goal))
+        out["stop"].append(p_stop.numpy())
+        out["near"].append(p_near.numpy())
+        out["x"].append(x.numpy())
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in out.items()}
+
+
+# ---- judging ------------------------------------------------------------------------------------------------
+def roc_auc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """Mann-Whitney ROC AUC (ties count one half); NaN when a class is empty."""
+    if len(scores_pos) == 0 or len(scores_neg) == 0:
+        return float("nan")
+    allv = np.concatenate([scores_pos, scores_neg])
+    order = np.argsort(allv, kind="mergesort")
+    ranks = np.empty(len(allv))
+    sorted_v = allv[order]
+    # average ranks of ties
+    uniq, start, counts = np.unique(sorted_v, return_index=True, return_counts=True)
+    avg = start + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(avg, counts)
+    r_pos = ranks[: len(scores_pos)].sum()
+    n_p, n_n = len(scores_pos), len(scores_neg)
+    return float((r_pos - n_p * (n_p + 1) / 2.0) / (n_p * n_n))
+
+
+def pair_classes(pairs: PairSet) -> dict[str, np.ndarray]:
+    """The issue's ROC classes: positives within 1 m and 30 deg; far negatives 1.5-6 m at any heading; hard
+    negatives 1-2 m away facing the same way (within 30 deg)."""
+    e, dy = pairs.euclid, pairs.dyaw_deg
+    return {"pos": (e <= STOP_RADIUS_M) & (dy <= STOP_YAW_DEG),
+            "far": (e >= 1.5) & (e <= 6.0),
+            "hard": (e > 1.0) & (e <= 2.0) & (dy <= STOP_YAW_DEG)}
+
+
+def auc_table(scores: dict[str, np.ndarray], pairs: PairSet) -> dict[str, dict[str, float]]:
+    cls = pair_classes(pairs)
+    out = {}
+    for name, s in scores.items():
+        out[name] = {"far": roc_auc(s[cls["pos"]], s[cls["far"]]), "hard": roc_auc(s[cls["pos"]], s[cls["hard"]])}
+    return out
+
+
+def orb_scores(groups: Sequence[ViewGroup], offsets: Sequence[int], pairs: PairSet, subset: np.ndarray,
+               calibration_path: Path | None, match_side: int) -> np.ndarray:
+    """ORB's calibrated confidence (agent_worker.matching) on the pairs ``subset``: the paper-shaped baseline."""
+    from agent_worker.matching import Calibration, Matcher
+
+    cal = Calibration.load(calibration_path) if calibration_path and calibration_path.is_file() else Calibration()
+    m = Matcher(cal, max_side=match_side)
+    images: list[np.ndarray] = []
+    for g in groups:
+        if g.rgb is None:
+            raise ValueError(f"group {g.name}: ORB needs the original images (load with keep_rgb=True)")
+        images.extend(list(g.rgb))
+    feats: dict[int, Any] = {}
+
+    def f(i: int) -> Any:
+        if i not in feats:
+            feats[i] = m.features(images[i])
+        return feats[i]
+
+    return np.array([m.match_features(f(int(pairs.cur[k])), f(int(pairs.goal[k]))).confidence for k in subset])
+
+
+def balanced_subset(pairs: PairSet, per_class: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    idx = []
+    for mask in pair_classes(pairs).values():
+        cand = np.flatnonzero(mask)
+        idx.append(rng.choice(cand, size=min(per_class, len(cand)), replace=False) if len(cand) else cand)
+    return np.unique(np.concatenate(idx))
+
+
+@dataclass
+class GoalMatcherReport:
+    pairs_train: int
+    pairs_val: int
+    groups_train: int
+    groups_val: int
+    losses: list[float]
+    auc: dict[str, dict[str, float]]  # scorer -> {far, hard}
+    auc_orb_subset: dict[str, dict[str, float]]  # on the balanced subset ORB was run on
+    subset_pairs: int
+    near_auc: float
+    x_median_px: float  # on in-view pairs within 5 m, at the 120 px evaluation width
+    stop_rate_by_distance: list[tuple[str, int, float, float]]  # bin, pairs, mean P(stop), fraction >= alpha_m
+    alpha_m: float
+    alpha_k: float
+    sources: dict[str, str] = field(default_factory=dict)
+
+
+def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> dict[str, Any]:
+    pred = predict(net, feats, pairs)
+    cos = (feats.emb[torch.from_numpy(pairs.cur)] * feats.emb[torch.from_numpy(pairs.goal)]).sum(1).numpy()
+    aucs = auc_table({"learned": pred["stop"], "smog_cosine": cos}, pairs)
+    near_auc = roc_auc(pred["near"][pairs.near > 0.5], pred["near"][(pairs.near < 0.5) & (pairs.near_w > 0)])
+    xm = pairs.x_w > 0
+    x_px = float(np.median(np.abs(pred["x"][xm] - pairs.x[xm])) * 120) if xm.any() else float("nan")
+    bins = []
+    edges = [0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf]
+    same_way = pairs.dyaw_deg <= STOP_YAW_DEG
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = same_way & (pairs.euclid >= lo) & (pairs.euclid < hi)
+        s = pred["stop"][m]
+        bins.append((f"{lo:g}-{hi:g}", int(m.sum()), float(s.mean()) if len(s) else float("nan"),
+                     float((s >= alpha_m).mean()) if len(s) else float("nan")))
+    return {"pred": pred, "cos": cos, "auc": aucs, "near_auc": near_auc, "x_median_px": x_px, "bins": bins}
+
+
+def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
+    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "alpha_m": alpha_m, "alpha_k": alpha_k,
+           "report": report}
+    (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
+
+
+def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
+    cfg_path, w_path = path / GOAL_MATCHER_CONFIG, path / GOAL_MATCHER_FILE
+    if not cfg_path.is_file() or not w_path.is_file():
+        raise FileNotFoundError(f"{path} has no learned goal matcher ({GOAL_MATCHER_FILE}, {GOAL_MATCHER_CONFIG}): run "
+                                f"`feudalnav train-goal --checkpoint {path} --views DIR`, or use matcher=orb")
+    cfg = json.loads(cfg_path.read_text())
+    try:
+        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]))
+        alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None
+    state = torch.load(w_path, map_location="cpu", weights_only=True)
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    net.eval()
+    return net, alpha
+
+
+def report_dict(r: GoalMatcherReport) -> dict[str, Any]:
+    return asdict(r)

@@ -1,0 +1,99 @@
+"""The learned goal matcher: a head over the SMoG encoder's features of (current view, goal view).
+
+The paper recognises the goal with SuperGlue keypoints; its weights cannot be had here, and ORB on 120x90 views
+of procedural textures does not separate near from far (REPORT.md). The encoder's latent space already knows
+roughly where a view was taken (the plain cosine of two embeddings ranks views within 1 m of the goal above views
+1.5-6 m away), so a small head over features the agent computes anyway sharpens that into three outputs:
+
+- ``stop``: P(the goal pose is within 1 m and 30 deg of heading of the current pose); alpha_m applies to it;
+- ``near``: P(the goal point is in line of sight within 3 m and inside the field of view); alpha_k applies;
+- ``x``: where the goal point lies across the current image (normalised, 0 = left border), the waypoint that
+  replaces WayNet's when ``near`` is confident, as the matched keypoints' mean does in the paper.
+
+Per view the head reads the L2-normalised 128-d embedding, the last ResNet-18 feature map (C x 3 x 4 at 128x96)
+and an 8 x 6 grid of depth. Per pair it compares them: embedding product and difference, cell-by-cell cosine of
+the two feature maps (aligned views), each view's pooled feature against the other's cells (where in one view the
+other is seen), and the two depth grids (how far the walls in sight are: what tells 1 m from 2 m facing the same
+way). The goal's features are computed once per episode, the current view's come with the encoder's forward pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agent_worker.nn.smog import Encoder
+
+DEPTH_GRID = (8, 6)  # (W, H) cells of the depth summary
+OUTPUTS = ("stop", "near", "x")
+
+
+@dataclass
+class ViewFeatures:
+    """What the head needs of one batch of views."""
+
+    emb: torch.Tensor  # (B, 128), L2-normalised (the encoder's output)
+    cells: torch.Tensor  # (B, C, K) feature-map cells, each L2-normalised over C
+    pooled: torch.Tensor  # (B, C) mean of the map, L2-normalised
+    depth: torch.Tensor  # (B, 48) depth / DEPTH_MAX_M, area-averaged
+
+    def index(self, idx: torch.Tensor) -> "ViewFeatures":
+        return ViewFeatures(self.emb[idx], self.cells[idx], self.pooled[idx], self.depth[idx])
+
+    @staticmethod
+    def cat(parts: list["ViewFeatures"]) -> "ViewFeatures":
+        return ViewFeatures(*(torch.cat([getattr(p, n) for p in parts]) for n in ("emb", "cells", "pooled", "depth")))
+
+
+def encode_views(encoder: Encoder, rgbd: torch.Tensor) -> ViewFeatures:
+    """(B, 4, H, W) RGB-D in [0, 1] (depth / DEPTH_MAX_M) -> the embedding and what the goal head reads."""
+    b = encoder.backbone
+    fmap = b.layers(b.stem(rgbd[:, :3]))
+    emb = F.normalize(encoder.projection(b.pool(fmap).flatten(1)), dim=1)
+    return view_features(emb, fmap, rgbd[:, 3])
+
+
+def view_features(emb: torch.Tensor, fmap: torch.Tensor, depth: torch.Tensor) -> ViewFeatures:
+    cells = F.normalize(fmap.flatten(2), dim=1)
+    pooled = F.normalize(fmap.mean((2, 3)), dim=1)
+    d = F.adaptive_avg_pool2d(depth[:, None].float(), (DEPTH_GRID[1], DEPTH_GRID[0])).flatten(1)
+    return ViewFeatures(emb, cells, pooled, d)
+
+
+def pair_features(cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
+    ec, eg = cur.emb, goal.emb
+    cos = (ec * eg).sum(1, keepdim=True)
+    aligned = (cur.cells * goal.cells).sum(1)  # (B, K)
+    goal_in_cur = (cur.cells * goal.pooled[:, :, None]).sum(1)
+    cur_in_goal = (goal.cells * cur.pooled[:, :, None]).sum(1)
+    return torch.cat([ec * eg, (ec - eg).abs(), cos, aligned, goal_in_cur, cur_in_goal,
+                      cur.depth, goal.depth, cur.depth - goal.depth], dim=1)
+
+
+def pair_dim(emb_dim: int, cells: int) -> int:
+    depth = DEPTH_GRID[0] * DEPTH_GRID[1]
+    return 2 * emb_dim + 1 + 3 * cells + 3 * depth
+
+
+class GoalNet(nn.Module):
+    """Pair features -> (stop logit, near logit, x logit)."""
+
+    def __init__(self, emb_dim: int = 128, cells: int = 12, hidden: int = 256, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.emb_dim, self.cells, self.hidden = emb_dim, cells, hidden
+        d = pair_dim(emb_dim, cells)
+        self.net = nn.Sequential(
+            nn.BatchNorm1d(d), nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, len(OUTPUTS)),
+        )
+
+    def forward(self, cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
+        return self.net(pair_features(cur, goal))
+
+    @staticmethod
+    def decode(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> P(stop), P(near), x in [0, 1]."""
+        return torch.sigmoid(out[:, 0]), torch.sigmoid(out[:, 1]), torch.sigmoid(out[:, 2])

@@ -1,0 +1,131 @@
+"""FeudalNav in closed loop on the val `dev` subset (60 episodes, 10 per cell): where thresholds and design
+choices are made. Prints, per run, the Table 1 layout and the diagnostics that say which half of the agent fails:
+reach (the path came within 1 m of the goal), stop precision and false stops, the closest approach, dithering
+(consecutive left-right / right-left turn pairs over the first 200 actions) and forward share, collisions.
+Appends each run, labelled, with the machine, to bench/results/dev.json (runs of other labels are kept).
+
+Run: python bench/bench_dev.py --label NAME [--option KEY=VALUE ...] [--checkpoint DIR] [--processes 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_feudalnav import _rows, run_variant  # noqa: E402
+from benchlib import RESULTS_DIR, machine_info  # noqa: E402
+
+from services.metrics import format_table, pooled_goal_auc, summarize  # noqa: E402
+from services.nav_types import SUCCESS_DISTANCE_M  # noqa: E402
+from services.settings import CommonSettings  # noqa: E402
+
+TURNS = {2, 3}  # services.nav_types.Action: TURN_LEFT, TURN_RIGHT
+
+
+def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, float]]) -> dict[str, float]:
+    """Figures over episodes from their trajectories: what the README and REPORT.md quote for the dev runs."""
+    n = max(len(results), 1)
+    reach, closest, dither, forward, stops, good_stops, coll = 0, [], [], [], 0, 0, []
+    for r in results:
+        gx, gy = goals[r["episode_key"]]
+        traj = r["trajectory"]
+        d = [math.hypot(p[0] - gx, p[1] - gy) for p in traj]
+        closest.append(min(d))
+        reach += int(min(d) <= SUCCESS_DISTANCE_M)
+        acts = [int(p[3]) for p in traj[1:201]]
+        pairs = list(zip(acts, acts[1:]))
+        dither.append(sum(a in TURNS and b in TURNS and a != b for a, b in pairs) / max(len(pairs), 1))
+        forward.append(sum(a == 1 for a in acts) / max(len(acts), 1))
+        if r["metrics"]["stopped"]:
+            stops += 1
+            good_stops += int(r["metrics"]["euclidean_to_goal"] <= SUCCESS_DISTANCE_M)
+        coll.append(r["metrics"]["collisions"])
+    closest.sort()
+    return {
+        "success_pct": 100 * sum(r["metrics"]["success"] for r in results) / n,
+        "spl_pct": 100 * sum(r["metrics"]["spl"] for r in results) / n,
+        "reach_pct": 100 * reach / n,
+        "stops": stops,
+        "stop_precision_pct": 100 * good_stops / stops if stops else float("nan"),
+        "false_stop_pct": 100 * (stops - good_stops) / n,
+        "median_closest_m": closest[len(closest) // 2] if closest else float("nan"),
+        "dither_pct": 100 * sum(dither) / n,
+        "forward_pct": 100 * sum(forward) / n,
+        "mean_collisions": sum(coll) / n,
+        "mean_steps": sum(r["metrics"]["num_steps"] for r in results) / n,
+    }
+
+
+def _parse_options(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--option needs KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--label", required=True, help="name of this run in bench/results/dev.json")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav option (JSON value)")
+    ap.add_argument("--checkpoint", default=None, help="weights folder (default: the committed agent_worker/weights)")
+    ap.add_argument("--split", default="val", choices=("val", "test"))
+    ap.add_argument("--subset", default="dev")
+    ap.add_argument("--max-episodes", type=int, default=None)
+    ap.add_argument("--processes", type=int, default=max(1, len(os.sched_getaffinity(0))))
+    ap.add_argument("--data-dir", type=Path, default=None)
+    args = ap.parse_args()
+    if args.processes < 1:
+        ap.error("--processes must be >= 1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from sim_worker.episode_splits import build_episodes, load_episodes
+
+    options = _parse_options(args.option)
+    if args.checkpoint:
+        options["checkpoint"] = str(Path(args.checkpoint).resolve())
+    settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
+    build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=args.subset)
+    episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)[: args.max_episodes]
+    results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes)
+    goals = {e.key: (e.goal.x, e.goal.y) for e in episodes}
+    figures = diagnostics(results, goals)
+    rows = [{**row, "goal_trace": r.get("goal_trace")} for row, r in zip(_rows(results), results)]
+    figures["goal_auc"], figures["goal_steps"] = pooled_goal_auc(rows)
+    table = summarize(rows)
+    print(format_table(table, f"{args.label} {options} on {args.split}/{args.subset}: {len(results)} episodes, "
+                       f"{seconds:.0f} s", goal_auc=figures["goal_auc"]))
+    print(json.dumps({k: round(v, 2) if isinstance(v, float) else v for k, v in figures.items()}))
+    runs_dir = settings.data_dir / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    with open(runs_dir / f"dev_{args.label}.jsonl", "w") as fh:  # per episode, trajectories and traces included
+        for r in results:
+            fh.write(json.dumps(r) + "\n")
+    path = RESULTS_DIR / "dev.json"
+    body = json.loads(path.read_text()) if path.is_file() else {"benchmark": "dev", "runs": {}}
+    body["runs"][args.label] = {
+        "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "split": args.split, "subset": args.subset,
+        "episodes": len(results), "seconds": round(seconds, 1), "processes": args.processes, "options": options,
+        "machine": machine_info(("torch", "pybullet")), **figures, "table": [c.__dict__ for c in table],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(body, indent=1, default=float) + "\n")
+    print(f"recorded {path} [{args.label}]")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,98 @@
+"""The learned goal matcher's pieces and WayNet's side hysteresis, on hand-made inputs."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sklearn.metrics import roc_auc_score
+
+from agent_worker.goal_training import (GoalTrainConfig, PairLabels, ViewGroup, group_features, labels_from_poses,
+                                        lavn_floor_pose, make_pairs, roc_auc, train_goalnet, x_of_bearing)
+from agent_worker.nn.goalnet import GoalNet, encode_views, pair_dim
+from agent_worker.nn.smog import Encoder
+from agent_worker.nn.waynet import WayNet, WayNetVariant, side_weights
+
+
+def test_labels_from_poses_bearing_and_heading():
+    # a goal 1 m straight ahead (+x) of a view facing +x, and the same goal seen from a view facing +y
+    poses = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi / 2], [1.0, 0.0, 0.0]])
+    lab = labels_from_poses(poses, np.array([2]))
+    assert lab.euclid[:, 0] == pytest.approx([1.0, 1.0, 0.0])
+    assert lab.bearing[0, 0] == pytest.approx(0.0, abs=1e-6)
+    assert lab.bearing[1, 0] == pytest.approx(-math.pi / 2)  # to the right of a view facing +y
+    assert lab.dyaw[1, 0] == pytest.approx(-math.pi / 2)
+    assert x_of_bearing(np.array([0.0]))[0] == pytest.approx(0.5)
+    assert x_of_bearing(np.array([math.radians(60)]))[0] == pytest.approx(0.0, abs=1e-6)  # left border at HFOV/2
+
+
+def test_lavn_floor_pose_matches_the_sim_writer():
+    # sim_worker.demos_writer: habitat position (x, z_up, -y) and heading yaw - pi/2
+    x, y, yaw = 1.5, -2.0, 0.3
+    assert lavn_floor_pose([x, 1.25, -y], yaw - math.pi / 2) == pytest.approx((x, y, yaw))
+
+
+def test_make_pairs_labels_and_ambiguous_band():
+    poses = np.array([[0, 0, 0], [-0.5, 0, 0], [-1.1, 0, 0], [-0.5, 0, math.radians(35)], [-5, 0, 0]], float)
+    lab = labels_from_poses(poses, np.array([0]), los=np.ones((5, 1), bool))
+    group = ViewGroup("h", np.zeros((5, 4, 8, 8), np.float32), None, np.array([0]), lab)
+    ps = make_pairs([group], [10])
+    assert list(ps.cur) == [11, 12, 13, 14] and set(ps.goal) == {10}  # the goal view is not paired with itself
+    assert list(ps.stop) == [1, 0, 0, 0]
+    assert list(ps.stop_w) == [1, 0, 0, 1]  # 1.1 m and 35 deg are too close to the boundary to teach either way
+    assert list(ps.near) == [1, 1, 1, 0]  # the goal point ahead, in sight, within 3 m
+    assert ps.x[0] == pytest.approx(0.5) and ps.x[2] > 0.5  # turned left: the goal lies right of centre
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(0, 5), min_size=2, max_size=40), st.lists(st.integers(0, 5), min_size=2, max_size=40))
+def test_roc_auc_equals_sklearn_with_ties(pos, neg):
+    p, n = np.array(pos, float), np.array(neg, float)
+    y = np.r_[np.ones(len(p)), np.zeros(len(n))]
+    assert roc_auc(p, n) == pytest.approx(roc_auc_score(y, np.r_[p, n]))
+
+
+def test_roc_auc_of_one_class_is_nan():
+    assert math.isnan(roc_auc(np.array([0.3]), np.array([])))
+
+
+def test_goalnet_shapes_and_training_separates_a_learnable_signal():
+    torch.manual_seed(0)
+    enc = Encoder(3, 8)
+    rng = np.random.default_rng(0)
+    # views whose depth says how far they are from the goal: the head must learn to read it
+    n = 40
+    poses = np.c_[rng.uniform(0, 4, n), np.zeros(n), np.zeros(n)]
+    rgbd = rng.uniform(0, 1, (n, 4, 48, 64)).astype(np.float32)
+    rgbd[:, 3] = (1.0 + poses[:, :1, None]) / 10.0
+    lab = labels_from_poses(poses, np.arange(0, n, 5))
+    groups = [ViewGroup("h", rgbd, None, np.arange(0, n, 5), lab)]
+    feats, off = group_features(enc, groups)
+    assert feats.cells.shape[1:] == (64, 2 * 2) and feats.emb.shape == (n, 128)
+    net = GoalNet(128, 4, 32)
+    assert net.net[1].in_features == pair_dim(128, 4)
+    pairs = make_pairs(groups, off)
+    trained, losses = train_goalnet(feats, pairs, GoalTrainConfig(epochs=30, batch=64, hidden=32))
+    assert losses[-1] < losses[0]
+    with torch.no_grad():
+        out = trained(feats.index(torch.from_numpy(pairs.cur)), feats.index(torch.from_numpy(pairs.goal)))
+    p_stop = torch.sigmoid(out[:, 0]).numpy()
+    assert roc_auc(p_stop[pairs.stop > 0.5], p_stop[(pairs.stop < 0.5) & (pairs.euclid > 1.5)]) > 0.9
+    view = encode_views(enc, torch.from_numpy(rgbd[:2]))
+    assert torch.allclose(view.emb, enc(torch.from_numpy(rgbd[:2, :3])), atol=1e-5)  # the agent's embedding
+
+
+def test_side_weights_keep_the_previous_side():
+    logits = torch.full((1, 32), -10.0)
+    logits[0, 1], logits[0, 30] = 2.0, 2.2  # two border modes, the right one a little more likely
+    net = WayNet(WayNetVariant("rgbd", False), 8)
+    plain = net.decode(torch.cat([logits, torch.zeros(1, 24)], 1))
+    assert plain[0, 0] > 0.9
+    kept = net.decode(torch.cat([logits, torch.zeros(1, 24)], 1), torch.tensor([0.1]), 1.0)
+    assert kept[0, 0] < 0.1  # the previous waypoint was on the left: stay there
+    centre = net.decode(torch.cat([logits, torch.zeros(1, 24)], 1), torch.tensor([0.5]), 1.0)
+    assert centre[0, 0] > 0.9  # a centred previous waypoint favours no side
+    w = side_weights(4, torch.tensor([0.9, 0.5]), torch.tensor([1.0, 1.0]))
+    assert w.tolist() == [[1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0]]
