@@ -79,7 +79,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     s.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="agent variant flag (repeatable)")
     s.add_argument("--checkpoint", help="checkpoint path on the agent workers")
     s.add_argument("--split", default="test", help="episode split (default test)")
-    s.add_argument("--subset", help="named subset of the split, e.g. smoke")
+    s.add_argument("--subset", help="named subset of the split: smoke, standard, dev (val only), or a subset file of the api's")
     s.add_argument("--curvature", action="append", choices=CURVATURES, help="only this curvature (repeatable)")
     s.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="only this difficulty (repeatable)")
     s.add_argument("--max-episodes", type=int, help="cap on the number of episodes")

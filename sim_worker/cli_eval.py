@@ -16,7 +16,8 @@ from services.settings import CommonSettings
 
 def add_episode_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--subset", default="smoke", help="smoke (2 per cell), standard (100 per cell) or all")
+    p.add_argument("--subset", default="smoke", help="smoke (2 per cell), standard (100 per cell), dev (val only: 10 per "
+                   "cell, where thresholds and design choices are made) or all")
     p.add_argument("--curvature", action="append", choices=CURVATURES, help="repeatable; default both")
     p.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="repeatable; default all three")
     p.add_argument("--max-episodes", type=int, default=None)
