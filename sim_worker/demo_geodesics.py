@@ -2,9 +2,11 @@
 
 The agent side never sees the houses, so the sim side writes them next to each trajectory, as
 ``<traj>/geodesics.npz``: ``frames`` (node indices 0, stride, 2*stride, ...: the frames `feudalnav train` keeps
-with that frame stride) and ``dist_m`` (float32, frames x frames, +inf where unreachable), one FMM field per
-kept frame on the house's navigation grid. A LAVN folder from real homes has no such files; the report then
-falls back to Euclidean distances between the recorded locations and says so.
+with that frame stride), ``dist_m`` (float32, frames x frames, +inf where unreachable; one FMM field per kept
+frame on the house's navigation grid, read at the other frames' exact positions and never below the straight
+line between the two, as the episodes' geodesics: sim_worker.geodesic.geodesic_at), ``stride`` and ``version``
+(GEODESICS_VERSION: files of another version, or without one, are recomputed). A LAVN folder from real homes
+has no such files; the report then falls back to Euclidean distances between the recorded locations and says so.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_worker.geodesic import distance_field, sample_field
+from sim_worker.geodesic import distance_field, geodesic_at
 from sim_worker.house.schema import House
 from sim_worker.house.splits import house_for
 from sim_worker.navgrid import NavGrid
@@ -25,6 +27,9 @@ log = logging.getLogger(__name__)
 
 GEODESICS_FILE = "geodesics.npz"
 GRAPH_FILE = "worker_graph.json"
+# Bump when the distances change, so that files already written are recomputed. 1 (files without `version`): the
+# FMM field value alone, up to about 1.5 cm below the straight line; 2: geodesic_at, never below it.
+GEODESICS_VERSION = 2
 
 
 def _positions(graph: dict) -> list[tuple[float, float]]:
@@ -47,7 +52,7 @@ def trajectory_geodesics(grid: NavGrid, positions: list[tuple[float, float]], st
     for a, fa in enumerate(frames):
         field = distance_field(grid, positions[fa])
         for b, fb in enumerate(frames):
-            dist[a, b] = 0.0 if a == b else sample_field(grid, field, positions[fb])
+            dist[a, b] = 0.0 if a == b else geodesic_at(grid, field, positions[fa], positions[fb])
     return frames, dist
 
 
@@ -67,9 +72,10 @@ def write_demo_geodesics(root: Path, stride: int = 3, *, force: bool = False, ho
         out = path.parent / GEODESICS_FILE
         if out.is_file() and not force:
             with np.load(out) as z:
-                if int(z["stride"]) == stride:
-                    counts["kept"] += 1
-                    continue
+                current = int(z["stride"]) == stride and "version" in z.files and int(z["version"]) == GEODESICS_VERSION
+            if current:
+                counts["kept"] += 1
+                continue
         graph = json.loads(path.read_text())
         env = str(graph.get("env_name", ""))
         if env not in grids:
@@ -79,7 +85,7 @@ def write_demo_geodesics(root: Path, stride: int = 3, *, force: bool = False, ho
                 raise ValueError(f"{path}: env_name {env!r} is not a house of this project's splits ({err})") from None
         frames, dist = trajectory_geodesics(grids[env], _positions(graph), stride)
         tmp = out.with_name(out.name + ".tmp.npz")
-        np.savez_compressed(tmp, frames=frames, dist_m=dist, stride=np.int64(stride))
+        np.savez_compressed(tmp, frames=frames, dist_m=dist, stride=np.int64(stride), version=np.int64(GEODESICS_VERSION))
         tmp.replace(out)
         counts["written"] += 1
         counts["frames"] += len(frames)
@@ -90,4 +96,4 @@ def write_demo_geodesics(root: Path, stride: int = 3, *, force: bool = False, ho
     return counts
 
 
-__all__ = ["GEODESICS_FILE", "trajectory_geodesics", "write_demo_geodesics"]
+__all__ = ["GEODESICS_FILE", "GEODESICS_VERSION", "trajectory_geodesics", "write_demo_geodesics"]

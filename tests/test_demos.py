@@ -353,6 +353,59 @@ def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest
     assert "only in the train houses" in capsys.readouterr().err
 
 
+def test_view_geodesics_are_never_below_the_straight_line() -> None:
+    from sim_worker.demo_geodesics import trajectory_geodesics
+    from sim_worker.geodesic import distance_field, geodesic_distance, sample_field
+
+    grid = NavGrid.from_house(empty_room())  # in the open FMM's value often falls below the straight line
+    rng = np.random.default_rng(0)
+    positions = [grid.sample_free(rng) for _ in range(8)]
+    frames, dist = trajectory_geodesics(grid, positions, 1)
+    assert list(frames) == list(range(8)) and dist.dtype == np.float32
+    below = 0
+    for a, pa in enumerate(positions):
+        field = distance_field(grid, pa)
+        for b, pb in enumerate(positions):
+            if a != b:
+                assert dist[a, b] >= np.float32(math.dist(pa, pb))
+                assert dist[a, b] == np.float32(geodesic_distance(grid, pa, pb))  # as the episodes' geodesics
+                below += sample_field(grid, field, pb) < math.dist(pa, pb)
+    assert below > 0  # so the bound made a difference here
+
+
+def test_view_geodesics_of_an_older_version_are_recomputed(tmp_path: Path) -> None:
+    from sim_worker.demo_geodesics import GEODESICS_FILE, GEODESICS_VERSION, write_demo_geodesics
+    from sim_worker.geodesic import distance_field, sample_field
+
+    house = empty_room()
+    grid = NavGrid.from_house(house)
+    rng = np.random.default_rng(1)
+    positions = [grid.sample_free(rng) for _ in range(6)]
+    traj = tmp_path / "Virtual" / "Sim" / "traj_empty_0"
+    traj.mkdir(parents=True)
+    graph = {"env_name": house.name, **{f"node{i}": {"pose": [x, y, 0.0]} for i, (x, y) in enumerate(positions)}}
+    (traj / GRAPH_FILE).write_text(json.dumps(graph))
+    out = traj / GEODESICS_FILE
+    by_name = {house.name: house}.__getitem__
+    euclid = np.array([[math.dist(a, b) for b in positions] for a in positions], np.float32)
+
+    assert write_demo_geodesics(tmp_path, 1, house=by_name)["written"] == 1
+    with np.load(out) as z:
+        assert int(z["version"]) == GEODESICS_VERSION and int(z["stride"]) == 1
+        fresh = z["dist_m"].copy()
+    assert (fresh >= euclid).all()
+    assert write_demo_geodesics(tmp_path, 1, house=by_name)["kept"] == 1
+    # a file of version 1 (no `version`: the FMM value alone, below the line in the open) is stale
+    old = np.array([[0.0 if a == b else sample_field(grid, distance_field(grid, pa), pb) for b, pb in enumerate(positions)]
+                    for a, pa in enumerate(positions)], np.float32)
+    assert (old < euclid).any()
+    for extra in ({}, {"version": np.int64(GEODESICS_VERSION - 1)}):
+        np.savez_compressed(out, frames=np.arange(6), dist_m=old, stride=np.int64(1), **extra)
+        assert write_demo_geodesics(tmp_path, 1, house=by_name)["written"] == 1
+        with np.load(out) as z:
+            assert int(z["version"]) == GEODESICS_VERSION and np.array_equal(z["dist_m"], fresh)
+
+
 def test_geodesics_between_kept_views(run_a: Path, houses: list, tmp_path: Path) -> None:
     from sim_worker.demo_geodesics import GEODESICS_FILE, write_demo_geodesics
     from sim_worker.geodesic import geodesic_distance
@@ -371,7 +424,7 @@ def test_geodesics_between_kept_views(run_a: Path, houses: list, tmp_path: Path)
         g = json.loads((t.path / "worker_graph.json").read_text())
         a, b = g["node0"]["pose"][:2], g["node8"]["pose"][:2]
         assert t.geodesic(0, 8) == pytest.approx(geodesic_distance(grid, tuple(a), tuple(b)), abs=1e-4)
-        assert t.geodesic(0, 8) >= math.dist(a, b) - 1e-3 and t.geodesic(4, 4) == 0.0
+        assert t.geodesic(0, 8) >= np.float32(math.dist(a, b)) and t.geodesic(4, 4) == 0.0  # never below the line
     with pytest.raises(ValueError, match="env_name"):
         write_demo_geodesics(root, 2, house={}.__getitem__)
     with pytest.raises(FileNotFoundError, match="worker_graph.json"):
