@@ -50,9 +50,8 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     from agent_worker.feudalnav.agent import _load_state
-    from agent_worker.goal_training import (GoalTrainConfig, auc_table, balanced_subset, group_features, judge,
-                                            load_goal_views, make_pairs, mirrored, orb_scores,
-                                            save_goal_matcher, train_goalnet)
+    from agent_worker.goal_training import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views, judge,
+                                            make_pairs, orb_scores, save_goal_matcher, train_goalnet)
     from agent_worker.nn.smog import Encoder
 
     if args.threads > 0:
@@ -67,19 +66,14 @@ def _run(args: argparse.Namespace) -> int:
     _load_state(enc, ck / "encoder.pt")
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
-    train_groups = load_goal_views(args.views, size)  # type: ignore[arg-type]
-    if not args.no_flip:
-        train_groups += [mirrored(g) for g in train_groups]
-    tr_feats, tr_off = group_features(enc, train_groups)
+    tr_feats, tr_off, train_groups = encode_goal_views(args.views, enc, size, mirror=not args.no_flip)  # type: ignore[arg-type]
     tr_pairs = make_pairs(train_groups, tr_off)
-    del train_groups
     cfg = GoalTrainConfig() if args.epochs is None else GoalTrainConfig(epochs=args.epochs)
     print(f"train: {len(tr_pairs)} pairs, {int(tr_pairs.stop.sum())} positives; features {time.perf_counter() - t0:.0f} s")
     t1 = time.perf_counter()
     net, losses = train_goalnet(tr_feats, tr_pairs, cfg, progress=True)
     train_s = time.perf_counter() - t1
-    val_groups = load_goal_views(args.val_views, size, keep_rgb=True)  # type: ignore[arg-type]
-    va_feats, va_off = group_features(enc, val_groups)
+    va_feats, va_off, val_groups = encode_goal_views(args.val_views, enc, size, keep_rgb=True)  # type: ignore[arg-type]
     va_pairs = make_pairs(val_groups, va_off)
     within4 = va_pairs.euclid <= 4.0
     pos = (va_pairs.stop > 0.5)

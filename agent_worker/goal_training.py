@@ -48,7 +48,7 @@ class ViewGroup:
     """Views of one house (or environment) and the labels of every (view, goal) pair in it."""
 
     name: str
-    rgbd: np.ndarray  # (N, 4, H, W) float32 network input
+    rgbd: np.ndarray | None  # (N, 4, H, W) float32 network input (None once encoded)
     rgb: np.ndarray | None  # (N, h, w, 3) uint8 original images, for the ORB comparison
     goal_index: np.ndarray  # (G,) view index of each goal
     labels: PairLabels  # (N, G) matrices
@@ -75,22 +75,15 @@ def mirrored(g: ViewGroup) -> ViewGroup:
                      PairLabels(lab.euclid, -lab.dyaw, -lab.bearing, lab.los))
 
 
-def load_goal_views(folder: Path, image_size: tuple[int, int], keep_rgb: bool = False) -> list[ViewGroup]:
-    """The ``<house>.npz`` files `feudalnav goal-views` wrote, as network inputs at ``image_size`` (W, H)."""
-    files = sorted(Path(folder).glob("*.npz"))
-    if not files:
-        raise FileNotFoundError(f"no goal views (*.npz) in {folder}: run `feudalnav goal-views --out {folder}`")
-    groups = []
-    for f in files:
-        with np.load(f) as z:
-            missing = {"rgb", "depth", "goal_index", "euclid", "dyaw", "bearing", "los"} - set(z.files)
-            if missing:
-                raise ValueError(f"{f}: not a goal-views file, it lacks {sorted(missing)}")
-            rgb, depth = z["rgb"], z["depth"].astype(np.float32)
-            rgbd = np.stack([rgbd_tensor_array(rgb[i], depth[i], image_size) for i in range(len(rgb))])
-            labels = PairLabels(z["euclid"], z["dyaw"], z["bearing"], z["los"])
-            groups.append(ViewGroup(f.stem, rgbd, rgb if keep_rgb else None, z["goal_index"].astype(np.int64), labels))
-    return groups
+def _load_one(f: Path, image_size: tuple[int, int], keep_rgb: bool) -> list[ViewGroup]:
+    with np.load(f) as z:
+        missing = {"rgb", "depth", "goal_index", "euclid", "dyaw", "bearing", "los"} - set(z.files)
+        if missing:
+            raise ValueError(f"{f}: not a goal-views file, it lacks {sorted(missing)}")
+        rgb, depth = z["rgb"], z["depth"].astype(np.float32)
+        rgbd = np.stack([rgbd_tensor_array(rgb[i], depth[i], image_size) for i in range(len(rgb))])
+        labels = PairLabels(z["euclid"], z["dyaw"], z["bearing"], z["los"])
+        return [ViewGroup(f.stem, rgbd, rgb if keep_rgb else None, z["goal_index"].astype(np.int64), labels)]
 
 
 def lavn_floor_pose(location: Sequence[float], orientation: float) -> tuple[float, float, float]:
@@ -121,6 +114,24 @@ def groups_from_frames(rgbd: np.ndarray, poses: np.ndarray, env: Sequence[str], 
                         labels.los[v, c] = g is not None and g <= 1.1 * labels.euclid[v, c] + 0.2
         groups.append(ViewGroup(name, rgbd[idx], None, goal_index, labels))
     return groups
+
+
+def encode_goal_views(folder: Path, encoder: Encoder, image_size: tuple[int, int], *, mirror: bool = False,
+                      keep_rgb: bool = False) -> tuple[ViewFeatures, list[int], list[ViewGroup]]:
+    """The `feudalnav goal-views` files of ``folder`` encoded one house at a time (and its mirror image), keeping only the features:
+    the network inputs of every view at once would not fit in memory at the full size."""
+    feats, offsets, groups, n = [], [], [], 0
+    for f in sorted(Path(folder).glob("*.npz")):
+        [g] = _load_one(f, image_size, keep_rgb)
+        for h in ([g, mirrored(g)] if mirror else [g]):
+            vf, _ = group_features(encoder, [h])
+            feats.append(vf)
+            offsets.append(n)
+            n += len(h.rgbd)  # type: ignore[arg-type]
+            groups.append(ViewGroup(h.name, None, h.rgb, h.goal_index, h.labels))
+    if not groups:
+        raise FileNotFoundError(f"no goal views (*.npz) in {folder}: run `feudalnav goal-views --out {folder}`")
+    return ViewFeatures.cat(feats), offsets, groups
 
 
 # ---- features -----------------------------------------------------------------------------------------------

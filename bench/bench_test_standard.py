@@ -1,0 +1,105 @@
+"""FeudalNav's final numbers: the test `standard` subset (600 episodes) through the service, as a user runs it.
+
+Starts `feudalnav up` (the embedded default shape for this machine), then `feudalnav submit --agent feudalnav
+--subset standard --wait --json`, then the same episodes with a uniform random walk that never stops (random,
+stop_probability=0: the reach baseline), and records both jobs' Table 1 with the diagnostics (reach, stop
+precision, false stops, goal AUC), the wall time of each job and the machine in bench/results/test_standard.json.
+
+Run: python bench/bench_test_standard.py [--subset standard] [--skip-random] [--data-dir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
+
+from services.service_cli import table_text, wait_healthy  # noqa: E402
+from services.settings import CommonSettings  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def feudalnav(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def submit(api: str, data_dir: Path, split: str, subset: str, agent: str, variant: list[str]) -> tuple[dict[str, Any], float]:
+    argv = feudalnav("submit", "--agent", agent, "--split", split, "--subset", subset, "--wait", "--json",
+                     "--api", api, "--data-dir", str(data_dir), *[a for v in variant for a in ("--variant", v)])
+    t0 = time.perf_counter()
+    out = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=ROOT)
+    return json.loads(out.stdout), time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--subset", default="standard")
+    ap.add_argument("--skip-random", action="store_true")
+    ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav variant flag")
+    ap.add_argument("--data-dir", type=Path, default=None)
+    ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
+    args = ap.parse_args()
+    data_dir = args.data_dir or CommonSettings().data_dir
+    subprocess.run(feudalnav("episodes", "--split", args.split, "--subset", args.subset, "--data-dir", str(data_dir)),
+                   check=True, cwd=ROOT, capture_output=True)
+    port, zport = free_port(), free_port()
+    api = f"http://127.0.0.1:{port}"
+    log = open(data_dir / "bench_test_standard_up.log", "wb")
+    up = subprocess.Popen(feudalnav("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport)),
+                          stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True)
+    jobs: dict[str, Any] = {}
+    try:
+        if not wait_healthy(api, 180.0, up):
+            raise SystemExit(f"feudalnav up did not answer at {api}; see {log.name}")
+        runs = [("feudalnav", "feudalnav", args.variant)]
+        if not args.skip_random:
+            runs.append(("random_walk", "random", ["stop_probability=0"]))
+        for name, agent, variant in runs:
+            before = cpu_times()
+            results, seconds = submit(api, data_dir, args.split, args.subset, agent, variant)
+            steal = steal_fraction(before, cpu_times())
+            print(table_text(results))
+            print(f"{name}: {results.get('episodes')} episodes in {seconds:.0f} s\n", flush=True)
+            jobs[name] = {"agent": agent, "variant": variant, "seconds": round(seconds, 1), "cpu_steal": steal,
+                          "results": results}
+    finally:
+        os.kill(up.pid, signal.SIGTERM)
+        try:
+            up.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(up.pid, signal.SIGKILL)
+    figures: dict[str, Any] = {}
+    if "random_walk" in jobs:
+        def reach(name: str, difficulty: str) -> list[float]:
+            return [c["reach"] for c in jobs[name]["results"]["table"] if c["difficulty"] == difficulty]
+        figures["reach_over_random_walk_hard"] = [f / r if r else None
+                                                  for f, r in zip(reach("feudalnav", "hard"), reach("random_walk", "hard"))]
+        print(f"reach on the hard cells, FeudalNav over the random walk (straight, curved): {figures['reach_over_random_walk_hard']}")
+    path = record(args.name, {"machine": machine_info(("torch", "pybullet", "eclipse-zenoh")), "split": args.split,
+                              "subset": args.subset, "service": "feudalnav up (embedded default shape)",
+                              "jobs": jobs, **figures})
+    print(f"recorded {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
