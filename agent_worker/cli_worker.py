@@ -16,11 +16,21 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--max-batch", type=int, help="requests handled together (default 0 = half the batchable episodes, rounded up)")
     p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="forget an idle episode after SECONDS")
     p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.add_argument("--torch-threads", type=int, default=0,
+                   help="torch CPU threads (default 0 = torch's own: every core). Beside other busy processes use "
+                        "fewer: OpenMP threads spin while they wait, and oversubscribed cores slow every step")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from agent_worker.worker import AgentWorkerSettings, main
+
+    if args.torch_threads < 0:
+        raise ValueError(f"--torch-threads must be >= 0, got {args.torch_threads}")
+    if args.torch_threads:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
 
     overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "max_batch", "idle_timeout_s") if getattr(args, k) is not None}
     if args.no_shm:

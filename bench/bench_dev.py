@@ -78,9 +78,29 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def markdown_table(path: Path) -> str:
+    """The recorded runs as the markdown table REPORT.md quotes."""
+    runs = json.loads(path.read_text())["runs"]
+    lines = ["| run | options | success % | SPL % | reach % | stops | stop precision % | false stops % | "
+             "left-right pairs % | forward % | collisions | goal AUC |", "| --- " * 12 + "|"]
+    for label, r in runs.items():
+        opts = ", ".join(f"{k}={v}" for k, v in r["options"].items() if k != "checkpoint") or "defaults"
+        if "checkpoint" in r["options"] and Path(r["options"]["checkpoint"]).name != "weights":
+            opts += f" ({Path(r['options']['checkpoint']).name})"
+        auc = r.get("goal_auc")
+        if r.get("note"):
+            opts += f"; {r['note']}"
+        lines.append(f"| {label} | {opts} | {r['success_pct']:.1f} | {r['spl_pct']:.1f} | {r['reach_pct']:.1f} | "
+                     f"{r['stops']} | {r['stop_precision_pct']:.1f} | {r['false_stop_pct']:.1f} | {r['dither_pct']:.1f} | "
+                     f"{r['forward_pct']:.1f} | {r['mean_collisions']:.0f} | "
+                     f"{'-' if auc is None or auc != auc else f'{auc:.2f}'} |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--label", required=True, help="name of this run in bench/results/dev.json")
+    ap.add_argument("--table", action="store_true", help="print bench/results/dev.json's runs as markdown and exit")
+    ap.add_argument("--label", help="name of this run in bench/results/dev.json")
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav option (JSON value)")
     ap.add_argument("--checkpoint", default=None, help="weights folder (default: the committed agent_worker/weights)")
     ap.add_argument("--split", default="val", choices=("val", "test"))
@@ -89,6 +109,11 @@ def main() -> int:
     ap.add_argument("--processes", type=int, default=max(1, len(os.sched_getaffinity(0))))
     ap.add_argument("--data-dir", type=Path, default=None)
     args = ap.parse_args()
+    if args.table:
+        print(markdown_table(RESULTS_DIR / "dev.json"))
+        return 0
+    if not args.label:
+        ap.error("--label is required to run")
     if args.processes < 1:
         ap.error("--processes must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -100,6 +125,12 @@ def main() -> int:
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=args.subset)
     episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)[: args.max_episodes]
+    from dataclasses import asdict
+
+    from agent_worker.feudalnav.agent import make_agent
+
+    resolved = make_agent(**options)
+    effective = {**asdict(resolved.options), "alpha_m": resolved.alpha_m, "alpha_k": resolved.alpha_k}
     results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes)
     goals = {e.key: (e.goal.x, e.goal.y) for e in episodes}
     figures = diagnostics(results, goals)
@@ -119,6 +150,7 @@ def main() -> int:
     body["runs"][args.label] = {
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "split": args.split, "subset": args.subset,
         "episodes": len(results), "seconds": round(seconds, 1), "processes": args.processes, "options": options,
+        "effective_options": effective,
         "machine": machine_info(("torch", "pybullet")), **figures, "table": [c.__dict__ for c in table],
     }
     path.parent.mkdir(parents=True, exist_ok=True)

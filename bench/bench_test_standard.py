@@ -57,6 +57,7 @@ def main() -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav variant flag")
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
+    ap.add_argument("--agent-workers", type=int, default=None, help="passed to feudalnav up (default: up's own)")
     args = ap.parse_args()
     data_dir = args.data_dir or CommonSettings().data_dir
     subprocess.run(feudalnav("episodes", "--split", args.split, "--subset", args.subset, "--data-dir", str(data_dir)),
@@ -64,7 +65,8 @@ def main() -> int:
     port, zport = free_port(), free_port()
     api = f"http://127.0.0.1:{port}"
     log = open(data_dir / "bench_test_standard_up.log", "wb")
-    up = subprocess.Popen(feudalnav("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport)),
+    shape = [] if args.agent_workers is None else ["--agent-workers", str(args.agent_workers)]
+    up = subprocess.Popen(feudalnav("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport), *shape),
                           stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True)
     jobs: dict[str, Any] = {}
     try:
@@ -95,7 +97,7 @@ def main() -> int:
                                                   for f, r in zip(reach("feudalnav", "hard"), reach("random_walk", "hard"))]
         print(f"reach on the hard cells, FeudalNav over the random walk (straight, curved): {figures['reach_over_random_walk_hard']}")
     path = record(args.name, {"machine": machine_info(("torch", "pybullet", "eclipse-zenoh")), "split": args.split,
-                              "subset": args.subset, "service": "feudalnav up (embedded default shape)",
+                              "subset": args.subset, "service": "feudalnav up " + (" ".join(shape) or "(embedded default shape)"),
                               "jobs": jobs, **figures})
     print(f"recorded {path}")
     return 0

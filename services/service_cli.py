@@ -64,6 +64,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--zenoh-port", type=int, default=7447, help="port of the embedded Zenoh router (default 7447)")
     up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes (default 1)")
     up.add_argument("--agent-workers", type=int, default=1, help="agent worker processes (default 1)")
+    up.add_argument("--agent-torch-threads", type=int, default=None,
+                    help="torch threads per agent worker (default: the cores left per process once every agent worker "
+                         "and sim runner has one, at least 1; on 2 cores with the default shape, 1)")
     up.add_argument("--sim-processes", type=sim_processes, default="auto",
                     help="runner processes per sim worker, or 'auto': one per usable core (default auto)")
     up.add_argument("--concurrency", "-k", type=int, default=UP_CONCURRENCY,
@@ -151,6 +154,21 @@ def _parent_death_signal() -> Callable[[], None] | None:
     return lambda: prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
 
 
+def agent_torch_threads(args: argparse.Namespace) -> int:
+    """Torch threads per agent worker: given, or the usable cores shared out over every process `up` starts that
+    computes (agent workers and sim runners), at least 1. Oversubscribed OpenMP threads spin while they wait: with
+    torch's default (every core) in two agent workers beside two sim runners on 2 cores, both agent workers sat at
+    full CPU while the sim runners idled, and a FeudalNav job finished 2 episodes in 3 minutes."""
+    given = getattr(args, "agent_torch_threads", None)
+    if given is not None:
+        if given < 1:
+            raise ValueError(f"--agent-torch-threads must be >= 1, got {given}")
+        return int(given)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    runners = cores if args.sim_processes == "auto" else int(args.sim_processes)
+    return max(1, cores // (args.agent_workers + runners * args.sim_workers))
+
+
 def cli_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", *args]
 
@@ -161,8 +179,10 @@ def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], li
     camera = [*(["--width", str(args.width)] if args.width else []), *(["--height", str(args.height)] if args.height else [])]
     pace = ["--human-step-ms", str(args.human_step_ms)] if getattr(args, "human_step_ms", None) is not None else []
     api = cli_argv("api", "--data-dir", str(data_dir), "--host", args.host, "--port", str(args.port), "--listen", endpoint, *camera, *pace)
+    threads = str(agent_torch_threads(args))
     workers = [
-        (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}"))
+        (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}",
+                                       "--torch-threads", threads))
         for i in range(args.agent_workers)
     ] + [
         (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), "--processes", str(args.sim_processes), *camera))

@@ -55,6 +55,25 @@ def test_up_defaults_follow_the_machine_and_flags_override(tmp_path: Path) -> No
             build_parser().parse_args(["up", "--sim-processes", bad])
 
 
+def test_up_shares_the_cores_out_as_torch_threads(tmp_path: Path) -> None:
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+
+    def agent_threads(*flags: str) -> list[int]:
+        _, workers = up_commands(build_parser().parse_args(["up", *flags]), tmp_path)
+        return [int(argv[argv.index("--torch-threads") + 1]) for name, argv in workers if name.startswith("agent-worker")]
+
+    # every agent worker and sim runner gets a core before any agent worker gets a second thread
+    assert agent_threads() == [max(1, cores // (1 + cores))]
+    assert agent_threads("--sim-processes", "1", "--agent-workers", "2") == [max(1, cores // 3)] * 2
+    assert agent_threads("--agent-torch-threads", "4") == [4]
+    with pytest.raises(ValueError, match="agent-torch-threads"):
+        agent_threads("--agent-torch-threads", "0")
+    worker = build_parser().parse_args(["agent-worker", "--torch-threads", "2"])
+    assert worker.torch_threads == 2
+
+
 def test_submit_body_and_table() -> None:
     args = build_parser().parse_args(["submit", "--agent", "oracle", "--subset", "smoke", "--curvature", "curved", "--difficulty", "easy",
                                       "--max-episodes", "5", "--variant", "mpm=true", "--variant", "waynet=rgbd", "--wait"])
