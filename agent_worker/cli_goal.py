@@ -90,6 +90,7 @@ def _run(args: argparse.Namespace) -> int:
         "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
         "epochs": cfg.epochs, "mirrored": not args.no_flip, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
+        "bins_alpha": alpha_m,
         "alpha_m_rule": "lowest threshold with precision >= 0.8 on val pairs within 4 m" if args.alpha_m is None
         else "given", "views": str(args.views), "val_views": str(args.val_views),
     }
@@ -121,7 +122,8 @@ def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
         "", f"- `near` head (goal point in sight within 3 m): ROC AUC {r['near_auc_val']:.3f}; goal column error "
         f"(in-view pairs within 5 m) median {r['x_median_px_val']:.1f} px of 120.",
         f"- Thresholds stored with the weights: alpha_m = {alpha_m} ({r['alpha_m_rule']}), alpha_k = {alpha_k}.", "",
-        "| distance (same heading) | pairs | mean P(stop) | fraction >= alpha_m |", "| --- | --- | --- | --- |",
+        f"| distance (same heading) | pairs | mean P(stop) | fraction >= {r.get('bins_alpha', alpha_m)} |",
+        "| --- | --- | --- | --- |",
     ]
     lines += [f"| {b} m | {n} | {m:.3f} | {f:.3f} |" for b, n, m, f in r["stop_by_distance_val"]]
     lines.append(REPORT_END)
