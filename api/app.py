@@ -390,8 +390,10 @@ def create_app(
         if scheduler.job_status(job_id).hf_mode == "none":
             return _error(409, "hf_mode", f"job {job_id} was submitted with hf_mode 'none' and takes no interventions")
         got = live_view(scheduler.current_lease(job_id=job_id, episode_key=body.episode_key).lease_id)
-        if got is not None:  # the partner sees the graph: a node it does not hold is a mistake to name at once
-            nodes = sorted(int(n[0]) for n in got[1].landmarks)
+        nodes = sorted(int(n[0]) for n in got[1].landmarks) if got is not None else []
+        # the partner sees the graph: a node it does not hold is a mistake to name at once. An empty graph (the agent
+        # has none, or none yet) cannot judge a node: the intervention goes to the agent, which refuses it or not
+        if nodes:
             if body.node_id not in nodes:
                 return _error(422, "node_id", f"node {body.node_id} is not in the agent's landmark graph (it holds {nodes})")
         note = scheduler.add_intervention(job_id, body.episode_key, body.node_id, body.kind, body.source)

@@ -2,9 +2,16 @@
 
 One step: the observation is embedded (SMoG encoder, 128-d) and placed in 2-D by the isomap imitator; the visit
 is added to the memory proxy map; WayNet reads RGB-D (or RGB, or 3 frames) plus the MPM crop and proposes a
-waypoint. The current view is matched to the goal image: with confidence >= alpha_k the mean of the matched
-keypoints replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or
-matched area fraction >= psi) the agent stops. Otherwise the worker turns the waypoint (+ depth) into an action.
+waypoint (its x mode kept to the previous waypoint's side, ``waypoint_hysteresis``). The current view is matched
+to the goal image:
+- ``matcher="learned"`` (default): the goal head (agent_worker.nn.goalnet) over the encoder's features of both
+  views gives P(stop), P(near) and the goal's image column; P(near) >= alpha_k puts the waypoint on that column,
+  P(stop) >= alpha_m stops (thresholds stored with the head, chosen on val);
+- ``matcher="orb"`` (the paper's shape): with keypoint confidence >= alpha_k the mean of the matched keypoints
+  replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or matched
+  area fraction >= psi) the agent stops.
+The stop comes once the rule has held ``stop_steps`` steps in a row. Otherwise the worker turns the waypoint
+(+ depth) into an action.
 
 Per-episode state (MPM, frame history, goal features) lives in the agent instance; networks are shared by all
 agents built from the same checkpoint and variant, and ``act_batch`` runs them once for many episodes.
