@@ -49,6 +49,19 @@ def submit(api: str, data_dir: Path, split: str, subset: str, agent: str, varian
     return json.loads(out.stdout), time.perf_counter() - t0
 
 
+def job_results(api: str, job_id: int) -> tuple[dict[str, Any], float]:
+    """An earlier job's results and its wall time from its own timestamps (started to finished)."""
+    import datetime as dt
+
+    import httpx
+
+    job = httpx.get(f"{api}/jobs/{job_id}", timeout=30).json()
+    if job["state"] != "done":
+        raise SystemExit(f"job {job_id} is {job['state']}, not done")
+    t = [dt.datetime.fromisoformat(job[k].replace("Z", "+00:00")) for k in ("started_at", "finished_at")]
+    return httpx.get(f"{api}/jobs/{job_id}/results", timeout=30).json(), (t[1] - t[0]).total_seconds()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", default="test")
@@ -58,6 +71,8 @@ def main() -> int:
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
     ap.add_argument("--agent-workers", type=int, default=None, help="passed to feudalnav up (default: up's own)")
+    ap.add_argument("--feudalnav-job", type=int, default=None,
+                    help="take FeudalNav's results from this finished job of the same data dir instead of submitting")
     args = ap.parse_args()
     data_dir = args.data_dir or CommonSettings().data_dir
     subprocess.run(feudalnav("episodes", "--split", args.split, "--subset", args.subset, "--data-dir", str(data_dir)),
@@ -77,7 +92,11 @@ def main() -> int:
             runs.append(("random_walk", "random", ["stop_probability=0"]))
         for name, agent, variant in runs:
             before = cpu_times()
-            results, seconds = submit(api, data_dir, args.split, args.subset, agent, variant)
+            if name == "feudalnav" and args.feudalnav_job is not None:
+                results, seconds = job_results(api, args.feudalnav_job)
+                before = None
+            else:
+                results, seconds = submit(api, data_dir, args.split, args.subset, agent, variant)
             steal = steal_fraction(before, cpu_times())
             print(table_text(results))
             print(f"{name}: {results.get('episodes')} episodes in {seconds:.0f} s\n", flush=True)

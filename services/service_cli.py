@@ -330,7 +330,8 @@ def run_submit(args: argparse.Namespace) -> int:
             print(f"feudalnav submit: the api refused the job ({r.status_code}): {detail}", file=sys.stderr)
             return 2
         job = r.json()
-        print(f"job {job['id']}: {job['total']} episodes, state {job['state']}", flush=True)
+        status = sys.stderr if args.json else sys.stdout  # with --json, stdout holds the results alone
+        print(f"job {job['id']}: {job['total']} episodes, state {job['state']}", file=status, flush=True)
         if not args.wait:
             return 0
         deadline = time.monotonic() + args.timeout if args.timeout > 0 else math.inf
@@ -347,7 +348,7 @@ def run_submit(args: argparse.Namespace) -> int:
                 continue
             line = f"job {job['id']}: {job['state']}, {100 * job['progress']:.0f}% {job['counts']}"
             if line != last:
-                print(line, flush=True)
+                print(line, file=status, flush=True)
                 last = line
         results = client.get(f"/jobs/{job['id']}/results").json()
         print(json.dumps(results, indent=2) if args.json else table_text(results))
