@@ -28,7 +28,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None, help="waypoint-override threshold (default 0.5)")
-    p.add_argument("--no-flip", action="store_true", help="do not add the mirrored pairs to the training set")
+    p.add_argument("--mirror", action="store_true",
+                   help="add every house mirrored (left-right) to the training pairs (off by default: see REPORT.md)")
     p.add_argument("--orb-pairs", type=int, default=300, help="val pairs per class for the ORB comparison (slow)")
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=_run)
@@ -66,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
     _load_state(enc, ck / "encoder.pt")
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
-    tr_feats, tr_off, train_groups = encode_goal_views(args.views, enc, size, mirror=not args.no_flip)  # type: ignore[arg-type]
+    tr_feats, tr_off, train_groups = encode_goal_views(args.views, enc, size, mirror=args.mirror)  # type: ignore[arg-type]
     tr_pairs = make_pairs(train_groups, tr_off)
     cfg = GoalTrainConfig() if args.epochs is None else GoalTrainConfig(epochs=args.epochs)
     print(f"train: {len(tr_pairs)} pairs, {int(tr_pairs.stop.sum())} positives; features {time.perf_counter() - t0:.0f} s")
@@ -88,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
     report = {
         "pairs_train": len(tr_pairs), "positives_train": int(tr_pairs.stop.sum()), "pairs_val": len(va_pairs),
         "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
-        "epochs": cfg.epochs, "mirrored": not args.no_flip, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
+        "epochs": cfg.epochs, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
         "bins_alpha": alpha_m,
         "alpha_m_rule": "lowest threshold with precision >= 0.8 on val pairs within 4 m" if args.alpha_m is None

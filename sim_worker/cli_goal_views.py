@@ -24,7 +24,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--out", type=Path, required=True, help="output folder (created; resumed if it exists)")
     p.add_argument("--split", choices=("train", "val"), default="train",
                    help="train: the matcher's training data; val: its held-out check (test houses are refused)")
-    p.add_argument("--goals-per-house", type=int, default=None, help="default 24")
+    p.add_argument("--goals-per-house", type=int, default=None, help="default 16")
+    p.add_argument("--walls", type=int, default=None, help="views per goal facing a nearby obstacle (default 0)")
     p.add_argument("--houses", type=int, default=None, help="only the first N houses of the split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--processes", type=int, default=2)
@@ -55,6 +56,10 @@ def run_goal_views_cli(args: argparse.Namespace) -> int:
         if args.goals_per_house < 1:
             raise ValueError(f"--goals-per-house must be >= 1, got {args.goals_per_house}")
         cfg = replace(cfg, goals_per_house=args.goals_per_house)
+    if args.walls is not None:
+        if args.walls < 0:
+            raise ValueError(f"--walls must be >= 0, got {args.walls}")
+        cfg = replace(cfg, walls=args.walls)
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     splits.build_split(args.split, settings.houses_dir)
     houses = list(splits.load_split(args.split, settings.houses_dir))[: args.houses]

@@ -7,7 +7,7 @@ anywhere. So this module renders, per house, goals made as the NRNS protocol mak
 from a random start) and views around each goal at the evaluation camera (120x90 by default): views within 1 m
 facing the goal's way (positives), within 1 m facing elsewhere, 1-2 m away facing the same way (the hard
 negatives: the same scene from a little too far), 2-4 m away facing the goal (steering), anywhere in the house, and
-close to walls and furniture facing them (where an agent that bumps into things spends many steps, and where a
+optionally close to walls and furniture facing them (where an agent that bumps into things spends many steps, and where a
 matcher trained on open views alone fires on look-alike blank surfaces).
 Every view is labelled against every goal of its house (distance, heading difference, bearing of the goal point
 in the view, line of sight, geodesic), so each render serves many pairs.
@@ -33,18 +33,20 @@ from sim_worker.motion import wrap_angle
 from sim_worker.navgrid import NavGrid
 from sim_worker.render import DEFAULT_RESOLUTION, HouseRenderer
 
-GOAL_VIEWS_VERSION = 3  # 2: geodesics bounded below by the straight line (geodesic_at); 3: wall-facing views
+GOAL_VIEWS_VERSION = 3  # 2: geodesics bounded below by the straight line (geodesic_at); 3: wall-facing views (option)
 
 
 @dataclass(frozen=True)
 class GoalViewsConfig:
-    goals_per_house: int = 24
+    goals_per_house: int = 16
     positives: int = 4  # within 1 m, heading within 30 deg of the goal's
     turned: int = 2  # within 1 m, heading 30-180 deg off
     behind: int = 3  # 1-2 m away, heading within 30 deg (hard negatives)
     approach: int = 3  # 2-4 m away, facing the goal point within 50 deg
-    anywhere: int = 3  # uniform in the house, any heading
-    walls: int = 3  # facing the nearest obstacle from under 1.5 m: what an agent that bumps around sees
+    anywhere: int = 2  # uniform in the house, any heading
+    # facing the nearest obstacle from under 1.5 m, what an agent that bumps around sees; 0 by default: a matcher
+    # trained with 3 per goal (and 24 goals, mirrored) scored better on held-out pairs but worse in closed loop
+    walls: int = 0
     width: int = DEFAULT_RESOLUTION[0]
     height: int = DEFAULT_RESOLUTION[1]
     seed: int = 0

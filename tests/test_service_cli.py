@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -113,6 +114,11 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
                               "--data-dir", str(data), "--wait", "--timeout", "120"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
         assert sub.returncode == 0, sub.stdout + sub.stderr + (tmp_path / "up.log").read_text()
         assert "Succ" in sub.stdout and "Straight" in sub.stdout and "episodes:" in sub.stdout
+        as_json = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "oracle", "--split", SPLIT,
+                                  "--api", f"http://127.0.0.1:{port}", "--data-dir", str(data), "--wait", "--json",
+                                  "--timeout", "120"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
+        assert as_json.returncode == 0, as_json.stderr
+        assert json.loads(as_json.stdout)["state"] == "done" and "job " in as_json.stderr  # progress on stderr only
         bad = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "random", "--split", SPLIT, "--api", f"http://127.0.0.1:{port}",
                               "--token", "wrong"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
         assert bad.returncode == 2 and "wrong bearer token" in bad.stderr
