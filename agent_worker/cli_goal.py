@@ -47,7 +47,6 @@ def choose_alpha_m(p_stop: Any, positive: Any, precision: float = 0.8) -> float:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
     from agent_worker.feudalnav.agent import _load_state
@@ -99,7 +98,6 @@ def _run(args: argparse.Namespace) -> int:
     write_report_section(ck, report, alpha_m, alpha_k)
     print(json.dumps({"auc_val": j["auc"], "auc_orb_subset": sub_auc, "alpha_m": alpha_m, "alpha_k": alpha_k,
                       "near_auc": j["near_auc"], "x_median_px": j["x_median_px"]}, default=float))
-    del np
     return 0
 
 

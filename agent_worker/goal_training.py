@@ -12,7 +12,7 @@ import json
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from agent_worker.lavn import rgbd_tensor_array
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
+from services import metrics
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +76,7 @@ def mirrored(g: ViewGroup) -> ViewGroup:
                      PairLabels(lab.euclid, -lab.dyaw, -lab.bearing, lab.los))
 
 
-def _load_one(f: Path, image_size: tuple[int, int], keep_rgb: bool) -> list[ViewGroup]:
+def _load_one(f: Path, image_size: tuple[int, int], keep_rgb: bool) -> ViewGroup:
     with np.load(f) as z:
         missing = {"rgb", "depth", "goal_index", "euclid", "dyaw", "bearing", "los"} - set(z.files)
         if missing:
@@ -83,7 +84,7 @@ def _load_one(f: Path, image_size: tuple[int, int], keep_rgb: bool) -> list[View
         rgb, depth = z["rgb"], z["depth"].astype(np.float32)
         rgbd = np.stack([rgbd_tensor_array(rgb[i], depth[i], image_size) for i in range(len(rgb))])
         labels = PairLabels(z["euclid"], z["dyaw"], z["bearing"], z["los"])
-        return [ViewGroup(f.stem, rgbd, rgb if keep_rgb else None, z["goal_index"].astype(np.int64), labels)]
+        return ViewGroup(f.stem, rgbd, rgb if keep_rgb else None, z["goal_index"].astype(np.int64), labels)
 
 
 def lavn_floor_pose(location: Sequence[float], orientation: float) -> tuple[float, float, float]:
@@ -122,7 +123,7 @@ def encode_goal_views(folder: Path, encoder: Encoder, image_size: tuple[int, int
     the network inputs of every view at once would not fit in memory at the full size."""
     feats, offsets, groups, n = [], [], [], 0
     for f in sorted(Path(folder).glob("*.npz")):
-        [g] = _load_one(f, image_size, keep_rgb)
+        g = _load_one(f, image_size, keep_rgb)
         for h in ([g, mirrored(g)] if mirror else [g]):
             vf, _ = group_features(encoder, [h])
             feats.append(vf)
@@ -265,20 +266,9 @@ def predict(net: GoalNet, feats: ViewFeatures, pairs: PairSet, batch: int = 4096
 
 # ---- judging ------------------------------------------------------------------------------------------------
 def roc_auc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
-    """Mann-Whitney ROC AUC (ties count one half); NaN when a class is empty."""
-    if len(scores_pos) == 0 or len(scores_neg) == 0:
-        return float("nan")
-    allv = np.concatenate([scores_pos, scores_neg])
-    order = np.argsort(allv, kind="mergesort")
-    ranks = np.empty(len(allv))
-    sorted_v = allv[order]
-    # average ranks of ties
-    uniq, start, counts = np.unique(sorted_v, return_index=True, return_counts=True)
-    avg = start + (counts - 1) / 2.0 + 1.0
-    ranks[order] = np.repeat(avg, counts)
-    r_pos = ranks[: len(scores_pos)].sum()
-    n_p, n_n = len(scores_pos), len(scores_neg)
-    return float((r_pos - n_p * (n_p + 1) / 2.0) / (n_p * n_n))
+    """services.metrics.roc_auc of positives against negatives (ties count one half; NaN when a class is empty)."""
+    return metrics.roc_auc(np.concatenate([scores_pos, scores_neg]),
+                           np.r_[np.ones(len(scores_pos), bool), np.zeros(len(scores_neg), bool)])
 
 
 def pair_classes(pairs: PairSet) -> dict[str, np.ndarray]:
@@ -329,24 +319,6 @@ def balanced_subset(pairs: PairSet, per_class: int, seed: int = 0) -> np.ndarray
     return np.unique(np.concatenate(idx))
 
 
-@dataclass
-class GoalMatcherReport:
-    pairs_train: int
-    pairs_val: int
-    groups_train: int
-    groups_val: int
-    losses: list[float]
-    auc: dict[str, dict[str, float]]  # scorer -> {far, hard}
-    auc_orb_subset: dict[str, dict[str, float]]  # on the balanced subset ORB was run on
-    subset_pairs: int
-    near_auc: float
-    x_median_px: float  # on in-view pairs within 5 m, at the 120 px evaluation width
-    stop_rate_by_distance: list[tuple[str, int, float, float]]  # bin, pairs, mean P(stop), fraction >= alpha_m
-    alpha_m: float
-    alpha_k: float
-    sources: dict[str, str] = field(default_factory=dict)
-
-
 def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> dict[str, Any]:
     pred = predict(net, feats, pairs)
     cos = (feats.emb[torch.from_numpy(pairs.cur)] * feats.emb[torch.from_numpy(pairs.goal)]).sum(1).numpy()
@@ -387,7 +359,3 @@ def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
     net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     net.eval()
     return net, alpha
-
-
-def report_dict(r: GoalMatcherReport) -> dict[str, Any]:
-    return asdict(r)
