@@ -180,17 +180,21 @@ def validate_goal_trace(trace: Any) -> dict[str, list[Any]] | None:
 
 def trace_points(rows: Iterable[Mapping[str, object]]) -> tuple[np.ndarray, np.ndarray]:
     """(confidences, within labels) of every step with a confidence, pooled over the rows' goal traces."""
-    scores: list[float] = []
-    labels: list[bool] = []
+    scores: list[np.ndarray] = []
+    labels: list[np.ndarray] = []
     for row in rows:
         trace = row.get("goal_trace")
         if not isinstance(trace, Mapping):
             continue
-        for c, w in zip(trace["confidence"], trace["within"]):  # type: ignore[call-overload]
-            if c is not None:
-                scores.append(float(c))
-                labels.append(bool(w))
-    return np.asarray(scores, dtype=np.float64), np.asarray(labels, dtype=bool)
+        conf, within = trace["confidence"], trace["within"]  # type: ignore[index]
+        n = min(len(conf), len(within))
+        c = np.array(conf[:n], dtype=np.float64)  # None (no confidence at that step) reads as NaN
+        keep = ~np.isnan(c)
+        scores.append(c[keep])
+        labels.append(np.asarray(within[:n], dtype=bool)[keep])
+    if not scores:
+        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=bool)
+    return np.concatenate(scores), np.concatenate(labels)
 
 
 def pooled_goal_auc(rows: Iterable[Mapping[str, object]]) -> tuple[float, int]:
@@ -209,16 +213,19 @@ def _opt(value: object) -> float | None:
 
 def episode_diagnostics(row: Mapping[str, object], success_distance: float = SUCCESS_DISTANCE_M) -> dict[str, float | int | None]:
     """The EPISODE_DIAGNOSTIC_COLUMNS of one result row (None where undefined: a CSV blank)."""
+    auc, steps = pooled_goal_auc([row])
+    return {**_stop_figures(row, success_distance), "goal_auc": None if math.isnan(auc) else auc, "goal_steps": steps}
+
+
+def _stop_figures(row: Mapping[str, object], success_distance: float) -> dict[str, float | None]:
+    """An episode's reach, closest approach, stop precision and false stop (None where undefined)."""
     stopped, final = row.get("stopped"), _opt(row.get("euclidean_to_goal"))
     known = isinstance(stopped, (bool, np.bool_)) and final is not None
-    auc, steps = pooled_goal_auc([row])
     return {
         "reach": _opt(row.get("reach")),
         "min_euclidean_to_goal": _opt(row.get("min_euclidean_to_goal")),
         "stop_precision": float(final <= success_distance) if known and stopped else None,  # type: ignore[operator]
         "false_stop_rate": float(bool(stopped) and final > success_distance) if known else None,  # type: ignore[operator]
-        "goal_auc": None if math.isnan(auc) else auc,
-        "goal_steps": steps,
     }
 
 
@@ -254,7 +261,7 @@ def _known_mean(values: Iterable[float | None]) -> float:
 
 def _diagnostics(members: Sequence[Mapping[str, object]], success_distance: float) -> dict[str, float | int]:
     """A cell's diagnostics from its episode rows; rows without a figure (old results) are left out of it."""
-    per = [episode_diagnostics(m, success_distance) for m in members]
+    per = [_stop_figures(m, success_distance) for m in members]  # the pooled AUC below, not each episode's
     stops = [p["stop_precision"] for p in per if p["stop_precision"] is not None]
     auc, steps = pooled_goal_auc(members)
     return {

@@ -18,9 +18,10 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from services.floorplan import blocks_motion, object_footprint, wall_outline
+
 FORMAT_NAME = "feudalnav-house"
 FORMAT_VERSION = 1
-AGENT_HEIGHT_M = 1.5  # anything whose bottom is below this height blocks the agent's body
 
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -135,20 +136,11 @@ class HouseObject(_Strict):
 
     @property
     def blocks_motion(self) -> bool:
-        return self.position[2] < AGENT_HEIGHT_M and self.position[2] + self.size[2] > 0.02
+        return blocks_motion(self.position, self.size)
 
     def footprint(self) -> np.ndarray:
         """Floor-plane outline as an (N, 2) polygon (boxes: 4 corners; cylinders: 16-gon)."""
-        cx, cy = self.position[0], self.position[1]
-        if self.kind == "cylinder":
-            r = self.size[0] / 2
-            a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-            return np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1)
-        hx, hy = self.size[0] / 2, self.size[1] / 2
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-        rot = np.array([[c, -s], [s, c]])
-        return local @ rot.T + np.array([cx, cy])
+        return object_footprint(self.kind, self.position, self.size, self.yaw)
 
 
 class House(_Strict):
@@ -201,10 +193,7 @@ class House(_Strict):
     def wall_polygon(self, index: int) -> np.ndarray:
         """The floor-plane outline (4, 2) of wall `index` including its thickness."""
         w = self.walls[index]
-        p0, p1 = np.asarray(w.start, float), np.asarray(w.end, float)
-        d = (p1 - p0) / np.linalg.norm(p1 - p0)
-        n = np.array([-d[1], d[0]]) * w.thickness / 2
-        return np.array([p0 - n, p1 - n, p1 + n, p0 + n])
+        return wall_outline(w.start, w.end, w.thickness)
 
     def blocking_polygons(self) -> list[np.ndarray]:
         """Every floor-plane outline that the agent's body cannot enter (walls and blocking objects)."""

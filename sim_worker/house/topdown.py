@@ -15,10 +15,11 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from sim_worker.house.schema import House
+from services.floorplan import MAP_MARGIN_M, door_segment, map_floor_colour, on_map
 from services.nav_types import Pose
+from sim_worker.house.schema import House
 
-MARGIN_M = 0.5
+MARGIN_M = MAP_MARGIN_M
 _WALL = (40, 40, 45)
 _OBJECT = (120, 110, 100)
 _DECOR = (170, 160, 150)  # floor-level objects that do not block (rugs)
@@ -64,10 +65,7 @@ def world_to_pixel(house: House, x: float, y: float, px_per_m: float = 40.0) -> 
 
 
 def _floor_colour(house: House, material: str) -> tuple[int, int, int]:
-    m = house.materials[material]
-    # lighten toward white so that overlays stay readable on dark floors
-    rgb = np.array(m.color) * 0.55 + 0.45
-    return tuple(int(round(c * 255)) for c in rgb)  # type: ignore[return-value]
+    return map_floor_colour(house.materials[material].color)
 
 
 def _poly(img: np.ndarray, frame: MapFrame, pts: np.ndarray, colour: tuple[int, int, int]) -> None:
@@ -130,16 +128,12 @@ def draw_map(
         img[hatch] = (img[hatch] * 0.6).astype(np.uint8)
     # blocking objects, plus floor-level non-blocking ones (rugs); lamps and shelves overhead are left out
     for o in sorted(house.objects, key=lambda o: o.blocks_motion):
-        if o.blocks_motion or o.position[2] < 0.05:
+        if on_map(o.position, o.size):
             _poly(img, frame, o.footprint(), _OBJECT if o.blocks_motion else _DECOR)
     for i in range(len(house.walls)):
         _poly(img, frame, house.wall_polygon(i), _WALL)
     for d in house.doors:
-        c, s = math.cos(d.yaw), math.sin(d.yaw)
-        half = d.width / 2
-        a = (d.position[0] - c * half, d.position[1] - s * half)
-        b = (d.position[0] + c * half, d.position[1] + s * half)
-        _polyline(img, frame, [a, b], _DOOR, max(2, int(0.08 * px_per_m)))
+        _polyline(img, frame, door_segment(d.position, d.width, d.yaw), _DOOR, max(2, int(0.08 * px_per_m)))
     if path is not None:
         _polyline(img, frame, path, _PATH, 2)
     if trajectory is not None:
