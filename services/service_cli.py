@@ -26,6 +26,7 @@ from typing import Any
 from services.agents import AGENTS
 from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
+from services.progress import ProgressBar, overall_success
 from services.settings import CommonSettings
 
 log = logging.getLogger(__name__)
@@ -335,21 +336,30 @@ def run_submit(args: argparse.Namespace) -> int:
         if not args.wait:
             return 0
         deadline = time.monotonic() + args.timeout if args.timeout > 0 else math.inf
-        last = ""
+        bar = ProgressBar(status)
+        success: float | None = None
+        seen_finished, fetched_at = 0, -math.inf
+        bar.update(job, success)
         while job["state"] not in TERMINAL:
             if time.monotonic() > deadline:
+                bar.close()
                 print(f"feudalnav submit: job {job['id']} still {job['state']} after {args.timeout:g} s", file=sys.stderr)
                 return 3
             time.sleep(1.0)
             try:
                 job = client.get(f"/jobs/{job['id']}").json()
+                finished = sum(job["counts"].get(k, 0) for k in TERMINAL)
+                # success so far: the results table, re-read when more episodes finished, at most every 10 s
+                if job["state"] not in TERMINAL and finished != seen_finished and time.monotonic() - fetched_at >= 10.0:
+                    success = overall_success(client.get(f"/jobs/{job['id']}/results").json())
+                    seen_finished, fetched_at = finished, time.monotonic()
             except httpx.HTTPError as err:  # the api restarting: keep following
                 log.warning("api not answering (%s); retrying", err)
                 continue
-            line = f"job {job['id']}: {job['state']}, {100 * job['progress']:.0f}% {job['counts']}"
-            if line != last:
-                print(line, file=status, flush=True)
-                last = line
+            if job["state"] not in TERMINAL:
+                bar.update(job, success)
         results = client.get(f"/jobs/{job['id']}/results").json()
+        bar.update(job, overall_success(results))
+        bar.close()
         print(json.dumps(results, indent=2) if args.json else table_text(results))
         return 0 if job["state"] == "done" else 1
