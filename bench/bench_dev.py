@@ -62,6 +62,9 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         "forward_pct": 100 * sum(forward) / n,
         "mean_collisions": sum(coll) / n,
         "mean_steps": sum(r["metrics"]["num_steps"] for r in results) / n,
+        # agent_worker.feudalnav.unstuck: escapes started and forward moves that did not move the camera
+        "mean_escapes": sum(r.get("agent_info", {}).get("escapes", 0) for r in results) / n,
+        "mean_blocked_moves": sum(r.get("agent_info", {}).get("blocked_moves", 0) for r in results) / n,
     }
 
 

@@ -33,6 +33,7 @@ import torch
 
 from agent_worker.det import det_action
 from agent_worker.feudalnav.landmarks import LandmarkGraph
+from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.goal_training import load_goal_matcher
 from agent_worker.isomap import Imitator
 from agent_worker.lavn import rgbd_tensor_array
@@ -72,6 +73,9 @@ class AgentOptions:
     waypoint_hysteresis: float = 1.0
     # stop once the stop rule has held on this many consecutive steps (1 = the paper: at the first)
     stop_steps: int = 1
+    # after this many steps without a forward move that changed the view, turn to the freer side and move on
+    # (agent_worker.feudalnav.unstuck, a deviation from the paper); 0 = never
+    unstuck_steps: int = 12
     threads: int = 0  # torch threads; 0 = leave torch's default
 
     def __post_init__(self) -> None:
@@ -83,6 +87,8 @@ class AgentOptions:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
+        if self.unstuck_steps < 0:
+            raise ValueError(f"unstuck_steps must be >= 0 (0 = off), got {self.unstuck_steps}")
         if self.waypoint_hysteresis < 0:
             raise ValueError(f"waypoint_hysteresis must be >= 0, got {self.waypoint_hysteresis}")
         for name in ("alpha_k", "alpha_m", "psi"):
@@ -197,6 +203,7 @@ class FeudalNavAgent:
         self._stride = max(1, int(self.models.manifest.get("frame_stride", 1)))
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
+        self.unstuck = Unstuck(window=self.options.unstuck_steps)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -208,6 +215,7 @@ class FeudalNavAgent:
         self._history.clear()
         self.last = None
         self._stop_run = 0
+        self.unstuck.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             with torch.no_grad():
@@ -218,6 +226,10 @@ class FeudalNavAgent:
 
     def act(self, observation: Observation) -> Action:
         return act_batch([self], [observation])[0]
+
+    def episode_info(self) -> dict[str, Any]:
+        """Per-episode diagnostics stored with the result: escapes started, forward moves that were blocked."""
+        return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -252,6 +264,7 @@ class FeudalNavAgent:
             raise RuntimeError("FeudalNavAgent.act called before reset(goal, seed=...)")
         arr = rgbd_tensor_array(obs.rgb, obs.depth, self.models.image_size)
         self._history.appendleft(arr)
+        self.unstuck.observe(obs.depth)
         return arr
 
     def _waynet_input(self) -> np.ndarray:
@@ -356,6 +369,8 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             a._stop_run = a._stop_run + 1 if decision.stop else 0
             if a._stop_run >= a.options.stop_steps:
                 actions[i] = Action.STOP
+            if actions[i] is None:
+                actions[i] = a.unstuck.override(obs.depth)
             if actions[i] is None and a.options.worker == "det":
                 actions[i] = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
             if actions[i] is None:
@@ -373,6 +388,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
     out = [a if a is not None else Action.STOP for a in actions]
     for a, act in zip(agents, out):
         a.landmarks.advance(act)  # dead reckoning from the agent's own actions
+        a.unstuck.record(act)
     return out
 
 

@@ -1,0 +1,112 @@
+"""Getting unstuck: a deviation from the paper (agent README), measured on val dev.
+
+Closed-loop probes on the val dev subset found 20 of the 24 episodes that ran out of steps motionless for their
+last 300 steps: either pressing forward into an obstacle the camera does not show (below its field of view, or a
+corner the body catches; the view is clear, the move is blocked) or turning left and right in place around a
+waypoint that flips sides. The agent can tell both apart from its own frames: a forward move that leaves the
+depth image unchanged did not move. After ``window`` steps without a single forward move that changed the
+view, the agent turns toward the side with more free depth (at least ``min_turns`` steps, until the view ahead is
+clear or ``max_turns``) and then moves forward ``forward_steps`` times; a move that is blocked again sends it
+back to turning the same way. The hierarchy decides every other step, and the stop rule always has priority.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.nav_types import Action
+
+# mean |depth change| (m) below which a forward move did not move the camera (a blocked move renders the same view)
+BLOCKED_CHANGE_M = 0.005
+CLEAR_AHEAD_M = 1.0  # mean depth of the Det rule's window (agent_worker.det) that counts as a clear way ahead
+
+
+def ahead_depth(depth: np.ndarray) -> float:
+    """Mean depth of the window the Det rule looks at: rows [0.3H:], columns [0.3W:0.6W]."""
+    h, w = depth.shape[:2]
+    window = depth[int(0.3 * h) :, int(0.3 * w) : max(int(0.6 * w), int(0.3 * w) + 1)]
+    return float(window.mean()) if window.size else 0.0
+
+
+def freer_side(depth: np.ndarray) -> Action:
+    """The turn toward the image third with the larger mean depth (left on a tie)."""
+    w = depth.shape[1]
+    left, right = float(depth[:, : w // 3].mean()), float(depth[:, w - w // 3 :].mean())
+    return Action.TURN_LEFT if left >= right else Action.TURN_RIGHT
+
+
+@dataclass
+class Unstuck:
+    window: int = 12  # steps without an effective forward move that start an escape; 0 = never
+    min_turns: int = 4  # 60 deg
+    max_turns: int = 12  # 180 deg
+    forward_steps: int = 4
+    escapes: int = field(default=0, init=False)  # per episode, for diagnostics
+    bumps: int = field(default=0, init=False)  # forward moves that did not move the camera
+
+    def __post_init__(self) -> None:
+        if self.window < 0 or self.min_turns < 1 or self.max_turns < self.min_turns or self.forward_steps < 1:
+            raise ValueError(f"bad Unstuck settings: window={self.window} min_turns={self.min_turns} "
+                             f"max_turns={self.max_turns} forward_steps={self.forward_steps}")
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: np.ndarray | None = None
+        self._last: Action | None = None
+        self._moved: deque[bool] = deque(maxlen=max(self.window, 1))
+        self._phase: str | None = None  # None | "turn" | "forward"
+        self._turn = Action.TURN_LEFT
+        self._count = 0
+        self._bumped = False
+        self.escapes = self.bumps = 0
+
+    def observe(self, depth: np.ndarray) -> None:
+        """The new frame's depth, before the step decides: did the last forward move change the view?"""
+        moved = False
+        if self._last == Action.MOVE_FORWARD and self._prev is not None and self._prev.shape == depth.shape:
+            moved = float(np.abs(depth - self._prev).mean()) > BLOCKED_CHANGE_M
+            self._bumped = not moved
+            self.bumps += int(self._bumped)
+        else:
+            self._bumped = False
+        self._prev = np.array(depth, dtype=np.float32, copy=True)
+        self._moved.append(moved)
+
+    def override(self, depth: np.ndarray) -> Action | None:
+        """The escape's action for this step, or None to let the hierarchy decide."""
+        if self.window == 0:
+            return None
+        if self._phase == "forward":
+            if self._bumped or ahead_depth(depth) <= CLEAR_AHEAD_M / 2.5:
+                self._phase, self._count = "turn", 0  # blocked again: keep turning the same way
+            elif self._count < self.forward_steps:
+                self._count += 1
+                return Action.MOVE_FORWARD
+            else:
+                self._phase = None
+                self._moved.clear()
+                return None
+        if self._phase == "turn":
+            if self._count >= self.max_turns or (self._count >= self.min_turns and ahead_depth(depth) >= CLEAR_AHEAD_M):
+                self._phase, self._count = "forward", 1
+                return Action.MOVE_FORWARD
+            self._count += 1
+            return self._turn
+        if len(self._moved) == self.window and not any(self._moved):
+            self._phase, self._count, self._turn = "turn", 1, freer_side(depth)
+            self.escapes += 1
+            return self._turn
+        return None
+
+    def record(self, action: Action) -> None:
+        """The action the agent finally took this step."""
+        self._last = action
+        if action == Action.STOP:
+            self._phase = None
+
+    @property
+    def active(self) -> bool:
+        return self._phase is not None

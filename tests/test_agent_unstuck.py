@@ -1,0 +1,102 @@
+"""The escape from blocked moves and turning in place (agent_worker.feudalnav.unstuck) on hand-made depth frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent_worker.feudalnav.unstuck import Unstuck, ahead_depth, freer_side
+from services.nav_types import Action
+
+
+def frame(ahead: float = 3.0, left: float = 3.0, right: float = 3.0) -> np.ndarray:
+    d = np.full((9, 12), ahead, np.float32)
+    d[:, :4], d[:, 8:] = left, right
+    return d
+
+
+def step(u: Unstuck, depth: np.ndarray, hierarchy: Action) -> Action:
+    u.observe(depth)
+    action = u.override(depth) or hierarchy
+    u.record(action)
+    return action
+
+
+def test_blocked_forward_moves_start_an_escape_toward_the_freer_side() -> None:
+    u = Unstuck(window=4, min_turns=2, max_turns=6, forward_steps=2)
+    wall = frame(ahead=3.0, left=0.5, right=4.0)  # the view looks clear, the move is blocked: it never changes
+    taken = [step(u, wall, Action.MOVE_FORWARD) for _ in range(5)]
+    assert taken[:3] == [Action.MOVE_FORWARD] * 3  # the hierarchy decides until the window is full
+    assert taken[3:] == [Action.TURN_RIGHT] * 2  # the right third is freer; at least min_turns turns
+    assert u.escapes == 1 and u.bumps == 3
+
+
+def test_escape_turns_until_clear_then_moves_forward_then_hands_back() -> None:
+    u = Unstuck(window=3, min_turns=2, max_turns=6, forward_steps=2)
+    spin = [frame(ahead=2.0 + 0.1 * k, left=1.0, right=0.5) for k in range(20)]  # turning changes nothing ahead
+    out = [step(u, spin[k], Action.TURN_LEFT if k % 2 else Action.TURN_RIGHT) for k in range(2)]
+    assert out == [Action.TURN_RIGHT, Action.TURN_LEFT]  # dithering in place; the third step fills the window
+    esc = [step(u, spin[2 + k], Action.TURN_RIGHT) for k in range(5)]
+    # 2 turns to the freer (left) side, then forward 2 (each changes the view), then the hierarchy again
+    assert esc[:2] == [Action.TURN_LEFT, Action.TURN_LEFT]
+    assert esc[2:4] == [Action.MOVE_FORWARD, Action.MOVE_FORWARD]
+    assert esc[4] == Action.TURN_RIGHT and not u.active
+    assert u.escapes == 1
+
+
+def test_a_move_blocked_during_the_escape_turns_again_the_same_way() -> None:
+    u = Unstuck(window=2, min_turns=1, max_turns=4, forward_steps=3)
+    same = frame(ahead=3.0, left=4.0, right=1.0)
+    acts = [step(u, same, Action.MOVE_FORWARD) for _ in range(4)]
+    # a blocked forward fills the window of 2: turn left once (min_turns 1), forward (blocked: same view), turn again
+    assert acts == [Action.MOVE_FORWARD, Action.TURN_LEFT, Action.MOVE_FORWARD, Action.TURN_LEFT]
+    assert u.bumps == 2 and u.escapes == 1
+
+
+def test_moving_agents_are_left_alone_and_zero_window_is_off() -> None:
+    u = Unstuck(window=3)
+    for k in range(30):
+        u.observe(frame(ahead=2.0 + 0.05 * (k % 7)))
+        assert u.override(frame()) is None
+        u.record(Action.MOVE_FORWARD)
+    off = Unstuck(window=0)
+    for _ in range(30):
+        assert step(off, frame(), Action.TURN_LEFT) == Action.TURN_LEFT
+    assert off.escapes == 0
+
+
+def test_stop_ends_an_escape_and_reset_forgets_it() -> None:
+    u = Unstuck(window=2, min_turns=3, max_turns=6)
+    for _ in range(3):
+        step(u, frame(left=5.0), Action.MOVE_FORWARD)
+    assert u.active
+    u.record(Action.STOP)
+    assert not u.active
+    u.reset()
+    assert (u.escapes, u.bumps) == (0, 0)
+
+
+def test_bad_settings_are_named() -> None:
+    with pytest.raises(ValueError, match="max_turns"):
+        Unstuck(min_turns=5, max_turns=2)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.sampled_from([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT]), min_size=1, max_size=60),
+       st.integers(0, 10_000))
+def test_escape_actions_are_moves_and_escapes_are_bounded(hier: list[Action], seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    u = Unstuck(window=4)
+    for h in hier:
+        a = step(u, rng.uniform(0.1, 5.0, (6, 9)).astype(np.float32) if rng.random() < 0.5 else frame(), h)
+        assert a in (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
+    assert u.escapes <= len(hier) // 4 + 1
+
+
+def test_window_helpers() -> None:
+    assert ahead_depth(frame(ahead=2.0, left=9.0, right=9.0)) == pytest.approx(
+        float(frame(ahead=2.0, left=9.0, right=9.0)[2:, 3:7].mean()))
+    assert freer_side(frame(left=1.0, right=2.0)) == Action.TURN_RIGHT
+    assert freer_side(frame(left=2.0, right=2.0)) == Action.TURN_LEFT
