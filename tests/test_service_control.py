@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import re
 import time
-from pathlib import Path
 
 import pytest
 
@@ -13,17 +12,29 @@ from tests.test_service_support import Service, make_data
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture
-def service(tmp_path: Path):
-    data = tmp_path / "data"
+# a human partner needs time to look (200 ms per step by default); the intervention below needs only a running
+# episode, so human-feedback episodes are paced at a few ms per step
+HUMAN_STEP_MS = "10"
+
+
+@pytest.fixture(scope="module")
+def shared_service(tmp_path_factory: pytest.TempPathFactory):
+    """One api and agent worker for the module's tests (they kill nothing); each test starts its own sim worker."""
+    data = tmp_path_factory.mktemp("svc-control")
     make_data(data, houses=2, per_cell=2)
-    svc = Service(data_dir=data, log_dir=tmp_path)
+    svc = Service(data_dir=data, log_dir=tmp_path_factory.mktemp("svc-control-logs"))
     try:
-        svc.start_api()
+        svc.start_api(60.0, "--human-step-ms", HUMAN_STEP_MS)
         svc.start_agent()
         yield svc
     finally:
         svc.stop()
+
+
+@pytest.fixture
+def service(shared_service: Service):
+    with shared_service.workers_of_one_test() as svc:
+        yield svc
 
 
 def wait_log(proc, pattern: str, timeout: float, svc: Service) -> list[str]:
@@ -37,7 +48,7 @@ def wait_log(proc, pattern: str, timeout: float, svc: Service) -> list[str]:
 
 
 def test_cancel_stops_running_episodes_and_keeps_stored_results(service: Service) -> None:
-    sim = service.start_sim("sim-0", 2, "--always-render")
+    sim = service.start_sim("sim-cancel", 2, "--always-render")
     job = service.submit(agent="random", seed=2)
     wait_log(sim, r"lease [0-9a-f]{32} episode", 60, service)
     with service.client() as c:
@@ -56,8 +67,8 @@ def test_cancel_stops_running_episodes_and_keeps_stored_results(service: Service
 
 
 def test_intervention_reaches_the_agent_worker(service: Service) -> None:
-    sim = service.start_sim("sim-0", 1, "--always-render")
-    job = service.submit(agent="random", seed=2, hf_mode="human")
+    sim = service.start_sim("sim-hf", 1, "--always-render")
+    job = service.submit(agent="random", seed=2, hf_mode="human", max_episodes=8)  # as many as the tries below
     # the random agent takes no interventions: the agent worker says so, for this episode. Retried on a newer
     # lease when the episode ended before the intervention arrived.
     for _ in range(8):

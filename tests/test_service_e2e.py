@@ -16,14 +16,23 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
     return d, make_data(d, houses=2, per_cell=1)
 
 
-@pytest.fixture
-def service(data, tmp_path: Path):
+@pytest.fixture(scope="module")
+def shared_service(data, tmp_path_factory: pytest.TempPathFactory):
+    """One api and agent worker for every case (fresh job each); each case starts the sim worker it needs."""
     data_dir, _ = data
-    svc = Service(data_dir=data_dir, log_dir=tmp_path)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path_factory.mktemp("svc-e2e-logs"))
     try:
+        svc.start_api()
+        svc.start_agent()
         yield svc
     finally:
         svc.stop()
+
+
+@pytest.fixture
+def service(shared_service: Service):
+    with shared_service.workers_of_one_test() as svc:
+        yield svc
 
 
 def _same(a: float, b: float) -> bool:
@@ -34,9 +43,7 @@ def _same(a: float, b: float) -> bool:
 def test_service_results_equal_in_process(agent: str, images: bool, data, service: Service) -> None:
     """images: the sim worker renders and sends every observation over the bus although random ignores them."""
     data_dir, episodes = data
-    service.start_api()
-    service.start_agent()
-    service.start_sim("sim-0", 2, *(["--always-render"] if images else []))
+    service.start_sim(f"sim-{agent}{'-images' if images else ''}", 2, *(["--always-render"] if images else []))
     job = service.submit(agent=agent, seed=3)
     assert job["total"] == len(episodes)
     done = service.wait_job(job["id"], timeout=180)

@@ -26,7 +26,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("svc-faults")
-    episodes = make_data(d, houses=2, per_cell=2)
+    # one house, 8 episodes: enough for a kill to land mid-job with episodes done, running and still queued
+    episodes = make_data(d, houses=1, per_cell=2)
     return d, episodes, in_process_results(d, episodes, "random", seed=1)
 
 

@@ -28,73 +28,73 @@ def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_feudalnav_with_simulated_human_through_the_service(weights: Path, tmp_path: Path) -> None:
-    data_dir = tmp_path / "data"
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory):
+    """One service for both tests (they kill nothing; a fresh job each). The pace applies to hf_mode human only."""
+    data_dir = tmp_path_factory.mktemp("fn-data")
     episodes = make_data(data_dir, houses=1, per_cell=1)
-    svc = Service(data_dir=data_dir, log_dir=tmp_path)
-    try:
-        svc.start_api(60.0, "--max-steps", str(MAX_STEPS))
-        svc.start_agent()
-        svc.start_sim("sim-0", 1)
-        job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2)
-        done = svc.wait_job(job["id"], timeout=240)
-        assert done["state"] == "done", svc.logs()
-        rows = svc.episodes(job["id"])
-        keys = sorted(r["episode_key"] for r in rows)
-        reference = in_process_results(data_dir, [e for e in episodes if e.key in keys], "feudalnav", seed=2,
-                                       options={"checkpoint": str(weights)}, hf_mode="simulated", max_steps=MAX_STEPS)
-        assert keys == sorted(reference) and len(keys) == 2
-        for row in rows:
-            detail = svc.episode_detail(row["id"])
-            ref = reference[row["episode_key"]]
-            assert detail["trajectory"] == ref["trajectory"], row["episode_key"]
-            # the agent worker's goal confidence reaches the sim side's episode loop as in process, step for step
-            assert detail["goal_trace"] == ref["goal_trace"], row["episode_key"]
-            assert ref["goal_trace"] is not None and len(ref["goal_trace"]["confidence"]) == ref["metrics"]["num_steps"]
-            assert [(i["node_id"], i["kind"], i["source"]) for i in detail["interventions"]] == [
-                (i["node_id"], i["kind"], "simulated") for i in ref["agent_info"]["interventions"]], row["episode_key"]
-        # the tiny agent does not get far in 40 steps: the partner steps in, so the comparison above is not empty
-        assert any(ref["agent_info"]["interventions"] for ref in reference.values())
-        # Table 1, reach / stop figures and the goal AUC pooled over the steps equal the in-process figures
-        results = assert_table_equals(svc, job["id"], reference)
-        assert results["goal_steps"] == sum(ref["metrics"]["num_steps"] for ref in reference.values())
-    finally:
-        svc.stop()
-
-
-def test_human_partner_sees_the_episode_and_steps_in(weights: Path, tmp_path: Path) -> None:
-    """hf_mode human: the sim worker publishes the live view, paced; the partner reads it over REST, names a node
-    of the graph it shows, and the intervention reaches the agent and is stored with the episode."""
-    import time
-
-    data_dir = tmp_path / "data"
-    make_data(data_dir, houses=1, per_cell=1)
-    svc = Service(data_dir=data_dir, log_dir=tmp_path)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path_factory.mktemp("fn-logs"))
     try:
         svc.start_api(60.0, "--max-steps", str(MAX_STEPS), "--human-step-ms", "60")
         svc.start_agent()
         svc.start_sim("sim-0", 1)
-        job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1)
-        episode = svc.episodes(job["id"])[0]
-        live: dict = {}
-        with svc.client() as c:
-            deadline = time.monotonic() + 120
-            while not live.get("landmarks"):
-                assert time.monotonic() < deadline, f"no live view with landmarks: {live}\n{svc.logs()}"
-                r = c.get(f"/episodes/{episode['id']}/live")
-                live = r.json() if r.status_code == 200 else {}
-                time.sleep(0.1)
-            assert live["episode_key"] == episode["episode_key"] and live["step_index"] < MAX_STEPS
-            assert "live-graph" in c.get(f"/dashboard/episodes/{episode['id']}").text
-            node = live["landmarks"][0]["node_id"]
-            bad = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": 999, "kind": "away"})
-            assert bad.status_code == 422 and "node_id" in bad.json()["message"]
-            sent = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": node, "kind": "toward"})
-            assert sent.status_code == 201, sent.text
-        done = svc.wait_job(job["id"], timeout=120)
-        assert done["state"] == "done", svc.logs()
-        detail = svc.episode_detail(episode["id"])
-        assert [(i["node_id"], i["kind"], i["source"], i["delivered"]) for i in detail["interventions"]] == [(node, "toward", "human", True)]
-        assert "refused" not in svc.procs["sim-0"].log()  # the agent took it
+        yield svc, episodes
     finally:
         svc.stop()
+
+
+def test_feudalnav_with_simulated_human_through_the_service(weights: Path, service: tuple[Service, list]) -> None:
+    svc, episodes = service
+    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2)
+    done = svc.wait_job(job["id"], timeout=240)
+    assert done["state"] == "done", svc.logs()
+    rows = svc.episodes(job["id"])
+    keys = sorted(r["episode_key"] for r in rows)
+    reference = in_process_results(svc.data_dir, [e for e in episodes if e.key in keys], "feudalnav", seed=2,
+                                   options={"checkpoint": str(weights)}, hf_mode="simulated", max_steps=MAX_STEPS)
+    assert keys == sorted(reference) and len(keys) == 2
+    for row in rows:
+        detail = svc.episode_detail(row["id"])
+        ref = reference[row["episode_key"]]
+        assert detail["trajectory"] == ref["trajectory"], row["episode_key"]
+        # the agent worker's goal confidence reaches the sim side's episode loop as in process, step for step
+        assert detail["goal_trace"] == ref["goal_trace"], row["episode_key"]
+        assert ref["goal_trace"] is not None and len(ref["goal_trace"]["confidence"]) == ref["metrics"]["num_steps"]
+        assert [(i["node_id"], i["kind"], i["source"]) for i in detail["interventions"]] == [
+            (i["node_id"], i["kind"], "simulated") for i in ref["agent_info"]["interventions"]], row["episode_key"]
+    # the tiny agent does not get far in 40 steps: the partner steps in, so the comparison above is not empty
+    assert any(ref["agent_info"]["interventions"] for ref in reference.values())
+    # Table 1, reach / stop figures and the goal AUC pooled over the steps equal the in-process figures
+    results = assert_table_equals(svc, job["id"], reference)
+    assert results["goal_steps"] == sum(ref["metrics"]["num_steps"] for ref in reference.values())
+
+
+def test_human_partner_sees_the_episode_and_steps_in(weights: Path, service: tuple[Service, list]) -> None:
+    """hf_mode human: the sim worker publishes the live view, paced; the partner reads it over REST, names a node
+    of the graph it shows, and the intervention reaches the agent and is stored with the episode."""
+    import time
+
+    svc, _ = service
+    sim_log_start = len(svc.procs["sim-0"].log())  # the shared sim worker's log before this test's job
+    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1)
+    episode = svc.episodes(job["id"])[0]
+    live: dict = {}
+    with svc.client() as c:
+        deadline = time.monotonic() + 120
+        while not live.get("landmarks"):
+            assert time.monotonic() < deadline, f"no live view with landmarks: {live}\n{svc.logs()}"
+            r = c.get(f"/episodes/{episode['id']}/live")
+            live = r.json() if r.status_code == 200 else {}
+            time.sleep(0.1)
+        assert live["episode_key"] == episode["episode_key"] and live["step_index"] < MAX_STEPS
+        assert "live-graph" in c.get(f"/dashboard/episodes/{episode['id']}").text
+        node = live["landmarks"][0]["node_id"]
+        bad = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": 999, "kind": "away"})
+        assert bad.status_code == 422 and "node_id" in bad.json()["message"]
+        sent = c.post(f"/jobs/{job['id']}/interventions", json={"episode_key": episode["episode_key"], "node_id": node, "kind": "toward"})
+        assert sent.status_code == 201, sent.text
+    done = svc.wait_job(job["id"], timeout=120)
+    assert done["state"] == "done", svc.logs()
+    detail = svc.episode_detail(episode["id"])
+    assert [(i["node_id"], i["kind"], i["source"], i["delivered"]) for i in detail["interventions"]] == [(node, "toward", "human", True)]
+    assert "refused" not in svc.procs["sim-0"].log(since=sim_log_start)  # the agent took it

@@ -7,12 +7,14 @@ The api runs under uvicorn (`feudalnav api`) with its embedded Zenoh router; sim
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,8 +71,9 @@ class Proc:
             self.proc.kill()
             self.proc.wait(timeout=10)
 
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+    def log(self, since: int = 0) -> str:
+        """The process's log; `since`: from that offset (a shared service's log since a test began)."""
+        return self.log_path.read_text(errors="replace")[since:] if self.log_path.exists() else ""
 
 
 @dataclass
@@ -126,6 +129,20 @@ class Service:
     def stop(self) -> None:
         for name in [n for n in self.procs if n != "api"] + (["api"] if "api" in self.procs else []):
             self.procs[name].stop()
+
+    @contextlib.contextmanager
+    def workers_of_one_test(self) -> Iterator["Service"]:
+        """A started service shared by several tests: the processes a test starts are stopped when it ends.
+
+        The api and the workers started before stay up for the next test, which submits a fresh job. Give
+        each test's workers their own names, so that no worker id (its liveliness token, its log) is reused.
+        """
+        before = set(self.procs)
+        try:
+            yield self
+        finally:
+            for name in [n for n in self.procs if n not in before]:
+                self.procs.pop(name).stop()
 
     def logs(self) -> str:
         return "\n".join(f"===== {n} =====\n{p.log()[-6000:]}" for n, p in self.procs.items())
