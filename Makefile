@@ -3,7 +3,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean browser screenshots
 
 setup: $(VENV)/.installed
 
@@ -16,9 +16,19 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(BIN)/feudalnav demo
 
-test: setup
+test: setup browser
 	$(BIN)/lint-imports
 	$(BIN)/pytest -q
+
+# the browser tests drive Debian's chromium (Playwright's own browser download is not used); installed when absent
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+		{ apt-get install -y chromium || { apt-get update && apt-get install -y chromium; }; } || \
+		echo "chromium could not be installed: the browser tests will skip"
+
+# the dashboard screenshots of the README, made by the browser tests
+screenshots: setup browser
+	FEUDALNAV_SCREENSHOTS=docs/screenshots $(BIN)/pytest -q tests/test_dashboard_browser.py
 
 bench: setup
 	$(BIN)/python bench/run_all.py

@@ -15,7 +15,7 @@ from services.metrics import CURVATURES, DIFFICULTIES, CellSummary
 from services.nav_types import SUCCESS_DISTANCE_M
 
 WIDTH, HEIGHT = 480, 270
-LEFT, RIGHT, TOP, BOTTOM = 48, 12, 30, 46
+LEFT, RIGHT, TOP, BOTTOM = 48, 12, 42, 46  # the title and a row of legend above the plotting area
 SERIES = ("s0", "s1", "s2")  # CSS classes of the series colours (dashboard.css)
 
 

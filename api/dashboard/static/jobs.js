@@ -84,6 +84,19 @@
     clearErrors();
     msg.textContent = `cancel refused (${r.status}): ${j.message || j.detail || ''}`; msg.className = 'bad';
   }));
+  // compare: the job ticked first is the reference (without JavaScript the form sends them newest first)
+  const ticked = [];
+  document.querySelectorAll('#jobs input[name=jobs]').forEach(box => box.addEventListener('change', () => {
+    const i = ticked.indexOf(box.value);
+    if (i >= 0) ticked.splice(i, 1);
+    if (box.checked) ticked.push(box.value);
+  }));
+  const compare = document.getElementById('compare-form');
+  compare.addEventListener('submit', (ev) => {
+    if (!ticked.length) return;
+    ev.preventDefault();
+    location.href = '/dashboard/compare?jobs=' + ticked.join(',');
+  });
   const refresh = Number(document.currentScript.dataset.refreshS || 0);
   if (refresh > 0) setInterval(() => { if (!editing && !document.querySelector('#jobs input:checked')) location.reload(); }, refresh * 1000);
 })();

@@ -1,0 +1,244 @@
+"""The dashboard in a real browser: Playwright driving the system's Chromium against a real service on loopback.
+
+The api runs as `feudalnav api` with a sim worker (`feudalnav sim-worker`) on a tiny generated split; the oracle
+runs inside the sim worker, so no agent worker is needed for the results pages. The human-feedback test adds an
+agent worker with tiny trained FeudalNav weights.
+
+Playwright's own browser download does not work here: the tests launch Debian's `chromium` (`apt-get install -y
+chromium`, which `make test` runs when it is missing), or the executable named by FEUDALNAV_CHROMIUM. They skip,
+saying so, only when no Chromium can be found. With FEUDALNAV_SCREENSHOTS=DIR they also save the README's
+screenshots into DIR (`make screenshots` writes docs/screenshots/).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.test_service_support import SPLIT, TOKEN, Service, make_data
+
+pytestmark = pytest.mark.slow
+
+playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[dev]')")
+
+SCREENSHOTS = os.environ.get("FEUDALNAV_SCREENSHOTS")
+
+
+def find_chromium() -> str | None:
+    """The Chromium to drive: FEUDALNAV_CHROMIUM, else the first of the usual system names on PATH."""
+    named = os.environ.get("FEUDALNAV_CHROMIUM")
+    if named:
+        return named if Path(named).is_file() else None
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@pytest.fixture(scope="module")
+def chromium() -> Iterator[Any]:
+    executable = find_chromium()
+    if executable is None:
+        pytest.skip("no Chromium found: install Debian's chromium (apt-get install -y chromium) or set FEUDALNAV_CHROMIUM "
+                    "to a Chromium executable (Playwright's own browser download is not used)")
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox", "--disable-dev-shm-usage"])
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    data_dir = tmp_path_factory.mktemp("dash-data")
+    make_data(data_dir, houses=2, per_cell=2)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path_factory.mktemp("dash-logs"))
+    try:
+        svc.start_api(60.0)
+        svc.start_sim("sim-0", 2)
+        yield svc
+    finally:
+        svc.stop()
+
+
+@pytest.fixture
+def page(chromium: Any) -> Iterator[Any]:
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    pg = context.new_page()
+    pg.set_default_timeout(30_000)
+    try:
+        yield pg
+    finally:
+        context.close()
+
+
+def screenshot(page: Any, name: str) -> None:
+    if SCREENSHOTS:
+        Path(SCREENSHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(SCREENSHOTS) / f"{name}.png"), full_page=True)
+
+
+def results(service: Service, job_id: int) -> dict[str, Any]:
+    with service.client() as c:
+        return c.get(f"/jobs/{job_id}/results").json()
+
+
+def episode_weighted(table: list[dict[str, Any]], key: str) -> float:
+    cells = [c for c in table if c["difficulty"] != "average"]
+    return sum(c[key] * c["episodes"] for c in cells) / sum(c["episodes"] for c in cells)
+
+
+def submit_through_form(page: Any, service: Service, **fields: str) -> int:
+    """Fill the jobs page's form (agent, split, subset, variant, ...) and submit it; returns the new job's id."""
+    page.goto(f"{service.url}/dashboard")
+    form = page.locator("#submit-form")
+    form.locator("input[name=token]").fill(TOKEN)
+    form.locator("select[name=agent]").select_option(fields.pop("agent", "oracle"))
+    form.locator("input[name=split]").fill(fields.pop("split", SPLIT))
+    form.locator("input[name=subset]").fill(fields.pop("subset", ""))
+    for name, value in fields.items():
+        form.locator(f"[name={name}]").fill(value)
+    form.locator("#submit").click()
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('submitted')")
+    job_id = int(re.search(r"job (\d+) submitted", page.locator("#submit-msg").inner_text()).group(1))  # type: ignore[union-attr]
+    return job_id
+
+
+def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: Any, service: Service) -> None:
+    # a bad value first: the api's field error shows beside the field, and nothing is submitted
+    page.goto(f"{service.url}/dashboard")
+    form = page.locator("#submit-form")
+    form.locator("input[name=token]").fill(TOKEN)
+    form.locator("input[name=split]").fill(SPLIT)
+    form.locator("input[name=subset]").fill("")
+    form.locator("input[name=max_episodes]").fill("0")
+    form.locator("#submit").click()
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('refused')")
+    error = form.locator("[data-field=max_episodes] .err").inner_text()
+    assert "greater than or equal to 1" in error, error
+    assert "422" in page.locator("#submit-msg").inner_text()
+    form.locator("input[name=token]").fill("wrong-token")
+    form.locator("input[name=max_episodes]").fill("")
+    form.locator("#submit").click()
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('403')")
+    assert "wrong bearer token" in form.locator("[data-field=token] .err").inner_text()
+    with service.client() as c:
+        assert c.get("/jobs").json() == []
+
+    # an oracle that stops up to 1.1 m short of the goal: some episodes end just outside the 1 m success radius
+    job_id = submit_through_form(page, service, variant="goal_radius=1.1")
+    done = service.wait_job(job_id, timeout=180)
+    assert done["state"] == "done", service.logs()
+    page.goto(f"{service.url}/dashboard")
+    row = page.locator(f"#jobs tr[data-job='{job_id}']")
+    table = results(service, job_id)["table"]
+    assert row.locator("td[data-col=success]").inner_text() == f"{episode_weighted(table, 'success'):.1f}"
+    assert row.locator("td[data-col=spl]").inner_text() == f"{episode_weighted(table, 'spl'):.1f}"
+    assert row.locator("td[data-col=results]").inner_text() == str(done["total"])
+    assert row.get_attribute("data-state") == "done" and "goal_radius=1.1" in row.inner_text()
+    screenshot(page, "jobs")
+
+    page.locator(f"#jobs tr[data-job='{job_id}'] a").first.click()
+    page.wait_for_url(f"**/dashboard/jobs/{job_id}")
+    for c in table:
+        tr = page.locator(f"#table1 tr[data-curvature={c['curvature']}]")
+        assert tr.locator(f"td[data-cell={c['difficulty']}-success]").inner_text() == f"{c['success']:.1f}"
+        assert tr.locator(f"td[data-cell={c['difficulty']}-spl]").inner_text() == f"{c['spl']:.1f}"
+    for plot in ("cells", "spl-geodesic", "closest", "diagnostics"):
+        assert page.locator(f"svg#plot-{plot}").is_visible()
+    assert page.locator("svg#plot-spl-geodesic circle.point").count() == done["total"]
+    screenshot(page, "job")
+
+
+def test_cancel_button_cancels_a_queued_job(page: Any, service: Service) -> None:
+    with service.client() as c:  # the random agent runs on agent workers, and this service has none: it stays queued
+        job = c.post("/jobs", json={"agent": "random", "split": SPLIT}).json()
+    page.goto(f"{service.url}/dashboard")
+    page.locator("input[name=token]").fill(TOKEN)
+    row = page.locator(f"#jobs tr[data-job='{job['id']}']")
+    assert row.get_attribute("data-state") == "queued"
+    row.locator("button.cancel").click()
+    page.wait_for_selector(f"#jobs tr[data-job='{job['id']}'][data-state=cancelled]")
+    assert service.job(job["id"])["state"] == "cancelled"
+    assert page.locator(f"#jobs tr[data-job='{job['id']}'] button.cancel").count() == 0
+
+
+def test_compare_page_shows_the_difference_between_two_jobs(page: Any, service: Service) -> None:
+    with service.client() as c:
+        first = c.post("/jobs", json={"agent": "oracle", "split": SPLIT}).json()
+        # an oracle that stops 2 m short of the goal never succeeds (the goal is more than 1 m from every start)
+        second = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "variant": {"goal_radius": 2.0}}).json()
+    for j in (first, second):
+        assert service.wait_job(j["id"], timeout=180)["state"] == "done", service.logs()
+    page.goto(f"{service.url}/dashboard")
+    page.locator(f"#jobs input[name=jobs][value='{first['id']}']").check()
+    page.locator(f"#jobs input[name=jobs][value='{second['id']}']").check()
+    page.locator("#compare").click()
+    page.wait_for_url("**/dashboard/compare?**")
+    ta = {(c["curvature"], c["difficulty"]): c for c in results(service, first["id"])["table"]}
+    tb = {(c["curvature"], c["difficulty"]): c for c in results(service, second["id"])["table"]}
+    checked = 0
+    for (curvature, difficulty), b in tb.items():
+        tr = page.locator(f"#compare tbody[data-curvature={curvature}] tr[data-job='{second['id']}']")
+        for key in ("success", "spl"):
+            want = b[key] - ta[(curvature, difficulty)][key]
+            assert tr.locator(f"[data-delta={difficulty}-{key}]").inner_text() == f"{want:+.1f}"
+            checked += 1
+        assert b["success"] == 0.0 and ta[(curvature, difficulty)]["success"] == 100.0
+    assert checked == 2 * len(tb) and checked > 0
+    assert "oracle goal_radius=2.0" in page.locator(f"#compare tr[data-job='{second['id']}']").first.inner_text()
+    assert page.locator(f"#compare tr[data-job='{first['id']}'] [data-delta]").count() == 0
+    screenshot(page, "compare")
+
+
+def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: Any, service: Service) -> None:
+    with service.client() as c:
+        job = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "curvatures": ["curved"], "difficulties": ["medium"]}).json()
+    assert service.wait_job(job["id"], timeout=180)["state"] == "done", service.logs()
+    episode = service.episodes(job["id"])[0]
+    detail = service.episode_detail(episode["id"])
+    house = json.loads((service.data_dir / "houses" / SPLIT / f"{episode['scene_id']}.json").read_text())
+    page.goto(f"{service.url}/dashboard/jobs/{job['id']}")
+    page.locator(f"a[href='/dashboard/episodes/{episode['id']}']").click()
+    page.wait_for_url(f"**/dashboard/episodes/{episode['id']}")
+    svg = page.locator("svg#map")
+    assert svg.locator("polygon.wall").count() == len(house["walls"])  # an element per wall
+    assert svg.locator("line.door").count() == len(house["doors"])
+    assert svg.locator("rect.room").count() == len(house["rooms"])
+    assert svg.locator("polygon.furniture").count() > 0
+    trajectory = detail["trajectory"]
+    points = svg.locator("#path").get_attribute("points").split()  # type: ignore[union-attr]
+    assert len(points) == len(trajectory) > 2  # a point per step
+    assert svg.locator("#goal-area").is_visible() and svg.locator("#start").is_visible()
+    px_per_m = float(svg.get_attribute("data-px-per-m"))  # type: ignore[arg-type]
+    assert float(svg.locator("#goal-area").get_attribute("r")) == pytest.approx(px_per_m, abs=0.1)  # type: ignore[arg-type]
+
+    def robot() -> tuple[float, float]:
+        m = re.match(r"translate\(([-\d.]+) ([-\d.]+)\)", svg.locator("#robot").get_attribute("transform") or "")
+        assert m
+        return float(m.group(1)), float(m.group(2))
+
+    end = robot()
+    assert end == tuple(float(v) for v in points[-1].split(","))
+    slider = page.locator("#step-slider")
+    slider.fill("0")
+    assert robot() == tuple(float(v) for v in points[0].split(","))
+    assert page.locator("#step-readout").inner_text().startswith(f"step 0 of {len(trajectory) - 1}: start")
+    middle = len(trajectory) // 2
+    slider.fill(str(middle))
+    assert robot() == tuple(float(v) for v in points[middle].split(","))
+    assert robot() != end and math.dist(robot(), end) > 0
+    slider.fill(str(len(trajectory) - 1))
+    assert robot() == end
+    screenshot(page, "episode")
