@@ -10,11 +10,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from api.episode_selection import NAME_PATTERN
 from services.agents import AGENTS
+from services.states import HfMode, InterventionKind, InterventionSource, JobState, TaskState
 
 Curvature = Literal["straight", "curved"]
 Difficulty = Literal["easy", "medium", "hard"]
-TaskState = Literal["queued", "leased", "done", "failed", "cancelled"]
-JobState = Literal["queued", "running", "done", "cancelled", "failed"]
 FlagValue = bool | int | float | str
 
 
@@ -35,7 +34,7 @@ class JobIn(BaseModel):
     curvatures: list[Curvature] | None = Field(default=None, min_length=1, description="only these curvatures")
     difficulties: list[Difficulty] | None = Field(default=None, min_length=1, description="only these difficulties")
     max_episodes: int | None = Field(default=None, ge=1, le=1_000_000, description="cap on the number of episodes")
-    hf_mode: Literal["none", "simulated", "human"] = Field(default="none", description="human-feedback mode")
+    hf_mode: HfMode = Field(default=HfMode.NONE, description="human-feedback mode")
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed passed to the agent")
     priority: int = Field(default=0, ge=-100, le=100, description="higher runs first; equal priorities share fairly")
     failures_of: int | None = Field(
@@ -202,8 +201,8 @@ class InterventionIn(BaseModel):
 
     episode_key: str = Field(min_length=1, max_length=256, description="the episode, 'scene/episode_id'")
     node_id: int = Field(ge=0, description="landmark / graph node the person points at")
-    kind: Literal["toward", "away"]
-    source: Literal["human", "simulated"] = "human"
+    kind: InterventionKind
+    source: InterventionSource = InterventionSource.HUMAN
 
 
 class InterventionOut(BaseModel):

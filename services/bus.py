@@ -24,13 +24,13 @@ import zenoh
 from pydantic import Field
 
 from services.settings import CommonSettings
+from services.states import WORKER_KINDS
 
 log = logging.getLogger(__name__)
 
 ROOT = "feudalnav"
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-WORKER_KINDS = ("sim", "agent")
 
 
 # ---------------------------------------------------------------------------------------------- keyspace

@@ -24,8 +24,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.nav_types import Action, Observation
+from services.states import HF_MODES  # noqa: F401  (LeaseReply.hf_mode holds one; re-exported)
 
-HF_MODES = ("none", "simulated", "human")  # a job's human-feedback mode (LeaseReply.hf_mode)
 
 MAGIC = b"FNAV"
 SCHEMA_VERSION = 1

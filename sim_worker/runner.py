@@ -13,7 +13,7 @@ from typing import Any
 
 from services.agents import Agent, agent_spec, make_agent
 from services.episodes import Episode
-from services.messages import HF_MODES
+from services.states import HF_MODES
 from services.metrics import EpisodeMetrics, episode_metrics, goal_trace
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
 from sim_worker.env import HouseEnv

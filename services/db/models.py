@@ -1,7 +1,7 @@
 """SQLAlchemy 2 models of the evaluation service: jobs, their episode tasks (leases), results, workers, interventions.
 
 States are plain strings (portable across SQLite and PostgreSQL, readable in the database); their allowed
-values are the tuples below. Times are timezone-aware UTC in Python and stored as UTC.
+values are the StrEnums of services.states. Times are timezone-aware UTC in Python and stored as UTC.
 """
 
 from __future__ import annotations
@@ -26,15 +26,20 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
-from services.messages import HF_MODES  # noqa: F401  (re-exported: the jobs table stores one of them)
-
-JOB_STATES = ("queued", "running", "done", "cancelled", "failed")
-JOB_TERMINAL = ("done", "cancelled", "failed")
-TASK_STATES = ("queued", "leased", "done", "failed", "cancelled")
-TASK_TERMINAL = ("done", "failed", "cancelled")
-WORKER_KINDS = ("sim", "agent")
-INTERVENTION_KINDS = ("toward", "away")
-INTERVENTION_SOURCES = ("human", "simulated")
+# the names the state columns hold are defined once, in services.states (re-exported here for the readers)
+from services.states import (  # noqa: F401
+    HF_MODES,
+    INTERVENTION_KINDS,
+    INTERVENTION_SOURCES,
+    JOB_STATES,
+    JOB_TERMINAL,
+    TASK_STATES,
+    TASK_TERMINAL,
+    WORKER_KINDS,
+    HfMode,
+    JobState,
+    TaskState,
+)
 
 # Named constraints so that Alembic migrations (and batch mode on SQLite) can refer to them.
 NAMING_CONVENTION = {
@@ -85,7 +90,7 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     started_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
-    state: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    state: Mapped[str] = mapped_column(String(16), default=JobState.QUEUED.value, index=True)
     agent: Mapped[str] = mapped_column(String(64))
     variant: Mapped[dict[str, Any]] = mapped_column(default=dict)  # agent variant flags / options
     checkpoint: Mapped[str | None] = mapped_column(String(1024))
@@ -93,7 +98,7 @@ class Job(Base):
     subset: Mapped[str | None] = mapped_column(String(128))
     filters: Mapped[dict[str, Any]] = mapped_column(default=dict)  # {"curvatures": [...], "difficulties": [...]}
     max_episodes: Mapped[int | None]
-    hf_mode: Mapped[str] = mapped_column(String(16), default="none")
+    hf_mode: Mapped[str] = mapped_column(String(16), default=HfMode.NONE.value)
     seed: Mapped[int] = mapped_column(default=0)
     priority: Mapped[int] = mapped_column(default=0)
     total_episodes: Mapped[int] = mapped_column(default=0)
@@ -118,7 +123,7 @@ class EpisodeTask(Base):
     curvature: Mapped[str] = mapped_column(String(16))
     difficulty: Mapped[str] = mapped_column(String(16))
     record: Mapped[dict[str, Any]]  # the habitat-layout episode record, as read from the episode file
-    state: Mapped[str] = mapped_column(String(16), default="queued")
+    state: Mapped[str] = mapped_column(String(16), default=TaskState.QUEUED.value)
     attempts: Mapped[int] = mapped_column(default=0)
     last_error: Mapped[str | None] = mapped_column(Text)
     lease_id: Mapped[str | None] = mapped_column(String(64), unique=True)

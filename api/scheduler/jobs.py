@@ -1,0 +1,152 @@
+"""Job life cycle: a submitted job becomes one queued task per selected episode; cancel, status, listing."""
+
+from __future__ import annotations
+
+import logging
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
+from api.scheduler.base import SchedulerBase
+from api.scheduler.records import JobSpec, JobStatus
+from services.agents import AGENTS
+from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
+from services.states import TASK_OPEN, HfMode, JobState, TaskState
+
+log = logging.getLogger("api.scheduler")
+
+
+class JobsMixin(SchedulerBase):
+    def _failed_keys(self, job_id: int, split: str) -> set[str]:
+        """Episode keys that job ``job_id`` ran to a result without success, or gave up on (state failed)."""
+        with self._lock, self._sessions() as s:
+            job = s.get(Job, job_id)
+            if job is None:
+                raise SelectionError("failures_of", f"no job {job_id}")
+            if job.split != split:
+                raise SelectionError("failures_of", f"job {job_id} ran split {job.split!r}, not {split!r}")
+            unsuccessful = s.scalars(select(Result.episode_key).where(Result.job_id == job_id, Result.success < 1.0))
+            gave_up = s.scalars(select(EpisodeTask.episode_key).where(EpisodeTask.job_id == job_id,
+                                                                       EpisodeTask.state == TaskState.FAILED))
+            return set(unsuccessful) | set(gave_up)
+
+    def create_job(self, spec: JobSpec) -> int:
+        """Store a job and one queued task per selected episode; SelectionError names the field at fault."""
+        if spec.agent not in AGENTS:
+            raise SelectionError("agent", f"unknown agent {spec.agent!r}: expected one of {sorted(AGENTS)}")
+        if spec.hf_mode not in HF_MODES:
+            raise SelectionError("hf_mode", f"must be one of {list(HF_MODES)}, got {spec.hf_mode!r}")
+        if AGENTS[spec.agent].privileged and spec.hf_mode != HfMode.NONE:
+            raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
+        cap = None if spec.failures_of is not None else spec.max_episodes  # the cap counts the failures kept
+        selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, cap)
+        episodes = select_episodes(self._settings.episodes_dir, selection)
+        if spec.failures_of is not None:
+            failed = self._failed_keys(spec.failures_of, spec.split)
+            episodes = [e for e in episodes if e.key in failed][: spec.max_episodes]
+            if not episodes:
+                raise SelectionError("failures_of", f"job {spec.failures_of} failed none of the selected episodes")
+        filters = {
+            "curvatures": list(spec.curvatures) if spec.curvatures else None,
+            "difficulties": list(spec.difficulties) if spec.difficulties else None,
+            **({"failures_of": spec.failures_of} if spec.failures_of is not None else {}),
+        }
+        with self._tx() as s:
+            job = Job(
+                created_at=self._clock(),
+                state=JobState.QUEUED,
+                agent=spec.agent,
+                variant=dict(spec.variant),
+                checkpoint=spec.checkpoint,
+                split=spec.split,
+                subset=spec.subset,
+                filters=filters,
+                max_episodes=spec.max_episodes,
+                hf_mode=spec.hf_mode,
+                seed=spec.seed,
+                priority=spec.priority,
+                total_episodes=len(episodes),
+                last_served_seq=0,
+            )
+            s.add(job)
+            s.flush()
+            s.add_all(
+                EpisodeTask(
+                    job_id=job.id,
+                    position=i,
+                    episode_key=e.key,
+                    scene_id=e.scene_id,
+                    curvature=e.curvature,
+                    difficulty=e.difficulty,
+                    record=e.to_record(),
+                    state=TaskState.QUEUED,
+                    attempts=0,
+                )
+                for i, e in enumerate(episodes)
+            )
+            job_id = job.id
+        log.info("job %d: %s on %d episodes of %s", job_id, spec.agent, len(episodes), spec.split)
+        return job_id
+
+    def cancel_job(self, job_id: int) -> JobStatus:
+        """Cancel queued and leased episodes (their leases become is_cancelled); stored results stay."""
+        with self._tx() as s:
+            job = self._job(s, job_id)
+            if job.state not in JOB_TERMINAL:
+                now = self._clock()
+                for task in s.scalars(
+                    select(EpisodeTask).where(EpisodeTask.job_id == job_id, EpisodeTask.state.in_(TASK_OPEN))
+                ):
+                    self._clear_lease(task)
+                    task.state = TaskState.CANCELLED
+                    task.finished_at = now
+                job.state = JobState.CANCELLED
+                job.finished_at = now
+                log.info("job %d cancelled", job_id)
+            return self._status(s, job)
+
+    def job_status(self, job_id: int) -> JobStatus:
+        with self._lock, self._sessions() as s:
+            return self._status(s, self._job(s, job_id))
+
+    def list_jobs(self, state: str | None = None, limit: int = 100, offset: int = 0) -> list[JobStatus]:
+        with self._lock, self._sessions() as s:
+            query = select(Job).order_by(Job.id.desc()).limit(limit).offset(offset)
+            if state is not None:
+                query = query.where(Job.state == state)
+            return [self._status(s, job) for job in s.scalars(query)]
+
+
+    def _status(self, s: Session, job: Job) -> JobStatus:
+        counts = self._counts(s, job.id)
+        total = job.total_episodes
+        finished = sum(counts[state] for state in TASK_TERMINAL)
+        remaining = counts[TaskState.QUEUED] + counts[TaskState.LEASED]
+        eta: float | None = None
+        if job.state in JOB_TERMINAL:
+            eta = 0.0
+        elif job.started_at is not None and finished:
+            elapsed = max((self._clock() - job.started_at).total_seconds(), 1e-6)
+            eta = remaining * elapsed / finished
+        return JobStatus(
+            id=job.id,
+            state=job.state,
+            agent=job.agent,
+            variant=dict(job.variant),
+            checkpoint=job.checkpoint,
+            split=job.split,
+            subset=job.subset,
+            filters=dict(job.filters),
+            max_episodes=job.max_episodes,
+            hf_mode=job.hf_mode,
+            seed=job.seed,
+            priority=job.priority,
+            created_at=job.created_at,
+            started_at=job.started_at,
+            finished_at=job.finished_at,
+            total=total,
+            counts=counts,
+            progress=finished / total if total else 1.0,
+            eta_s=eta,
+        )

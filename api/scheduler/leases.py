@@ -1,0 +1,227 @@
+"""The lease state machine: grant the next episode fairly, renew, store a result once, retry a failure or a lease
+that timed out, and re-queue what was outstanding when the api stopped (see the decisions in api.scheduler)."""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from collections.abc import Mapping, Sequence
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from api.scheduler.base import SchedulerBase
+from api.scheduler.records import FailureAck, LeaseGrant, ResultOutcome
+from api.scheduler.results import parse_metrics, parse_simulated_interventions
+from services.agents import AGENTS
+from services.db.models import EpisodeTask, Intervention, Job, Result, Worker
+from services.metrics import validate_goal_trace
+from services.states import JOB_ACTIVE, InterventionSource, JobState, TaskState, WorkerKind
+
+log = logging.getLogger("api.scheduler")
+
+
+class LeasesMixin(SchedulerBase):
+    def request_lease(self, sim_worker_id: str, alive_agent_workers: Sequence[str] | None = None) -> LeaseGrant | None:
+        """The next episode for `sim_worker_id`, or None when nothing is runnable.
+
+        `alive_agent_workers`: the agent workers the caller sees alive; None means those registered alive
+        through worker_alive. Jobs of non-privileged agents wait while there is none.
+        """
+        with self._tx() as s:
+            now = self._clock()
+            self._touch_worker(s, sim_worker_id, WorkerKind.SIM, None, now)
+            agents = list(alive_agent_workers) if alive_agent_workers is not None else list(
+                s.scalars(select(Worker.id).where(Worker.kind == WorkerKind.AGENT, Worker.alive.is_(True)))
+            )
+            jobs = s.scalars(
+                select(Job)
+                .where(Job.state.in_(JOB_ACTIVE))
+                .order_by(Job.priority.desc(), Job.last_served_seq, Job.id)
+            ).all()
+            for job in jobs:
+                spec = AGENTS.get(job.agent)
+                if spec is None or (not spec.privileged and not agents):
+                    continue
+                task = s.scalars(
+                    select(EpisodeTask)
+                    .where(EpisodeTask.job_id == job.id, EpisodeTask.state == TaskState.QUEUED)
+                    .order_by(EpisodeTask.position)
+                    .limit(1)
+                ).first()
+                if task is None:
+                    continue
+                agent_worker = None if spec.privileged else self._least_loaded(s, agents)
+                lease_id = uuid.uuid4().hex
+                deadline = now + timedelta(seconds=self._settings.lease_timeout_s)
+                task.state = TaskState.LEASED
+                task.attempts += 1
+                task.lease_id = lease_id
+                task.sim_worker = sim_worker_id
+                task.agent_worker = agent_worker
+                task.leased_at = now
+                task.lease_expires_at = deadline
+                self._serve_seq += 1
+                job.last_served_seq = self._serve_seq
+                if job.state == JobState.QUEUED:
+                    job.state = JobState.RUNNING
+                    job.started_at = now
+                self._active[lease_id] = task.id
+                return LeaseGrant(
+                    lease_id=lease_id,
+                    job_id=job.id,
+                    episode_key=task.episode_key,
+                    episode=dict(task.record),
+                    agent=job.agent,
+                    agent_options=dict(job.variant),
+                    privileged=spec.privileged,
+                    checkpoint=job.checkpoint,
+                    agent_worker_id=agent_worker,
+                    hf_mode=job.hf_mode,
+                    seed=job.seed,
+                    attempt=task.attempts,
+                    deadline=deadline,
+                    sim_worker_id=sim_worker_id,
+                )
+            return None
+
+    def renew_lease(self, lease_id: str) -> datetime | None:
+        """Push a current lease's deadline lease_timeout_s from now; None when the lease is not current."""
+        with self._tx() as s:
+            task = self._current_task(s, lease_id)
+            if task is None:
+                return None
+            task.lease_expires_at = self._clock() + timedelta(seconds=self._settings.lease_timeout_s)
+            return task.lease_expires_at
+
+    def is_cancelled(self, lease_id: str) -> bool:
+        """True when the lease is not current (job cancelled, lease revoked or timed out, episode finished)."""
+        with self._lock:
+            return lease_id not in self._active
+
+    def report_result(
+        self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any],
+        interventions: Sequence[Mapping[str, Any]] = (), goal_trace: Mapping[str, Any] | None = None,
+    ) -> ResultOutcome:
+        """Store the result of (job, episode) once; every call is acknowledged (see the module notes).
+
+        ``interventions``: what the sim worker's simulated human did during the run (node_id, kind), stored with
+        the result in one transaction, as delivered interventions of source "simulated". ``goal_trace``: the
+        run's per-step goal confidences and within-1 m flags (services.metrics.goal_trace), None without any.
+        """
+
+        def ack(stored: bool = False, duplicate: bool = False, reason: str | None = None) -> ResultOutcome:
+            return ResultOutcome(lease_id, job_id, episode_key, stored, duplicate, rejected=reason is not None, reason=reason)
+
+        with self._lock:
+            try:
+                with self._tx() as s:
+                    task = s.scalars(
+                        select(EpisodeTask).where(EpisodeTask.job_id == job_id, EpisodeTask.episode_key == episode_key)
+                    ).first()
+                    if task is None:
+                        return ack(reason=f"job {job_id} has no episode {episode_key!r}")
+                    if s.scalar(select(Result.id).where(Result.task_id == task.id)) is not None:
+                        return ack(duplicate=True)
+                    try:
+                        values = parse_metrics(metrics)
+                        if not isinstance(trajectory, (list, tuple)):
+                            raise ValueError(f"trajectory: must be a list, got {type(trajectory).__name__}")
+                        simulated = parse_simulated_interventions(interventions)
+                        trace = validate_goal_trace(goal_trace)
+                    except ValueError as err:
+                        if task.state == TaskState.LEASED and task.lease_id == lease_id:
+                            self._release(task, f"invalid result: {err}")
+                            self._refresh_job(s, task.job_id)
+                        return ack(reason=f"invalid result: {err}")
+                    current = task.state == TaskState.LEASED and task.lease_id == lease_id
+                    s.add(
+                        Result(
+                            job_id=job_id,
+                            task_id=task.id,
+                            episode_key=episode_key,
+                            scene_id=task.scene_id,
+                            curvature=task.curvature,
+                            difficulty=task.difficulty,
+                            trajectory=list(trajectory),
+                            goal_trace=trace,
+                            lease_id=lease_id,
+                            sim_worker=task.sim_worker if current else None,
+                            agent_worker=task.agent_worker if current else None,
+                            created_at=self._clock(),
+                            **values,
+                        )
+                    )
+                    if task.state == TaskState.LEASED and not current:
+                        log.info("job %d %s: result from lease %s supersedes lease %s", job_id, episode_key, lease_id, task.lease_id)
+                    for node_id, kind in simulated:
+                        s.add(Intervention(job_id=job_id, episode_key=episode_key, node_id=node_id, kind=kind,
+                                           source=InterventionSource.SIMULATED, created_at=self._clock(), delivered=True,
+                                           delivered_at=self._clock()))
+                    self._clear_lease(task)
+                    task.state = TaskState.DONE
+                    task.finished_at = self._clock()
+                    s.flush()
+                    self._refresh_job(s, job_id)
+                    return ack(stored=True)
+            except IntegrityError:
+                # Only reachable with a second writer on the same database: the other one stored it.
+                return ack(duplicate=True)
+
+    def report_failure(self, lease_id: str, reason: str) -> FailureAck:
+        """The sim worker could not finish the lease: retry the episode, or fail it when out of attempts."""
+        with self._tx() as s:
+            task = self._current_task(s, lease_id)
+            if task is None:
+                return FailureAck(lease_id, current=False, task_state=None)
+            self._release(task, reason or "unspecified failure")
+            self._refresh_job(s, task.job_id)
+            return FailureAck(lease_id, current=True, task_state=task.state, attempts=task.attempts)
+
+    def expire_leases(self, now: datetime | None = None) -> int:
+        """Leases past their deadline go back to the queue (an attempt used); returns how many."""
+        with self._tx() as s:
+            now = now or self._clock()
+            tasks = s.scalars(
+                select(EpisodeTask).where(EpisodeTask.state == TaskState.LEASED, EpisodeTask.lease_expires_at < now)
+            ).all()
+            for task in tasks:
+                self._release(task, f"lease timed out ({self._settings.lease_timeout_s:g} s, sim worker {task.sim_worker})")
+            for job_id in {t.job_id for t in tasks}:
+                self._refresh_job(s, job_id)
+            return len(tasks)
+
+    def resume(self) -> int:
+        """On api start: leases outstanding when it stopped go back to the queue without using an attempt.
+
+        Workers are marked not alive until they announce themselves again; jobs left unfinalised are
+        finalised. Returns how many leases were re-queued.
+        """
+        with self._tx() as s:
+            tasks = s.scalars(select(EpisodeTask).where(EpisodeTask.state == TaskState.LEASED)).all()
+            for task in tasks:
+                self._clear_lease(task)
+                task.state = TaskState.QUEUED
+                task.attempts = max(0, task.attempts - 1)
+            self._active.clear()
+            s.execute(update(Worker).values(alive=False))
+            for job_id in s.scalars(select(Job.id).where(Job.state.in_(JOB_ACTIVE))).all():
+                self._refresh_job(s, job_id)
+            if tasks:
+                log.info("resumed: %d outstanding leases back in the queue", len(tasks))
+            return len(tasks)
+
+
+    @staticmethod
+    def _least_loaded(s: Session, agents: Sequence[str]) -> str:
+        load = dict(
+            s.execute(
+                select(EpisodeTask.agent_worker, func.count())
+                .where(EpisodeTask.state == TaskState.LEASED, EpisodeTask.agent_worker.in_(list(agents)))
+                .group_by(EpisodeTask.agent_worker)
+            ).all()
+        )
+        return min(agents, key=lambda a: (load.get(a, 0), a))

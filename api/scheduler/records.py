@@ -1,0 +1,190 @@
+"""The scheduler's vocabulary: the settings it reads, its errors and the frozen records it takes and returns."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any, Protocol
+
+from services.states import HfMode
+
+
+class SchedulerSettings(Protocol):
+    """What the scheduler reads from ApiSettings (any object with these attributes will do)."""
+
+    @property
+    def episodes_dir(self) -> Any: ...
+    @property
+    def lease_timeout_s(self) -> float: ...
+    @property
+    def max_attempts(self) -> int: ...
+
+
+class UnknownJob(LookupError):
+    def __init__(self, job_id: int) -> None:
+        super().__init__(f"no job {job_id}")
+        self.job_id = job_id
+
+
+class UnknownEpisode(LookupError):
+    pass
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """A job as submitted: an agent x a set of episodes x options."""
+
+    agent: str
+    split: str
+    variant: Mapping[str, Any] = field(default_factory=dict)  # agent variant flags, passed as agent options
+    checkpoint: str | None = None
+    subset: str | None = None
+    curvatures: Sequence[str] | None = None
+    difficulties: Sequence[str] | None = None
+    max_episodes: int | None = None
+    hf_mode: str = HfMode.NONE
+    seed: int = 0
+    priority: int = 0
+    failures_of: int | None = None  # only the episodes that job failed (the paper's human-feedback protocol)
+
+
+@dataclass(frozen=True)
+class LeaseGrant:
+    """One episode leased to a sim worker; everything it needs to run it."""
+
+    lease_id: str
+    job_id: int
+    episode_key: str
+    episode: dict[str, Any]  # the habitat-layout record (services.episodes.Episode.from_record reads it)
+    agent: str
+    agent_options: dict[str, Any]  # the job's variant flags
+    privileged: bool  # the agent runs inside the sim worker (oracle); agent_worker_id is then None
+    checkpoint: str | None
+    agent_worker_id: str | None
+    hf_mode: str
+    seed: int  # the job's seed; the episode's own seed is in episode["info"]["seed"]
+    attempt: int  # 1 for the first lease of this episode
+    deadline: datetime  # UTC; renew_lease extends it
+    sim_worker_id: str
+
+
+@dataclass(frozen=True)
+class ResultOutcome:
+    """What storing a reported result did. Every report has one, and the bridge acknowledges every report
+    (services.messages.ResultAck, the one acknowledgement on the wire): the worker stops resending."""
+
+    lease_id: str
+    job_id: int
+    episode_key: str
+    stored: bool  # this report was stored now
+    duplicate: bool  # a result was already stored: nothing changed
+    rejected: bool  # not storable (unknown episode, malformed metrics); `reason` says why
+    reason: str | None = None
+
+
+@dataclass(frozen=True)
+class FailureAck:
+    lease_id: str
+    current: bool  # the lease was current; False: stale report, nothing changed
+    task_state: str | None  # "queued" (will be retried) or "failed" (out of attempts); None when not current
+    attempts: int | None = None
+
+
+@dataclass(frozen=True)
+class JobStatus:
+    id: int
+    state: str
+    agent: str
+    variant: dict[str, Any]
+    checkpoint: str | None
+    split: str
+    subset: str | None
+    filters: dict[str, Any]
+    max_episodes: int | None
+    hf_mode: str
+    seed: int
+    priority: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    total: int
+    counts: dict[str, int]  # episodes per task state
+    progress: float  # finished episodes / total, in [0, 1]
+    eta_s: float | None  # from the rate of finished episodes since the job started; None until one finished
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    id: int
+    job_id: int
+    episode_key: str
+    scene_id: str
+    curvature: str
+    difficulty: str
+    state: str
+    attempts: int
+    last_error: str | None
+    sim_worker: str | None
+    agent_worker: str | None
+    lease_expires_at: datetime | None
+    finished_at: datetime | None
+    success: float | None  # from the stored result, if any
+    spl: float | None
+
+
+@dataclass(frozen=True)
+class EpisodePage:
+    items: list[EpisodeInfo]
+    total: int
+    limit: int
+    offset: int
+
+    @property
+    def next_offset(self) -> int | None:
+        return self.offset + len(self.items) if self.offset + len(self.items) < self.total else None
+
+
+@dataclass(frozen=True)
+class CurrentLease:
+    lease_id: str | None  # None unless the episode is running
+    hf_mode: str
+    job_id: int
+    episode_key: str
+
+
+@dataclass(frozen=True)
+class EpisodeDetail:
+    info: EpisodeInfo
+    record: dict[str, Any]
+    metrics: dict[str, Any] | None
+    trajectory: list[Any] | None
+    result_lease_id: str | None
+    interventions: list[InterventionNote] = field(default_factory=list)
+    goal_trace: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class WorkerInfo:
+    id: str
+    kind: str
+    host: str | None
+    first_seen: datetime
+    last_seen: datetime
+    alive: bool
+    leases: int
+
+
+@dataclass(frozen=True)
+class InterventionNote:
+    id: int
+    job_id: int
+    episode_key: str
+    node_id: int
+    kind: str
+    source: str
+    created_at: datetime
+    delivered: bool
+
+
+InterventionListener = Callable[[InterventionNote, str | None], None]
