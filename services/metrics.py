@@ -130,10 +130,12 @@ def roc_auc(scores: Sequence[float] | np.ndarray, labels: Sequence[bool] | np.nd
     n_neg = int(y.size) - n_pos
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    _, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
-    ends = np.cumsum(counts)  # 1-based rank of the last member of each group of equal scores
-    average_rank = ends - (counts - 1) / 2.0
-    rank_sum = float(average_rank[inverse][y].sum())
+    # the average 1-based rank of each positive: its group of equal scores spans ranks left+1 .. right
+    ordered = np.sort(s)
+    positives = s[y]
+    left = np.searchsorted(ordered, positives, side="left")
+    right = np.searchsorted(ordered, positives, side="right")
+    rank_sum = float((left + 1 + right).sum()) / 2.0
     return (rank_sum - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg)
 
 
@@ -178,23 +180,36 @@ def validate_goal_trace(trace: Any) -> dict[str, list[Any]] | None:
     return {"confidence": out_conf, "within": out_within}
 
 
+_Points = tuple[np.ndarray, np.ndarray]
+
+
+def _row_points(row: Mapping[str, object]) -> _Points | None:
+    """(confidences, within labels) of the steps of one row's goal trace that have a confidence; None: no trace."""
+    trace = row.get("goal_trace")
+    if not isinstance(trace, Mapping):
+        return None
+    conf, within = trace["confidence"], trace["within"]
+    n = min(len(conf), len(within))
+    c = np.array(conf[:n], dtype=np.float64)  # None (no confidence at that step) reads as NaN
+    keep = ~np.isnan(c)
+    return c[keep], np.asarray(within[:n], dtype=bool)[keep]
+
+
+def _pool(points: Iterable[_Points | None]) -> _Points:
+    present = [p for p in points if p is not None]
+    if not present:
+        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=bool)
+    return np.concatenate([p[0] for p in present]), np.concatenate([p[1] for p in present])
+
+
 def trace_points(rows: Iterable[Mapping[str, object]]) -> tuple[np.ndarray, np.ndarray]:
     """(confidences, within labels) of every step with a confidence, pooled over the rows' goal traces."""
-    scores: list[np.ndarray] = []
-    labels: list[np.ndarray] = []
-    for row in rows:
-        trace = row.get("goal_trace")
-        if not isinstance(trace, Mapping):
-            continue
-        conf, within = trace["confidence"], trace["within"]  # type: ignore[index]
-        n = min(len(conf), len(within))
-        c = np.array(conf[:n], dtype=np.float64)  # None (no confidence at that step) reads as NaN
-        keep = ~np.isnan(c)
-        scores.append(c[keep])
-        labels.append(np.asarray(within[:n], dtype=bool)[keep])
-    if not scores:
-        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=bool)
-    return np.concatenate(scores), np.concatenate(labels)
+    return _pool(_row_points(row) for row in rows)
+
+
+def _pooled_auc(points: Iterable[_Points | None]) -> tuple[float, int]:
+    scores, labels = _pool(points)
+    return roc_auc(scores, labels), int(scores.size)
 
 
 def pooled_goal_auc(rows: Iterable[Mapping[str, object]]) -> tuple[float, int]:
@@ -259,11 +274,13 @@ def _known_mean(values: Iterable[float | None]) -> float:
     return _mean([v for v in values if v is not None and not math.isnan(v)])
 
 
-def _diagnostics(members: Sequence[Mapping[str, object]], success_distance: float) -> dict[str, float | int]:
-    """A cell's diagnostics from its episode rows; rows without a figure (old results) are left out of it."""
+def _diagnostics(members: Sequence[Mapping[str, object]], success_distance: float,
+                 points: Sequence[_Points | None]) -> dict[str, float | int]:
+    """A cell's diagnostics from its episode rows (and their goal-trace points); rows without a figure (old
+    results) are left out of it."""
     per = [_stop_figures(m, success_distance) for m in members]  # the pooled AUC below, not each episode's
     stops = [p["stop_precision"] for p in per if p["stop_precision"] is not None]
-    auc, steps = pooled_goal_auc(members)
+    auc, steps = _pooled_auc(points)
     return {
         "reach": 100.0 * _known_mean([p["reach"] for p in per]),
         "min_euclidean_to_goal": _known_mean([p["min_euclidean_to_goal"] for p in per]),
@@ -288,6 +305,7 @@ def summarize(
     min_euclidean_to_goal, stopped, euclidean_to_goal, goal_trace); rows without them count for no diagnostic.
     """
     cells: dict[tuple[str, str], list[Mapping[str, object]]] = {}
+    points: dict[tuple[str, str], list[_Points | None]] = {}  # each trace read once, pooled per cell and curvature
     for row in rows:
         curvature, difficulty = str(row["curvature"]), str(row["difficulty"])
         if curvature not in CURVATURES:
@@ -295,6 +313,7 @@ def summarize(
         if difficulty not in DIFFICULTIES:
             raise ValueError(f"difficulty must be one of {DIFFICULTIES}, got {difficulty!r}")
         cells.setdefault((curvature, difficulty), []).append(row)
+        points.setdefault((curvature, difficulty), []).append(_row_points(row))
     out: list[CellSummary] = []
     for curvature in CURVATURES:
         per_difficulty: list[CellSummary] = []
@@ -317,13 +336,12 @@ def summarize(
                     distance_to_goal=_mean([v for v in col("distance_to_goal") if math.isfinite(v)]),
                     num_steps=_mean(col("num_steps")),
                     collisions=_mean(col("collisions")),
-                    **_diagnostics(members, success_distance),  # type: ignore[arg-type]
+                    **_diagnostics(members, success_distance, points[(curvature, difficulty)]),  # type: ignore[arg-type]
                 )
             )
         if not per_difficulty:
             continue
-        curvature_rows = [m for d in DIFFICULTIES for m in cells.get((curvature, d), [])]
-        auc, steps = pooled_goal_auc(curvature_rows)
+        auc, steps = _pooled_auc(p for d in DIFFICULTIES for p in points.get((curvature, d), []))
         out.extend(per_difficulty)
         out.append(
             CellSummary(
