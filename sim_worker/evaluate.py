@@ -6,7 +6,6 @@ seeds give the same numbers, episode by episode.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 from collections.abc import Callable, Mapping, Sequence
@@ -15,27 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from services.episodes import Episode, episode_seed
-from services.metrics import (
-    EPISODE_DIAGNOSTIC_COLUMNS,
-    METRIC_NAMES,
-    CellSummary,
-    episode_diagnostics,
-    format_table,
-    pooled_goal_auc,
-    summarize,
-)
+from services.metrics import CellSummary, format_table, pooled_goal_auc, summarize
 from services.nav_types import MAX_EPISODE_STEPS
+from services.results_csv import write_results_csv
 from sim_worker.env import EnvCache, house_file
 from sim_worker.house.schema import House, load_house
 from sim_worker.runner import EpisodeRun, build_agent, run_episode
 
 log = logging.getLogger(__name__)
-
-CSV_COLUMNS = (
-    "scene_id", "episode_id", "curvature", "difficulty", *METRIC_NAMES,
-    "euclidean_to_goal", "path_length", "length_shortest", "stopped", *EPISODE_DIAGNOSTIC_COLUMNS,
-)
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -99,9 +85,7 @@ def write_results(
             fh.write(json.dumps(r.result_dict()) + "\n")
     rows = result_rows(runs)
     with open(out_dir / "results.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows({**row, **episode_diagnostics(row)} for row in rows)
+        write_results_csv(fh, rows)  # the api's per-episode CSV schema
     summary = summarize(rows)
     (out_dir / "summary.json").write_text(json.dumps([c.__dict__ for c in summary], indent=1) + "\n")
     (out_dir / "table.txt").write_text(format_table(summary, title, goal_auc=pooled_goal_auc(rows)[0]) + "\n")

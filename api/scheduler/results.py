@@ -1,20 +1,19 @@
 """Reported results as the scheduler checks and stores them, and stored results as the flat rows readers get.
 
-RESULT_FIELDS are services.metrics.EpisodeMetrics' fields: the results table's metric columns, the metrics a sim
-worker reports and the metric columns of the results CSV (services.results_csv), one list for all three.
+RESULT_FIELDS (services.results_csv.METRIC_COLUMNS, EpisodeMetrics' fields) are the results table's metric columns,
+the metrics a sim worker reports and the metric columns of the results CSV: one list for all three.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import fields
 from typing import Any
 
 from services.db.models import INTERVENTION_KINDS, Result
-from services.metrics import EpisodeMetrics
+from services.results_csv import METRIC_COLUMNS
 
-RESULT_FIELDS = tuple(f.name for f in fields(EpisodeMetrics))
+RESULT_FIELDS = METRIC_COLUMNS
 _INT_FIELDS = {"num_steps", "collisions"}
 _NULLABLE_FIELDS = {"distance_to_goal", "euclidean_to_goal"}  # may be infinite (goal unreachable): NULL
 # diagnostics that sim workers older than them do not report: absent reads as NULL (unknown), never as a rejection

@@ -1,0 +1,14 @@
+"""The REST routes, one APIRouter module per resource: jobs (and their results), episodes (and live views),
+interventions, workers, health. `deps.py` holds what they share: the scheduler and token dependencies and the
+error responses. The app (api/app.py) includes every router of ROUTERS; the dashboard's router is its own
+(api/dashboard)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from api.routes import episodes, health, interventions, jobs, workers
+
+ROUTERS: tuple[APIRouter, ...] = (jobs.router, episodes.router, interventions.router, workers.router, health.router)
+
+__all__ = ["ROUTERS"]
