@@ -17,13 +17,14 @@ is deployed. It then
 
 from __future__ import annotations
 
+import argparse
 import logging
 import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -31,6 +32,10 @@ from services import bus
 from services import messages as m
 from services.episodes import episode_seed
 from services.nav_types import MAX_EPISODE_STEPS
+
+if TYPE_CHECKING:
+    from api.scheduler import Scheduler
+    from api.settings import ApiSettings
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +58,7 @@ class BusBridge:
         settings: Any,
         *,
         max_steps: int = MAX_EPISODE_STEPS,
-        run_options: dict[str, Any] | None = None,
+        run_options: m.RunOptions | None = None,
         sweep_interval_s: float = 0.2,
     ) -> None:
         self.scheduler = scheduler
@@ -61,7 +66,7 @@ class BusBridge:
         self.connect: list[str] = list(getattr(settings, "zenoh_connect", None) or [])
         self.shared_memory = bool(getattr(settings, "shared_memory", True))
         self.max_steps = max_steps
-        self.run_options = dict(run_options or {})
+        self.run_options = run_options or m.RunOptions()
         self.sweep_interval_s = sweep_interval_s
         self.session: zenoh.Session | None = None
         self.watcher: bus.LivelinessWatcher | None = None
@@ -187,7 +192,7 @@ class BusBridge:
             max_steps=self.max_steps,
             hf_mode=getattr(grant, "hf_mode", "none"),
             attempt=int(getattr(grant, "attempt", 1)),
-            options=dict(self.run_options),
+            options=self.run_options.as_options(),
         )
 
     def _result(self, msg: m.Message) -> m.ResultAck:
@@ -292,8 +297,6 @@ class BusBridge:
 
 
 def _step_ms(text: str) -> float:
-    import argparse
-
     try:
         value = float(text)
     except ValueError:
@@ -303,7 +306,7 @@ def _step_ms(text: str) -> float:
     return value
 
 
-def add_arguments(parser: Any) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `feudalnav api` that belong to the bus."""
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect to an external Zenoh router (repeatable); no embedded router")
     parser.add_argument("--max-steps", type=int, help=f"actions per episode before it ends (default {MAX_EPISODE_STEPS})")
@@ -313,11 +316,32 @@ def add_arguments(parser: Any) -> None:
                         "partner can follow (default 200)")
 
 
-def make_bridge(scheduler: Any, settings: Any, args: Any = None) -> BusBridge:
+@dataclass(frozen=True)
+class BridgeOptions:
+    """The bus options of `feudalnav api` (add_arguments), read once from its arguments."""
+
+    connect: tuple[str, ...] = ()  # an external Zenoh router's endpoints; empty: the embedded router
+    max_steps: int = MAX_EPISODE_STEPS
+    run: m.RunOptions = field(default_factory=m.RunOptions)  # sent with every lease
+
+    def __post_init__(self) -> None:
+        if self.max_steps < 1:
+            raise ValueError(f"--max-steps must be at least 1, got {self.max_steps}")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace | None) -> BridgeOptions:
+        """From the parsed command line; options it lacks (no bus flags given) keep their defaults."""
+        if args is None:
+            return cls()
+        width, height, pace = (getattr(args, k, None) for k in ("width", "height", "human_step_ms"))
+        return cls(connect=tuple(getattr(args, "connect", None) or ()),
+                   max_steps=getattr(args, "max_steps", None) or MAX_EPISODE_STEPS,
+                   run=m.RunOptions(width=width, height=height, human_step_ms=pace))
+
+
+def make_bridge(scheduler: Scheduler, settings: ApiSettings, args: argparse.Namespace | None = None) -> BusBridge:
     """What `feudalnav api` calls: a bridge that the app's lifespan starts and stops."""
-    connect = getattr(args, "connect", None)
-    if connect:
-        settings = settings.model_copy(update={"zenoh_connect": list(connect)})
-    run_options = {k: getattr(args, k) for k in ("width", "height", "human_step_ms") if getattr(args, k, None) is not None}
-    max_steps = getattr(args, "max_steps", None) or MAX_EPISODE_STEPS
-    return BusBridge(scheduler, settings, max_steps=max_steps, run_options=run_options)
+    options = BridgeOptions.from_args(args)
+    if options.connect:
+        settings = settings.model_copy(update={"zenoh_connect": list(options.connect)})
+    return BusBridge(scheduler, settings, max_steps=options.max_steps, run_options=options.run)

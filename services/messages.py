@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -67,8 +69,36 @@ class LeaseReply(Message):
     max_steps: int = Field(default=500, ge=1)
     hf_mode: str = "none"  # human-feedback mode of the job: none | simulated | human
     attempt: int = Field(default=1, ge=1)
-    options: dict[str, Any] = Field(default_factory=dict)  # run options (camera width/height, ...)
+    options: dict[str, Any] = Field(default_factory=dict)  # RunOptions.as_options(): camera size, pace
     retry_after_s: float = Field(default=0.5, ge=0.0)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a sim worker runs every episode the api leases (`feudalnav api --width/--height/--human-step-ms`);
+    None: the sim worker's own setting. On the wire, LeaseReply.options holds `as_options()`."""
+
+    width: int | None = None  # camera width in pixels
+    height: int | None = None
+    human_step_ms: float | None = None  # in human-feedback jobs, at most one step per this many ms
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 8):
+                raise MessageError(f"run option {name}: must be an integer of at least 8 pixels, got {value!r}")
+        ms = self.human_step_ms
+        if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not 0.0 <= ms <= 60_000.0):
+            raise MessageError(f"run option human_step_ms: must be a number of milliseconds in 0..60000, got {ms!r}")
+
+    def as_options(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any]) -> RunOptions:
+        """The run options of a lease; options this build does not know (a newer api's) are ignored."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in options.items() if k in known})
 
 
 class ResultReport(Message):

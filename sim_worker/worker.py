@@ -231,8 +231,9 @@ class SimWorker:
                 if lease.episode is None or not lease.agent_name:
                     raise ValueError("lease carries no episode or no agent name")
                 episode = Episode.from_record(lease.episode, f"lease {lease.lease_id}")
-                width = lease.options.get("width", self.settings.width)
-                height = lease.options.get("height", self.settings.height)
+                run_options = m.RunOptions.from_options(lease.options)
+                width = run_options.width if run_options.width is not None else self.settings.width
+                height = run_options.height if run_options.height is not None else self.settings.height
                 env = cache(width, height).env(episode.scene_id)
                 if agent_spec(lease.agent_name).privileged:
                     agent = self._build_agent(lease.agent_name, lease.agent_options, env, episode)
@@ -285,7 +286,7 @@ class SimWorker:
                 if lease.hf_mode == "human":  # the partner watches on the dashboard: publish each step, at their pace
                     from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
 
-                    pace_ms = float(lease.options.get("human_step_ms", DEFAULT_HUMAN_STEP_MS))
+                    pace_ms = run_options.human_step_ms if run_options.human_step_ms is not None else DEFAULT_HUMAN_STEP_MS
                     on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,

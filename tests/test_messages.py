@@ -115,3 +115,15 @@ def test_garbage_never_crashes(data: bytes) -> None:
         m.decode(data)
     except m.MessageError:
         pass
+
+
+def test_run_options_round_trip_ignore_unknown_and_name_bad_values() -> None:
+    options = m.RunOptions(width=64, height=48, human_step_ms=10.0)
+    reply = m.decode(m.encode(m.LeaseReply(lease_id="l", options=options.as_options())), m.LeaseReply)
+    assert isinstance(reply, m.LeaseReply) and m.RunOptions.from_options(reply.options) == options
+    assert m.RunOptions().as_options() == {}  # unset: the sim worker's own settings
+    assert m.RunOptions.from_options({"width": 64, "from_a_newer_api": 1}) == m.RunOptions(width=64)
+    with pytest.raises(m.MessageError, match="width"):
+        m.RunOptions.from_options({"width": "wide"})
+    with pytest.raises(m.MessageError, match="human_step_ms"):
+        m.RunOptions(human_step_ms=-1.0)
