@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from agent_worker.train import Preset, TrainState
+from agent_worker.clusters import ALPHA_C
+from agent_worker.train_config import Preset, TrainState  # the state only: the report never imports the trainer
 
 
 def _plot_losses(out: Path, losses: dict[str, list[float]]) -> str:
@@ -74,14 +74,14 @@ def _plot_matcher(out: Path, table: list[dict[str, float]]) -> str | None:
     return "matcher_confidence_vs_distance.png"
 
 
-def write_report(out: Path, preset: "Preset", state: "TrainState") -> Path:
+def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
     m = state.metrics
     lines = [f"# FeudalNav training report (preset `{preset.name}`)", ""]
     data = m.get("data", {})
     lines += ["## Data", "", *(f"- {k}: {v}" for k, v in data.items()), ""]
     cl = m.get("clusters", {})
     if cl:
-        lines += ["## Clusters (alpha_c = 0.7)", "",
+        lines += [f"## Clusters (alpha_c = {cl.get('alpha_c', ALPHA_C):g})", "",
                   f"- clusters: {cl['clusters']:.0f}; per trajectory mean {cl['per_traj_mean']:.1f}, "
                   f"median {cl['per_traj_median']:.0f} (paper: 23 / 25 on LAVN)", "",
                   "| trajectory | clusters |", "| --- | --- |",

@@ -49,6 +49,23 @@ def _obs(frame):
     return Observation(frame.load_rgb(), frame.load_depth())
 
 
+def test_weights_manifest_reads_what_export_writes_and_names_what_is_wrong(trained, tmp_path):
+    from agent_worker.train_config import PRESETS, WeightsManifest
+
+    _, out = trained
+    manifest = WeightsManifest.load(out / "manifest.json")
+    tiny = PRESETS["tiny"]
+    assert (manifest.preset, manifest.image_size, manifest.mpm, manifest.waynet_variants) == (
+        "tiny", tiny.image_size, tiny.mpm, tiny.waynet_variants)
+    assert manifest.to_dict() == json.loads((out / "manifest.json").read_text())
+    old = {k: v for k, v in manifest.to_dict().items() if k not in ("waynet_head", "worker_waypoint", "imitator_hidden")}
+    assert WeightsManifest.from_dict(old).waynet_head == {"kind": "regression"}  # what weights before the field had
+    with pytest.raises(ValueError, match="missing.*'width'"):
+        WeightsManifest.from_dict({k: v for k, v in old.items() if k != "width"})
+    with pytest.raises(ValueError, match="malformed"):
+        WeightsManifest.from_dict({**old, "image_size": [64]})
+
+
 def test_outputs_and_report(trained):
     _, out = trained
     manifest = json.loads((out / "manifest.json").read_text())
