@@ -59,7 +59,6 @@ def fp16_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
 
 
-
 class TrainerBase:
     """State, bookkeeping and shared helpers; the stages come from the mixins that agent_worker.train.Trainer joins."""
 

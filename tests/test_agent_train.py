@@ -49,7 +49,7 @@ def _obs(frame):
     return Observation(frame.load_rgb(), frame.load_depth())
 
 
-def test_weights_manifest_reads_what_export_writes_and_names_what_is_wrong(trained, tmp_path):
+def test_weights_manifest_reads_what_export_writes_and_names_what_is_wrong(trained):
     from agent_worker.train_config import PRESETS, WeightsManifest
 
     _, out = trained

@@ -67,7 +67,6 @@ class SchedulerBase:
         with self._sessions() as s:
             s.execute(select(1))
 
-
     # ---- internals (called with the lock held, inside a transaction) ------------------------------------
 
     @staticmethod

@@ -117,7 +117,6 @@ class JobsMixin(SchedulerBase):
                 query = query.where(Job.state == state)
             return [self._status(s, job) for job in s.scalars(query)]
 
-
     def _status(self, s: Session, job: Job) -> JobStatus:
         counts = self._counts(s, job.id)
         total = job.total_episodes

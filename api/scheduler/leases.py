@@ -214,7 +214,6 @@ class LeasesMixin(SchedulerBase):
                 log.info("resumed: %d outstanding leases back in the queue", len(tasks))
             return len(tasks)
 
-
     @staticmethod
     def _least_loaded(s: Session, agents: Sequence[str]) -> str:
         load = dict(
