@@ -7,7 +7,8 @@ within an optional time budget, and keeps `<out>/manifest.json` up to date. Each
 complete one is never redone. Everything follows from the seed: the same seed gives the same clicks,
 actions and image bytes (TinyRenderer is deterministic), whichever process or run makes a trajectory.
 
-The teleoperator is in sim_worker/demos_teleop.py, the file layout in sim_worker/demos_writer.py; see
+The teleoperator is in sim_worker/demos_teleop.py (its Det rule in demos_det.py, its paths in demos_paths.py), the
+file layout in sim_worker/demos_writer.py, the one-run-per-folder lock in sim_worker/output_lock.py; see
 docs/demonstrations.md.
 """
 
@@ -36,6 +37,7 @@ from sim_worker.demos_writer import GRAPH_FILE, LavnTrajectoryWriter, NodeRecord
 from sim_worker.env import HouseEnv
 from sim_worker.house.schema import House
 from sim_worker.navgrid import NavGrid
+from sim_worker.output_lock import OutputLock
 
 log = logging.getLogger(__name__)
 
@@ -414,47 +416,8 @@ def run_demos(
     out.mkdir(parents=True, exist_ok=True)
     if not cfg.render_probe:
         cfg = replace(cfg, render_probe=renderer_probe(cfg.renderer, texture_dir))
-    with _OutputLock(out):
+    with OutputLock(out / LOCK):
         return _run_locked(out, by_name, specs, cfg, processes, max_seconds, progress, texture_dir)
-
-
-class _OutputLock:
-    """One run per output folder: <out>/.lock holds the owner's pid; a dead owner's lock is taken over."""
-
-    def __init__(self, out: Path) -> None:
-        self.path = out / LOCK
-
-    def __enter__(self) -> "_OutputLock":
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                try:
-                    pid = int(self.path.read_text().strip() or "0")
-                except (OSError, ValueError):
-                    pid = 0
-                if pid and _alive(pid):
-                    raise ValueError(f"{self.path.parent} is being written by another run (pid {pid}); "
-                                     f"wait for it, or delete {self.path} if that process is gone") from None
-                self.path.unlink(missing_ok=True)  # stale: its owner died
-                continue
-            with os.fdopen(fd, "w") as fh:
-                fh.write(str(os.getpid()))
-            return self
-        raise ValueError(f"could not take the lock {self.path}")
-
-    def __exit__(self, *exc: object) -> None:
-        self.path.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _run_locked(out: Path, by_name: dict[str, House], specs: Sequence[TrajectorySpec], cfg: DemoConfig,

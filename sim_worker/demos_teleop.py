@@ -26,56 +26,20 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import skfmm
 from scipy import ndimage
 
 from services.nav_types import TURN_STEP_DEG, Action, Pose
 from sim_worker.camera_model import PinholeCamera
+from sim_worker.demos_det import DET_FORWARD_ROW, DET_OBSTACLE_DEPTH_M, DET_TURN_BAND, det_first, det_window_mean
+from sim_worker.demos_paths import comfort_field, path_ahead, visible_prefix
+from sim_worker.follower import descent_pointers
 from sim_worker.house.schema import House
 from sim_worker.motion import apply_action, wrap_angle
-from sim_worker.follower import descent_pointers
-from sim_worker.geodesic import fmm_seed
 from sim_worker.navgrid import NavGrid
 
 TELEOP_VERSION = 1  # bump when the operator's behaviour changes: demos made before are then not resumed into
 REASONS = ("path", "detour", "avoid", "turn_to_target", "goal", "hesitate")
-DET_TURN_BAND = 0.1  # |x - W/2| > W/10 turns
-DET_FORWARD_ROW = 0.6  # no forward move when the click is below y = 0.6 H
-DET_OBSTACLE_DEPTH_M = 0.4  # no forward move when the mean depth of the window is <= this
 _TURN = math.radians(TURN_STEP_DEG)
-
-
-# --- the Det rule ------------------------------------------------------------------------------------------
-def det_window_mean(depth: np.ndarray) -> float:
-    """Mean depth (m) of rows [0.3 H:] x columns [0.3 W:0.6 W], the window the authors' rule checks."""
-    h, w = depth.shape[:2]
-    window = depth[int(0.3 * h):, int(0.3 * w):max(int(0.6 * w), int(0.3 * w) + 1)]
-    return float(window.mean()) if window.size else math.inf
-
-
-def det_moves(click: tuple[float, float], depth: np.ndarray, width: int, height: int) -> list[Action]:
-    """The moves one click produces under the authors' rule: a turn when |x - W/2| > W/10, then a forward
-    move unless the click is below y = 0.6 H or the depth window's mean is <= 0.4 m (checked on `depth`).
-
-    In the authors' tool the forward move's depth check ran on the image after the turn; the teleoperator
-    here clicks afresh on every frame and executes only the first move (see `det_first`).
-    """
-    x, y = float(click[0]), float(click[1])
-    moves: list[Action] = []
-    if abs(x - width / 2) > width * DET_TURN_BAND:
-        moves.append(Action.TURN_LEFT if x < width / 2 else Action.TURN_RIGHT)
-    if y <= DET_FORWARD_ROW * height and det_window_mean(depth) > DET_OBSTACLE_DEPTH_M:
-        moves.append(Action.MOVE_FORWARD)
-    return moves
-
-
-def det_first(click: tuple[float, float], depth: np.ndarray, width: int, height: int) -> Action | None:
-    """The single action a click leads to on this frame: the rule's first move, or None (it gives none)."""
-    x = float(click[0])
-    if abs(x - width / 2) > width * DET_TURN_BAND:
-        return Action.TURN_LEFT if x < width / 2 else Action.TURN_RIGHT
-    moves = det_moves(click, depth, width, height)
-    return moves[0] if moves else None
 
 
 # --- configuration and outputs -----------------------------------------------------------------------------
@@ -476,46 +440,10 @@ class Teleoperator:
         """World points (N, 2) along the comfortable path from the agent toward the target, about max_click_m long."""
         t = self.target
         assert t is not None
-        grid = self.grid
-        i, j = grid.world_to_cell(pose.x, pose.y)
-        if not grid.in_bounds(i, j) or not math.isfinite(t.field[i, j]):
-            return np.zeros((0, 2))
-        nx = grid.shape[1]
-        k = i * nx + j
-        flat: list[int] = []
-        reached_end = False
-        limit = int(self.cfg.max_click_m * 1.5 / grid.cell)
-        for _ in range(limit):
-            k = int(t.pointers[k])
-            if k < 0:
-                reached_end = True
-                break
-            flat.append(k)
-        ij = np.array([divmod(q, nx) for q in flat], dtype=np.int64).reshape(-1, 2)
-        pts = grid.cells_to_world(ij) if len(ij) else np.zeros((0, 2))
-        if reached_end:
-            pts = np.vstack([pts, np.asarray([t.xy])])
-        return pts
+        return path_ahead(self.grid, t.field, t.pointers, t.xy, pose, self.cfg.max_click_m * 1.5)
 
     def _visible_prefix(self, pose: Pose, chain: np.ndarray, near_m: float = 0.4) -> np.ndarray:
-        """Chain points (every 2nd cell) in line of sight, up to the first one beyond `near_m` that is not.
-
-        Hidden points nearer than `near_m` are skipped rather than ending the scan: next to a wall the
-        staircase edge of the grid can hide a point a few centimetres away that the body reaches anyway.
-        """
-        if len(chain) == 0:
-            return chain
-        idx = list(range(1, len(chain), 2))
-        if not idx or idx[-1] != len(chain) - 1:
-            idx.append(len(chain) - 1)
-        keep: list[int] = []
-        for k in idx:
-            p = (float(chain[k, 0]), float(chain[k, 1]))
-            if self.grid.segment_is_free((pose.x, pose.y), p):
-                keep.append(k)
-            elif math.dist((pose.x, pose.y), p) > near_m:
-                break
-        return chain[keep]
+        return visible_prefix(self.grid, pose, chain, near_m)
 
     # --- places (landmarks) ------------------------------------------------------------------------------
     def _track_places(self, pose: Pose) -> Landmark | None:
@@ -538,19 +466,3 @@ class Teleoperator:
                 r = self.house.rooms[room]
                 mark = Landmark("room", r.name, here)
         return mark
-
-
-def comfort_field(grid: NavGrid, xy: tuple[float, float], clearance: np.ndarray, full_speed_m: float) -> np.ndarray:
-    """Travel time (s at 1 m/s in the open) from `xy` to every free cell; slower near obstacles, +inf elsewhere.
-
-    Like geodesic.distance_field, but the front moves at 0.3 m/s against an obstacle rising to 1 m/s at
-    `full_speed_m` clearance, so descending it follows the middle of passages rather than their edges.
-    """
-    euclid, phi, r0 = fmm_seed(grid, xy, "target")
-    speed = 0.3 + 0.7 * np.clip((clearance - grid.radius) / max(full_speed_m - grid.radius, 1e-6), 0.0, 1.0)
-    t = skfmm.travel_time(phi, np.maximum(speed, 0.05), dx=grid.cell, order=1)
-    out = np.asarray(np.ma.filled(np.abs(t).astype(float), np.inf))
-    inside = grid.free & (euclid <= r0)
-    out[inside] = euclid[inside] * 1e-3  # the seed disc: descend straight onto the target
-    out[~grid.free] = np.inf
-    return out

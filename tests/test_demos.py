@@ -19,7 +19,8 @@ from sim_worker.demos import (
     DATASET_DIR, MANIFEST, PARTIAL_DIR, DemoConfig, check_train_houses, frame_budgets, plan_trajectories, renderer_probe,
     run_demos,
 )
-from sim_worker.demos_teleop import TeleopConfig, det_first, det_moves
+from sim_worker.demos_det import det_first, det_moves
+from sim_worker.demos_teleop import TeleopConfig
 from sim_worker.demos_writer import GRAPH_FILE, depth_to_v2, habitat_heading, mm_to_depth
 from sim_worker.house.generator import generate_house
 from sim_worker.motion import apply_action
