@@ -242,3 +242,54 @@ def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: 
     slider.fill(str(len(trajectory) - 1))
     assert robot() == end
     screenshot(page, "episode")
+
+
+@pytest.fixture(scope="module")
+def feudalnav_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Service, Path]]:
+    """A service with an agent worker, FeudalNav weights from `feudalnav train --preset tiny` on synthetic
+    demonstrations, and human-feedback steps paced at 100 ms so that the partner can click in time."""
+    from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+    from services.cli import main
+
+    demos, weights = tmp_path_factory.mktemp("hf-demos"), tmp_path_factory.mktemp("hf-weights")
+    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3, lossless_depth=True))
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(weights), "--no-progress"]) == 0
+    data_dir = tmp_path_factory.mktemp("hf-data")
+    make_data(data_dir, houses=1, per_cell=1)
+    svc = Service(data_dir=data_dir, log_dir=tmp_path_factory.mktemp("hf-logs"))
+    try:
+        svc.start_api(60.0, "--max-steps", "200", "--human-step-ms", "100")
+        svc.start_agent()
+        svc.start_sim("sim-0", 1)
+        yield svc, weights
+    finally:
+        svc.stop()
+
+
+def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, feudalnav_service: tuple[Service, Path]) -> None:
+    service, weights = feudalnav_service
+    # stop_steps: the tiny weights' stop rule would end the episode within a few steps; this one runs to the cap
+    job = service.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1,
+                         variant={"stop_steps": 1000})
+    episode = service.episodes(job["id"])[0]
+    page.goto(f"{service.url}/dashboard/episodes/{episode['id']}")
+    page.locator("#live-token").fill(TOKEN)
+    node = page.locator("#live-graph g.node").first
+    node.wait_for(timeout=120_000)  # the first live view with a landmark node
+    assert page.locator("#live-view").get_attribute("src").startswith("data:image/jpeg;base64,")  # type: ignore[union-attr]
+    assert page.locator("#live-goal").get_attribute("src").startswith("data:image/jpeg;base64,")  # type: ignore[union-attr]
+    assert page.locator("#live-status").inner_text().startswith("step ")
+    node_id = int(node.get_attribute("data-node"))  # type: ignore[arg-type]
+    node.click()
+    assert page.locator("#live-node").input_value() == str(node_id)
+    page.locator("#live button[data-kind=toward]").click()
+    page.wait_for_function("document.getElementById('live-msg').textContent.startsWith('sent')")
+    assert page.locator("#live-msg").inner_text() == f"sent: toward node {node_id}"
+    screenshot(page, "live")
+    done = service.wait_job(job["id"], timeout=180)
+    assert done["state"] == "done", service.logs()
+    detail = service.episode_detail(episode["id"])
+    assert [(i["node_id"], i["kind"], i["source"], i["delivered"]) for i in detail["interventions"]] == [(node_id, "toward", "human", True)]
+    assert "refused" not in service.procs["sim-0"].log()  # the agent worker took it
+    page.wait_for_function("!document.getElementById('live')", timeout=30_000)  # the page reloads without the panel when it ends
+    assert page.locator("#interventions").inner_text().count("toward") == 1
