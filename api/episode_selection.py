@@ -104,6 +104,21 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
     record another episode generator version than services.episodes.GENERATOR_VERSION are refused with
     StaleEpisodes (409), whose message names the `feudalnav episodes` command that rebuilds them.
     """
+    _check_fields(selection)
+    root = Path(episodes_dir)
+    split_dir = root / selection.split
+    if not split_dir.is_dir():
+        known = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        raise SelectionError("split", f"unknown split {selection.split!r} (no folder {split_dir}): expected one of {known}")
+    source = _episode_source(split_dir, selection)
+    out = _read_cells(source, _cells(source.directory, split_dir, selection), selection)
+    if not out:
+        raise SelectionError("subset" if selection.subset else "split", f"no episode of {source.directory} matches the filters")
+    return out[: selection.max_episodes] if selection.max_episodes is not None else out
+
+
+def _check_fields(selection: EpisodeSelection) -> None:
+    """The names and filters themselves, before any file is looked at."""
     for field, name in (("split", selection.split), ("subset", selection.subset)):
         if name is not None and not NAME_PATTERN.match(name):
             raise SelectionError(field, f"{name!r} is not a valid name (letters, digits, '_', '.', '-')")
@@ -120,12 +135,18 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
     if selection.max_episodes is not None and selection.max_episodes < 1:
         raise SelectionError("max_episodes", f"must be >= 1, got {selection.max_episodes}")
 
-    root = Path(episodes_dir)
-    split_dir = root / selection.split
-    if not split_dir.is_dir():
-        known = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-        raise SelectionError("split", f"unknown split {selection.split!r} (no folder {split_dir}): expected one of {known}")
 
+@dataclass(frozen=True)
+class _Source:
+    """Where a selection's episodes come from: the cell files' folder, the first n of each, or a key list."""
+
+    directory: Path
+    per_cell: int | None  # keep the first n of each cell file
+    members: frozenset[str] | None  # keep these episode keys only
+    rebuild_subset: str | None  # the subset the command that rebuilds stale files names (a fixed one's own files)
+
+
+def _episode_source(split_dir: Path, selection: EpisodeSelection) -> _Source:
     fixed = subset_sizes(selection.split)
     directory, per_cell, members = split_dir, None, None
     if selection.subset is not None:
@@ -143,7 +164,11 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
                 raise SelectionError("subset", _unknown_subset(split_dir, selection.split, subset))
     # the command that rebuilds stale files: a fixed subset's own (they are then preferred), else the split's
     rebuild_subset = selection.subset if selection.subset in fixed else None
+    return _Source(directory, per_cell, None if members is None else frozenset(members), rebuild_subset)
 
+
+def _cells(directory: Path, split_dir: Path, selection: EpisodeSelection) -> list[tuple[str, str]]:
+    """The (curvature, difficulty) cells to read, in Table 1 order; a requested value without a file is refused."""
     in_dir = {(c, d) for c in CURVATURES for d in DIFFICULTIES if (directory / episode_file_name(c, d)).is_file()}
     if not in_dir:
         raise SelectionError("subset" if directory != split_dir else "split", f"no episode files (*_*.json.gz) in {directory}")
@@ -160,27 +185,29 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
     ]
     if not cells:
         raise SelectionError("difficulties", f"no episode file for the combination of filters in {directory}")
+    return cells
 
+
+def _read_cells(source: _Source, cells: list[tuple[str, str]], selection: EpisodeSelection) -> list[Episode]:
     out: list[Episode] = []
     seen: set[str] = set()
     for cell in cells:
+        path = source.directory / episode_file_name(*cell)
         try:
-            episodes = read_episode_file(directory / episode_file_name(*cell))
+            episodes = read_episode_file(path)
         except EpisodeFormatError as err:
             raise SelectionError("split", str(err)) from None
-        if per_cell is not None:
-            episodes = episodes[:per_cell]
-        if members is not None:
-            episodes = [e for e in episodes if e.key in members]
+        if source.per_cell is not None:
+            episodes = episodes[: source.per_cell]
+        if source.members is not None:
+            episodes = [e for e in episodes if e.key in source.members]
         try:
-            check_generator_version(episodes, directory / episode_file_name(*cell), selection.split, rebuild_subset)
+            check_generator_version(episodes, path, selection.split, source.rebuild_subset)
         except StaleEpisodesError as err:
-            raise StaleEpisodes("subset" if rebuild_subset else "split", str(err)) from None
+            raise StaleEpisodes("subset" if source.rebuild_subset else "split", str(err)) from None
         for episode in episodes:
             if episode.key in seen:
-                raise SelectionError("split", f"episode key {episode.key!r} appears twice in {directory}")
+                raise SelectionError("split", f"episode key {episode.key!r} appears twice in {source.directory}")
             seen.add(episode.key)
             out.append(episode)
-    if not out:
-        raise SelectionError("subset" if selection.subset else "split", f"no episode of {directory} matches the filters")
-    return out[: selection.max_episodes] if selection.max_episodes is not None else out
+    return out

@@ -13,9 +13,9 @@ from typing import Any
 
 from services.agents import Agent, agent_spec, make_agent
 from services.episodes import Episode
-from services.states import HF_MODES
 from services.metrics import EpisodeMetrics, episode_metrics, goal_trace
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
+from services.states import HF_MODES
 from sim_worker.env import HouseEnv
 
 
@@ -127,13 +127,24 @@ def run_episode(
         path_length += out.moved
         collisions += int(out.collided)
         trajectory.append(StepRecord(out.pose.x, out.pose.y, out.pose.yaw, int(action), out.collided))
-    final = env.pose
-    geodesic_to_goal = env.geodesic_to(goal_xy)
-    metrics = episode_metrics(
+    metrics = _final_metrics(env, episode, trajectory, path_length=path_length, steps=steps, collisions=collisions,
+                             stopped=stopped, max_steps=max_steps)
+    info = getattr(agent, "episode_info", None)
+    agent_info = dict(info()) if callable(info) else {}
+    if human is not None:
+        agent_info["interventions"] = list(human.log)
+    return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info, goal_trace(confidences, seen_from))
+
+
+def _final_metrics(env: HouseEnv, episode: Episode, trajectory: list[StepRecord], *, path_length: float, steps: int,
+                   collisions: int, stopped: bool, max_steps: int) -> EpisodeMetrics:
+    """The episode's metrics from where it ended, with the ground truth the agent never sees (geodesics)."""
+    final, goal_xy = env.pose, (episode.goal.x, episode.goal.y)
+    return episode_metrics(
         length_shortest=episode.length_shortest,
         path_length=path_length,
         euclidean_to_goal=math.hypot(final.x - goal_xy[0], final.y - goal_xy[1]),
-        geodesic_to_goal=geodesic_to_goal,
+        geodesic_to_goal=env.geodesic_to(goal_xy),
         geodesic_start_to_goal=episode.geodesic_distance,
         num_steps=steps,
         collisions=collisions,
@@ -141,11 +152,6 @@ def run_episode(
         min_euclidean_to_goal=min(math.hypot(r.x - goal_xy[0], r.y - goal_xy[1]) for r in trajectory),
         max_steps=max_steps,
     )
-    info = getattr(agent, "episode_info", None)
-    agent_info = dict(info()) if callable(info) else {}
-    if human is not None:
-        agent_info["interventions"] = list(human.log)
-    return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info, goal_trace(confidences, seen_from))
 
 
 def trajectory_from_dict(rows: list[list[float]]) -> list[StepRecord]:

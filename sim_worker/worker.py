@@ -38,6 +38,7 @@ from services.agents import agent_spec
 from services.episodes import Episode
 from services.nav_types import Action, Observation
 from services.signals import stop_on_signals
+from services.states import HfMode
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +159,51 @@ class RemoteAgent:
             log.debug("end of %s on %s not delivered: %s", self.episode_id, self.worker_id, err)
 
 
+class _LeaseInbox:
+    """Messages on a running lease's keys (Keys.episode_all): a Cancel sets `cancelled`, an Intervention goes to
+    the agent once (the api republishes undelivered ones; repeats are dropped). Drained between steps, never in the
+    Zenoh callback, which only queues."""
+
+    def __init__(self, lease: m.LeaseReply) -> None:
+        self.lease = lease
+        self._queue: "queue.Queue[Any]" = queue.Queue()
+        self.put = self._queue.put  # the subscriber's callback
+        self.cancelled = threading.Event()
+        self.agent: Any = None
+        self._seen: set[str] = set()
+
+    def drain(self) -> None:
+        lease = self.lease
+        while True:
+            try:
+                sample = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                msg = m.decode(sample.payload.to_bytes(), (m.Cancel, m.Intervention))
+            except m.MessageError as err:
+                log.error("rejected message on %s: %s", sample.key_expr, err)
+                continue
+            if msg.lease_id != lease.lease_id:
+                log.error("rejected %s for lease %s on the key of lease %s", msg.KIND, msg.lease_id, lease.lease_id)
+            elif isinstance(msg, m.Cancel):
+                log.info("lease %s cancelled: %s", lease.lease_id, msg.reason)
+                self.cancelled.set()
+            elif isinstance(msg, m.Intervention) and msg.intervention_id not in self._seen:
+                self._seen.add(msg.intervention_id)
+                self._intervene(msg)
+
+    def _intervene(self, msg: m.Intervention) -> None:
+        intervene = getattr(self.agent, "intervene", None)
+        if intervene is None:
+            log.info("agent %s takes no interventions; ignoring %s", self.lease.agent_name, msg.intervention_id)
+            return
+        try:
+            intervene(msg.model_dump(mode="json"))
+        except (AgentWorkerError, ValueError, KeyError) as err:  # e.g. a node the graph lacks
+            log.warning("intervention %s of lease %s refused, episode goes on: %s", msg.intervention_id, self.lease.lease_id, err)
+
+
 class SimWorker:
     """K runner threads sharing one session."""
 
@@ -221,69 +267,24 @@ class SimWorker:
     # ------------------------------------------------------------------------------------ one lease
     def run_lease(self, lease: m.LeaseReply, cache: Any) -> None:
         assert lease.lease_id is not None
-        inbox: "queue.Queue[Any]" = queue.Queue()
+        inbox = _LeaseInbox(lease)
         sub = self.session.declare_subscriber(bus.Keys.episode_all(lease.lease_id), inbox.put)
-        cancelled = threading.Event()
-        seen: set[str] = set()
         agent: Any = None
         try:
             try:
-                if lease.episode is None or not lease.agent_name:
-                    raise ValueError("lease carries no episode or no agent name")
-                episode = Episode.from_record(lease.episode, f"lease {lease.lease_id}")
-                run_options = m.RunOptions.from_options(lease.options)
-                width = run_options.width if run_options.width is not None else self.settings.width
-                height = run_options.height if run_options.height is not None else self.settings.height
-                env = cache(width, height).env(episode.scene_id)
-                if agent_spec(lease.agent_name).privileged:
-                    agent = self._build_agent(lease.agent_name, lease.agent_options, env, episode)
-                elif lease.agent_worker_id:
-                    agent = RemoteAgent(
-                        self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
-                        timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
-                    )
-                    if not self.settings.always_render:
-                        agent.describe()
-                else:
-                    raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
+                episode, env, agent, run_options = self._start_lease(lease, cache)
             except Exception as err:
                 self.report_failure(lease, f"cannot start episode: {type(err).__name__}: {err}")
                 return
-
-            def drain() -> None:
-                while True:
-                    try:
-                        sample = inbox.get_nowait()
-                    except queue.Empty:
-                        return
-                    try:
-                        msg = m.decode(sample.payload.to_bytes(), (m.Cancel, m.Intervention))
-                    except m.MessageError as err:
-                        log.error("rejected message on %s: %s", sample.key_expr, err)
-                        continue
-                    if msg.lease_id != lease.lease_id:
-                        log.error("rejected %s for lease %s on the key of lease %s", msg.KIND, msg.lease_id, lease.lease_id)
-                    elif isinstance(msg, m.Cancel):
-                        log.info("lease %s cancelled: %s", lease.lease_id, msg.reason)
-                        cancelled.set()
-                    elif isinstance(msg, m.Intervention) and msg.intervention_id not in seen:
-                        seen.add(msg.intervention_id)
-                        intervene = getattr(agent, "intervene", None)
-                        if intervene is None:
-                            log.info("agent %s takes no interventions; ignoring %s", lease.agent_name, msg.intervention_id)
-                        else:
-                            try:
-                                intervene(msg.model_dump(mode="json"))
-                            except (AgentWorkerError, ValueError, KeyError) as err:  # e.g. a node the graph lacks
-                                log.warning("intervention %s of lease %s refused, episode goes on: %s", msg.intervention_id, lease.lease_id, err)
+            inbox.agent = agent
 
             def should_stop() -> bool:
-                drain()
-                return cancelled.is_set() or self.stop.is_set()
+                inbox.drain()
+                return inbox.cancelled.is_set() or self.stop.is_set()
 
             try:
                 on_step = None
-                if lease.hf_mode == "human":  # the partner watches on the dashboard: publish each step, at their pace
+                if lease.hf_mode == HfMode.HUMAN:  # the partner watches on the dashboard: publish each step, at their pace
                     from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
 
                     pace_ms = run_options.human_step_ms if run_options.human_step_ms is not None else DEFAULT_HUMAN_STEP_MS
@@ -295,27 +296,53 @@ class SimWorker:
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
                 return
-            if run.cancelled or cancelled.is_set():
-                self.report_failure(lease, "cancelled" if cancelled.is_set() else "sim worker stopping")
+            if run.cancelled or inbox.cancelled.is_set():
+                self.report_failure(lease, "cancelled" if inbox.cancelled.is_set() else "sim worker stopping")
                 return
-            result = run.result_dict()
-            report = m.ResultReport(
-                lease_id=lease.lease_id,
-                job_id=lease.job_id if lease.job_id is not None else -1,
-                episode_key=lease.episode_key or episode.key,
-                sim_worker_id=self.settings.worker_id,
-                metrics=result["metrics"],
-                trajectory=result["trajectory"],
-                interventions=list(run.agent_info.get("interventions", [])),
-                goal_trace=result["goal_trace"],
-            )
-            if self.deliver(bus.Keys.RESULT, report):
-                with self._lock:
-                    self.completed += 1
+            self._deliver_run(lease, episode, run)
         finally:
             if isinstance(agent, RemoteAgent):
                 agent.end()
             sub.undeclare()
+
+    def _start_lease(self, lease: m.LeaseReply, cache: Any) -> tuple[Episode, Any, Any, m.RunOptions]:
+        """The lease's episode, its house's env and its agent (built here, or a RemoteAgent); raises if it cannot run."""
+        assert lease.lease_id is not None
+        if lease.episode is None or not lease.agent_name:
+            raise ValueError("lease carries no episode or no agent name")
+        episode = Episode.from_record(lease.episode, f"lease {lease.lease_id}")
+        run_options = m.RunOptions.from_options(lease.options)
+        width = run_options.width if run_options.width is not None else self.settings.width
+        height = run_options.height if run_options.height is not None else self.settings.height
+        env = cache(width, height).env(episode.scene_id)
+        if agent_spec(lease.agent_name).privileged:
+            return episode, env, self._build_agent(lease.agent_name, lease.agent_options, env, episode), run_options
+        if not lease.agent_worker_id:
+            raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
+        agent = RemoteAgent(
+            self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
+            timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
+        )
+        if not self.settings.always_render:
+            agent.describe()
+        return episode, env, agent, run_options
+
+    def _deliver_run(self, lease: m.LeaseReply, episode: Episode, run: Any) -> None:
+        assert lease.lease_id is not None
+        result = run.result_dict()
+        report = m.ResultReport(
+            lease_id=lease.lease_id,
+            job_id=lease.job_id if lease.job_id is not None else -1,
+            episode_key=lease.episode_key or episode.key,
+            sim_worker_id=self.settings.worker_id,
+            metrics=result["metrics"],
+            trajectory=result["trajectory"],
+            interventions=list(run.agent_info.get("interventions", [])),
+            goal_trace=result["goal_trace"],
+        )
+        if self.deliver(bus.Keys.RESULT, report):
+            with self._lock:
+                self.completed += 1
 
     # ------------------------------------------------------------------------------------ threads
     def runner_loop(self, slot: int) -> None:
