@@ -18,7 +18,7 @@ demo: setup
 
 test: setup browser
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n auto --dist loadfile
 
 # the browser tests drive Debian's chromium (Playwright's own browser download is not used); installed when absent
 browser:
