@@ -90,6 +90,7 @@ def _run(args: argparse.Namespace) -> int:
         "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
         "epochs": cfg.epochs, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
+        "range_median_rel_error_val": j["range_median_rel_error"],
         "bins_alpha": alpha_m,
         "alpha_m_rule": "lowest threshold with precision >= 0.8 on val pairs within 4 m" if args.alpha_m is None
         else "given", "views": str(args.views), "val_views": str(args.val_views),
@@ -97,8 +98,15 @@ def _run(args: argparse.Namespace) -> int:
     save_goal_matcher(net, ck, alpha_m=alpha_m, alpha_k=alpha_k, report=report)
     write_report_section(ck, report, alpha_m, alpha_k)
     print(json.dumps({"auc_val": j["auc"], "auc_orb_subset": sub_auc, "alpha_m": alpha_m, "alpha_k": alpha_k,
-                      "near_auc": j["near_auc"], "x_median_px": j["x_median_px"]}, default=float))
+                      "near_auc": j["near_auc"], "x_median_px": j["x_median_px"],
+                      "range_median_rel_error": j["range_median_rel_error"]}, default=float))
     return 0
+
+
+def _range_sentence(err: float | None) -> str:
+    if err is None or err != err:  # a 3-output head (no range) or no in-view pairs
+        return "."
+    return f"; distance to the goal point on those pairs (range output): median relative error {err:.2f}."
 
 
 def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
@@ -119,7 +127,8 @@ def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
         lines.append(f"| {label}, balanced subset ({r['orb_subset_pairs']} pairs) | {s[name]['far']:.3f} | {s[name]['hard']:.3f} |")
     lines += [
         "", f"- `near` head (goal point in sight within 3 m): ROC AUC {r['near_auc_val']:.3f}; goal column error "
-        f"(in-view pairs within 5 m) median {r['x_median_px_val']:.1f} px of 120.",
+        f"(in-view pairs within 5 m) median {r['x_median_px_val']:.1f} px of 120"
+        + _range_sentence(r.get("range_median_rel_error_val")),
         f"- Thresholds stored with the weights: alpha_m = {alpha_m} ({r['alpha_m_rule']}), alpha_k = {alpha_k}.", "",
         f"| distance (same heading) | pairs | mean P(stop) | fraction >= {r.get('bins_alpha', alpha_m)} |",
         "| --- | --- | --- | --- |",

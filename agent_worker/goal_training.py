@@ -216,7 +216,11 @@ def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_w
     near = F.binary_cross_entropy_with_logits(out[:, 1], t(ps.near), weight=t(ps.near_w))
     xw = t(ps.x_w)
     x = (F.binary_cross_entropy_with_logits(out[:, 2], t(ps.x), reduction="none") * xw).sum() / xw.sum().clamp_min(1)
-    return stop + near + 2.0 * x
+    loss = stop + near + 2.0 * x
+    if out.shape[1] > 3:  # log range to the goal point, on the pairs that train x (in sight, 0.3-5 m, in view)
+        log_e = torch.log(t(ps.euclid).clamp_min(0.1))
+        loss = loss + (F.smooth_l1_loss(out[:, 3], log_e, reduction="none", beta=0.2) * xw).sum() / xw.sum().clamp_min(1)
+    return loss
 
 
 def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig = GoalTrainConfig(),
@@ -253,14 +257,12 @@ def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig =
 @torch.no_grad()
 def predict(net: GoalNet, feats: ViewFeatures, pairs: PairSet, batch: int = 4096) -> dict[str, np.ndarray]:
     net.eval()
-    out = {"stop": [], "near": [], "x": []}
+    out: dict[str, list[np.ndarray]] = {"stop": [], "near": [], "x": [], "range": []}
     for s in range(0, len(pairs), batch):
         cur = feats.index(torch.from_numpy(pairs.cur[s : s + batch]))
         goal = feats.index(torch.from_numpy(pairs.goal[s : s + batch]))
-        p_stop, p_near, x = GoalNet.decode(net(cur, goal))
-        out["stop"].append(p_stop.numpy())
-        out["near"].append(p_near.numpy())
-        out["x"].append(x.numpy())
+        for name, v in zip(("stop", "near", "x", "range"), GoalNet.decode(net(cur, goal))):
+            out[name].append(v.numpy())
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in out.items()}
 
 
@@ -326,6 +328,9 @@ def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> 
     near_auc = roc_auc(pred["near"][pairs.near > 0.5], pred["near"][(pairs.near < 0.5) & (pairs.near_w > 0)])
     xm = pairs.x_w > 0
     x_px = float(np.median(np.abs(pred["x"][xm] - pairs.x[xm])) * 120) if xm.any() else float("nan")
+    # range: median relative error on the pairs that train x (NaN for a head without the output)
+    range_rel = (float(np.median(np.abs(pred["range"][xm] - pairs.euclid[xm]) / np.maximum(pairs.euclid[xm], 0.1)))
+                 if xm.any() else float("nan"))
     bins = []
     edges = [0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf]
     same_way = pairs.dyaw_deg <= STOP_YAW_DEG
@@ -334,13 +339,14 @@ def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> 
         s = pred["stop"][m]
         bins.append((f"{lo:g}-{hi:g}", int(m.sum()), float(s.mean()) if len(s) else float("nan"),
                      float((s >= alpha_m).mean()) if len(s) else float("nan")))
-    return {"pred": pred, "cos": cos, "auc": aucs, "near_auc": near_auc, "x_median_px": x_px, "bins": bins}
+    return {"pred": pred, "cos": cos, "auc": aucs, "near_auc": near_auc, "x_median_px": x_px,
+            "range_median_rel_error": range_rel, "bins": bins}
 
 
 def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
     torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
-    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "alpha_m": alpha_m, "alpha_k": alpha_k,
-           "report": report}
+    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs,
+           "alpha_m": alpha_m, "alpha_k": alpha_k, "report": report}
     (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
 
 
@@ -351,7 +357,7 @@ def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
                                 f"`feudalnav train-goal --checkpoint {path} --views DIR`, or use matcher=orb")
     cfg = json.loads(cfg_path.read_text())
     try:
-        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]))
+        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]), outputs=int(cfg.get("outputs", 3)))
         alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None

@@ -20,6 +20,7 @@ agents built from the same checkpoint and variant, and ``act_batch`` runs them o
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 from agent_worker.det import det_action
+from agent_worker.feudalnav.homing import GoalEstimate, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.goal_training import load_goal_matcher
@@ -76,6 +78,11 @@ class AgentOptions:
     # after this many steps without a forward move that changed the view, turn to the freer side and move on
     # (agent_worker.feudalnav.unstuck, a deviation from the paper); 0 = never
     unstuck_steps: int = 12
+    # learned matcher with a range output: place the goal point in the dead-reckoned frame from the head's column
+    # and range and steer to it while the estimate lasts (agent_worker.feudalnav.homing, a deviation); also stop
+    # within home_stop_m of the estimate (0 = P(stop) alone stops: 0.6 m measured worse on val dev, README)
+    homing: bool = True
+    home_stop_m: float = 0.0
     threads: int = 0  # torch threads; 0 = leave torch's default
 
     def __post_init__(self) -> None:
@@ -87,6 +94,8 @@ class AgentOptions:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
+        if self.home_stop_m < 0:
+            raise ValueError(f"home_stop_m must be >= 0 (0 = off), got {self.home_stop_m}")
         if self.unstuck_steps < 0:
             raise ValueError(f"unstuck_steps must be >= 0 (0 = off), got {self.unstuck_steps}")
         if self.waypoint_hysteresis < 0:
@@ -204,6 +213,7 @@ class FeudalNavAgent:
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps)
+        self.home = GoalEstimate()
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -216,6 +226,7 @@ class FeudalNavAgent:
         self.last = None
         self._stop_run = 0
         self.unstuck.reset()
+        self.home.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             with torch.no_grad():
@@ -229,7 +240,8 @@ class FeudalNavAgent:
 
     def episode_info(self) -> dict[str, Any]:
         """Per-episode diagnostics stored with the result: escapes started, forward moves that were blocked."""
-        return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps}
+        return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
+                "goal_sightings": self.home.sightings}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -265,6 +277,8 @@ class FeudalNavAgent:
         arr = rgbd_tensor_array(obs.rgb, obs.depth, self.models.image_size)
         self._history.appendleft(arr)
         self.unstuck.observe(obs.depth)
+        if self.unstuck.bumped:
+            self.home.undo_forward()
         return arr
 
     def _waynet_input(self) -> np.ndarray:
@@ -305,10 +319,22 @@ class FeudalNavAgent:
                                          or area >= self.options.psi)
         return _GoalDecision(final, conf, area, gdepth, stop)
 
-    def _learned_decision(self, p_stop: float, p_near: float, x: float, wp: tuple[float, float]) -> _GoalDecision:
-        """The learned head: P(near) >= alpha_k steers to the goal's column; P(stop) >= alpha_m stops."""
-        final = (x, GOAL_WAYPOINT_Y) if p_near >= self.alpha_k else wp
-        return _GoalDecision(final, p_stop, 0.0, None, p_stop >= self.alpha_m)
+    def _learned_decision(self, p_stop: float, p_near: float, x: float, range_m: float,
+                          wp: tuple[float, float]) -> _GoalDecision:
+        """The learned head: P(near) >= alpha_k steers to the goal's column; P(stop) >= alpha_m stops. With
+        homing (and a head with a range output) a sighting places the goal point instead; the agent steers to the
+        estimate while it lasts (and stops within home_stop_m of it when that is > 0)."""
+        stop = p_stop >= self.alpha_m
+        if not self.options.homing or not math.isfinite(range_m):
+            return _GoalDecision((x, GOAL_WAYPOINT_Y) if p_near >= self.alpha_k else wp, p_stop, 0.0, None, stop)
+        if p_near >= self.alpha_k:
+            self.home.measure(x, range_m, p_near)
+        rel = self.home.relative()
+        if rel is None:
+            return _GoalDecision(wp, p_stop, 0.0, None, stop)
+        dist, bearing = rel
+        stop = stop or dist < self.options.home_stop_m
+        return _GoalDecision((x_of_bearing(bearing), GOAL_WAYPOINT_Y), p_stop, 0.0, None, stop)
 
 
 @dataclass(frozen=True)
@@ -347,13 +373,13 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst).numpy()
             learned = [k for k, i in enumerate(idx) if agents[i].options.goal_matching
                        and agents[i].options.matcher == "learned" and agents[i]._goal_view is not None]
-            heads: dict[int, tuple[float, float, float]] = {}
+            heads: dict[int, tuple[float, float, float, float]] = {}
             if learned:
                 assert models.goal_net is not None  # loaded with need_goal_net for the learned matcher
                 cur = views.index(torch.tensor(learned))
                 goal = ViewFeatures.cat([agents[idx[k]]._goal_view for k in learned])  # type: ignore[misc]
-                p_stop, p_near, gx = (t.tolist() for t in GoalNet.decode(models.goal_net(cur, goal)))
-                heads = {k: (p_stop[n], p_near[n], gx[n]) for n, k in enumerate(learned)}
+                p_stop, p_near, gx, grange = (t.tolist() for t in GoalNet.decode(models.goal_net(cur, goal)))
+                heads = {k: (p_stop[n], p_near[n], gx[n], grange[n]) for n, k in enumerate(learned)}
         pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
         for k, i in enumerate(idx):
             a, obs = agents[i], observations[i]
@@ -389,6 +415,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
     for a, act in zip(agents, out):
         a.landmarks.advance(act)  # dead reckoning from the agent's own actions
         a.unstuck.record(act)
+        a.home.advance(act)
     return out
 
 

@@ -108,5 +108,10 @@ class Unstuck:
             self._phase = None
 
     @property
+    def bumped(self) -> bool:
+        """The last forward move did not change the view (set by observe)."""
+        return self._bumped
+
+    @property
     def active(self) -> bool:
         return self._phase is not None

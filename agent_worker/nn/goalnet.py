@@ -8,7 +8,10 @@ roughly where a view was taken (the plain cosine of two embeddings ranks views w
 - ``stop``: P(the goal pose is within 1 m and 30 deg of heading of the current pose); alpha_m applies to it;
 - ``near``: P(the goal point is in line of sight within 3 m and inside the field of view); alpha_k applies;
 - ``x``: where the goal point lies across the current image (normalised, 0 = left border), the waypoint that
-  replaces WayNet's when ``near`` is confident, as the matched keypoints' mean does in the paper.
+  replaces WayNet's when ``near`` is confident, as the matched keypoints' mean does in the paper;
+- ``range`` (heads trained since the homing rule; older heads have three outputs): the log of the distance (m) to
+  the goal point when it is in sight, which with ``x`` places the goal in the agent's dead-reckoned frame
+  (agent_worker.feudalnav.homing).
 
 Per view the head reads the L2-normalised 128-d embedding, the last ResNet-18 feature map (C x 3 x 4 at 128x96)
 and an 8 x 6 grid of depth. Per pair it compares them: embedding product and difference, cell-by-cell cosine of
@@ -28,7 +31,7 @@ from torch import nn
 from agent_worker.nn.smog import Encoder
 
 DEPTH_GRID = (8, 6)  # (W, H) cells of the depth summary
-OUTPUTS = ("stop", "near", "x")
+OUTPUTS = ("stop", "near", "x", "range")
 
 
 @dataclass
@@ -79,21 +82,25 @@ def pair_dim(emb_dim: int, cells: int) -> int:
 
 
 class GoalNet(nn.Module):
-    """Pair features -> (stop logit, near logit, x logit)."""
+    """Pair features -> (stop logit, near logit, x logit[, log range])."""
 
-    def __init__(self, emb_dim: int = 128, cells: int = 12, hidden: int = 256, dropout: float = 0.1) -> None:
+    def __init__(self, emb_dim: int = 128, cells: int = 12, hidden: int = 256, dropout: float = 0.1,
+                 outputs: int = len(OUTPUTS)) -> None:
         super().__init__()
-        self.emb_dim, self.cells, self.hidden = emb_dim, cells, hidden
+        if outputs not in (3, len(OUTPUTS)):
+            raise ValueError(f"a goal head has 3 (stop, near, x) or {len(OUTPUTS)} outputs {OUTPUTS}, got {outputs}")
+        self.emb_dim, self.cells, self.hidden, self.outputs = emb_dim, cells, hidden, outputs
         d = pair_dim(emb_dim, cells)
         self.net = nn.Sequential(
             nn.BatchNorm1d(d), nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
-            nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, len(OUTPUTS)),
+            nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs),
         )
 
     def forward(self, cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
         return self.net(pair_features(cur, goal))
 
     @staticmethod
-    def decode(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> P(stop), P(near), x in [0, 1]."""
-        return torch.sigmoid(out[:, 0]), torch.sigmoid(out[:, 1]), torch.sigmoid(out[:, 2])
+    def decode(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> P(stop), P(near), x in [0, 1], range to the goal point in m (NaN for a 3-output head)."""
+        rng = torch.exp(out[:, 3].clamp(-3.0, 3.0)) if out.shape[1] > 3 else torch.full_like(out[:, 0], float("nan"))
+        return torch.sigmoid(out[:, 0]), torch.sigmoid(out[:, 1]), torch.sigmoid(out[:, 2]), rng

@@ -1,0 +1,92 @@
+"""Homing on the goal point: a deviation from the paper (agent README), measured on val dev.
+
+The paper stops on matched keypoints (SuperGlue confidence plus the depth at the matches); here the learned
+goal head's P(stop) fires from 1-2 m as readily as from within 1 m facing another way (REPORT.md's table by
+distance), and half of the episodes whose path came within 1 m of the goal did not end there. The head's
+``x`` (the goal point's image column) and ``range`` (its distance) place the goal point in the agent's own
+dead-reckoned frame each step it is in sight; the estimate is a decaying, confidence-weighted mean of those
+placements, kept while the goal is out of view (turning near it, sliding along a wall), and the agent drives to
+it and stops on it. Dead reckoning integrates the agent's own actions; a forward move that did not change the
+view (agent_worker.feudalnav.unstuck) is taken back.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.nav_types import FORWARD_STEP_M, TURN_STEP_DEG, Action
+
+HFOV_DEG = 120.0  # the camera's horizontal field of view (agent_worker.goal_training.HFOV_DEG)
+_TAN_HALF = math.tan(math.radians(HFOV_DEG / 2))
+
+
+def bearing_of_x(x: float) -> float:
+    """The bearing (rad, + = left) of normalised image column ``x`` of a pinhole camera of HFOV_DEG."""
+    return math.atan((0.5 - x) * 2.0 * _TAN_HALF)
+
+
+def x_of_bearing(bearing: float) -> float:
+    """The inverse of bearing_of_x, clipped to the image: 0 = left border, 1 = right border."""
+    if abs(bearing) >= math.radians(HFOV_DEG / 2):
+        return 0.0 if bearing > 0 else 1.0
+    return min(1.0, max(0.0, 0.5 - math.tan(bearing) / (2.0 * _TAN_HALF)))
+
+
+@dataclass
+class GoalEstimate:
+    decay: float = 0.85  # the weight an old placement keeps per step
+    max_age: int = 40  # steps without a sighting after which the estimate is dropped
+    pose: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), init=False)  # dead-reckoned x, y, yaw
+    xy: tuple[float, float] | None = field(default=None, init=False)
+    weight: float = field(default=0.0, init=False)
+    age: int = field(default=0, init=False)  # steps since the last sighting
+    sightings: int = field(default=0, init=False)
+
+    def reset(self) -> None:
+        self.pose, self.xy, self.weight, self.age, self.sightings = (0.0, 0.0, 0.0), None, 0.0, 0, 0
+
+    def advance(self, action: Action) -> None:
+        x, y, yaw = self.pose
+        if action == Action.MOVE_FORWARD:
+            x, y = x + FORWARD_STEP_M * math.cos(yaw), y + FORWARD_STEP_M * math.sin(yaw)
+        elif action == Action.TURN_LEFT:
+            yaw += math.radians(TURN_STEP_DEG)
+        elif action == Action.TURN_RIGHT:
+            yaw -= math.radians(TURN_STEP_DEG)
+        self.pose = (x, y, yaw)
+        if self.xy is not None:
+            self.weight *= self.decay
+            self.age += 1
+            if self.age > self.max_age:
+                self.xy, self.weight = None, 0.0
+
+    def undo_forward(self) -> None:
+        """The last forward move was blocked: the agent did not move."""
+        x, y, yaw = self.pose
+        self.pose = (x - FORWARD_STEP_M * math.cos(yaw), y - FORWARD_STEP_M * math.sin(yaw), yaw)
+
+    def measure(self, x: float, range_m: float, confidence: float) -> None:
+        """A sighting: the goal point at image column ``x``, ``range_m`` away, seen with ``confidence``."""
+        if not (math.isfinite(range_m) and math.isfinite(x)) or confidence <= 0:
+            return
+        px, py, yaw = self.pose
+        b = yaw + bearing_of_x(x)
+        pt = (px + range_m * math.cos(b), py + range_m * math.sin(b))
+        if self.xy is None:
+            self.xy, self.weight = pt, confidence
+        else:
+            w = self.weight + confidence
+            self.xy = ((self.weight * self.xy[0] + confidence * pt[0]) / w, (self.weight * self.xy[1] + confidence * pt[1]) / w)
+            self.weight = w
+        self.age = 0
+        self.sightings += 1
+
+    def relative(self) -> tuple[float, float] | None:
+        """(distance m, bearing rad, + = left) of the estimated goal point from the current pose, or None."""
+        if self.xy is None:
+            return None
+        px, py, yaw = self.pose
+        dx, dy = self.xy[0] - px, self.xy[1] - py
+        b = math.atan2(dy, dx) - yaw
+        return math.hypot(dx, dy), math.atan2(math.sin(b), math.cos(b))

@@ -1,0 +1,74 @@
+"""Homing on the goal point (agent_worker.feudalnav.homing): placements, dead reckoning, decay."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent_worker.feudalnav.homing import GoalEstimate, bearing_of_x, x_of_bearing
+from agent_worker.goal_training import x_of_bearing as x_of_bearing_array
+from services.nav_types import Action
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-1.0, 1.0))
+def test_column_and_bearing_are_inverse_and_agree_with_training(b: float) -> None:
+    x = x_of_bearing(b)
+    assert bearing_of_x(x) == pytest.approx(b, abs=1e-9)
+    import numpy as np
+
+    assert x == pytest.approx(float(x_of_bearing_array(np.array([b]))[0]), abs=1e-9)
+
+
+def test_out_of_view_bearings_go_to_the_border_on_their_side() -> None:
+    assert x_of_bearing(math.radians(100)) == 0.0  # left of the view
+    assert x_of_bearing(math.radians(-170)) == 1.0
+
+
+def test_a_sighting_ahead_then_walking_to_it() -> None:
+    g = GoalEstimate()
+    assert g.relative() is None
+    g.measure(0.5, 1.0, 0.9)  # straight ahead, 1 m
+    d, b = g.relative()  # type: ignore[misc]
+    assert d == pytest.approx(1.0) and b == pytest.approx(0.0, abs=1e-9)
+    g.advance(Action.MOVE_FORWARD)
+    g.advance(Action.MOVE_FORWARD)
+    assert g.relative()[0] == pytest.approx(0.5)  # type: ignore[index]
+    for _ in range(6):  # turn 90 deg left: the point is now on the right
+        g.advance(Action.TURN_LEFT)
+    d, b = g.relative()  # type: ignore[misc]
+    assert d == pytest.approx(0.5) and b == pytest.approx(-math.pi / 2)
+
+
+def test_a_blocked_move_is_taken_back() -> None:
+    g = GoalEstimate()
+    g.measure(0.5, 2.0, 1.0)
+    g.advance(Action.MOVE_FORWARD)
+    g.undo_forward()
+    assert g.relative()[0] == pytest.approx(2.0)  # type: ignore[index]
+
+
+def test_sightings_are_weighted_and_the_estimate_expires() -> None:
+    g = GoalEstimate(decay=1.0, max_age=3)
+    g.measure(0.5, 1.0, 1.0)
+    g.measure(0.5, 3.0, 3.0)  # three times as confident: the mean lies at 2.5 m
+    assert g.relative()[0] == pytest.approx(2.5)  # type: ignore[index]
+    assert g.sightings == 2
+    for _ in range(3):
+        g.advance(Action.TURN_LEFT)
+    assert g.relative() is not None
+    g.advance(Action.TURN_LEFT)
+    assert g.relative() is None
+    g.measure(0.5, float("nan"), 1.0)  # a head without range places nothing
+    assert g.relative() is None
+
+
+def test_reset_forgets_everything() -> None:
+    g = GoalEstimate()
+    g.measure(0.2, 1.5, 0.7)
+    g.advance(Action.MOVE_FORWARD)
+    g.reset()
+    assert g.relative() is None and g.pose == (0.0, 0.0, 0.0) and g.sightings == 0
