@@ -93,7 +93,7 @@ class AgentServer:
     def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None,
                landmarks: tuple[list[list[float]], int | None] | None = None, goal_confidence: float | None = None) -> bytes:
         new, current = landmarks if landmarks is not None else (None, None)
-        return bytes(m.encode(m.StepReply(episode_id=req.episode_id, step_index=req.step_index, action=None if action is None else int(action),
+        return bytes(m.encode(m.StepReply(lease_id=req.lease_id, step_index=req.step_index, action=None if action is None else int(action),
                                           error=error, uses_observations=uses_observations, landmarks=new, landmark_current=current,
                                           goal_confidence=goal_confidence)))
 
@@ -130,7 +130,7 @@ class AgentServer:
 
     def _error(self, req: m.StepRequest, text: str) -> bytes:
         self.rejected += 1
-        log.error("rejected %s request for episode %s step %d: %s", req.op, req.episode_id, req.step_index, text)
+        log.error("rejected %s request for episode %s step %d: %s", req.op, req.lease_id, req.step_index, text)
         return self._reply(req, error=text)
 
     def evict_idle(self, now: float | None = None) -> list[str]:
@@ -182,7 +182,7 @@ class AgentServer:
         return [o if o is not None else "internal error: no reply" for o in out]
 
     def _handle_one(self, slot: int, req: m.StepRequest, now: float, steps: list[tuple[int, m.StepRequest, _Episode]]) -> bytes | None:
-        ep = self.episodes.get(req.episode_id)
+        ep = self.episodes.get(req.lease_id)
         if req.op == "describe":
             if not req.agent_name:
                 return self._error(req, "describe needs agent_name")
@@ -191,7 +191,7 @@ class AgentServer:
             except Exception as err:
                 return self._error(req, f"cannot describe agent {req.agent_name!r}: {err}")
         if req.op == "end":
-            self.episodes.pop(req.episode_id, None)
+            self.episodes.pop(req.lease_id, None)
             return self._reply(req)
         if req.op == "reset":
             if ep is not None and ep.last_index == -1 and ep.last_reply:
@@ -201,7 +201,7 @@ class AgentServer:
                 return self._error(req, "reset needs agent_name")
             if req.step_index != -1:
                 return self._error(req, f"reset must have step_index -1, got {req.step_index}")
-            if req.episode_id not in self.episodes and len(self.episodes) >= self.max_episodes:
+            if req.lease_id not in self.episodes and len(self.episodes) >= self.max_episodes:
                 self.evict_idle(now)
                 if len(self.episodes) >= self.max_episodes:
                     return self._error(req, f"worker at capacity ({self.max_episodes} episodes)")
@@ -214,10 +214,10 @@ class AgentServer:
             except Exception as err:
                 return self._error(req, f"cannot start agent {req.agent_name!r}: {err}")
             reply = self._reply(req, uses_observations=uses)
-            self.episodes[req.episode_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now)
+            self.episodes[req.lease_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now)
             return reply
         if ep is None:
-            return self._error(req, f"unknown episode {req.episode_id!r} (not reset here, ended, or forgotten)")
+            return self._error(req, f"unknown episode {req.lease_id!r} (not reset here, ended, or forgotten)")
         ep.last_seen = now
         if req.op == "intervention":
             if req.intervention is None:
@@ -227,7 +227,7 @@ class AgentServer:
                 return self._reply(req)
             intervene = getattr(ep.agent, "intervene", None)
             if intervene is None:
-                log.info("agent of episode %s takes no interventions; ignoring %s", req.episode_id, iid)
+                log.info("agent of episode %s takes no interventions; ignoring %s", req.lease_id, iid)
             else:
                 try:
                     intervene(req.intervention)

@@ -30,8 +30,9 @@ from services.states import HF_MODES  # noqa: F401  (LeaseReply.hf_mode holds on
 
 
 MAGIC = b"FNAV"
-SCHEMA_VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+# 2: the step messages name the lease `lease_id` (1 called it episode_id, which the REST api uses for its episode ids)
+SCHEMA_VERSION = 2
+SUPPORTED_VERSIONS = (2,)
 _PREFIX = struct.Struct("<4sHI")
 MAX_HEADER_BYTES = 4 << 20
 
@@ -179,7 +180,7 @@ class StepRequest(Message):
     """Sim worker -> agent worker (get on Keys.agent_step).
 
     op "describe": what agent `agent_name` needs (the reply's uses_observations); no episode state is made.
-    op "reset": start episode `episode_id` (the lease id) with agent `agent_name`/`agent_options`/`seed`;
+    op "reset": start the episode of lease `lease_id` with agent `agent_name`/`agent_options`/`seed`;
     `observation` is the goal image. op "step": `observation` is the current view; the reply is the action.
     For an agent that ignores images (uses_observations False) both come without an observation.
     op "end": forget the episode. `step_index` counts steps from 0 (reset is -1); a repeated request with the
@@ -188,7 +189,7 @@ class StepRequest(Message):
 
     KIND: ClassVar[str] = "step_request"
     op: Literal["describe", "reset", "step", "end", "intervention"]
-    episode_id: str = Field(min_length=1)
+    lease_id: str = Field(min_length=1)  # the episode's lease: the agent worker keeps an episode's state by it
     step_index: int = Field(ge=-1)
     agent_name: str | None = None
     agent_options: dict[str, Any] = Field(default_factory=dict)
@@ -201,7 +202,7 @@ class StepReply(Message):
     """Agent worker -> sim worker: the action (an Action value), or an error text."""
 
     KIND: ClassVar[str] = "step_reply"
-    episode_id: str
+    lease_id: str
     step_index: int
     action: int | None = None
     error: str | None = None
@@ -215,7 +216,7 @@ class StepReply(Message):
 
     def to_action(self) -> Action:
         if self.error is not None or self.action is None:
-            raise MessageError(f"agent worker error for episode {self.episode_id} step {self.step_index}: {self.error}")
+            raise MessageError(f"agent worker error for lease {self.lease_id} step {self.step_index}: {self.error}")
         return Action.parse(self.action)
 
 

@@ -81,7 +81,7 @@ class RemoteAgent:
         self,
         session: zenoh.Session,
         worker_id: str,
-        episode_id: str,
+        lease_id: str,
         agent_name: str,
         agent_options: dict[str, Any],
         *,
@@ -92,7 +92,7 @@ class RemoteAgent:
         self._session = session
         self.worker_id = worker_id
         self._key = bus.Keys.agent_step(worker_id)
-        self.episode_id = episode_id
+        self.lease_id = lease_id
         self.agent_name = agent_name
         self.agent_options = dict(agent_options)
         self.timeout_s = timeout_s
@@ -111,7 +111,7 @@ class RemoteAgent:
             t0 = time.perf_counter()
             raw = bus.get_one(self._session, self._key, self._writer.payload(data), self.timeout_s)
             if raw is None:
-                log.warning("no reply from agent worker %s to %s of %s (try %d)", self.worker_id, req.op, self.episode_id, attempt + 1)
+                log.warning("no reply from agent worker %s to %s of %s (try %d)", self.worker_id, req.op, self.lease_id, attempt + 1)
                 continue
             self.round_trips.append(time.perf_counter() - t0)
             try:
@@ -122,10 +122,10 @@ class RemoteAgent:
             if reply.error is not None:
                 raise AgentWorkerError(f"agent worker {self.worker_id}: {reply.error}")
             return reply
-        raise AgentWorkerError(f"agent worker {self.worker_id} did not answer {req.op} of {self.episode_id} after {self.retries + 1} tries")
+        raise AgentWorkerError(f"agent worker {self.worker_id} did not answer {req.op} of {self.lease_id} after {self.retries + 1} tries")
 
     def describe(self) -> bool:
-        reply = self._call(m.StepRequest(op="describe", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options))
+        reply = self._call(m.StepRequest(op="describe", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options))
         self.uses_observations = bool(reply.uses_observations) if reply.uses_observations is not None else True
         return self.uses_observations
 
@@ -133,10 +133,10 @@ class RemoteAgent:
         self._index = 0
         self._landmarks, self._landmark_current = {}, None
         self.last_goal_confidence = None
-        self._call(m.StepRequest(op="reset", episode_id=self.episode_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
+        self._call(m.StepRequest(op="reset", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
 
     def act(self, observation: Observation | None) -> Action:
-        reply = self._call(m.StepRequest(op="step", episode_id=self.episode_id, step_index=self._index, observation=observation))
+        reply = self._call(m.StepRequest(op="step", lease_id=self.lease_id, step_index=self._index, observation=observation))
         self._index += 1
         self.last_goal_confidence = reply.goal_confidence
         for node in reply.landmarks or []:
@@ -150,13 +150,13 @@ class RemoteAgent:
         return dict(self._landmarks), self._landmark_current
 
     def intervene(self, intervention: dict[str, Any]) -> None:
-        self._call(m.StepRequest(op="intervention", episode_id=self.episode_id, step_index=max(self._index - 1, -1), intervention=intervention))
+        self._call(m.StepRequest(op="intervention", lease_id=self.lease_id, step_index=max(self._index - 1, -1), intervention=intervention))
 
     def end(self) -> None:
         try:
-            bus.get_one(self._session, self._key, m.encode(m.StepRequest(op="end", episode_id=self.episode_id, step_index=max(self._index - 1, -1))), 2.0)
+            bus.get_one(self._session, self._key, m.encode(m.StepRequest(op="end", lease_id=self.lease_id, step_index=max(self._index - 1, -1))), 2.0)
         except Exception as err:
-            log.debug("end of %s on %s not delivered: %s", self.episode_id, self.worker_id, err)
+            log.debug("end of %s on %s not delivered: %s", self.lease_id, self.worker_id, err)
 
 
 class _LeaseInbox:

@@ -23,10 +23,10 @@ def _obs(h: int = 12, w: int = 16, seed: int = 0) -> Observation:
 
 def test_step_request_round_trip_is_bit_exact() -> None:
     obs = _obs()
-    req = m.StepRequest(op="step", episode_id="lease-1", step_index=3, observation=obs)
+    req = m.StepRequest(op="step", lease_id="lease-1", step_index=3, observation=obs)
     back = m.decode(m.encode(req), m.StepRequest)
     assert isinstance(back, m.StepRequest)
-    assert back.op == "step" and back.episode_id == "lease-1" and back.step_index == 3
+    assert back.op == "step" and back.lease_id == "lease-1" and back.step_index == 3
     assert back.observation is not None
     assert back.observation.rgb.dtype == np.uint8 and back.observation.depth.dtype == np.float32
     assert np.array_equal(back.observation.rgb, obs.rgb)
@@ -38,7 +38,7 @@ def test_step_request_round_trip_is_bit_exact() -> None:
 @given(st.integers(1, 40), st.integers(1, 40), st.integers(0, 2**31 - 1))
 def test_observation_round_trip_any_shape(h: int, w: int, seed: int) -> None:
     obs = _obs(h, w, seed)
-    back = m.decode(m.encode(m.StepRequest(op="reset", episode_id="e", step_index=-1, agent_name="random", seed=seed, observation=obs)))
+    back = m.decode(m.encode(m.StepRequest(op="reset", lease_id="e", step_index=-1, agent_name="random", seed=seed, observation=obs)))
     assert back.observation.rgb.tobytes() == obs.rgb.tobytes()
     assert back.observation.depth.tobytes() == obs.depth.tobytes()
     assert back.seed == seed and back.agent_name == "random"
@@ -57,9 +57,9 @@ def test_observation_round_trip_any_shape(h: int, w: int, seed: int) -> None:
         m.Cancel(lease_id="l"),
         m.LiveView(lease_id="l", step_index=3, landmarks=[[0.0, 0.0, 0.0], [1.0, 1.25, -0.5]], landmark_current=1,
                    view_jpeg="/9j/4AAQ", goal_jpeg="/9j/4AAQ"),
-        m.StepReply(episode_id="l", step_index=0, action=int(Action.TURN_LEFT)),
-        m.StepReply(episode_id="l", step_index=0, error="boom"),
-        m.StepReply(episode_id="l", step_index=3, action=int(Action.STOP), goal_confidence=0.8125),
+        m.StepReply(lease_id="l", step_index=0, action=int(Action.TURN_LEFT)),
+        m.StepReply(lease_id="l", step_index=0, error="boom"),
+        m.StepReply(lease_id="l", step_index=3, action=int(Action.STOP), goal_confidence=0.8125),
         m.ResultReport(lease_id="l", job_id=3, episode_key="a/1", sim_worker_id="s", metrics={"reach": 1.0}, trajectory=[],
                        goal_trace={"confidence": [0.5, None], "within": [1, 0]}),
     ],
@@ -70,9 +70,9 @@ def test_round_trip_every_kind(msg: m.Message) -> None:
 
 
 def test_step_reply_action() -> None:
-    assert m.StepReply(episode_id="e", step_index=1, action=1).to_action() is Action.MOVE_FORWARD
+    assert m.StepReply(lease_id="e", step_index=1, action=1).to_action() is Action.MOVE_FORWARD
     with pytest.raises(m.MessageError, match="boom"):
-        m.StepReply(episode_id="e", step_index=1, error="boom").to_action()
+        m.StepReply(lease_id="e", step_index=1, error="boom").to_action()
 
 
 def _raw(header: dict, body: bytes = b"", version: int = m.SCHEMA_VERSION, magic: bytes = m.MAGIC) -> bytes:
@@ -85,17 +85,17 @@ def _raw(header: dict, body: bytes = b"", version: int = m.SCHEMA_VERSION, magic
     [
         (b"", "too short"),
         (b"hello world, not a message", "not a feudalnav message"),
-        (_raw({"type": "cancel", "lease_id": "l"}, version=2), "unsupported schema version 2"),
+        (_raw({"type": "cancel", "lease_id": "l"}, version=99), "unsupported schema version 99"),
         (_raw({"type": "launch_missiles"}), "unknown message kind"),
         (_raw({"lease_id": "l"}), "unknown message kind None"),
         (_raw({"type": "cancel"}), "field lease_id"),
         (_raw({"type": "cancel", "lease_id": "l", "bogus": 1}), "field bogus"),
-        (_raw({"type": "step_request", "op": "fly", "episode_id": "e", "step_index": 0}), "field op"),
-        (_raw({"type": "step_request", "op": "step", "episode_id": "e", "step_index": 0, "obs": {"h": 2, "w": 2, "rgb": "u1", "depth": "<f4"}}, b"\0" * 5), "body is 5 bytes"),
-        (_raw({"type": "step_request", "op": "step", "episode_id": "e", "step_index": 0, "obs": {"h": 2, "w": 2, "rgb": "u1", "depth": "<f2"}}, b"\0" * 20), "unsupported dtypes"),
+        (_raw({"type": "step_request", "op": "fly", "lease_id": "e", "step_index": 0}), "field op"),
+        (_raw({"type": "step_request", "op": "step", "lease_id": "e", "step_index": 0, "obs": {"h": 2, "w": 2, "rgb": "u1", "depth": "<f4"}}, b"\0" * 5), "body is 5 bytes"),
+        (_raw({"type": "step_request", "op": "step", "lease_id": "e", "step_index": 0, "obs": {"h": 2, "w": 2, "rgb": "u1", "depth": "<f2"}}, b"\0" * 20), "unsupported dtypes"),
         (_raw({"type": "cancel", "lease_id": "l"}, b"xx"), "unexpected body"),
-        (struct.pack("<4sHI", m.MAGIC, 1, 1000) + b"{}", "exceeds the payload"),
-        (struct.pack("<4sHI", m.MAGIC, 1, 3) + b"{{{", "not JSON"),
+        (struct.pack("<4sHI", m.MAGIC, m.SCHEMA_VERSION, 1000) + b"{}", "exceeds the payload"),
+        (struct.pack("<4sHI", m.MAGIC, m.SCHEMA_VERSION, 3) + b"{{{", "not JSON"),
     ],
 )
 def test_rejects_with_reason(payload: bytes, reason: str) -> None:

@@ -125,7 +125,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     sim = service.start_sim("sim-0", 1, "--always-render")
     job = service.submit(agent="random", seed=1)
     lease = wait_for(lambda: re.findall(r"lease ([0-9a-f]{32}) episode", sim.log()), 120, "a lease", service)[-1]
-    junk = [b"", b"\x00garbage", m.encode(m.Cancel(lease_id="someone-else")), m.encode(m.StepReply(episode_id="x", step_index=0, action=1))]
+    junk = [b"", b"\x00garbage", m.encode(m.Cancel(lease_id="someone-else")), m.encode(m.StepReply(lease_id="x", step_index=0, action=1))]
     with zenoh.open(bus.client_config([service.endpoint])) as s:
         # the queryables: the api's lease/result/failure keys and the agent worker's step key answer with an error
         for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE, bus.Keys.agent_step("agent-0")):

@@ -31,11 +31,11 @@ def obs(seed: int = 0, h: int = 6, w: int = 8) -> Observation:
 
 
 def reset(ep: str, seed: int = 1, agent: str = "random", **options) -> bytes:
-    return m.encode(m.StepRequest(op="reset", episode_id=ep, step_index=-1, agent_name=agent, agent_options=options, seed=seed, observation=obs(99)))
+    return m.encode(m.StepRequest(op="reset", lease_id=ep, step_index=-1, agent_name=agent, agent_options=options, seed=seed, observation=obs(99)))
 
 
 def step(ep: str, i: int) -> bytes:
-    return m.encode(m.StepRequest(op="step", episode_id=ep, step_index=i, observation=obs(i)))
+    return m.encode(m.StepRequest(op="step", lease_id=ep, step_index=i, observation=obs(i)))
 
 
 def reply(data: bytes | str) -> m.StepReply:
@@ -90,12 +90,12 @@ def test_errors_are_replies_and_logged(caplog: pytest.LogCaptureFixture) -> None
 
 def test_describe_and_agents_that_ignore_images() -> None:
     server = AgentServer()
-    describe = m.encode(m.StepRequest(op="describe", episode_id="a", step_index=-1, agent_name="random"))
+    describe = m.encode(m.StepRequest(op="describe", lease_id="a", step_index=-1, agent_name="random"))
     assert reply(server.handle([describe])[0]).uses_observations is False
     assert server.episodes == {}  # describing builds nothing
-    bare_reset = m.encode(m.StepRequest(op="reset", episode_id="a", step_index=-1, agent_name="random", seed=4))
+    bare_reset = m.encode(m.StepRequest(op="reset", lease_id="a", step_index=-1, agent_name="random", seed=4))
     assert reply(server.handle([bare_reset])[0]).uses_observations is False
-    bare_steps = [reply(server.handle([m.encode(m.StepRequest(op="step", episode_id="a", step_index=i))])[0]).action for i in range(10)]
+    bare_steps = [reply(server.handle([m.encode(m.StepRequest(op="step", lease_id="a", step_index=i))])[0]).action for i in range(10)]
     assert bare_steps == reference_actions(4, 10)
 
     class Looking(RandomAgent):
@@ -104,14 +104,14 @@ def test_describe_and_agents_that_ignore_images() -> None:
     looking = AgentServer(factory=lambda name, options: Looking())
     assert "needs the goal observation" in reply(looking.handle([bare_reset])[0]).error
     looking.handle([reset("b")])
-    assert "needs an observation" in reply(looking.handle([m.encode(m.StepRequest(op="step", episode_id="b", step_index=0))])[0]).error
-    assert "ground truth" in reply(server.handle([m.encode(m.StepRequest(op="describe", episode_id="x", step_index=-1, agent_name="oracle"))])[0]).error
+    assert "needs an observation" in reply(looking.handle([m.encode(m.StepRequest(op="step", lease_id="b", step_index=0))])[0]).error
+    assert "ground truth" in reply(server.handle([m.encode(m.StepRequest(op="describe", lease_id="x", step_index=-1, agent_name="oracle"))])[0]).error
 
 
 def test_end_and_idle_timeout_forget_episodes() -> None:
     server = AgentServer(idle_timeout_s=10.0)
     server.handle([reset("a"), reset("b")])
-    server.handle([m.encode(m.StepRequest(op="end", episode_id="a", step_index=0))])
+    server.handle([m.encode(m.StepRequest(op="end", lease_id="a", step_index=0))])
     assert set(server.episodes) == {"b"}
     assert server.evict_idle(time.monotonic() + 11.0) == ["b"]
     assert server.episodes == {}
@@ -171,7 +171,7 @@ def test_intervention_reaches_agent_once() -> None:
 
     server = AgentServer(factory=lambda name, options: Listening())
     server.handle([reset("a")])
-    note = m.encode(m.StepRequest(op="intervention", episode_id="a", step_index=-1, intervention={"intervention_id": "7", "node_id": 2, "kind": "away"}))
+    note = m.encode(m.StepRequest(op="intervention", lease_id="a", step_index=-1, intervention={"intervention_id": "7", "node_id": 2, "kind": "away"}))
     assert reply(server.handle([note])[0]).error is None
     server.handle([note])
     assert seen == [{"intervention_id": "7", "node_id": 2, "kind": "away"}]
