@@ -32,6 +32,7 @@ from services import bus
 from services import messages as m
 from services.episodes import episode_seed
 from services.nav_types import MAX_EPISODE_STEPS
+from services.states import HfMode
 
 if TYPE_CHECKING:
     from api.scheduler import Scheduler
@@ -179,7 +180,7 @@ class BusBridge:
         if getattr(grant, "checkpoint", None):
             options.setdefault("checkpoint", grant.checkpoint)
         with self._lock:
-            self._leases[grant.lease_id] = _Tracked(msg.sim_worker_id, getattr(grant, "hf_mode", "none"), time.monotonic())
+            self._leases[grant.lease_id] = _Tracked(msg.sim_worker_id, getattr(grant, "hf_mode", HfMode.NONE), time.monotonic())
         return m.LeaseReply(
             lease_id=grant.lease_id,
             job_id=int(grant.job_id),
@@ -190,14 +191,14 @@ class BusBridge:
             agent_worker_id=grant.agent_worker_id,
             seed=episode_seed(int(grant.seed), grant.episode_key),
             max_steps=self.max_steps,
-            hf_mode=getattr(grant, "hf_mode", "none"),
+            hf_mode=getattr(grant, "hf_mode", HfMode.NONE),
             attempt=int(getattr(grant, "attempt", 1)),
             options=self.run_options.as_options(),
         )
 
     def _result(self, msg: m.Message) -> m.ResultAck:
         assert isinstance(msg, m.ResultReport)
-        if self._tracked(msg.lease_id) and self._tracked(msg.lease_id).hf_mode != "none":  # type: ignore[union-attr]
+        if self._tracked(msg.lease_id) and self._tracked(msg.lease_id).hf_mode != HfMode.NONE:  # type: ignore[union-attr]
             self.scheduler.pending_interventions(msg.lease_id, mark_delivered=True)
         ack = self.scheduler.report_result(msg.lease_id, msg.job_id, msg.episode_key, msg.metrics, msg.trajectory,
                                            msg.interventions, msg.goal_trace)
@@ -288,7 +289,7 @@ class BusBridge:
                         self._forget(lease_id)
                         log.info("lease %s is no longer current: telling sim worker %s to stop", lease_id, tracked.sim_worker_id)
                         self.publish_cancel(lease_id, "lease no longer current (job cancelled, lease revoked or timed out)")
-                    elif tracked.hf_mode != "none" and now - tracked.last_intervention_check >= 1.0:
+                    elif tracked.hf_mode != HfMode.NONE and now - tracked.last_intervention_check >= 1.0:
                         tracked.last_intervention_check = now
                         for note in self.scheduler.pending_interventions(lease_id, mark_delivered=False):
                             self.publish_intervention(lease_id, note)

@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.nav_types import Action, Observation
-from services.states import HF_MODES  # noqa: F401  (LeaseReply.hf_mode holds one; re-exported)
+from services.states import HF_MODES, HfMode, InterventionSource  # noqa: F401  (HF_MODES re-exported)
 
 
 MAGIC = b"FNAV"
@@ -68,7 +68,7 @@ class LeaseReply(Message):
     agent_worker_id: str | None = None  # None when the agent is privileged and runs inside the sim worker
     seed: int = 0  # the run's seed: the episode's own seed plus the job's seed
     max_steps: int = Field(default=500, ge=1)
-    hf_mode: str = "none"  # human-feedback mode of the job: none | simulated | human
+    hf_mode: str = HfMode.NONE  # the job's human-feedback mode (services.states.HfMode)
     attempt: int = Field(default=1, ge=1)
     options: dict[str, Any] = Field(default_factory=dict)  # RunOptions.as_options(): camera size, pace
     retry_after_s: float = Field(default=0.5, ge=0.0)
@@ -148,7 +148,7 @@ class Intervention(Message):
     intervention_id: str = Field(min_length=1)
     node_id: int = Field(ge=0)  # the landmark-graph node the person (or simulated human) points at
     kind: Literal["toward", "away"]  # toward: explore there again (MPM points removed); away: fill it in
-    source: str = "human"  # human | simulated
+    source: str = InterventionSource.HUMAN  # services.states.InterventionSource
 
 
 class Cancel(Message):

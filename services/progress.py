@@ -12,6 +12,8 @@ import shutil
 from collections.abc import Mapping
 from typing import Any, TextIO
 
+from services.states import JOB_TERMINAL, TASK_TERMINAL
+
 BAR_WIDTH = 24
 
 
@@ -37,13 +39,13 @@ def progress_text(job: Mapping[str, Any], success: float | None, width: int = BA
     """`job 3 [#####-----]  12/600 (2 failed) · success 25.0 % · ETA 14 min · running`."""
     counts = job.get("counts") or {}
     total = int(job.get("total") or 0)
-    finished = sum(int(counts.get(k, 0)) for k in ("done", "failed", "cancelled"))
+    finished = sum(int(counts.get(k, 0)) for k in TASK_TERMINAL)
     filled = int(round(width * finished / total)) if total else width
     failed = int(counts.get("failed", 0))
     parts = [f"job {job.get('id')} [{'#' * filled}{'-' * (width - filled)}] {finished:>{len(str(total))}}/{total}"
              + (f" ({failed} failed)" if failed else "")]
     parts.append("success -" if success is None else f"success {success:.1f} %")
-    parts.append(eta_text(job.get("eta_s")) if job.get("state") not in ("done", "failed", "cancelled") else "")
+    parts.append(eta_text(job.get("eta_s")) if job.get("state") not in JOB_TERMINAL else "")
     parts.append(str(job.get("state")))
     return " · ".join(p for p in parts if p)
 
@@ -70,7 +72,7 @@ class ProgressBar:
         else:
             counts = job.get("counts") or {}
             total = int(job.get("total") or 0)
-            finished = sum(int(counts.get(k, 0)) for k in ("done", "failed", "cancelled"))
+            finished = sum(int(counts.get(k, 0)) for k in TASK_TERMINAL)
             key = (str(job.get("state")), (10 * finished) // total if total else 10)
             if key != self._last_key:
                 self.stream.write(text + "\n")

@@ -28,11 +28,11 @@ from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.progress import ProgressBar, overall_success
 from services.settings import CommonSettings
+from services.states import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, HfMode, JobState
 
 log = logging.getLogger(__name__)
 
 DEFAULT_API = "http://127.0.0.1:8000"
-TERMINAL = ("done", "failed", "cancelled")
 # `up`'s default shape follows the machine: one sim runner process per core (pybullet renders under the GIL, so
 # processes, not threads, render in parallel), each with 3 episodes in flight, so that the agent worker's batch
 # always has work while the other half renders; bench_service.py measured 2 processes x 3 as the best FeudalNav
@@ -88,7 +88,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     s.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="only this difficulty (repeatable)")
     s.add_argument("--max-episodes", type=int, help="cap on the number of episodes")
     s.add_argument("--failures-of", type=int, metavar="JOB", help="only the episodes job JOB did not succeed on")
-    s.add_argument("--hf-mode", choices=("none", "simulated", "human"), default="none", help="human-feedback mode")
+    s.add_argument("--hf-mode", choices=HF_MODES, default=HfMode.NONE.value, help="human-feedback mode")
     s.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
     s.add_argument("--priority", type=int, default=0, help="higher runs first")
     s.add_argument("--api", default=os.environ.get("FEUDALNAV_API_URL", DEFAULT_API), help=f"api base URL (default {DEFAULT_API})")
@@ -340,7 +340,7 @@ def run_submit(args: argparse.Namespace) -> int:
         success: float | None = None
         seen_finished, fetched_at = 0, -math.inf
         bar.update(job, success)
-        while job["state"] not in TERMINAL:
+        while job["state"] not in JOB_TERMINAL:
             if time.monotonic() > deadline:
                 bar.close()
                 print(f"feudalnav submit: job {job['id']} still {job['state']} after {args.timeout:g} s", file=sys.stderr)
@@ -348,18 +348,18 @@ def run_submit(args: argparse.Namespace) -> int:
             time.sleep(1.0)
             try:
                 job = client.get(f"/jobs/{job['id']}").json()
-                finished = sum(job["counts"].get(k, 0) for k in TERMINAL)
+                finished = sum(job["counts"].get(k, 0) for k in TASK_TERMINAL)
                 # success so far: the results table, re-read when more episodes finished, at most every 10 s
-                if job["state"] not in TERMINAL and finished != seen_finished and time.monotonic() - fetched_at >= 10.0:
+                if job["state"] not in JOB_TERMINAL and finished != seen_finished and time.monotonic() - fetched_at >= 10.0:
                     success = overall_success(client.get(f"/jobs/{job['id']}/results").json())
                     seen_finished, fetched_at = finished, time.monotonic()
             except httpx.HTTPError as err:  # the api restarting: keep following
                 log.warning("api not answering (%s); retrying", err)
                 continue
-            if job["state"] not in TERMINAL:
+            if job["state"] not in JOB_TERMINAL:
                 bar.update(job, success)
         results = client.get(f"/jobs/{job['id']}/results").json()
         bar.update(job, overall_success(results))
         bar.close()
         print(json.dumps(results, indent=2) if args.json else table_text(results))
-        return 0 if job["state"] == "done" else 1
+        return 0 if job["state"] == JobState.DONE else 1
