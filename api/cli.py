@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -66,10 +67,12 @@ def run(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     bridge = None if args.no_bus else _bridge_module()
-    factory = None
+    factory: Callable[[Any, Any], Any] | None = None
     if bridge is not None:
-        def factory(scheduler: Any, api_settings: Any) -> Any:
+        def make_bridge(scheduler: Any, api_settings: Any) -> Any:
             return bridge.make_bridge(scheduler, api_settings, args)
+
+        factory = make_bridge
 
     print(f"feudalnav api: http://{settings.host}:{settings.port} (token: {settings.api_token_file if settings.api_token is None else 'from settings'})")
     serve(settings, bridge_factory=factory)
