@@ -96,3 +96,41 @@ def test_side_weights_keep_the_previous_side():
     assert centre[0, 0] > 0.9  # a centred previous waypoint favours no side
     w = side_weights(4, torch.tensor([0.9, 0.5]), torch.tensor([1.0, 1.0]))
     assert w.tolist() == [[1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0]]
+
+
+def test_range_output_learns_the_distance_and_survives_save_and_load(tmp_path):
+    from agent_worker.goal_training import judge, load_goal_matcher, save_goal_matcher
+
+    torch.manual_seed(0)
+    enc = Encoder(3, 8)
+    rng = np.random.default_rng(1)
+    n = 60
+    poses = np.c_[rng.uniform(0, 5, n), np.zeros(n), np.zeros(n)]  # all facing +x along one corridor
+    rgbd = rng.uniform(0, 1, (n, 4, 48, 64)).astype(np.float32)
+    rgbd[:, 3] = (1.0 + poses[:, :1, None]) / 10.0  # depth tells where along the corridor a view was taken
+    goals = np.arange(0, n, 4)
+    lab = labels_from_poses(poses, goals, los=np.ones((n, len(goals)), bool))
+    groups = [ViewGroup("h", rgbd, None, goals, lab)]
+    feats, off = group_features(enc, groups)
+    pairs = make_pairs(groups, off)
+    assert pairs.x_w.sum() > 100  # goals ahead, in sight, 0.3-5 m: the pairs that train column and range
+    net, _ = train_goalnet(feats, pairs, GoalTrainConfig(epochs=60, batch=64, hidden=32))
+    assert net.outputs == 4
+    j = judge(net, feats, pairs, 0.5)
+    assert j["range_median_rel_error"] < 0.35
+    save_goal_matcher(net, tmp_path, alpha_m=0.9, alpha_k=0.4, report={})
+    loaded, alpha = load_goal_matcher(tmp_path)
+    assert loaded.outputs == 4 and alpha == {"alpha_m": 0.9, "alpha_k": 0.4}
+    cur, goal = feats.index(torch.from_numpy(pairs.cur[:8])), feats.index(torch.from_numpy(pairs.goal[:8]))
+    with torch.no_grad():
+        assert torch.allclose(GoalNet.decode(loaded(cur, goal))[3], GoalNet.decode(net(cur, goal))[3], rtol=1e-2)
+
+
+def test_three_output_heads_still_load_and_have_no_range():
+    old = GoalNet(128, 4, 32, outputs=3).eval()
+    out = old.net[-1].out_features
+    assert out == 3
+    p_stop, p_near, x, rng = GoalNet.decode(torch.zeros(2, 3))
+    assert torch.isnan(rng).all() and torch.allclose(p_stop, torch.full((2,), 0.5))
+    with pytest.raises(ValueError, match="outputs"):
+        GoalNet(128, 4, 32, outputs=5)

@@ -72,3 +72,21 @@ def test_reset_forgets_everything() -> None:
     g.advance(Action.MOVE_FORWARD)
     g.reset()
     assert g.relative() is None and g.pose == (0.0, 0.0, 0.0) and g.sightings == 0
+
+
+def test_look_around_turns_once_per_spot_where_the_goal_is_estimated_near() -> None:
+    from agent_worker.feudalnav.homing import LookAround
+
+    look = LookAround(near_m=0.75, turns=4, max_scans=2, spacing_m=1.0)
+    assert look.step(None, (0.0, 0.0, 0.0)) is None  # no estimate
+    assert look.step((2.0, 0.0), (0.0, 0.0, 0.0)) is None  # too far
+    turns = [look.step((0.5, 0.3), (0.0, 0.0, 0.0)) for _ in range(4)]
+    assert turns == [Action.TURN_LEFT] * 4 and not look.active
+    assert look.step((0.5, 0.3), (0.4, 0.0, 0.0)) is None  # the same spot: no second scan
+    assert look.step((0.5, 0.3), (1.5, 0.0, 0.0)) == Action.TURN_LEFT  # 1.5 m on: a second scan
+    look.cancel()
+    assert look.step((0.5, 0.3), (3.0, 0.0, 0.0)) is None  # max_scans reached
+    assert look.scans == 2
+    look.reset()
+    assert look.scans == 0 and look.step((0.1, 0.0), (0.0, 0.0, 0.0)) == Action.TURN_LEFT
+    assert LookAround(turns=0).step((0.1, 0.0), (0.0, 0.0, 0.0)) is None  # off

@@ -18,6 +18,8 @@ from tests.test_service_support import Service, assert_table_equals, in_process_
 
 pytestmark = pytest.mark.slow
 MAX_STEPS = 60  # one look of the simulated human (every 40 steps) per episode
+# these tests are about the partner, not the stop: the tiny head's P(stop) can pass its 0.5 in the first steps
+NO_STOP = {"stop_steps": MAX_STEPS + 1}
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +47,15 @@ def service(tmp_path_factory: pytest.TempPathFactory):
 
 def test_feudalnav_with_simulated_human_through_the_service(weights: Path, service: tuple[Service, list]) -> None:
     svc, episodes = service
-    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2)
+    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2,
+                     variant=NO_STOP)
     done = svc.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", svc.logs()
     rows = svc.episodes(job["id"])
     keys = sorted(r["episode_key"] for r in rows)
     reference = in_process_results(svc.data_dir, [e for e in episodes if e.key in keys], "feudalnav", seed=2,
-                                   options={"checkpoint": str(weights)}, hf_mode="simulated", max_steps=MAX_STEPS)
+                                   options={"checkpoint": str(weights), **NO_STOP}, hf_mode="simulated",
+                                   max_steps=MAX_STEPS)
     assert keys == sorted(reference) and len(keys) == 2
     for row in rows:
         detail = svc.episode_detail(row["id"])
@@ -76,7 +80,8 @@ def test_human_partner_sees_the_episode_and_steps_in(weights: Path, service: tup
 
     svc, _ = service
     sim_log_start = len(svc.procs["sim-0"].log())  # the shared sim worker's log before this test's job
-    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1)
+    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1,
+                     variant=NO_STOP)
     episode = svc.episodes(job["id"])[0]
     live: dict = {}
     with svc.client() as c:

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from agent_worker.det import det_action
-from agent_worker.feudalnav.homing import GoalEstimate, x_of_bearing
+from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.goal_training import load_goal_matcher
@@ -83,6 +83,9 @@ class AgentOptions:
     # within home_stop_m of the estimate (0 = P(stop) alone stops: 0.6 m measured worse on val dev, README)
     homing: bool = True
     home_stop_m: float = 0.0
+    # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the
+    # goal only facing its way); at most 3 times an episode, 1 m apart
+    look_around: bool = True
     threads: int = 0  # torch threads; 0 = leave torch's default
 
     def __post_init__(self) -> None:
@@ -214,6 +217,7 @@ class FeudalNavAgent:
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps)
         self.home = GoalEstimate()
+        self.look = LookAround(turns=23 if self.options.look_around else 0)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -227,6 +231,7 @@ class FeudalNavAgent:
         self._stop_run = 0
         self.unstuck.reset()
         self.home.reset()
+        self.look.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             with torch.no_grad():
@@ -241,7 +246,7 @@ class FeudalNavAgent:
     def episode_info(self) -> dict[str, Any]:
         """Per-episode diagnostics stored with the result: escapes started, forward moves that were blocked."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
-                "goal_sightings": self.home.sightings}
+                "goal_sightings": self.home.sightings, "look_arounds": self.look.scans}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -395,6 +400,10 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             a._stop_run = a._stop_run + 1 if decision.stop else 0
             if a._stop_run >= a.options.stop_steps:
                 actions[i] = Action.STOP
+            if actions[i] is None and k in heads and a.options.homing:
+                actions[i] = a.look.step(a.home.relative(), a.home.pose)
+                if actions[i] is not None:
+                    a.unstuck.hold()
             if actions[i] is None:
                 actions[i] = a.unstuck.override(obs.depth)
             if actions[i] is None and a.options.worker == "det":

@@ -90,3 +90,45 @@ class GoalEstimate:
         dx, dy = self.xy[0] - px, self.xy[1] - py
         b = math.atan2(dy, dx) - yaw
         return math.hypot(dx, dy), math.atan2(math.sin(b), math.cos(b))
+
+
+@dataclass
+class LookAround:
+    """A turn in place where the estimate puts the goal point. The goal image was taken facing one way and the
+    stop rule recognises it only facing about that way; an agent that arrives from elsewhere passes over the goal
+    facing another (on val dev, 7 of 60 episodes came within 0.03-0.88 m of the goal and timed out)."""
+
+    near_m: float = 0.75  # start when the estimated goal point is closer than this
+    turns: int = 23  # 345 deg, in steps of 15
+    max_scans: int = 3  # per episode
+    spacing_m: float = 1.0  # never twice within this distance (dead-reckoned)
+    scans: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._left = 0
+        self._spots: list[tuple[float, float]] = []
+        self.scans = 0
+
+    def step(self, relative: tuple[float, float] | None, pose: tuple[float, float, float]) -> Action | None:
+        """The turn of a scan under way or starting now, or None to let the hierarchy decide."""
+        if self._left > 0:
+            self._left -= 1
+            return Action.TURN_LEFT
+        if relative is None or relative[0] >= self.near_m or self.scans >= self.max_scans or self.turns <= 0:
+            return None
+        if any(math.hypot(pose[0] - x, pose[1] - y) < self.spacing_m for x, y in self._spots):
+            return None
+        self._spots.append((pose[0], pose[1]))
+        self.scans += 1
+        self._left = self.turns - 1
+        return Action.TURN_LEFT
+
+    def cancel(self) -> None:
+        self._left = 0
+
+    @property
+    def active(self) -> bool:
+        return self._left > 0

@@ -107,6 +107,10 @@ class Unstuck:
         if action == Action.STOP:
             self._phase = None
 
+    def hold(self) -> None:
+        """Another rule turns in place on purpose (homing's look-around): those steps do not count as stuck."""
+        self._moved.clear()
+
     @property
     def bumped(self) -> bool:
         """The last forward move did not change the view (set by observe)."""
