@@ -23,9 +23,10 @@ from fastapi.responses import JSONResponse
 from api.dashboard import router as dashboard_router
 from api.episode_selection import SelectionError
 from api.routes import ROUTERS
-from api.routes.deps import error
+from api.routes.deps import error, option_error
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
 from api.settings import ApiSettings, ensure_api_token
+from services.agent_options import OptionError
 from services.db import make_engine, session_factory, upgrade_to_head
 
 log = logging.getLogger(__name__)
@@ -61,6 +62,10 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(SelectionError)
     async def _bad_selection(request: Request, exc: SelectionError) -> JSONResponse:
         return error(exc.status_code, exc.field, exc.message)  # 422, or 409 for episode files to rebuild
+
+    @app.exception_handler(OptionError)
+    async def _bad_options(request: Request, exc: OptionError) -> JSONResponse:
+        return option_error(exc)
 
     @app.exception_handler(UnknownJob)
     async def _no_job(request: Request, exc: UnknownJob) -> JSONResponse:

@@ -14,7 +14,7 @@ from services.states import HfMode, InterventionKind, InterventionSource, JobSta
 
 Curvature = Literal["straight", "curved"]
 Difficulty = Literal["easy", "medium", "hard"]
-FlagValue = bool | int | float | str
+FlagValue = bool | int | float | str | None  # null: the option's default (where the option allows it)
 
 
 class JobIn(BaseModel):

@@ -16,6 +16,7 @@ from api.app import create_app
 from api.dashboard import queries
 from api.dashboard.plots import cell_bars, closest_approach, nice_ticks, spl_vs_geodesic
 from api.dashboard.routes import parse_job_ids
+from api.scheduler import JobSpec
 from api.settings import ApiSettings
 from services.metrics import summarize
 from sim_worker.house.generator import generate_house
@@ -84,8 +85,9 @@ def test_pages_show_jobs_table1_episodes_and_trajectories(client: TestClient) ->
 
 
 def test_values_are_escaped(client: TestClient) -> None:
-    job = submit(client, variant={"x": "<script>alert(1)</script>"})
-    for url in ("/dashboard", f"/dashboard/jobs/{job['id']}", f"/dashboard/compare?jobs={job['id']}"):
+    # POST /jobs refuses options its agent lacks, so the job goes in behind the door (as one stored before the check)
+    job_id = scheduler_of(client).create_job(JobSpec(agent="random", split="test", variant={"x": "<script>alert(1)</script>"}))
+    for url in ("/dashboard", f"/dashboard/jobs/{job_id}", f"/dashboard/compare?jobs={job_id}"):
         page = client.get(url).text
         assert "<script>alert" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page, url
 

@@ -11,6 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from api.scheduler import Scheduler
 from api.schemas import ErrorOut
+from services.agent_options import OptionError
 
 bearer = HTTPBearer(auto_error=False, description="the api token (see ApiSettings.api_token)")
 
@@ -44,6 +45,12 @@ def error(status_code: int, field: str | None, message: str) -> JSONResponse:
     """An error reply whose `message` names the field at fault (the shape of FastAPI's validation errors)."""
     detail: Any = [{"loc": ["body", field], "msg": message, "type": "value_error"}] if field else message
     return JSONResponse({"detail": detail, "message": f"{field}: {message}" if field else message}, status_code=status_code)
+
+
+def option_error(exc: OptionError) -> JSONResponse:
+    """422 for job options the agent cannot be built with: one detail per option, at body.variant.<option>."""
+    detail = [{"loc": ["body", "variant", name], "msg": why, "type": "value_error"} for name, why in exc.problems.items()]
+    return JSONResponse({"detail": detail, "message": f"agent {exc.agent}: {exc}"}, status_code=422)
 
 
 SchedulerDep = Annotated[Scheduler, Depends(get_scheduler)]

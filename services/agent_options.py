@@ -1,0 +1,150 @@
+"""The options (variant flags) each registered agent takes, as data: names, types, defaults, allowed values.
+
+The api checks a job's `variant` against these at submission, so that a job whose options cannot build its
+agent is refused at the door (422 naming the option and what it accepts) instead of failing later at a worker.
+This room imports neither torch nor pybullet, so the schemas are written here by hand; the agent and sim sides
+test that they agree with the classes that really take the options (tests/test_agent_options.py).
+A job's checkpoint is its own field (`checkpoint`), never a variant option.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from services.nav_types import FORWARD_STEP_M
+
+TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
+
+
+@dataclass(frozen=True)
+class OptionSpec:
+    """One option: its type, default, and the values it accepts (choices, or a numeric range)."""
+
+    name: str
+    type: type  # bool | int | float | str
+    default: Any
+    description: str
+    choices: tuple[str, ...] | None = None  # str options: the accepted values
+    minimum: float | None = None  # numeric options: inclusive lower bound (exclusive with exclusive_minimum)
+    maximum: float | None = None  # numeric options: inclusive upper bound
+    exclusive_minimum: bool = False
+    nullable: bool = False  # null means "the agent's own default"
+
+    def accepts(self) -> str:
+        """What the option accepts, in words (for error messages)."""
+        if self.choices is not None:
+            text = f"one of {list(self.choices)}"
+        else:
+            text = TYPE_NAMES[self.type]
+            if self.type is float:
+                text = "a finite number"
+            low = None if self.minimum is None else f"{'>' if self.exclusive_minimum else '>='} {self.minimum:g}"
+            high = None if self.maximum is None else f"<= {self.maximum:g}"
+            if low and high and not self.exclusive_minimum:
+                text += f" in [{self.minimum:g}, {self.maximum:g}]"
+            elif low or high:
+                text += " " + " and ".join(p for p in (low, high) if p)
+        return text + (" or null (the default)" if self.nullable else "")
+
+    def problem(self, value: Any) -> str | None:
+        """Why `value` is refused, or None when the option accepts it."""
+        if value is None:
+            return None if self.nullable else f"expected {self.accepts()}, got null"
+        if not self._type_ok(value):
+            return f"expected {self.accepts()}, got {value!r} ({_json_type(value)})"
+        if self.choices is not None and value not in self.choices:
+            return f"expected {self.accepts()}, got {value!r}"
+        if self.type in (int, float):
+            bad = (self.type is float and not math.isfinite(value)) or (
+                self.minimum is not None and (value <= self.minimum if self.exclusive_minimum else value < self.minimum)
+            ) or (self.maximum is not None and value > self.maximum)
+            if bad:
+                return f"expected {self.accepts()}, got {value!r}"
+        return None
+
+    def _type_ok(self, value: Any) -> bool:
+        if self.type is bool:
+            return isinstance(value, bool)
+        if isinstance(value, bool):  # JSON true is no number
+            return False
+        if self.type is float:
+            return isinstance(value, (int, float))
+        return isinstance(value, self.type)
+
+
+def _json_type(value: Any) -> str:
+    for t, name in TYPE_NAMES.items():
+        if isinstance(value, t):
+            return name.split()[-1]
+    return type(value).__name__
+
+
+class OptionError(ValueError):
+    """Options an agent cannot be built with; `problems` maps each option at fault to why."""
+
+    def __init__(self, agent: str, problems: Mapping[str, str]) -> None:
+        self.agent = agent
+        self.problems = dict(problems)
+        super().__init__("; ".join(f"variant.{name}: {why}" for name, why in self.problems.items()))
+
+
+def _feudalnav() -> tuple[OptionSpec, ...]:
+    unit = {"minimum": 0.0, "maximum": 1.0}
+    return (
+        OptionSpec("mpm", bool, True, "feed the memory proxy map to WayNet (False: the no-MPM ablation)"),
+        OptionSpec("waynet_input", str, "rgbd", "WayNet's input frames", choices=("rgb", "rgbd", "3rgbd")),
+        OptionSpec("worker", str, "classifier", "the low-level worker: learned classifier or the Det rule",
+                   choices=("classifier", "det")),
+        OptionSpec("goal_matching", bool, True, "match the view to the goal image"),
+        OptionSpec("matcher", str, "learned", "goal matcher: the learned goal head, or ORB keypoints (the paper)",
+                   choices=("learned", "orb")),
+        OptionSpec("alpha_k", float, None, "goal-match confidence that overrides the waypoint (null: the matcher's)",
+                   nullable=True, **unit),
+        OptionSpec("alpha_m", float, None, "goal-match confidence needed to stop (null: the matcher's)",
+                   nullable=True, **unit),
+        OptionSpec("psi", float, 0.85, "matched area fraction that allows a stop (orb)", **unit),
+        OptionSpec("stop_depth_m", float, 1.0, "median depth at the matched keypoints that allows a stop (orb)"),
+        OptionSpec("waypoint_hysteresis", float, 1.0, "keep WayNet's x mode to the previous side (0: plain mode)",
+                   minimum=0.0),
+        OptionSpec("stop_steps", int, 1, "stop once the stop rule has held this many steps in a row", minimum=1),
+        OptionSpec("unstuck_steps", int, 12, "steps without progress before turning to the freer side (0: never)",
+                   minimum=0),
+        OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
+        OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
+        OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
+        OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
+    )
+
+
+AGENT_OPTIONS: dict[str, tuple[OptionSpec, ...]] = {
+    "random": (OptionSpec("stop_probability", float, 0.01, "probability of stopping at each step",
+                          minimum=0.0, maximum=1.0),),
+    "oracle": (OptionSpec("goal_radius", float, FORWARD_STEP_M, "stop within this distance of the goal (m)",
+                          minimum=0.0, exclusive_minimum=True),),
+    "feudalnav": _feudalnav(),
+}
+
+
+def option_specs(agent: str) -> dict[str, OptionSpec]:
+    """The options of a registered agent by name (KeyError for an agent without a schema)."""
+    return {spec.name: spec for spec in AGENT_OPTIONS[agent]}
+
+
+def check_options(agent: str, options: Mapping[str, Any]) -> None:
+    """Raise OptionError naming every option of `options` that agent `agent` cannot be built with."""
+    specs = option_specs(agent)
+    problems: dict[str, str] = {}
+    for name, value in options.items():
+        spec = specs.get(name)
+        if name == "checkpoint":
+            problems[name] = "not a variant option: give the checkpoint as the job's own `checkpoint` field"
+        elif spec is None:
+            known = ", ".join(sorted(specs)) or "none"
+            problems[name] = f"agent {agent!r} has no option {name!r}; its options are: {known}"
+        elif (why := spec.problem(value)) is not None:
+            problems[name] = why
+    if problems:
+        raise OptionError(agent, problems)
