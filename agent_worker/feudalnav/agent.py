@@ -11,7 +11,10 @@ to the goal image:
   replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or matched
   area fraction >= psi) the agent stops.
 The stop comes once the rule has held ``stop_steps`` steps in a row. Otherwise the worker turns the waypoint
-(+ depth) into an action.
+(+ depth) into an action. Three deviations from the paper, each measured on val dev (agent README): with a goal
+head that has a range output, sightings place the goal point in the dead-reckoned frame and the waypoint follows
+that estimate (``homing``), with a turn in place where it puts the goal within reach (``look_around``); and after
+``unstuck_steps`` steps without a forward move that changed the view the agent escapes (feudalnav.unstuck).
 
 Per-episode state (MPM, frame history, goal features) lives in the agent instance; networks are shared by all
 agents built from the same checkpoint and variant, and ``act_batch`` runs them once for many episodes.
@@ -244,7 +247,8 @@ class FeudalNavAgent:
         return act_batch([self], [observation])[0]
 
     def episode_info(self) -> dict[str, Any]:
-        """Per-episode diagnostics stored with the result: escapes started, forward moves that were blocked."""
+        """Per-episode diagnostics for in-process results: escapes started, forward moves that were blocked, goal
+        sightings that placed the goal point, look-arounds."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans}
 
