@@ -209,7 +209,7 @@ class BusBridge:
 
     def _failure(self, msg: m.Message) -> m.ResultAck:
         assert isinstance(msg, m.FailureReport)
-        fack = self.scheduler.report_failure(msg.lease_id, msg.reason)
+        fack = self.scheduler.report_failure(msg.lease_id, msg.reason, handed_back=msg.handed_back)
         self._forget(msg.lease_id)
         state = getattr(fack, "task_state", None)
         return m.ResultAck(lease_id=msg.lease_id, stored=True, duplicate=not getattr(fack, "current", True), message=f"episode now {state}" if state else "")

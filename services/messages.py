@@ -127,6 +127,8 @@ class FailureReport(Message):
     episode_key: str = ""
     sim_worker_id: str = Field(min_length=1)
     reason: str = Field(min_length=1)
+    # the worker is stopping, not failing: the episode goes back to the queue without using one of its attempts
+    handed_back: bool = False
 
 
 class ResultAck(Message):

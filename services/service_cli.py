@@ -1,8 +1,8 @@
 """`feudalnav up` (the embedded service on one machine) and `feudalnav submit` (a job over REST).
 
 `up` starts a process tree: the api with its embedded Zenoh router, then sim and agent workers connected to it,
-each as `python -m services.cli <command>` in a session of its own; Ctrl-C or SIGTERM stops the whole tree
-(workers first, so that they can deliver what they hold, then the api). A worker that crashes is restarted (a
+each as `python -m services.cli <command>` in a session of its own; Ctrl-C or SIGTERM stops the whole tree in
+reverse order of dependence (sim workers, which hand their leases back, then agent workers, then the api). A worker that crashes is restarted (a
 few times).
 `submit` posts a job, and with --wait follows it and prints the paper's Table 1 layout.
 """
@@ -208,11 +208,18 @@ def wait_healthy(url: str, timeout: float, proc: subprocess.Popen[bytes] | None 
     return False
 
 
-def stop_children(children: Sequence[Child], grace_s: float = 15.0) -> None:
+# Each stage of a stop gets this long before what is left of it is killed; `up` measured 1-2 s for the whole tree
+# mid-job on 2 cores (tests/test_service_cli.py holds it to 5 s).
+STOP_GRACE_S = 10.0
+
+
+def stop_children(children: Sequence[Child], grace_s: float = STOP_GRACE_S) -> list[str]:
+    """SIGTERM every child that runs, wait up to grace_s for them all, kill what is left; returns the killed names."""
     for c in children:
         if c.alive():
             c.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
     deadline = time.monotonic() + grace_s
+    killed = []
     for c in children:
         if c.proc is None:
             continue
@@ -222,6 +229,22 @@ def stop_children(children: Sequence[Child], grace_s: float = 15.0) -> None:
             log.warning("%s did not stop in %.0f s; killing it", c.name, grace_s)
             c.kill()
             c.proc.wait()
+            killed.append(c.name)
+    return killed
+
+
+def stop_in_order(stages: Sequence[tuple[str, Sequence[Child]]], grace_s: float = STOP_GRACE_S) -> None:
+    """Stop the tree stage by stage, each stage once the one before has exited: the processes that depend on the
+    others go first. Sim workers first, while the agent workers still answer their steps and the api still takes
+    their reports: each cancels its episodes at the next step and hands the leases back (and delivers what it holds);
+    then the agent workers, which nothing needs any more; the api (and its router) last. Stopping the agent workers
+    first left the sim workers retrying steps against a worker that had gone until they were killed."""
+    for name, children in stages:
+        if not any(c.alive() for c in children):
+            continue
+        start = time.monotonic()
+        killed = stop_children(children, grace_s)
+        log.info("stopped %s in %.1f s%s", name, time.monotonic() - start, f" (killed: {', '.join(killed)})" if killed else "")
 
 
 def run_up(args: argparse.Namespace) -> int:
@@ -268,8 +291,11 @@ def run_up(args: argparse.Namespace) -> int:
                     w.kill()  # what it left behind in its own group (a sim worker's runners) goes with it
                     w.start()
     finally:
-        stop_children(workers)
-        stop_children([api])
+        stop_in_order([
+            ("the sim workers", [w for w in workers if w.name.startswith("sim-")]),
+            ("the agent workers", [w for w in workers if w.name.startswith("agent-")]),
+            ("the api", [api]),
+        ])
         for s, handler in old.items():
             signal.signal(s, handler)
     return 0

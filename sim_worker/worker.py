@@ -255,13 +255,18 @@ class SimWorker:
             time.sleep(delay)
             delay = min(delay * 2, 5.0)
 
-    def report_failure(self, lease: m.LeaseReply, reason: str) -> None:
-        log.warning("lease %s (%s) failed: %s", lease.lease_id, lease.episode_key, reason)
-        with self._lock:
-            self.failed += 1
+    def report_failure(self, lease: m.LeaseReply, reason: str, handed_back: bool = False) -> None:
+        """Tell the api the lease ends unfinished; `handed_back`: because this worker stops (no attempt used)."""
+        if handed_back:
+            log.info("lease %s (%s) handed back: %s", lease.lease_id, lease.episode_key, reason)
+        else:
+            log.warning("lease %s (%s) failed: %s", lease.lease_id, lease.episode_key, reason)
+            with self._lock:
+                self.failed += 1
         self.deliver(
             bus.Keys.FAILURE,
-            m.FailureReport(lease_id=lease.lease_id or "?", job_id=lease.job_id, episode_key=lease.episode_key or "", sim_worker_id=self.settings.worker_id, reason=reason[:2000]),
+            m.FailureReport(lease_id=lease.lease_id or "?", job_id=lease.job_id, episode_key=lease.episode_key or "",
+                            sim_worker_id=self.settings.worker_id, reason=reason[:2000], handed_back=handed_back),
         )
 
     # ------------------------------------------------------------------------------------ one lease
@@ -296,8 +301,11 @@ class SimWorker:
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
                 return
-            if run.cancelled or inbox.cancelled.is_set():
-                self.report_failure(lease, "cancelled" if inbox.cancelled.is_set() else "sim worker stopping")
+            if inbox.cancelled.is_set():
+                self.report_failure(lease, "cancelled")
+                return
+            if run.cancelled:
+                self.report_failure(lease, "sim worker stopping", handed_back=True)
                 return
             self._deliver_run(lease, episode, run)
         finally:

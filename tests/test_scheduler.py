@@ -141,6 +141,20 @@ def test_bounded_retries_then_failed_with_reason(env: tuple[Scheduler, FakeClock
     assert not s.report_failure("no-such-lease", "x").current
 
 
+def test_a_lease_handed_back_by_a_stopping_worker_uses_no_attempt(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    for _ in range(5):  # more hand-backs than max_attempts: the episode is never failed for them
+        grant = s.request_lease("sim-1", ["agent-1"])
+        assert grant is not None and grant.attempt == 1
+        ack = s.report_failure(grant.lease_id, "sim worker stopping", handed_back=True)
+        assert ack.current and ack.task_state == "queued"
+        assert s.is_cancelled(grant.lease_id)
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.attempts, episode.last_error) == ("queued", 0, "sim worker stopping")
+    assert not s.report_failure(grant.lease_id, "sim worker stopping", handed_back=True).current  # once only
+
+
 def test_lease_timeout(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, clock, _ = env
     job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2))

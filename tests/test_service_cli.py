@@ -189,3 +189,58 @@ def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, sig
     text = (tmp_path / "up.log").read_text()
     assert rc == 0 and "did not stop" not in text, text
     assert _still_running(up.pid, text) == []
+
+
+def test_sigterm_mid_job_stops_the_tree_in_reverse_order_of_dependence_within_5_s(tmp_path: Path) -> None:
+    # Sim workers first (they cancel their episodes at the next step and hand the leases back while the agent
+    # worker still answers and the api still listens), then the agent worker, then the api: no step retried
+    # against a worker that has gone, nothing killed, and every lease back in the queue without an attempt used.
+    data = tmp_path / "data"
+    make_data(data, houses=1, per_cell=2)
+    port, zport = free_port(), free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    with open(tmp_path / "up.log", "wb") as log:
+        up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),
+                               "--zenoh-port", str(zport), "--width", "64", "--height", "48", "--sim-processes", "2", "-k", "2"],
+                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 90
+            while "bearer token in" not in (tmp_path / "up.log").read_text():
+                assert up.poll() is None and time.monotonic() < deadline, (tmp_path / "up.log").read_text()
+                time.sleep(0.2)
+            auth = {"Authorization": f"Bearer {(data / 'api_token').read_text().strip()}"}
+            # never stops by itself: every episode runs to the step cap, so the job is mid-flight at the signal
+            job = httpx.post(f"{url}/jobs", json={"agent": "random", "split": SPLIT, "variant": {"stop_probability": 0}},
+                             headers=auth, timeout=10).json()
+            while True:
+                counts = httpx.get(f"{url}/jobs/{job['id']}", timeout=10).json()["counts"]
+                assert time.monotonic() < deadline + 60, counts
+                if counts["leased"] >= 4:  # both runner processes are running two episodes each
+                    break
+                time.sleep(0.2)
+            time.sleep(1.0)  # some steps into them
+            up.send_signal(signal.SIGTERM)
+            sent = time.monotonic()
+            rc = up.wait(timeout=30)
+            took = time.monotonic() - sent
+        finally:
+            if up.poll() is None:
+                os.killpg(up.pid, signal.SIGKILL)
+    text = (tmp_path / "up.log").read_text()
+    print(f"SIGTERM to exit: {took:.2f} s")
+    assert rc == 0 and took < 5.0, f"{took:.1f} s\n{text}"
+    assert "did not stop" not in text and "killing it" not in text and "killed:" not in text, text
+    stages = [text.index(f"stopped the {name} in ") for name in ("sim workers", "agent workers", "api")]
+    assert stages == sorted(stages), text
+    assert "handed back: sim worker stopping" in text, text
+    assert not re.search(r"lease \S+ \(\S+\) failed:", text), text  # no step failed against an agent worker gone
+    assert _still_running(up.pid, text) == []
+    import sqlite3
+
+    with sqlite3.connect(data / "feudalnav.sqlite") as db:
+        tasks = db.execute("select state, attempts, last_error from episode_tasks").fetchall()
+    assert len(tasks) == job["total"] and {t[0] for t in tasks} <= {"queued", "done"}, tasks  # every running lease handed back
+    handed = [t for t in tasks if t[2] == "sim worker stopping"]
+    assert len(handed) >= 4 and all(t[1] == 0 for t in handed), tasks  # and no attempt used

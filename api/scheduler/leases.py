@@ -171,13 +171,24 @@ class LeasesMixin(SchedulerBase):
                 # Only reachable with a second writer on the same database: the other one stored it.
                 return ack(duplicate=True)
 
-    def report_failure(self, lease_id: str, reason: str) -> FailureAck:
-        """The sim worker could not finish the lease: retry the episode, or fail it when out of attempts."""
+    def report_failure(self, lease_id: str, reason: str, handed_back: bool = False) -> FailureAck:
+        """The sim worker could not finish the lease: retry the episode, or fail it when out of attempts.
+
+        ``handed_back``: the worker is stopping and gives the lease back; the episode goes back to the queue
+        without using an attempt (as the leases an api restart finds outstanding, ``resume``).
+        """
         with self._tx() as s:
             task = self._current_task(s, lease_id)
             if task is None:
                 return FailureAck(lease_id, current=False, task_state=None)
-            self._release(task, reason or "unspecified failure")
+            if handed_back:
+                self._clear_lease(task)
+                task.state = TaskState.QUEUED
+                task.attempts = max(0, task.attempts - 1)
+                task.last_error = reason
+                log.info("job %d %s handed back (%s): queued again", task.job_id, task.episode_key, reason)
+            else:
+                self._release(task, reason or "unspecified failure")
             self._refresh_job(s, task.job_id)
             return FailureAck(lease_id, current=True, task_state=task.state, attempts=task.attempts)
 
