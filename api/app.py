@@ -19,6 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.dashboard import router as dashboard_router
 from api.episode_selection import SelectionError
@@ -58,6 +59,13 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = jsonable_encoder(exc.errors())
         return JSONResponse({"detail": errors, "message": _validation_message(errors)}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # 401/403 from the token check, 400 for a body that is not UTF-8, 404/405 of the router: `message` too
+        reply = error(exc.status_code, None, str(exc.detail))
+        reply.headers.update(exc.headers or {})
+        return reply
 
     @app.exception_handler(SelectionError)
     async def _bad_selection(request: Request, exc: SelectionError) -> JSONResponse:

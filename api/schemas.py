@@ -14,6 +14,9 @@ from services.states import HfMode, InterventionKind, InterventionSource, JobSta
 
 Curvature = Literal["straight", "curved"]
 Difficulty = Literal["easy", "medium", "hard"]
+# ids, offsets and other integers the database stores or compares: SQLite's (and PostgreSQL's bigint) range;
+# past it the driver overflows (a 500 before this bound, found by tests/test_api_fuzz.py)
+DB_INT_MAX = 2**63 - 1
 FlagValue = bool | int | float | str | None  # null: the option's default (where the option allows it)
 
 
@@ -38,7 +41,7 @@ class JobIn(BaseModel):
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed passed to the agent")
     priority: int = Field(default=0, ge=-100, le=100, description="higher runs first; equal priorities share fairly")
     failures_of: int | None = Field(
-        default=None, ge=1, description="only the episodes job N did not succeed on (rerun the failures with human feedback)"
+        default=None, ge=1, le=DB_INT_MAX, description="only the episodes job N did not succeed on (rerun the failures with human feedback)"
     )
 
     @field_validator("agent")
@@ -200,7 +203,7 @@ class InterventionIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     episode_key: str = Field(min_length=1, max_length=256, description="the episode, 'scene/episode_id'")
-    node_id: int = Field(ge=0, description="landmark / graph node the person points at")
+    node_id: int = Field(ge=0, le=DB_INT_MAX, description="landmark / graph node the person points at")
     kind: InterventionKind
     source: InterventionSource = InterventionSource.HUMAN
 

@@ -355,3 +355,20 @@ def test_background_sweep_requeues_expired_leases(tmp_path: Path) -> None:
             time.sleep(0.05)
         episode = c.get(f"/jobs/{job['id']}/episodes").json()["items"][0]
         assert episode["state"] == "queued" and "timed out" in episode["last_error"]
+
+
+def test_what_the_fuzzer_found_is_refused_cleanly(client: TestClient) -> None:
+    # tests/test_api_fuzz.py found these: integers past the database's range were a 500, a body that is not UTF-8
+    # a 400 the schema did not document and whose reply had no `message`
+    huge = 2**63
+    for url in (f"/jobs/{huge}", f"/episodes/{huge}", f"/jobs?offset={huge}", f"/jobs/1/episodes?offset={huge}"):
+        r = client.get(url)
+        assert r.status_code == 422 and "less than or equal to 9223372036854775807" in r.json()["message"], (url, r.text)
+    r = client.post("/jobs", json={"agent": "random", "split": "test", "failures_of": huge}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["message"].startswith("failures_of: "), r.text
+    r = client.post("/jobs", content=b":\xff", headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 400 and r.json()["message"] == "There was an error parsing the body", r.text
+    responses = client.get("/openapi.json").json()["paths"]["/jobs"]["post"]["responses"]
+    assert "400" in responses
+    r = client.post("/jobs", json={"agent": "random", "split": "test"})
+    assert r.status_code == 401 and r.json()["message"].startswith("missing bearer token") and r.headers["WWW-Authenticate"] == "Bearer"

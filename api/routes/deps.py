@@ -5,12 +5,12 @@ from __future__ import annotations
 import hmac
 from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Path, Request, status
+from fastapi import Depends, HTTPException, Path, Query, Request, status
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from api.scheduler import Scheduler
-from api.schemas import ErrorOut
+from api.schemas import DB_INT_MAX, ErrorOut
 from services.agent_options import OptionError
 
 bearer = HTTPBearer(auto_error=False, description="the api token (see ApiSettings.api_token)")
@@ -55,11 +55,16 @@ def option_error(exc: OptionError) -> JSONResponse:
 
 SchedulerDep = Annotated[Scheduler, Depends(get_scheduler)]
 AUTH = [Depends(require_token)]
-JobId = Annotated[int, Path(ge=1, description="job id")]
-EpisodeId = Annotated[int, Path(ge=1)]
+JobId = Annotated[int, Path(ge=1, le=DB_INT_MAX, description="job id")]
+EpisodeId = Annotated[int, Path(ge=1, le=DB_INT_MAX, description="episode id")]
+Offset = Annotated[int, Query(ge=0, le=DB_INT_MAX, description="skip this many")]
 ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"description": "missing bearer token"},
     403: {"description": "wrong bearer token"},
     404: {"model": ErrorOut, "description": "no such job"},
     422: {"model": ErrorOut, "description": "invalid input; `message` names the field"},
+}
+# operations with a JSON body: one that is not JSON text at all (bytes that are not UTF-8) gets 400
+BODY_ERRORS: dict[int | str, dict[str, Any]] = {
+    **ERRORS, 400: {"model": ErrorOut, "description": "the body could not be read (not UTF-8 JSON text)"},
 }

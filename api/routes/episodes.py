@@ -6,7 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 
-from api.routes.deps import ERRORS, EpisodeId, JobId, SchedulerDep, error, live_view
+from api.routes.deps import ERRORS, EpisodeId, JobId, Offset, SchedulerDep, error, live_view
 from api.scheduler import finite_or_none
 from api.schemas import (
     EpisodeDetailOut,
@@ -35,7 +35,7 @@ def get_episodes(
     scheduler: SchedulerDep,
     state: Annotated[TaskState | None, Query(description="only episodes in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> EpisodePageOut:
     page = scheduler.list_episodes(job_id, state, limit, offset)
     return EpisodePageOut(

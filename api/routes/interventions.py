@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
-from api.routes.deps import AUTH, ERRORS, JobId, SchedulerDep, error, live_view
+from api.routes.deps import AUTH, BODY_ERRORS, JobId, SchedulerDep, error, live_view
 from api.schemas import ErrorOut, InterventionIn, InterventionOut
 from services.states import HfMode
 
@@ -18,7 +18,7 @@ router = APIRouter(tags=["interventions"])
     response_model=InterventionOut,
     status_code=201,
     dependencies=AUTH,
-    responses={**ERRORS, 409: {"model": ErrorOut, "description": "the job takes no human feedback"}},
+    responses={**BODY_ERRORS, 409: {"model": ErrorOut, "description": "the job takes no human feedback"}},
     summary="Send a human intervention",
     description="Points the running agent toward or away from a landmark node; delivered on the episode's key.",
 )

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
 
-from api.routes.deps import AUTH, ERRORS, JobId, SchedulerDep
+from api.routes.deps import AUTH, BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep
 from api.scheduler import JobSpec, Scheduler, finite_or_none
 from api.schemas import CellOut, Curvature, Difficulty, ErrorOut, JobIn, JobOut, JobState, ResultsOut
 from services.agent_options import check_options
@@ -29,7 +29,7 @@ STALE_EPISODES = {409: {"model": ErrorOut, "description": "the selected episode 
     response_model=JobOut,
     status_code=201,
     dependencies=AUTH,
-    responses={**ERRORS, **STALE_EPISODES},
+    responses={**BODY_ERRORS, **STALE_EPISODES},
     summary="Submit a job",
     description="Stores the job and splits it into one task per selected episode; workers pick them up. "
     "`variant` is checked against the agent's options (services/agent_options.py): an unknown option, or a value "
@@ -62,7 +62,7 @@ def get_jobs(
     scheduler: SchedulerDep,
     state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> list[JobOut]:
     return [JobOut.model_validate(j) for j in scheduler.list_jobs(state, limit, offset)]
 
