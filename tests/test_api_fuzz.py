@@ -1,6 +1,6 @@
 """Schemathesis over the live OpenAPI schema of a running `feudalnav api` (uvicorn, embedded router), with and
-without the bearer token, on a bounded budget: no server error (5xx), and every response conforms to the schema
-(status code, content type, headers, body).
+without the bearer token, on a bounded budget: no server error (5xx), every response conforms to the schema
+(status code, content type, headers, body), and input the schema forbids is refused with a 4xx.
 
 Before the fuzzing a random-agent job runs to the end on real workers, so that the ids the fuzzer tries (jobs,
 episodes from 1 up) find stored results and trajectories, not only 404s.
@@ -19,6 +19,7 @@ from schemathesis.checks import not_a_server_error
 from schemathesis.schemas import APIOperation
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
+    negative_data_rejection,
     response_headers_conformance,
     response_schema_conformance,
     status_code_conformance,
@@ -32,7 +33,7 @@ pytestmark = pytest.mark.slow
 # 11 operations x 2 x 2 x 25 stay under a minute on the 2-core VM; FEUDALNAV_FUZZ_EXAMPLES=200 for a deeper run
 MAX_EXAMPLES = int(os.environ.get("FEUDALNAV_FUZZ_EXAMPLES", "25"))
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
-          response_schema_conformance]
+          response_schema_conformance, negative_data_rejection]
 BUDGET = settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
                   suppress_health_check=list(HealthCheck))
 
