@@ -99,3 +99,15 @@ def test_oracle_refuses_what_its_schema_refuses() -> None:
             build_privileged_agent("oracle", {"goal_radius": value}, env, episode)
     with pytest.raises(ValueError, match="unknown option"):
         build_privileged_agent("oracle", {"radius": 1.0}, env, episode)
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"mpm": "no"}, "mpm must be true or false"),
+    ({"waypoint_hysteresis": float("nan")}, "waypoint_hysteresis must be a finite number"),
+    ({"stop_steps": True}, "stop_steps must be an integer"),
+    ({"alpha_m": "high"}, "alpha_m must be a finite number or None"),
+    ({"stop_depth_m": -1.0}, "stop_depth_m must be >= 0"),
+])
+def test_agent_options_refuse_wrong_types_and_non_finite_numbers(options: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        feudalnav.AgentOptions(**options)

@@ -92,6 +92,9 @@ class AgentOptions:
     threads: int = 0  # torch threads; 0 = leave torch's default
 
     def __post_init__(self) -> None:
+        _check_types(self)
+        if self.stop_depth_m < 0:
+            raise ValueError(f"stop_depth_m must be >= 0, got {self.stop_depth_m}")
         if self.waynet_input not in INPUTS:
             raise ValueError(f"waynet_input must be one of {INPUTS}, got {self.waynet_input!r}")
         if self.worker not in WORKERS:
@@ -114,6 +117,21 @@ class AgentOptions:
     @property
     def variant(self) -> WayNetVariant:
         return WayNetVariant(self.waynet_input, self.mpm)
+
+
+def _check_types(options: AgentOptions) -> None:
+    """Each option has its field's type (bool is not a number, a number is finite); None only where allowed."""
+    for f in fields(options):
+        v, kind = getattr(options, f.name), str(f.type)
+        if v is None and kind.endswith("| None"):
+            continue
+        base = kind.removesuffix(" | None")
+        ok = {"bool": isinstance(v, bool), "str": isinstance(v, str),
+              "int": isinstance(v, int) and not isinstance(v, bool),
+              "float": isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}.get(base, True)
+        if not ok:
+            what = {"float": "a finite number", "int": "an integer", "bool": "true or false", "str": "a string"}[base]
+            raise ValueError(f"{f.name} must be {what}{' or None' if kind.endswith('| None') else ''}, got {v!r}")
 
 
 @dataclass
