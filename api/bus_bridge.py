@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ import zenoh
 
 from services import bus
 from services import messages as m
+from services.bus_auth import BusAuth, open_listen_warning
 from services.episodes import episode_seed
 from services.nav_types import MAX_EPISODE_STEPS
 from services.states import HfMode
@@ -66,6 +68,7 @@ class BusBridge:
         self.listen: list[str] = list(getattr(settings, "zenoh_listen", None) or [bus.DEFAULT_ENDPOINT])
         self.connect: list[str] = list(getattr(settings, "zenoh_connect", None) or [])
         self.shared_memory = bool(getattr(settings, "shared_memory", True))
+        self.auth = BusAuth.from_settings(settings)  # checked here: a bad credentials file fails before serving
         self.max_steps = max_steps
         self.run_options = run_options or m.RunOptions()
         self.sweep_interval_s = sweep_interval_s
@@ -86,10 +89,15 @@ class BusBridge:
     # ------------------------------------------------------------------------------------ life cycle
     def start(self) -> "BusBridge":
         if self.embedded_router:
-            conf = bus.router_config(self.listen, shared_memory=self.shared_memory)
-            log.info("embedded Zenoh router listening on %s", ", ".join(self.listen))
+            conf = bus.router_config(self.listen, shared_memory=self.shared_memory, auth=self.auth)
+            log.info("embedded Zenoh router listening on %s (%s)", ", ".join(self.listen),
+                     f"authentication: {self.auth.dictionary_file}" if self.auth.dictionary_file else "no authentication")
+            warning = open_listen_warning(self.listen, self.auth)
+            if warning:
+                log.warning("%s", warning)
+                print(f"feudalnav api: {warning}", file=sys.stderr, flush=True)
         else:
-            conf = bus.client_config(self.connect, shared_memory=self.shared_memory)
+            conf = bus.client_config(self.connect, shared_memory=self.shared_memory, auth=self.auth)
             log.info("api connecting to the Zenoh router at %s", ", ".join(self.connect))
         self.session = zenoh.open(conf)
         self._stop.clear()

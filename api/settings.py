@@ -15,14 +15,17 @@ from pathlib import Path
 from pydantic import Field, SecretStr
 
 from services.db import default_database_url
-from services.settings import CommonSettings
+from services.bus_auth import BusAuthSettings
 
 log = logging.getLogger(__name__)
 
 API_TOKEN_FILE_NAME = "api_token"
 
 
-class ApiSettings(CommonSettings):
+class ApiSettings(BusAuthSettings):
+    """The zenoh_* authentication fields (BusAuthSettings): zenoh_auth_dictionary for the embedded router,
+    zenoh_credentials_file or zenoh_user/zenoh_password when connecting to an external one."""
+
     database_url: str | None = Field(
         default=None, description="any SQLAlchemy URL; unset: SQLite file <data_dir>/feudalnav.sqlite"
     )

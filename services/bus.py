@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 from pydantic import Field
 
-from services.settings import CommonSettings
+from services.bus_auth import BusAuth, BusAuthSettings
 from services.states import WORKER_KINDS
 
 log = logging.getLogger(__name__)
@@ -98,8 +98,10 @@ class Keys:
 
 
 # ---------------------------------------------------------------------------------------------- settings
-class BusSettings(CommonSettings):
-    """How a process reaches the bus. Workers and a remote api connect; the embedded api router listens."""
+class BusSettings(BusAuthSettings):
+    """How a process reaches the bus. Workers and a remote api connect; the embedded api router listens.
+
+    The zenoh_* authentication fields come from BusAuthSettings (services/bus_auth.py)."""
 
     connect: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT], description="router endpoints to connect to")
     listen: list[str] = Field(default_factory=lambda: [f"tcp/127.0.0.1:{DEFAULT_PORT}"], description="endpoints the embedded router listens on")
@@ -117,8 +119,12 @@ def check_endpoints(endpoints: Sequence[str], what: str) -> list[str]:
     return out
 
 
-def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (), shared_memory: bool = True) -> zenoh.Config:
+def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (), shared_memory: bool = True,
+            auth: BusAuth | None = None) -> zenoh.Config:
     conf = zenoh.Config()
+    # No auth given: the credentials / dictionary of the environment (FEUDALNAV_ZENOH_*), so that every process
+    # started with them authenticates, whichever module opens its session.
+    (auth if auth is not None else BusAuth.from_environment()).apply(conf, mode)
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
@@ -133,14 +139,16 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     return conf
 
 
-def router_config(listen: Sequence[str], *, shared_memory: bool = True) -> zenoh.Config:
-    """A router (the api embeds one by default): listens on `listen`, no multicast scouting."""
-    return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory)
+def router_config(listen: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None) -> zenoh.Config:
+    """A router (the api embeds one by default): listens on `listen`, no multicast scouting; with
+    `auth.dictionary_file` only the users it lists may connect (None: from the environment)."""
+    return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory, auth=auth)
 
 
-def client_config(connect: Sequence[str], *, shared_memory: bool = True) -> zenoh.Config:
-    """A client (workers, a remote api): connects to the router endpoints, no scouting."""
-    return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory)
+def client_config(connect: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None) -> zenoh.Config:
+    """A client (workers, a remote api): connects to the router endpoints, no scouting; authenticates with
+    `auth`'s user/password (None: from the environment)."""
+    return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory, auth=auth)
 
 
 def default_worker_id(kind: str) -> str:

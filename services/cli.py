@@ -52,7 +52,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     register_modules(sub, ROOM_CLIS)
+    add_bus_auth_arguments(sub)
     return parser
+
+
+# The subcommands that open a Zenoh session, and whether they embed the router (services/bus_auth.py).
+BUS_COMMANDS = {"api": True, "sim-worker": False, "agent-worker": False}
+
+
+def add_bus_auth_arguments(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+    """The same authentication flags on every bus subcommand, whichever room defines it; `main` exports them
+    to the environment, which the settings of every process kind (and the runners they spawn) read."""
+    from services.bus_auth import add_cli_arguments
+
+    for name, router in BUS_COMMANDS.items():
+        if name in sub.choices:
+            add_cli_arguments(sub.choices[name], router=router)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -66,6 +81,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in ("httpx", "httpcore"):
             logging.getLogger(name).setLevel(logging.WARNING)
     try:
+        if args.command in BUS_COMMANDS:
+            from services.bus_auth import export_cli_arguments
+
+            export_cli_arguments(args)
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as err:
         print(f"feudalnav {args.command}: error: {err}", file=sys.stderr)

@@ -76,6 +76,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--height", type=int, help="camera height (default: the renderer's)")
     up.add_argument("--human-step-ms", type=float, help="hf_mode human jobs: at most one step per MS, so the partner can follow (default 200)")
     up.add_argument("--startup-timeout", type=float, default=120.0, help="seconds to wait for the api to answer")
+    up.add_argument("--bus-auth", action="store_true",
+                    help="Zenoh user/password authentication: the router admits only the credentials in "
+                         "DATA_DIR/zenoh_credentials (created, mode 0600, on first use), which the workers are given")
     up.set_defaults(func=run_up)
 
     s = sub.add_parser("submit", help="submit an evaluation job to the api; --wait prints the results table")
@@ -180,13 +183,21 @@ def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], li
     camera = [*(["--width", str(args.width)] if args.width else []), *(["--height", str(args.height)] if args.height else [])]
     pace = ["--human-step-ms", str(args.human_step_ms)] if getattr(args, "human_step_ms", None) is not None else []
     api = cli_argv("api", "--data-dir", str(data_dir), "--host", args.host, "--port", str(args.port), "--listen", endpoint, *camera, *pace)
+    if getattr(args, "bus_auth", False):
+        from services.bus_auth import CREDENTIALS_FILE_NAME
+
+        credentials = str(data_dir / CREDENTIALS_FILE_NAME)
+        api += ["--zenoh-auth-dictionary", credentials]
+        auth = ["--zenoh-credentials", credentials]
+    else:
+        auth = []
     threads = str(agent_torch_threads(args))
     workers = [
         (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}",
-                                       "--torch-threads", threads))
+                                       "--torch-threads", threads, *auth))
         for i in range(args.agent_workers)
     ] + [
-        (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), "--processes", str(args.sim_processes), *camera))
+        (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), "--processes", str(args.sim_processes), *camera, *auth))
         for i in range(args.sim_workers)
     ]
     return api, workers
@@ -251,6 +262,10 @@ def run_up(args: argparse.Namespace) -> int:
     data_dir = (args.data_dir or CommonSettings().data_dir).resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     url = f"http://{args.host}:{args.port}"
+    if getattr(args, "bus_auth", False):
+        from services.bus_auth import CREDENTIALS_FILE_NAME, ensure_credentials
+
+        print(f"feudalnav up: Zenoh authentication on, credentials in {ensure_credentials(data_dir / CREDENTIALS_FILE_NAME)}", flush=True)
     api_argv, worker_argv = up_commands(args, data_dir)
     api = Child("api", api_argv)
     workers = [Child(name, argv) for name, argv in worker_argv]

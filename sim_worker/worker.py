@@ -37,6 +37,7 @@ from services import messages as m
 from services.agents import agent_spec
 from services.episodes import Episode
 from services.nav_types import Action, Observation
+from services.bus_auth import BusAuth
 from services.signals import stop_on_signals
 from services.states import HfMode
 
@@ -446,7 +447,7 @@ def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_re
         import os
 
         os.nice(settings.nice)  # the runner's process (each supervised runner comes through here too)
-    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
+    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory, auth=BusAuth.from_settings(settings))
     log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
     with zenoh.open(conf) as session:
         token = bus.declare_worker_token(session, "sim", settings.worker_id)
