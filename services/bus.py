@@ -124,7 +124,9 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     conf = zenoh.Config()
     # No auth given: the credentials / dictionary of the environment (FEUDALNAV_ZENOH_*), so that every process
     # started with them authenticates, whichever module opens its session.
-    (auth if auth is not None else BusAuth.from_environment()).apply(conf, mode)
+    auth = auth if auth is not None else BusAuth.from_environment()
+    auth.check_endpoints(listen, mode)
+    auth.apply(conf, mode)
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")

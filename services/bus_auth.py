@@ -12,6 +12,11 @@ Settings (environment FEUDALNAV_*, or the CLI flags `add_cli_arguments` adds to 
 - `zenoh_credentials_file`: client side, a file whose first line is `user:password` (a dictionary file with one
   line is one, so `feudalnav up --bus-auth` gives the same file to both sides);
 - `zenoh_user` / `zenoh_password`: client side, given directly instead of the file.
+
+TLS (`tls/HOST:PORT` endpoints: the traffic encrypted, the router's identity checked): the router is given a
+certificate and its private key (`zenoh_tls_cert`, `zenoh_tls_key`: `transport/link/tls/listen_certificate`,
+`listen_private_key`), every client the CA that signed it (`zenoh_tls_ca`: `transport/link/tls/root_ca_certificate`).
+The certificate must name the host the clients connect to (DNS or IP subject alternative name).
 """
 
 from __future__ import annotations
@@ -41,6 +46,9 @@ class BusAuthSettings(CommonSettings):
     zenoh_auth_dictionary: Path | None = Field(
         default=None, description="router: file of user:password lines that may connect; unset: anyone may"
     )
+    zenoh_tls_ca: Path | None = Field(default=None, description="client: CA certificate (PEM) the router's TLS certificate is checked against")
+    zenoh_tls_cert: Path | None = Field(default=None, description="router: TLS certificate (PEM) of its tls/ listen endpoints")
+    zenoh_tls_key: Path | None = Field(default=None, description="router: the certificate's private key (PEM)")
 
 
 def read_credentials(path: Path, what: str = "zenoh credentials file") -> tuple[str, str]:
@@ -96,6 +104,9 @@ class BusAuth:
     user: str | None = None
     password: str | None = field(default=None, repr=False)
     dictionary_file: Path | None = None
+    tls_ca: Path | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
 
     @classmethod
     def from_settings(cls, settings: Any) -> BusAuth:
@@ -110,7 +121,10 @@ class BusAuth:
             raise ValueError("zenoh credentials: zenoh_user and zenoh_password go together (one of them is unset)")
         if user is not None and ":" in user:
             raise ValueError(f"zenoh user {user!r} must not contain ':'")
-        return cls(user or None, password or None, check_dictionary(Path(dictionary)) if dictionary is not None else None)
+        tls = {name: _pem(getattr(settings, f"zenoh_{name}", None), f"zenoh_{name}") for name in ("tls_ca", "tls_cert", "tls_key")}
+        if (tls["tls_cert"] is None) != (tls["tls_key"] is None):
+            raise ValueError("zenoh TLS: zenoh_tls_cert and zenoh_tls_key go together (one of them is unset)")
+        return cls(user or None, password or None, check_dictionary(Path(dictionary)) if dictionary is not None else None, **tls)
 
     @classmethod
     def from_environment(cls) -> BusAuth:
@@ -120,13 +134,35 @@ class BusAuth:
     def has_credentials(self) -> bool:
         return self.user is not None
 
+    def check_endpoints(self, endpoints: Sequence[str], mode: str) -> None:
+        """A router cannot listen on tls/ without its certificate and key: say so before Zenoh does."""
+        if mode != "client" and self.tls_cert is None and any(str(e).startswith("tls/") for e in endpoints):
+            raise ValueError("zenoh TLS: a tls/ listen endpoint needs a certificate and key (--zenoh-tls-cert, --zenoh-tls-key)")
+
     def apply(self, conf: Any, mode: str) -> None:
-        """Insert the usrpwd keys into a zenoh.Config: the dictionary for a router, the credentials always."""
+        """Insert the usrpwd and TLS keys into a zenoh.Config: the dictionary and certificate for a router, the
+        credentials and CA always."""
+        if self.tls_ca is not None:
+            conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(self.tls_ca)))
+        if self.tls_cert is not None and mode != "client":
+            conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(self.tls_cert)))
+            conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(self.tls_key)))
         if self.user is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
         if self.dictionary_file is not None and mode != "client":
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(self.dictionary_file)))
+
+
+def _pem(path: Any, what: str) -> Path | None:
+    if path is None:
+        return None
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    if "-----BEGIN " not in path.read_text(errors="replace"):
+        raise ValueError(f"{what} {path} is not a PEM file")
+    return path
 
 
 def is_loopback(endpoint: str) -> bool:
@@ -158,6 +194,9 @@ def open_listen_warning(listen: Sequence[str], auth: BusAuth) -> str | None:
 CLI_FLAGS = {  # flag -> environment variable the settings read
     "zenoh_credentials": "FEUDALNAV_ZENOH_CREDENTIALS_FILE",
     "zenoh_auth_dictionary": "FEUDALNAV_ZENOH_AUTH_DICTIONARY",
+    "zenoh_tls_ca": "FEUDALNAV_ZENOH_TLS_CA",
+    "zenoh_tls_cert": "FEUDALNAV_ZENOH_TLS_CERT",
+    "zenoh_tls_key": "FEUDALNAV_ZENOH_TLS_KEY",
 }
 
 
@@ -166,9 +205,14 @@ def add_cli_arguments(parser: argparse.ArgumentParser, *, router: bool) -> None:
     parser.add_argument("--zenoh-credentials", type=Path, metavar="FILE",
                         help="authenticate to the Zenoh router as the user:password on FILE's first line "
                              "(FEUDALNAV_ZENOH_CREDENTIALS_FILE; or FEUDALNAV_ZENOH_USER and FEUDALNAV_ZENOH_PASSWORD)")
+    parser.add_argument("--zenoh-tls-ca", type=Path, metavar="PEM",
+                        help="CA certificate that signed the router's TLS certificate, for tls/ connect endpoints (FEUDALNAV_ZENOH_TLS_CA)")
     if router:
         parser.add_argument("--zenoh-auth-dictionary", type=Path, metavar="FILE",
                             help="the embedded router admits only the user:password lines of FILE (FEUDALNAV_ZENOH_AUTH_DICTIONARY)")
+        parser.add_argument("--zenoh-tls-cert", type=Path, metavar="PEM",
+                            help="TLS certificate of the embedded router's tls/ listen endpoints (FEUDALNAV_ZENOH_TLS_CERT)")
+        parser.add_argument("--zenoh-tls-key", type=Path, metavar="PEM", help="its private key (FEUDALNAV_ZENOH_TLS_KEY)")
 
 
 def export_cli_arguments(args: argparse.Namespace) -> None:
@@ -182,4 +226,6 @@ def export_cli_arguments(args: argparse.Namespace) -> None:
             read_credentials(value)
         elif name == "zenoh_auth_dictionary":
             check_dictionary(value)
+        else:
+            _pem(value, f"--{name.replace('_', '-')}")
         os.environ[env] = str(Path(value).resolve()) if isinstance(value, Path) else str(value)

@@ -167,3 +167,79 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
         assert [state for _, state in _stored(service, job2["id"])].count("leased") == 1
     finally:
         service.stop()
+
+
+# ------------------------------------------------------------------------------------------------ TLS
+def _throwaway_ca_and_cert(d: Path) -> tuple[Path, Path, Path]:
+    """A CA and a certificate it signed for localhost / 127.0.0.1 (openssl CLI), valid for a day."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is needed to make a throwaway CA")
+    d.mkdir(parents=True, exist_ok=True)
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=d)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", "/CN=feudalnav-test-ca")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "router.csr", "-subj", "/CN=localhost")
+    (d / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "cert.pem", "-days", "1",
+        "-extfile", "san.cnf")
+    return d / "ca.pem", d / "cert.pem", d / "key.pem"
+
+
+def test_bad_tls_settings_get_errors_naming_what_is_wrong(tmp_path: Path) -> None:
+    ca, cert, key = _throwaway_ca_and_cert(tmp_path / "pki")
+    with pytest.raises(FileNotFoundError, match="zenoh_tls_ca .*nope does not exist"):
+        BusAuth.from_settings(BusAuthSettings(zenoh_tls_ca=tmp_path / "nope"))
+    (tmp_path / "junk.pem").write_text("not a certificate\n")
+    with pytest.raises(ValueError, match="zenoh_tls_cert .*junk.pem is not a PEM file"):
+        BusAuth.from_settings(BusAuthSettings(zenoh_tls_cert=tmp_path / "junk.pem", zenoh_tls_key=key))
+    with pytest.raises(ValueError, match="zenoh_tls_cert and zenoh_tls_key go together"):
+        BusAuth.from_settings(BusAuthSettings(zenoh_tls_cert=cert))
+    with pytest.raises(ValueError, match="a tls/ listen endpoint needs a certificate and key"):
+        bus.router_config(["tls/localhost:7447"], auth=BusAuth())
+    auth = BusAuth.from_settings(BusAuthSettings(zenoh_tls_ca=ca, zenoh_tls_cert=cert, zenoh_tls_key=key))
+    assert (auth.tls_ca, auth.tls_cert, auth.tls_key) == (ca, cert, key)
+
+
+class TlsService(Service):
+    @property
+    def endpoint(self) -> str:
+        return f"tls/localhost:{self.zenoh_port}"
+
+
+def test_tls_bus_with_credentials_runs_a_job_and_refuses_sessions_without_the_ca(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    for var in [v for v in os.environ if v.startswith("FEUDALNAV_ZENOH_")]:
+        monkeypatch.delenv(var)
+    ca, cert, key = _throwaway_ca_and_cert(tmp_path / "pki")
+    data_dir, logs = tmp_path / "data", tmp_path / "logs"
+    logs.mkdir()
+    make_data(data_dir, houses=1, per_cell=1)
+    creds = ensure_credentials(tmp_path / "zenoh_credentials")
+    user, password = read_credentials(creds)
+    client_flags = ("--zenoh-credentials", str(creds), "--zenoh-tls-ca", str(ca))
+    service = TlsService(data_dir, logs)
+    try:
+        service.start_api(60.0, "--zenoh-auth-dictionary", str(creds), "--zenoh-tls-cert", str(cert), "--zenoh-tls-key", str(key),
+                          "--max-steps", "40")
+        service.start_agent("agent-0", *client_flags)
+        service.start_sim("sim-0", 2, *client_flags)
+        job = service.submit(agent="random", seed=7, max_episodes=2)
+        done = service.wait_job(job["id"], timeout=180)
+        assert done["state"] == "done" and done["counts"].get("done") == 2, service.logs()
+        tcp = f"tcp/localhost:{service.zenoh_port}"
+        for endpoint, auth, what in ((service.endpoint, BusAuth(user, password), "the credentials but not the CA"),
+                                     (service.endpoint, BusAuth(tls_ca=ca), "the CA but no credentials"),
+                                     (tcp, BusAuth(user, password), "plain TCP to the TLS port")):
+            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                with zenoh.open(_attacker_config(endpoint, auth)):
+                    pass
+                pytest.fail(f"a session with {what} connected")
+        with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password, tls_ca=ca))) as s:  # both: answered
+            reply = m.decode(bus.get_one(s, bus.Keys.LEASE, m.encode(m.LeaseRequest(sim_worker_id="probe")), 10.0) or b"", m.LeaseReply)
+            assert reply.lease_id is None  # connected and answered: no work left
+    finally:
+        service.stop()
