@@ -160,7 +160,9 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
         # the same requests from a credentialed session do reach the api: it is the handshake that kept them out
         with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password))) as s:
             ack = m.decode(bus.get_one(s, bus.Keys.RESULT, m.encode(forged), 10.0) or b"", m.ResultAck)
-            assert not ack.stored  # a lease the api never granted: refused, and nothing stored
+            # answered, so it reached the api (refused only for its incomplete metrics: a complete result for a
+            # lease the api never granted would be stored, as late results are; issue 11's foreign-worker check)
+            assert ack.rejected and not ack.stored and "invalid result" in ack.message, ack
             reply = m.decode(bus.get_one(s, bus.Keys.LEASE, m.encode(m.LeaseRequest(sim_worker_id="intruder")), 10.0) or b"",
                              m.LeaseReply)
             assert reply.job_id == job2["id"] and reply.lease_id
