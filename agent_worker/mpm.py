@@ -27,6 +27,9 @@ class MpmConfig:
     density_scale: float = 4.0  # density value rendered as 1.0 (saturating)
 
 
+_TINY = float(np.finfo(np.float32).tiny)
+
+
 @dataclass
 class MemoryProxyMap:
     config: MpmConfig = field(default_factory=MpmConfig)
@@ -94,7 +97,11 @@ class MemoryProxyMap:
         img = np.stack([dens, rec, cur.astype(np.float32)])
         if size is not None and (size[0], size[1]) != (c.crop, c.crop):
             img = np.stack([cv2.resize(ch, size, interpolation=cv2.INTER_LINEAR) for ch in img])
-        return img.astype(np.float32)
+        img = img.astype(np.float32)
+        # Gaussian tails and decayed recency reach subnormal floats, which make the CPU's convolutions ~15 % slower
+        # (bench_agent_step); below float32's smallest normal number they add nothing to WayNet's sums
+        img[img < _TINY] = 0.0
+        return img
 
     def density_at(self, latent_xy: tuple[float, float]) -> float:
         x, y = self.to_pixels(latent_xy)

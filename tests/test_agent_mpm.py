@@ -76,3 +76,17 @@ def test_reset_clears_everything():
     m.add((0.0, 0.0))
     m.reset()
     assert m.density.sum() == 0 and m.position is None and m.steps == 0
+
+
+def test_render_crop_has_no_subnormal_values() -> None:
+    # Gaussian tails and a long-decayed recency channel underflow to subnormals, which slow the CPU's convolutions
+    import numpy as np
+
+    from agent_worker.mpm import MemoryProxyMap
+
+    m = MemoryProxyMap()
+    for k in range(400):
+        m.add((0.01 * (k % 50), 0.0))
+    img = m.render_crop((128, 96))
+    nonzero = np.abs(img[img != 0])
+    assert nonzero.size and nonzero.min() >= np.finfo(np.float32).tiny
