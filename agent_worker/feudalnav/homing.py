@@ -1,13 +1,13 @@
 """Homing on the goal point: a deviation from the paper (agent README), measured on val dev.
 
-The paper stops on matched keypoints (SuperGlue confidence plus the depth at the matches); here the learned
-goal head's P(stop) fires from 1-2 m as readily as from within 1 m facing another way (REPORT.md's table by
-distance), and half of the episodes whose path came within 1 m of the goal did not end there. The head's
-``x`` (the goal point's image column) and ``range`` (its distance) place the goal point in the agent's own
-dead-reckoned frame each step it is in sight; the estimate is a decaying, confidence-weighted mean of those
-placements, kept while the goal is out of view (turning near it, sliding along a wall), and the agent drives to
-it and stops on it. Dead reckoning integrates the agent's own actions; a forward move that did not change the
-view (agent_worker.feudalnav.unstuck) is taken back.
+In the paper the matched keypoints' mean steers the agent for the step they are seen; here half of the
+episodes whose path came within 1 m of the goal did not end there (the goal slips out of view as the agent turns
+or slides along a wall near it). The goal head's ``x`` (the goal point's image column) and ``range`` (its
+distance) place the goal point in the agent's own dead-reckoned frame each step it is in sight; the estimate is
+a decaying, confidence-weighted mean of those placements, kept while the goal is out of view, and the waypoint
+follows it. P(stop) still decides the stop (stopping on the estimate itself measured worse on val dev), and
+``LookAround`` turns the agent in place where the estimate says it has arrived. Dead reckoning integrates the
+agent's own actions; a forward move that did not change the view (agent_worker.feudalnav.unstuck) is taken back.
 """
 
 from __future__ import annotations
