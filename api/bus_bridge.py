@@ -206,11 +206,15 @@ class BusBridge:
 
     def _result(self, msg: m.Message) -> m.ResultAck:
         assert isinstance(msg, m.ResultReport)
-        if self._tracked(msg.lease_id) and self._tracked(msg.lease_id).hf_mode != HfMode.NONE:  # type: ignore[union-attr]
+        tracked = self._tracked(msg.lease_id)
+        if tracked is not None and tracked.sim_worker_id != msg.sim_worker_id:  # not the holder: the lease stays
+            tracked = None
+        if tracked is not None and tracked.hf_mode != HfMode.NONE:
             self.scheduler.pending_interventions(msg.lease_id, mark_delivered=True)
         ack = self.scheduler.report_result(msg.lease_id, msg.job_id, msg.episode_key, msg.metrics, msg.trajectory,
-                                           msg.interventions, msg.goal_trace)
-        self._forget(msg.lease_id)
+                                           msg.interventions, msg.goal_trace, sim_worker_id=msg.sim_worker_id)
+        if not ack.rejected or tracked is not None:
+            self._forget(msg.lease_id)
         if ack.rejected:
             log.error("result of lease %s (job %s, %s) rejected: %s", msg.lease_id, msg.job_id, msg.episode_key, ack.reason)
         return m.ResultAck(lease_id=msg.lease_id, stored=bool(ack.stored or ack.duplicate), duplicate=bool(ack.duplicate), rejected=bool(ack.rejected), message=ack.reason or "")

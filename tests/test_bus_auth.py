@@ -21,6 +21,7 @@ from services import bus
 from services import messages as m
 from services.bus_auth import BusAuth, BusAuthSettings, ensure_credentials, is_loopback, open_listen_warning, read_credentials
 from services.cli import main as cli_main
+from tests.test_api_support import metrics
 from tests.test_service_support import Service, free_port, make_data
 
 
@@ -141,7 +142,7 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
         before = (_stored(service, job["id"]), _stored(service, job2["id"]))
         assert all(state == "queued" for _, state in before[1])
         forged = m.ResultReport(lease_id="f" * 32, job_id=job2["id"], episode_key=before[1][0][0], sim_worker_id="intruder",
-                                metrics={"success": 1.0}, trajectory=[])
+                                metrics=metrics(), trajectory=[])  # complete: refused for its lease, not its metrics
         for auth, what in ((BusAuth(), "no credentials"), (BusAuth(user, "wrong-password"), "a wrong password"),
                            (BusAuth("intruder", password), "an unknown user")):
             with pytest.raises(zenoh.ZError, match="Unable to connect"):
@@ -160,12 +161,18 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
         # the same requests from a credentialed session do reach the api: it is the handshake that kept them out
         with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password))) as s:
             ack = m.decode(bus.get_one(s, bus.Keys.RESULT, m.encode(forged), 10.0) or b"", m.ResultAck)
-            # answered, so it reached the api (refused only for its incomplete metrics: a complete result for a
-            # lease the api never granted would be stored, as late results are; issue 11's foreign-worker check)
-            assert ack.rejected and not ack.stored and "invalid result" in ack.message, ack
+            # answered, so it reached the api, which refuses a complete result for a lease it never granted
+            assert ack.rejected and not ack.stored and "not granted" in ack.message, ack
             reply = m.decode(bus.get_one(s, bus.Keys.LEASE, m.encode(m.LeaseRequest(sim_worker_id="intruder")), 10.0) or b"",
                              m.LeaseReply)
             assert reply.job_id == job2["id"] and reply.lease_id
+            # a second credentialed worker cannot report for the lease the first one holds (issue 11)
+            foreign = forged.model_copy(update={"lease_id": reply.lease_id, "episode_key": reply.episode_key,
+                                                "sim_worker_id": "intruder-2"})
+            ack = m.decode(bus.get_one(s, bus.Keys.RESULT, m.encode(foreign), 10.0) or b"", m.ResultAck)
+            assert ack.rejected and not ack.stored and "intruder-2" in ack.message, ack
+        with service.client() as c:
+            assert c.get(f"/jobs/{job2['id']}/results").json()["episodes"] == 0
         assert [state for _, state in _stored(service, job2["id"])].count("leased") == 1
     finally:
         service.stop()

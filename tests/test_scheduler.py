@@ -230,6 +230,82 @@ def test_late_result_from_superseded_lease(env: tuple[Scheduler, FakeClock, Path
     assert s.job_status(job).state == "done"
 
 
+def test_a_result_for_a_lease_never_granted_is_refused(env: tuple[Scheduler, FakeClock, Path], caplog: pytest.LogCaptureFixture) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2))
+    a = s.request_lease("sim-1", ["agent-1"])
+    b = s.request_lease("sim-1", ["agent-1"])
+    assert a and b
+    forged = s.report_result("f" * 32, job, a.episode_key, metrics(), [], sim_worker_id="sim-1")
+    assert forged.rejected and not forged.stored and not forged.duplicate and "not granted" in (forged.reason or "")
+    # a real lease, but granted for the other episode
+    crossed = s.report_result(b.lease_id, job, a.episode_key, metrics(), [], sim_worker_id="sim-1")
+    assert crossed.rejected and not crossed.stored
+    # forged ids without a worker id (an old caller) are refused too, and a forged invalid result releases nothing
+    assert s.report_result("f" * 32, job, a.episode_key, metrics(), []).rejected
+    assert s.report_result("f" * 32, job, a.episode_key, {"success": 1.0}, []).rejected
+    assert s.result_rows(job) == [] and not s.is_cancelled(a.lease_id) and not s.is_cancelled(b.lease_id)
+    assert {e.state for e in s.list_episodes(job).items} == {"leased"}
+    assert "never granted" in caplog.text
+    assert s.report_result(a.lease_id, job, a.episode_key, metrics(), [], sim_worker_id="sim-1").stored
+
+
+def test_a_result_from_a_worker_not_holding_the_lease_is_refused(
+    env: tuple[Scheduler, FakeClock, Path], caplog: pytest.LogCaptureFixture
+) -> None:
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    foreign = s.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], sim_worker_id="sim-evil")
+    assert foreign.rejected and not foreign.stored and "sim-evil" in (foreign.reason or "")
+    bad = s.report_result(grant.lease_id, job, grant.episode_key, {"success": 1.0}, [], sim_worker_id="sim-evil")
+    assert bad.rejected and "invalid" not in (bad.reason or "")  # refused before its metrics are read
+    assert s.result_rows(job) == [] and not s.is_cancelled(grant.lease_id)  # the holder's lease stands
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.attempts, episode.last_error) == ("leased", 1, None)
+    assert "went to sim-1, not sim-evil" in caplog.text
+    held = s.report_result(grant.lease_id, job, grant.episode_key, metrics(success=0.0, spl=0.0), [[1, 2, 3]],
+                           sim_worker_id="sim-1")
+    assert held.stored
+    rows = s.result_rows(job)
+    assert len(rows) == 1 and rows[0]["success"] == 0.0 and rows[0]["sim_worker"] == "sim-1"
+
+
+def test_a_late_result_is_accepted_only_from_the_worker_its_lease_went_to(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, clock, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    old = s.request_lease("sim-1", ["agent-1"])
+    clock.advance(61)
+    assert s.expire_leases() == 1
+    new = s.request_lease("sim-2", ["agent-1"])
+    assert old and new
+    # the new holder cannot pass its result off under the old lease, nor another worker under either
+    assert s.report_result(old.lease_id, job, old.episode_key, metrics(), [], sim_worker_id="sim-2").rejected
+    assert s.report_result(new.lease_id, job, new.episode_key, metrics(), [], sim_worker_id="sim-1").rejected
+    assert s.result_rows(job) == [] and not s.is_cancelled(new.lease_id)
+    # the expired lease's own worker: its late result is stored, as documented
+    assert s.report_result(old.lease_id, job, old.episode_key, metrics(), [], sim_worker_id="sim-1").stored
+    assert s.is_cancelled(new.lease_id)
+    assert s.report_result(new.lease_id, job, new.episode_key, metrics(), [], sim_worker_id="sim-2").duplicate
+    assert len(s.result_rows(job)) == 1 and s.job_status(job).state == "done"
+
+
+def test_a_late_result_from_before_an_api_restart_is_checked_against_its_grant(tmp_path: Path) -> None:
+    settings = api_settings(tmp_path)
+    make_split(settings.episodes_dir)
+    first = make_scheduler(settings)
+    job = first.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    grant = first.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    del first
+    second = make_scheduler(settings)
+    assert second.resume() == 1  # the grants outlive the api: they are in the database
+    assert second.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], sim_worker_id="sim-x").rejected
+    assert second.report_result(grant.lease_id, job, grant.episode_key, metrics(), [], sim_worker_id="sim-1").stored
+    assert second.job_status(job).state == "done"
+
+
 def test_rejected_results(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, _, _ = env
     job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
@@ -267,6 +343,27 @@ def test_interventions(env: tuple[Scheduler, FakeClock, Path]) -> None:
         s.add_intervention(job, "no/such", 1, "toward")
     with pytest.raises(ValueError, match="kind"):
         s.add_intervention(job, grant.episode_key, 1, "sideways")
+
+
+def test_interventions_go_only_to_the_current_lease_of_their_episode(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    s, clock, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=2, hf_mode="human"))
+    a = s.request_lease("sim-1", ["agent-1"])
+    b = s.request_lease("sim-2", ["agent-1"])
+    assert a and b
+    heard: list[tuple[str, str | None]] = []
+    s.add_intervention_listener(lambda note, lease: heard.append((note.episode_key, lease)))
+    s.add_intervention(job, a.episode_key, 4, "toward")
+    s.add_intervention(job, b.episode_key, 7, "away")
+    assert heard == [(a.episode_key, a.lease_id), (b.episode_key, b.lease_id)]  # each on its own lease's key
+    assert s.pending_interventions("f" * 32) == []  # a forged lease reads nothing, marks nothing
+    assert [n.node_id for n in s.pending_interventions(b.lease_id)] == [7]  # only its own episode's
+    clock.advance(61)
+    assert s.expire_leases() == 2
+    assert s.pending_interventions(a.lease_id) == []  # an expired lease reads nothing either
+    again = s.request_lease("sim-1", ["agent-1"])
+    assert again is not None and again.episode_key == a.episode_key
+    assert [n.node_id for n in s.pending_interventions(again.lease_id)] == [4]  # still undelivered for the new lease
 
 
 def test_simulated_interventions_are_stored_with_the_result(env: tuple[Scheduler, FakeClock, Path]) -> None:

@@ -17,7 +17,7 @@ from api.scheduler.base import SchedulerBase
 from api.scheduler.records import FailureAck, LeaseGrant, ResultOutcome
 from api.scheduler.results import parse_metrics, parse_simulated_interventions
 from services.agents import AGENTS
-from services.db.models import EpisodeTask, Intervention, Job, Result, Worker
+from services.db.models import EpisodeTask, Intervention, Job, LeaseRecord, Result, Worker
 from services.metrics import validate_goal_trace
 from services.states import JOB_ACTIVE, InterventionSource, JobState, TaskState, WorkerKind
 
@@ -69,6 +69,7 @@ class LeasesMixin(SchedulerBase):
                 if job.state == JobState.QUEUED:
                     job.state = JobState.RUNNING
                     job.started_at = now
+                s.add(LeaseRecord(lease_id=lease_id, task_id=task.id, sim_worker=sim_worker_id, granted_at=now))
                 self._active[lease_id] = task.id
                 return LeaseGrant(
                     lease_id=lease_id,
@@ -105,12 +106,18 @@ class LeasesMixin(SchedulerBase):
     def report_result(
         self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any],
         interventions: Sequence[Mapping[str, Any]] = (), goal_trace: Mapping[str, Any] | None = None,
+        sim_worker_id: str | None = None,
     ) -> ResultOutcome:
         """Store the result of (job, episode) once; every call is acknowledged (see the module notes).
 
         ``interventions``: what the sim worker's simulated human did during the run (node_id, kind), stored with
         the result in one transaction, as delivered interventions of source "simulated". ``goal_trace``: the
         run's per-step goal confidences and within-1 m flags (services.metrics.goal_trace), None without any.
+
+        Accepted only for a lease this scheduler granted for this very episode (current or not: a late result of
+        an expired lease is still stored if the episode has none) and, given ``sim_worker_id`` (the bus bridge
+        always gives it), only from the sim worker the lease went to; anything else is refused, logged, and
+        changes nothing (no result, no release of the current lease).
         """
 
         def ack(stored: bool = False, duplicate: bool = False, reason: str | None = None) -> ResultOutcome:
@@ -124,6 +131,15 @@ class LeasesMixin(SchedulerBase):
                     ).first()
                     if task is None:
                         return ack(reason=f"job {job_id} has no episode {episode_key!r}")
+                    grant = s.get(LeaseRecord, lease_id)
+                    if grant is None or grant.task_id != task.id:
+                        log.warning("job %d %s: result refused: lease %s was never granted for this episode (from %s)",
+                                    job_id, episode_key, lease_id, sim_worker_id)
+                        return ack(reason=f"lease {lease_id} was not granted for job {job_id} {episode_key!r}")
+                    if sim_worker_id is not None and sim_worker_id != grant.sim_worker:
+                        log.warning("job %d %s: result refused: lease %s went to %s, not %s",
+                                    job_id, episode_key, lease_id, grant.sim_worker, sim_worker_id)
+                        return ack(reason=f"lease {lease_id} was not granted to sim worker {sim_worker_id}")
                     if s.scalar(select(Result.id).where(Result.task_id == task.id)) is not None:
                         return ack(duplicate=True)
                     try:

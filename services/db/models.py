@@ -134,6 +134,18 @@ class EpisodeTask(Base):
     finished_at: Mapped[datetime | None]
 
 
+class LeaseRecord(Base):
+    """Every lease the scheduler granted (revision 0003): which episode and which sim worker it went to, kept after
+    the lease ends, so that a late result is checked against the grant and a forged lease id or worker refused."""
+
+    __tablename__ = "lease_grants"
+
+    lease_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    task_id: Mapped[int] = mapped_column(ForeignKey("episode_tasks.id", ondelete="CASCADE"), index=True)
+    sim_worker: Mapped[str] = mapped_column(String(256))
+    granted_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Result(Base):
     """The stored outcome of one (job, episode); unique, so a re-sent result changes nothing."""
 
