@@ -602,8 +602,9 @@ def test_any_interleaving_keeps_one_result_per_episode(tmp_path_factory: pytest.
             s = Scheduler(sessions, settings, clock=clock)
             s.resume()
         elif op[0] == "cancel":
-            s.cancel_job(jobs[op[1]])
-            cancelled.add(jobs[op[1]])
+            # a job that has already finished stays as it ended (cancel_job leaves terminal jobs alone)
+            if s.cancel_job(jobs[op[1]]).state == "cancelled":
+                cancelled.add(jobs[op[1]])
     # Then the silent leases time out and the workers run everything left to completion.
     clock.advance(settings.lease_timeout_s + 1)
     s.expire_leases()
