@@ -131,15 +131,9 @@ class LeasesMixin(SchedulerBase):
                     ).first()
                     if task is None:
                         return ack(reason=f"job {job_id} has no episode {episode_key!r}")
-                    grant = s.get(LeaseRecord, lease_id)
-                    if grant is None or grant.task_id != task.id:
-                        log.warning("job %d %s: result refused: lease %s was never granted for this episode (from %s)",
-                                    job_id, episode_key, lease_id, sim_worker_id)
-                        return ack(reason=f"lease {lease_id} was not granted for job {job_id} {episode_key!r}")
-                    if sim_worker_id is not None and sim_worker_id != grant.sim_worker:
-                        log.warning("job %d %s: result refused: lease %s went to %s, not %s",
-                                    job_id, episode_key, lease_id, grant.sim_worker, sim_worker_id)
-                        return ack(reason=f"lease {lease_id} was not granted to sim worker {sim_worker_id}")
+                    refusal = _grant_refusal(s, task, lease_id, sim_worker_id)
+                    if refusal is not None:
+                        return ack(reason=refusal)
                     if s.scalar(select(Result.id).where(Result.task_id == task.id)) is not None:
                         return ack(duplicate=True)
                     try:
@@ -251,3 +245,17 @@ class LeasesMixin(SchedulerBase):
             ).all()
         )
         return min(agents, key=lambda a: (load.get(a, 0), a))
+
+
+def _grant_refusal(s: Session, task: EpisodeTask, lease_id: str, sim_worker_id: str | None) -> str | None:
+    """Why a result for ``task`` under ``lease_id`` from ``sim_worker_id`` is refused (logged), or None."""
+    grant = s.get(LeaseRecord, lease_id)
+    if grant is None or grant.task_id != task.id:
+        log.warning("job %d %s: result refused: lease %s was never granted for this episode (from %s)",
+                    task.job_id, task.episode_key, lease_id, sim_worker_id)
+        return f"lease {lease_id} was not granted for job {task.job_id} {task.episode_key!r}"
+    if sim_worker_id is not None and sim_worker_id != grant.sim_worker:
+        log.warning("job %d %s: result refused: lease %s went to %s, not %s",
+                    task.job_id, task.episode_key, lease_id, grant.sim_worker, sim_worker_id)
+        return f"lease {lease_id} was not granted to sim worker {sim_worker_id}"
+    return None
