@@ -15,9 +15,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from services.nav_types import FORWARD_STEP_M, TURN_STEP_DEG, Action
+from agent_worker.feudalnav.landmarks import dead_reckon
+from agent_worker.goal_training import HFOV_DEG
+from services.nav_types import FORWARD_STEP_M, Action
 
-HFOV_DEG = 120.0  # the camera's horizontal field of view (agent_worker.goal_training.HFOV_DEG)
 _TAN_HALF = math.tan(math.radians(HFOV_DEG / 2))
 
 
@@ -27,7 +28,9 @@ def bearing_of_x(x: float) -> float:
 
 
 def x_of_bearing(bearing: float) -> float:
-    """The inverse of bearing_of_x, clipped to the image: 0 = left border, 1 = right border."""
+    """The inverse of bearing_of_x for one bearing, clipped to the image (0 = left border, 1 = right border); a
+    bearing outside the view goes to its border, where goal_training.x_of_bearing (the training targets) clips
+    tan's argument instead."""
     if abs(bearing) >= math.radians(HFOV_DEG / 2):
         return 0.0 if bearing > 0 else 1.0
     return min(1.0, max(0.0, 0.5 - math.tan(bearing) / (2.0 * _TAN_HALF)))
@@ -47,14 +50,7 @@ class GoalEstimate:
         self.pose, self.xy, self.weight, self.age, self.sightings = (0.0, 0.0, 0.0), None, 0.0, 0, 0
 
     def advance(self, action: Action) -> None:
-        x, y, yaw = self.pose
-        if action == Action.MOVE_FORWARD:
-            x, y = x + FORWARD_STEP_M * math.cos(yaw), y + FORWARD_STEP_M * math.sin(yaw)
-        elif action == Action.TURN_LEFT:
-            yaw += math.radians(TURN_STEP_DEG)
-        elif action == Action.TURN_RIGHT:
-            yaw -= math.radians(TURN_STEP_DEG)
-        self.pose = (x, y, yaw)
+        self.pose = dead_reckon(self.pose, action)
         if self.xy is not None:
             self.weight *= self.decay
             self.age += 1

@@ -20,6 +20,18 @@ FORWARD_M = 0.25
 TURN_RAD = math.radians(15.0)
 
 
+def dead_reckon(pose: tuple[float, float, float], action: Action) -> tuple[float, float, float]:
+    """(x, y, yaw) after ``action``, as commanded (a blocked forward move counts as made)."""
+    x, y, yaw = pose
+    if action == Action.MOVE_FORWARD:
+        return x + FORWARD_M * math.cos(yaw), y + FORWARD_M * math.sin(yaw), yaw
+    if action == Action.TURN_LEFT:
+        return x, y, yaw + TURN_RAD
+    if action == Action.TURN_RIGHT:
+        return x, y, yaw - TURN_RAD
+    return pose
+
+
 @dataclass(frozen=True)
 class Landmark:
     node_id: int
@@ -44,14 +56,7 @@ class LandmarkGraph:
 
     def advance(self, action: Action) -> None:
         """Dead reckoning: apply the action the agent just chose (stop changes nothing)."""
-        x, y, yaw = self.pose
-        if action == Action.MOVE_FORWARD:
-            x, y = x + FORWARD_M * math.cos(yaw), y + FORWARD_M * math.sin(yaw)
-        elif action == Action.TURN_LEFT:
-            yaw += TURN_RAD
-        elif action == Action.TURN_RIGHT:
-            yaw -= TURN_RAD
-        self.pose = (x, y, yaw)
+        self.pose = dead_reckon(self.pose, action)
 
     def observe(self, latent_xy: tuple[float, float]) -> Landmark | None:
         """The step's MPM position: returns the new landmark if this step made one."""

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent_worker.det import ahead_window
 from services.nav_types import Action
 
 # mean |depth change| (m) below which a forward move did not move the camera (a blocked move renders the same view)
@@ -25,9 +26,8 @@ CLEAR_AHEAD_M = 1.0  # mean depth of the Det rule's window (agent_worker.det) th
 
 
 def ahead_depth(depth: np.ndarray) -> float:
-    """Mean depth of the window the Det rule looks at: rows [0.3H:], columns [0.3W:0.6W]."""
-    h, w = depth.shape[:2]
-    window = depth[int(0.3 * h) :, int(0.3 * w) : max(int(0.6 * w), int(0.3 * w) + 1)]
+    """Mean depth of the window the Det rule looks at (agent_worker.det.ahead_window)."""
+    window = ahead_window(depth)
     return float(window.mean()) if window.size else 0.0
 
 
