@@ -74,6 +74,26 @@ def _plot_matcher(out: Path, table: list[dict[str, float]]) -> str | None:
     return "matcher_confidence_vs_distance.png"
 
 
+def _bc_section(bc: dict[str, Any]) -> list[str]:
+    """The behaviour-cloning baseline (stage ``bc``): loss per epoch and held-out action accuracy."""
+    if not bc:
+        return []
+    f = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
+    names = ("stop", "forward", "left", "right")
+    conf = bc.get("confusion", [])
+    return ["## BC baseline (ResNet-18 + GRU, held-out actions)", "",
+            f"- goal input: {bc['input']}; {bc['legs']} legs ({bc['legs_val']} in held-out houses: {bc['held_out']}), "
+            f"{bc['train_frames']} train frames, stop labels {100 * bc['train_stop_fraction']:.1f} % of them; "
+            f"{bc['epochs']} epochs",
+            "- loss per epoch: " + ", ".join(f"{v:.3f}" for v in bc["losses"]),
+            "- held-out action accuracy per epoch: " + ", ".join(f(v) for v in bc["val_accuracy_per_epoch"]),
+            f"- held-out action accuracy (4-way, teacher-forced over {bc['frames']} frames): {f(bc['accuracy'])} "
+            f"(majority class {f(bc['majority_accuracy'])}; train {f(bc['train']['accuracy'])})",
+            f"- stop: precision {f(bc['stop_precision'])}, recall {f(bc['stop_recall'])} ({bc['stop_frames']} stop frames)",
+            "", "| true / predicted | " + " | ".join(names) + " |", "| --- " * 5 + "|",
+            *(f"| {names[i]} | " + " | ".join(str(v) for v in row) + " |" for i, row in enumerate(conf)), ""]
+
+
 def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
     m = state.metrics
     lines = [f"# FeudalNav training report (preset `{preset.name}`)", ""]
@@ -140,6 +160,7 @@ def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
             lines += [f"- with WayNet's waypoint ({wk['waynet_variant']}) instead of the click: classifier "
                       f"{wk['accuracy_waynet_waypoint']:.3f}, Det {wk['det_rule_accuracy_waynet_waypoint']:.3f}"]
         lines += [""]
+    lines += _bc_section(m.get("bc", {}))
     if m.get("losses"):
         lines += ["## Losses", "", "SMoG trains instance-level for its first epoch, then group-level (the loss "
                   "jumps at the switch: it is a classification over the group features).", "",

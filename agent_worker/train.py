@@ -8,13 +8,16 @@ Stages, each marked done in ``<out>/_work/state.json`` (epoch loops also checkpo
   mpm        memory proxy map crops along every trajectory (imitator positions, in demonstration order)
   waynet_*   one stage per WayNet variant of the preset
   worker     the low-level classifier (human actions from depth + the human click, teacher-forced)
+  goal_matcher  the learned goal head on demonstration frames
+  bc         the behaviour-cloning baseline (ResNet-18 + GRU, its own frames; agent_worker/train_bc.py), bc.pt + bc.json
   export     fp16 weights, manifest.json, matcher calibration, REPORT.md and plots into ``<out>``
 
 The WayNet, worker and export stages carry a version (``STAGE_VERSION``) in their stage names and checkpoint file
 names: a run started by older code resumes into the current ones, redoing only those stages.
 
-The stages live in three modules (agent_worker/train_base.py: state, bookkeeping, index; train_encoders.py:
-clusters, encoders, features, Figure 5, MPM; train_policy.py: WayNet, worker, goal matcher) joined by Trainer;
+The stages live in four modules (agent_worker/train_base.py: state, bookkeeping, index; train_encoders.py:
+clusters, encoders, features, Figure 5, MPM; train_policy.py: WayNet, worker, goal matcher; train_bc.py: the BC
+baseline) joined by Trainer;
 presets, the state and the weights manifest in agent_worker/train_config.py.
 """
 
@@ -32,6 +35,7 @@ from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNetVariant
 from agent_worker.nn.worker import WorkerNet
 from agent_worker.report import write_report
 from agent_worker.train_base import fp16_state, seed_all
+from agent_worker.train_bc import BcStages
 from agent_worker.train_config import (
     FORMAT_VERSION,
     MANIFEST,
@@ -48,7 +52,7 @@ from agent_worker.train_encoders import EncoderStages
 from agent_worker.train_policy import PolicyStages
 
 
-class Trainer(EncoderStages, PolicyStages):
+class Trainer(EncoderStages, PolicyStages, BcStages):
     """Every stage of a training run, in order, each resumable (agent_worker.train_base.TrainerBase)."""
 
     def run(self) -> Path:
@@ -65,6 +69,7 @@ class Trainer(EncoderStages, PolicyStages):
             self._stage(versioned(f"waynet_{v}"), lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
         self._stage(versioned("worker"), self.stage_worker)
         self._stage("goal_matcher", self.stage_goal_matcher)
+        self._stage("bc", self.stage_bc)
         self._stage(versioned("export"), self.stage_export)
         return self.out
 

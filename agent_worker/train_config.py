@@ -62,6 +62,18 @@ class Preset:
     worker_lr: float = 3e-3  # peak of the one-cycle schedule
     worker_min_steps: int = 4000  # the worker is cheap: at least this many optimiser steps whatever worker_epochs
     goal_epochs: int = 12  # the learned goal matcher's head (agent_worker.goal_training)
+    # the behaviour-cloning baseline (agent_worker.train_bc, stage ``bc``): its own frames, every bc_stride-th step
+    # of the first bc_max_frames_per_traj of each trajectory, at bc_image_size; GRU windows of bc_seq_len steps
+    bc_input: str = "siamese"  # siamese | concat (agent_worker.nn.bcnet)
+    bc_image_size: tuple[int, int] = (64, 48)
+    bc_width: int = 32
+    bc_hidden: int = 256
+    bc_stride: int = 1
+    bc_max_frames_per_traj: int = 240
+    bc_seq_len: int = 32
+    bc_batch: int = 8  # windows per optimiser step
+    bc_epochs: int = 6
+    bc_lr: float = 1e-3  # peak of the one-cycle schedule
 
 
 PRESETS: dict[str, Preset] = {
@@ -71,7 +83,7 @@ PRESETS: dict[str, Preset] = {
         match_side=320, calib_pairs=400, smog_epochs=2, smog_batch=16, contrastive_epochs=2, n_groups=16, lr=1e-3,
         isomap_max_fit=400, imitator_epochs=60, waynet_variants=("rgbd_mpm",), waynet_epochs=2, waynet_batch=16,
         worker_epochs=15, worker_batch=64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1,
-        worker_min_steps=100, goal_epochs=2,
+        worker_min_steps=100, goal_epochs=2, bc_width=8, bc_hidden=32, bc_seq_len=8, bc_batch=4, bc_epochs=2,
     ),
     # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
     "full": Preset(

@@ -4,7 +4,8 @@ reach (the path came within 1 m of the goal), stop precision and false stops, th
 (consecutive left-right / right-left turn pairs over the first 200 actions) and forward share, collisions.
 Appends each run, labelled, with the machine, to bench/results/dev.json (runs of other labels are kept).
 
-Run: python bench/bench_dev.py --label NAME [--option KEY=VALUE ...] [--checkpoint DIR] [--processes 2]
+Run: python bench/bench_dev.py --label NAME [--agent feudalnav|bc|random] [--option KEY=VALUE ...] [--checkpoint DIR]
+     [--processes 2]
 """
 
 from __future__ import annotations
@@ -91,6 +92,8 @@ def markdown_table(path: Path) -> str:
         if "checkpoint" in r["options"] and Path(r["options"]["checkpoint"]).name != "weights":
             opts += f" ({Path(r['options']['checkpoint']).name})"
         auc = r.get("goal_auc")
+        if r.get("agent", "feudalnav") != "feudalnav":
+            opts = f"agent {r['agent']}; {opts}"
         if r.get("note"):
             opts += f"; {r['note']}"
         lines.append(f"| {label} | {opts} | {r['success_pct']:.1f} | {r['spl_pct']:.1f} | {r['reach_pct']:.1f} | "
@@ -100,11 +103,25 @@ def markdown_table(path: Path) -> str:
     return "\n".join(lines)
 
 
+def effective_options(agent: str, options: dict[str, Any]) -> dict[str, Any]:
+    """The options the agent is really built with (its defaults filled in; FeudalNav's thresholds resolved)."""
+    from dataclasses import asdict
+
+    from services.agents import make_agent
+
+    resolved = make_agent(agent, options)
+    if agent == "feudalnav":
+        return {**asdict(resolved.options), "alpha_m": resolved.alpha_m, "alpha_k": resolved.alpha_k}
+    return asdict(resolved.options) if agent == "bc" else dict(options)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="print bench/results/dev.json's runs as markdown and exit")
     ap.add_argument("--label", help="name of this run in bench/results/dev.json")
-    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav option (JSON value)")
+    ap.add_argument("--agent", default="feudalnav", choices=("feudalnav", "bc", "random"),
+                    help="the agent (default feudalnav; bc: the behaviour-cloning baseline)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (JSON value)")
     ap.add_argument("--checkpoint", default=None, help="weights folder (default: the committed agent_worker/weights)")
     ap.add_argument("--split", default="val", choices=("val", "test"))
     ap.add_argument("--subset", default="dev")
@@ -128,19 +145,14 @@ def main() -> int:
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=args.subset)
     episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)[: args.max_episodes]
-    from dataclasses import asdict
-
-    from agent_worker.feudalnav.agent import make_agent
-
-    resolved = make_agent(**options)
-    effective = {**asdict(resolved.options), "alpha_m": resolved.alpha_m, "alpha_k": resolved.alpha_k}
-    results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes)
+    effective = effective_options(args.agent, options)
+    results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes, agent=args.agent)
     goals = {e.key: (e.goal.x, e.goal.y) for e in episodes}
     figures = diagnostics(results, goals)
     rows = [{**row, "goal_trace": r.get("goal_trace")} for row, r in zip(_rows(results), results)]
     figures["goal_auc"], figures["goal_steps"] = pooled_goal_auc(rows)
     table = summarize(rows)
-    print(format_table(table, f"{args.label} {options} on {args.split}/{args.subset}: {len(results)} episodes, "
+    print(format_table(table, f"{args.label} {args.agent} {options} on {args.split}/{args.subset}: {len(results)} episodes, "
                        f"{seconds:.0f} s", goal_auc=figures["goal_auc"]))
     print(json.dumps({k: round(v, 2) if isinstance(v, float) else v for k, v in figures.items()}))
     runs_dir = settings.data_dir / "runs"
@@ -152,7 +164,8 @@ def main() -> int:
     body = json.loads(path.read_text()) if path.is_file() else {"benchmark": "dev", "runs": {}}
     body["runs"][args.label] = {
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "split": args.split, "subset": args.subset,
-        "episodes": len(results), "seconds": round(seconds, 1), "processes": args.processes, "options": options,
+        "episodes": len(results), "seconds": round(seconds, 1), "processes": args.processes, "agent": args.agent,
+        "options": options,
         "effective_options": effective,
         "machine": machine_info(("torch", "pybullet")), **figures, "table": [c.__dict__ for c in table],
     }

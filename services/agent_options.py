@@ -126,6 +126,9 @@ AGENT_OPTIONS: dict[str, tuple[OptionSpec, ...]] = {
     "oracle": (OptionSpec("goal_radius", float, FORWARD_STEP_M, "stop within this distance of the goal (m)",
                           minimum=0.0, exclusive_minimum=True),),
     "feudalnav": _feudalnav(),
+    "bc": (OptionSpec("stop_threshold", float, None, "stop when P(stop) reaches this (null: the most likely of the 4 actions)",
+                      nullable=True, minimum=0.0, maximum=1.0),
+           OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)")),
 }
 
 

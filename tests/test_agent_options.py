@@ -1,6 +1,7 @@
 """The option schemas the api checks jobs against (services/agent_options.py) agree with the classes that take
-the options: FeudalNav's AgentOptions, the random baseline, the oracle. Same names, types, defaults, allowed
-values; every value the schema accepts builds the options, and every value the classes refuse the schema refuses."""
+the options: FeudalNav's AgentOptions, the BC baseline's BcOptions, the random baseline, the oracle. Same names,
+types, defaults, allowed values; every value the schema accepts builds the options, and every value the classes
+refuse the schema refuses."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from agent_worker import bc_agent
 from agent_worker.feudalnav import agent as feudalnav
 from agent_worker.nn.waynet import INPUTS
 from services.agent_options import OptionSpec, option_specs
@@ -70,6 +72,23 @@ def test_feudalnav_schema_accepts_what_agent_options_accepts(name: str) -> None:
         assert spec.problem(value) is not None, (name, value)
         with pytest.raises(ValueError, match=name):
             feudalnav.AgentOptions(**{name: value})
+
+
+@pytest.mark.parametrize("name", sorted(option_specs("bc")))
+def test_bc_schema_matches_bc_options_and_accepts_what_they_accept(name: str) -> None:
+    specs = option_specs("bc")
+    fields = {f.name: f for f in dataclasses.fields(bc_agent.BcOptions)}
+    assert set(specs) == set(fields) - {"checkpoint"}  # the checkpoint is the job's own field
+    spec = specs[name]
+    assert typing.get_type_hints(bc_agent.BcOptions)[name] == annotation(spec) and fields[name].default == spec.default
+    good, bad = probes(spec)
+    for value in good:
+        assert spec.problem(value) is None, (name, value)
+        bc_agent.BcOptions(**{name: value})
+    for value in [*bad, "x", True] if spec.type is not bool else bad:
+        assert spec.problem(value) is not None, (name, value)
+        with pytest.raises(ValueError, match=name):
+            bc_agent.BcOptions(**{name: value})
 
 
 def test_random_and_oracle_schemas_match_their_constructors() -> None:

@@ -213,8 +213,10 @@ def test_resume_of_an_older_format_redoes_only_waynet_worker_export(trained, tmp
                  "--no-progress"]) == 0
     state = json.loads((work / "state.json").read_text())
     assert state["done"][:7] == ["index", "clusters", "smog", "contrastive", "features", versioned("figure5"), "mpm"]
-    # the goal matcher reads only the encoder: kept, while the WayNet, worker and export stages are redone
-    assert state["done"][7:] == ["goal_matcher", versioned("waynet_rgbd_mpm"), versioned("worker"), versioned("export")]
+    # the goal matcher reads only the encoder and BC only the demonstrations: kept, while the WayNet, worker and
+    # export stages are redone
+    assert state["done"][7:] == ["goal_matcher", "bc", versioned("waynet_rgbd_mpm"), versioned("worker"),
+                                 versioned("export")]
     assert set(state["metrics"]["superseded_stage_seconds"]) == {"waynet_rgbd_mpm", "worker", "export"}
     assert all((work / f).stat().st_mtime_ns == t for f, t in kept.items())  # earlier stages were not redone
     assert json.loads((old / "manifest.json").read_text())["format_version"] == 2

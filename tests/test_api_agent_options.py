@@ -77,6 +77,7 @@ def test_good_options_are_accepted_and_stored_as_given(client: TestClient) -> No
     assert response.json()["variant"] == variant
     assert post(client, "oracle", {"goal_radius": 1.1}).status_code == 201
     assert post(client, "random", {"stop_probability": 0}).status_code == 201
+    assert post(client, "bc", {"stop_threshold": None, "threads": 1}).status_code == 201
 
 
 @pytest.mark.parametrize(
@@ -86,6 +87,8 @@ def test_good_options_are_accepted_and_stored_as_given(client: TestClient) -> No
         ("random", {"x": "<b>"}, "agent 'random' has no option 'x'; its options are: stop_probability"),
         ("oracle", {"goal_radius": 0}, "goal_radius: expected a finite number > 0, got 0"),
         ("oracle", {"goal_radius": "far"}, "goal_radius: expected a finite number > 0, got 'far' (string)"),
+        ("bc", {"stop_threshold": 1.5}, "stop_threshold: expected a finite number in [0, 1] or null (the default), got 1.5"),
+        ("bc", {"mpm": False}, "agent 'bc' has no option 'mpm'; its options are: stop_threshold, threads"),
     ],
 )
 def test_the_other_agents_are_checked_too(client: TestClient, agent: str, variant: dict[str, Any], accepts: str) -> None:
