@@ -61,6 +61,7 @@ class _Episode:
     last_seen: float = field(default_factory=time.monotonic)
     interventions: set[str] = field(default_factory=set)
     landmarks_sent: int = 0  # landmark-graph nodes already reported to the sim worker
+    want_waypoint: bool = False  # the reset asked for the agent's waypoint in each step reply (schema 3)
 
 
 @dataclass
@@ -91,11 +92,22 @@ class AgentServer:
 
     # -------------------------------------------------------------------------------------- helpers
     def _reply(self, req: m.StepRequest, action: Action | None = None, error: str | None = None, uses_observations: bool | None = None,
-               landmarks: tuple[list[list[float]], int | None] | None = None, goal_confidence: float | None = None) -> bytes:
+               landmarks: tuple[list[list[float]], int | None] | None = None, goal_confidence: float | None = None,
+               waypoint: list[float] | None = None) -> bytes:
         new, current = landmarks if landmarks is not None else (None, None)
         return bytes(m.encode(m.StepReply(lease_id=req.lease_id, step_index=req.step_index, action=None if action is None else int(action),
                                           error=error, uses_observations=uses_observations, landmarks=new, landmark_current=current,
-                                          goal_confidence=goal_confidence)))
+                                          goal_confidence=goal_confidence, waypoint=waypoint)))
+
+    @staticmethod
+    def _waypoint(ep: _Episode) -> list[float] | None:
+        """The agent's ``last_waypoint`` ((x, y) in 0..1 of the image) when the episode's reset asked for it."""
+        value = getattr(ep.agent, "last_waypoint", None) if ep.want_waypoint else None
+        try:
+            xy = [float(value[0]), float(value[1])] if value is not None else None
+        except (TypeError, ValueError, IndexError):
+            return None
+        return xy if xy is not None and all(math.isfinite(v) for v in xy) else None
 
     @staticmethod
     def _goal_confidence(agent: Agent) -> float | None:
@@ -214,7 +226,8 @@ class AgentServer:
             except Exception as err:
                 return self._error(req, f"cannot start agent {req.agent_name!r}: {err}")
             reply = self._reply(req, uses_observations=uses)
-            self.episodes[req.lease_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now)
+            self.episodes[req.lease_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now,
+                                                   want_waypoint=req.want_waypoint)
             return reply
         if ep is None:
             return self._error(req, f"unknown episode {req.lease_id!r} (not reset here, ended, or forgotten)")
@@ -277,7 +290,7 @@ class AgentServer:
                     reply = self._error(req, f"agent failed: {action}")
                 else:
                     reply = self._reply(req, Action.parse(action), landmarks=self._new_landmarks(ep),
-                                        goal_confidence=self._goal_confidence(ep.agent))
+                                        goal_confidence=self._goal_confidence(ep.agent), waypoint=self._waypoint(ep))
                     ep.last_index, ep.last_reply = req.step_index, reply
                     self.steps += 1
                 out[slot] = reply

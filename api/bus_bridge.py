@@ -18,6 +18,7 @@ is deployed. It then
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import queue
 import sys
@@ -201,7 +202,9 @@ class BusBridge:
             max_steps=self.max_steps,
             hf_mode=getattr(grant, "hf_mode", HfMode.NONE),
             attempt=int(getattr(grant, "attempt", 1)),
-            options=self.run_options.as_options(),
+            # result_extras: this api stores landmark nodes and kept frames (ResultReport schema 3)
+            options=dataclasses.replace(self.run_options, result_extras=True,
+                                        keep_frames=int(getattr(grant, "keep_frames", 0)) or None).as_options(),
         )
 
     def _result(self, msg: m.Message) -> m.ResultAck:
@@ -212,7 +215,8 @@ class BusBridge:
         if tracked is not None and tracked.hf_mode != HfMode.NONE:
             self.scheduler.pending_interventions(msg.lease_id, mark_delivered=True)
         ack = self.scheduler.report_result(msg.lease_id, msg.job_id, msg.episode_key, msg.metrics, msg.trajectory,
-                                           msg.interventions, msg.goal_trace, sim_worker_id=msg.sim_worker_id)
+                                           msg.interventions, msg.goal_trace, sim_worker_id=msg.sim_worker_id,
+                                           landmarks=msg.landmarks, frames=msg.frames)
         if not ack.rejected or tracked is not None:
             self._forget(msg.lease_id)
         if ack.rejected:

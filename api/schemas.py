@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from api.episode_selection import NAME_PATTERN
 from services.agents import AGENTS
+from services.messages import MAX_KEEP_FRAMES
 from services.states import HfMode, InterventionKind, InterventionSource, JobState, TaskState
 
 Curvature = Literal["straight", "curved"]
@@ -43,6 +44,12 @@ class JobIn(BaseModel):
     failures_of: int | None = Field(
         default=None, ge=1, le=DB_INT_MAX, description="only the episodes job N did not succeed on (rerun the failures with human feedback)"
     )
+    keep_frames: int = Field(
+        default=0, ge=0, le=MAX_KEEP_FRAMES, strict=True,
+        description="first-person frames to keep per episode, with the agent's waypoint, for the episode page's replay "
+                    "(JPEG, about 5 kB each, up to the api's frames_max_bytes_per_job per job); 0: none. Agents that ignore "
+                    "images keep none",
+    )
 
     @field_validator("agent")
     @classmethod
@@ -67,6 +74,7 @@ class JobOut(BaseModel):
     hf_mode: str
     seed: int
     priority: int
+    keep_frames: int = Field(default=0, description="first-person frames kept per episode (0: none)")
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
@@ -115,6 +123,13 @@ class EpisodeDetailOut(BaseModel):
                     "observation was taken at lay within 1 m of the goal ('within', 1/0); null for agents without a confidence",
     )
     interventions: list["InterventionOut"] = Field(default_factory=list, description="human or simulated-human nudges, oldest first")
+    landmarks: list[list[int | float]] | None = Field(
+        default=None, description="the agent's landmark-graph nodes as [node_id, step, x_m, y_m]: the world pose at the step "
+                                  "that made each node; null: the agent has no landmark graph (or the result predates them)")
+    frames: list[dict[str, Any]] = Field(
+        default_factory=list, description="first-person frames kept (the job's keep_frames): step, width, height, waypoint "
+                                          "([x, y] in 0..1 of the image, or null) and dropped (over the job's frame cap); "
+                                          "the images are on the dashboard's episode page")
 
 
 class LandmarkOut(BaseModel):

@@ -12,6 +12,12 @@ an in-process agent sees, and service results equal in-process results.
 
 Decoding rejects, with a MessageError naming the problem: a wrong magic, an unknown schema version, an unknown
 or unexpected kind, a missing / extra / mistyped field, an observation whose body does not match its header.
+
+Versions: 3 adds optional fields (V3_FIELDS: the step request's ``want_waypoint``, the step reply's ``waypoint``, the
+result report's ``landmarks`` and ``frames``). A message is encoded as version 2 unless it sets one of them, so a
+peer of this build that uses none of them talks to a version-2 peer as before; a peer asks for them only where the
+other side said it reads them (the lease's ``result_extras`` option, a reset with ``want_waypoint`` that a version-2
+agent worker refuses, after which the sim worker resets again without it).
 """
 
 from __future__ import annotations
@@ -31,8 +37,15 @@ from services.states import HF_MODES, HfMode, InterventionSource  # noqa: F401  
 
 MAGIC = b"FNAV"
 # 2: the step messages name the lease `lease_id` (1 called it episode_id, which the REST api uses for its episode ids)
-SCHEMA_VERSION = 2
-SUPPORTED_VERSIONS = (2,)
+# 3: optional waypoint in step replies, landmark nodes and first-person frames in result reports (V3_FIELDS)
+SCHEMA_VERSION = 3
+SUPPORTED_VERSIONS = (2, 3)
+V3_FIELDS: dict[str, frozenset[str]] = {
+    "step_request": frozenset({"want_waypoint"}),
+    "step_reply": frozenset({"waypoint"}),
+    "result_report": frozenset({"landmarks", "frames"}),
+}
+MAX_KEEP_FRAMES = 32  # first-person frames a job may keep per episode (the job option keep_frames)
 _PREFIX = struct.Struct("<4sHI")
 MAX_HEADER_BYTES = 4 << 20
 
@@ -82,6 +95,9 @@ class RunOptions:
     width: int | None = None  # camera width in pixels
     height: int | None = None
     human_step_ms: float | None = None  # in human-feedback jobs, at most one step per this many ms
+    # the api reads ResultReport's version-3 fields (landmarks, frames): send them; None: it does not
+    result_extras: bool | None = None
+    keep_frames: int | None = None  # the job's option: first-person frames to keep per episode (0 or None: none)
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -91,6 +107,11 @@ class RunOptions:
         ms = self.human_step_ms
         if ms is not None and (isinstance(ms, bool) or not isinstance(ms, (int, float)) or not 0.0 <= ms <= 60_000.0):
             raise MessageError(f"run option human_step_ms: must be a number of milliseconds in 0..60000, got {ms!r}")
+        k = self.keep_frames
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= MAX_KEEP_FRAMES):
+            raise MessageError(f"run option keep_frames: must be an integer in 0..{MAX_KEEP_FRAMES}, got {k!r}")
+        if self.result_extras is not None and not isinstance(self.result_extras, bool):
+            raise MessageError(f"run option result_extras: must be true or false, got {self.result_extras!r}")
 
     def as_options(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -116,6 +137,11 @@ class ResultReport(Message):
     interventions: list[dict[str, Any]] = Field(default_factory=list)  # the simulated human's: node_id, kind, step
     # per-step goal-match confidence and within-1 m flags (services.metrics.goal_trace); None: the agent gives none
     goal_trace: dict[str, list[Any]] | None = None
+    # version 3 (sent where the lease's result_extras says the api reads them): the agent's landmark-graph nodes as
+    # [node_id, step, x_m, y_m], the world pose at the step that made each one; first-person frames kept
+    # (sim_worker.frames.FrameKeeper.report: step, w, h, jpeg as base64, waypoint [x, y] in 0..1 or None)
+    landmarks: list[list[int | float]] | None = None
+    frames: list[dict[str, Any]] | None = Field(default=None, max_length=MAX_KEEP_FRAMES)
 
 
 class FailureReport(Message):
@@ -198,6 +224,8 @@ class StepRequest(Message):
     seed: int = 0
     intervention: dict[str, Any] | None = None
     observation: Observation | None = Field(default=None, exclude=True)
+    # version 3, on reset: put the agent's waypoint in every step reply of this episode (frames are kept)
+    want_waypoint: bool = False
 
 
 class StepReply(Message):
@@ -215,6 +243,8 @@ class StepReply(Message):
     landmark_current: int | None = None
     # the agent's goal-match confidence behind this action (its `last_goal_confidence`); None: it exposes none
     goal_confidence: float | None = None
+    # version 3, when the reset asked for it: the waypoint behind this action, (x, y) in 0..1 of the image
+    waypoint: list[float] | None = Field(default=None, min_length=2, max_length=2)
 
     def to_action(self) -> Action:
         if self.error is not None or self.action is None:
@@ -230,21 +260,31 @@ KINDS: dict[str, type[Message]] = {
 
 
 # ---------------------------------------------------------------------------------------------- codec
+def _versioned_header(msg: Message) -> tuple[int, dict[str, Any]]:
+    """The header and the version it needs: 2 unless a version-3 field is set (those at their default are left out)."""
+    header = msg.model_dump(mode="json")
+    newer = V3_FIELDS.get(msg.KIND, frozenset())
+    for name in newer:
+        if header.get(name) == type(msg).model_fields[name].get_default(call_default_factory=True):
+            header.pop(name, None)
+    header["type"] = msg.KIND
+    return (3 if newer & header.keys() else 2), header
+
+
 def encode(msg: Message) -> bytes | bytearray:
     """The message's wire bytes; an observation is copied once, straight into the output buffer."""
-    header = msg.model_dump(mode="json")
-    header["type"] = msg.KIND
+    version, header = _versioned_header(msg)
     obs = getattr(msg, "observation", None)
     if obs is None:
         head = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
-        return _PREFIX.pack(MAGIC, SCHEMA_VERSION, len(head)) + head
+        return _PREFIX.pack(MAGIC, version, len(head)) + head
     h, w = obs.height, obs.width
     header["obs"] = {"h": h, "w": w, "rgb": "u1", "depth": "<f4"}
     head = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
     start = _PREFIX.size + len(head)
     n_rgb = h * w * 3
     out = bytearray(start + n_rgb + h * w * 4)
-    _PREFIX.pack_into(out, 0, MAGIC, SCHEMA_VERSION, len(head))
+    _PREFIX.pack_into(out, 0, MAGIC, version, len(head))
     out[_PREFIX.size : start] = head
     np.frombuffer(out, dtype=np.uint8, count=n_rgb, offset=start).reshape(h, w, 3)[...] = obs.rgb
     np.frombuffer(out, dtype="<f4", count=h * w, offset=start + n_rgb).reshape(h, w)[...] = obs.depth
@@ -289,6 +329,9 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | tuple
     cls = KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r} (known: {sorted(KINDS)})")
+    too_new = sorted(V3_FIELDS.get(kind, frozenset()) & header.keys()) if version < 3 else []
+    if too_new:
+        raise MessageError(f"a version {version} {kind} message carries {too_new}, which need schema version 3")
     allowed = (expected,) if isinstance(expected, type) else expected
     if allowed is not None and cls not in allowed:
         raise MessageError(f"unexpected message kind {kind!r} here (expected {[c.KIND for c in allowed]})")

@@ -75,12 +75,14 @@ def run_episode(
     should_stop: Callable[[], bool] | None = None,
     on_step: Callable[[int, Observation], None] | None = None,
     hf_mode: str = "none",
+    after_act: Callable[[int, Observation | None], None] | None = None,
 ) -> EpisodeRun:
     """Run `agent` from the episode's start until it stops or takes `max_steps` actions.
 
     NRNS counts every action, the final stop included; an episode that reaches the cap fails.
     `should_stop` is polled before each action (job cancelled); `on_step` sees each observation
-    before the agent does (interventions, live views). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
+    before the agent does (interventions, live views); `after_act` sees it again once the agent acted on it (frames
+    kept with the agent's waypoint, sim_worker.frames). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
     agent (sim_worker.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
     interventions come from outside (the service forwards them); "none" runs the agent alone.
 
@@ -118,6 +120,8 @@ def run_episode(
         seen_from.append(math.hypot(env.pose.x - goal_xy[0], env.pose.y - goal_xy[1]))
         action = Action.parse(agent.act(obs))  # type: ignore[arg-type]
         confidences.append(getattr(agent, "last_goal_confidence", None))
+        if after_act is not None:
+            after_act(steps, obs)
         steps += 1
         if action == Action.STOP:
             stopped = True

@@ -40,6 +40,7 @@ from services.nav_types import Action, Observation
 from services.bus_auth import BusAuth
 from services.signals import stop_on_signals
 from services.states import HfMode
+from sim_worker.frames import FrameKeeper, landmark_nodes
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,8 @@ class RemoteAgent:
 
     uses_observations = True
     last_goal_confidence: float | None = None
+    last_waypoint: list[float] | None = None  # the agent's, when `want_waypoint` asked for it (kept frames)
+    want_waypoint = False
 
     def __init__(
         self,
@@ -102,6 +105,7 @@ class RemoteAgent:
         self._index = 0
         self.round_trips: list[float] = []
         self._landmarks: dict[int, tuple[float, float]] = {}
+        self._landmark_steps: dict[int, int] = {}  # node -> the step whose reply brought it (the step that made it)
         self._landmark_current: int | None = None
 
     def _call(self, req: m.StepRequest) -> m.StepReply:
@@ -132,16 +136,26 @@ class RemoteAgent:
 
     def reset(self, goal: Observation | None, *, seed: int) -> None:
         self._index = 0
-        self._landmarks, self._landmark_current = {}, None
-        self.last_goal_confidence = None
-        self._call(m.StepRequest(op="reset", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options, seed=seed, observation=goal))
+        self._landmarks, self._landmark_steps, self._landmark_current = {}, {}, None
+        self.last_goal_confidence = self.last_waypoint = None
+        req = m.StepRequest(op="reset", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name,
+                            agent_options=self.agent_options, seed=seed, observation=goal, want_waypoint=self.want_waypoint)
+        try:
+            self._call(req)
+        except AgentWorkerError as err:
+            if not self.want_waypoint:
+                raise
+            log.warning("reset asking for waypoints failed (%s); once more without (a schema-2 agent worker)", err)
+            self.want_waypoint = False
+            self._call(req.model_copy(update={"want_waypoint": False}))
 
     def act(self, observation: Observation | None) -> Action:
         reply = self._call(m.StepRequest(op="step", lease_id=self.lease_id, step_index=self._index, observation=observation))
         self._index += 1
-        self.last_goal_confidence = reply.goal_confidence
+        self.last_goal_confidence, self.last_waypoint = reply.goal_confidence, reply.waypoint
         for node in reply.landmarks or []:
             self._landmarks[int(node[0])] = (float(node[1]), float(node[2]))
+            self._landmark_steps.setdefault(int(node[0]), self._index - 1)
         if reply.landmark_current is not None:
             self._landmark_current = reply.landmark_current
         return reply.to_action()
@@ -149,6 +163,10 @@ class RemoteAgent:
     def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
         """The agent's landmark graph as its replies told it: node -> dead-reckoned (x, y), and the current node."""
         return dict(self._landmarks), self._landmark_current
+
+    def landmark_steps(self) -> dict[int, int]:
+        """Node -> the step that made it (sim_worker.frames.landmark_nodes places it at that step's world pose)."""
+        return dict(self._landmark_steps)
 
     def intervene(self, intervention: dict[str, Any]) -> None:
         self._call(m.StepRequest(op="intervention", lease_id=self.lease_id, step_index=max(self._index - 1, -1), intervention=intervention))
@@ -295,9 +313,10 @@ class SimWorker:
 
                     pace_ms = run_options.human_step_ms if run_options.human_step_ms is not None else DEFAULT_HUMAN_STEP_MS
                     on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
+                keeper = FrameKeeper(run_options.keep_frames, agent) if _keeps_frames(run_options) else None
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
-                    on_step=on_step, hf_mode=lease.hf_mode,
+                    on_step=on_step, hf_mode=lease.hf_mode, after_act=keeper.after_act if keeper else None,
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
@@ -308,7 +327,7 @@ class SimWorker:
             if run.cancelled:
                 self.report_failure(lease, "sim worker stopping", handed_back=True)
                 return
-            self._deliver_run(lease, episode, run)
+            self._deliver_run(lease, episode, run, keeper, agent, run_options)
         finally:
             if isinstance(agent, RemoteAgent):
                 agent.end()
@@ -332,13 +351,16 @@ class SimWorker:
             self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
             timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
         )
+        agent.want_waypoint = _keeps_frames(run_options)
         if not self.settings.always_render:
             agent.describe()
         return episode, env, agent, run_options
 
-    def _deliver_run(self, lease: m.LeaseReply, episode: Episode, run: Any) -> None:
+    def _deliver_run(self, lease: m.LeaseReply, episode: Episode, run: Any, keeper: FrameKeeper | None, agent: Any,
+                     run_options: m.RunOptions) -> None:
         assert lease.lease_id is not None
         result = run.result_dict()
+        extras = bool(run_options.result_extras)  # the api reads landmarks and frames (ResultReport schema 3)
         report = m.ResultReport(
             lease_id=lease.lease_id,
             job_id=lease.job_id if lease.job_id is not None else -1,
@@ -348,6 +370,8 @@ class SimWorker:
             trajectory=result["trajectory"],
             interventions=list(run.agent_info.get("interventions", [])),
             goal_trace=result["goal_trace"],
+            landmarks=landmark_nodes(agent, result["trajectory"]) if extras else None,
+            frames=(keeper.report() or None) if keeper is not None and extras else None,
         )
         if self.deliver(bus.Keys.RESULT, report):
             with self._lock:
@@ -386,6 +410,10 @@ class SimWorker:
         for t in threads:
             while t.is_alive():
                 t.join(timeout=0.5)
+
+
+def _keeps_frames(run_options: m.RunOptions) -> bool:
+    return bool(run_options.result_extras and run_options.keep_frames)
 
 
 def _runner_process(settings_json: str) -> None:

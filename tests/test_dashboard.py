@@ -230,3 +230,61 @@ def test_overview_eta_matches_the_scheduler(settings: ApiSettings) -> None:
         assert overview.eta_s is not None and overview.eta_s > 0
         assert (overview.eta_s, overview.progress, overview.counts) == (status.eta_s, status.progress, status.counts)
         assert f"{overview.eta_s:.0f} s" in client.get("/dashboard").text
+
+
+def _jpeg_b64(width: int = 32, height: int = 24) -> str:
+    import base64
+
+    from sim_worker.frames import jpeg_bytes
+
+    import numpy as np
+
+    rgb = np.zeros((height, width, 3), np.uint8)
+    rgb[:, : width // 2] = (200, 40, 40)
+    return base64.b64encode(jpeg_bytes(rgb)).decode("ascii")
+
+
+def test_episode_page_shows_kept_frames_with_waypoints_and_landmark_nodes(settings: ApiSettings) -> None:
+    """A job with keep_frames: the frames (inline JPEG) with the waypoint marked, the cap's drops said; landmark nodes
+    on the map with the intervention made on one of them."""
+    jpeg = _jpeg_b64()
+    cap = 2 * len(__import__("base64").b64decode(jpeg))  # room for two frames of the job, no more
+    with TestClient(create_app(settings.model_copy(update={"frames_max_bytes_per_job": cap}))) as client:
+        job = submit(client, keep_frames=3, max_episodes=2)
+        assert job["keep_frames"] == 3
+        s = scheduler_of(client)
+        g = s.request_lease("sim-1", ["agent-1"])
+        assert g is not None and g.keep_frames == 3
+        frames = [{"step": k, "w": 32, "h": 24, "jpeg": jpeg, "waypoint": [0.25, 0.5] if k else None} for k in (0, 1, 2)]
+        landmarks = [[0, 0, 0.0, 0.0], [1, 2, 0.3, 0.0]]
+        trajectory = [[0.0, 0.0, 0.0, -1, 0], [0.25, 0.0, 0.0, 1, 0], [0.3, 0.0, 0.0, 1, 1], [0.3, 0.0, 0.26, 2, 0]]
+        assert s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(num_steps=3), trajectory,
+                               [{"node_id": 1, "kind": "toward"}], landmarks=landmarks, frames=frames).stored
+        episode = next(e for e in s.list_episodes(job["id"], None, 10, 0).items if e.episode_key == g.episode_key)
+        page = client.get(f"/dashboard/episodes/{episode.id}").text
+        rest = client.get(f"/episodes/{episode.id}").json()
+        g2 = s.request_lease("sim-1", ["agent-1"])
+        assert g2 is not None
+        assert s.report_result(g2.lease_id, g2.job_id, g2.episode_key, metrics(), [[0, 0, 0]]).stored  # random: nothing
+        other = next(e for e in s.list_episodes(job["id"], None, 10, 0).items if e.episode_key == g2.episode_key)
+        plain = client.get(f"/dashboard/episodes/{other.id}").text
+    assert page.count('class="frame"') == 3 and page.count("data:image/jpeg;base64,") == 2  # the third one over the cap
+    assert page.count('class="waypoint"') == 1  # frame 0 has no waypoint, frame 2 was dropped
+    assert 'translate(8.0 12.0)' in page and "waypoint (0.25, 0.50)" in page
+    assert 'id="frames-dropped"' in page and "1 of 3 frames dropped" in page and 'src="/dashboard/static/frames.js"' in page
+    assert page.count('class="landmark"') == 2 and 'data-node="1"' in page
+    node1 = re.search(r'<g class="landmark-node intervened toward" data-node="1" transform="translate\(([\d.]+) ([\d.]+)\)', page)
+    assert node1 is not None and 'class="intervention"' in page and "toward (simulated)" in page
+    assert rest["landmarks"] == landmarks and [f["dropped"] for f in rest["frames"]] == [False, False, True]
+    assert 'id="no-frames"' in plain and "the agent ignores images" in plain and 'id="no-landmarks"' in plain
+    assert 'class="landmark"' not in plain
+
+
+def test_keep_frames_out_of_range_is_a_422_naming_it(client: TestClient) -> None:
+    for bad in (-1, 33, "many", True):
+        r = client.post("/jobs", json={"agent": "random", "split": "test", "keep_frames": bad}, headers=AUTH)
+        assert r.status_code == 422 and "keep_frames" in r.text, (bad, r.text)
+    job = submit(client)
+    assert job["keep_frames"] == 0
+    first = scheduler_of(client).list_episodes(job["id"], None, 1, 0).items[0].id
+    assert "the job did not ask to keep them" in client.get(f"/dashboard/episodes/{first}").text

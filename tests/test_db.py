@@ -132,3 +132,45 @@ def test_times_are_aware_utc(tmp_path: Path) -> None:
     with pytest.raises(Exception, match="naive datetime"):
         with session_factory(engine).begin() as s:
             s.add(Job(agent="random", split="test", variant={}, filters={}, created_at=datetime(2026, 1, 1)))
+
+
+def test_revision_0004_adds_replay_data_to_existing_rows_and_frames_go_with_their_job(tmp_path: Path) -> None:
+    """A job and result stored at revision 0003 read keep_frames 0 and no landmarks after the upgrade; frames are
+    rows of episode_frames that a deleted job takes with it; the downgrade to 0003 drops them again."""
+    from services.db.models import EpisodeFrame
+
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    engine = make_engine(url)
+    config = alembic_config(engine)
+    command.upgrade(config, "0003")
+    with engine.begin() as c:
+        c.execute(text("insert into jobs (id, created_at, state, agent, variant, split, filters, hf_mode, seed, priority,"
+                       " total_episodes, last_served_seq) values (1, '2026-01-01 00:00:00', 'done', 'feudalnav', '{}',"
+                       " 'test', '{}', 'none', 0, 0, 1, 1)"))
+        c.execute(text("insert into episode_tasks (id, job_id, position, episode_key, scene_id, curvature, difficulty, record,"
+                       " state, attempts) values (1, 1, 0, 'a/1', 'a', 'straight', 'easy', '{}', 'done', 1)"))
+        c.execute(text("insert into results (id, job_id, task_id, episode_key, scene_id, curvature, difficulty, success, spl,"
+                       " soft_spl, num_steps, collisions, path_length, length_shortest, stopped, trajectory, created_at)"
+                       " values (1, 1, 1, 'a/1', 'a', 'straight', 'easy', 1.0, 0.5, 0.4, 12, 0, 3.0, 2.0, 1, '[]',"
+                       " '2026-01-01 00:00:01')"))
+    upgrade_to_head(engine)
+    with session_factory(engine).begin() as s:
+        job, result = s.get(Job, 1), s.get(Result, 1)
+        assert job is not None and job.keep_frames == 0 and result is not None and result.landmarks is None
+        result.landmarks = [[0, 0, 1.5, 2.5]]
+        s.add(EpisodeFrame(job_id=1, task_id=1, position=0, step=0, width=16, height=12, waypoint=[0.5, 0.5],
+                           jpeg=b"\xff\xd8jpeg", n_bytes=6))
+        s.add(EpisodeFrame(job_id=1, task_id=1, position=1, step=4, width=16, height=12, waypoint=None, jpeg=None))
+    with session_factory(engine)() as s:
+        assert s.get(Result, 1).landmarks == [[0, 0, 1.5, 2.5]]  # type: ignore[union-attr]
+        assert [(f.jpeg, f.n_bytes) for f in s.scalars(select(EpisodeFrame).order_by(EpisodeFrame.position))] == [
+            (b"\xff\xd8jpeg", 6), (None, 0)]
+    with pytest.raises(IntegrityError):  # one frame per (episode, position)
+        with session_factory(engine).begin() as s:
+            s.add(EpisodeFrame(job_id=1, task_id=1, position=1, step=5, width=1, height=1, n_bytes=0))
+    with engine.begin() as c:
+        c.execute(text("delete from jobs where id = 1"))
+        assert c.execute(text("select count(*) from episode_frames")).scalar() == 0
+    command.downgrade(config, "0003")
+    assert "episode_frames" not in inspect(engine).get_table_names()
+    assert "keep_frames" not in {col["name"] for col in inspect(engine).get_columns("jobs")}

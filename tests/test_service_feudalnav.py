@@ -48,7 +48,7 @@ def service(tmp_path_factory: pytest.TempPathFactory):
 def test_feudalnav_with_simulated_human_through_the_service(weights: Path, service: tuple[Service, list]) -> None:
     svc, episodes = service
     job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=2, max_episodes=2,
-                     variant=NO_STOP)
+                     variant=NO_STOP, keep_frames=3)
     done = svc.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", svc.logs()
     rows = svc.episodes(job["id"])
@@ -66,6 +66,13 @@ def test_feudalnav_with_simulated_human_through_the_service(weights: Path, servi
         assert ref["goal_trace"] is not None and len(ref["goal_trace"]["confidence"]) == ref["metrics"]["num_steps"]
         assert [(i["node_id"], i["kind"], i["source"]) for i in detail["interventions"]] == [
             (i["node_id"], i["kind"], "simulated") for i in ref["agent_info"]["interventions"]], row["episode_key"]
+        # keep_frames: three frames over the episode, each with the agent's waypoint; landmark nodes at world poses
+        steps = ref["metrics"]["num_steps"]
+        assert [f["step"] for f in detail["frames"]][::2] == [0, steps - 1] and len(detail["frames"]) == 3
+        assert all(f["waypoint"] is not None and not f["dropped"] for f in detail["frames"])
+        assert detail["landmarks"] and [n[0] for n in detail["landmarks"]] == list(range(len(detail["landmarks"])))
+        for node_id, step, x, y in detail["landmarks"]:
+            assert (x, y) == pytest.approx(ref["trajectory"][step][:2], abs=1e-3), node_id
     # the tiny agent does not get far in 40 steps: the partner steps in, so the comparison above is not empty
     assert any(ref["agent_info"]["interventions"] for ref in reference.values())
     # Table 1, reach / stop figures and the goal AUC pooled over the steps equal the in-process figures

@@ -275,6 +275,11 @@ class FeudalNavAgent:
         """The goal-match confidence behind the last action (None before the first): evaluation diagnostics."""
         return None if self.last is None or not self.options.goal_matching else float(self.last.goal_confidence)
 
+    @property
+    def last_waypoint(self) -> tuple[float, float] | None:
+        """The waypoint behind the last action, (x, y) in 0..1 of the image, after goal matching (kept frames)."""
+        return None if self.last is None else self.last.waypoint
+
     # ---- human feedback ---------------------------------------------------------------------------------
     def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
         """Node -> dead-reckoned (x, y) in the start frame, and the current node: what the human partner sees."""

@@ -28,6 +28,21 @@ class Poly:
     name: str = ""
 
 
+@dataclass(frozen=True)
+class LandmarkMark:
+    """A landmark node on the map, and the interventions on it ("toward"/"away", by source)."""
+
+    u: float
+    v: float
+    node_id: int
+    step: int
+    interventions: tuple[str, ...] = ()
+
+    @property
+    def kinds(self) -> str:
+        return " ".join(sorted({i.split(" ")[0] for i in self.interventions}))
+
+
 @dataclass
 class EpisodeMap:
     width: int
@@ -44,6 +59,8 @@ class EpisodeMap:
     start: tuple[float, float] | None = None
     goal: tuple[float, float] | None = None
     goal_heading: float | None = None
+    landmarks: list[LandmarkMark] = field(default_factory=list)  # the agent's landmark-graph nodes (world frame)
+    unplaced_interventions: int = 0  # interventions on nodes the result has no position for
     goal_radius_px: float = 0.0
     robot_radius_px: float = 0.0
     plan_name: str | None = None
@@ -74,8 +91,10 @@ def _pts(poly: Sequence[Sequence[float]], px: Any) -> str:
     return " ".join("%.1f,%.1f" % px(x, y) for x, y in poly)
 
 
-def episode_map(record: dict[str, Any], trajectory: Sequence[Sequence[float]] | None, houses_dir: Path) -> EpisodeMap:
-    """The map of one episode: its floor plan, start, goal and 1 m circle, and the path with its collisions."""
+def episode_map(record: dict[str, Any], trajectory: Sequence[Sequence[float]] | None, houses_dir: Path,
+                landmarks: Sequence[Sequence[float]] | None = None, interventions: Sequence[Any] = ()) -> EpisodeMap:
+    """The map of one episode: its floor plan, start, goal and 1 m circle, the path with its collisions, and the
+    landmark nodes ([node_id, step, x_m, y_m]) with the interventions (node_id, kind, source) made on them."""
     start = goal = None
     try:
         episode = Episode.from_record(record)
@@ -124,4 +143,18 @@ def episode_map(record: dict[str, Any], trajectory: Sequence[Sequence[float]] | 
         if collided:
             m.collisions.append((u, v, i))
     m.path = " ".join(f"{st[0]:.1f},{st[1]:.1f}" for st in m.steps)
+    _place_landmarks(m, landmarks or [], interventions, px)
     return m
+
+
+def _place_landmarks(m: EpisodeMap, landmarks: Sequence[Sequence[float]], interventions: Sequence[Any], px: Any) -> None:
+    on: dict[int, list[str]] = {}
+    for note in interventions:
+        on.setdefault(int(note.node_id), []).append(f"{note.kind} ({note.source})")
+    placed = set()
+    for row in landmarks:
+        node = int(row[0])
+        u, v = px(float(row[2]), float(row[3]))
+        m.landmarks.append(LandmarkMark(round(u, 1), round(v, 1), node, int(row[1]), tuple(on.get(node, ()))))
+        placed.add(node)
+    m.unplaced_interventions = sum(len(v) for k, v in on.items() if k not in placed)

@@ -6,10 +6,11 @@
 - `/dashboard/jobs/{id}`: Table 1, the diagnostics on the same grid, plots (success/SPL per cell, SPL against
   geodesic length, closest approach, reach / stop precision / false stops) and the episodes, failed first;
 - `/dashboard/compare?jobs=4,5,6`: the jobs' Table 1 rows side by side with the difference to the first job;
-- `/dashboard/episodes/{id}`: the episode's path over the house's floor plan with a step slider, its metrics,
-  its interventions and, while a human-feedback episode runs, the live partner panel.
+- `/dashboard/episodes/{id}`: the episode's path over the house's floor plan with a step slider, the agent's
+  landmark nodes and the interventions on them, its metrics, the first-person frames the job kept (keep_frames)
+  with the agent's waypoint drawn on each and, while a human-feedback episode runs, the live partner panel.
 The result pages need no JavaScript (they refresh with a meta tag while jobs run); the submission form, the cancel
-buttons, the step slider and the live panel do.
+buttons, the step slider, the frames' stepping (without it they are shown side by side) and the live panel do.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from fastapi.templating import Jinja2Templates
 
 from api.dashboard import queries
 from api.dashboard.episode_map import episode_map
+from api.dashboard.frames import frame_views
 from api.dashboard.plots import job_plots
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
 from services.agents import AGENTS
@@ -35,7 +37,7 @@ from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, pooled_goal_
 
 HERE = Path(__file__).resolve().parent
 STATIC_FILES = {"dashboard.css": "text/css", "jobs.js": "text/javascript", "episode.js": "text/javascript",
-                "live.js": "text/javascript"}
+                "live.js": "text/javascript", "frames.js": "text/javascript"}
 COLUMNS = (*DIFFICULTIES, "average")
 MAX_COMPARED = 12
 EPISODES_PER_PAGE = 100
@@ -189,7 +191,9 @@ def router(scheduler: Scheduler) -> APIRouter:
             return not_found(request, f"no episode {episode_id}")
         live = scheduler.current_lease(episode_id).hf_mode == "human" and d.info.state in ("queued", "leased")
         metrics = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in (d.metrics or {}).items()}
+        settings = request.app.state.settings
         return page(request, "episode.html", title=f"episode {episode_id}", d=d, metrics=metrics,
-                    map=episode_map(d.record, d.trajectory, houses_dir(request)), live=live)
+                    map=episode_map(d.record, d.trajectory, houses_dir(request), d.landmarks, d.interventions), live=live,
+                    frames=frame_views(d.frames), frame_cap_mib=getattr(settings, "frames_max_bytes_per_job", 0) / (1 << 20))
 
     return r

@@ -65,6 +65,9 @@ def get_episode(episode_id: EpisodeId, scheduler: SchedulerDep) -> EpisodeDetail
         trajectory=detail.trajectory,
         goal_trace=detail.goal_trace,
         interventions=[InterventionOut.model_validate(n) for n in detail.interventions],
+        landmarks=detail.landmarks,
+        frames=[{"step": f.step, "width": f.width, "height": f.height, "waypoint": f.waypoint, "dropped": f.jpeg is None}
+                for f in detail.frames],
     )
 
 

@@ -49,6 +49,7 @@ def post_job(body: JobIn, response: Response, scheduler: SchedulerDep) -> JobOut
             max_episodes=body.max_episodes,
             hf_mode=body.hf_mode,
             seed=body.seed,
+            keep_frames=body.keep_frames,
             priority=body.priority,
             failures_of=body.failures_of,
         )

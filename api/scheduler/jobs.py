@@ -11,6 +11,7 @@ from api.episode_selection import EpisodeSelection, SelectionError, select_episo
 from api.scheduler.base import SchedulerBase
 from api.scheduler.records import JobSpec, JobStatus
 from services.agents import AGENTS
+from services.messages import MAX_KEEP_FRAMES
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
 from services.states import TASK_OPEN, HfMode, JobState, TaskState
 
@@ -39,6 +40,8 @@ class JobsMixin(SchedulerBase):
             raise SelectionError("hf_mode", f"must be one of {list(HF_MODES)}, got {spec.hf_mode!r}")
         if AGENTS[spec.agent].privileged and spec.hf_mode != HfMode.NONE:
             raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
+        if isinstance(spec.keep_frames, bool) or not isinstance(spec.keep_frames, int) or not 0 <= spec.keep_frames <= MAX_KEEP_FRAMES:
+            raise SelectionError("keep_frames", f"must be an integer in 0..{MAX_KEEP_FRAMES}, got {spec.keep_frames!r}")
         cap = None if spec.failures_of is not None else spec.max_episodes  # the cap counts the failures kept
         selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, cap)
         episodes = select_episodes(self._settings.episodes_dir, selection)
@@ -66,6 +69,7 @@ class JobsMixin(SchedulerBase):
                 hf_mode=spec.hf_mode,
                 seed=spec.seed,
                 priority=spec.priority,
+                keep_frames=spec.keep_frames,
                 total_episodes=len(episodes),
                 last_served_seq=0,
             )
@@ -148,4 +152,5 @@ class JobsMixin(SchedulerBase):
             counts=counts,
             progress=finished / total if total else 1.0,
             eta_s=eta,
+            keep_frames=job.keep_frames,
         )

@@ -14,6 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.scheduler.base import SchedulerBase
+from api.scheduler.frames import DEFAULT_MAX_BYTES, parse_frames, parse_landmarks, store_frames
 from api.scheduler.records import FailureAck, LeaseGrant, ResultOutcome
 from api.scheduler.results import parse_metrics, parse_simulated_interventions
 from services.agents import AGENTS
@@ -86,6 +87,7 @@ class LeasesMixin(SchedulerBase):
                     attempt=task.attempts,
                     deadline=deadline,
                     sim_worker_id=sim_worker_id,
+                    keep_frames=job.keep_frames,
                 )
             return None
 
@@ -106,13 +108,14 @@ class LeasesMixin(SchedulerBase):
     def report_result(
         self, lease_id: str, job_id: int, episode_key: str, metrics: Mapping[str, Any], trajectory: Sequence[Any],
         interventions: Sequence[Mapping[str, Any]] = (), goal_trace: Mapping[str, Any] | None = None,
-        sim_worker_id: str | None = None,
+        sim_worker_id: str | None = None, landmarks: Sequence[Any] | None = None, frames: Sequence[Any] | None = None,
     ) -> ResultOutcome:
         """Store the result of (job, episode) once; every call is acknowledged (see the module notes).
 
         ``interventions``: what the sim worker's simulated human did during the run (node_id, kind), stored with
         the result in one transaction, as delivered interventions of source "simulated". ``goal_trace``: the
         run's per-step goal confidences and within-1 m flags (services.metrics.goal_trace), None without any.
+        ``landmarks`` and ``frames``: the episode page's landmark nodes and kept frames (api.scheduler.frames).
 
         Accepted only for a lease this scheduler granted for this very episode (current or not: a late result of
         an expired lease is still stored if the episode has none) and, given ``sim_worker_id`` (the bus bridge
@@ -142,6 +145,7 @@ class LeasesMixin(SchedulerBase):
                             raise ValueError(f"trajectory: must be a list, got {type(trajectory).__name__}")
                         simulated = parse_simulated_interventions(interventions)
                         trace = validate_goal_trace(goal_trace)
+                        nodes, kept = parse_landmarks(landmarks, values["num_steps"]), parse_frames(frames, values["num_steps"])
                     except ValueError as err:
                         if task.state == TaskState.LEASED and task.lease_id == lease_id:
                             self._release(task, f"invalid result: {err}")
@@ -157,7 +161,7 @@ class LeasesMixin(SchedulerBase):
                             curvature=task.curvature,
                             difficulty=task.difficulty,
                             trajectory=list(trajectory),
-                            goal_trace=trace,
+                            goal_trace=trace, landmarks=nodes,
                             lease_id=lease_id,
                             sim_worker=task.sim_worker if current else None,
                             agent_worker=task.agent_worker if current else None,
@@ -165,6 +169,7 @@ class LeasesMixin(SchedulerBase):
                             **values,
                         )
                     )
+                    store_frames(s, job_id, task.id, kept, getattr(self._settings, "frames_max_bytes_per_job", DEFAULT_MAX_BYTES))
                     if task.state == TaskState.LEASED and not current:
                         log.info("job %d %s: result from lease %s supersedes lease %s", job_id, episode_key, lease_id, task.lease_id)
                     for node_id, kind in simulated:

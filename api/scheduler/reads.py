@@ -8,9 +8,9 @@ from typing import Any
 from sqlalchemy import func, select
 
 from api.scheduler.base import SchedulerBase
-from api.scheduler.records import CurrentLease, EpisodeDetail, EpisodePage, UnknownEpisode
+from api.scheduler.records import CurrentLease, EpisodeDetail, EpisodePage, FrameInfo, UnknownEpisode
 from api.scheduler.results import RESULT_FIELDS, result_row
-from services.db.models import TASK_STATES, EpisodeTask, Intervention, Job, Result
+from services.db.models import TASK_STATES, EpisodeFrame, EpisodeTask, Intervention, Job, Result
 from services.states import HfMode, TaskState
 
 
@@ -49,6 +49,11 @@ class ReadsMixin(SchedulerBase):
                 trajectory=list(result.trajectory) if result else None,
                 result_lease_id=result.lease_id if result else None,
                 goal_trace=result.goal_trace if result else None,
+                landmarks=result.landmarks if result else None,
+                frames=[FrameInfo(f.step, f.width, f.height, f.waypoint, f.jpeg) for f in s.scalars(
+                    select(EpisodeFrame).where(EpisodeFrame.task_id == task.id).order_by(EpisodeFrame.position)
+                ).all()] if result else [],
+                keep_frames=int(s.scalar(select(Job.keep_frames).where(Job.id == task.job_id)) or 0),
                 interventions=[self._note(r) for r in s.scalars(
                     select(Intervention)
                     .where(Intervention.job_id == task.job_id, Intervention.episode_key == task.episode_key)

@@ -47,6 +47,7 @@ class JobSpec:
     seed: int = 0
     priority: int = 0
     failures_of: int | None = None  # only the episodes that job failed (the paper's human-feedback protocol)
+    keep_frames: int = 0  # first-person frames kept per episode for the episode page (0: none)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class LeaseGrant:
     attempt: int  # 1 for the first lease of this episode
     deadline: datetime  # UTC; renew_lease extends it
     sim_worker_id: str
+    keep_frames: int = 0  # the job's option: first-person frames to keep (0: none)
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ class JobStatus:
     counts: dict[str, int]  # episodes per task state
     progress: float  # finished episodes / total, in [0, 1]
     eta_s: float | None  # from the rate of finished episodes since the job started; None until one finished
+    keep_frames: int = 0  # first-person frames kept per episode (0: none)
 
 
 @dataclass(frozen=True)
@@ -162,6 +165,20 @@ class EpisodeDetail:
     result_lease_id: str | None
     interventions: list[InterventionNote] = field(default_factory=list)
     goal_trace: dict[str, Any] | None = None
+    landmarks: list[Any] | None = None  # [node_id, step, x_m, y_m] (world frame) of the agent's landmark graph
+    frames: list[FrameInfo] = field(default_factory=list)  # first-person frames kept, in step order
+    keep_frames: int = 0  # the job's option
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    """A kept first-person frame; ``jpeg`` None: dropped, the job's frame cap was reached."""
+
+    step: int
+    width: int
+    height: int
+    waypoint: list[float] | None
+    jpeg: bytes | None
 
 
 @dataclass(frozen=True)

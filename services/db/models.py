@@ -17,6 +17,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Text,
@@ -101,6 +102,7 @@ class Job(Base):
     hf_mode: Mapped[str] = mapped_column(String(16), default=HfMode.NONE.value)
     seed: Mapped[int] = mapped_column(default=0)
     priority: Mapped[int] = mapped_column(default=0)
+    keep_frames: Mapped[int] = mapped_column(default=0)  # first-person frames kept per episode (revision 0004; 0 = none)
     total_episodes: Mapped[int] = mapped_column(default=0)
     # Fairness: the job served longest ago gets the next lease (a global, monotonically increasing counter).
     last_served_seq: Mapped[int] = mapped_column(default=0)
@@ -174,10 +176,33 @@ class Result(Base):
     min_euclidean_to_goal: Mapped[float | None]
     goal_trace: Mapped[dict[str, Any] | None]  # {"confidence": [...], "within": [0/1, ...]}; NULL: no confidence
     trajectory: Mapped[list[Any]] = mapped_column(default=list)
+    # the agent's landmark-graph nodes, [node_id, step, x_m, y_m] at the world pose of the step that made each
+    # (revision 0004); NULL: the agent has none, or the result came before it
+    landmarks: Mapped[list[Any] | None]
     lease_id: Mapped[str | None] = mapped_column(String(64))
     sim_worker: Mapped[str | None] = mapped_column(String(256))
     agent_worker: Mapped[str | None] = mapped_column(String(256))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class EpisodeFrame(Base):
+    """A first-person frame kept with a result (the job option keep_frames, revision 0004): JPEG, the step it was
+    seen at and the agent's waypoint on it. ``jpeg`` is NULL when the job's frame cap (ApiSettings
+    frames_max_bytes_per_job) was reached: the frame was dropped, and the episode page says so."""
+
+    __tablename__ = "episode_frames"
+    __table_args__ = (UniqueConstraint("task_id", "position"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    task_id: Mapped[int] = mapped_column(ForeignKey("episode_tasks.id", ondelete="CASCADE"))
+    position: Mapped[int]  # order within the episode
+    step: Mapped[int]
+    width: Mapped[int]
+    height: Mapped[int]
+    waypoint: Mapped[list[Any] | None]  # [x, y] in 0..1 of the image; NULL: the agent reported none
+    jpeg: Mapped[bytes | None] = mapped_column(LargeBinary)
+    n_bytes: Mapped[int] = mapped_column(default=0)  # len(jpeg), summed against the job's cap; 0 when dropped
 
 
 class Worker(Base):

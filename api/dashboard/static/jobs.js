@@ -41,7 +41,7 @@
     }
     if (Object.keys(variant).length) out.variant = variant;
     for (const name of ['checkpoint', 'subset']) { const v = (f.get(name) || '').trim(); if (v) out[name] = v; }
-    for (const name of ['max_episodes', 'failures_of', 'seed', 'priority']) {
+    for (const name of ['max_episodes', 'failures_of', 'seed', 'priority', 'keep_frames']) {
       const v = (f.get(name) || '').trim();
       if (v !== '') out[name] = Number.isFinite(Number(v)) ? Number(v) : v;
     }
