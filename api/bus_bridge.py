@@ -225,7 +225,10 @@ class BusBridge:
 
     def _failure(self, msg: m.Message) -> m.ResultAck:
         assert isinstance(msg, m.FailureReport)
-        fack = self.scheduler.report_failure(msg.lease_id, msg.reason, handed_back=msg.handed_back)
+        fack = self.scheduler.report_failure(msg.lease_id, msg.reason, handed_back=msg.handed_back, sim_worker_id=msg.sim_worker_id)
+        if getattr(fack, "rejected", False):  # not the holder's: the lease and its tracking stay
+            log.error("failure of lease %s (job %s, %s) rejected: %s", msg.lease_id, msg.job_id, msg.episode_key, fack.reason)
+            return m.ResultAck(lease_id=msg.lease_id, stored=False, rejected=True, message=fack.reason or "")
         self._forget(msg.lease_id)
         state = getattr(fack, "task_state", None)
         return m.ResultAck(lease_id=msg.lease_id, stored=True, duplicate=not getattr(fack, "current", True), message=f"episode now {state}" if state else "")

@@ -272,6 +272,42 @@ def test_a_result_from_a_worker_not_holding_the_lease_is_refused(
     assert len(rows) == 1 and rows[0]["success"] == 0.0 and rows[0]["sim_worker"] == "sim-1"
 
 
+def test_a_failure_from_a_worker_not_holding_the_lease_is_refused(
+    env: tuple[Scheduler, FakeClock, Path], caplog: pytest.LogCaptureFixture
+) -> None:
+    import argparse
+
+    from api.bus_bridge import BusBridge
+    from services import messages as m
+
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    grant = s.request_lease("sim-1", ["agent-1"])
+    assert grant is not None
+    for handed_back in (False, True):  # neither fails the episode nor hands it back
+        foreign = s.report_failure(grant.lease_id, "made up", handed_back=handed_back, sim_worker_id="sim-evil")
+        assert foreign.rejected and "sim-evil" in (foreign.reason or "") and foreign.task_state == "leased"
+    assert not s.is_cancelled(grant.lease_id)
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.attempts, episode.last_error) == ("leased", 1, None)  # no attempt used
+    assert "failure refused: lease %s is held by sim-1, not sim-evil" % grant.lease_id in caplog.text
+    # through the bus bridge: a rejected ack (the sender stops resending), and the lease stays tracked for cancels
+    bridge = BusBridge(s, argparse.Namespace(zenoh_listen=["tcp/127.0.0.1:7447"], zenoh_connect=[]))
+    bridge._leases[grant.lease_id] = object()  # type: ignore[assignment]
+    report = m.FailureReport(lease_id=grant.lease_id, job_id=job, episode_key=grant.episode_key, sim_worker_id="sim-evil",
+                             reason="made up")
+    ack = bridge._failure(report)
+    assert ack.rejected and not ack.stored and grant.lease_id in bridge._leases
+    assert s.list_episodes(job).items[0].state == "leased"
+    # the holder's own report is taken (without a worker id, as an old caller, too)
+    ack = bridge._failure(report.model_copy(update={"sim_worker_id": "sim-1", "reason": "pybullet crashed"}))
+    assert ack.stored and not ack.rejected and grant.lease_id not in bridge._leases
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.last_error) == ("queued", "pybullet crashed")
+    again = s.request_lease("sim-2", ["agent-1"])
+    assert again is not None and s.report_failure(again.lease_id, "x").task_state == "queued"
+
+
 def test_a_late_result_is_accepted_only_from_the_worker_its_lease_went_to(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, clock, _ = env
     job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))

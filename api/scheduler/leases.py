@@ -186,16 +186,24 @@ class LeasesMixin(SchedulerBase):
                 # Only reachable with a second writer on the same database: the other one stored it.
                 return ack(duplicate=True)
 
-    def report_failure(self, lease_id: str, reason: str, handed_back: bool = False) -> FailureAck:
+    def report_failure(self, lease_id: str, reason: str, handed_back: bool = False,
+                       sim_worker_id: str | None = None) -> FailureAck:
         """The sim worker could not finish the lease: retry the episode, or fail it when out of attempts.
 
         ``handed_back``: the worker is stopping and gives the lease back; the episode goes back to the queue
         without using an attempt (as the leases an api restart finds outstanding, ``resume``).
+        Given ``sim_worker_id`` (the bus bridge always gives it), accepted only from the sim worker holding the
+        lease; from any other it is refused, logged, and the lease runs on.
         """
         with self._tx() as s:
             task = self._current_task(s, lease_id)
             if task is None:
                 return FailureAck(lease_id, current=False, task_state=None)
+            if sim_worker_id is not None and sim_worker_id != task.sim_worker:
+                log.warning("job %d %s: failure refused: lease %s is held by %s, not %s (%s)",
+                            task.job_id, task.episode_key, lease_id, task.sim_worker, sim_worker_id, reason[:200])
+                return FailureAck(lease_id, current=True, task_state=task.state, attempts=task.attempts, rejected=True,
+                                  reason=f"lease {lease_id} is not held by sim worker {sim_worker_id}")
             if handed_back:
                 self._clear_lease(task)
                 task.state = TaskState.QUEUED

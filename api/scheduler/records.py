@@ -91,6 +91,8 @@ class FailureAck:
     current: bool  # the lease was current; False: stale report, nothing changed
     task_state: str | None  # "queued" (will be retried) or "failed" (out of attempts); None when not current
     attempts: int | None = None
+    rejected: bool = False  # from a sim worker other than the lease's holder: nothing changed
+    reason: str | None = None  # why it was rejected
 
 
 @dataclass(frozen=True)
