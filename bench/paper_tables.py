@@ -1,0 +1,480 @@
+"""The paper's three tables in this world, through a running service, one job per row.
+
+- Table 1: oracle, random, BC (`bc`), FeudalNav on the test subset (`--subset`, default `standard`: 600 episodes).
+- Table 2: every ablation row of the paper (MPM or not; WayNet RGB / RGBD / 3 RGBD; Det or classifier worker), plus
+  RGB WayNet with the classifier and the paper's keypoint matcher (`matcher=orb`), each with its options, on a fixed
+  cut of the subset: the first `--cut-per-cell` episodes (default 20) of each of its 6 cells, in the order the
+  service and `feudalnav eval` read them (20 per cell: 120 of `standard`). The cut is a key list,
+  `<data-dir>/episodes/<split>/subsets/<subset>_cut<N>.json`, that the script writes (the api reads subsets from
+  its data folder: with `--api` elsewhere, point `--data-dir` at that folder). `--cut-per-cell 0`: the whole subset.
+- Table 3: the paper's protocol: FeudalNav's failures in Table 1 rerun with the simulated partner
+  (`failures_of=<its job>`, `hf_mode=simulated`): success and SPL per difficulty without and with feedback (the
+  reruns replace the failures), and interventions per rerun episode by difficulty.
+Beside each row: reach (the path came within 1 m), stop precision, mean steps, collisions, and the paper's Gibson
+averages. Writes `<out>/paper_tables.md` and `.json` (default bench/results/): date, machine, the service's
+workers, checkpoint digests, job ids.
+
+Resumable: the JSON is rewritten after every submission; a rerun reuses each row's job when the service still has
+it with the same options and the checkpoint's digest is unchanged, waiting for it when it is still running, and
+submits again only rows whose job failed, was cancelled, is gone or was made otherwise. A row whose job failed is
+reported as failed; a row the local checkpoint cannot build (no bc.pt; a WayNet variant it lacks) is reported as
+not run, with the reason, and not submitted.
+
+Run: feudalnav up (or any deployment), then
+  python bench/paper_tables.py [--api URL] [--data-dir DIR] [--subset standard] [--cut-per-cell 20]
+      [--rows ID ...] [--checkpoint DIR] [--bc-checkpoint DIR] [--out DIR] [--timeout S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from benchlib import RESULTS_DIR, machine_info  # noqa: E402
+
+from services.metrics import CURVATURES, DIFFICULTIES  # noqa: E402
+from services.states import JOB_TERMINAL  # noqa: E402
+
+DEFAULT_WEIGHTS = ROOT / "agent_worker" / "weights"
+BC_FILES = ("bc.pt", "bc.json")
+
+
+@dataclass(frozen=True)
+class Row:
+    id: str
+    table: int
+    name: str
+    agent: str
+    variant: dict[str, Any] = field(default_factory=dict)
+    paper: dict[str, tuple[float, float]] | None = None  # curvature -> the paper's average (success, SPL), Gibson
+    hf_mode: str = "none"
+    failures_of: str | None = None  # the id of the row whose failures this row reruns
+
+
+def _fn(name: str, paper: tuple[tuple[float, float], tuple[float, float]] | None, **variant: Any) -> Row:
+    return Row(f"t2_{name}", 2, name, "feudalnav", variant,
+               None if paper is None else {"straight": paper[0], "curved": paper[1]})
+
+
+ROWS: tuple[Row, ...] = (
+    Row("t1_oracle", 1, "Oracle (shortest-path follower, privileged)", "oracle"),
+    Row("t1_random", 1, "Random", "random"),
+    Row("t1_bc", 1, "BC w/ ResNet + GRU", "bc", paper={"straight": (19.5, 18.8), "curved": (1.7, 1.4)}),
+    Row("t1_feudalnav", 1, "FeudalNav", "feudalnav", paper={"straight": (67.5, 55.5), "curved": (60.2, 39.1)}),
+    # Table 2, the paper's rows in its order: MPM (-/+), WayNet input, low-level worker; averages from its Table 2
+    _fn("nompm_rgb_det", ((36.52, 21.75), (28.50, 10.49)), mpm=False, waynet_input="rgb", worker="det"),
+    _fn("nompm_rgbd_det", ((37.51, 22.06), (28.30, 10.37)), mpm=False, worker="det"),
+    _fn("nompm_3rgbd_det", ((36.51, 20.53), (29.33, 9.77)), mpm=False, waynet_input="3rgbd", worker="det"),
+    _fn("mpm_rgbd_det", ((57.91, 49.84), (41.20, 23.31)), worker="det"),
+    _fn("mpm_3rgbd_det", ((61.43, 43.74), (52.47, 23.14)), waynet_input="3rgbd", worker="det"),
+    _fn("mpm_rgbd_cl", ((67.54, 55.52), (60.20, 39.11))),  # the official configuration
+    _fn("mpm_3rgbd_cl", ((39.96, 39.22), (25.33, 23.85)), waynet_input="3rgbd"),
+    _fn("mpm_rgb_cl", None, waynet_input="rgb"),  # not in the paper's table
+    _fn("matcher_orb", None, matcher="orb"),  # the paper's keypoint matcher (ORB here for SuperGlue)
+    Row("t3_feedback", 3, "FeudalNav + simulated partner, on its Table 1 failures", "feudalnav", hf_mode="simulated",
+        failures_of="t1_feudalnav"),
+)
+PAPER_T3 = {"without": (67.87, 49.51), "with": (80.78, 56.19),
+            "interventions": {"easy": 6.11, "medium": 4.33, "hard": 3.91}}
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------------------
+def checkpoint_files(agent: str, folder: Path) -> list[Path]:
+    """What an agent loads from a checkpoint folder: bc's two files; FeudalNav's weights and configs."""
+    if agent == "bc":
+        return [folder / f for f in BC_FILES]
+    return sorted(p for p in folder.glob("*") if p.suffix in (".pt", ".json") and p.name not in BC_FILES)
+
+
+def digest(agent: str, folder: Path) -> str | None:
+    """sha256 (16 hex) over the names and bytes of what `agent` loads; None when something is missing here."""
+    files = checkpoint_files(agent, folder)
+    if not files or not all(f.is_file() for f in files):
+        return None
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def unavailable(row: Row, folder: Path) -> str | None:
+    """Why the local checkpoint cannot build the row's agent, or None (also when the folder is not readable here)."""
+    if not folder.is_dir():
+        return None
+    if row.agent == "bc" and not all((folder / f).is_file() for f in BC_FILES):
+        return f"no BC weights (bc.pt, bc.json) in {folder}: train them with `feudalnav train` (stage bc)"
+    if row.agent == "feudalnav" and (folder / "manifest.json").is_file():
+        v = row.variant
+        name = f"{v.get('waynet_input', 'rgbd')}_{'mpm' if v.get('mpm', True) else 'nompm'}"
+        held = json.loads((folder / "manifest.json").read_text()).get("waynet_variants", [])
+        if name not in held:
+            return f"the checkpoint has no WayNet variant {name!r} (it holds {held})"
+    return None
+
+
+# ---- the cut --------------------------------------------------------------------------------------------------
+def write_cut(data_dir: Path, split: str, subset: str, per_cell: int) -> tuple[str, int]:
+    """The first per_cell episodes of each cell of the subset as a key list the api reads; (its name, episodes).
+    The subset is read as the api reads it (api.episode_selection), built first when its files are missing."""
+    from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
+    from services.settings import CommonSettings
+
+    settings = CommonSettings(data_dir=data_dir)
+    try:
+        episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))
+    except SelectionError:  # not built yet: as `feudalnav episodes --split S --subset X` would
+        from sim_worker.episode_splits import build_episodes
+
+        build_episodes(split, settings.houses_dir, settings.episodes_dir, subset=subset)
+        episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))
+    if per_cell <= 0:
+        return subset, len(episodes)
+    taken: dict[tuple[str, str], int] = defaultdict(int)
+    keys = []
+    for e in episodes:
+        if taken[(e.curvature, e.difficulty)] < per_cell:
+            taken[(e.curvature, e.difficulty)] += 1
+            keys.append(e.key)
+    name = f"{subset}_cut{per_cell}"
+    path = settings.episodes_dir / split / "subsets" / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(keys, indent=0) + "\n"
+    if not path.is_file() or path.read_text() != text:
+        path.write_text(text)
+    return name, len(keys)
+
+
+# ---- the service ----------------------------------------------------------------------------------------------
+class Api:
+    def __init__(self, base: str, token: str) -> None:
+        import httpx
+
+        self.http = httpx.Client(base_url=base.rstrip("/"), timeout=60.0, headers={"Authorization": f"Bearer {token}"})
+        self.base = base
+
+    def get(self, path: str, **params: Any) -> Any:
+        r = self.http.get(path, params=params or None)
+        if r.status_code == 404:
+            return None
+        r.raise_for_status()
+        return r.json()
+
+    def submit(self, body: dict[str, Any]) -> dict[str, Any]:
+        r = self.http.post("/jobs", json=body)
+        if r.status_code >= 400:
+            raise RuntimeError(f"the api refused {body}: {r.status_code} {r.text}")
+        return r.json()
+
+    def episodes(self, job_id: int) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        offset: int | None = 0
+        while offset is not None:
+            page = self.get(f"/jobs/{job_id}/episodes", limit=1000, offset=offset)
+            out += page["items"]
+            offset = page["next_offset"]
+        return out
+
+
+def job_matches(job: dict[str, Any], body: dict[str, Any]) -> bool:
+    """Whether a job the service holds was made with exactly the body's agent, options and episodes."""
+    filters = job.get("filters") or {}
+    return (job["agent"] == body["agent"] and job["variant"] == body["variant"] and job["split"] == body["split"]
+            and job["subset"] == body["subset"] and job["hf_mode"] == body["hf_mode"] and job["seed"] == body["seed"]
+            and job["checkpoint"] == body.get("checkpoint") and filters.get("failures_of") == body.get("failures_of"))
+
+
+@dataclass
+class Plan:
+    """What the run needs to know besides the rows: where, which episodes, which weights."""
+
+    split: str
+    subset: str
+    cut: str
+    checkpoints: dict[str, str | None]  # agent -> checkpoint path given to the service (None: the workers' default)
+    local: dict[str, Path]  # agent -> the folder read here for the digest and the availability check
+    digests: dict[str, str | None] = field(default_factory=dict)
+
+    def body(self, row: Row, job_ids: dict[str, int]) -> dict[str, Any]:
+        body: dict[str, Any] = {"agent": row.agent, "variant": dict(row.variant), "split": self.split,
+                                "subset": self.cut if row.table == 2 else self.subset, "hf_mode": row.hf_mode, "seed": 0}
+        if self.checkpoints.get(row.agent):
+            body["checkpoint"] = self.checkpoints[row.agent]
+        if row.failures_of is not None:
+            body["failures_of"] = job_ids[row.failures_of]
+        return body
+
+
+# ---- running the rows -----------------------------------------------------------------------------------------
+class Ledger:
+    """<out>/paper_tables.json: each row's job, spec and outcome; rewritten after every change (resumption)."""
+
+    def __init__(self, path: Path, header: dict[str, Any]) -> None:
+        self.path = path
+        old = json.loads(path.read_text()) if path.is_file() else {}
+        self.rows: dict[str, dict[str, Any]] = old.get("rows", {})
+        self.header = header
+        self.extra: dict[str, Any] = {}
+
+    def save(self) -> None:
+        body = {"benchmark": "paper_tables", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                **self.header, **self.extra, "rows": self.rows}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(body, indent=1, default=float) + "\n")
+        tmp.replace(self.path)
+
+
+def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str, int]) -> int | None:
+    """The row's job: the recorded one when the service still has it as specified and it did not fail, else a new
+    one; None (recorded as not run) when the local checkpoint cannot build it or its source row has no job."""
+    if row.failures_of is not None and row.failures_of not in job_ids:
+        ledger.rows[row.id] = {"name": row.name, "table": row.table, "not_run": f"needs row {row.failures_of}'s job"}
+        return None
+    folder = plan.local.get(row.agent)
+    reason = unavailable(row, folder) if folder is not None else None
+    body = plan.body(row, job_ids)
+    spec = {"body": body, "digest": plan.digests.get(row.agent)}
+    rec = {"name": row.name, "table": row.table, "options": row.variant, **spec}
+    if reason is not None:
+        ledger.rows[row.id] = {**rec, "not_run": reason}
+        ledger.save()
+        return None
+    prev = ledger.rows.get(row.id, {})
+    if prev.get("job_id") and prev.get("body") == body and prev.get("digest") == spec["digest"]:
+        job = api.get(f"/jobs/{prev['job_id']}")
+        if job is not None and job_matches(job, body) and job["state"] not in ("failed", "cancelled"):
+            print(f"[{row.id}] reusing job {job['id']} ({job['state']})", flush=True)
+            ledger.rows[row.id] = {**prev, "reused": True}
+            return int(job["id"])
+    job = api.submit(body)
+    print(f"[{row.id}] submitted job {job['id']}: {job['total']} episodes, {body}", flush=True)
+    ledger.rows[row.id] = {**rec, "job_id": job["id"], "reused": False, "submitted": time.time()}
+    ledger.save()
+    return int(job["id"])
+
+
+def wait_jobs(api: Api, job_ids: list[int], timeout: float, poll: float = 2.0) -> dict[int, dict[str, Any]]:
+    """Follow the jobs until each is done, failed or cancelled (or the timeout); their last status."""
+    deadline = time.monotonic() + timeout
+    last: dict[int, dict[str, Any]] = {}
+    shown = ""
+    while True:
+        for j in job_ids:
+            if last.get(j, {}).get("state") not in JOB_TERMINAL:
+                last[j] = api.get(f"/jobs/{j}")
+        line = ", ".join(f"{j}: {last[j]['state']} {100 * last[j]['progress']:.0f}%" for j in job_ids)
+        if line != shown:
+            print(f"  jobs {line}", flush=True)
+            shown = line
+        if all(last[j]["state"] in JOB_TERMINAL for j in job_ids) or time.monotonic() > deadline:
+            return last
+        time.sleep(poll)
+
+
+def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None:
+    """The row's outcome from its job: state, counts, the Table 1 cells; the first failure's error."""
+    rec = ledger.rows[row.id]
+    rec.pop("error", None)
+    results = api.get(f"/jobs/{job['id']}/results")
+    rec.update(state=job["state"], total=job["total"], counts=job["counts"], episodes=results["episodes"],
+               table_cells=results["table"], goal_auc=results.get("goal_auc"))
+    if job["state"] == "failed":
+        failed = [e for e in api.episodes(job["id"]) if e["state"] == "failed"]
+        rec["error"] = failed[0]["last_error"] if failed else "job failed"
+    elif job["state"] not in JOB_TERMINAL:
+        rec["error"] = f"still {job['state']} when the script stopped waiting"
+
+
+def run_rows(api: Api, ledger: Ledger, plan: Plan, rows: list[Row], timeout: float) -> dict[str, int]:
+    """Tables 1 and 2 together, then the rows that rerun another row's failures; every row's outcome recorded."""
+    job_ids: dict[str, int] = {}
+    deadline = time.monotonic() + timeout
+    for phase in ([r for r in rows if r.failures_of is None], [r for r in rows if r.failures_of is not None]):
+        started = {}
+        for row in phase:
+            j = start_row(api, ledger, plan, row, job_ids)
+            if j is not None:
+                started[row.id] = j
+        ledger.save()
+        status = wait_jobs(api, sorted(set(started.values())), max(0.0, deadline - time.monotonic())) if started else {}
+        for row in phase:
+            if row.id in started:
+                collect_row(api, ledger, row, status[started[row.id]])
+                if status[started[row.id]]["state"] in JOB_TERMINAL:
+                    job_ids[row.id] = started[row.id]
+        ledger.save()
+    return job_ids
+
+
+def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
+    """Per difficulty (both curvatures), success and SPL without and with feedback, interventions per rerun."""
+    base = {e["episode_key"]: e for e in api.episodes(base_job) if e["success"] is not None}
+    reruns = {e["episode_key"]: e for e in api.episodes(hf_job) if e["success"] is not None}
+    counts = {k: len(api.get(f"/episodes/{e['id']}")["interventions"]) for k, e in reruns.items()}
+    out: dict[str, Any] = {"base_job": base_job, "feedback_job": hf_job, "rerun_episodes": len(reruns),
+                           "recovered": sum(int(e["success"] >= 1.0) for e in reruns.values()), "cells": {}}
+    for d in DIFFICULTIES:
+        keys = [k for k, e in base.items() if e["difficulty"] == d]
+        merged = [reruns.get(k, base[k]) for k in keys]
+        again = [counts[k] for k in keys if k in reruns]
+        out["cells"][d] = {
+            "episodes": len(keys), "reruns": len(again),
+            "without": [_pct(base[k]["success"] for k in keys), _pct(base[k]["spl"] for k in keys)],
+            "with": [_pct(e["success"] for e in merged), _pct(e["spl"] for e in merged)],
+            "interventions_per_trial": sum(again) / len(again) if again else None}
+    cells = [out["cells"][d] for d in DIFFICULTIES if out["cells"][d]["episodes"]]
+    out["average"] = {k: [sum(c[k][i] for c in cells) / len(cells) for i in (0, 1)] if cells else None
+                      for k in ("without", "with")}
+    return out
+
+
+def _pct(values: Any) -> float:
+    v = [float(x) for x in values]
+    return 100.0 * sum(v) / len(v) if v else float("nan")
+
+
+# ---- the tables -----------------------------------------------------------------------------------------------
+def _f(v: Any, digits: int = 1) -> str:
+    return "-" if v is None or (isinstance(v, float) and v != v) else f"{v:.{digits}f}"
+
+
+def _options(row: Row) -> str:
+    return ", ".join(f"{k}={v}" for k, v in row.variant.items()) or "defaults"
+
+
+def _status(rec: dict[str, Any]) -> str | None:
+    """Why a row has no (complete) numbers, or None."""
+    if "not_run" in rec:
+        return f"not run: {rec['not_run']}"
+    if rec.get("state") != "done":
+        return f"FAILED (job {rec.get('job_id')}, {rec.get('state')}): {rec.get('error', '?')}"
+    return None
+
+
+def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[str]:
+    head = ["curvature", "model", *(["options"] if options_column else []),
+            *(f"{d} {m}" for d in ("easy", "medium", "hard", "avg") for m in ("succ", "SPL")),
+            "paper avg succ / SPL", "reach %", "stop precision %", "mean steps", "collisions", "job"]
+    lines = ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|"]
+    for curvature in CURVATURES:
+        for row in rows:
+            rec = ledger.rows.get(row.id, {"not_run": "not selected"})
+            cells = {c["difficulty"]: c for c in rec.get("table_cells", []) if c["curvature"] == curvature}
+            avg = cells.get("average", {})
+            figures = [_f(cells.get(d, {}).get(m)) for d in (*DIFFICULTIES, "average") for m in ("success", "spl")]
+            paper = row.paper.get(curvature) if row.paper else None
+            status = _status(rec)
+            job = str(rec.get("job_id", "-")) + (f" ({status})" if status else "")
+            lines.append("| " + " | ".join([curvature, row.name, *([_options(row)] if options_column else []), *figures,
+                                            f"{paper[0]:.1f} / {paper[1]:.1f}" if paper else "-",
+                                            _f(avg.get("reach")), _f(avg.get("stop_precision")),
+                                            _f(avg.get("num_steps"), 0), _f(avg.get("collisions"), 1), job]) + " |")
+    return lines
+
+
+def table3_lines(t3: dict[str, Any] | None, rec: dict[str, Any]) -> list[str]:
+    if t3 is None:
+        return [f"Not made: {_status(rec) or 'FeudalNav has no finished Table 1 job'}."]
+    head = ["", *(f"{d} succ / SPL" for d in DIFFICULTIES), "avg succ / SPL", "paper avg succ / SPL"]
+    cells = t3["cells"]
+    pair = lambda v: f"{_f(v[0])} / {_f(v[1])}" if v else "-"  # noqa: E731
+    return ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|",
+            "| FeudalNav (Table 1 job " + f"{t3['base_job']}) | " + " | ".join(pair(cells[d]["without"]) for d in DIFFICULTIES)
+            + f" | {pair(t3['average']['without'])} | {pair(PAPER_T3['without'])} |",
+            f"| + simulated partner on its {t3['rerun_episodes']} failures (job {t3['feedback_job']}) | "
+            + " | ".join(pair(cells[d]["with"]) for d in DIFFICULTIES)
+            + f" | {pair(t3['average']['with'])} | {pair(PAPER_T3['with'])} |",
+            "| interventions per rerun trial | " + " | ".join(_f(cells[d]["interventions_per_trial"], 2) for d in DIFFICULTIES)
+            + " | - | " + " / ".join(f"{PAPER_T3['interventions'][d]:.2f}" for d in DIFFICULTIES) + " |",
+            "", f"{t3['recovered']} of {t3['rerun_episodes']} failures succeeded with the partner. Success and SPL pool "
+            "both curvatures per difficulty; the average is the mean of the difficulty cells."]
+
+
+def markdown(ledger: Ledger, rows: list[Row]) -> str:
+    h = ledger.header
+    m = h["machine"]
+    ck = "; ".join(f"{a}: {v['path'] or 'the workers default (agent_worker/weights)'}, digest {v['digest'] or 'n/a'}"
+                   for a, v in h["checkpoints"].items())
+    workers = ", ".join(f"{w['kind']} {w['id']}" for w in h.get("workers", []) if w.get("alive")) or "unknown"
+    lines = ["# The paper's tables in this world", "",
+             f"Made by `{h['command']}` on {ledger.extra.get('finished', '?')}; machine: {m['cpu']}, {m['cores_usable']} "
+             f"usable cores; service {h['api']} ({workers}). Checkpoints: {ck}.", "",
+             f"Tables 1 and 3: {h['split']}/{h['subset']} ({h['episodes']} episodes). Table 2: "
+             + (f"the fixed cut `{h['cut']['name']}`, the first {h['cut']['per_cell']} episodes of each cell of "
+                f"{h['subset']} ({h['cut']['episodes']} episodes)" if h["cut"]["per_cell"] > 0 else f"all of {h['subset']}")
+             + ". Success, SPL, reach and stop precision in %; reach: the path came within 1 m of the goal; stop "
+             "precision: of the episodes that stopped, those within 1 m; mean steps and collisions per episode. "
+             "Diagnostics are the curvature's averages (mean of its difficulty cells). Paper: its Gibson averages "
+             "(NRNS protocol). Every job has seed 0: a rerun of a row gives the same numbers.", ""]
+    for n, title, opts in ((1, "Table 1: FeudalNav against baselines", False),
+                           (2, "Table 2: what each part adds (each row's options)", True)):
+        lines += [f"## {title}", "", *table_lines([r for r in rows if r.table == n], ledger, opts), ""]
+    lines += ["## Table 3: the simulated partner on FeudalNav's failures", "",
+              *table3_lines(ledger.extra.get("table3"), ledger.rows.get("t3_feedback", {})), ""]
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--api", default="http://127.0.0.1:8000", help="the running service (default: feudalnav up's)")
+    ap.add_argument("--token", default=None, help="api token (default: FEUDALNAV_API_TOKEN or <data-dir>/api_token)")
+    ap.add_argument("--data-dir", type=Path, default=None, help="the api's data folder (default: FEUDALNAV_DATA_DIR or ./data)")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--subset", default="standard", help="Tables 1 and 3 (default standard: 600 episodes)")
+    ap.add_argument("--cut-per-cell", type=int, default=20,
+                    help="Table 2 on the first N episodes of each cell of the subset (default 20; 0: the whole subset)")
+    ap.add_argument("--rows", nargs="+", default=None, choices=[r.id for r in ROWS], metavar="ROW",
+                    help=f"only these rows (default all): {', '.join(r.id for r in ROWS)}")
+    ap.add_argument("--checkpoint", default=None, help="FeudalNav weights folder on the agent workers (default: theirs)")
+    ap.add_argument("--bc-checkpoint", default=None, help="BC weights folder (bc.pt, bc.json) on the agent workers")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR, help="where paper_tables.md/.json go (default bench/results)")
+    ap.add_argument("--timeout", type=float, default=0.0, help="stop waiting after this many seconds (0: never)")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.service_cli import resolve_token
+    from services.settings import CommonSettings
+
+    args = parse_args(argv)
+    data_dir = (args.data_dir or CommonSettings().data_dir).resolve()
+    api = Api(args.api, resolve_token(argparse.Namespace(token=args.token, data_dir=data_dir)))
+    rows = [r for r in ROWS if args.rows is None or r.id in args.rows]
+    cut, cut_n = write_cut(data_dir, args.split, args.subset, args.cut_per_cell)
+    _, n_subset = write_cut(data_dir, args.split, args.subset, 0)
+    paths = {"feudalnav": args.checkpoint, "bc": args.bc_checkpoint}
+    local = {a: Path(p).resolve() if p else DEFAULT_WEIGHTS for a, p in paths.items()}
+    plan = Plan(args.split, args.subset, cut, paths, local, {a: digest(a, f) for a, f in local.items()})
+    header = {"command": "python bench/paper_tables.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "api": args.api, "split": args.split, "subset": args.subset, "episodes": n_subset,
+              "cut": {"name": cut, "per_cell": args.cut_per_cell, "episodes": cut_n},
+              "machine": machine_info(("torch", "pybullet", "eclipse-zenoh")), "workers": api.get("/workers") or [],
+              "checkpoints": {a: {"path": paths[a], "digest": plan.digests[a]} for a in paths},
+              "rows_spec": [asdict(r) for r in rows]}
+    ledger = Ledger(args.out / "paper_tables.json", header)
+    job_ids = run_rows(api, ledger, plan, rows, args.timeout if args.timeout > 0 else float("inf"))
+    if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids:
+        ledger.extra["table3"] = table3(api, job_ids["t1_feudalnav"], job_ids["t3_feedback"])
+    ledger.extra["finished"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    ledger.save()
+    text = markdown(ledger, rows)
+    (args.out / "paper_tables.md").write_text(text + "\n")
+    print(text)
+    print(f"recorded {args.out / 'paper_tables.md'} and .json")
+    bad = [r.id for r in rows if ledger.rows.get(r.id, {}).get("state") not in ("done", None)]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
