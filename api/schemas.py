@@ -47,7 +47,7 @@ class JobIn(BaseModel):
     keep_frames: int = Field(
         default=0, ge=0, le=MAX_KEEP_FRAMES, strict=True,
         description="first-person frames to keep per episode, with the agent's waypoint, for the episode page's replay "
-                    "(JPEG, about 5 kB each, up to the api's frames_max_bytes_per_job per job); 0: none. Agents that ignore "
+                    "(JPEG, 1 to 5 kB each, up to the api's frames_max_bytes_per_job per job); 0: none. Agents that ignore "
                     "images keep none",
     )
 

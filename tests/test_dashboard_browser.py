@@ -270,7 +270,7 @@ def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, 
     service, weights = feudalnav_service
     # stop_steps: the tiny weights' stop rule would end the episode within a few steps; this one runs to the cap
     job = service.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1,
-                         variant={"stop_steps": 1000})
+                         variant={"stop_steps": 1000}, keep_frames=4)
     episode = service.episodes(job["id"])[0]
     page.goto(f"{service.url}/dashboard/episodes/{episode['id']}")
     page.locator("#live-token").fill(TOKEN)
@@ -293,3 +293,16 @@ def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, 
     assert "refused" not in service.procs["sim-0"].log()  # the agent worker took it
     page.wait_for_function("!document.getElementById('live')", timeout=30_000)  # the page reloads without the panel when it ends
     assert page.locator("#interventions").inner_text().count("toward") == 1
+    # the finished episode: its landmark nodes on the floor plan, the intervened one ringed; the kept frames with the
+    # waypoint drawn, one at a time with the stepper (the script shows the last first)
+    assert page.locator("#map g.landmark-node").count() == len(detail["landmarks"]) > 0
+    assert page.locator(f"#map g.landmark-node.intervened[data-node='{node_id}'] circle.intervention").count() == 1
+    frames = page.locator("#frame-strip figure.frame")
+    assert frames.count() == 4 and page.locator("#frame-strip svg.frame-view g.waypoint").count() == 4
+    assert page.locator("#frame-3").is_visible() and not page.locator("#frame-0").is_visible()
+    page.locator("#frame-prev").click()
+    assert page.locator("#frame-2").is_visible() and not page.locator("#frame-3").is_visible()
+    assert page.locator("#frame-readout").inner_text().startswith("frame 3 of 4")
+    page.locator("#step-slider").fill("0")  # the slider brings the frame of that step
+    assert page.locator("#frame-0").is_visible()
+    screenshot(page, "episode-replay")

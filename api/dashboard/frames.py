@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-SCALE = 2  # frames are stored ~160 px wide; shown at twice that
+SHOWN_WIDTH = 320  # frames are stored at most 160 px wide (the test camera's 64): shown this wide
 
 
 @dataclass(frozen=True)
@@ -22,11 +22,16 @@ class FrameView:
 
     @property
     def shown_width(self) -> int:
-        return self.width * SCALE
+        return SHOWN_WIDTH
 
     @property
     def shown_height(self) -> int:
-        return self.height * SCALE
+        return round(SHOWN_WIDTH * self.height / self.width)
+
+    @property
+    def mark_r(self) -> float:
+        """The waypoint mark's radius in the image's pixels: the same size on the page whatever the image's."""
+        return round(6.0 * self.width / SHOWN_WIDTH, 2)
 
 
 def frame_views(frames: Sequence[Any]) -> list[FrameView]:
