@@ -40,7 +40,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         assert main(args) == 3
     import torch
 
-    first = torch.load(out / "_work" / "bc_siamese.ckpt", weights_only=False)
+    first = torch.load(out / "_work" / "bc_concat.ckpt", weights_only=False)
     assert first["epoch"] == 1
     assert main([*args, "--resume"]) == 0
     state = json.loads((out / "_work" / "state.json").read_text())
@@ -91,10 +91,27 @@ def test_legs_end_where_the_teleoperator_reached_its_target_and_stop_is_within_1
     assert whole.goal == n - 1 and whole.labels[:7] == (fwd,) * 5 + (left, fwd) and whole.labels[-1] == stop
 
 
+@pytest.mark.parametrize("goal_input", ["concat", "siamese"])
+def test_acting_step_by_step_is_the_sequence_the_network_was_trained_on(goal_input: str) -> None:
+    import torch
+
+    from agent_worker.nn.bcnet import BCNet
+
+    torch.manual_seed(0)
+    net = BCNet(goal_input, width=8, hidden=16).eval()
+    views, goal = torch.rand(2, 5, 4, 48, 64), torch.rand(2, 4, 48, 64)
+    with torch.no_grad():
+        whole = net(views, goal)
+        code, h = net.goal_code(goal), torch.zeros(2, 16)
+        for t in range(5):
+            logits, h = net.step(views[:, t], code, h)
+            assert torch.allclose(logits, whole[:, t], atol=1e-5)
+
+
 def test_training_outputs_and_report(trained: tuple[Path, Path]) -> None:
     _, out = trained
     config = json.loads((out / "bc.json").read_text())
-    assert (config["input"], config["image_size"], config["width"]) == ("siamese", [64, 48], 8)
+    assert (config["input"], config["image_size"], config["width"]) == ("concat", [64, 48], 8)
     assert (out / "bc.pt").stat().st_size < 10 * 2**20
     bc = json.loads((out / "_work" / "state.json").read_text())["metrics"]["bc"]
     assert bc["held_out"] and 0.0 <= bc["accuracy"] <= 1.0 and bc["frames"] > 0

@@ -1,0 +1,56 @@
+"""How the BC baseline should see the goal: siamese encoder or concatenated channels, by held-out action accuracy.
+
+Trains stage bc of `feudalnav train` (agent_worker/train_bc.py) twice on the same demonstrations, legs and epochs,
+once per goal input (the full preset's BC sizes unless overridden), and records the held-out figures of each with
+the machine in bench/results/bc_input.json. Make demonstrations first, e.g.
+`feudalnav demos --out DIR --preset tiny --trajectories 24 --max-frames 250 --total-frames 0`.
+
+Run: python bench/bench_bc_input.py --demos DIR [--work DIR] [--epochs 4] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchlib import machine_info, record  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--demos", type=Path, required=True)
+    ap.add_argument("--work", type=Path, default=None, help="training folder (default: a temporary one)")
+    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    from agent_worker.nn.bcnet import BC_INPUTS
+    from agent_worker.train import PRESETS, Trainer
+
+    preset = replace(PRESETS["full"], bc_epochs=args.epochs)
+    work = args.work or Path(tempfile.mkdtemp(prefix="bc_input_"))
+    trainer = Trainer(preset, args.demos, work, resume=True, progress=False, threads=args.threads)
+    runs = {}
+    for goal_input in BC_INPUTS:
+        t0 = time.perf_counter()
+        m = trainer.train_bc(goal_input)
+        runs[goal_input] = {"seconds": round(time.perf_counter() - t0, 1), **m}
+        print(f"{goal_input}: held-out accuracy {m['accuracy']:.3f} (majority {m['majority_accuracy']:.3f}), stop "
+              f"precision {m['stop_precision']:.3f} recall {m['stop_recall']:.3f}, per epoch {m['val_accuracy_per_epoch']}, "
+              f"{runs[goal_input]['seconds']:.0f} s", flush=True)
+    best = max(runs, key=lambda k: runs[k]["accuracy"])
+    path = record("bc_input", {"machine": machine_info(("torch",)), "demos": str(args.demos), "epochs": args.epochs,
+                               "threads": args.threads, "image_size": list(preset.bc_image_size), "width": preset.bc_width,
+                               "hidden": preset.bc_hidden, "best": best, "runs": runs})
+    print(f"best: {best}; recorded {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
