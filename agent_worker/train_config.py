@@ -64,7 +64,7 @@ class Preset:
     goal_epochs: int = 12  # the learned goal matcher's head (agent_worker.goal_training)
     # the behaviour-cloning baseline (agent_worker.train_bc, stage ``bc``): its own frames, every bc_stride-th step
     # of the first bc_max_frames_per_traj of each trajectory, at bc_image_size; GRU windows of bc_seq_len steps
-    bc_input: str = "concat"  # concat | siamese (agent_worker.nn.bcnet); concat measured better (bench/bench_bc_input.py)
+    bc_input: str = "concat"  # concat | siamese (agent_worker.nn.bcnet); concat measured better (bench/bc_input.py)
     bc_image_size: tuple[int, int] = (64, 48)
     bc_width: int = 32
     bc_hidden: int = 256

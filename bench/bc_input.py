@@ -2,10 +2,11 @@
 
 Trains stage bc of `feudalnav train` (agent_worker/train_bc.py) twice on the same demonstrations, legs and epochs,
 once per goal input (the full preset's BC sizes unless overridden), and records the held-out figures of each with
-the machine in bench/results/bc_input.json. Make demonstrations first, e.g.
+the machine in bench/results/bc_input.json (not a bench_*.py: run_all.py does not run it, it needs --demos). Make
+demonstrations first, e.g.
 `feudalnav demos --out DIR --preset tiny --trajectories 24 --max-frames 250 --total-frames 0`.
 
-Run: python bench/bench_bc_input.py --demos DIR [--work DIR] [--epochs 4] [--threads 1]
+Run: python bench/bc_input.py --demos DIR [--work DIR] [--epochs 4] [--threads 1]
 """
 
 from __future__ import annotations
