@@ -79,6 +79,7 @@ class BusBridge:
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._leases: dict[str, _Tracked] = {}
+        self._gone_sims: set[str] = set()  # sim workers whose liveliness token went (and has not come back)
         self._live: dict[str, tuple[float, m.LiveView]] = {}
         self._lock = threading.Lock()
         self.rejected = 0
@@ -147,6 +148,9 @@ class BusBridge:
 
     # ------------------------------------------------------------------------------------ liveliness
     def _on_worker(self, event: bus.WorkerEvent) -> None:
+        if event.kind == "sim":
+            with self._lock:  # before the scheduler hears of it: see _holder_gone
+                (self._gone_sims.discard if event.alive else self._gone_sims.add)(event.worker_id)
         if event.alive:
             self.scheduler.worker_alive(event.worker_id, event.kind)
         else:
@@ -185,6 +189,8 @@ class BusBridge:
         grant = self.scheduler.request_lease(msg.sim_worker_id, agents)
         if grant is None:
             return m.LeaseReply(retry_after_s=0.5)
+        if self._holder_gone(msg.sim_worker_id, grant.lease_id):
+            return m.LeaseReply(retry_after_s=0.5)
         options = dict(grant.agent_options)
         if getattr(grant, "checkpoint", None):
             options.setdefault("checkpoint", grant.checkpoint)
@@ -206,6 +212,22 @@ class BusBridge:
             options=dataclasses.replace(self.run_options, result_extras=True,
                                         keep_frames=int(getattr(grant, "keep_frames", 0)) or None).as_options(),
         )
+
+    def _holder_gone(self, sim_worker_id: str, lease_id: str) -> bool:
+        """A lease just granted to a sim worker whose liveliness token has gone is handed back at once.
+
+        A request that was on its way when the worker died can be answered after the api saw the token go and
+        requeued the worker's leases; a lease granted then would wait for lease_timeout_s (900 s by default), as no
+        token would go again. _on_worker marks the worker gone before it requeues, so this check, after the grant,
+        sees every such lease. A worker that comes back (its token again) is served again.
+        """
+        with self._lock:
+            gone = sim_worker_id in self._gone_sims
+        if not gone:
+            return False
+        log.warning("lease %s granted to sim worker %s, whose token has gone: handed back", lease_id, sim_worker_id)
+        self.scheduler.report_failure(lease_id, f"sim worker {sim_worker_id} gone when the lease was granted", handed_back=True)
+        return True
 
     def _result(self, msg: m.Message) -> m.ResultAck:
         assert isinstance(msg, m.ResultReport)

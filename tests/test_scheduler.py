@@ -308,6 +308,32 @@ def test_a_failure_from_a_worker_not_holding_the_lease_is_refused(
     assert again is not None and s.report_failure(again.lease_id, "x").task_state == "queued"
 
 
+def test_a_lease_asked_for_by_a_sim_worker_whose_token_went_is_handed_back(env: tuple[Scheduler, FakeClock, Path]) -> None:
+    """A lease request still on its way when its sim worker died, answered after the api saw the token go, must not
+    leave the episode leased to nobody until lease_timeout_s (found by bench/bench_netns_cut.py's SIGKILL turns)."""
+    import argparse
+
+    from api.bus_bridge import BusBridge
+    from services import bus
+    from services import messages as m
+
+    s, _, _ = env
+    job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
+    bridge = BusBridge(s, argparse.Namespace(zenoh_listen=["tcp/127.0.0.1:7447"], zenoh_connect=[]))
+    bridge._on_worker(bus.WorkerEvent("agent", "agent-1", True))
+    for alive in (True, False):  # the watcher reports sim-1 joining, then leaving: the scheduler requeues its leases
+        bridge._on_worker(bus.WorkerEvent("sim", "sim-1", alive))
+    late = bridge._lease(m.LeaseRequest(sim_worker_id="sim-1"))  # the request it sent just before it died
+    assert late.lease_id is None and late.retry_after_s
+    episode = s.list_episodes(job).items[0]
+    assert (episode.state, episode.attempts) == ("queued", 0)  # handed back: no attempt used
+    assert "sim-1 gone when the lease was granted" in (episode.last_error or "")
+    other = bridge._lease(m.LeaseRequest(sim_worker_id="sim-2"))  # another worker gets it (no token seen: as before)
+    assert other.lease_id and s.report_failure(other.lease_id, "x", handed_back=True).task_state == "queued"
+    bridge._on_worker(bus.WorkerEvent("sim", "sim-1", True))  # the worker comes back (a link restored): served again
+    assert bridge._lease(m.LeaseRequest(sim_worker_id="sim-1")).lease_id
+
+
 def test_a_late_result_is_accepted_only_from_the_worker_its_lease_went_to(env: tuple[Scheduler, FakeClock, Path]) -> None:
     s, clock, _ = env
     job = s.create_job(JobSpec(agent="random", split="test", max_episodes=1))
