@@ -34,7 +34,7 @@ SEED = 3
 MAX_STEPS = 60  # random walks of at most 60 steps: 1-12 s an episode on a busy 2-core VM, the house set-up included
 # The api's lease timeout (FEUDALNAV_LEASE_TIMEOUT_S; default 900 s): kept above the longest episode seen on a busy
 # 2-core VM (12 s: the house is set up at each lease), since a shorter one expires leases of running episodes and
-# has them redone (8 s did so for 8 of the 12 in a run of this test at load average 7 on 2 cores).
+# has them redone (in one run at load average 7.5, 8 s expired the leases of 5 running episodes besides the 2 cut off).
 LEASE_TIMEOUT_S = 30.0
 # What notices a cut link is Zenoh's transport lease (10 s, its default): the router drops the session and with it
 # the worker's liveliness token, and the api requeues the worker's leases. The cut outlasts it.
