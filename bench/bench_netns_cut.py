@@ -90,13 +90,13 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=2, help="turns per lease timeout (0: none, keep the cuts recorded)")
     p.add_argument("--lease-timeouts", type=float, nargs="+", default=[900.0, 8.0])
     p.add_argument("--cut", type=float, default=CUT_S, help="seconds the link stays down")
-    p.add_argument("--kills", type=int, default=2, help="turns of SIGKILL of each worker kind on loopback (0: none)")
+    p.add_argument("--kills", type=int, default=3, help="turns of SIGKILL of each worker kind on loopback (0: none)")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args()
     why = netns_unavailable()
-    if why is not None:
-        print(f"bench_netns_cut: {why}", file=sys.stderr)
-        return 2
+    if why is not None:  # as the test: skipped, with the reason (bench/run_all.py goes on)
+        print(f"bench_netns_cut: skipped: {why}", file=sys.stderr)
+        return 0
     turns: list[dict[str, Any]] = []
     if args.repeats == 0 and (RESULTS_DIR / "netns_cut.json").is_file():  # kills only: keep the recorded cuts
         turns = json.loads((RESULTS_DIR / "netns_cut.json").read_text())["turns"]
