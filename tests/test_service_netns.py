@@ -1,6 +1,8 @@
 """Across hosts: the api + router, a sim worker and an agent worker in three network namespaces joined by veth
 links (tests/netns_support.py): a smoke job over the links, whose sim worker's link is cut mid-job for longer
-than the lease timeout and restored. The job completes with one result per episode, equal to the in-process run.
+than the lease that notices it (Zenoh's transport lease, 10 s; the api's lease_timeout_s is kept above the longest
+episode, see netns_support) and restored. The job completes with one result per episode, equal to the in-process
+run, and the same sim worker process serves again.
 
 Needs root (or CAP_SYS_ADMIN) for `ip netns`; skipped, with the reason, where a namespace cannot be made.
 """
