@@ -4,9 +4,10 @@
 - Table 2: every ablation row of the paper (MPM or not; WayNet RGB / RGBD / 3 RGBD; Det or classifier worker), plus
   RGB WayNet with the classifier and the paper's keypoint matcher (`matcher=orb`), each with its options, on a fixed
   cut of the subset: the first `--cut-per-cell` episodes (default 20) of each of its 6 cells, in the order the
-  service and `feudalnav eval` read them (20 per cell: 120 of `standard`). The cut is a key list,
-  `<data-dir>/episodes/<split>/subsets/<subset>_cut<N>.json`, that the script writes (the api reads subsets from
-  its data folder: with `--api` elsewhere, point `--data-dir` at that folder). `--cut-per-cell 0`: the whole subset.
+  service and `feudalnav eval` read them (20 per cell: 120 of `standard`). The script writes the cut as a subset
+  of its own, `<data-dir>/episodes/<split>/subsets/<subset>_cut<N>/` (cell files, byte-reproducible; the api reads
+  subsets from its data folder: with `--api` elsewhere, point `--data-dir` at that folder, or copy the folder
+  there). `--cut-per-cell 0`: the whole subset.
 - Table 3: the paper's protocol: FeudalNav's failures in Table 1 rerun with the simulated partner
   (`failures_of=<its job>`, `hf_mode=simulated`): success and SPL per difficulty without and with feedback (the
   reruns replace the failures), and interventions per rerun episode by difficulty.
@@ -125,7 +126,8 @@ def unavailable(row: Row, folder: Path) -> str | None:
 
 # ---- the cut --------------------------------------------------------------------------------------------------
 def write_cut(data_dir: Path, split: str, subset: str, per_cell: int) -> tuple[str, int]:
-    """The first per_cell episodes of each cell of the subset as a key list the api reads; (its name, episodes).
+    """The first per_cell episodes of each cell of the subset, written as a subset of its own (cell files in
+    <split>/subsets/<subset>_cut<N>/, which the api serves as subset <subset>_cut<N>); (its name, episodes).
     The subset is read as the api reads it (api.episode_selection), built first when its files are missing."""
     from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
     from services.settings import CommonSettings
@@ -140,19 +142,19 @@ def write_cut(data_dir: Path, split: str, subset: str, per_cell: int) -> tuple[s
         episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))
     if per_cell <= 0:
         return subset, len(episodes)
-    taken: dict[tuple[str, str], int] = defaultdict(int)
-    keys = []
+    from services.episodes import episode_file_name, write_episode_file
+
+    cells: dict[tuple[str, str], list[Any]] = defaultdict(list)
     for e in episodes:
-        if taken[(e.curvature, e.difficulty)] < per_cell:
-            taken[(e.curvature, e.difficulty)] += 1
-            keys.append(e.key)
+        if len(cells[(e.curvature, e.difficulty)]) < per_cell:
+            cells[(e.curvature, e.difficulty)].append(e)
     name = f"{subset}_cut{per_cell}"
-    path = settings.episodes_dir / split / "subsets" / f"{name}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(keys, indent=0) + "\n"
-    if not path.is_file() or path.read_text() != text:
-        path.write_text(text)
-    return name, len(keys)
+    folder = settings.episodes_dir / split / "subsets" / name
+    for old in folder.glob("*.json.gz"):
+        old.unlink()
+    for (curvature, difficulty), eps in cells.items():  # byte-reproducible files: the same cut, the same bytes
+        write_episode_file(folder / episode_file_name(curvature, difficulty), eps)
+    return name, sum(len(v) for v in cells.values())
 
 
 # ---- the service ----------------------------------------------------------------------------------------------

@@ -62,9 +62,9 @@ def test_tables_through_the_service_and_a_resumed_rerun(service: Service, tmp_pa
     for text in ("## Table 1: FeudalNav against baselines", "## Table 2", "## Table 3", "| straight | Random |",
                  "FAILED (job", "not run: the checkpoint has no WayNet variant", "19.5 / 18.8", "Not made: not run"):
         assert text in md, text
-    # the cut is a key list the api serves as a subset
-    keys = json.loads((service.data_dir / "episodes" / SPLIT / "subsets" / "smoke_cut1.json").read_text())
-    assert len(keys) == 4 and service.submit(agent="random", split=SPLIT, subset="smoke_cut1")["total"] == 4
+    # the cut is a subset of its own (one cell file per cell) that the api serves
+    assert len(list((service.data_dir / "episodes" / SPLIT / "subsets" / "smoke_cut1").glob("*.json.gz"))) == 4
+    assert service.submit(agent="random", split=SPLIT, subset="smoke_cut1")["total"] == 4
 
     again = run_tables(service, out, broken)
     assert again.returncode == 1, again.stdout + again.stderr
