@@ -21,6 +21,11 @@ submits again only rows whose job failed, was cancelled, is gone or was made oth
 reported as failed; a row the local checkpoint cannot build (no bc.pt; a WayNet variant it lacks) is reported as
 not run, with the reason, and not submitted.
 
+Checked end to end on test/smoke with `feudalnav up` (2 cores): oracle, random, FeudalNav, one Table 2 row on a
+1-per-cell cut and Table 3 (8 failures rerun, 2 recovered) in about 5 minutes; a second run reused all five jobs,
+and new jobs of the random and FeudalNav rows gave the same cells. tests/test_paper_tables.py runs it against a
+service with the random and oracle agents.
+
 Run: feudalnav up (or any deployment), then
   python bench/paper_tables.py [--api URL] [--data-dir DIR] [--subset standard] [--cut-per-cell 20]
       [--rows ID ...] [--checkpoint DIR] [--bc-checkpoint DIR] [--out DIR] [--timeout S]
