@@ -1,0 +1,198 @@
+"""The api under N concurrent REST clients while a job runs: latency, errors, and what the load costs the job.
+
+Issue 11: p50/p99 latency and errors at 10 / 50 / 200 clients, no 5xx, and the job's throughput drops by < 10 %.
+One api (`feudalnav api`, embedded router, SQLite) with one sim worker (P runner processes x K, every step rendering
+as for an image agent) and one agent worker runs the same random-agent job once per level: without clients before
+and after the loaded levels (their mean is the baseline), then with N clients. Each client is an httpx.AsyncClient
+of its own (its own connections) that polls, in turn from its own starting point, what a dashboard user or a
+script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs/{id}/results, /episodes/{id}
+(a finished episode with its trajectory), /dashboard, /dashboard/jobs/{id} and /dashboard/episodes/{id}, waiting
+`--think-ms` between its requests (a closed loop: a slow answer slows its client). Clients run in this process
+on the same machine: the api, the workers and the clients share its cores, so the CPU time each took is recorded.
+Records bench/results/rest_load.json.
+Run: python bench/bench_rest_load.py [--levels 10,50,200] [--think-ms 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
+from service_tree import TOKEN, Api, api, make_data, proc_cpu_s, run_job, start_workers  # noqa: E402
+
+
+def paths(job_id: int, episode_id: int, finished_job: int) -> list[tuple[str, str]]:
+    """(label, path) of what each client polls, in order."""
+    return [("jobs", "/jobs"), ("job", f"/jobs/{job_id}"), ("episodes", f"/jobs/{job_id}/episodes?limit=50"),
+            ("results", f"/jobs/{job_id}/results"), ("episode", f"/episodes/{episode_id}"),
+            ("dashboard", "/dashboard"), ("dashboard_job", f"/dashboard/jobs/{job_id}"),
+            ("dashboard_episode", f"/dashboard/episodes/{episode_id}"), ("finished_results", f"/jobs/{finished_job}/results")]
+
+
+async def client_loop(c: httpx.AsyncClient, targets: list[tuple[str, str]], start: int, first_s: float, think_s: float,
+                      stop: asyncio.Event, samples: list[tuple[str, float, int]], errors: Counter[str]) -> None:
+    """One client: after `first_s`, GET the targets in turn until `stop`; each answer (label, seconds, status) into
+    `samples`; a request that got no answer counts in `errors` by exception type."""
+    i = start
+    wait_s = first_s
+    while not stop.is_set():
+        if wait_s > 0:
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=wait_s)
+                return
+            except TimeoutError:
+                pass
+        label, path = targets[i % len(targets)]
+        i += 1
+        t0 = time.perf_counter()
+        try:
+            r = await c.get(path)
+            samples.append((label, time.perf_counter() - t0, r.status_code))
+        except httpx.HTTPError as e:
+            errors[type(e).__name__] += 1
+        wait_s = think_s
+
+
+def quantile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def latency_summary(samples: list[tuple[str, float, int]]) -> dict[str, Any]:
+    ms = [1000 * s for _, s, _ in samples]
+    per = {}
+    for label in sorted({lab for lab, _, _ in samples}):
+        mine = [1000 * s for lab, s, _ in samples if lab == label]
+        per[label] = {"requests": len(mine), "p50_ms": quantile(mine, 0.5), "p99_ms": quantile(mine, 0.99),
+                      "server_errors_5xx": sum(1 for lab, _, code in samples if lab == label and code >= 500)}
+    return {"requests": len(samples), "p50_ms": quantile(ms, 0.5), "p99_ms": quantile(ms, 0.99), "max_ms": max(ms, default=None),
+            "status": dict(Counter(str(code) for _, _, code in samples)),
+            "server_errors_5xx": sum(1 for _, _, code in samples if code >= 500),
+            "client_errors_4xx": sum(1 for _, _, code in samples if 400 <= code < 500), "per_endpoint": per}
+
+
+async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_job: int) -> dict[str, Any]:
+    """The job once, with `clients` pollers running from its submission to its end."""
+    stop = asyncio.Event()
+    samples: list[tuple[str, float, int]] = []
+    errors: Counter[str] = Counter()
+    tasks: list[asyncio.Task[None]] = []
+
+    # made before the job: an AsyncClient costs milliseconds of CPU to make (its SSL context), which would hold up
+    # the event loop and so count in the latencies of requests in flight
+    pool = [httpx.AsyncClient(base_url=a.url, timeout=30) for _ in range(clients)]
+
+    def on_submit(job_id: int) -> None:
+        targets = paths(job_id, episode_id, finished_job)
+        # each client starts at its own point of the first pause, as users who opened the page at different times
+        tasks.extend(asyncio.ensure_future(client_loop(c, targets, i, think_s * i / max(1, clients), think_s, stop, samples, errors))
+                     for i, c in enumerate(pool))
+
+    cpu0, api0, me0, t0 = cpu_times(), proc_cpu_s(a.proc.pid), time.process_time(), time.perf_counter()
+    async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:
+        job = await run_job(c, on_submit=on_submit)
+    loaded_s = time.perf_counter() - t0
+    stop.set()
+    await asyncio.gather(*tasks)
+    for c in pool:
+        await c.aclose()
+    api1 = proc_cpu_s(a.proc.pid)
+    out = {"clients": clients, "think_ms": 1000 * think_s, "job": job, "steps_per_s": job["steps_per_s"],
+           "episodes_per_s": job["episodes_per_s"], "cpu_steal": steal_fraction(cpu0, cpu_times()),
+           "api_cpu_s": None if api0 is None or api1 is None else api1 - api0, "clients_cpu_s": time.process_time() - me0,
+           "wall_s": loaded_s, "transport_errors": dict(errors), **latency_summary(samples)}
+    out["requests_per_s"] = out["requests"] / loaded_s
+    return out
+
+
+def run_levels(a: Api, levels: list[int], think_s: float) -> list[dict[str, Any]]:
+    async def go() -> list[dict[str, Any]]:
+        async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:  # a finished job: its episodes have trajectories
+            first = await run_job(c)
+            ep = (await c.get(f"/jobs/{first['job_id']}/episodes", params={"limit": 1})).json()["items"][0]["id"]
+        out = []
+        for n in [0, *levels, 0]:
+            r = await level(a, n, think_s, ep, first["job_id"])
+            out.append(r)
+            print(f"{n:4d} clients: job {r['steps_per_s']:6.1f} steps/s ({r['job']['state']}, {r['wall_s']:.1f} s); "
+                  f"{r['requests']} requests ({r['requests_per_s']:.0f}/s) p50 {r['p50_ms'] or 0:.1f} ms p99 {r['p99_ms'] or 0:.1f} ms, "
+                  f"5xx {r['server_errors_5xx']}, 4xx {r['client_errors_4xx']}, no answer {sum(r['transport_errors'].values())}; "
+                  f"cpu api {r['api_cpu_s'] or 0:.1f} s, clients {r['clients_cpu_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %", flush=True)
+        return out
+
+    return asyncio.run(go())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--levels", default="10,50,200", help="numbers of concurrent clients (default 10,50,200)")
+    ap.add_argument("--think-ms", type=float, default=1000.0, help="each client's pause between its requests (default 1000)")
+    ap.add_argument("--concurrency", "-k", type=int, default=1, help="episodes per sim runner process (default 1, as `up -k 1` for random)")
+    ap.add_argument("--processes", type=int, default=2, help="sim runner processes (default 2)")
+    ap.add_argument("--houses", type=int, default=2)
+    ap.add_argument("--per-cell", type=int, default=4, help="episodes per cell and house (4 cells)")
+    ap.add_argument("--max-steps", type=int, default=120)
+    ap.add_argument("--shared", action="store_true", help="note in the record that other jobs shared the machine")
+    ap.add_argument("--logs", type=Path, help="keep the processes' logs in this folder (default: a temporary one)")
+    ap.add_argument("--out", default="rest_load", help="name of the record in bench/results/")
+    args = ap.parse_args()
+    levels = [int(x) for x in args.levels.split(",")]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    start = cpu_times()
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir, logs = Path(tmp) / "data", args.logs or Path(tmp) / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        n_eps = make_data(data_dir, args.houses, args.per_cell)
+        env["FEUDALNAV_DATA_DIR"] = str(data_dir)
+        print(f"{n_eps} episodes, max {args.max_steps} steps, random agent with images, sim 1 x {args.processes} processes "
+              f"x K={args.concurrency}; clients pause {args.think_ms:g} ms", flush=True)
+        with api(data_dir, env, logs, args.max_steps) as a:
+            start_workers(a, "load", agent_connect=a.router, sim_connect=a.router, concurrency=args.concurrency,
+                          processes=args.processes, sim_args=("--always-render",))
+            runs = run_levels(a, levels, args.think_ms / 1000.0)
+    base = [r for r in runs if r["clients"] == 0]
+    baseline = sum(r["steps_per_s"] for r in base) / len(base)
+    summary = [{"clients": r["clients"], "p50_ms": r["p50_ms"], "p99_ms": r["p99_ms"], "requests": r["requests"],
+                "requests_per_s": r["requests_per_s"], "server_errors_5xx": r["server_errors_5xx"],
+                "client_errors_4xx": r["client_errors_4xx"], "no_answer": sum(r["transport_errors"].values()),
+                "steps_per_s": r["steps_per_s"], "throughput_drop": 1 - r["steps_per_s"] / baseline}
+               for r in runs if r["clients"] > 0]
+    body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh", "fastapi", "uvicorn", "httpx")),
+            "machine_shared_with_other_jobs": args.shared, "cpu_steal_whole_run": steal_fraction(start, cpu_times()),
+            "agent": "random", "images": True, "episodes": n_eps, "max_steps": args.max_steps,
+            "sim_shape": {"processes": args.processes, "concurrency": args.concurrency}, "think_ms": args.think_ms,
+            "baseline_steps_per_s": baseline, "baseline_runs_steps_per_s": [r["steps_per_s"] for r in base],
+            "target_throughput_drop": 0.10, "summary": summary, "levels": runs,
+            "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    path = record(args.out, body)
+    print()
+    print(f"baseline (no clients, before and after): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
+    print(f"{'clients':>7} {'req/s':>6} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} {'4xx':>4} {'lost':>4} {'steps/s':>8} {'drop':>6}")
+    for s in summary:
+        print(f"{s['clients']:7d} {s['requests_per_s']:6.0f} {s['p50_ms'] or 0:7.1f} {s['p99_ms'] or 0:7.1f} {s['server_errors_5xx']:4d} "
+              f"{s['client_errors_4xx']:4d} {s['no_answer']:4d} {s['steps_per_s']:8.1f} {100 * s['throughput_drop']:5.1f}%")
+    m = body["machine"]
+    print(f"machine: {m['cpu']}, {m['cores_usable']} usable cores, load {m['load_average_1min']:.1f}"
+          f"{', shared with other jobs' if args.shared else ''}; recorded in {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""The service as real processes for the benches of issue 11 (bench_latency.py, bench_rest_load.py): an api with its
+embedded router kept up across runs, sim and agent workers started per run with the endpoints each should dial
+(the router, or a delaying proxy in front of it), and a job timed from submit to done over REST."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+SPLIT = "bench"
+TOKEN = "bench-token-0123456789"
+HEADERS = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as fh:
+        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+
+
+def stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM in the order given (sim workers before the agent workers they use), then wait; kill what lingers."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def make_data(data_dir: Path, houses: int, per_cell: int) -> int:
+    """Generated houses and episodes of split `bench`; returns the number of episodes."""
+    from sim_worker.episode_splits import make_custom_split
+
+    return len(make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="bench", first_seed=500))
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process (and its reaped children) so far, from /proc; None where unreadable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    import os
+
+    return sum(int(v) for v in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Api:
+    url: str
+    zenoh_port: int
+    proc: subprocess.Popen[bytes]
+    data_dir: Path
+    env: dict[str, str]
+    logs: Path
+    workers: list[subprocess.Popen[bytes]] = field(default_factory=list)
+
+    @property
+    def router(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+
+@contextlib.contextmanager
+def api(data_dir: Path, env: dict[str, str], logs: Path, max_steps: int, zenoh_port: int | None = None) -> Iterator[Api]:
+    """`feudalnav api` with its embedded router on loopback, until the block ends."""
+    port, zport = free_port(), zenoh_port or free_port()
+    proc = spawn(cli("api", "--data-dir", str(data_dir), "--port", str(port), "--listen", f"tcp/127.0.0.1:{zport}",
+                     "--max-steps", str(max_steps)), logs / "api.log", env)
+    a = Api(f"http://127.0.0.1:{port}", zport, proc, data_dir, env, logs)
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{a.url}/health", timeout=2).status_code == 200:
+                    break
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"api did not start; see {logs / 'api.log'}")
+            time.sleep(0.2)
+        yield a
+    finally:
+        stop([*a.workers, proc])
+
+
+def start_workers(a: Api, tag: str, *, agent_connect: str, sim_connect: str, concurrency: int, processes: int,
+                  sim_args: tuple[str, ...] = (), agent_args: tuple[str, ...] = ()) -> None:
+    """One agent worker dialling `agent_connect`, one sim worker of `processes` x `concurrency` dialling
+    `sim_connect`; returns once the api sees every runner and the agent worker alive."""
+    stop_workers(a)
+    sim = spawn(cli("sim-worker", "--connect", sim_connect, "--id", f"s-{tag}", "--data-dir", str(a.data_dir),
+                    "--concurrency", str(concurrency), "--processes", str(processes), *sim_args), a.logs / f"sim-{tag}.log", a.env)
+    agent = spawn(cli("agent-worker", "--connect", agent_connect, "--id", f"a-{tag}", *agent_args), a.logs / f"agent-{tag}.log", a.env)
+    a.workers = [sim, agent]
+    deadline = time.monotonic() + 90
+    names = {f"a-{tag}", *(f"s-{tag}.{i}" for i in range(processes))} if processes > 1 else {f"a-{tag}", f"s-{tag}"}
+    while True:
+        alive = {w["id"] for w in httpx.get(f"{a.url}/workers", timeout=10).json() if w["alive"]}
+        if names <= alive:
+            return
+        if time.monotonic() > deadline or any(p.poll() is not None for p in a.workers):
+            raise RuntimeError(f"workers {sorted(names - alive)} did not come up (alive: {sorted(alive)}); logs in {a.logs}")
+        time.sleep(0.2)
+
+
+def stop_workers(a: Api) -> None:
+    stop(a.workers)
+    a.workers = []
+
+
+async def run_job(client: httpx.AsyncClient, body: dict[str, Any] | None = None, poll_s: float = 0.1,
+                  on_submit: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Submit a job (default: the random agent on the bench split), wait until it ends; steps/s from submit to done.
+    `on_submit(job_id)` is called once the api has the job."""
+    t0 = time.perf_counter()
+    job = (await client.post("/jobs", json=body or {"agent": "random", "split": SPLIT}, headers=HEADERS)).json()
+    if on_submit is not None:
+        on_submit(int(job["id"]))
+    while True:
+        state = (await client.get(f"/jobs/{job['id']}")).json()
+        if state["state"] in ("done", "failed", "cancelled"):
+            break
+        await asyncio.sleep(poll_s)
+    wall = time.perf_counter() - t0
+    rows: list[dict[str, Any]] = []
+    offset: int | None = 0
+    while offset is not None:
+        page = (await client.get(f"/jobs/{job['id']}/episodes", params={"limit": 200, "offset": offset})).json()
+        rows.extend(page["items"])
+        offset = page["next_offset"]
+    steps = 0
+    for r in rows:
+        metrics = (await client.get(f"/episodes/{r['id']}")).json()["metrics"] or {}
+        steps += int(metrics.get("num_steps", 0))
+    return {"job_id": job["id"], "state": state["state"], "episodes": len(rows),
+            "episodes_done": sum(1 for r in rows if r["state"] == "done"), "steps": steps, "wall_s": wall,
+            "steps_per_s": steps / wall, "episodes_per_s": len(rows) / wall}
