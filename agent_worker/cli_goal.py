@@ -25,6 +25,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--views", type=Path, required=True, help="`feudalnav goal-views --split train` output")
     p.add_argument("--val-views", type=Path, required=True, help="`feudalnav goal-views --split val` output")
     p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--hard-weight", type=float, default=None,
+                   help="weight of hard negatives (1-2 m, same heading) in the stop loss (default: GoalTrainConfig's)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None, help="waypoint-override threshold (default 0.5)")
@@ -68,7 +70,8 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     tr_feats, tr_off, train_groups = encode_goal_views(args.views, enc, size, mirror=args.mirror)  # type: ignore[arg-type]
     tr_pairs = make_pairs(train_groups, tr_off)
-    cfg = GoalTrainConfig() if args.epochs is None else GoalTrainConfig(epochs=args.epochs)
+    given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight)) if v is not None}
+    cfg = GoalTrainConfig(**given)
     print(f"train: {len(tr_pairs)} pairs, {int(tr_pairs.stop.sum())} positives; features {time.perf_counter() - t0:.0f} s")
     t1 = time.perf_counter()
     net, losses = train_goalnet(tr_feats, tr_pairs, cfg, progress=True)
@@ -88,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     report = {
         "pairs_train": len(tr_pairs), "positives_train": int(tr_pairs.stop.sum()), "pairs_val": len(va_pairs),
         "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
-        "epochs": cfg.epochs, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
+        "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
         "range_median_rel_error_val": j["range_median_rel_error"],
         "bins_alpha": alpha_m,

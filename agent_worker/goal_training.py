@@ -12,7 +12,7 @@ import json
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -206,6 +206,9 @@ class GoalTrainConfig:
     weight_decay: float = 1e-4
     hidden: int = 256
     seed: int = 0
+    # weight of the hard negatives (1-2 m away facing the same way) in the stop loss. 5 lifts their val-pair ROC
+    # AUC 0.840 -> 0.850 but lowers closed-loop success on 180 val episodes 55.6 -> 49.4 % (REPORT.md), so 1
+    hard_weight: float = 1.0
 
 
 def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_weight: float) -> torch.Tensor:
@@ -223,6 +226,13 @@ def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_w
     return loss
 
 
+def stop_weights(pairs: PairSet, hard_weight: float) -> np.ndarray:
+    """The stop loss's per-pair weights with the hard negatives' (pair_classes) multiplied by ``hard_weight``."""
+    if not (math.isfinite(hard_weight) and hard_weight > 0):
+        raise ValueError(f"hard_weight must be a positive number, got {hard_weight!r}")
+    return (pairs.stop_w * np.where(pair_classes(pairs)["hard"], hard_weight, 1.0)).astype(np.float32)
+
+
 def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig = GoalTrainConfig(),
                   progress: bool = False) -> tuple[GoalNet, list[float]]:
     torch.manual_seed(config.seed)
@@ -232,6 +242,8 @@ def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig =
     steps_per_epoch = max(1, len(pairs) // config.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch,
                                                 pct_start=0.15)
+    if config.hard_weight != 1.0:
+        pairs = replace(pairs, stop_w=stop_weights(pairs, config.hard_weight))
     n_pos = float(pairs.stop.sum())
     pos_weight = float(np.clip((len(pairs) - n_pos) / max(n_pos, 1.0) / 4.0, 1.0, 20.0))
     losses = []

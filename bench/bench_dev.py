@@ -92,6 +92,8 @@ def markdown_table(path: Path) -> str:
         if "checkpoint" in r["options"] and Path(r["options"]["checkpoint"]).name != "weights":
             opts += f" ({Path(r['options']['checkpoint']).name})"
         auc = r.get("goal_auc")
+        if r.get("subset", "dev") != "dev":
+            opts += f"; {r['subset']} episodes {r.get('per_cell', 'all')} of each cell"
         if r.get("agent", "feudalnav") != "feudalnav":
             opts = f"agent {r['agent']}; {opts}"
         if r.get("note"):
@@ -101,6 +103,26 @@ def markdown_table(path: Path) -> str:
                      f"{r['forward_pct']:.1f} | {r['mean_collisions']:.0f} | "
                      f"{'-' if auc is None or auc != auc else f'{auc:.2f}'} |")
     return "\n".join(lines)
+
+
+def per_cell(episodes: list[Any], spec: str | None) -> list[Any]:
+    """Episodes A..B-1 of each (curvature, difficulty) cell, in the subset's order (``spec`` "A:B"; None: all)."""
+    if spec is None:
+        return list(episodes)
+    try:
+        a, b = (int(v) for v in spec.split(":"))
+    except ValueError:
+        raise SystemExit(f"--per-cell needs A:B (two integers), got {spec!r}") from None
+    if not 0 <= a < b:
+        raise SystemExit(f"--per-cell A:B needs 0 <= A < B, got {spec!r}")
+    seen: dict[tuple[str, str], int] = {}
+    out = []
+    for e in episodes:
+        k = (e.curvature, e.difficulty)
+        if a <= seen.get(k, 0) < b:
+            out.append(e)
+        seen[k] = seen.get(k, 0) + 1
+    return out
 
 
 def effective_options(agent: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -126,6 +148,9 @@ def main() -> int:
     ap.add_argument("--split", default="val", choices=("val", "test"))
     ap.add_argument("--subset", default="dev")
     ap.add_argument("--max-episodes", type=int, default=None)
+    ap.add_argument("--per-cell", default=None, metavar="A:B",
+                    help="only episodes A..B-1 of each cell of the subset (e.g. --subset standard --per-cell 10:30: the "
+                    "20 val episodes per cell after dev's 10, a second sample for a decision dev alone cannot make)")
     ap.add_argument("--processes", type=int, default=max(1, len(os.sched_getaffinity(0))))
     ap.add_argument("--data-dir", type=Path, default=None)
     args = ap.parse_args()
@@ -144,7 +169,8 @@ def main() -> int:
         options["checkpoint"] = str(Path(args.checkpoint).resolve())
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=args.subset)
-    episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)[: args.max_episodes]
+    episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)
+    episodes = per_cell(episodes, args.per_cell)[: args.max_episodes]
     effective = effective_options(args.agent, options)
     results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes, agent=args.agent)
     goals = {e.key: (e.goal.x, e.goal.y) for e in episodes}
@@ -164,6 +190,7 @@ def main() -> int:
     body = json.loads(path.read_text()) if path.is_file() else {"benchmark": "dev", "runs": {}}
     body["runs"][args.label] = {
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "split": args.split, "subset": args.subset,
+        **({"per_cell": args.per_cell} if args.per_cell else {}),
         "episodes": len(results), "seconds": round(seconds, 1), "processes": args.processes, "agent": args.agent,
         "options": options,
         "effective_options": effective,

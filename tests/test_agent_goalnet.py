@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 from sklearn.metrics import roc_auc_score
 
 from agent_worker.goal_training import (GoalTrainConfig, PairLabels, ViewGroup, group_features, labels_from_poses,
-                                        lavn_floor_pose, make_pairs, roc_auc, train_goalnet, x_of_bearing)
+                                        lavn_floor_pose, make_pairs, pair_classes, roc_auc, stop_weights,
+                                        train_goalnet, x_of_bearing)
 from agent_worker.nn.goalnet import GoalNet, encode_views, pair_dim
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import WayNet, WayNetVariant, side_weights
@@ -56,6 +57,22 @@ def test_roc_auc_equals_sklearn_with_ties(pos, neg):
 
 def test_roc_auc_of_one_class_is_nan():
     assert math.isnan(roc_auc(np.array([0.3]), np.array([])))
+
+
+def test_stop_weights_scale_only_the_hard_negatives():
+    # one corridor facing +x: views 0-3 m behind a goal at x = 3, so every class (pos, hard, ambiguous band) occurs
+    poses = np.c_[np.linspace(0.0, 3.0, 31), np.zeros(31), np.zeros(31)]
+    lab = labels_from_poses(poses, np.array([30]))
+    pairs = make_pairs([ViewGroup("h", None, None, np.array([30]), lab)], [0])
+    hard = pair_classes(pairs)["hard"]
+    assert hard.any() and (~hard).any()
+    w = stop_weights(pairs, 5.0)
+    np.testing.assert_array_equal(w[~hard], pairs.stop_w[~hard])
+    np.testing.assert_array_equal(w[hard], 5.0 * pairs.stop_w[hard])
+    assert (w[hard] == 0).any() and (w[hard] == 5.0).any()  # the band just past 1 m stays out of the loss
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="hard_weight"):
+            stop_weights(pairs, bad)
 
 
 def test_goalnet_shapes_and_training_separates_a_learnable_signal():
