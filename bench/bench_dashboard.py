@@ -5,8 +5,10 @@ constant number of queries whatever the number of jobs.
 
 By default it builds a synthetic service database in a temporary folder: one generated house, the 6 cells x 100
 episodes of a split on it, and a job whose 600 results carry what FeudalNav's do (trajectories of 40-500 steps with
-collisions, per-step goal confidences), stored through the scheduler as sim workers store them; then a second
-job of the same episodes for the compare page. `--data-dir DIR --job N [--compare M]` measures an existing data
+collisions, per-step goal confidences, a landmark node every 6 steps, and in the first job the 32 kept frames per
+episode that a job may ask for, as far as its byte cap lets them in), stored through the scheduler as sim workers
+store them; then a second job of the same episodes for the compare page. The episode pages measured: the longest
+path, and the longest path among the episodes with the most frames stored. `--data-dir DIR --job N [--compare M]` measures an existing data
 folder instead (its database is copied first, never written). Each page is fetched in process (FastAPI's test
 client: routing, the queries, the template; no network), `--repeats` times after one warm-up; the median and p90
 are recorded. The query counts are SQL statements seen by the engine while the jobs page renders, with the jobs there
@@ -16,6 +18,7 @@ are, then 10, 50 and 200 jobs in the database. Records bench/results/dashboard.j
 from __future__ import annotations
 
 import argparse
+import base64
 import math
 import shutil
 import statistics
@@ -30,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
 from sqlalchemy import event  # noqa: E402
@@ -38,6 +42,7 @@ from api.app import create_app  # noqa: E402
 from api.scheduler import JobSpec, Scheduler  # noqa: E402
 from api.settings import ApiSettings  # noqa: E402
 from services.db import make_engine, session_factory, upgrade_to_head  # noqa: E402
+from services.messages import MAX_KEEP_FRAMES  # noqa: E402
 from services.episodes import Episode, episode_file_name, write_episode_file  # noqa: E402
 from services.metrics import CURVATURES, DIFFICULTIES  # noqa: E402
 from services.nav_types import Pose  # noqa: E402
@@ -46,7 +51,19 @@ from sim_worker.house.schema import save_house  # noqa: E402
 
 TARGET_MS = 300.0
 SPLIT = "bench"
+FRAME_W, FRAME_H = 160, 120  # sim_worker/frames.py: frames are kept 160 px wide
 TOKEN = "bench-token-0123456789"
+
+
+def frame_b64(rng: np.random.Generator) -> str:
+    """A kept frame as the sim worker sends it (sim_worker/frames.py: 160 px wide, JPEG quality 80): smooth walls
+    with texture noise, about the size of a rendered view's."""
+    yy, xx = np.mgrid[0:FRAME_H, 0:FRAME_W]
+    base = np.stack([(xx * 1.2 + c * 40) % 255 for c in range(3)], -1) * 0.6 + 60
+    img = np.clip(base + rng.normal(0, 12, base.shape) + (yy > FRAME_H * 0.6)[..., None] * 40, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    assert ok
+    return base64.b64encode(buf.tobytes()).decode()
 
 
 def synthetic_data(data_dir: Path, per_cell: int, seed: int) -> tuple[int, int]:
@@ -71,8 +88,10 @@ def synthetic_data(data_dir: Path, per_cell: int, seed: int) -> tuple[int, int]:
     engine = make_engine(settings.resolved_database_url)
     upgrade_to_head(engine)
     scheduler = Scheduler(session_factory(engine), settings)
-    jobs = [scheduler.create_job(JobSpec(agent="feudalnav", split=SPLIT, variant=variant))
-            for variant in ({}, {"mpm": False})]
+    # the first job keeps the most frames a job may ask for, so its episode pages are as heavy as they get
+    jobs = [scheduler.create_job(JobSpec(agent="feudalnav", split=SPLIT, variant=variant, keep_frames=keep))
+            for variant, keep in (({}, MAX_KEEP_FRAMES), ({"mpm": False}, 0))]
+    images = [frame_b64(rng) for _ in range(8)]
     while (grant := scheduler.request_lease("sim-bench", ["agent-bench"])) is not None:
         steps = int(rng.integers(40, 501))
         xy = np.cumsum(rng.normal(0, 0.18, (steps + 1, 2)), axis=0) + [(x0 + x1) / 2, (y0 + y1) / 2]
@@ -87,10 +106,21 @@ def synthetic_data(data_dir: Path, per_cell: int, seed: int) -> tuple[int, int]:
                        stopped=bool(rng.random() < 0.5), reach=float(closest <= 1.0), min_euclidean_to_goal=closest)
         trace = {"confidence": [round(float(c), 3) for c in rng.random(steps)],
                  "within": [int(v) for v in rng.random(steps) < 0.1]}
-        ack = scheduler.report_result(grant.lease_id, grant.job_id, grant.episode_key, metrics, trajectory, goal_trace=trace)
+        landmarks = [[k, step, trajectory[step][0], trajectory[step][1]] for k, step in enumerate(range(0, steps, 6))]
+        frames = ([{"step": int(step), "w": FRAME_W, "h": FRAME_H, "jpeg": images[k % len(images)],
+                    "waypoint": [float(rng.random()), 0.5]}
+                   for k, step in enumerate(np.linspace(0, steps, MAX_KEEP_FRAMES).astype(int))]
+                  if grant.job_id == jobs[0] else None)
+        ack = scheduler.report_result(grant.lease_id, grant.job_id, grant.episode_key, metrics, trajectory,
+                                      goal_trace=trace, landmarks=landmarks, frames=frames)
         assert ack.stored, ack
     engine.dispose()
     return jobs[0], jobs[1]
+
+
+def stored_frames(episode: dict[str, Any]) -> tuple[int, int]:
+    """(frames stored with their image, path length) of an episode's REST answer: what makes its page heavy."""
+    return (sum(1 for f in episode.get("frames") or [] if not f.get("dropped")), len(episode.get("trajectory") or []))
 
 
 def timed(client: TestClient, url: str, repeats: int) -> dict[str, Any]:
@@ -169,12 +199,17 @@ def main() -> int:
             longest = max((e for e in episodes if e["state"] == "done"),
                           key=lambda e: len(client.get(f"/episodes/{e['id']}").json()["trajectory"] or []))
             steps = len(client.get(f"/episodes/{longest['id']}").json()["trajectory"])
+            # the heaviest page: the longest path among the episodes whose frames all fit under the job's byte cap
+            framed = max((e for e in episodes if e["state"] == "done"),
+                         key=lambda e: (stored_frames(client.get(f"/episodes/{e['id']}").json()), e["id"]))
+            framed_info = client.get(f"/episodes/{framed['id']}").json()
             urls: list[tuple[str, Callable[[], str]]] = [
                 ("jobs", lambda: "/dashboard"),
                 ("job", lambda: f"/dashboard/jobs/{job}"),
                 ("job, last episode page", lambda: f"/dashboard/jobs/{job}?offset={max(0, status['total'] - 100)}"),
                 ("compare", lambda: f"/dashboard/compare?jobs={job},{other}"),
                 ("episode (longest path)", lambda: f"/dashboard/episodes/{longest['id']}"),
+                ("episode (most frames)", lambda: f"/dashboard/episodes/{framed['id']}"),
             ]
             for name, url in urls:
                 pages.append({"page": name, **timed(client, url(), args.repeats)})
@@ -205,6 +240,8 @@ def main() -> int:
           f"constant queries: {'yes' if constant else 'NO'}")
     path = record(args.name, {
         "source": source, "job_episodes": status["total"], "longest_episode_steps": steps, "repeats": args.repeats,
+        "most_frames_episode": {"frames_stored": stored_frames(framed_info)[0], "steps": stored_frames(framed_info)[1],
+                                "landmarks": len(framed_info.get("landmarks") or [])},
         "pages": pages, "job_page_queries": job_page_queries, "jobs_page_queries": queries,
         "target_ms": TARGET_MS, "worst_p90_ms": worst, "target_met": worst < TARGET_MS, "constant_queries": constant,
         "steal_fraction": steal, "machine": machine_info(("fastapi", "jinja2", "sqlalchemy")),

@@ -99,11 +99,14 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
 
 
 def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:
-    """`Scheduler.result_rows(job_id)` (episode order, the same row keys) without loading the trajectories."""
+    """`Scheduler.result_rows(job_id)` (episode order, the same row keys) without loading the trajectories and the
+    landmark nodes (bench_dashboard: with the nodes loaded, a 600-episode job's compare page took 255 ms median
+    instead of 140)."""
     with _sessions(scheduler)() as s:
         if s.get(Job, job_id) is None:
             raise UnknownJob(job_id)
-        query = (select(Result).options(defer(Result.trajectory)).join(EpisodeTask, EpisodeTask.id == Result.task_id)
+        query = (select(Result).options(defer(Result.trajectory), defer(Result.landmarks))
+                 .join(EpisodeTask, EpisodeTask.id == Result.task_id)
                  .where(Result.job_id == job_id).order_by(EpisodeTask.position))
         return [result_row(r) for r in s.scalars(query)]
 

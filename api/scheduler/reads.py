@@ -6,6 +6,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from sqlalchemy import func, select
+from sqlalchemy.orm import defer
 
 from api.scheduler.base import SchedulerBase
 from api.scheduler.records import CurrentLease, EpisodeDetail, EpisodePage, FrameInfo, UnknownEpisode
@@ -89,6 +90,7 @@ class ReadsMixin(SchedulerBase):
             self._job(s, job_id)
             query = (
                 select(Result)
+                .options(defer(Result.trajectory), defer(Result.landmarks))  # result_row reads neither
                 .join(EpisodeTask, EpisodeTask.id == Result.task_id)
                 .where(Result.job_id == job_id)
                 .order_by(EpisodeTask.position)
