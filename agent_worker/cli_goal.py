@@ -142,12 +142,6 @@ def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
 
 
 def write_report_section(ck: Path, r: dict[str, Any], alpha_m: float, alpha_k: float) -> None:
-    path = ck / "REPORT.md"
-    text = path.read_text() if path.is_file() else "# FeudalNav training report\n"
-    section = report_section(r, alpha_m, alpha_k)
-    if REPORT_BEGIN in text and REPORT_END in text:
-        head, rest = text.split(REPORT_BEGIN, 1)
-        text = head + section + rest.split(REPORT_END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
+    from agent_worker.report import replace_section
+
+    replace_section(ck / "REPORT.md", REPORT_BEGIN, REPORT_END, report_section(r, alpha_m, alpha_k))

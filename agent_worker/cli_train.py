@@ -12,7 +12,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         out = train(args.preset, Path(args.demos), Path(args.out), resume=args.resume, seed=args.seed,
                     max_minutes=args.max_minutes, progress=not args.no_progress,
-                    threads=args.threads)
+                    threads=args.threads, only=args.only)
     except TimeBudgetExceeded as err:
         print(f"feudalnav train: {err}")
         return 3
@@ -41,6 +41,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: the preset's; tiny uses 1, full torch's default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--only", choices=("bc",), default=None,
+                   help="only this stage (and the index it reads), added to the trained checkpoint already in --out: "
+                   "bc trains the behaviour-cloning baseline beside committed FeudalNav weights")
     p.set_defaults(func=_run)
 
     q = sub.add_parser("synthetic-demos", help="write synthetic LAVN-layout demonstrations (tests, smoke runs)")

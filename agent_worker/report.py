@@ -94,6 +94,28 @@ def _bc_section(bc: dict[str, Any]) -> list[str]:
             *(f"| {names[i]} | " + " | ".join(str(v) for v in row) + " |" for i, row in enumerate(conf)), ""]
 
 
+BC_BEGIN, BC_END = "<!-- bc:begin -->", "<!-- bc:end -->"
+
+
+def replace_section(report: Path, begin: str, end: str, section: str) -> None:
+    """Put ``section`` (which starts with ``begin`` and ends with ``end``) into REPORT.md in place of the one between
+    those markers there, or at its end; the rest of the report is kept."""
+    text = report.read_text() if report.is_file() else "# FeudalNav training report\n"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + section + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    report.write_text(text)
+
+
+def write_bc_section(report: Path, bc: dict[str, Any]) -> None:
+    """The BC section into an existing REPORT.md (`feudalnav train --only bc`: BC beside trained FeudalNav weights)."""
+    lines = _bc_section(bc)
+    if lines:
+        replace_section(report, BC_BEGIN, BC_END, "\n".join([BC_BEGIN, *lines, BC_END]))
+
+
 def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
     m = state.metrics
     lines = [f"# FeudalNav training report (preset `{preset.name}`)", ""]
@@ -160,7 +182,8 @@ def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
             lines += [f"- with WayNet's waypoint ({wk['waynet_variant']}) instead of the click: classifier "
                       f"{wk['accuracy_waynet_waypoint']:.3f}, Det {wk['det_rule_accuracy_waynet_waypoint']:.3f}"]
         lines += [""]
-    lines += _bc_section(m.get("bc", {}))
+    bc_lines = _bc_section(m.get("bc", {}))
+    lines += [BC_BEGIN, *bc_lines, BC_END] if bc_lines else []
     if m.get("losses"):
         lines += ["## Losses", "", "SMoG trains instance-level for its first epoch, then group-level (the loss "
                   "jumps at the switch: it is a classification over the group features).", "",

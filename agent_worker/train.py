@@ -33,7 +33,7 @@ from agent_worker.isomap import Imitator
 from agent_worker.matching import Calibration
 from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNetVariant
 from agent_worker.nn.worker import WorkerNet
-from agent_worker.report import write_report
+from agent_worker.report import write_bc_section, write_report
 from agent_worker.train_base import fp16_state, seed_all
 from agent_worker.train_bc import BcStages
 from agent_worker.train_config import (
@@ -52,12 +52,24 @@ from agent_worker.train_encoders import EncoderStages
 from agent_worker.train_policy import PolicyStages
 
 
+ONLY_STAGES = ("bc",)  # stages `feudalnav train --only` runs into an existing checkpoint
+
+
 class Trainer(EncoderStages, PolicyStages, BcStages):
     """Every stage of a training run, in order, each resumable (agent_worker.train_base.TrainerBase)."""
 
-    def run(self) -> Path:
+    def run(self, only: str | None = None) -> Path:
+        """Every stage; ``only="bc"``: the index and the BC baseline alone, added to the checkpoint already in
+        ``out`` (its FeudalNav weights and REPORT.md kept; REPORT.md gains or renews its BC section)."""
         seed_all(self.seed)
         self._drop_superseded()
+        if only is not None:
+            if only not in ONLY_STAGES:
+                raise ValueError(f"--only: unknown stage {only!r}, expected one of {ONLY_STAGES}")
+            self._stage("index", self.stage_index)
+            self._stage("bc", self.stage_bc)
+            write_bc_section(self.out / "REPORT.md", self.state.metrics.get("bc", {}))
+            return self.out
         self._stage("index", self.stage_index)
         self._stage("clusters", self.stage_clusters)
         self._stage("smog", lambda: self.stage_encoder("smog"))
@@ -103,14 +115,19 @@ class Trainer(EncoderStages, PolicyStages, BcStages):
 
 
 def train(preset: str, demos: Path, out: Path, *, resume: bool = False, seed: int = 0,
-          max_minutes: float | None = None, progress: bool = True, threads: int | None = None) -> Path:
-    """Run (or continue) every stage; returns the output folder that make_agent(checkpoint=...) loads."""
+          max_minutes: float | None = None, progress: bool = True, threads: int | None = None,
+          only: str | None = None) -> Path:
+    """Run (or continue) every stage, or ``only`` one (Trainer.run); returns the output folder that
+    make_agent(checkpoint=...) loads."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
+    if only is not None and not (Path(out) / MANIFEST).is_file():
+        raise FileNotFoundError(f"--only {only} adds to a trained checkpoint, and {out} has no {MANIFEST}: train it "
+                                "first (without --only) or copy one there")
     t = Trainer(PRESETS[preset], demos, out, resume=resume, seed=seed, max_minutes=max_minutes, progress=progress,
                 threads=threads)
-    return t.run()
+    return t.run(only)
 
 
-__all__ = ["FORMAT_VERSION", "MANIFEST", "PRESETS", "STAGE_VERSION", "WORK", "Preset", "TimeBudgetExceeded", "TrainState",
+__all__ = ["FORMAT_VERSION", "MANIFEST", "ONLY_STAGES", "PRESETS", "STAGE_VERSION", "WORK", "Preset", "TimeBudgetExceeded", "TrainState",
            "Trainer", "WeightsManifest", "train", "versioned"]

@@ -120,6 +120,26 @@ def test_training_outputs_and_report(trained: tuple[Path, Path]) -> None:
     assert "## BC baseline (ResNet-18 + GRU, held-out actions)" in report and "held-out action accuracy" in report
 
 
+def test_only_bc_adds_bc_to_a_trained_checkpoint_and_keeps_the_rest(
+        trained: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    demos, out = trained
+    ck = tmp_path / "ck"
+    shutil.copytree(out, ck, ignore=shutil.ignore_patterns("_work", "bc.*"))
+    report = (ck / "REPORT.md").read_text()
+    (ck / "REPORT.md").write_text(report.replace("## BC baseline", "## old BC baseline") + "\nlast line kept\n")
+    before = {f.name: f.read_bytes() for f in ck.glob("*.pt")}
+    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(ck), "--only", "bc",
+                 "--no-progress"]) == 0
+    assert {f.name: f.read_bytes() for f in ck.glob("*.pt") if f.name != "bc.pt"} == before  # FeudalNav's untouched
+    assert json.loads((ck / "bc.json").read_text()) == json.loads((out / "bc.json").read_text())
+    text = (ck / "REPORT.md").read_text()
+    assert "old BC baseline" not in text and text.count("## BC baseline") == 1 and "last line kept" in text
+    rc = main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(tmp_path / "empty"), "--only", "bc"])
+    assert rc != 0 and "has no manifest.json" in capsys.readouterr().err
+
+
 def test_bc_acts_in_process_and_its_options(trained: tuple[Path, Path]) -> None:
     demos, out = trained
     traj = read_demonstrations(demos)[0]
