@@ -364,9 +364,14 @@ def _status(rec: dict[str, Any]) -> str | None:
     """Why a row has no (complete) numbers, or None."""
     if "not_run" in rec:
         return f"not run: {rec['not_run']}"
-    if rec.get("state") != "done":
-        return f"FAILED (job {rec.get('job_id')}, {rec.get('state')}): {rec.get('error', '?')}"
-    return None
+    state = rec.get("state")
+    if state == "done":
+        return None
+    if state in (None, "queued", "running") and rec.get("job_id") is not None:
+        return f"not finished (job {rec['job_id']}, {state or 'submitted'}): rerun the script to wait for it"
+    if not rec:
+        return "not in this run (--rows)"
+    return f"FAILED (job {rec.get('job_id')}, {state}): {rec.get('error', '?')}"
 
 
 def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[str]:
@@ -426,9 +431,12 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
              "(NRNS protocol). Every job has seed 0: a rerun of a row gives the same numbers.", ""]
     for n, title, opts in ((1, "Table 1: FeudalNav against baselines", False),
                            (2, "Table 2: what each part adds (each row's options)", True)):
-        lines += [f"## {title}", "", *table_lines([r for r in rows if r.table == n], ledger, opts), ""]
+        chosen = [r for r in rows if r.table == n]
+        lines += [f"## {title}", "", *(table_lines(chosen, ledger, opts) if chosen else
+                                       ["No row of this table in this run (`--rows`)."]), ""]
+    t3 = ledger.rows.get("t3_feedback", {}) if any(r.id == "t3_feedback" for r in rows) else {}
     lines += ["## Table 3: the simulated partner on FeudalNav's failures", "",
-              *table3_lines(ledger.extra.get("table3"), ledger.rows.get("t3_feedback", {})), ""]
+              *table3_lines(ledger.extra.get("table3"), t3), ""]
     return "\n".join(lines)
 
 
