@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,6 +58,27 @@ def seed_all(seed: int) -> None:
 
 def fp16_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+
+
+def save_epoch(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch: int,
+               **extra: Any) -> None:
+    """An epoch loop's checkpoint: model, optimiser (and schedule) state, the epochs done and ``extra`` (curves)."""
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, **extra}
+    if sched is not None:
+        state["sched"] = sched.state_dict()
+    torch.save(state, path)
+
+
+def resume_epoch(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, sched: Any = None) -> dict[str, Any]:
+    """Load what save_epoch wrote into model, opt (and sched); returns its dict ({"epoch": 0} when none yet)."""
+    if not path.is_file():
+        return {"epoch": 0}
+    state = torch.load(path, weights_only=False)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["opt"])
+    if sched is not None:
+        sched.load_state_dict(state["sched"])
+    return state
 
 
 class TrainerBase:

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from agent_worker.lavn import GRAPH_FILE, FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_INPUTS, BC_WEIGHTS, N_ACTIONS, BCNet
-from agent_worker.train_base import TrainerBase, fp16_state
+from agent_worker.train_base import TrainerBase, fp16_state, resume_epoch, save_epoch
 from services.nav_types import SUCCESS_DISTANCE_M, Action
 
 STOP = int(Action.STOP)
@@ -214,21 +214,15 @@ class BcStages(TrainerBase):
         steps = -(-len(train) // p.bc_batch)
         sched = torch.optim.lr_scheduler.OneCycleLR(opt, p.bc_lr, total_steps=max(1, p.bc_epochs * steps), pct_start=0.15)
         ck = self.work / f"bc_{input}.ckpt"
-        start, losses, curve = 0, [], []
-        if ck.is_file():
-            s = torch.load(ck, weights_only=False)
-            net.load_state_dict(s["model"])
-            opt.load_state_dict(s["opt"])
-            sched.load_state_dict(s["sched"])
-            start, losses, curve = s["epoch"], s["losses"], s["val_accuracy"]
+        s = resume_epoch(ck, net, opt, sched)
+        start, losses, curve = s["epoch"], s.get("losses", []), s.get("val_accuracy", [])
         majority = int(np.bincount(train_labels, minlength=N_ACTIONS).argmax())
         eval_wins = val or train
         for epoch in range(start, p.bc_epochs):
             self._check_time()
             losses.append(self._bc_epoch(net, opt, sched, data, train, weights, epoch))
             curve.append(evaluate_bc(net, data, eval_wins, majority)["accuracy"])
-            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "epoch": epoch + 1, "losses": losses, "val_accuracy": curve}, ck)
+            save_epoch(ck, net, opt, sched, epoch + 1, losses=losses, val_accuracy=curve)
         torch.save(net.state_dict(), self.work / f"bc_{input}.pt")
         ev = evaluate_bc(net, data, eval_wins, majority)
         return {"input": input, "held_out": bool(val), "legs": len(data.legs), "legs_val": int(data.is_val.sum()),

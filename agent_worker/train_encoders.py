@@ -22,7 +22,7 @@ from agent_worker.isomap import isomap_embed, train_imitator
 from agent_worker.matching import Calibration, Matcher, fit_calibration, sample_calibration_pairs
 from agent_worker.mpm import MemoryProxyMap
 from agent_worker.nn.smog import Contrastive, SMoG, SMoGConfig
-from agent_worker.train_base import TrainerBase, log
+from agent_worker.train_base import TrainerBase, log, resume_epoch, save_epoch
 
 
 class EncoderStages(TrainerBase):
@@ -98,14 +98,10 @@ class EncoderStages(TrainerBase):
             epochs = self.p.contrastive_epochs
         opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=self.p.lr)
         ck = self.work / f"{kind}.ckpt"
-        start, losses = 0, []
-        if ck.is_file():
-            s = torch.load(ck, weights_only=False)
-            model.load_state_dict(s["model"])
-            opt.load_state_dict(s["opt"])
-            start, losses = s["epoch"], s["losses"]
-            if kind == "smog":
-                model.groups_ready = s["groups_ready"]  # type: ignore[union-attr]
+        s = resume_epoch(ck, model, opt)
+        start, losses = s["epoch"], s.get("losses", [])
+        if kind == "smog" and "groups_ready" in s:
+            model.groups_ready = s["groups_ready"]  # type: ignore[union-attr]
         rng = np.random.default_rng(self.seed + 17)
         for _ in range(start):  # replay the sampler so a resumed run sees the same batches
             self._pairs(labels, rng, self.p.smog_batch)
@@ -128,8 +124,7 @@ class EncoderStages(TrainerBase):
                 total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "losses": losses,
-                        "groups_ready": getattr(model, "groups_ready", False)}, ck)
+            save_epoch(ck, model, opt, None, epoch + 1, losses=losses, groups_ready=getattr(model, "groups_ready", False))
         torch.save(enc.state_dict(), self.work / f"{kind}_encoder.pt")
         self.state.metrics.setdefault("losses", {})[kind] = losses
 

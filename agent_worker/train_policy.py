@@ -13,7 +13,7 @@ from tqdm import tqdm
 from agent_worker.det import det_action
 from agent_worker.nn.waynet import WayNet, WayNetVariant
 from agent_worker.nn.worker import WorkerNet, action_to_class
-from agent_worker.train_base import TrainerBase
+from agent_worker.train_base import TrainerBase, resume_epoch, save_epoch
 from agent_worker.train_config import versioned
 from services.nav_types import DEPTH_MAX_M
 
@@ -96,13 +96,8 @@ class PolicyStages(TrainerBase):
         sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.p.waynet_lr, total_steps=max(1, epochs * batches_per_epoch),
                                                     pct_start=0.15)
         ck = self.work / f"{versioned('waynet_' + variant.name)}.ckpt"
-        start, losses, curve = 0, [], []
-        if ck.is_file():
-            s = torch.load(ck, weights_only=False)
-            net.load_state_dict(s["model"])
-            opt.load_state_dict(s["opt"])
-            sched.load_state_dict(s["sched"])
-            start, losses, curve = s["epoch"], s["losses"], s.get("val_median_px", [])
+        s = resume_epoch(ck, net, opt, sched)
+        start, losses, curve = s["epoch"], s.get("losses", []), s.get("val_median_px", [])
         eval_idx = val if len(val) else train
         rng = np.random.default_rng(self.seed + 3)
         flip_gen = torch.Generator().manual_seed(self.seed + 4)
@@ -136,8 +131,7 @@ class PolicyStages(TrainerBase):
             losses.append(total / max(n, 1))
             # tracked for the report only: the exported weights are the last epoch's, never picked on val
             curve.append(self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)["median_px"])
-            torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "epoch": epoch + 1, "losses": losses, "val_median_px": curve}, ck)
+            save_epoch(ck, net, opt, sched, epoch + 1, losses=losses, val_median_px=curve)
         torch.save(net.state_dict(), self.work / f"{versioned('waynet_' + variant.name)}.pt")
         ev = self._eval_waynet(net, variant, eval_idx, crops, hist, clicks, train)
         ev["median_px_per_epoch"] = curve

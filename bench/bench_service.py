@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -45,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import cpu_times, machine_info, steal_fraction  # noqa: E402
+from service_tree import cli, free_port, spawn  # noqa: E402
 
 from services import bus  # noqa: E402
 from services.agents import make_agent  # noqa: E402
@@ -57,12 +57,6 @@ TOKEN = "bench-token-0123456789"
 
 def machine() -> dict[str, Any]:
     return machine_info(("numpy", "pybullet", "eclipse-zenoh"))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
@@ -133,15 +127,6 @@ def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, heig
 
 
 # ------------------------------------------------------------------------------------------------ processes
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
-def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
-    with open(log, "ab") as fh:
-        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
-
-
 def stop(procs: list[subprocess.Popen[bytes]]) -> None:
     for p in procs:
         if p.poll() is None:

@@ -26,7 +26,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from tests.test_service_support import Proc, Service, free_port
+from tests.test_service_support import Proc, Service, free_port, wait_for
 
 SUBSET = "smoke"
 SPLIT = "test"
@@ -212,16 +212,6 @@ class CutFigures:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def _wait(pred: Any, timeout: float, what: str, svc: Service) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}\n{svc.logs()}")
-
-
 def start_tree(svc: NetnsService) -> None:
     """api + router in the api namespace, agent-0 and sim-0 (2 runner threads) in theirs.
 
@@ -247,7 +237,7 @@ def run_cut_scenario(svc: NetnsService, cut_s: float = CUT_S) -> tuple[int, CutF
         counts = svc.job(job)["counts"]
         return counts.get("done", 0) >= 1 and counts.get("leased", 0) >= 1
 
-    _wait(under_way, 120, "the job to be under way", svc)
+    wait_for(under_way, 120, "the job to be under way", svc)
     svc.lab.cut_sim_link()
     t_cut = time.monotonic()
     done_at_cut = [e["episode_key"] for e in svc.episodes(job) if e["state"] == "done"]

@@ -18,7 +18,7 @@ import zenoh
 
 from services import bus
 from services import messages as m
-from tests.test_service_support import Service, in_process_results, make_data
+from tests.test_service_support import Service, in_process_results, make_data, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -38,16 +38,6 @@ def service(data, tmp_path: Path):
         yield svc
     finally:
         svc.stop()
-
-
-def wait_for(pred, timeout: float, what: str, svc: Service):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}\n{svc.logs()}")
 
 
 def check_exactly_once(svc: Service, job_id: int, reference: dict) -> None:

@@ -190,6 +190,17 @@ class Service:
             return c.get(f"/episodes/{episode_id}").json()
 
 
+def wait_for(pred: Any, timeout: float, what: str, svc: "Service") -> Any:
+    """pred()'s first truthy value within ``timeout`` s; else an AssertionError with the service's logs."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}\n{svc.logs()}")
+
+
 def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed: int = 0, options: dict[str, Any] | None = None,
                        **config_fields: Any) -> dict[str, dict[str, Any]]:
     """Reference: the in-process loop (what `feudalnav eval` runs) on the same episodes, keyed by episode key."""
