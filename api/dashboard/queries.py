@@ -100,8 +100,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
 
 def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:
     """`Scheduler.result_rows(job_id)` (episode order, the same row keys) without loading the trajectories and the
-    landmark nodes (bench_dashboard: with the nodes loaded, a 600-episode job's compare page took 255 ms median
-    instead of 140)."""
+    landmark nodes, which no aggregate reads."""
     with _sessions(scheduler)() as s:
         if s.get(Job, job_id) is None:
             raise UnknownJob(job_id)
