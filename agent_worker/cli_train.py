@@ -41,9 +41,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: the preset's; tiny uses 1, full torch's default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--only", choices=("bc",), default=None,
+    p.add_argument("--only", choices=("bc", "waynet"), default=None,
                    help="only this stage (and the index it reads), added to the trained checkpoint already in --out: "
-                   "bc trains the behaviour-cloning baseline beside committed FeudalNav weights")
+                   "bc trains the behaviour-cloning baseline beside committed FeudalNav weights; waynet trains the "
+                   "preset's no-MPM WayNet variants the checkpoint lacks (ablation rows), its other weights kept")
     p.set_defaults(func=_run)
 
     q = sub.add_parser("synthetic-demos", help="write synthetic LAVN-layout demonstrations (tests, smoke runs)")

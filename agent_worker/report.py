@@ -116,6 +116,33 @@ def write_bc_section(report: Path, bc: dict[str, Any]) -> None:
         replace_section(report, BC_BEGIN, BC_END, "\n".join([BC_BEGIN, *lines, BC_END]))
 
 
+def _waynet_lines(wn: dict[str, dict[str, Any]]) -> list[str]:
+    return ["| variant | head | frames | held-out envs | median px error | median x px | mean px | "
+            "mean-click baseline median px | Det action agrees with the click's |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            *(f"| {k} | {v.get('head', 'regression')} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | "
+              f"{v.get('median_x_px', float('nan')):.1f} | {v['mean_px']:.1f} | "
+              f"{v['baseline_mean_click_median_px']:.1f} | {v.get('det_agreement', float('nan')):.3f} |"
+              for k, v in wn.items()), "",
+            "Errors are in pixels of the original demonstration images. Median error after each epoch: "
+            + "; ".join(f"{k}: " + ", ".join(f"{x:.1f}" for x in v.get("median_px_per_epoch", []))
+                        for k, v in wn.items()), ""]
+
+
+WAYNET_ADDED_BEGIN, WAYNET_ADDED_END = "<!-- waynet-added:begin -->", "<!-- waynet-added:end -->"
+
+
+def write_waynet_added_section(report: Path, wn: dict[str, dict[str, Any]], seconds: dict[str, float | None]) -> None:
+    """The WayNet variants `feudalnav train --only waynet` added to a trained checkpoint, into its REPORT.md."""
+    if not wn:
+        return
+    times = ", ".join(f"{k} {s:.0f} s" for k, s in seconds.items() if s is not None)
+    lines = [WAYNET_ADDED_BEGIN, "## WayNet variants added to this checkpoint (`feudalnav train --only waynet`)", "",
+             "No-MPM variants trained later from the same demonstrations and index, for the ablation rows; the "
+             f"weights above are unchanged. Stage times: {times or 'n/a'}.", "", *_waynet_lines(wn), WAYNET_ADDED_END]
+    replace_section(report, WAYNET_ADDED_BEGIN, WAYNET_ADDED_END, "\n".join(lines))
+
+
 def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
     m = state.metrics
     lines = [f"# FeudalNav training report (preset `{preset.name}`)", ""]
@@ -159,17 +186,7 @@ def write_report(out: Path, preset: Preset, state: TrainState) -> Path:
                   f"SMoG minus untrained ResNet-18: {smog - unt:+.3f} Pearson.", "", f"![figure5]({img})", ""]
     wn = m.get("waynet", {})
     if wn:
-        lines += ["## WayNet (click-point prediction)", "",
-                  "| variant | head | frames | held-out envs | median px error | median x px | mean px | "
-                  "mean-click baseline median px | Det action agrees with the click's |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-                  *(f"| {k} | {v.get('head', 'regression')} | {v['frames']} | {v['held_out']} | {v['median_px']:.1f} | "
-                    f"{v.get('median_x_px', float('nan')):.1f} | {v['mean_px']:.1f} | "
-                    f"{v['baseline_mean_click_median_px']:.1f} | {v.get('det_agreement', float('nan')):.3f} |"
-                    for k, v in wn.items()), "",
-                  "Errors are in pixels of the original demonstration images. Median error after each epoch: "
-                  + "; ".join(f"{k}: " + ", ".join(f"{x:.1f}" for x in v.get("median_px_per_epoch", []))
-                              for k, v in wn.items()), ""]
+        lines += ["## WayNet (click-point prediction)", "", *_waynet_lines(wn)]
     wk = m.get("worker", {})
     if wk:
         lines += ["## Low-level worker (held-out actions)", "",

@@ -23,6 +23,7 @@ presets, the state and the weights manifest in agent_worker/train_config.py.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -33,7 +34,7 @@ from agent_worker.isomap import Imitator
 from agent_worker.matching import Calibration
 from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNetVariant
 from agent_worker.nn.worker import WorkerNet
-from agent_worker.report import write_bc_section, write_report
+from agent_worker.report import write_bc_section, write_report, write_waynet_added_section
 from agent_worker.train_base import fp16_state, seed_all
 from agent_worker.train_bc import BcStages
 from agent_worker.train_config import (
@@ -52,7 +53,7 @@ from agent_worker.train_encoders import EncoderStages
 from agent_worker.train_policy import PolicyStages
 
 
-ONLY_STAGES = ("bc",)  # stages `feudalnav train --only` runs into an existing checkpoint
+ONLY_STAGES = ("bc", "waynet")  # stages `feudalnav train --only` runs into an existing checkpoint
 
 
 class Trainer(EncoderStages, PolicyStages, BcStages):
@@ -60,12 +61,15 @@ class Trainer(EncoderStages, PolicyStages, BcStages):
 
     def run(self, only: str | None = None) -> Path:
         """Every stage; ``only="bc"``: the index and the BC baseline alone, added to the checkpoint already in
-        ``out`` (its FeudalNav weights and REPORT.md kept; REPORT.md gains or renews its BC section)."""
+        ``out`` (its FeudalNav weights and REPORT.md kept; REPORT.md gains or renews its BC section);
+        ``only="waynet"``: add_waynet_variants."""
         seed_all(self.seed)
         self._drop_superseded()
         if only is not None:
             if only not in ONLY_STAGES:
                 raise ValueError(f"--only: unknown stage {only!r}, expected one of {ONLY_STAGES}")
+            if only == "waynet":
+                return self.add_waynet_variants()
             self._stage("index", self.stage_index)
             self._stage("bc", self.stage_bc)
             write_bc_section(self.out / "REPORT.md", self.state.metrics.get("bc", {}))
@@ -85,6 +89,33 @@ class Trainer(EncoderStages, PolicyStages, BcStages):
         self._stage(versioned("export"), self.stage_export)
         return self.out
 
+    def add_waynet_variants(self) -> Path:
+        """``only="waynet"``: the preset's no-MPM WayNet variants that the checkpoint in ``out`` lacks, trained from
+        the index alone and added to it (weights, manifest, a REPORT.md section); its other weights are kept. MPM
+        variants need the memory proxy map of a full run, so a missing one is an error."""
+        manifest = WeightsManifest.load(self.out / MANIFEST)
+        missing = [v for v in self.p.waynet_variants if v not in manifest.waynet_variants]
+        need_map = [v for v in missing if WayNetVariant.from_name(v).mpm]
+        if need_map:
+            raise ValueError(f"--only waynet trains no-MPM variants; the checkpoint lacks {need_map}, which read the "
+                             "memory proxy map: train the whole preset (without --only) for those")
+        self._stage("index", self.stage_index)
+        for v in missing:
+            self._stage(versioned(f"waynet_{v}"), lambda v=v: self.stage_waynet(WayNetVariant.from_name(v)))
+            self._export_waynet(v)
+        if missing:
+            manifest = dataclasses.replace(manifest, waynet_variants=(*manifest.waynet_variants, *missing))
+            manifest.save(self.out / MANIFEST)
+        wn = self.state.metrics.get("waynet", {})
+        write_waynet_added_section(self.out / "REPORT.md", wn, {v: self.state.seconds.get(versioned(f"waynet_{v}"))
+                                                                 for v in wn})
+        return self.out
+
+    def _export_waynet(self, v: str) -> None:
+        net = self._new_waynet(WayNetVariant.from_name(v))
+        net.load_state_dict(torch.load(self.work / f"{versioned('waynet_' + v)}.pt"))
+        torch.save(fp16_state(net), self.out / f"waynet_{v}.pt")
+
     def stage_export(self) -> None:
         p = self.p
         enc = self._new_encoder()
@@ -94,9 +125,7 @@ class Trainer(EncoderStages, PolicyStages, BcStages):
         imitator.load_state_dict(torch.load(self.work / "imitator.pt"))
         torch.save(fp16_state(imitator), self.out / "imitator.pt")
         for v in p.waynet_variants:
-            net = self._new_waynet(WayNetVariant.from_name(v))
-            net.load_state_dict(torch.load(self.work / f"{versioned('waynet_' + v)}.pt"))
-            torch.save(fp16_state(net), self.out / f"waynet_{v}.pt")
+            self._export_waynet(v)
         worker = WorkerNet(p.depth_grid)
         worker.load_state_dict(torch.load(self.work / f"{versioned('worker')}.pt"))
         torch.save(fp16_state(worker), self.out / "worker.pt")

@@ -90,7 +90,7 @@ PRESETS: dict[str, Preset] = {
         name="full", image_size=(128, 96), width=32, frame_stride=3, max_train_frames=12000, max_val_frames=2500,
         match_side=320, calib_pairs=4000, smog_epochs=8, smog_batch=16, contrastive_epochs=4, n_groups=128, lr=3e-4,
         isomap_max_fit=2500, imitator_epochs=300,
-        waynet_variants=("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm"), waynet_epochs=6, waynet_batch=16,
+        waynet_variants=("rgbd_mpm", "rgbd_nompm", "rgb_mpm", "3rgbd_mpm", "rgb_nompm", "3rgbd_nompm"), waynet_epochs=6, waynet_batch=16,
         worker_epochs=10, worker_batch=128, waynet_ablation_epochs=3,
     ),
 }

@@ -44,7 +44,7 @@ class PolicyStages(TrainerBase):
             hist[k] = prev
         return hist
 
-    def waynet_input(self, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray, hist: np.ndarray) -> torch.Tensor:
+    def waynet_input(self, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray | None, hist: np.ndarray) -> torch.Tensor:
         import cv2
 
         d = self._data()
@@ -57,6 +57,8 @@ class PolicyStages(TrainerBase):
         else:
             parts += [d.cache.rgbd(hist[idx, t]) for t in range(3)]
         if variant.mpm:
+            if crops is None:
+                raise ValueError(f"WayNet variant {variant.name} reads the memory proxy map, and no MPM crops were given")
             m = crops[idx].astype(np.float32) / 255.0
             m = np.stack([np.stack([cv2.resize(ch, (w, h), interpolation=cv2.INTER_LINEAR) for ch in x]) for x in m])
             parts.append(m)
@@ -73,7 +75,7 @@ class PolicyStages(TrainerBase):
 
     def stage_waynet(self, variant: WayNetVariant) -> None:
         d = self._data()
-        crops = np.load(self.work / "mpm_crops.npy")
+        crops = np.load(self.work / "mpm_crops.npy") if variant.mpm else None  # no-MPM variants: no map needed
         clicks, has = self._clicks()
         hist = self._history()
         train = np.flatnonzero(~d.is_val & has)
@@ -140,7 +142,7 @@ class PolicyStages(TrainerBase):
         self.state.metrics.setdefault("waynet", {})[variant.name] = ev
 
     @torch.no_grad()
-    def _predict_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray,
+    def _predict_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray | None,
                         hist: np.ndarray) -> np.ndarray:
         net.eval()
         if len(idx) == 0:
@@ -149,7 +151,7 @@ class PolicyStages(TrainerBase):
                                for s in range(0, len(idx), 64)])
 
     @torch.no_grad()
-    def _eval_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray,
+    def _eval_waynet(self, net: WayNet, variant: WayNetVariant, idx: np.ndarray, crops: np.ndarray | None,
                      hist: np.ndarray, clicks: np.ndarray, train: np.ndarray) -> dict[str, Any]:
         d = self._data()
         preds = self._predict_waynet(net, variant, idx, crops, hist)

@@ -19,7 +19,9 @@ Resumable: the JSON is rewritten after every submission; a rerun reuses each row
 it with the same options and the checkpoint's digest is unchanged, waiting for it when it is still running, and
 submits again only rows whose job failed, was cancelled, is gone or was made otherwise. A row whose job failed is
 reported as failed; a row the local checkpoint cannot build (no bc.pt; a WayNet variant it lacks) is reported as
-not run, with the reason, and not submitted.
+not run, with the reason, and not submitted. A run with `--rows` keeps the other rows' records: the tables show every
+row the JSON holds, each with the run of the script that made it (`runs`: command, machine, workers, checkpoints),
+and a kept row made on other episodes than this run's (another subset or cut) is flagged, its numbers not shown.
 
 Checked end to end on test/smoke with `feudalnav up` (2 cores): oracle, random, FeudalNav, one Table 2 row on a
 1-per-cell cut and Table 3 (8 failures rerun, 2 recovered) in about 5 minutes; a second run reused all five jobs,
@@ -112,6 +114,19 @@ def digest(agent: str, folder: Path) -> str | None:
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
+
+
+def file_digests(agent: str, folder: Path) -> dict[str, str]:
+    """sha256 (16 hex) of each file `agent` loads that is there: what a later run compares to say what changed."""
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest()[:16] for f in checkpoint_files(agent, folder) if f.is_file()}
+
+
+def checkpoint_changes(before: dict[str, str], after: dict[str, str]) -> str:
+    """The files added, changed and removed between two runs' checkpoints, in words ('' when none)."""
+    parts = [(word, sorted(names)) for word, names in (
+        ("added", set(after) - set(before)), ("changed", {n for n in set(after) & set(before) if after[n] != before[n]}),
+        ("removed", set(before) - set(after))) if names]
+    return "; ".join(f"{word} {', '.join(names)}" for word, names in parts)
 
 
 def unavailable(row: Row, folder: Path) -> str | None:
@@ -223,36 +238,62 @@ class Plan:
 
 
 # ---- running the rows -----------------------------------------------------------------------------------------
+RUN_KEYS = ("command", "api", "machine", "workers", "checkpoints")  # what each run of the script records of itself
+
+
 class Ledger:
-    """<out>/paper_tables.json: each row's job, spec and outcome; rewritten after every change (resumption)."""
+    """<out>/paper_tables.json: each row's job, spec and outcome, and which run of the script made it (`runs`, the
+    row's `run`: a run with --rows keeps the other rows' records); rewritten after every change (resumption)."""
 
     def __init__(self, path: Path, header: dict[str, Any]) -> None:
         self.path = path
         old = json.loads(path.read_text()) if path.is_file() else {}
         self.rows: dict[str, dict[str, Any]] = old.get("rows", {})
+        self.runs: list[dict[str, Any]] = old.get("runs", [])
+        if not self.runs and "command" in old:  # a ledger from before `runs`: its header was its only run
+            self.runs = [{k: old.get(k) for k in (*RUN_KEYS, "finished")}]
+            for rec in self.rows.values():
+                rec.setdefault("run", 0)
         self.header = header
-        self.extra: dict[str, Any] = {}
+        self.runs.append({**{k: header.get(k) for k in RUN_KEYS}, "started": _now()})
+        self.run = len(self.runs) - 1
+        self.extra: dict[str, Any] = {k: old[k] for k in ("table3", "same_episodes") if k in old}
+
+    def mark_other_episodes(self, plan: Plan) -> None:
+        """Flag the kept rows that an earlier run made on other episodes than this run's (their numbers are not
+        shown beside this run's; a run with the row replaces the record)."""
+        for rid, rec in self.rows.items():
+            body = rec.get("body")
+            expected = plan.cut if rid.startswith("t2_") else plan.subset
+            rec.pop("other_episodes", None)
+            if body and (body["split"], body["subset"]) != (plan.split, expected):
+                rec["other_episodes"] = f"{body['split']}/{body['subset']}"
 
     def save(self) -> None:
         body = {"benchmark": "paper_tables", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                **self.header, **self.extra, "rows": self.rows}
+                **self.header, **self.extra, "runs": self.runs, "rows": self.rows}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(body, indent=1, default=float) + "\n")
         tmp.replace(self.path)
 
 
+def _now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+
+
 def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str, int]) -> int | None:
     """The row's job: the recorded one when the service still has it as specified and it did not fail, else a new
     one; None (recorded as not run) when the local checkpoint cannot build it or its source row has no job."""
     if row.failures_of is not None and row.failures_of not in job_ids:
-        ledger.rows[row.id] = {"name": row.name, "table": row.table, "not_run": f"needs row {row.failures_of}'s job"}
+        ledger.rows[row.id] = {"name": row.name, "table": row.table, "not_run": f"needs row {row.failures_of}'s job",
+                               "run": ledger.run}
         return None
     folder = plan.local.get(row.agent)
     reason = unavailable(row, folder) if folder is not None else None
     body = plan.body(row, job_ids)
     spec = {"body": body, "digest": plan.digests.get(row.agent)}
-    rec = {"name": row.name, "table": row.table, "options": row.variant, **spec}
+    rec = {"name": row.name, "table": row.table, "options": row.variant, **spec, "run": ledger.run}
     if reason is not None:
         ledger.rows[row.id] = {**rec, "not_run": reason}
         ledger.save()
@@ -262,7 +303,7 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
         job = api.get(f"/jobs/{prev['job_id']}")
         if job is not None and job_matches(job, body) and job["state"] not in ("failed", "cancelled"):
             print(f"[{row.id}] reusing job {job['id']} ({job['state']})", flush=True)
-            ledger.rows[row.id] = {**prev, "reused": True}
+            ledger.rows[row.id] = {**prev, "reused": True, "run": ledger.run}
             return int(job["id"])
     job = api.submit(body)
     print(f"[{row.id}] submitted job {job['id']}: {job['total']} episodes, {body}", flush=True)
@@ -328,9 +369,16 @@ def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
     """Per difficulty (both curvatures), success and SPL without and with feedback, interventions per rerun."""
     base = {e["episode_key"]: e for e in api.episodes(base_job) if e["success"] is not None}
     reruns = {e["episode_key"]: e for e in api.episodes(hf_job) if e["success"] is not None}
-    counts = {k: len(api.get(f"/episodes/{e['id']}")["interventions"]) for k, e in reruns.items()}
+    details = {k: api.get(f"/episodes/{e['id']}") for k, e in reruns.items()}
+    counts = {k: len(d["interventions"]) for k, d in details.items()}
     out: dict[str, Any] = {"base_job": base_job, "feedback_job": hf_job, "rerun_episodes": len(reruns),
-                           "recovered": sum(int(e["success"] >= 1.0) for e in reruns.values()), "cells": {}}
+                           "recovered": sum(int(e["success"] >= 1.0) for e in reruns.values()), "cells": {},
+                           "failures": {kind: {"episodes": 0, "recovered": 0} for kind in FAILURE_KINDS}}
+    for k, e in reruns.items():  # what went wrong without the partner, and whether the partner fixed it
+        kind = failure_kind(api.get(f"/episodes/{base[k]['id']}")["metrics"]) if k in base else None
+        if kind is not None:
+            out["failures"][kind]["episodes"] += 1
+            out["failures"][kind]["recovered"] += int(e["success"] >= 1.0)
     for d in DIFFICULTIES:
         keys = [k for k, e in base.items() if e["difficulty"] == d]
         merged = [reruns.get(k, base[k]) for k in keys]
@@ -344,6 +392,35 @@ def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
     out["average"] = {k: [sum(c[k][i] for c in cells) / len(cells) for i in (0, 1)] if cells else None
                       for k in ("without", "with")}
     return out
+
+
+FAILURE_KINDS = {"false_stop": "stopped more than 1 m from the goal",
+                 "passed": "came within 1 m of the goal but never stopped",
+                 "never_near": "never came within 1 m and never stopped"}
+
+
+def failure_kind(metrics: dict[str, Any]) -> str | None:
+    """How an episode failed (None: it succeeded), from its stored metrics."""
+    if metrics["success"] >= 1.0:
+        return None
+    if metrics["stopped"]:
+        return "false_stop"
+    return "passed" if metrics["reach"] >= 1.0 else "never_near"
+
+
+def same_episodes(api: Api, ledger: Ledger) -> dict[str, Any] | None:
+    """FeudalNav's Table 2 row (its defaults, on the cut) against its Table 1 job on the same episodes: how many
+    episodes have the same success and SPL (seed 0: all of them), when the service holds both jobs."""
+    recs = [ledger.rows.get(r, {}) for r in ("t1_feudalnav", "t2_mpm_rgbd_cl")]
+    if not all(rec.get("state") == "done" for rec in recs):
+        return None
+    jobs = [api.get(f"/jobs/{rec['job_id']}") for rec in recs]
+    if not all(j is not None and job_matches(j, rec["body"]) for j, rec in zip(jobs, recs)):
+        return None
+    full, cut = ({e["episode_key"]: e for e in api.episodes(rec["job_id"])} for rec in recs)
+    keys = [k for k in cut if k in full]
+    same = sum(all(cut[k][f] == full[k][f] for f in ("success", "spl")) for k in keys)
+    return {"table1_job": recs[0]["job_id"], "table2_job": recs[1]["job_id"], "episodes": len(keys), "identical": same}
 
 
 def _pct(values: Any) -> float:
@@ -364,13 +441,15 @@ def _status(rec: dict[str, Any]) -> str | None:
     """Why a row has no (complete) numbers, or None."""
     if "not_run" in rec:
         return f"not run: {rec['not_run']}"
+    if "other_episodes" in rec:
+        return f"made on {rec['other_episodes']}, not these episodes: rerun the row"
     state = rec.get("state")
     if state == "done":
         return None
     if state in (None, "queued", "running") and rec.get("job_id") is not None:
         return f"not finished (job {rec['job_id']}, {state or 'submitted'}): rerun the script to wait for it"
     if not rec:
-        return "not in this run (--rows)"
+        return "not run yet: no run of the script has had this row in --rows"
     return f"FAILED (job {rec.get('job_id')}, {state}): {rec.get('error', '?')}"
 
 
@@ -381,13 +460,14 @@ def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[s
     lines = ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|"]
     for curvature in CURVATURES:
         for row in rows:
-            rec = ledger.rows.get(row.id, {"not_run": "not selected"})
-            cells = {c["difficulty"]: c for c in rec.get("table_cells", []) if c["curvature"] == curvature}
+            rec = ledger.rows.get(row.id, {})
+            shown = [] if "other_episodes" in rec else rec.get("table_cells", [])
+            cells = {c["difficulty"]: c for c in shown if c["curvature"] == curvature}
             avg = cells.get("average", {})
             figures = [_f(cells.get(d, {}).get(m)) for d in (*DIFFICULTIES, "average") for m in ("success", "spl")]
             paper = row.paper.get(curvature) if row.paper else None
             status = _status(rec)
-            job = str(rec.get("job_id", "-")) + (f" ({status})" if status else "")
+            job = str(rec.get("job_id", "-")) + (f" (run {rec['run']})" if "run" in rec else "") + (f": {status}" if status else "")
             lines.append("| " + " | ".join([curvature, row.name, *([_options(row)] if options_column else []), *figures,
                                             f"{paper[0]:.1f} / {paper[1]:.1f}" if paper else "-",
                                             _f(avg.get("reach")), _f(avg.get("stop_precision")),
@@ -397,7 +477,8 @@ def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[s
 
 def table3_lines(t3: dict[str, Any] | None, rec: dict[str, Any]) -> list[str]:
     if t3 is None:
-        return [f"Not made: {_status(rec) or 'FeudalNav has no finished Table 1 job'}."]
+        why = _status(rec) or "not from this row's job: rerun with --rows t1_feudalnav t3_feedback"
+        return [f"Not made: {why}."]
     head = ["", *(f"{d} succ / SPL" for d in DIFFICULTIES), "avg succ / SPL", "paper avg succ / SPL"]
     cells = t3["cells"]
     pair = lambda v: f"{_f(v[0])} / {_f(v[1])}" if v else "-"  # noqa: E731
@@ -410,18 +491,51 @@ def table3_lines(t3: dict[str, Any] | None, rec: dict[str, Any]) -> list[str]:
             "| interventions per rerun trial | " + " | ".join(_f(cells[d]["interventions_per_trial"], 2) for d in DIFFICULTIES)
             + " | - | " + " / ".join(f"{PAPER_T3['interventions'][d]:.2f}" for d in DIFFICULTIES) + " |",
             "", f"{t3['recovered']} of {t3['rerun_episodes']} failures succeeded with the partner. Success and SPL pool "
-            "both curvatures per difficulty; the average is the mean of the difficulty cells."]
+            "both curvatures per difficulty; the average is the mean of the difficulty cells.", *failure_lines(t3)]
+
+
+def failure_lines(t3: dict[str, Any]) -> list[str]:
+    """The failures by kind and how many of each the partner turned into successes (a partner who nudges the
+    agent's exploration cannot make it stop, nor stop it stopping early)."""
+    kinds = t3.get("failures")
+    if not kinds:
+        return []
+    return ["", "The failures without the partner, by kind (recovered with it):", "",
+            *(f"- {FAILURE_KINDS[k]}: {v['episodes']} ({v['recovered']} recovered)" for k, v in kinds.items())]
+
+
+def run_line(i: int, run: dict[str, Any], before: dict[str, Any] | None = None) -> str:
+    """One run of the script in words; ``before``: the previous run shown, whose checkpoint files it compares."""
+    m = run.get("machine") or {}
+    old = (before or {}).get("checkpoints") or {}
+
+    def changes(a: str, v: dict[str, Any]) -> str:
+        if v.get("digest") == old.get(a, {}).get("digest") or "files" not in v or "files" not in old.get(a, {}):
+            return ""
+        diff = checkpoint_changes(old[a]["files"], v["files"])
+        return f" (against the run above: {diff}; the other files identical)" if diff else ""
+
+    ck = "; ".join(f"{a}: {v['path'] or 'the workers default (agent_worker/weights)'}, digest {v['digest'] or 'n/a'}"
+                   + changes(a, v) for a, v in (run.get("checkpoints") or {}).items())
+    workers = ", ".join(f"{w['kind']} {w['id']}" for w in run.get("workers") or [] if w.get("alive")) or "unknown"
+    return (f"- run {i}: `{run.get('command')}`, " + (f"finished {run['finished']}" if run.get("finished") else "not finished")
+            + f"; machine: "
+            f"{m.get('cpu', '?')}, {m.get('cores_usable', '?')} usable cores; service {run.get('api')} ({workers}). "
+            f"Checkpoints: {ck}.")
+
+
+def run_lines(runs: list[dict[str, Any]], used: set[int]) -> list[str]:
+    shown = [i for i in range(len(runs)) if i in used]
+    return [run_line(i, runs[i], runs[shown[k - 1]] if k else None) for k, i in enumerate(shown)]
 
 
 def markdown(ledger: Ledger, rows: list[Row]) -> str:
+    """Every row the ledger holds, whichever run made it (the job column names the run)."""
     h = ledger.header
-    m = h["machine"]
-    ck = "; ".join(f"{a}: {v['path'] or 'the workers default (agent_worker/weights)'}, digest {v['digest'] or 'n/a'}"
-                   for a, v in h["checkpoints"].items())
-    workers = ", ".join(f"{w['kind']} {w['id']}" for w in h.get("workers", []) if w.get("alive")) or "unknown"
-    lines = ["# The paper's tables in this world", "",
-             f"Made by `{h['command']}` on {ledger.extra.get('finished', '?')}; machine: {m['cpu']}, {m['cores_usable']} "
-             f"usable cores; service {h['api']} ({workers}). Checkpoints: {ck}.", "",
+    used = {rec["run"] for rec in ledger.rows.values() if "run" in rec}
+    lines = ["# The paper's tables in this world", "", "Made by these runs of the script (each row's job column names "
+             "its run; job ids are those of the service that run used):", "",
+             *run_lines(ledger.runs, used), "",
              f"Tables 1 and 3: {h['split']}/{h['subset']} ({h['episodes']} episodes). Table 2: "
              + (f"the fixed cut `{h['cut']['name']}`, the first {h['cut']['per_cell']} episodes of each cell of "
                 f"{h['subset']} ({h['cut']['episodes']} episodes)" if h["cut"]["per_cell"] > 0 else f"all of {h['subset']}")
@@ -432,12 +546,41 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
     for n, title, opts in ((1, "Table 1: FeudalNav against baselines", False),
                            (2, "Table 2: what each part adds (each row's options)", True)):
         chosen = [r for r in rows if r.table == n]
-        lines += [f"## {title}", "", *(table_lines(chosen, ledger, opts) if chosen else
-                                       ["No row of this table in this run (`--rows`)."]), ""]
-    t3 = ledger.rows.get("t3_feedback", {}) if any(r.id == "t3_feedback" for r in rows) else {}
-    lines += ["## Table 3: the simulated partner on FeudalNav's failures", "",
-              *table3_lines(ledger.extra.get("table3"), t3), ""]
+        lines += [f"## {title}", "", *table_lines(chosen, ledger, opts), ""]
+        same = ledger.extra.get("same_episodes")
+        if n == 2 and same:
+            lines += [f"Determinism: row mpm_rgbd_cl (job {same['table2_job']}) against FeudalNav's Table 1 job "
+                      f"{same['table1_job']} on the same {same['episodes']} episodes: {same['identical']} with the same "
+                      "success and SPL.", ""]
+    t3 = ledger.rows.get("t3_feedback", {})
+    made = ledger.extra.get("table3")
+    if made is not None and (t3.get("state") != "done" or made.get("feedback_job") != t3.get("job_id")):
+        made = None  # made from another run's jobs than the row's
+    lines += ["## Table 3: the simulated partner on FeudalNav's failures", "", *table3_lines(made, t3), ""]
     return "\n".join(lines)
+
+
+def report_only(api: Api, out: Path) -> int:
+    """--report-only: the tables again from <out>/paper_tables.json, no job submitted and no run added."""
+    path = out / "paper_tables.json"
+    if not path.is_file():
+        print(f"--report-only: {path} does not exist: run the script without it first", file=sys.stderr)
+        return 2
+    body = json.loads(path.read_text())
+    ledger = Ledger(path, {k: body.get(k) for k in ("command", "api", "split", "subset", "episodes", "cut", "machine",
+                                                    "workers", "checkpoints", "rows_spec")})
+    ledger.runs.pop()  # this invocation runs nothing
+    base, hf = ledger.rows.get("t1_feudalnav", {}), ledger.rows.get("t3_feedback", {})
+    if base.get("state") == hf.get("state") == "done" and all(
+            (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"]) for rec in (base, hf)):
+        ledger.extra["table3"] = table3(api, base["job_id"], hf["job_id"])
+    ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+    ledger.extra["finished"] = body.get("finished")
+    ledger.save()
+    text = markdown(ledger, list(ROWS))
+    (out / "paper_tables.md").write_text(text + "\n")
+    print(text)
+    return 0
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -455,6 +598,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bc-checkpoint", default=None, help="BC weights folder (bc.pt, bc.json) on the agent workers")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR, help="where paper_tables.md/.json go (default bench/results)")
     ap.add_argument("--timeout", type=float, default=0.0, help="stop waiting after this many seconds (0: never)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="submit nothing: rewrite the tables from the JSON (Table 3 again from its jobs when the "
+                         "service still holds them)")
     return ap.parse_args(argv)
 
 
@@ -465,6 +611,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     data_dir = (args.data_dir or CommonSettings().data_dir).resolve()
     api = Api(args.api, resolve_token(argparse.Namespace(token=args.token, data_dir=data_dir)))
+    if args.report_only:
+        return report_only(api, args.out)
     rows = [r for r in ROWS if args.rows is None or r.id in args.rows]
     cut, cut_n = write_cut(data_dir, args.split, args.subset, args.cut_per_cell)
     _, n_subset = write_cut(data_dir, args.split, args.subset, 0)
@@ -475,15 +623,18 @@ def main(argv: list[str] | None = None) -> int:
               "api": args.api, "split": args.split, "subset": args.subset, "episodes": n_subset,
               "cut": {"name": cut, "per_cell": args.cut_per_cell, "episodes": cut_n},
               "machine": machine_info(("torch", "pybullet", "eclipse-zenoh")), "workers": api.get("/workers") or [],
-              "checkpoints": {a: {"path": paths[a], "digest": plan.digests[a]} for a in paths},
+              "checkpoints": {a: {"path": paths[a], "digest": plan.digests[a], "files": file_digests(a, local[a])}
+                              for a in paths},
               "rows_spec": [asdict(r) for r in rows]}
     ledger = Ledger(args.out / "paper_tables.json", header)
+    ledger.mark_other_episodes(plan)
     job_ids = run_rows(api, ledger, plan, rows, args.timeout if args.timeout > 0 else float("inf"))
     if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids:
         ledger.extra["table3"] = table3(api, job_ids["t1_feudalnav"], job_ids["t3_feedback"])
-    ledger.extra["finished"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+    ledger.extra["finished"] = ledger.runs[-1]["finished"] = _now()
     ledger.save()
-    text = markdown(ledger, rows)
+    text = markdown(ledger, list(ROWS))
     (args.out / "paper_tables.md").write_text(text + "\n")
     print(text)
     print(f"recorded {args.out / 'paper_tables.md'} and .json")

@@ -286,3 +286,38 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     assert isinstance(agent.act(_obs(traj.frames[1])), Action)
     assert main(["train-goal", "--checkpoint", str(tmp_path / "none"), "--views", str(views),
                  "--val-views", str(views)]) == 2  # not a checkpoint: a clear error, exit 2
+
+
+def test_only_waynet_adds_the_missing_no_mpm_variants_and_keeps_the_rest(trained, tmp_path):
+    """`feudalnav train --only waynet`: the preset's no-MPM WayNet variants a checkpoint lacks are trained from the
+    index alone and added (weights, manifest, REPORT section); the agent then runs that ablation row. A missing
+    variant that reads the MPM is refused: it needs a whole run."""
+    import dataclasses
+
+    from agent_worker.train_config import PRESETS, WeightsManifest
+
+    demos, out = trained
+    ck = tmp_path / "ck"
+    shutil.copytree(out, ck, ignore=shutil.ignore_patterns("_work"))
+    before = {f.name: f.read_bytes() for f in ck.glob("*.pt")}
+    report = (ck / "REPORT.md").read_text()
+    tiny = PRESETS["tiny"]
+    args = ["train", "--preset", "tiny", "--demos", str(demos), "--out", str(ck), "--only", "waynet", "--no-progress"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(PRESETS, "tiny", dataclasses.replace(tiny, waynet_variants=(*tiny.waynet_variants, "rgb_nompm")))
+        assert main(args) == 0
+        assert main(args) == 0  # nothing missing any more: a no-op
+    assert {f.name: f.read_bytes() for f in ck.glob("*.pt") if f.name != "waynet_rgb_nompm.pt"} == before
+    assert WeightsManifest.load(ck / "manifest.json").waynet_variants == (*tiny.waynet_variants, "rgb_nompm")
+    text = (ck / "REPORT.md").read_text()
+    assert text.startswith(report.rstrip("\n")) and text.count("## WayNet variants added") == 1 and "| rgb_nompm |" in text
+    agent = make_agent(checkpoint=str(ck), mpm=False, waynet_input="rgb", worker="det")
+    frame = read_demonstrations(demos)[0].frames[0]
+    agent.reset(_obs(frame), seed=0)
+    assert isinstance(agent.act(_obs(frame)), Action)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(PRESETS, "tiny", dataclasses.replace(tiny, waynet_variants=(*tiny.waynet_variants, "rgb_mpm")))
+        with pytest.raises(ValueError, match=r"lacks \['rgb_mpm'\], which read the memory proxy map"):
+            from agent_worker.train import train
+
+            train("tiny", demos, ck, progress=False, only="waynet")

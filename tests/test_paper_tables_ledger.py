@@ -1,0 +1,142 @@
+"""bench/paper_tables.py's ledger without a service: a run with --rows keeps the rows earlier runs made and names
+the run of each, a ledger from before `runs` is read as one run, and a kept row made on other episodes than this
+run's is flagged instead of being shown beside it."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.test_service_support import ROOT
+
+sys.path.insert(0, str(ROOT / "bench"))
+import paper_tables as pt  # noqa: E402
+
+CELLS = [{"curvature": c, "difficulty": d, "success": 50.0, "spl": 40.0, "reach": 60.0, "stop_precision": 70.0,
+          "num_steps": 100.0, "collisions": 2.0} for c in ("straight", "curved") for d in ("easy", "medium", "hard", "average")]
+
+
+def header(command: str, cut: str = "standard_cut20") -> dict[str, Any]:
+    return {"command": command, "api": "http://127.0.0.1:8000", "split": "test", "subset": "standard", "episodes": 600,
+            "cut": {"name": cut, "per_cell": int(cut.rsplit("cut", 1)[1]), "episodes": 6 * int(cut.rsplit("cut", 1)[1])},
+            "machine": {"cpu": "cpu", "cores_usable": 2}, "workers": [], "checkpoints": {}}
+
+
+def done_row(row_id: str, job: int, subset: str) -> dict[str, Any]:
+    return {"name": row_id, "table": 1 if row_id.startswith("t1") else 2, "job_id": job, "state": "done",
+            "body": {"agent": "feudalnav", "variant": {}, "split": "test", "subset": subset, "hf_mode": "none", "seed": 0},
+            "table_cells": CELLS}
+
+
+def plan(cut: str = "standard_cut20") -> pt.Plan:
+    return pt.Plan("test", "standard", cut, {}, {})
+
+
+def test_an_old_ledger_is_one_run_and_its_rows_are_kept_by_a_run_of_other_rows(tmp_path: Path) -> None:
+    path = tmp_path / "paper_tables.json"
+    old = {**header("python bench/paper_tables.py --rows t1_random"), "finished": "2026-12-16 23:11 UTC",
+           "rows": {"t1_random": done_row("t1_random", 6, "standard")}}
+    path.write_text(json.dumps(old))
+    ledger = pt.Ledger(path, header("python bench/paper_tables.py --rows t2_mpm_rgbd_det"))
+    assert ledger.run == 1 and ledger.rows["t1_random"]["run"] == 0
+    assert ledger.runs[0]["command"].endswith("--rows t1_random") and ledger.runs[0]["finished"] == "2026-12-16 23:11 UTC"
+    ledger.rows["t2_mpm_rgbd_det"] = {**done_row("t2_mpm_rgbd_det", 1, "standard_cut20"), "run": ledger.run}
+    ledger.mark_other_episodes(plan())
+    ledger.save()
+    md = pt.markdown(pt.Ledger(path, header("again")), list(pt.ROWS))
+    assert "| straight | Random | 50.0 | 40.0 |" in md and "| 6 (run 0) |" in md and "| 1 (run 1) |" in md
+    assert "- run 0: `python bench/paper_tables.py --rows t1_random`, finished 2026-12-16 23:11 UTC" in md
+    assert "- run 1: `python bench/paper_tables.py --rows t2_mpm_rgbd_det`, not finished" in md
+    assert "- run 2" not in md  # the run making this markdown holds no row
+    assert "not run yet: no run of the script has had this row in --rows" in md  # e.g. the oracle row
+    assert json.loads(path.read_text())["runs"][1]["command"].endswith("t2_mpm_rgbd_det")
+
+
+@pytest.mark.parametrize("cut, flagged", [("standard_cut20", False), ("standard_cut10", True)])
+def test_a_kept_row_of_other_episodes_is_flagged_not_shown(tmp_path: Path, cut: str, flagged: bool) -> None:
+    path = tmp_path / "paper_tables.json"
+    first = pt.Ledger(path, header("first"))
+    first.rows["t2_mpm_rgbd_det"] = {**done_row("t2_mpm_rgbd_det", 3, "standard_cut20"), "run": 0}
+    first.save()
+    ledger = pt.Ledger(path, header("second", cut))
+    ledger.mark_other_episodes(plan(cut))
+    md = pt.markdown(ledger, list(pt.ROWS))
+    line = next(x for x in md.splitlines() if x.startswith("| straight | mpm_rgbd_det |"))
+    assert ("made on test/standard_cut20, not these episodes: rerun the row" in line) is flagged
+    assert ("| 50.0 | 40.0 |" in line) is not flagged
+    assert ledger.rows["t2_mpm_rgbd_det"]["table_cells"] == CELLS  # the record is kept either way
+
+
+def test_table3_is_shown_only_for_the_rows_own_job(tmp_path: Path) -> None:
+    ledger = pt.Ledger(tmp_path / "paper_tables.json", header("run"))
+    ledger.rows["t3_feedback"] = {"name": "t3", "table": 3, "job_id": 9, "state": "done"}
+    made = {"base_job": 8, "feedback_job": 9, "rerun_episodes": 2, "recovered": 1, "average": {"without": [1, 1], "with": [2, 2]},
+            "cells": {d: {"episodes": 1, "reruns": 1, "without": [1, 1], "with": [2, 2], "interventions_per_trial": 3.0}
+                      for d in ("easy", "medium", "hard")}}
+    ledger.extra["table3"] = made
+    assert "1 of 2 failures succeeded with the partner" in pt.markdown(ledger, list(pt.ROWS))
+    made["failures"] = {"false_stop": {"episodes": 1, "recovered": 0}, "passed": {"episodes": 1, "recovered": 1},
+                        "never_near": {"episodes": 0, "recovered": 0}}
+    assert "- came within 1 m of the goal but never stopped: 1 (1 recovered)" in pt.markdown(ledger, list(pt.ROWS))
+    ledger.rows["t3_feedback"]["job_id"] = 12  # a newer job of the row, its table not made yet
+    assert "Not made" in pt.markdown(ledger, list(pt.ROWS))
+
+
+@pytest.mark.parametrize("metrics, kind", [
+    ({"success": 1.0, "stopped": True, "reach": 1.0}, None),
+    ({"success": 0.0, "stopped": True, "reach": 1.0}, "false_stop"),  # passed near the goal, then stopped elsewhere
+    ({"success": 0.0, "stopped": False, "reach": 1.0}, "passed"),
+    ({"success": 0.0, "stopped": False, "reach": 0.0}, "never_near"),
+])
+def test_failure_kind(metrics: dict[str, float], kind: str | None) -> None:
+    assert pt.failure_kind(metrics) == kind
+
+
+def test_checkpoint_changes_name_the_files() -> None:
+    before = {"a.pt": "1", "b.pt": "2", "manifest.json": "3"}
+    after = {"a.pt": "1", "manifest.json": "4", "waynet_rgb_nompm.pt": "5"}
+    assert pt.checkpoint_changes(before, after) == "added waynet_rgb_nompm.pt; changed manifest.json; removed b.pt"
+    assert pt.checkpoint_changes(before, dict(before)) == ""
+
+
+def test_report_only_rewrites_the_tables_and_submits_nothing(tmp_path: Path) -> None:
+    class NoService:  # a service that holds none of the ledger's jobs: Table 3 is not remade, nothing submitted
+        def get(self, path: str, **params: Any) -> Any:
+            return None
+
+        def submit(self, body: dict[str, Any]) -> dict[str, Any]:
+            raise AssertionError("--report-only submitted a job")
+
+    assert pt.report_only(NoService(), tmp_path) == 2  # no JSON yet
+    first = pt.Ledger(tmp_path / "paper_tables.json", {**header("python bench/paper_tables.py --rows t1_random"), "rows_spec": []})
+    first.rows["t1_random"] = {**done_row("t1_random", 6, "standard"), "run": 0}
+    first.save()
+    assert pt.report_only(NoService(), tmp_path) == 0
+    body = json.loads((tmp_path / "paper_tables.json").read_text())
+    assert len(body["runs"]) == 1 and body["rows"]["t1_random"]["job_id"] == 6
+    assert "| straight | Random | 50.0 | 40.0 |" in (tmp_path / "paper_tables.md").read_text()
+
+
+def test_same_episodes_compares_the_table2_defaults_row_with_table1(tmp_path: Path) -> None:
+    ledger = pt.Ledger(tmp_path / "paper_tables.json", header("run"))
+    ledger.rows["t1_feudalnav"] = done_row("t1_feudalnav", 1, "standard")
+    ledger.rows["t2_mpm_rgbd_cl"] = done_row("t2_mpm_rgbd_cl", 5, "standard_cut20")
+    eps = {1: [{"episode_key": f"e{i}", "success": 1.0, "spl": 0.5 + i / 10} for i in range(6)],
+           5: [{"episode_key": f"e{i}", "success": 1.0, "spl": 0.5 + i / 10 + (i == 2)} for i in range(3)]}
+
+    class Service:
+        def get(self, path: str, **params: Any) -> Any:
+            job_id = int(path.rsplit("/", 1)[1])
+            body = ledger.rows["t1_feudalnav" if job_id == 1 else "t2_mpm_rgbd_cl"]["body"]
+            return {**body, "id": job_id, "checkpoint": None, "filters": {}}
+
+        def episodes(self, job_id: int) -> list[dict[str, Any]]:
+            return eps[job_id]
+
+    assert pt.same_episodes(Service(), ledger) == {"table1_job": 1, "table2_job": 5, "episodes": 3, "identical": 2}
+    ledger.rows["t2_mpm_rgbd_cl"]["state"] = "running"
+    assert pt.same_episodes(Service(), ledger) is None
