@@ -94,6 +94,9 @@ class Trainer(EncoderStages, PolicyStages, BcStages):
         the index alone and added to it (weights, manifest, a REPORT.md section); its other weights are kept. MPM
         variants need the memory proxy map of a full run, so a missing one is an error."""
         manifest = WeightsManifest.load(self.out / MANIFEST)
+        if (manifest.preset, manifest.image_size) != (self.p.name, self.p.image_size):
+            raise ValueError(f"--only waynet: the checkpoint in {self.out} is of preset {manifest.preset!r} at "
+                             f"{manifest.image_size}, not {self.p.name!r} at {self.p.image_size}: give its --preset")
         missing = [v for v in self.p.waynet_variants if v not in manifest.waynet_variants]
         need_map = [v for v in missing if WayNetVariant.from_name(v).mpm]
         if need_map:

@@ -321,3 +321,5 @@ def test_only_waynet_adds_the_missing_no_mpm_variants_and_keeps_the_rest(trained
             from agent_worker.train import train
 
             train("tiny", demos, ck, progress=False, only="waynet")
+    with pytest.raises(ValueError, match="is of preset 'tiny'"):
+        train("full", demos, ck, progress=False, only="waynet")
