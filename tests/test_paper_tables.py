@@ -35,7 +35,7 @@ def run_tables(svc: Service, out: Path, bc: Path) -> subprocess.CompletedProcess
     argv = [sys.executable, str(ROOT / "bench" / "paper_tables.py"), "--api", svc.url, "--token", TOKEN,
             "--data-dir", str(svc.data_dir), "--split", SPLIT, "--subset", "smoke", "--cut-per-cell", "1",
             "--rows", "t1_oracle", "t1_random", "t1_bc", "t2_nompm_rgb_det", "t3_feedback",
-            "--bc-checkpoint", str(bc), "--out", str(out), "--timeout", "120"]
+            "--bc-checkpoint", str(bc), "--checkpoint", str(out.parent / "no_rgb_nompm"), "--out", str(out), "--timeout", "120"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
     return subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, timeout=180, env={**env, "OMP_NUM_THREADS": "1"})
 
@@ -46,6 +46,11 @@ def test_tables_through_the_service_and_a_resumed_rerun(service: Service, tmp_pa
     (broken / "bc.pt").write_bytes(b"not a state dict")
     (broken / "bc.json").write_text("{}")
     out = tmp_path / "out"
+    lacking = tmp_path / "no_rgb_nompm"  # a FeudalNav checkpoint without the RGB no-MPM WayNet: that row is not run
+    lacking.mkdir()
+    manifest = json.loads((ROOT / "agent_worker" / "weights" / "manifest.json").read_text())
+    manifest["waynet_variants"] = [v for v in manifest["waynet_variants"] if v != "rgb_nompm"]
+    (lacking / "manifest.json").write_text(json.dumps(manifest))
     first = run_tables(service, out, broken)
     assert first.returncode == 1 and "Traceback" not in first.stderr, first.stdout + first.stderr + service.logs()
     body = json.loads((out / "paper_tables.json").read_text())
