@@ -23,10 +23,18 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     )
     p.add_argument("--checkpoint", type=Path, required=True, help="folder written by `feudalnav train`")
     p.add_argument("--views", type=Path, required=True, help="`feudalnav goal-views --split train` output")
+    p.add_argument("--mined-views", type=Path, action="append", default=[], metavar="DIR",
+                   help="also train on these `feudalnav goal-views --split train --from-runs` folders: the agent's "
+                   "own states (false stops, missed goals) of train-house runs; repeatable")
+    p.add_argument("--mined-weight", type=float, default=1.0, help="weight of the mined pairs in the stop loss")
     p.add_argument("--val-views", type=Path, required=True, help="`feudalnav goal-views --split val` output")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--hard-weight", type=float, default=None,
                    help="weight of hard negatives (1-2 m, same heading) in the stop loss (default: GoalTrainConfig's)")
+    p.add_argument("--pairing", choices=("basic", "cross"), default=None,
+                   help="how the head compares the two views (agent_worker.nn.goalnet.pair_features; default basic)")
+    p.add_argument("--stop-radius", type=float, default=None,
+                   help="train P(stop) on goal poses within this many metres (default 1.0, the success radius)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None, help="waypoint-override threshold (default 0.5)")
@@ -52,8 +60,9 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     from agent_worker.feudalnav.agent import _load_state
-    from agent_worker.goal_training import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views, judge,
-                                            make_pairs, orb_scores, save_goal_matcher, train_goalnet)
+    from agent_worker.goal_training import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views,
+                                            encode_training_views, judge, make_pairs, orb_scores, save_goal_matcher,
+                                            train_goalnet)
     from agent_worker.nn.smog import Encoder
 
     if args.threads > 0:
@@ -68,11 +77,14 @@ def _run(args: argparse.Namespace) -> int:
     _load_state(enc, ck / "encoder.pt")
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
-    tr_feats, tr_off, train_groups = encode_goal_views(args.views, enc, size, mirror=args.mirror)  # type: ignore[arg-type]
-    tr_pairs = make_pairs(train_groups, tr_off)
-    given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight)) if v is not None}
+    given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight),
+                               ("stop_radius_m", args.stop_radius), ("pairing", args.pairing)) if v is not None}
     cfg = GoalTrainConfig(**given)
-    print(f"train: {len(tr_pairs)} pairs, {int(tr_pairs.stop.sum())} positives; features {time.perf_counter() - t0:.0f} s")
+    tv = encode_training_views([args.views], args.mined_views, enc, size, mirror=args.mirror,  # type: ignore[arg-type]
+                               mined_weight=args.mined_weight, stop_radius_m=cfg.stop_radius_m)
+    tr_feats, tr_pairs = tv.feats, tv.pairs
+    print(f"train: {len(tr_pairs)} pairs ({int(tv.mined.sum())} mined), {int(tr_pairs.stop.sum())} positives; "
+          f"features {time.perf_counter() - t0:.0f} s")
     t1 = time.perf_counter()
     net, losses = train_goalnet(tr_feats, tr_pairs, cfg, progress=True)
     train_s = time.perf_counter() - t1
@@ -90,8 +102,11 @@ def _run(args: argparse.Namespace) -> int:
     sub_auc = auc_table({"learned": j["pred"]["stop"][sub], "smog_cosine": j["cos"][sub], "orb": orb}, sub_pairs)
     report = {
         "pairs_train": len(tr_pairs), "positives_train": int(tr_pairs.stop.sum()), "pairs_val": len(va_pairs),
-        "houses_train": len(tr_off), "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
-        "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
+        "houses_train": tv.groups, "pairs_mined": int(tv.mined.sum()),
+        "positives_mined": int(tr_pairs.stop[tv.mined].sum()), "mined_views": [str(m) for m in args.mined_views],
+        "mined_weight": args.mined_weight, "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
+        "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m, "pairing": cfg.pairing,
+        "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
         "range_median_rel_error_val": j["range_median_rel_error"],
         "bins_alpha": alpha_m,
@@ -112,6 +127,19 @@ def _range_sentence(err: float | None) -> str:
     return f"; distance to the goal point on those pairs (range output): median relative error {err:.2f}."
 
 
+def _mined_sentence(r: dict[str, Any]) -> str:
+    if not r.get("pairs_mined"):
+        return ""
+    return (f", {r['pairs_mined']} of them ({r['positives_mined']} positives) mined from the agent's own runs in train "
+            f"houses (`feudalnav goal-views --from-runs`: its stops, its most confident views away from the goal, the "
+            f"views at the goal it did not recognise; stop-loss weight {r['mined_weight']:g})")
+
+
+def _radius_sentence(r: dict[str, Any]) -> str:
+    radius = r.get("stop_radius_m", 1.0)
+    return "" if radius == 1.0 else f" (P(stop) trained on goal poses within {radius:g} m, judged at 1 m)"
+
+
 def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
     a, s = r["auc_val"], r["auc_val_orb_subset"]
     lines = [
@@ -119,9 +147,9 @@ def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
         f"A head over the frozen encoder's features of (current view, goal view) (agent_worker/nn/goalnet.py), trained "
         f"{r['epochs']} epochs ({r['train_seconds']:.0f} s) on {r['pairs_train']} pairs ({r['positives_train']} positives) "
         f"of the train houses (`feudalnav goal-views --split train`{', each house also mirrored' if r.get('mirrored') else ''}; "
-        f"{r['houses_train']} groups), judged on {r['pairs_val']} pairs of "
+        f"{r['houses_train']} groups){_mined_sentence(r)}, judged on {r['pairs_val']} pairs of "
         f"the {r['houses_val']} val houses, views at the evaluation camera (120x90). Positive: the goal pose within 1 m "
-        "and 30 deg of heading.", "",
+        f"and 30 deg of heading{_radius_sentence(r)}.", "",
         "| scorer | ROC AUC vs 1.5-6 m, any heading | ROC AUC vs 1-2 m, same heading |", "| --- | --- | --- |",
         f"| learned head, all val pairs | {a['learned']['far']:.3f} | {a['learned']['hard']:.3f} |",
         f"| SMoG cosine, all val pairs | {a['smog_cosine']['far']:.3f} | {a['smog_cosine']['hard']:.3f} |",

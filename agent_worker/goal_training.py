@@ -8,6 +8,7 @@ the encoder is frozen: its features are computed once per view and the head trai
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -76,6 +77,11 @@ def mirrored(g: ViewGroup) -> ViewGroup:
                      PairLabels(lab.euclid, -lab.dyaw, -lab.bearing, lab.los))
 
 
+def _load_labels(f: Path) -> tuple[np.ndarray, PairLabels]:
+    with np.load(f) as z:
+        return z["goal_index"].astype(np.int64), PairLabels(z["euclid"], z["dyaw"], z["bearing"], z["los"])
+
+
 def _load_one(f: Path, image_size: tuple[int, int], keep_rgb: bool) -> ViewGroup:
     with np.load(f) as z:
         missing = {"rgb", "depth", "goal_index", "euclid", "dyaw", "bearing", "los"} - set(z.files)
@@ -117,22 +123,111 @@ def groups_from_frames(rgbd: np.ndarray, poses: np.ndarray, env: Sequence[str], 
     return groups
 
 
+def encoder_key(encoder: Encoder, image_size: tuple[int, int]) -> str:
+    """A short digest of the encoder's weights and the input size: what cached view features depend on."""
+    h = hashlib.sha256(repr(tuple(image_size)).encode())
+    for name, t in sorted(encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _cached_features(f: Path, name: str, key: str) -> tuple[Path, ViewFeatures | None]:
+    """The cache file of one view file's features (``.features/`` beside it) and its content if still valid: the
+    encoder and the view file (size, mtime) it was computed from must be the same."""
+    st = f.stat()
+    path = f.parent / ".features" / f"{name}.{key}.pt"
+    if path.is_file():
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+            if blob.get("source") == [st.st_size, st.st_mtime_ns]:
+                return path, ViewFeatures(blob["emb"], blob["cells"], blob["pooled"], blob["depth"])
+        except (OSError, RuntimeError, KeyError, AttributeError):
+            pass  # unreadable or of another layout: computed again
+    return path, None
+
+
+def _save_features(path: Path, f: Path, vf: ViewFeatures) -> None:
+    st = f.stat()
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"emb": vf.emb, "cells": vf.cells, "pooled": vf.pooled, "depth": vf.depth,
+                "source": [st.st_size, st.st_mtime_ns]}, tmp)
+    tmp.replace(path)
+
+
 def encode_goal_views(folder: Path, encoder: Encoder, image_size: tuple[int, int], *, mirror: bool = False,
-                      keep_rgb: bool = False) -> tuple[ViewFeatures, list[int], list[ViewGroup]]:
-    """The `feudalnav goal-views` files of ``folder`` encoded one house at a time (and its mirror image), keeping only the features:
-    the network inputs of every view at once would not fit in memory at the full size."""
+                      keep_rgb: bool = False, cache: bool = True) -> tuple[ViewFeatures, list[int], list[ViewGroup]]:
+    """The `feudalnav goal-views` files of ``folder`` encoded one house at a time (and its mirror image), keeping only
+    the features: the network inputs of every view at once would not fit in memory at the full size. With ``cache``
+    the features are kept in ``folder/.features/`` per encoder, so a second head trained on the same views and
+    encoder does not encode them again."""
     feats, offsets, groups, n = [], [], [], 0
+    key = encoder_key(encoder, image_size) if cache else ""
     for f in sorted(Path(folder).glob("*.npz")):
-        g = _load_one(f, image_size, keep_rgb)
-        for h in ([g, mirrored(g)] if mirror else [g]):
-            vf, _ = group_features(encoder, [h])
+        g: ViewGroup | None = None
+        for flip in ([False, True] if mirror else [False]):
+            name = f.stem + ("~flip" if flip else "")
+            path, vf = _cached_features(f, name, key) if cache else (None, None)
+            if vf is None or (keep_rgb and g is None):
+                g = g or _load_one(f, image_size, keep_rgb)
+            h = (mirrored(g) if flip else g) if g is not None else None
+            if vf is None:
+                vf, _ = group_features(encoder, [h])  # type: ignore[list-item]
+                if path is not None:
+                    _save_features(path, f, vf)
+            if h is None:
+                goal_index, labels = _load_labels(f)
+                if flip:
+                    labels = PairLabels(labels.euclid, -labels.dyaw, -labels.bearing, labels.los)
+                h = ViewGroup(name, None, None, goal_index, labels)
             feats.append(vf)
             offsets.append(n)
-            n += len(h.rgbd)  # type: ignore[arg-type]
+            n += len(vf.emb)
             groups.append(ViewGroup(h.name, None, h.rgb, h.goal_index, h.labels))
     if not groups:
         raise FileNotFoundError(f"no goal views (*.npz) in {folder}: run `feudalnav goal-views --out {folder}`")
     return ViewFeatures.cat(feats), offsets, groups
+
+
+def concat_pairs(parts: Sequence["PairSet"]) -> "PairSet":
+    return PairSet(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in PairSet.__dataclass_fields__})
+
+
+@dataclass
+class TrainingViews:
+    """The encoded training views of all folders and their pairs; ``mined`` marks the pairs of mined folders."""
+
+    feats: ViewFeatures
+    pairs: "PairSet"
+    mined: np.ndarray  # (pairs,) bool
+    groups: int
+
+
+def encode_training_views(folders: Sequence[Path], mined_folders: Sequence[Path], encoder: Encoder,
+                          image_size: tuple[int, int], *, mirror: bool = False, mined_weight: float = 1.0,
+                          stop_radius_m: float = STOP_RADIUS_M) -> TrainingViews:
+    """Every folder's views encoded and paired within its houses; the stop loss of the pairs of ``mined_folders``
+    (`feudalnav goal-views --from-runs`: the agent's own states) is weighted by ``mined_weight``."""
+    if not (math.isfinite(mined_weight) and mined_weight > 0):
+        raise ValueError(f"mined_weight must be a positive number, got {mined_weight!r}")
+    feats: list[ViewFeatures] = []
+    pairs: list[PairSet] = []
+    mined: list[np.ndarray] = []
+    n = groups = 0
+    for folder, is_mined in [(f, False) for f in folders] + [(f, True) for f in mined_folders]:
+        vf, off, gs = encode_goal_views(folder, encoder, image_size, mirror=mirror)
+        ps = make_pairs(gs, [o + n for o in off], stop_radius_m)
+        if is_mined and mined_weight != 1.0:
+            ps = replace(ps, stop_w=(ps.stop_w * mined_weight).astype(np.float32))
+        feats.append(vf)
+        pairs.append(ps)
+        mined.append(np.full(len(ps), is_mined))
+        n += len(vf.emb)
+        groups += len(gs)
+    if not feats:
+        raise ValueError("no training views: give at least one goal-views folder")
+    return TrainingViews(ViewFeatures.cat(feats), concat_pairs(pairs), np.concatenate(mined), groups)
 
 
 # ---- features -----------------------------------------------------------------------------------------------
@@ -171,7 +266,9 @@ class PairSet:
         return len(self.cur)
 
 
-def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int]) -> PairSet:
+def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_m: float = STOP_RADIUS_M) -> PairSet:
+    """Every (view, goal) pair of each group with its targets. ``stop_radius_m`` is where the stop label ends
+    (then 0.25 m that count for nothing, then negatives); the judging classes (pair_classes) stay at 1 m."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in PairSet.__dataclass_fields__}
     for g, off in zip(groups, offsets):
         lab = g.labels
@@ -180,8 +277,8 @@ def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int]) -> PairSet:
         keep = v_idx != g.goal_index[g_idx]
         e, dy, b, los = lab.euclid[keep], np.degrees(np.abs(lab.dyaw[keep])), lab.bearing[keep], lab.los[keep]
         ab = np.degrees(np.abs(b))
-        stop = (e <= STOP_RADIUS_M) & (dy <= STOP_YAW_DEG)
-        stop_amb = ~stop & (e <= STOP_RADIUS_M + 0.25) & (dy <= STOP_YAW_DEG + 15)
+        stop = (e <= stop_radius_m) & (dy <= STOP_YAW_DEG)
+        stop_amb = ~stop & (e <= stop_radius_m + 0.25) & (dy <= STOP_YAW_DEG + 15)
         near = los & (e <= NEAR_RADIUS_M) & (ab <= NEAR_BEARING_DEG)
         near_amb = ~near & los & (e <= NEAR_RADIUS_M + 0.5) & (ab <= NEAR_BEARING_DEG + 5)
         cols["cur"].append(off + v_idx[keep])
@@ -209,6 +306,13 @@ class GoalTrainConfig:
     # weight of the hard negatives (1-2 m away facing the same way) in the stop loss. 5 lifts their val-pair ROC
     # AUC 0.840 -> 0.850 but lowers closed-loop success on 180 val episodes 55.6 -> 49.4 % (REPORT.md), so 1
     hard_weight: float = 1.0
+    # where the stop label ends (success: within 1 m); a smaller radius makes the agent stop deeper inside
+    stop_radius_m: float = STOP_RADIUS_M
+    pairing: str = "basic"  # agent_worker.nn.goalnet.PAIRINGS
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.stop_radius_m) and 0.1 <= self.stop_radius_m <= 3.0):
+            raise ValueError(f"stop_radius_m must be within 0.1-3.0 m, got {self.stop_radius_m!r}")
 
 
 def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_weight: float) -> torch.Tensor:
@@ -237,7 +341,7 @@ def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig =
                   progress: bool = False) -> tuple[GoalNet, list[float]]:
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    net = GoalNet(feats.emb.shape[1], feats.cells.shape[2], config.hidden)
+    net = GoalNet(feats.emb.shape[1], feats.cells.shape[2], config.hidden, pairing=config.pairing)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, len(pairs) // config.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch,
@@ -357,7 +461,7 @@ def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> 
 
 def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
     torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
-    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs,
+    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs, "pairing": net.pairing,
            "alpha_m": alpha_m, "alpha_k": alpha_k, "report": report}
     (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
 
@@ -369,7 +473,8 @@ def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
                                 f"`feudalnav train-goal --checkpoint {path} --views DIR`, or use matcher=orb")
     cfg = json.loads(cfg_path.read_text())
     try:
-        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]), outputs=int(cfg.get("outputs", 3)))
+        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]), outputs=int(cfg.get("outputs", 3)),
+                      pairing=str(cfg.get("pairing", "basic")))
         alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None

@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_feudalnav import _rows, run_variant  # noqa: E402
 from benchlib import RESULTS_DIR, machine_info  # noqa: E402
 
+from services.episodes import parse_per_cell, per_cell_range  # noqa: E402
 from services.metrics import format_table, pooled_goal_auc, summarize  # noqa: E402
 from services.nav_types import SUCCESS_DISTANCE_M  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
@@ -35,7 +36,7 @@ TURNS = {2, 3}  # services.nav_types.Action: TURN_LEFT, TURN_RIGHT
 def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, float]]) -> dict[str, float]:
     """Figures over episodes from their trajectories: what the README and REPORT.md quote for the dev runs."""
     n = max(len(results), 1)
-    reach, closest, dither, forward, stops, good_stops, coll = 0, [], [], [], 0, 0, []
+    reach, closest, dither, forward, stops, good_stops, coll, false_at = 0, [], [], [], 0, 0, [], []
     for r in results:
         gx, gy = goals[r["episode_key"]]
         traj = r["trajectory"]
@@ -49,6 +50,8 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         if r["metrics"]["stopped"]:
             stops += 1
             good_stops += int(r["metrics"]["euclidean_to_goal"] <= SUCCESS_DISTANCE_M)
+            if r["metrics"]["euclidean_to_goal"] > SUCCESS_DISTANCE_M:
+                false_at.append(r["metrics"]["euclidean_to_goal"])
         coll.append(r["metrics"]["collisions"])
     closest.sort()
     return {
@@ -59,6 +62,8 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         "stop_precision_pct": 100 * good_stops / stops if stops else float("nan"),
         "false_stop_pct": 100 * (stops - good_stops) / n,
         "median_closest_m": closest[len(closest) // 2] if closest else float("nan"),
+        # false stops just past the success radius: what a stop label ending before 1 m could turn into successes
+        "false_stops_within_1_25m": sum(d <= 1.25 for d in false_at),
         "dither_pct": 100 * sum(dither) / n,
         "forward_pct": 100 * sum(forward) / n,
         "mean_collisions": sum(coll) / n,
@@ -110,19 +115,9 @@ def per_cell(episodes: list[Any], spec: str | None) -> list[Any]:
     if spec is None:
         return list(episodes)
     try:
-        a, b = (int(v) for v in spec.split(":"))
-    except ValueError:
-        raise SystemExit(f"--per-cell needs A:B (two integers), got {spec!r}") from None
-    if not 0 <= a < b:
-        raise SystemExit(f"--per-cell A:B needs 0 <= A < B, got {spec!r}")
-    seen: dict[tuple[str, str], int] = {}
-    out = []
-    for e in episodes:
-        k = (e.curvature, e.difficulty)
-        if a <= seen.get(k, 0) < b:
-            out.append(e)
-        seen[k] = seen.get(k, 0) + 1
-    return out
+        return per_cell_range(episodes, *parse_per_cell(spec))
+    except ValueError as err:
+        raise SystemExit(f"--per-cell: {err}") from None
 
 
 def effective_options(agent: str, options: dict[str, Any]) -> dict[str, Any]:

@@ -218,6 +218,29 @@ def read_episode_file(path: Path) -> list[Episode]:
     return [Episode.from_record(rec, str(path)) for rec in data["episodes"]]
 
 
+def parse_per_cell(spec: str) -> tuple[int, int]:
+    """"A:B" -> (A, B) with 0 <= A < B; ValueError naming the spec otherwise."""
+    try:
+        a, b = (int(v) for v in spec.split(":"))
+    except ValueError:
+        raise ValueError(f"per-cell range must be A:B (two integers), got {spec!r}") from None
+    if not 0 <= a < b:
+        raise ValueError(f"per-cell range A:B needs 0 <= A < B, got {spec!r}")
+    return a, b
+
+
+def per_cell_range(episodes: Iterable[Episode], a: int, b: int) -> list[Episode]:
+    """Episodes a..b-1 of each (curvature, difficulty) cell, in the given order."""
+    seen: dict[tuple[str, str], int] = {}
+    out = []
+    for e in episodes:
+        k = (e.curvature, e.difficulty)
+        if a <= seen.get(k, 0) < b:
+            out.append(e)
+        seen[k] = seen.get(k, 0) + 1
+    return out
+
+
 def episode_seed(base_seed: int, episode_key: str) -> int:
     """Per-episode seed from a job seed and the episode key: stable across processes (never `hash()`)."""
     digest = hashlib.sha256(f"{int(base_seed)}:{episode_key}".encode()).digest()

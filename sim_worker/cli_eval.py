@@ -10,6 +10,7 @@ from typing import Any
 
 from services.agents import AGENTS
 from services.cli import parse_key_values
+from services.episodes import parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
 from services.settings import CommonSettings
 
@@ -20,6 +21,8 @@ def add_episode_selection(p: argparse.ArgumentParser) -> None:
                    "cell, where thresholds and design choices are made) or all")
     p.add_argument("--curvature", action="append", choices=CURVATURES, help="repeatable; default both")
     p.add_argument("--difficulty", action="append", choices=DIFFICULTIES, help="repeatable; default all three")
+    p.add_argument("--per-cell", default=None, metavar="A:B",
+                   help="only episodes A..B-1 of each curvature x difficulty cell of the subset")
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--data-dir", type=Path, default=None, help="default: FEUDALNAV_DATA_DIR or ./data of the checkout")
 
@@ -37,6 +40,8 @@ def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[
         args.split, subset=subset, curvatures=args.curvature, difficulties=args.difficulty,
         episodes_dir=settings.episodes_dir,
     )
+    if args.per_cell:
+        episodes = per_cell_range(episodes, *parse_per_cell(args.per_cell))
     if args.max_episodes is not None:
         if args.max_episodes < 1:
             raise ValueError(f"--max-episodes must be >= 1, got {args.max_episodes}")

@@ -1,5 +1,6 @@
 """The learned goal matcher's pieces and WayNet's side hysteresis, on hand-made inputs."""
 
+import json
 import math
 
 import numpy as np
@@ -151,3 +152,33 @@ def test_three_output_heads_still_load_and_have_no_range():
     assert torch.isnan(rng).all() and torch.allclose(p_stop, torch.full((2,), 0.5))
     with pytest.raises(ValueError, match="outputs"):
         GoalNet(128, 4, 32, outputs=5)
+
+
+def test_cross_pairing_reads_where_goal_cells_appear_and_survives_save_and_load(tmp_path):
+    """``pairing=cross`` adds the K x K cell cosines: a goal view shifted by one cell column is told apart from the
+    same view unshifted, which the per-cell comparison alone scores the same as any other mismatch."""
+    from agent_worker.goal_training import load_goal_matcher, save_goal_matcher
+    from agent_worker.nn.goalnet import ViewFeatures, pair_features
+
+    torch.manual_seed(0)
+    k = 4
+    cells = torch.nn.functional.normalize(torch.randn(1, 8, k), dim=1)
+    view = ViewFeatures(torch.ones(1, 128) / 128**0.5, cells, cells.mean(2), torch.zeros(1, 48))
+    shifted = ViewFeatures(view.emb, cells.roll(1, dims=2), view.pooled, view.depth)
+    basic, cross = pair_features(view, shifted), pair_features(view, shifted, "cross")
+    assert cross.shape[1] == basic.shape[1] + k * k == pair_dim(128, k, "cross")
+    sim = cross[0, basic.shape[1]:].view(k, k)
+    assert torch.allclose(sim, cells[0].T @ cells.roll(1, dims=2)[0], atol=1e-6)
+    assert torch.allclose(sim.diagonal(1), torch.ones(k - 1), atol=1e-5)  # each cell found one column over
+    net = GoalNet(128, k, 16, pairing="cross").eval()
+    save_goal_matcher(net, tmp_path, alpha_m=0.9, alpha_k=0.5, report={})
+    loaded, _ = load_goal_matcher(tmp_path)
+    assert loaded.pairing == "cross"
+    with torch.no_grad():
+        assert torch.allclose(loaded(view, shifted), net(view, shifted), atol=1e-2)
+    with pytest.raises(ValueError, match="pairing"):
+        GoalNet(128, k, 16, pairing="sideways")
+    cfg = json.loads((tmp_path / "goal_matcher.json").read_text())
+    (tmp_path / "goal_matcher.json").write_text(json.dumps({**cfg, "pairing": "sideways"}))
+    with pytest.raises(ValueError, match="goal_matcher.json: not a goal-matcher config"):
+        load_goal_matcher(tmp_path)

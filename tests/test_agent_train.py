@@ -281,6 +281,32 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     assert "<!-- goal-matcher:begin -->" in (ck / "REPORT.md").read_text()
     agent = make_agent(checkpoint=str(ck))
     assert agent.alpha_m == 0.6
+    # the views' features were cached per encoder; a cached read gives what encoding again gives
+    assert sorted(p.name.split(".")[0] for p in (views / ".features").glob("*.pt")) == [npz.stem]
+    from agent_worker.feudalnav.agent import _load_state
+    from agent_worker.goal_training import encode_goal_views
+    from agent_worker.nn.smog import Encoder
+
+    man = json.loads((ck / "manifest.json").read_text())
+    enc = Encoder(3, int(man["width"]))
+    _load_state(enc, ck / "encoder.pt")
+    size = tuple(man["image_size"])
+    cached, _, groups = encode_goal_views(views, enc, size)
+    fresh, _, fresh_groups = encode_goal_views(views, enc, size, cache=False)
+    assert torch.allclose(cached.cells, fresh.cells, atol=1e-5) and torch.allclose(cached.emb, fresh.emb, atol=1e-5)
+    assert np.array_equal(groups[0].labels.euclid, fresh_groups[0].labels.euclid)
+    flipped, _, fgroups = encode_goal_views(views, enc, size, mirror=True)  # computed, then cached, with its mirror
+    assert len(flipped.emb) == 2 * len(fresh.emb) and np.array_equal(fgroups[1].labels.bearing, -groups[0].labels.bearing)
+    again, _, _ = encode_goal_views(views, enc, size, mirror=True)
+    assert torch.equal(again.emb, flipped.emb)
+    # mined views (`goal-views --from-runs` folders) join the training pairs; their stop loss has its own weight
+    base = ["train-goal", "--checkpoint", str(ck), "--views", str(views), "--val-views", str(views), "--epochs", "1",
+            "--orb-pairs", "5", "--alpha-m", "0.6", "--mined-views", str(views)]
+    assert main([*base, "--mined-weight", "2", "--stop-radius", "0.8"]) == 0
+    rep = json.loads((ck / "goal_matcher.json").read_text())["report"]
+    assert rep["pairs_mined"] * 2 == rep["pairs_train"] and rep["mined_weight"] == 2 and rep["stop_radius_m"] == 0.8
+    assert rep["positives_train"] < 2 * cfg["report"]["positives_train"]  # a smaller radius: fewer positives
+    assert main([*base, "--mined-weight", "0"]) == 2 and main([*base, "--stop-radius", "0"]) == 2
     traj = read_demonstrations(trained[0])[0]
     agent.reset(_obs(traj.frames[0]), seed=0)
     assert isinstance(agent.act(_obs(traj.frames[1])), Action)

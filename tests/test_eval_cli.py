@@ -58,3 +58,14 @@ def test_bad_selection_is_refused_with_the_flag_named(data_dir, capsys):
     code = main(["eval", "--agent", "oracle", "--subset", "smoke", "--data-dir", str(data_dir), "--max-episodes", "0"])
     assert code == 2
     assert "--max-episodes" in capsys.readouterr().err
+
+
+def test_per_cell_keeps_the_second_episode_of_every_cell(data_dir, capsys):
+    out, _ = _eval(data_dir, "oracle", capsys, "--per-cell", "1:2", "--no-pictures")
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 6 and len({(r["curvature"], r["difficulty"]) for r in rows}) == 6
+    first, _ = _eval(data_dir, "oracle", capsys, "--per-cell", "0:1", "--no-pictures")
+    firsts = {json.loads(x)["episode_key"] for x in (first / "results.jsonl").read_text().splitlines()}
+    assert len(firsts) == 6 and not {r["episode_key"] for r in rows} & firsts
+    assert main(["eval", "--agent", "oracle", "--subset", "smoke", "--data-dir", str(data_dir), "--per-cell", "2:1"]) == 2
+    assert "per-cell range A:B needs 0 <= A < B" in capsys.readouterr().err

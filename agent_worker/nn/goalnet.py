@@ -66,38 +66,49 @@ def view_features(emb: torch.Tensor, fmap: torch.Tensor, depth: torch.Tensor) ->
     return ViewFeatures(emb, cells, pooled, d)
 
 
-def pair_features(cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
+PAIRINGS = ("basic", "cross")
+
+
+def pair_features(cur: ViewFeatures, goal: ViewFeatures, pairing: str = "basic") -> torch.Tensor:
+    """``basic``: per-cell and pooled comparisons; ``cross`` adds every current cell's cosine with every goal cell
+    (K x K): where each part of the goal view appears in the current one, and so how much smaller it looks (the
+    scale change between 1 m and 1.5 m from the goal pose that the aligned cells alone hardly show)."""
     ec, eg = cur.emb, goal.emb
     cos = (ec * eg).sum(1, keepdim=True)
     aligned = (cur.cells * goal.cells).sum(1)  # (B, K)
     goal_in_cur = (cur.cells * goal.pooled[:, :, None]).sum(1)
     cur_in_goal = (goal.cells * cur.pooled[:, :, None]).sum(1)
-    return torch.cat([ec * eg, (ec - eg).abs(), cos, aligned, goal_in_cur, cur_in_goal,
-                      cur.depth, goal.depth, cur.depth - goal.depth], dim=1)
+    parts = [ec * eg, (ec - eg).abs(), cos, aligned, goal_in_cur, cur_in_goal,
+             cur.depth, goal.depth, cur.depth - goal.depth]
+    if pairing == "cross":
+        parts.append(torch.bmm(cur.cells.transpose(1, 2), goal.cells).flatten(1))  # (B, K * K)
+    return torch.cat(parts, dim=1)
 
 
-def pair_dim(emb_dim: int, cells: int) -> int:
+def pair_dim(emb_dim: int, cells: int, pairing: str = "basic") -> int:
     depth = DEPTH_GRID[0] * DEPTH_GRID[1]
-    return 2 * emb_dim + 1 + 3 * cells + 3 * depth
+    return 2 * emb_dim + 1 + 3 * cells + 3 * depth + (cells * cells if pairing == "cross" else 0)
 
 
 class GoalNet(nn.Module):
     """Pair features -> (stop logit, near logit, x logit[, log range])."""
 
     def __init__(self, emb_dim: int = 128, cells: int = 12, hidden: int = 256, dropout: float = 0.1,
-                 outputs: int = len(OUTPUTS)) -> None:
+                 outputs: int = len(OUTPUTS), pairing: str = "basic") -> None:
         super().__init__()
         if outputs not in (3, len(OUTPUTS)):
             raise ValueError(f"a goal head has 3 (stop, near, x) or {len(OUTPUTS)} outputs {OUTPUTS}, got {outputs}")
-        self.emb_dim, self.cells, self.hidden, self.outputs = emb_dim, cells, hidden, outputs
-        d = pair_dim(emb_dim, cells)
+        if pairing not in PAIRINGS:
+            raise ValueError(f"pairing must be one of {PAIRINGS}, got {pairing!r}")
+        self.emb_dim, self.cells, self.hidden, self.outputs, self.pairing = emb_dim, cells, hidden, outputs, pairing
+        d = pair_dim(emb_dim, cells, pairing)
         self.net = nn.Sequential(
             nn.BatchNorm1d(d), nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs),
         )
 
     def forward(self, cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
-        return self.net(pair_features(cur, goal))
+        return self.net(pair_features(cur, goal, self.pairing))
 
     @staticmethod
     def decode(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
