@@ -4,15 +4,31 @@
 the api's embedded Zenoh router, holding every chunk 10 ms each way: the agent worker dials the proxy, the sim
 worker dials the router, so each step's request and reply (sim -> router -> agent -> router -> sim) cross the
 delayed link once each way: 20 ms more per step. `--link both` puts the sim worker behind a second proxy as well
-(40 ms more per step; leases and results are delayed too). The agent is random, with every step rendering and
-carrying its RGB-D (`--always-render`, as FeudalNav's steps do); shared memory is off in both workers (`--no-shm`),
-as between hosts, so every observation crosses the proxy (with it on for the agent worker, Zenoh hands the router's
+(40 ms more per step; leases and results are delayed too). Shared memory is off in both workers (`--no-shm`), as
+between hosts, so every observation crosses the proxy (with it on for the agent worker, Zenoh hands the router's
 copy over in shared memory and only ~350 bytes a step would cross).
+
+`--agent` picks what the job evaluates:
+- random (default): its compute is ~nothing, so the bus and the sim set the rate and the delay shows in full. It
+  ignores images, so the sim workers get `--always-render` to make every step render and carry its RGB-D, as
+  FeudalNav's steps do. Default shapes 1x2,3x2,8x2,12x2; records bench/results/latency.json.
+- feudalnav: the real agent with its committed default weights (agent_worker/weights; the job has no variant and
+  no checkpoint). It is agent-bound (~28 ms of network compute per step, one torch thread: bench/results/
+  service.json), so the agent worker's CPU, not the link, should set throughput: the question is whether the service
+  keeps >= 80 % of its undelayed rate at 20 ms RTT. It observes every step by itself, so no `--always-render`. Default shape: `feudalnav
+  up`'s (services/service_cli.py: one sim worker, `--sim-processes auto` = one runner process per usable core,
+  `--concurrency` UP_CONCURRENCY = 3 episodes in flight per runner; 3x2 on this 2-core machine; the sim worker's own
+  defaults, sim_worker/worker.py, are concurrency 2 x processes 1, which `up` overrides), and the agent worker gets
+  `--torch-threads` as `up` gives it (usable cores // (1 agent worker + P runners), at least 1). Before each timed
+  job a one-episode job on the same workers loads torch and the weights, so that no timed run pays for them
+  (`agent_warm_up_s` in each run). Records bench/results/latency_feudalnav.json.
 
 For each sim worker shape (`--shapes K x P`: K episodes in flight per runner process, P runner processes), three
 runs in turn on the same job: straight to the router, through the proxy with no delay (its own cost), and through
-it at 10 ms each way. One api stays up; workers are started per run. Records bench/results/latency.json.
-Run: python bench/bench_latency.py [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
+it at 10 ms each way. One api stays up; workers are started per run. `--out` names the record (default latency, or
+latency_<agent> for another agent).
+Run: python bench/bench_latency.py [--agent random|feudalnav] [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
+     e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2
 """
 
 from __future__ import annotations
@@ -35,7 +51,30 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers  # noqa: E402
 
+from services.service_cli import UP_CONCURRENCY, usable_cores  # noqa: E402
 from tests.delay_proxy import DelayProxy  # noqa: E402
+
+RANDOM_SHAPES = "1x2,3x2,8x2,12x2"
+UP_SHAPE = f"{UP_CONCURRENCY}x{usable_cores()}"  # `feudalnav up`'s default sim worker on this machine
+
+
+def job_body(agent: str, max_episodes: int | None = None) -> dict[str, Any]:
+    """The REST job for `agent` with its default options: for FeudalNav no variant and no checkpoint, i.e. the
+    committed weights; for random its default stop_probability."""
+    body: dict[str, Any] = {"agent": agent, "split": SPLIT}
+    if max_episodes is not None:
+        body["max_episodes"] = max_episodes
+    return body
+
+
+def worker_args(agent: str, processes: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(sim worker, agent worker) extra arguments. Random ignores images, so its sim workers render and send them
+    anyway (--always-render), as for FeudalNav; FeudalNav observes every step by itself, and its agent worker gets
+    the torch threads `feudalnav up` gives one agent worker beside `processes` sim runners."""
+    if agent == "random":
+        return ("--always-render", "--no-shm"), ("--no-shm",)
+    threads = max(1, usable_cores() // (1 + processes))
+    return ("--no-shm",), ("--no-shm", "--torch-threads", str(threads))
 
 
 def parse_shapes(text: str) -> list[tuple[int, int]]:
@@ -46,30 +85,44 @@ def parse_shapes(text: str) -> list[tuple[int, int]]:
     return out
 
 
-def one_run(a: Api, tag: str, k: int, p: int, delay_s: float | None, link: str) -> dict[str, Any]:
-    """A job with the agent worker (and with link 'both' the sim worker) behind a proxy of `delay_s` each way, or
-    straight to the router when `delay_s` is None."""
+def proxied(proxies: list[DelayProxy]) -> int:
+    return sum(x.stats.upstream_bytes + x.stats.downstream_bytes for x in proxies)
+
+
+def one_run(a: Api, tag: str, k: int, p: int, delay_s: float | None, link: str, agent: str = "random") -> dict[str, Any]:
+    """A job of `agent` with the agent worker (and with link 'both' the sim worker) behind a proxy of `delay_s` each
+    way, or straight to the router when `delay_s` is None. For an agent other than random, a one-episode job first
+    (untimed) loads it in the fresh agent worker."""
     proxies = [DelayProxy(a.zenoh_port, delay_s).start() for _ in range(2 if link == "both" else 1)] if delay_s is not None else []
     try:
         agent_ep = proxies[0].endpoint if proxies else a.router
         sim_ep = proxies[1].endpoint if len(proxies) > 1 else a.router
+        sim_args, agent_args = worker_args(agent, p)
         start_workers(a, tag, agent_connect=agent_ep, sim_connect=sim_ep, concurrency=k, processes=p,
-                      sim_args=("--always-render", "--no-shm"), agent_args=("--no-shm",))
-        t0 = cpu_times()
+                      sim_args=sim_args, agent_args=agent_args)
 
-        async def job() -> dict[str, Any]:
+        async def job(body: dict[str, Any]) -> dict[str, Any]:
             async with httpx.AsyncClient(base_url=a.url, timeout=30) as c:
-                return await run_job(c)
+                return await run_job(c, body)
 
-        r = asyncio.run(job())
+        warm_s = None
+        if agent != "random":
+            w = asyncio.run(job(job_body(agent, max_episodes=1)))
+            if w["state"] != "done":
+                raise RuntimeError(f"{agent} warm-up job {w['job_id']} ended {w['state']}; logs in {a.logs}")
+            warm_s = w["wall_s"]
+        t0, bytes0 = cpu_times(), proxied(proxies)  # the timed job's bytes only, not the warm-up's
+        r = asyncio.run(job(job_body(agent)))
+        r["agent_warm_up_s"] = warm_s
         r["cpu_steal"] = steal_fraction(t0, cpu_times())
         stop_workers(a)
-        r["proxied_bytes"] = sum(x.stats.upstream_bytes + x.stats.downstream_bytes for x in proxies)
+        r["proxied_bytes"] = proxied(proxies) - bytes0
     finally:
         stop_workers(a)
         for x in proxies:
             x.close()
-    r.update(concurrency=k, processes=p, in_flight=k * p, link=link if proxies else "direct",
+    r.update(agent=agent, sim_worker_args=list(sim_args), agent_worker_args=list(agent_args),
+             concurrency=k, processes=p, in_flight=k * p, link=link if proxies else "direct",
              delay_ms_each_way=None if delay_s is None else 1000 * delay_s)
     return r
 
@@ -88,8 +141,11 @@ def warm_up(a: Api, k: int, p: int) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--shapes", type=parse_shapes, default=parse_shapes("1x2,3x2,8x2,12x2"),
-                    help="sim worker shapes KxP: K episodes per runner process, P runner processes (default 1x2,3x2,8x2,12x2)")
+    ap.add_argument("--agent", choices=("random", "feudalnav"), default="random",
+                    help="agent of the jobs: random (default) or feudalnav with its committed weights")
+    ap.add_argument("--shapes", type=parse_shapes, default=None,
+                    help=f"sim worker shapes KxP: K episodes per runner process, P runner processes (default: random "
+                         f"{RANDOM_SHAPES}; feudalnav {UP_SHAPE}, the `feudalnav up` default here)")
     ap.add_argument("--delay-ms", type=float, default=10.0, help="delay each way (default 10: 20 ms round trip)")
     ap.add_argument("--link", choices=("agent", "both"), default="agent", help="which workers dial through a proxy")
     ap.add_argument("--houses", type=int, default=2)
@@ -98,8 +154,12 @@ def main() -> int:
                          "episodes are left in flight, is a small part of it)")
     ap.add_argument("--max-steps", type=int, default=120, help="cap per episode (keeps the runs short)")
     ap.add_argument("--shared", action="store_true", help="note in the record that other jobs shared the machine")
-    ap.add_argument("--out", default="latency", help="name of the record in bench/results/")
+    ap.add_argument("--out", default=None, help="name of the record in bench/results/ (default latency, or latency_AGENT)")
     args = ap.parse_args()
+    if args.shapes is None:
+        args.shapes = parse_shapes(RANDOM_SHAPES if args.agent == "random" else UP_SHAPE)
+    if args.out is None:
+        args.out = "latency" if args.agent == "random" else f"latency_{args.agent}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
     env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
     start = cpu_times()
@@ -109,13 +169,13 @@ def main() -> int:
         logs.mkdir()
         n_eps = make_data(data_dir, args.houses, args.per_cell)
         env["FEUDALNAV_DATA_DIR"] = str(data_dir)
-        print(f"{n_eps} episodes, max {args.max_steps} steps, random agent, images, no shm; "
+        print(f"{n_eps} episodes, max {args.max_steps} steps, {args.agent} agent, images, no shm; "
               f"delay {args.delay_ms:g} ms each way on the {args.link} link(s)", flush=True)
         with api(data_dir, env, logs, args.max_steps) as a:
             warm_up(a, *args.shapes[0])
             for k, p in args.shapes:
                 for label, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0)):
-                    r = one_run(a, f"{k}x{p}-{label}", k, p, delay, args.link)
+                    r = one_run(a, f"{k}x{p}-{label}", k, p, delay, args.link, args.agent)
                     r["condition"] = label
                     runs.append(r)
                     print(f"K={k} x {p} processes, {label:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
@@ -130,7 +190,8 @@ def main() -> int:
                         "delayed_over_proxy_0ms": by["delayed"]["steps_per_s"] / by["proxy-0ms"]["steps_per_s"]})
     best = max(summary, key=lambda s: s["delayed_steps_per_s"])
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh")), "machine_shared_with_other_jobs": args.shared,
-            "cpu_steal_whole_run": steal_fraction(start, cpu_times()), "agent": "random", "images": True, "shared_memory": False,
+            "cpu_steal_whole_run": steal_fraction(start, cpu_times()), "agent": args.agent,
+            "job": job_body(args.agent), "always_render": args.agent == "random", "images": True, "shared_memory": False,
             "episodes": n_eps, "max_steps": args.max_steps, "link": args.link, "delay_ms_each_way": args.delay_ms,
             "round_trip_added_ms": 2 * args.delay_ms * (2 if args.link == "both" else 1), "target_ratio": 0.8,
             "summary": summary, "best_delayed_shape": best, "runs": runs,
