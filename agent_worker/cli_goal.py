@@ -31,6 +31,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--hard-weight", type=float, default=None,
                    help="weight of hard negatives (1-2 m, same heading) in the stop loss (default: GoalTrainConfig's)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the head's initialisation and batches (default 0)")
     p.add_argument("--pairing", choices=("basic", "cross"), default=None,
                    help="how the head compares the two views (agent_worker.nn.goalnet.pair_features; default basic)")
     p.add_argument("--stop-radius", type=float, default=None,
@@ -43,6 +44,14 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--orb-pairs", type=int, default=300, help="val pairs per class for the ORB comparison (slow)")
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=_run)
+
+
+def _views_goals_per_house(folder: Path) -> int | None:
+    """Goals per house of a `feudalnav goal-views` folder (its config.json), None where it does not say."""
+    try:
+        return int(json.loads((folder / "config.json").read_text())["goals_per_house"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def choose_alpha_m(p_stop: Any, positive: Any, precision: float = 0.8) -> float:
@@ -78,7 +87,8 @@ def _run(args: argparse.Namespace) -> int:
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
     given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight),
-                               ("stop_radius_m", args.stop_radius), ("pairing", args.pairing)) if v is not None}
+                               ("stop_radius_m", args.stop_radius), ("pairing", args.pairing),
+                               ("seed", args.seed)) if v is not None}
     cfg = GoalTrainConfig(**given)
     tv = encode_training_views([args.views], args.mined_views, enc, size, mirror=args.mirror,  # type: ignore[arg-type]
                                mined_weight=args.mined_weight, stop_radius_m=cfg.stop_radius_m)
@@ -106,12 +116,14 @@ def _run(args: argparse.Namespace) -> int:
         "positives_mined": int(tr_pairs.stop[tv.mined].sum()), "mined_views": [str(m) for m in args.mined_views],
         "mined_weight": args.mined_weight, "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
         "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m, "pairing": cfg.pairing,
-        "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc, "orb_subset_pairs": int(len(sub)),
+        "seed": cfg.seed, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc,
+        "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
         "range_median_rel_error_val": j["range_median_rel_error"],
         "bins_alpha": alpha_m,
         "alpha_m_rule": "lowest threshold with precision >= 0.8 on val pairs within 4 m" if args.alpha_m is None
         else "given", "views": str(args.views), "val_views": str(args.val_views),
+        "goals_per_house": _views_goals_per_house(args.views),
     }
     save_goal_matcher(net, ck, alpha_m=alpha_m, alpha_k=alpha_k, report=report)
     write_report_section(ck, report, alpha_m, alpha_k)
@@ -135,6 +147,18 @@ def _mined_sentence(r: dict[str, Any]) -> str:
             f"views at the goal it did not recognise; stop-loss weight {r['mined_weight']:g})")
 
 
+def _goals_flag(r: dict[str, Any]) -> str:
+    n = r.get("goals_per_house")
+    return f" --goals-per-house {n}" if n not in (None, 16) else ""
+
+
+def _pairing_sentence(r: dict[str, Any]) -> str:
+    if r.get("pairing", "basic") == "basic":
+        return ""
+    return (" The head compares the two views' feature cells all against all (`train-goal --pairing cross`, "
+            "agent_worker/nn/goalnet.pair_features).")
+
+
 def _radius_sentence(r: dict[str, Any]) -> str:
     radius = r.get("stop_radius_m", 1.0)
     return "" if radius == 1.0 else f" (P(stop) trained on goal poses within {radius:g} m, judged at 1 m)"
@@ -146,10 +170,11 @@ def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:
         REPORT_BEGIN, "## Learned goal matcher (`matcher=learned`)", "",
         f"A head over the frozen encoder's features of (current view, goal view) (agent_worker/nn/goalnet.py), trained "
         f"{r['epochs']} epochs ({r['train_seconds']:.0f} s) on {r['pairs_train']} pairs ({r['positives_train']} positives) "
-        f"of the train houses (`feudalnav goal-views --split train`{', each house also mirrored' if r.get('mirrored') else ''}; "
+        f"of the train houses (`feudalnav goal-views --split train{_goals_flag(r)}`"
+        f"{', each house also mirrored' if r.get('mirrored') else ''}; "
         f"{r['houses_train']} groups){_mined_sentence(r)}, judged on {r['pairs_val']} pairs of "
         f"the {r['houses_val']} val houses, views at the evaluation camera (120x90). Positive: the goal pose within 1 m "
-        f"and 30 deg of heading{_radius_sentence(r)}.", "",
+        f"and 30 deg of heading{_radius_sentence(r)}.{_pairing_sentence(r)}", "",
         "| scorer | ROC AUC vs 1.5-6 m, any heading | ROC AUC vs 1-2 m, same heading |", "| --- | --- | --- |",
         f"| learned head, all val pairs | {a['learned']['far']:.3f} | {a['learned']['hard']:.3f} |",
         f"| SMoG cosine, all val pairs | {a['smog_cosine']['far']:.3f} | {a['smog_cosine']['hard']:.3f} |",

@@ -6,6 +6,7 @@ Appends each run, labelled, with the machine, to bench/results/dev.json (runs of
 
 Run: python bench/bench_dev.py --label NAME [--agent feudalnav|bc|random] [--option KEY=VALUE ...] [--checkpoint DIR]
      [--processes 2]
+     python bench/bench_dev.py --table | --pooled LABEL LABEL ...   (the recorded runs, as markdown / pooled)
 """
 
 from __future__ import annotations
@@ -74,6 +75,24 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
     }
 
 
+def pooled(path: Path, labels: list[str]) -> dict[str, Any]:
+    """Success, SPL, stop precision and false stops over the episodes of several recorded runs together (e.g. dev and
+    the second val sample of one agent: 180 episodes, where one 60-episode run cannot tell two heads apart)."""
+    runs = json.loads(path.read_text())["runs"]
+    missing = [lab for lab in labels if lab not in runs]
+    if missing:
+        raise SystemExit(f"--pooled: no run {missing} in {path} (recorded: {', '.join(runs)})")
+    chosen = [runs[lab] for lab in labels]
+    n = sum(r["episodes"] for r in chosen)
+    stops = sum(r["stops"] for r in chosen)
+    good = sum(r["stops"] * r["stop_precision_pct"] / 100 for r in chosen if r["stops"])
+    return {"runs": labels, "episodes": n,
+            "success_pct": sum(r["success_pct"] * r["episodes"] for r in chosen) / n,
+            "spl_pct": sum(r["spl_pct"] * r["episodes"] for r in chosen) / n,
+            "stop_precision_pct": 100 * good / stops if stops else float("nan"),
+            "false_stop_pct": 100 * (stops - good) / n}
+
+
 def _parse_options(items: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
@@ -135,6 +154,7 @@ def effective_options(agent: str, options: dict[str, Any]) -> dict[str, Any]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="print bench/results/dev.json's runs as markdown and exit")
+    ap.add_argument("--pooled", nargs="+", metavar="LABEL", help="print the recorded runs LABEL... pooled and exit")
     ap.add_argument("--label", help="name of this run in bench/results/dev.json")
     ap.add_argument("--agent", default="feudalnav", choices=("feudalnav", "bc", "random"),
                     help="the agent (default feudalnav; bc: the behaviour-cloning baseline)")
@@ -151,6 +171,10 @@ def main() -> int:
     args = ap.parse_args()
     if args.table:
         print(markdown_table(RESULTS_DIR / "dev.json"))
+        return 0
+    if args.pooled:
+        print(json.dumps({k: round(v, 1) if isinstance(v, float) else v
+                          for k, v in pooled(RESULTS_DIR / "dev.json", args.pooled).items()}))
         return 0
     if not args.label:
         ap.error("--label is required to run")

@@ -62,11 +62,26 @@ def job_results(api: str, job_id: int) -> tuple[dict[str, Any], float]:
     return httpx.get(f"{api}/jobs/{job_id}/results", timeout=30).json(), (t[1] - t[0]).total_seconds()
 
 
+def earlier_random_walk(path: Path, split: str, subset: str) -> dict[str, Any]:
+    """The random walk's job of an earlier record, refused when it was of other episodes."""
+    try:
+        body = json.loads(path.read_text())
+        job = body["jobs"]["random_walk"]
+    except (OSError, ValueError, KeyError) as err:
+        raise SystemExit(f"--random-walk-from {path}: no random_walk job in it ({err})") from None
+    if (body.get("split"), body.get("subset")) != (split, subset):
+        raise SystemExit(f"--random-walk-from {path}: made on {body.get('split')}/{body.get('subset')}, not {split}/{subset}")
+    return {**job, "reused_from": {"file": path.name, "when": body.get("when"), "machine": body.get("machine")}}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", default="test")
     ap.add_argument("--subset", default="standard")
     ap.add_argument("--skip-random", action="store_true")
+    ap.add_argument("--random-walk-from", type=Path, default=None, metavar="JSON",
+                    help="take the random walk's job from this earlier record of the same split and subset instead of "
+                    "running it again (it does not depend on FeudalNav's weights; seeds are per episode)")
     ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="FeudalNav variant flag")
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
@@ -88,7 +103,9 @@ def main() -> int:
         if not wait_healthy(api, 180.0, up):
             raise SystemExit(f"feudalnav up did not answer at {api}; see {log.name}")
         runs = [("feudalnav", "feudalnav", args.variant)]
-        if not args.skip_random:
+        if args.random_walk_from is not None:
+            jobs["random_walk"] = earlier_random_walk(args.random_walk_from, args.split, args.subset)
+        elif not args.skip_random:
             runs.append(("random_walk", "random", ["stop_probability=0"]))
         for name, agent, variant in runs:
             before = cpu_times()

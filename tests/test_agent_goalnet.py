@@ -182,3 +182,13 @@ def test_cross_pairing_reads_where_goal_cells_appear_and_survives_save_and_load(
     (tmp_path / "goal_matcher.json").write_text(json.dumps({**cfg, "pairing": "sideways"}))
     with pytest.raises(ValueError, match="goal_matcher.json: not a goal-matcher config"):
         load_goal_matcher(tmp_path)
+
+
+def test_train_goal_offers_every_pairing_the_head_knows():
+    """The CLI lists its choices without importing torch; they must be GoalNet's."""
+    from agent_worker.nn.goalnet import PAIRINGS
+    from services.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    [pairing] = [a for a in sub.choices["train-goal"]._actions if a.dest == "pairing"]
+    assert tuple(pairing.choices) == PAIRINGS
