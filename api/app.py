@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.dashboard import router as dashboard_router
 from api.episode_selection import SelectionError
+from api.read_cache import ReadCache, WriteCounter
 from api.routes import ROUTERS
 from api.routes.deps import error, option_error
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
@@ -150,6 +151,9 @@ def create_app(
     for router in ROUTERS:
         app.include_router(router)
     app.include_router(dashboard_router(scheduler))
+    writes = WriteCounter()
+    writes.watch(scheduler.engine)
+    app.add_middleware(ReadCache, counter=writes, max_age_s=settings.read_cache_s)
     return app
 
 

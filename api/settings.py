@@ -44,6 +44,11 @@ class ApiSettings(BusAuthSettings):
     lease_timeout_s: float = Field(default=900.0, gt=0, description="a lease not finished by then goes back to the queue")
     max_attempts: int = Field(default=3, ge=1, description="leases per episode before it is marked failed")
     lease_check_interval_s: float = Field(default=5.0, gt=0, description="how often expired leases are swept")
+    read_cache_s: float = Field(
+        default=1.0, ge=0,
+        description="GETs of jobs, results, episodes and dashboard pages are answered from memory while nothing was "
+                    "written to the database since and the answer is at most this old (api/read_cache.py); 0: off",
+    )
     frames_max_bytes_per_job: int = Field(
         default=16 << 20, ge=0,
         description="first-person frames a job keeps (its keep_frames option) are stored up to this many JPEG bytes; "

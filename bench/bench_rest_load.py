@@ -2,15 +2,18 @@
 
 Issue 11: p50/p99 latency and errors at 10 / 50 / 200 clients, no 5xx, and the job's throughput drops by < 10 %.
 One api (`feudalnav api`, embedded router, SQLite) with one sim worker (P runner processes x K, every step rendering
-as for an image agent) and one agent worker runs the same random-agent job once per level: without clients before
-and after the loaded levels (their mean is the baseline), then with N clients. Each client is an httpx.AsyncClient
-of its own (its own connections) that polls, in turn from its own starting point, what a dashboard user or a
+as for an image agent) and one agent worker runs the same random-agent job once per level, without clients and
+with N clients, in interleaved rounds (0, 10, 50, 200, 0, 10, ...: the VM's drift and the first job's warm-up touch
+every level alike); each level's figures are medians over its rounds, the baseline the median of the runs without
+clients. Each client is an httpx.AsyncClient of its own (its own connections) that polls, in turn from its own starting point, what a dashboard user or a
 script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs/{id}/results, /episodes/{id}
 (a finished episode with its trajectory), /dashboard, /dashboard/jobs/{id} and /dashboard/episodes/{id}, waiting
 `--think-ms` between its requests (a closed loop: a slow answer slows its client). Clients run in this process
-on the same machine: the api, the workers and the clients share its cores, so the CPU time each took is recorded.
+on the same machine: the api, the workers and the clients share its cores, so the CPU time each took is recorded,
+and the share of the machine's CPU that the api's extra work and the clients each took from the job.
 Records bench/results/rest_load.json.
-Run: python bench/bench_rest_load.py [--levels 10,50,200] [--think-ms 1000]
+Run: python bench/bench_rest_load.py [--levels 10,50,200] [--rounds 3] [--per-cell 4] [--think-ms 1000]
+     [--read-cache-s S (0: the api's read cache off)] [--out NAME]
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -32,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
+from api.settings import ApiSettings  # noqa: E402
 from service_tree import TOKEN, Api, api, make_data, proc_cpu_s, run_job, start_workers  # noqa: E402
 
 
@@ -44,9 +49,11 @@ def paths(job_id: int, episode_id: int, finished_job: int) -> list[tuple[str, st
 
 
 async def client_loop(c: httpx.AsyncClient, targets: list[tuple[str, str]], start: int, first_s: float, think_s: float,
-                      stop: asyncio.Event, samples: list[tuple[str, float, int]], errors: Counter[str]) -> None:
+                      stop: asyncio.Event, samples: list[tuple[str, float, int]], errors: Counter[str],
+                      cache: Counter[str]) -> None:
     """One client: after `first_s`, GET the targets in turn until `stop`; each answer (label, seconds, status) into
-    `samples`; a request that got no answer counts in `errors` by exception type."""
+    `samples` and its X-Read-Cache state (hit, miss, none) into `cache`; a request that got no answer counts in
+    `errors` by exception type."""
     i = start
     wait_s = first_s
     while not stop.is_set():
@@ -62,6 +69,7 @@ async def client_loop(c: httpx.AsyncClient, targets: list[tuple[str, str]], star
         try:
             r = await c.get(path)
             samples.append((label, time.perf_counter() - t0, r.status_code))
+            cache[r.headers.get("x-read-cache", "none")] += 1
         except httpx.HTTPError as e:
             errors[type(e).__name__] += 1
         wait_s = think_s
@@ -92,6 +100,7 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     stop = asyncio.Event()
     samples: list[tuple[str, float, int]] = []
     errors: Counter[str] = Counter()
+    cache: Counter[str] = Counter()
     tasks: list[asyncio.Task[None]] = []
 
     # made before the job: an AsyncClient costs milliseconds of CPU to make (its SSL context), which would hold up
@@ -101,7 +110,7 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     def on_submit(job_id: int) -> None:
         targets = paths(job_id, episode_id, finished_job)
         # each client starts at its own point of the first pause, as users who opened the page at different times
-        tasks.extend(asyncio.ensure_future(client_loop(c, targets, i, think_s * i / max(1, clients), think_s, stop, samples, errors))
+        tasks.extend(asyncio.ensure_future(client_loop(c, targets, i, think_s * i / max(1, clients), think_s, stop, samples, errors, cache))
                      for i, c in enumerate(pool))
 
     cpu0, api0, me0, t0 = cpu_times(), proc_cpu_s(a.proc.pid), time.process_time(), time.perf_counter()
@@ -116,18 +125,18 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     out = {"clients": clients, "think_ms": 1000 * think_s, "job": job, "steps_per_s": job["steps_per_s"],
            "episodes_per_s": job["episodes_per_s"], "cpu_steal": steal_fraction(cpu0, cpu_times()),
            "api_cpu_s": None if api0 is None or api1 is None else api1 - api0, "clients_cpu_s": time.process_time() - me0,
-           "wall_s": loaded_s, "transport_errors": dict(errors), **latency_summary(samples)}
+           "wall_s": loaded_s, "transport_errors": dict(errors), "read_cache": dict(cache), **latency_summary(samples)}
     out["requests_per_s"] = out["requests"] / loaded_s
     return out
 
 
-def run_levels(a: Api, levels: list[int], think_s: float) -> list[dict[str, Any]]:
+def run_levels(a: Api, levels: list[int], think_s: float, rounds: int) -> list[dict[str, Any]]:
     async def go() -> list[dict[str, Any]]:
         async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:  # a finished job: its episodes have trajectories
             first = await run_job(c)
             ep = (await c.get(f"/jobs/{first['job_id']}/episodes", params={"limit": 1})).json()["items"][0]["id"]
         out = []
-        for n in [0, *levels, 0]:
+        for n in [n for _ in range(rounds) for n in (0, *levels)]:
             r = await level(a, n, think_s, ep, first["job_id"])
             out.append(r)
             print(f"{n:4d} clients: job {r['steps_per_s']:6.1f} steps/s ({r['job']['state']}, {r['wall_s']:.1f} s); "
@@ -142,6 +151,7 @@ def run_levels(a: Api, levels: list[int], think_s: float) -> list[dict[str, Any]
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--levels", default="10,50,200", help="numbers of concurrent clients (default 10,50,200)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the levels (default 3)")
     ap.add_argument("--think-ms", type=float, default=1000.0, help="each client's pause between its requests (default 1000)")
     ap.add_argument("--concurrency", "-k", type=int, default=1, help="episodes per sim runner process (default 1, as `up -k 1` for random)")
     ap.add_argument("--processes", type=int, default=2, help="sim runner processes (default 2)")
@@ -150,11 +160,15 @@ def main() -> int:
     ap.add_argument("--max-steps", type=int, default=120)
     ap.add_argument("--shared", action="store_true", help="note in the record that other jobs shared the machine")
     ap.add_argument("--logs", type=Path, help="keep the processes' logs in this folder (default: a temporary one)")
+    ap.add_argument("--read-cache-s", type=float, default=None,
+                    help="the api's read_cache_s (api/read_cache.py; 0: off; default: the api's own)")
     ap.add_argument("--out", default="rest_load", help="name of the record in bench/results/")
     args = ap.parse_args()
     levels = [int(x) for x in args.levels.split(",")]
     env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
     env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    if args.read_cache_s is not None:
+        env["FEUDALNAV_READ_CACHE_S"] = str(args.read_cache_s)
     start = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         data_dir, logs = Path(tmp) / "data", args.logs or Path(tmp) / "logs"
@@ -166,28 +180,62 @@ def main() -> int:
         with api(data_dir, env, logs, args.max_steps) as a:
             start_workers(a, "load", agent_connect=a.router, sim_connect=a.router, concurrency=args.concurrency,
                           processes=args.processes, sim_args=("--always-render",))
-            runs = run_levels(a, levels, args.think_ms / 1000.0)
-    base = [r for r in runs if r["clients"] == 0]
-    baseline = sum(r["steps_per_s"] for r in base) / len(base)
-    summary = [{"clients": r["clients"], "p50_ms": r["p50_ms"], "p99_ms": r["p99_ms"], "requests": r["requests"],
-                "requests_per_s": r["requests_per_s"], "server_errors_5xx": r["server_errors_5xx"],
-                "client_errors_4xx": r["client_errors_4xx"], "no_answer": sum(r["transport_errors"].values()),
-                "steps_per_s": r["steps_per_s"], "throughput_drop": 1 - r["steps_per_s"] / baseline}
-               for r in runs if r["clients"] > 0]
+            runs = run_levels(a, levels, args.think_ms / 1000.0, args.rounds)
+    baseline = statistics.median(r["steps_per_s"] for r in runs if r["clients"] == 0)
+
+    def median_of(n: int, key: str) -> float | None:
+        values = [r[key] for r in runs if r["clients"] == n and r[key] is not None]
+        return statistics.median(values) if values else None
+
+    base_api_s = median_of(0, "api_cpu_s")
+
+    def api_cpu_per_request(mine: list[dict[str, Any]]) -> float | None:
+        """The api's CPU per request beyond what it spends on the job alone, ms (median over the rounds)."""
+        if base_api_s is None or any(r["api_cpu_s"] is None or not r["requests"] for r in mine):
+            return None
+        return statistics.median(1000 * (r["api_cpu_s"] - base_api_s) / r["requests"] for r in mine)
+
+    cores = os.cpu_count() or 1
+
+    def share(mine: list[dict[str, Any]], cpu_s: Any) -> float | None:
+        values = [cpu_s(r) for r in mine]
+        if any(v is None for v in values):
+            return None
+        return statistics.median(v / (r["wall_s"] * cores) for v, r in zip(values, mine))
+
+    summary = []
+    for n in levels:
+        mine = [r for r in runs if r["clients"] == n]
+        steps = median_of(n, "steps_per_s")
+        summary.append({"clients": n, "rounds": len(mine), "p50_ms": median_of(n, "p50_ms"), "p99_ms": median_of(n, "p99_ms"),
+                        "requests": sum(r["requests"] for r in mine), "requests_per_s": median_of(n, "requests_per_s"),
+                        "server_errors_5xx": sum(r["server_errors_5xx"] for r in mine),
+                        "client_errors_4xx": sum(r["client_errors_4xx"] for r in mine),
+                        "no_answer": sum(sum(r["transport_errors"].values()) for r in mine),
+                        "steps_per_s": steps, "steps_per_s_runs": [r["steps_per_s"] for r in mine],
+                        "throughput_drop": 1 - steps / baseline if steps else None,
+                        "api_cpu_ms_per_request": api_cpu_per_request(mine),
+                        # what of the machine's CPU the polling took from the job: the api's extra and the clients'
+                        "api_extra_share": share(mine, lambda r: r["api_cpu_s"] - base_api_s if base_api_s is not None else None),
+                        "clients_share": share(mine, lambda r: r["clients_cpu_s"]),
+                        "read_cache_hits": sum(r["read_cache"].get("hit", 0) for r in mine) / max(1, sum(r["requests"] for r in mine))})
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh", "fastapi", "uvicorn", "httpx")),
             "machine_shared_with_other_jobs": args.shared, "cpu_steal_whole_run": steal_fraction(start, cpu_times()),
             "agent": "random", "images": True, "episodes": n_eps, "max_steps": args.max_steps,
             "sim_shape": {"processes": args.processes, "concurrency": args.concurrency}, "think_ms": args.think_ms,
-            "baseline_steps_per_s": baseline, "baseline_runs_steps_per_s": [r["steps_per_s"] for r in base],
+            "read_cache_s": args.read_cache_s if args.read_cache_s is not None else ApiSettings.model_fields["read_cache_s"].default,
+            "rounds": args.rounds, "baseline_steps_per_s": baseline,
+            "baseline_runs_steps_per_s": [r["steps_per_s"] for r in runs if r["clients"] == 0],
             "target_throughput_drop": 0.10, "summary": summary, "levels": runs,
             "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     path = record(args.out, body)
     print()
-    print(f"baseline (no clients, before and after): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
-    print(f"{'clients':>7} {'req/s':>6} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} {'4xx':>4} {'lost':>4} {'steps/s':>8} {'drop':>6}")
+    print(f"baseline (no clients, median of {args.rounds} runs): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
+    print(f"{'clients':>7} {'hits':>5} {'req/s':>6} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} {'4xx':>4} {'lost':>4} {'steps/s':>8} {'drop':>6} {'api ms/req':>10} {'api':>5} {'clients':>7}")
     for s in summary:
-        print(f"{s['clients']:7d} {s['requests_per_s']:6.0f} {s['p50_ms'] or 0:7.1f} {s['p99_ms'] or 0:7.1f} {s['server_errors_5xx']:4d} "
-              f"{s['client_errors_4xx']:4d} {s['no_answer']:4d} {s['steps_per_s']:8.1f} {100 * s['throughput_drop']:5.1f}%")
+        print(f"{s['clients']:7d} {100 * s['read_cache_hits']:4.0f}% {s['requests_per_s']:6.0f} {s['p50_ms'] or 0:7.1f} {s['p99_ms'] or 0:7.1f} {s['server_errors_5xx']:4d} "
+              f"{s['client_errors_4xx']:4d} {s['no_answer']:4d} {s['steps_per_s']:8.1f} {100 * s['throughput_drop']:5.1f}% {s['api_cpu_ms_per_request'] or 0:10.2f} "
+              f"{100 * (s['api_extra_share'] or 0):4.1f}% {100 * s['clients_share']:6.1f}%")
     m = body["machine"]
     print(f"machine: {m['cpu']}, {m['cores_usable']} usable cores, load {m['load_average_1min']:.1f}"
           f"{', shared with other jobs' if args.shared else ''}; recorded in {path}")

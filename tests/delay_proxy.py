@@ -54,11 +54,12 @@ async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dela
                     if writer.can_write_eof():
                         writer.write_eof()
                 return
-            writer.write(data)
+            # counted before the write: the peer may read the bytes (and a test the counts) before write() returns
             if up:
                 stats.upstream_bytes += len(data)
             else:
                 stats.downstream_bytes += len(data)
+            writer.write(data)
             await writer.drain()
 
     receiving = asyncio.ensure_future(receive())

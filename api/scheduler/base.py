@@ -9,7 +9,7 @@ import threading
 from collections.abc import Callable, Iterator
 from datetime import datetime
 
-from sqlalchemy import func, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from api.scheduler.records import (
@@ -61,6 +61,11 @@ class SchedulerBase:
                 with contextlib.suppress(Exception):  # the original error is the one to report
                     self._load_memory()
                 raise
+
+    @property
+    def engine(self) -> Engine:
+        """The engine its sessions are bound to (the api watches it for writes: api/read_cache.py)."""
+        return self._sessions.kw["bind"]  # type: ignore[no-any-return]
 
     def ping(self) -> None:
         """Raise if the database cannot be reached."""

@@ -1,0 +1,159 @@
+"""The api's read cache (api/read_cache.py): repeated GETs are answered from memory until a write or max_age,
+a write through the scheduler is seen by the next read, ETags give 304, uncached paths and errors pass through."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import text
+from sqlalchemy.orm import Session
+
+from api.app import create_app
+from api.read_cache import CACHED_PATHS, ReadCache, WriteCounter
+from api.scheduler import Scheduler
+from services.db import make_engine
+from tests.test_api_support import TOKEN, api_settings, make_split, metrics
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    settings = api_settings(tmp_path, read_cache_s=60.0)
+    make_split(settings.episodes_dir, per_cell=1)
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def scheduler_of(client: TestClient) -> Scheduler:
+    return client.app.state.scheduler  # type: ignore[attr-defined]
+
+
+def cache_of(client: TestClient) -> ReadCache:
+    stack = client.app.middleware_stack  # type: ignore[attr-defined]
+    while not isinstance(stack, ReadCache):
+        stack = stack.app
+    return stack
+
+
+def submit(client: TestClient) -> int:
+    r = client.post("/jobs", json={"agent": "random", "split": "test"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+def test_repeated_reads_hit_until_a_write_then_show_it(client: TestClient) -> None:
+    job = submit(client)
+    first = client.get(f"/jobs/{job}/results")
+    again = client.get(f"/jobs/{job}/results")
+    assert (first.headers["x-read-cache"], again.headers["x-read-cache"]) == ("miss", "hit")
+    assert again.content == first.content and again.json()["episodes"] == 0
+    s = scheduler_of(client)  # a result stored the way the bus bridge stores it, not through REST
+    g = s.request_lease("sim-1", ["agent-1"])
+    assert g is not None and s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+    after = client.get(f"/jobs/{job}/results")
+    assert after.headers["x-read-cache"] == "miss" and after.json()["episodes"] == 1
+    assert client.get("/jobs").json()[0]["id"] == job  # the list made before the write is not served either
+
+
+def test_query_strings_are_separate_answers(client: TestClient) -> None:
+    job = submit(client)
+    all_eps = client.get(f"/jobs/{job}/episodes", params={"limit": 5})
+    fewer = client.get(f"/jobs/{job}/episodes", params={"limit": 2})
+    assert fewer.headers["x-read-cache"] == "miss"
+    assert len(all_eps.json()["items"]) == 5 and len(fewer.json()["items"]) == 2
+
+
+def test_etag_gives_304_and_a_changed_answer_a_new_one(client: TestClient) -> None:
+    job = submit(client)
+    r = client.get(f"/jobs/{job}")
+    etag = r.headers["etag"]
+    assert r.headers["cache-control"] == "no-cache"
+    same = client.get(f"/jobs/{job}", headers={"If-None-Match": etag})
+    assert same.status_code == 304 and same.content == b""
+    client.delete(f"/jobs/{job}", headers=AUTH)
+    changed = client.get(f"/jobs/{job}", headers={"If-None-Match": etag})
+    assert changed.status_code == 200 and changed.json()["state"] == "cancelled" and changed.headers["etag"] != etag
+
+
+def test_errors_and_uncached_paths_pass_through(client: TestClient) -> None:
+    assert client.get("/jobs/999").status_code == 404
+    assert "x-read-cache" not in client.get("/jobs/999").headers  # not kept: a job 999 made later must show
+    assert "x-read-cache" not in client.get("/health").headers
+    assert not CACHED_PATHS.match("/episodes/3/live") and not CACHED_PATHS.match("/dashboard/static/app.js")
+    assert CACHED_PATHS.match("/dashboard/episodes/3") and CACHED_PATHS.match("/jobs/3/results.csv")
+
+
+def test_answers_expire_after_max_age(tmp_path: Path) -> None:
+    now = [0.0]
+
+    async def app(scope: dict, receive: object, send: object) -> None:  # type: ignore[type-arg]
+        calls.append(scope["path"])
+        await send({"type": "http.response.start", "status": 200, "headers": [(b"content-type", b"text/plain")]})  # type: ignore[operator]
+        await send({"type": "http.response.body", "body": str(len(calls)).encode()})  # type: ignore[operator]
+
+    calls: list[str] = []
+    cache = ReadCache(app, WriteCounter(), max_age_s=1.0, clock=lambda: now[0])
+    c = TestClient(cache)  # type: ignore[arg-type]  # (no lifespan: the fake app only answers http)
+    assert [c.get("/jobs").text for _ in range(3)] == ["1", "1", "1"]
+    now[0] = 1.5
+    assert c.get("/jobs").text == "2"
+    off = TestClient(ReadCache(app, WriteCounter(), max_age_s=0.0))  # type: ignore[arg-type]
+    assert off.get("/jobs").text != off.get("/jobs").text
+
+
+def test_write_counter_moves_at_each_write_its_commit_and_after_it_not_at_reads(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'c.sqlite'}")
+    counter = WriteCounter()
+    counter.watch(engine)
+    with engine.begin() as conn:
+        conn.execute(text("CREATE TABLE t (x INTEGER)"))
+    base = counter.value
+    with engine.begin() as conn:
+        conn.execute(text("SELECT 1"))
+    assert counter.value == base
+    conn = engine.connect()
+    conn.execute(text("INSERT INTO t VALUES (1)"))
+    assert counter.value == base + 1
+    conn.commit()
+    assert counter.value == base + 2
+    conn.close()  # back to the pool, after the database committed: an answer made in between is dropped too
+    assert counter.value == base + 3
+    with engine.connect() as conn:
+        conn.execute(text("  update t SET x = 2"))
+        conn.rollback()
+    assert counter.value == base + 4  # the statement only: nothing was committed
+    with engine.begin() as conn:
+        conn.execute(text("SELECT * FROM t"))
+    assert counter.value == base + 4  # the rolled-back write leaves no mark for the next commit
+    with Session(engine) as s, s.begin():  # the scheduler's way: a session's transaction
+        s.execute(text("DELETE FROM t"))
+    assert counter.value == base + 7
+    engine.dispose()
+
+
+def test_concurrent_misses_of_one_answer_make_it_once() -> None:
+    import asyncio
+
+    import httpx
+
+    calls: list[str] = []
+
+    async def slow(scope: dict, receive: object, send: object) -> None:  # type: ignore[type-arg]
+        calls.append(scope["path"])
+        await asyncio.sleep(0.05)
+        await send({"type": "http.response.start", "status": 200, "headers": []})  # type: ignore[operator]
+        await send({"type": "http.response.body", "body": b"answer"})  # type: ignore[operator]
+
+    async def many() -> list[httpx.Response]:
+        transport = httpx.ASGITransport(app=ReadCache(slow, WriteCounter(), max_age_s=5.0))  # type: ignore[arg-type]
+        async with httpx.AsyncClient(transport=transport, base_url="http://api") as c:
+            return await asyncio.gather(*[c.get("/jobs/1") for _ in range(20)], c.get("/jobs/2"))
+
+    replies = asyncio.run(many())
+    assert [r.text for r in replies] == ["answer"] * 21
+    assert sorted(calls) == ["/jobs/1", "/jobs/2"]
+    assert sum(r.headers["x-read-cache"] == "miss" for r in replies) == 2
