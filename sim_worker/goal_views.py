@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -150,7 +150,7 @@ def sample_views(grid: NavGrid, config: GoalViewsConfig, rng: np.random.Generato
     return poses, drawn_for, goal_index
 
 
-def pair_labels(grid: NavGrid, poses: list[Pose], goal_index: list[int]) -> dict[str, np.ndarray]:
+def pair_labels(grid: NavGrid, poses: Sequence[Pose], goal_index: Sequence[int]) -> dict[str, np.ndarray]:
     """(views, goals) matrices: Euclidean and geodesic distance, heading difference, bearing, line of sight."""
     n, g = len(poses), len(goal_index)
     xy = np.array([(p.x, p.y) for p in poses], dtype=np.float64)
@@ -172,10 +172,12 @@ def pair_labels(grid: NavGrid, poses: list[Pose], goal_index: list[int]) -> dict
             "geodesic": geodesic.astype(np.float32), "los": los}
 
 
-def make_house_views(house: House, config: GoalViewsConfig, texture_dir: Path | None = None) -> dict[str, np.ndarray]:
-    grid = NavGrid.from_house(house)
-    poses, drawn_for, goal_index = sample_views(grid, config, _house_rng(config, house))
-    cam = HouseRenderer(house, width=config.width, height=config.height, texture_dir=texture_dir)
+def render_view_set(house: House, grid: NavGrid, poses: Sequence[Pose], drawn_for: Sequence[int],
+                    goal_index: Sequence[int], width: int, height: int,
+                    texture_dir: Path | None = None) -> dict[str, np.ndarray]:
+    """The views rendered at `poses` and labelled against the goals among them (`goal_index`): the arrays every
+    goal-views file holds (sim_worker.mined_views writes the same layout)."""
+    cam = HouseRenderer(house, width=width, height=height, texture_dir=texture_dir)
     try:
         obs = [cam.render(p) for p in poses]
     finally:
@@ -186,9 +188,16 @@ def make_house_views(house: House, config: GoalViewsConfig, texture_dir: Path | 
         "poses": np.array([(p.x, p.y, p.yaw) for p in poses], dtype=np.float32),
         "drawn_for": np.array(drawn_for, dtype=np.int32),
         "goal_index": np.array(goal_index, dtype=np.int32),
-        "fingerprint": np.array(config.fingerprint()),
     }
     out.update(pair_labels(grid, poses, goal_index))
+    return out
+
+
+def make_house_views(house: House, config: GoalViewsConfig, texture_dir: Path | None = None) -> dict[str, np.ndarray]:
+    grid = NavGrid.from_house(house)
+    poses, drawn_for, goal_index = sample_views(grid, config, _house_rng(config, house))
+    out = render_view_set(house, grid, poses, drawn_for, goal_index, config.width, config.height, texture_dir)
+    out["fingerprint"] = np.array(config.fingerprint())
     return out
 
 

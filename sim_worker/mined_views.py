@@ -26,10 +26,10 @@ import numpy as np
 
 from services.episodes import Episode
 from services.nav_types import Pose
-from sim_worker.goal_views import pair_labels
+from sim_worker.goal_views import render_view_set
 from sim_worker.house.schema import House
 from sim_worker.navgrid import NavGrid
-from sim_worker.render import DEFAULT_RESOLUTION, HouseRenderer
+from sim_worker.render import DEFAULT_RESOLUTION
 
 MINED_VIEWS_VERSION = 1
 KINDS = ("goal", "stop", "confident", "missed", "close", "path")
@@ -128,22 +128,10 @@ def make_mined_views(house: House, results: Sequence[dict[str, Any]], episodes: 
     mined = mine_house(results, episodes, config)
     poses = [m.pose for m in mined]
     goal_index = [i for i, m in enumerate(mined) if m.kind == "goal"]
-    grid = NavGrid.from_house(house)
-    cam = HouseRenderer(house, width=config.width, height=config.height, texture_dir=texture_dir)
-    try:
-        obs = [cam.render(p) for p in poses]
-    finally:
-        cam.close()
-    out = {
-        "rgb": np.stack([o.rgb for o in obs]).astype(np.uint8),
-        "depth": np.stack([o.depth for o in obs]).astype(np.float16),
-        "poses": np.array([(p.x, p.y, p.yaw) for p in poses], dtype=np.float32),
-        "drawn_for": np.array([m.episode for m in mined], dtype=np.int32),
-        "goal_index": np.array(goal_index, dtype=np.int32),
-        "kind": np.array([KINDS.index(m.kind) for m in mined], dtype=np.int8),
-        "episode_keys": np.array([e.key for e in episodes]),
-    }
-    out.update(pair_labels(grid, poses, goal_index))
+    out = render_view_set(house, NavGrid.from_house(house), poses, [m.episode for m in mined], goal_index,
+                          config.width, config.height, texture_dir)
+    out["kind"] = np.array([KINDS.index(m.kind) for m in mined], dtype=np.int8)
+    out["episode_keys"] = np.array([e.key for e in episodes])
     return out
 
 
