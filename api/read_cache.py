@@ -114,7 +114,7 @@ class ReadCache:
         self._clock = clock
         self._answers: OrderedDict[tuple[str, bytes], _Answer] = OrderedDict()
         self._bytes = 0
-        self._pending: dict[tuple[str, bytes], asyncio.Future[_Answer | None]] = {}
+        self._pending: dict[tuple[str, bytes], tuple[int, asyncio.Future[_Answer | None]]] = {}
         self.hits = 0
         self.misses = 0
 
@@ -130,8 +130,9 @@ class ReadCache:
             await _reply(answer, scope, send, b"hit")
             return
         pending = self._pending.get(key)
-        if pending is not None:  # the same answer is being made: wait for it rather than make it again
-            answer = await asyncio.shield(pending)
+        # the same answer is being made from the database as it is now: wait for it rather than make it again
+        if pending is not None and pending[0] == self._counter.value:
+            answer = await asyncio.shield(pending[1])
             if answer is not None:
                 self.hits += 1
                 await _reply(answer, scope, send, b"hit")
@@ -140,12 +141,14 @@ class ReadCache:
             return
         self.misses += 1
         future: asyncio.Future[_Answer | None] = asyncio.get_running_loop().create_future()
-        self._pending[key] = future
+        generation = self._counter.value  # before the app reads: a write while it reads drops the answer
+        self._pending[key] = (generation, future)
         answer = None
         try:
-            answer = await self._make(key, scope, receive, send)
+            answer = await self._make(key, generation, scope, receive, send)
         finally:
-            del self._pending[key]
+            if self._pending.get(key, (None, None))[1] is future:
+                del self._pending[key]
             future.set_result(answer)
 
     def _fresh(self, key: tuple[str, bytes]) -> _Answer | None:
@@ -158,9 +161,10 @@ class ReadCache:
         self._answers.move_to_end(key)
         return answer
 
-    async def _make(self, key: tuple[str, bytes], scope: dict[str, Any], receive: Any, send: Any) -> _Answer | None:
+    async def _make(self, key: tuple[str, bytes], generation: int, scope: dict[str, Any], receive: Any,
+                    send: Any) -> _Answer | None:
         """Run the app (its answer held back until complete), keep a 200 answer, send it."""
-        generation, made_at = self._counter.value, self._clock()  # before the app reads: a write during it drops the answer
+        made_at = self._clock()
         start: dict[str, Any] = {}
         body: list[bytes] = []
 

@@ -157,3 +157,31 @@ def test_concurrent_misses_of_one_answer_make_it_once() -> None:
     assert [r.text for r in replies] == ["answer"] * 21
     assert sorted(calls) == ["/jobs/1", "/jobs/2"]
     assert sum(r.headers["x-read-cache"] == "miss" for r in replies) == 2
+
+
+def test_a_request_after_a_write_does_not_wait_for_an_answer_begun_before_it() -> None:
+    import asyncio
+
+    import httpx
+
+    counter = WriteCounter()
+    state = ["before"]
+
+    async def slow(scope: dict, receive: object, send: object) -> None:  # type: ignore[type-arg]
+        seen = state[0]  # what the database says when the answer is made
+        await asyncio.sleep(0.05)
+        await send({"type": "http.response.start", "status": 200, "headers": []})  # type: ignore[operator]
+        await send({"type": "http.response.body", "body": seen.encode()})  # type: ignore[operator]
+
+    async def race() -> tuple[httpx.Response, httpx.Response, httpx.Response]:
+        transport = httpx.ASGITransport(app=ReadCache(slow, counter, max_age_s=5.0))  # type: ignore[arg-type]
+        async with httpx.AsyncClient(transport=transport, base_url="http://api") as c:
+            first = asyncio.ensure_future(c.get("/jobs"))
+            await asyncio.sleep(0.01)
+            state[0] = "after"
+            counter.bump()  # a write committed while the first answer is being made
+            second = await c.get("/jobs")
+            return await first, second, await c.get("/jobs")
+
+    first, second, third = asyncio.run(race())
+    assert (first.text, second.text, third.text) == ("before", "after", "after")
