@@ -10,8 +10,8 @@ a path whose answer depends only on its path, its query and the database is answ
 - the answer is at most `max_age_s` old (what bounds staleness for anything the counter cannot see: another
   writer on a shared database, ages and ETAs computed from the clock).
 
-Concurrent misses of one key are computed once (the others wait for it). Answers carry an ETag, and a request
-whose If-None-Match names the current one gets 304 without a body.
+Concurrent misses of one key are computed once (the others wait for it, unless a write came between). Answers
+carry an ETag, and a request whose If-None-Match names the current one gets 304 without a body.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ CACHED_PATHS = re.compile(
     r"|jobs/\d+|jobs/\d+/episodes|jobs/\d+/results|jobs/\d+/results\.csv"
     r"|episodes/\d+|dashboard/jobs/\d+|dashboard/episodes/\d+)$"
 )
-_WRITES = ("INSERT", "UPDATE", "DELETE", "REPLAC", "UPSERT")
+_WRITES = ("INSERT", "UPDATE", "DELETE", "REPLAC")  # REPLAC: REPLACE, cut to the six letters compared
 _WROTE = "feudalnav_read_cache_wrote"  # keys in the pooled connection's info dict
 _COMMITTED = "feudalnav_read_cache_committed"
 
@@ -115,8 +115,6 @@ class ReadCache:
         self._answers: OrderedDict[tuple[str, bytes], _Answer] = OrderedDict()
         self._bytes = 0
         self._pending: dict[tuple[str, bytes], tuple[int, asyncio.Future[_Answer | None]]] = {}
-        self.hits = 0
-        self.misses = 0
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         if (self._max_age_s <= 0 or scope["type"] != "http" or scope["method"] != "GET"
@@ -126,7 +124,6 @@ class ReadCache:
         key = (scope["path"], scope.get("query_string", b""))
         answer = self._fresh(key)
         if answer is not None:
-            self.hits += 1
             await _reply(answer, scope, send, b"hit")
             return
         pending = self._pending.get(key)
@@ -134,12 +131,10 @@ class ReadCache:
         if pending is not None and pending[0] == self._counter.value:
             answer = await asyncio.shield(pending[1])
             if answer is not None:
-                self.hits += 1
                 await _reply(answer, scope, send, b"hit")
                 return
             await self.app(scope, receive, send)
             return
-        self.misses += 1
         future: asyncio.Future[_Answer | None] = asyncio.get_running_loop().create_future()
         generation = self._counter.value  # before the app reads: a write while it reads drops the answer
         self._pending[key] = (generation, future)

@@ -11,7 +11,7 @@ script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs
 `--think-ms` between its requests (a closed loop: a slow answer slows its client). Clients run in this process
 on the same machine: the api, the workers and the clients share its cores, so the CPU time each took is recorded,
 and the share of the machine's CPU that the api's extra work and the clients each took from the job.
-Records bench/results/rest_load.json.
+Records bench/results/<--out, default rest_load>.json.
 Run: python bench/bench_rest_load.py [--levels 10,50,200] [--rounds 3] [--per-cell 4] [--think-ms 1000]
      [--read-cache-s S (0: the api's read cache off)] [--out NAME]
 """
