@@ -29,7 +29,7 @@ services:
 
   sim-worker:
     <<: *feudalnav
-    command: ["feudalnav", "sim-worker", "--connect", "tcp/router:7447", "--data-dir", "/data", "--concurrency", "2"]
+    command: ["feudalnav", "sim-worker", "--connect", "tcp/router:7447", "--data-dir", "/data", "--concurrency", "2", "--max-concurrency", "8"]
     deploy:
       replicas: 1
 

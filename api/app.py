@@ -152,7 +152,7 @@ def create_app(
         app.include_router(router)
     app.include_router(dashboard_router(scheduler))
     writes = WriteCounter()
-    writes.watch(scheduler.engine)
+    writes.watch(scheduler.engine, scheduler.sessions)
     app.add_middleware(ReadCache, counter=writes, max_age_s=settings.read_cache_s)
     return app
 
@@ -173,4 +173,5 @@ def serve(settings: ApiSettings, bridge_factory: BridgeFactory | None = None) ->
     import uvicorn
 
     app = create_app(settings, bridge_factory=bridge_factory)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower())
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
+                access_log=settings.access_log)

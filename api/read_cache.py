@@ -1,14 +1,19 @@
-"""A short-lived cache of the api's read answers, dropped by any write to the database.
+"""A short-lived cache of the api's read answers, dropped by the writes to the database that can change them.
 
 Many pollers (dashboards, scripts following a job) mostly ask what the previous poll was just told, and every
 answer costs a query, a model or template render and the scheduler's lock, which the bus bridge needs for leases
 and results: under 200 clients the job lost a third of its throughput (bench/bench_rest_load.py). Here a GET of
 a path whose answer depends only on its path, its query and the database is answered from memory while
 
-- no write was committed through the api's engine since the answer was made (WriteCounter: exact while this api
-  is the database's only writer, as with the embedded SQLite), and
+- no write that can change it was committed through the api's engine since it was made (WriteCounter: exact
+  while this api is the database's only writer, as with the embedded SQLite), and
 - the answer is at most `max_age_s` old (what bounds staleness for anything the counter cannot see: another
   writer on a shared database, ages and ETAs computed from the clock).
+
+Which writes can change an answer: an answer about one job (/jobs/{id}..., /dashboard/jobs/{id}, and an episode's
+pages, whose route names the episode's job: `belongs_to_job`) reads only that job's rows, so it is dropped by a
+write to that job's rows or by a write the counter cannot place; every other answer (lists, workers, the dashboard)
+is dropped by any write. A running job's results then leave a finished job's pages cached.
 
 Concurrent misses of one key are computed once (the others wait for it, unless a write came between). Answers
 carry an ETag, and a request whose If-None-Match names the current one gets 304 without a body.
@@ -27,6 +32,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import Engine, event
+from sqlalchemy.orm import ORMExecuteState, Session, sessionmaker
+
+from services.db.models import EpisodeFrame, EpisodeTask, Intervention, Job, LeaseRecord, Result, Worker
 
 ASGIApp = Callable[..., Any]
 
@@ -37,57 +45,155 @@ CACHED_PATHS = re.compile(
     r"|jobs/\d+|jobs/\d+/episodes|jobs/\d+/results|jobs/\d+/results\.csv"
     r"|episodes/\d+|dashboard/jobs/\d+|dashboard/episodes/\d+)$"
 )
+# of those, the answers about one job named in the path; an episode's pages name theirs with belongs_to_job
+JOB_PATH = re.compile(r"^/(?:dashboard/)?jobs/(\d+)")
+_STATE_JOB = "read_cache_job"  # the request.state attribute belongs_to_job sets
 _WRITES = ("INSERT", "UPDATE", "DELETE", "REPLAC")  # REPLAC: REPLACE, cut to the six letters compared
 _WROTE = "feudalnav_read_cache_wrote"  # keys in the pooled connection's info dict
 _COMMITTED = "feudalnav_read_cache_committed"
+_SCOPE = "feudalnav_read_cache_scope"
+# rows that no answer about a job reads (a worker's liveness, the lease ledger the grant checks read)
+_NO_JOB_ROWS = (Worker, LeaseRecord)
+
+
+def belongs_to_job(request: Any, job_id: int) -> None:
+    """Mark the answer being made as one about `job_id` only (a route's `request`): it then survives writes to
+    other jobs. Only for answers that read no row of another job and no table but the job's own."""
+    setattr(request.state, _STATE_JOB, int(job_id))
+
+
+class _TxScope:
+    """The jobs whose rows one session transaction wrote (from its flushes); `unplaced`: it also wrote something
+    the counter cannot place (a Core DML statement, a row of an unknown kind), so every answer must go."""
+
+    __slots__ = ("jobs", "unplaced")
+
+    def __init__(self) -> None:
+        self.jobs: set[int] = set()
+        self.unplaced = False
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """The counts an answer was made under: `total` (every write), `everything` (writes not placed in jobs) and
+    its job's own count."""
+
+    total: int
+    everything: int
+    job: int
 
 
 class WriteCounter:
-    """Counts writes through the engines it watches. An answer made while the count is n is kept only while the
-    count is n, so the count must move after every committed write: when an INSERT/UPDATE/DELETE runs, when its
-    transaction commits (SQLAlchemy's commit event fires just before the database commits) and again when that
-    connection goes back to the pool, which is after the commit: an answer that read the state before the commit
-    is dropped then. (The api's sessions all return their connection when their transaction ends.)"""
+    """Counts committed writes through the engine (and session factory) it watches.
+
+    Every committed write moves `total`; one whose rows all belong to known jobs (the ORM objects its session
+    flushed) moves those jobs' counts, and any other moves `everything`. A write counts when its transaction
+    commits (SQLAlchemy's commit event fires just before the database commits) and again when that connection
+    goes back to the pool, which is after the commit: an answer that read the state before the commit is
+    dropped then. (The api's sessions all return their connection when their transaction ends.) An
+    INSERT/UPDATE/DELETE also moves `total` as it runs, for a connection shared across sessions (in-memory
+    SQLite's one connection, for tests), where other readers see it before the commit; answers about one job
+    are not covered there."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._value = 0
+        self.total = 0
+        self.everything = 0
+        self._jobs: dict[int, int] = {}
 
     @property
     def value(self) -> int:
-        return self._value
+        return self.total
 
-    def bump(self) -> None:
+    def stamp(self, job_id: int | None) -> Stamp:
+        return Stamp(self.total, self.everything, self._jobs.get(job_id, 0) if job_id is not None else 0)
+
+    def current(self, stamp: Stamp, job_id: int | None) -> bool:
+        """Whether an answer made under `stamp` (about `job_id`, None: not about one job) still holds."""
+        if job_id is None:
+            return stamp.total == self.total
+        return stamp.everything == self.everything and stamp.job == self._jobs.get(job_id, 0)
+
+    def bump(self, jobs: frozenset[int] | None = None) -> None:
+        """A committed write: to the rows of `jobs` (empty: to rows no job's answer reads), None: unplaced."""
         with self._lock:
-            self._value += 1
+            self.total += 1
+            if jobs is None:
+                self.everything += 1
+            else:
+                for job_id in jobs:
+                    self._jobs[job_id] = self._jobs.get(job_id, 0) + 1
 
-    def watch(self, engine: Engine) -> None:
+    def watch(self, engine: Engine, sessions: sessionmaker[Session] | None = None) -> None:
+        """Count the writes through `engine`; writes through `sessions` are placed in jobs, all others unplaced."""
         event.listen(engine, "after_cursor_execute", self._executed)
         event.listen(engine, "commit", self._committed)
         event.listen(engine, "rollback", self._rolled_back)
         event.listen(engine, "checkin", self._checked_in)
+        if sessions is not None:
+            event.listen(sessions, "after_begin", self._session_began)
+            event.listen(sessions, "after_transaction_end", self._session_ended)
+            event.listen(sessions, "after_flush", self._flushed)
+            event.listen(sessions, "do_orm_execute", self._orm_executed)
 
+    # ---- session side: which jobs a transaction's writes belong to
+    @staticmethod
+    def _scope_of(session: Session) -> _TxScope:
+        scope = session.info.get(_SCOPE)
+        if scope is None:
+            scope = session.info[_SCOPE] = _TxScope()
+        return scope
+
+    def _session_began(self, session: Session, transaction: Any, connection: Any) -> None:
+        # (a statement may have marked the scope before the transaction took its connection)
+        connection.info[_SCOPE] = self._scope_of(session)
+
+    def _session_ended(self, session: Session, transaction: Any) -> None:
+        if transaction.parent is None:  # the next transaction starts with nothing written
+            session.info.pop(_SCOPE, None)
+
+    def _flushed(self, session: Session, flush_context: Any) -> None:
+        scope = self._scope_of(session)
+        for obj in (*session.new, *session.dirty, *session.deleted):
+            if isinstance(obj, Job):
+                scope.jobs.add(obj.id)
+            elif isinstance(obj, (EpisodeTask, Result, Intervention, EpisodeFrame)) and obj.job_id is not None:
+                scope.jobs.add(obj.job_id)
+            elif not isinstance(obj, _NO_JOB_ROWS):
+                scope.unplaced = True
+
+    def _orm_executed(self, state: ORMExecuteState) -> None:
+        if not state.is_select:  # Core DML or raw SQL through a session: which rows it wrote is unknown
+            self._scope_of(state.session).unplaced = True
+
+    # ---- engine side: when they count
     def _executed(self, conn: Any, cursor: Any, statement: str, parameters: Any, context: Any, executemany: bool) -> None:
         if statement.lstrip()[:6].upper() in _WRITES:
             conn.info[_WROTE] = True
-            self.bump()
+            with self._lock:
+                self.total += 1
 
     def _committed(self, conn: Any) -> None:
+        scope: _TxScope | None = conn.info.pop(_SCOPE, None)
         if conn.info.pop(_WROTE, False):
-            conn.info[_COMMITTED] = True
-            self.bump()
+            jobs = None if scope is None or scope.unplaced else frozenset(scope.jobs)
+            conn.info[_COMMITTED] = (jobs,)
+            self.bump(jobs)
 
     def _rolled_back(self, conn: Any) -> None:
         conn.info.pop(_WROTE, None)
+        conn.info.pop(_SCOPE, None)
 
     def _checked_in(self, dbapi_connection: Any, record: Any) -> None:
-        if record is not None and record.info.pop(_COMMITTED, False):
-            self.bump()
+        committed = record.info.pop(_COMMITTED, None) if record is not None else None
+        if committed is not None:
+            self.bump(committed[0])
 
 
 @dataclass(frozen=True)
 class _Answer:
-    generation: int
+    stamp: Stamp
+    job: int | None  # the job it is about, None: not about one job
     made_at: float
     headers: list[tuple[bytes, bytes]]
     body: bytes
@@ -114,6 +220,7 @@ class ReadCache:
         self._clock = clock
         self._answers: OrderedDict[tuple[str, bytes], _Answer] = OrderedDict()
         self._bytes = 0
+        # key -> (total write count when its making began, its future)
         self._pending: dict[tuple[str, bytes], tuple[int, asyncio.Future[_Answer | None]]] = {}
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
@@ -128,7 +235,7 @@ class ReadCache:
             return
         pending = self._pending.get(key)
         # the same answer is being made from the database as it is now: wait for it rather than make it again
-        if pending is not None and pending[0] == self._counter.value:
+        if pending is not None and pending[0] == self._counter.total:
             answer = await asyncio.shield(pending[1])
             if answer is not None:
                 await _reply(answer, scope, send, b"hit")
@@ -136,11 +243,11 @@ class ReadCache:
             await self.app(scope, receive, send)
             return
         future: asyncio.Future[_Answer | None] = asyncio.get_running_loop().create_future()
-        generation = self._counter.value  # before the app reads: a write while it reads drops the answer
-        self._pending[key] = (generation, future)
+        before = self._counter.stamp(None)  # before the app reads: a write while it reads keeps the answer out
+        self._pending[key] = (before.total, future)
         answer = None
         try:
-            answer = await self._make(key, generation, scope, receive, send)
+            answer = await self._make(key, before, scope, receive, send)
         finally:
             if self._pending.get(key, (None, None))[1] is future:
                 del self._pending[key]
@@ -150,15 +257,16 @@ class ReadCache:
         answer = self._answers.get(key)
         if answer is None:
             return None
-        if answer.generation != self._counter.value or self._clock() - answer.made_at > self._max_age_s:
+        if not self._counter.current(answer.stamp, answer.job) or self._clock() - answer.made_at > self._max_age_s:
             self._drop(key)
             return None
         self._answers.move_to_end(key)
         return answer
 
-    async def _make(self, key: tuple[str, bytes], generation: int, scope: dict[str, Any], receive: Any,
+    async def _make(self, key: tuple[str, bytes], before: Stamp, scope: dict[str, Any], receive: Any,
                     send: Any) -> _Answer | None:
-        """Run the app (its answer held back until complete), keep a 200 answer, send it."""
+        """Run the app (its answer held back until complete), keep a 200 answer unless a write came while it was
+        made (it may or may not show it), send it."""
         made_at = self._clock()
         start: dict[str, Any] = {}
         body: list[bytes] = []
@@ -169,6 +277,7 @@ class ReadCache:
             elif message["type"] == "http.response.body":
                 body.append(message.get("body", b""))
 
+        state = scope.setdefault("state", {})  # where belongs_to_job leaves its mark (request.state)
         await self.app(scope, receive, hold)
         content = b"".join(body)
         if start.get("status") != 200:
@@ -176,8 +285,12 @@ class ReadCache:
             await send({"type": "http.response.body", "body": content})
             return None
         headers = [(k, v) for k, v in start.get("headers", []) if k.lower() not in (b"etag", b"cache-control")]
-        answer = _Answer(generation, made_at, headers, content, b'"' + hashlib.blake2b(content, digest_size=12).hexdigest().encode() + b'"')
-        self._keep(key, answer)
+        path_job = JOB_PATH.match(scope["path"])
+        job = int(path_job.group(1)) if path_job else state.get(_STATE_JOB)
+        answer = _Answer(self._counter.stamp(job), job, made_at, headers, content,
+                         b'"' + hashlib.blake2b(content, digest_size=12).hexdigest().encode() + b'"')
+        if answer.stamp.total == before.total:
+            self._keep(key, answer)
         await _reply(answer, scope, send, b"miss")
         return answer
 

@@ -46,8 +46,13 @@ class ApiSettings(BusAuthSettings):
     lease_check_interval_s: float = Field(default=5.0, gt=0, description="how often expired leases are swept")
     read_cache_s: float = Field(
         default=1.0, ge=0,
-        description="GETs of jobs, results, episodes and dashboard pages are answered from memory while nothing was "
-                    "written to the database since and the answer is at most this old (api/read_cache.py); 0: off",
+        description="GETs of jobs, results, episodes and dashboard pages are answered from memory while no write that "
+                    "can change them was committed since and the answer is at most this old (api/read_cache.py); 0: off",
+    )
+    access_log: bool = Field(
+        default=False,
+        description="uvicorn's line per request on the log; off by default: pollers of cached pages would each "
+                    "cost a formatted line more than their answer",
     )
     frames_max_bytes_per_job: int = Field(
         default=16 << 20, ge=0,

@@ -23,12 +23,14 @@ copy over in shared memory and only ~350 bytes a step would cross).
   job a one-episode job on the same workers loads torch and the weights, so that no timed run pays for them
   (`agent_warm_up_s` in each run). Records bench/results/latency_feudalnav.json.
 
-For each sim worker shape (`--shapes K x P`: K episodes in flight per runner process, P runner processes), three
+For each sim worker shape (`--shapes K x P`: K episodes in flight per runner process, P runner processes; `K-M x P`:
+K, and up to M while the runner's episodes mostly wait on agent replies and the host has idle CPU, the sim
+worker's `--max-concurrency M`, sim_worker/slots.py; the record keeps the most in flight each runner reached), three
 runs in turn on the same job: straight to the router, through the proxy with no delay (its own cost), and through
 it at 10 ms each way. One api stays up; workers are started per run. `--out` names the record (default latency, or
 latency_<agent> for another agent).
 Run: python bench/bench_latency.py [--agent random|feudalnav] [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
-     e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2
+     e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2;  python bench/bench_latency.py --shapes 3-12x2
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import re
 import sys
 import tempfile
 import time
@@ -77,11 +80,32 @@ def worker_args(agent: str, processes: int) -> tuple[tuple[str, ...], tuple[str,
     return ("--no-shm",), ("--no-shm", "--torch-threads", str(threads))
 
 
-def parse_shapes(text: str) -> list[tuple[int, int]]:
+Shape = tuple[int, int, int]  # concurrency K, processes P, max_concurrency M (M == K: fixed)
+
+
+def parse_shapes(text: str) -> list[Shape]:
+    """"3x2,3-12x2" -> [(3, 2, 3), (3, 2, 12)]."""
     out = []
     for part in text.split(","):
-        k, p = part.lower().split("x")
-        out.append((int(k), int(p)))
+        try:
+            ks, p = part.lower().split("x")
+            k, _, most = ks.partition("-")
+            out.append((int(k), int(p), int(most or k)))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"a shape is KxP or K-MxP (e.g. 3x2, 3-12x2), got {part!r}") from None
+    return out
+
+
+def label(shape: Shape) -> str:
+    k, p, most = shape
+    return f"{k}x{p}" if most == k else f"{k}-{most}x{p}"
+
+
+def most_in_flight(log: Path) -> dict[str, int]:
+    """The most episodes in flight each runner's slot governor reached, from its log lines."""
+    out: dict[str, int] = {}
+    for m in re.finditer(r"sim worker (\S+): (\d+) episodes in flight", log.read_text(errors="replace") if log.exists() else ""):
+        out[m.group(1)] = max(out.get(m.group(1), 0), int(m.group(2)))
     return out
 
 
@@ -89,15 +113,18 @@ def proxied(proxies: list[DelayProxy]) -> int:
     return sum(x.stats.upstream_bytes + x.stats.downstream_bytes for x in proxies)
 
 
-def one_run(a: Api, tag: str, k: int, p: int, delay_s: float | None, link: str, agent: str = "random") -> dict[str, Any]:
+def one_run(a: Api, tag: str, shape: Shape, delay_s: float | None, link: str, agent: str = "random") -> dict[str, Any]:
     """A job of `agent` with the agent worker (and with link 'both' the sim worker) behind a proxy of `delay_s` each
     way, or straight to the router when `delay_s` is None. For an agent other than random, a one-episode job first
     (untimed) loads it in the fresh agent worker."""
+    k, p, most = shape
     proxies = [DelayProxy(a.zenoh_port, delay_s).start() for _ in range(2 if link == "both" else 1)] if delay_s is not None else []
     try:
         agent_ep = proxies[0].endpoint if proxies else a.router
         sim_ep = proxies[1].endpoint if len(proxies) > 1 else a.router
         sim_args, agent_args = worker_args(agent, p)
+        if most != k:
+            sim_args += ("--max-concurrency", str(most))
         start_workers(a, tag, agent_connect=agent_ep, sim_connect=sim_ep, concurrency=k, processes=p,
                       sim_args=sim_args, agent_args=agent_args)
 
@@ -122,7 +149,9 @@ def one_run(a: Api, tag: str, k: int, p: int, delay_s: float | None, link: str, 
         for x in proxies:
             x.close()
     r.update(agent=agent, sim_worker_args=list(sim_args), agent_worker_args=list(agent_args),
-             concurrency=k, processes=p, in_flight=k * p, link=link if proxies else "direct",
+             concurrency=k, processes=p, max_concurrency=most, in_flight=k * p,
+             most_in_flight_per_runner=most_in_flight(a.logs / f"sim-{tag}.log") if most != k else None,
+             link=link if proxies else "direct",
              delay_ms_each_way=None if delay_s is None else 1000 * delay_s)
     return r
 
@@ -172,18 +201,20 @@ def main() -> int:
         print(f"{n_eps} episodes, max {args.max_steps} steps, {args.agent} agent, images, no shm; "
               f"delay {args.delay_ms:g} ms each way on the {args.link} link(s)", flush=True)
         with api(data_dir, env, logs, args.max_steps) as a:
-            warm_up(a, *args.shapes[0])
-            for k, p in args.shapes:
-                for label, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0)):
-                    r = one_run(a, f"{k}x{p}-{label}", k, p, delay, args.link, args.agent)
-                    r["condition"] = label
+            warm_up(a, *args.shapes[0][:2])
+            for shape in args.shapes:
+                for cond, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0)):
+                    r = one_run(a, f"{label(shape)}-{cond}", shape, delay, args.link, args.agent)
+                    r["condition"] = cond
                     runs.append(r)
-                    print(f"K={k} x {p} processes, {label:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
-                          f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %)", flush=True)
+                    grown = f", most in flight {r['most_in_flight_per_runner']}" if r["most_in_flight_per_runner"] is not None else ""
+                    print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
+                          f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown})", flush=True)
     summary = []
-    for k, p in args.shapes:
-        by = {r["condition"]: r for r in runs if (r["concurrency"], r["processes"]) == (k, p)}
-        summary.append({"concurrency": k, "processes": p, "in_flight": k * p,
+    for k, p, most in args.shapes:
+        by = {r["condition"]: r for r in runs if (r["concurrency"], r["processes"], r["max_concurrency"]) == (k, p, most)}
+        summary.append({"concurrency": k, "processes": p, "max_concurrency": most, "in_flight": k * p,
+                        "most_in_flight_per_runner": {c: by[c]["most_in_flight_per_runner"] for c in by},
                         "direct_steps_per_s": by["direct"]["steps_per_s"], "proxy_0ms_steps_per_s": by["proxy-0ms"]["steps_per_s"],
                         "delayed_steps_per_s": by["delayed"]["steps_per_s"],
                         "delayed_over_direct": by["delayed"]["steps_per_s"] / by["direct"]["steps_per_s"],
@@ -200,7 +231,7 @@ def main() -> int:
     print()
     print(f"{'shape K x P':12} {'direct':>8} {'proxy 0':>8} {'delayed':>8} {'ratio':>6} {'vs proxy 0':>10}")
     for s in summary:
-        print(f"{str(s['concurrency']) + ' x ' + str(s['processes']):12} {s['direct_steps_per_s']:8.1f} {s['proxy_0ms_steps_per_s']:8.1f} "
+        print(f"{label((s['concurrency'], s['processes'], s['max_concurrency'])):12} {s['direct_steps_per_s']:8.1f} {s['proxy_0ms_steps_per_s']:8.1f} "
               f"{s['delayed_steps_per_s']:8.1f} {s['delayed_over_direct']:6.2f} {s['delayed_over_proxy_0ms']:10.2f}")
     m = body["machine"]
     print(f"machine: {m['cpu']}, {m['cores_usable']} usable cores, load {m['load_average_1min']:.1f}"

@@ -5,15 +5,18 @@ One api (`feudalnav api`, embedded router, SQLite) with one sim worker (P runner
 as for an image agent) and one agent worker runs the same random-agent job once per level, without clients and
 with N clients, in interleaved rounds (0, 10, 50, 200, 0, 10, ...: the VM's drift and the first job's warm-up touch
 every level alike); each level's figures are medians over its rounds, the baseline the median of the runs without
-clients. Each client is an httpx.AsyncClient of its own (its own connections) that polls, in turn from its own starting point, what a dashboard user or a
-script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs/{id}/results, /episodes/{id}
+clients. A round in which the VM's host stole more than `--max-steal` (5 %) of the CPU in any of its runs (a
+2-vCPU VM's neighbours took up to 24 % at times) is kept in the record, left out of the figures and run again,
+at most `--extra-rounds` (3) times; errors are counted over every round. Each client has a connection of its own (bench/lean_http.py's LeanClient by default; `--client httpx`: an
+httpx.AsyncClient each, which costs about four times the CPU per request) and polls, in turn from its own starting
+point, what a dashboard user or a script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs/{id}/results, /episodes/{id}
 (a finished episode with its trajectory), /dashboard, /dashboard/jobs/{id} and /dashboard/episodes/{id}, waiting
 `--think-ms` between its requests (a closed loop: a slow answer slows its client). Clients run in this process
 on the same machine: the api, the workers and the clients share its cores, so the CPU time each took is recorded,
 and the share of the machine's CPU that the api's extra work and the clients each took from the job.
 Records bench/results/<--out, default rest_load>.json.
 Run: python bench/bench_rest_load.py [--levels 10,50,200] [--rounds 3] [--per-cell 4] [--think-ms 1000]
-     [--read-cache-s S (0: the api's read cache off)] [--out NAME]
+     [--read-cache-s S (0: the api's read cache off)] [--client lean|httpx] [--max-steal 0.05] [--out NAME]
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from lean_http import HTTPClientError, LeanClient  # noqa: E402
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 from api.settings import ApiSettings  # noqa: E402
 from service_tree import TOKEN, Api, api, make_data, proc_cpu_s, run_job, start_workers  # noqa: E402
@@ -48,7 +52,11 @@ def paths(job_id: int, episode_id: int, finished_job: int) -> list[tuple[str, st
             ("dashboard_episode", f"/dashboard/episodes/{episode_id}"), ("finished_results", f"/jobs/{finished_job}/results")]
 
 
-async def client_loop(c: httpx.AsyncClient, targets: list[tuple[str, str]], start: int, first_s: float, think_s: float,
+Poller = httpx.AsyncClient | LeanClient
+NO_ANSWER = (httpx.HTTPError, OSError, asyncio.IncompleteReadError, HTTPClientError, TimeoutError)
+
+
+async def client_loop(c: Poller, targets: list[tuple[str, str]], start: int, first_s: float, think_s: float,
                       stop: asyncio.Event, samples: list[tuple[str, float, int]], errors: Counter[str],
                       cache: Counter[str]) -> None:
     """One client: after `first_s`, GET the targets in turn until `stop`; each answer (label, seconds, status) into
@@ -70,7 +78,7 @@ async def client_loop(c: httpx.AsyncClient, targets: list[tuple[str, str]], star
             r = await c.get(path)
             samples.append((label, time.perf_counter() - t0, r.status_code))
             cache[r.headers.get("x-read-cache", "none")] += 1
-        except httpx.HTTPError as e:
+        except NO_ANSWER as e:
             errors[type(e).__name__] += 1
         wait_s = think_s
 
@@ -95,7 +103,7 @@ def latency_summary(samples: list[tuple[str, float, int]]) -> dict[str, Any]:
             "client_errors_4xx": sum(1 for _, _, code in samples if 400 <= code < 500), "per_endpoint": per}
 
 
-async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_job: int) -> dict[str, Any]:
+async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_job: int, client: str) -> dict[str, Any]:
     """The job once, with `clients` pollers running from its submission to its end."""
     stop = asyncio.Event()
     samples: list[tuple[str, float, int]] = []
@@ -105,7 +113,8 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
 
     # made before the job: an AsyncClient costs milliseconds of CPU to make (its SSL context), which would hold up
     # the event loop and so count in the latencies of requests in flight
-    pool = [httpx.AsyncClient(base_url=a.url, timeout=30) for _ in range(clients)]
+    pool: list[Poller] = [httpx.AsyncClient(base_url=a.url, timeout=30) if client == "httpx" else LeanClient(a.url, timeout=30)
+                          for _ in range(clients)]
 
     def on_submit(job_id: int) -> None:
         targets = paths(job_id, episode_id, finished_job)
@@ -130,22 +139,39 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     return out
 
 
-def run_levels(a: Api, levels: list[int], think_s: float, rounds: int) -> list[dict[str, Any]]:
+def run_levels(a: Api, levels: list[int], think_s: float, rounds: int, client: str, max_steal: float,
+               extra_rounds: int) -> list[dict[str, Any]]:
+    """`rounds` rounds over (0, *levels) in which no run lost more than `max_steal` of the CPU to the VM's host;
+    a round that did is kept in the record (`stolen_round`) and run again, at most `extra_rounds` times."""
     async def go() -> list[dict[str, Any]]:
         async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:  # a finished job: its episodes have trajectories
             first = await run_job(c)
             ep = (await c.get(f"/jobs/{first['job_id']}/episodes", params={"limit": 1})).json()["items"][0]["id"]
-        out = []
-        for n in [n for _ in range(rounds) for n in (0, *levels)]:
-            r = await level(a, n, think_s, ep, first["job_id"])
-            out.append(r)
-            print(f"{n:4d} clients: job {r['steps_per_s']:6.1f} steps/s ({r['job']['state']}, {r['wall_s']:.1f} s); "
-                  f"{r['requests']} requests ({r['requests_per_s']:.0f}/s) p50 {r['p50_ms'] or 0:.1f} ms p99 {r['p99_ms'] or 0:.1f} ms, "
-                  f"5xx {r['server_errors_5xx']}, 4xx {r['client_errors_4xx']}, no answer {sum(r['transport_errors'].values())}; "
-                  f"cpu api {r['api_cpu_s'] or 0:.1f} s, clients {r['clients_cpu_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %", flush=True)
+        out: list[dict[str, Any]] = []
+        clean = again = 0
+        while clean < rounds and again <= extra_rounds:
+            this = []
+            for n in (0, *levels):
+                this.append(await level(a, n, think_s, ep, first["job_id"], client))
+                print_run(this[-1])
+            stolen = max(r["cpu_steal"] or 0.0 for r in this) > max_steal
+            for r in this:
+                r.update(round=clean + again, stolen_round=stolen)
+            out.extend(this)
+            clean, again = (clean, again + 1) if stolen else (clean + 1, again)
+            if stolen:
+                print(f"round {clean + again}: the VM stole up to {100 * max(r['cpu_steal'] or 0.0 for r in this):.0f} % of the CPU; "
+                      f"{'running it again' if again <= extra_rounds and clean < rounds else 'no rounds left'}", flush=True)
         return out
 
     return asyncio.run(go())
+
+
+def print_run(r: dict[str, Any]) -> None:
+    print(f"{r['clients']:4d} clients: job {r['steps_per_s']:6.1f} steps/s ({r['job']['state']}, {r['wall_s']:.1f} s); "
+          f"{r['requests']} requests ({r['requests_per_s']:.0f}/s) p50 {r['p50_ms'] or 0:.1f} ms p99 {r['p99_ms'] or 0:.1f} ms, "
+          f"5xx {r['server_errors_5xx']}, 4xx {r['client_errors_4xx']}, no answer {sum(r['transport_errors'].values())}; "
+          f"cpu api {r['api_cpu_s'] or 0:.1f} s, clients {r['clients_cpu_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %", flush=True)
 
 
 def main() -> int:
@@ -162,6 +188,11 @@ def main() -> int:
     ap.add_argument("--logs", type=Path, help="keep the processes' logs in this folder (default: a temporary one)")
     ap.add_argument("--read-cache-s", type=float, default=None,
                     help="the api's read_cache_s (api/read_cache.py; 0: off; default: the api's own)")
+    ap.add_argument("--client", choices=("lean", "httpx"), default="lean",
+                    help="what each poller is: lean_http.LeanClient (default) or an httpx.AsyncClient")
+    ap.add_argument("--max-steal", type=float, default=0.05,
+                    help="a round in which any run lost more than this share of the CPU to the VM's host is run again (default 0.05)")
+    ap.add_argument("--extra-rounds", type=int, default=3, help="at most this many rounds run again (default 3)")
     ap.add_argument("--out", default="rest_load", help="name of the record in bench/results/")
     args = ap.parse_args()
     levels = [int(x) for x in args.levels.split(",")]
@@ -180,7 +211,10 @@ def main() -> int:
         with api(data_dir, env, logs, args.max_steps) as a:
             start_workers(a, "load", agent_connect=a.router, sim_connect=a.router, concurrency=args.concurrency,
                           processes=args.processes, sim_args=("--always-render",))
-            runs = run_levels(a, levels, args.think_ms / 1000.0, args.rounds)
+            all_runs = run_levels(a, levels, args.think_ms / 1000.0, args.rounds, args.client, args.max_steal, args.extra_rounds)
+    # figures from the rounds the VM's host did not steal from (all rounds if it stole from every one); errors from all
+    runs = [r for r in all_runs if not r["stolen_round"]] or all_runs
+    used_rounds = len({r["round"] for r in runs})
     baseline = statistics.median(r["steps_per_s"] for r in runs if r["clients"] == 0)
 
     def median_of(n: int, key: str) -> float | None:
@@ -206,12 +240,13 @@ def main() -> int:
     summary = []
     for n in levels:
         mine = [r for r in runs if r["clients"] == n]
+        every = [r for r in all_runs if r["clients"] == n]
         steps = median_of(n, "steps_per_s")
         summary.append({"clients": n, "rounds": len(mine), "p50_ms": median_of(n, "p50_ms"), "p99_ms": median_of(n, "p99_ms"),
                         "requests": sum(r["requests"] for r in mine), "requests_per_s": median_of(n, "requests_per_s"),
-                        "server_errors_5xx": sum(r["server_errors_5xx"] for r in mine),
-                        "client_errors_4xx": sum(r["client_errors_4xx"] for r in mine),
-                        "no_answer": sum(sum(r["transport_errors"].values()) for r in mine),
+                        "server_errors_5xx": sum(r["server_errors_5xx"] for r in every),
+                        "client_errors_4xx": sum(r["client_errors_4xx"] for r in every),
+                        "no_answer": sum(sum(r["transport_errors"].values()) for r in every),
                         "steps_per_s": steps, "steps_per_s_runs": [r["steps_per_s"] for r in mine],
                         "throughput_drop": 1 - steps / baseline if steps else None,
                         "api_cpu_ms_per_request": api_cpu_per_request(mine),
@@ -223,14 +258,18 @@ def main() -> int:
             "machine_shared_with_other_jobs": args.shared, "cpu_steal_whole_run": steal_fraction(start, cpu_times()),
             "agent": "random", "images": True, "episodes": n_eps, "max_steps": args.max_steps,
             "sim_shape": {"processes": args.processes, "concurrency": args.concurrency}, "think_ms": args.think_ms,
-            "read_cache_s": args.read_cache_s if args.read_cache_s is not None else ApiSettings.model_fields["read_cache_s"].default,
-            "rounds": args.rounds, "baseline_steps_per_s": baseline,
+            "client": args.client, "api_access_log": ApiSettings.model_fields["access_log"].default, "read_cache_s": args.read_cache_s if args.read_cache_s is not None else ApiSettings.model_fields["read_cache_s"].default,
+            "rounds": args.rounds, "max_steal": args.max_steal, "rounds_run": len({r["round"] for r in all_runs}),
+            "rounds_used": used_rounds, "every_round_stolen": not any(not r["stolen_round"] for r in all_runs),
+            "baseline_steps_per_s": baseline,
             "baseline_runs_steps_per_s": [r["steps_per_s"] for r in runs if r["clients"] == 0],
-            "target_throughput_drop": 0.10, "summary": summary, "levels": runs,
+            "target_throughput_drop": 0.10, "summary": summary, "levels": all_runs,
             "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     path = record(args.out, body)
     print()
-    print(f"baseline (no clients, median of {args.rounds} runs): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
+    print(f"rounds: {body['rounds_run']} run, {used_rounds} used (a round is run again when the VM stole more than "
+          f"{100 * args.max_steal:g} % of the CPU in one of its runs){'; every round was stolen from: all used' if body['every_round_stolen'] else ''}")
+    print(f"baseline (no clients, median of {used_rounds} runs): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
     print(f"{'clients':>7} {'hits':>5} {'req/s':>6} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} {'4xx':>4} {'lost':>4} {'steps/s':>8} {'drop':>6} {'api ms/req':>10} {'api':>5} {'clients':>7}")
     for s in summary:
         print(f"{s['clients']:7d} {100 * s['read_cache_hits']:4.0f}% {s['requests_per_s']:6.0f} {s['p50_ms'] or 0:7.1f} {s['p99_ms'] or 0:7.1f} {s['server_errors_5xx']:4d} "

@@ -26,6 +26,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/HOST:7447 (repeatable)")
     p.add_argument("--id", dest="worker_id", help="worker id (default sim-HOST-PID)")
     p.add_argument("--concurrency", "-k", type=int, help="episodes run at once per runner process (default 2)")
+    p.add_argument("--max-concurrency", type=int, help="up to this many episodes per runner process while they wait on a far agent worker and the host has idle CPU (default: --concurrency)")
     p.add_argument("--processes", "-p", type=_processes, help="runner processes, or 'auto' for one per usable core (default 1)")
     p.add_argument("--width", type=int, help="camera width (default 120, sim_worker.render.DEFAULT_RESOLUTION)")
     p.add_argument("--height", type=int, help="camera height (default 90)")
@@ -42,7 +43,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 def run(args: argparse.Namespace) -> int:
     from sim_worker.worker import SimWorkerSettings, main
 
-    keys = ("connect", "worker_id", "concurrency", "processes", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s", "nice")
+    keys = ("connect", "worker_id", "concurrency", "max_concurrency", "processes", "width", "height", "renderer", "houses_path", "data_dir", "step_timeout_s", "nice")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False

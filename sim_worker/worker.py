@@ -17,6 +17,10 @@ arrives during another thread's frame waits for it: within one process, K > 1 ov
 not the sim's own work. ``processes`` P > 1 makes this one worker a supervisor of P runner processes (ids
 ``<id>.0`` ... ``<id>.P-1``, each with its own session, liveliness token and K threads), which render in parallel
 on P cores; a runner that dies is restarted, and the api requeues its leases when its token goes.
+
+``max_concurrency`` M > K lets a runner take up to M episodes at once while its episodes mostly wait on agent
+replies and the host has idle CPU (an agent worker across a slow link), and go back towards K when the host is
+busy (sim_worker/slots.py).
 """
 
 from __future__ import annotations
@@ -30,17 +34,18 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from services import bus
 from services import messages as m
 from services.agents import agent_spec
 from services.episodes import Episode
-from services.nav_types import Action, Observation
 from services.bus_auth import BusAuth
 from services.signals import stop_on_signals
 from services.states import HfMode
 from sim_worker.frames import FrameKeeper, landmark_nodes
+from sim_worker.remote_agent import AgentWorkerError, RemoteAgent
+from sim_worker.slots import SlotGovernor, WaitMeter
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +53,10 @@ log = logging.getLogger(__name__)
 class SimWorkerSettings(bus.BusSettings):
     worker_id: str = Field(default_factory=lambda: bus.default_worker_id("sim"))
     concurrency: int = Field(default=2, ge=1, le=256, description="episodes run at once per runner process (threads)")
+    max_concurrency: int | None = Field(
+        default=None, ge=1, le=256,
+        description="up to this many episodes per runner process while they mostly wait on agent replies and the host "
+                    "has idle CPU (sim_worker/slots.py; for an agent worker across a slow link); unset: concurrency")
     processes: int = Field(default=1, ge=1, le=64, description="runner processes (each renders on its own core)")
     width: int | None = Field(default=None, ge=8, description="camera width in pixels (default: the renderer's)")
     height: int | None = Field(default=None, ge=8, description="camera height in pixels (default: the renderer's)")
@@ -62,120 +71,11 @@ class SimWorkerSettings(bus.BusSettings):
     always_render: bool = Field(default=False, description="render and send images even to agents that ignore them (benchmarks)")
     nice: int = Field(default=0, ge=0, le=19, description="lower the runners' CPU priority by this much (an agent worker on the same cores keeps them)")
 
-
-class AgentWorkerError(RuntimeError):
-    """The agent worker failed a request or did not answer."""
-
-
-class RemoteAgent:
-    """An Agent whose decisions come from an agent worker over the bus (one request-reply per step).
-
-    `uses_observations` is True until `describe()` asks the agent worker: an agent that ignores images (random)
-    then gets none, so the episode loop skips rendering exactly as it does in process. `last_goal_confidence` is
-    the remote agent's, as its last step reply told it (None when it exposes none), read by the episode loop
-    after each act as it reads an in-process agent's.
-    """
-
-    uses_observations = True
-    last_goal_confidence: float | None = None
-    last_waypoint: list[float] | None = None  # the agent's, when `want_waypoint` asked for it (kept frames)
-    want_waypoint = False
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        worker_id: str,
-        lease_id: str,
-        agent_name: str,
-        agent_options: dict[str, Any],
-        *,
-        timeout_s: float = 30.0,
-        retries: int = 2,
-        writer: bus.ShmWriter | None = None,
-    ) -> None:
-        self._session = session
-        self.worker_id = worker_id
-        self._key = bus.Keys.agent_step(worker_id)
-        self.lease_id = lease_id
-        self.agent_name = agent_name
-        self.agent_options = dict(agent_options)
-        self.timeout_s = timeout_s
-        self.retries = retries
-        self._writer = writer or bus.ShmWriter(enabled=False)
-        self._index = 0
-        self.round_trips: list[float] = []
-        self._landmarks: dict[int, tuple[float, float]] = {}
-        self._landmark_steps: dict[int, int] = {}  # node -> the step whose reply brought it (the step that made it)
-        self._landmark_current: int | None = None
-
-    def _call(self, req: m.StepRequest) -> m.StepReply:
-        data = m.encode(req)
-        for attempt in range(self.retries + 1):
-            if attempt:
-                time.sleep(min(0.2 * attempt, 1.0))
-            t0 = time.perf_counter()
-            raw = bus.get_one(self._session, self._key, self._writer.payload(data), self.timeout_s)
-            if raw is None:
-                log.warning("no reply from agent worker %s to %s of %s (try %d)", self.worker_id, req.op, self.lease_id, attempt + 1)
-                continue
-            self.round_trips.append(time.perf_counter() - t0)
-            try:
-                reply = m.decode(raw, m.StepReply)
-            except m.MessageError as err:
-                raise AgentWorkerError(f"agent worker {self.worker_id} sent a bad reply: {err}") from None
-            assert isinstance(reply, m.StepReply)
-            if reply.error is not None:
-                raise AgentWorkerError(f"agent worker {self.worker_id}: {reply.error}")
-            return reply
-        raise AgentWorkerError(f"agent worker {self.worker_id} did not answer {req.op} of {self.lease_id} after {self.retries + 1} tries")
-
-    def describe(self) -> bool:
-        reply = self._call(m.StepRequest(op="describe", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options))
-        self.uses_observations = bool(reply.uses_observations) if reply.uses_observations is not None else True
-        return self.uses_observations
-
-    def reset(self, goal: Observation | None, *, seed: int) -> None:
-        self._index = 0
-        self._landmarks, self._landmark_steps, self._landmark_current = {}, {}, None
-        self.last_goal_confidence = self.last_waypoint = None
-        req = m.StepRequest(op="reset", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name,
-                            agent_options=self.agent_options, seed=seed, observation=goal, want_waypoint=self.want_waypoint)
-        try:
-            self._call(req)
-        except AgentWorkerError as err:
-            if not self.want_waypoint:
-                raise
-            log.warning("reset asking for waypoints failed (%s); once more without (a schema-2 agent worker)", err)
-            self.want_waypoint = False
-            self._call(req.model_copy(update={"want_waypoint": False}))
-
-    def act(self, observation: Observation | None) -> Action:
-        reply = self._call(m.StepRequest(op="step", lease_id=self.lease_id, step_index=self._index, observation=observation))
-        self._index += 1
-        self.last_goal_confidence, self.last_waypoint = reply.goal_confidence, reply.waypoint
-        for node in reply.landmarks or []:
-            self._landmarks[int(node[0])] = (float(node[1]), float(node[2]))
-            self._landmark_steps.setdefault(int(node[0]), self._index - 1)
-        if reply.landmark_current is not None:
-            self._landmark_current = reply.landmark_current
-        return reply.to_action()
-
-    def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
-        """The agent's landmark graph as its replies told it: node -> dead-reckoned (x, y), and the current node."""
-        return dict(self._landmarks), self._landmark_current
-
-    def landmark_steps(self) -> dict[int, int]:
-        """Node -> the step that made it (sim_worker.frames.landmark_nodes places it at that step's world pose)."""
-        return dict(self._landmark_steps)
-
-    def intervene(self, intervention: dict[str, Any]) -> None:
-        self._call(m.StepRequest(op="intervention", lease_id=self.lease_id, step_index=max(self._index - 1, -1), intervention=intervention))
-
-    def end(self) -> None:
-        try:
-            bus.get_one(self._session, self._key, m.encode(m.StepRequest(op="end", lease_id=self.lease_id, step_index=max(self._index - 1, -1))), 2.0)
-        except Exception as err:
-            log.debug("end of %s on %s not delivered: %s", self.lease_id, self.worker_id, err)
+    @model_validator(mode="after")
+    def _slots(self) -> "SimWorkerSettings":
+        if self.max_concurrency is not None and self.max_concurrency < self.concurrency:
+            raise ValueError(f"max_concurrency ({self.max_concurrency}) must be at least concurrency ({self.concurrency})")
+        return self
 
 
 class _LeaseInbox:
@@ -240,6 +140,8 @@ class SimWorker:
         self.completed = 0
         self.failed = 0
         self._lock = threading.Lock()
+        self.wait_meter = WaitMeter()
+        self.governor: SlotGovernor | None = None
 
     # ------------------------------------------------------------------------------------ api calls
     def _ask(self, key: str, msg: m.Message, expected: type[m.Message], timeout: float) -> m.Message | None:
@@ -350,6 +252,7 @@ class SimWorker:
         agent = RemoteAgent(
             self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
             timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
+            meter=self.wait_meter,
         )
         agent.want_waypoint = _keeps_frames(run_options)
         if not self.settings.always_render:
@@ -378,7 +281,8 @@ class SimWorker:
                 self.completed += 1
 
     # ------------------------------------------------------------------------------------ threads
-    def runner_loop(self, slot: int) -> None:
+    def runner_loop(self, slot: int, retire: threading.Event | None = None) -> None:
+        """Lease, run, deliver, until the worker stops or (an extra slot) `retire` is set."""
         caches: dict[tuple[int | None, int | None], Any] = {}
 
         def cache(width: int | None, height: int | None) -> Any:
@@ -386,7 +290,7 @@ class SimWorker:
                 caches[(width, height)] = self._env_cache(self.houses_dir, width, height, renderer=self.settings.renderer)
             return caches[(width, height)]
 
-        while not self.stop.is_set():
+        while not self.stop.is_set() and not (retire is not None and retire.is_set()):
             try:
                 lease = self.request_lease()
             except Exception as err:
@@ -404,12 +308,22 @@ class SimWorker:
             c.close()
 
     def run(self) -> None:
-        threads = [threading.Thread(target=self.runner_loop, args=(i,), name=f"sim-slot-{i}", daemon=True) for i in range(self.settings.concurrency)]
-        for t in threads:
+        started = 0
+
+        def start_slot(retire: threading.Event) -> threading.Thread:
+            nonlocal started
+            t = threading.Thread(target=self.runner_loop, args=(started, retire), name=f"sim-slot-{started}", daemon=True)
+            started += 1
             t.start()
-        for t in threads:
-            while t.is_alive():
-                t.join(timeout=0.5)
+            return t
+
+        def changed(slots: int, w: Any) -> None:
+            log.info("sim worker %s: %d episodes in flight (host CPU %.0f %% idle, slots waiting on agent replies %.0f %% of the time)",
+                     self.settings.worker_id, slots, 100 * w.host_idle, 100 * w.waiting)
+
+        most = self.settings.max_concurrency or self.settings.concurrency
+        self.governor = SlotGovernor(start_slot, self.settings.concurrency, most, self.wait_meter, self.stop, on_change=changed)
+        self.governor.run()
 
 
 def _keeps_frames(run_options: m.RunOptions) -> bool:

@@ -1,5 +1,6 @@
 """The api's read cache (api/read_cache.py): repeated GETs are answered from memory until a write or max_age,
-a write through the scheduler is seen by the next read, ETags give 304, uncached paths and errors pass through."""
+a write through the scheduler is seen by the next read, ETags give 304, uncached paths and errors pass through;
+a job's pages survive writes to other jobs' rows, but no write the counter cannot place in jobs."""
 
 from __future__ import annotations
 
@@ -185,3 +186,79 @@ def test_a_request_after_a_write_does_not_wait_for_an_answer_begun_before_it() -
 
     first, second, third = asyncio.run(race())
     assert (first.text, second.text, third.text) == ("before", "after", "after")
+
+
+def counter_of(client: TestClient) -> WriteCounter:
+    return cache_of(client)._counter  # type: ignore[attr-defined]
+
+
+def finish_one_job(client: TestClient) -> tuple[int, int]:
+    """A job of one episode, run to its end through the scheduler: (job id, episode id)."""
+    r = client.post("/jobs", json={"agent": "random", "split": "test", "max_episodes": 1}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    job = int(r.json()["id"])
+    s = scheduler_of(client)
+    g = s.request_lease("sim-1", ["agent-1"])
+    assert g is not None and g.job_id == job
+    assert s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+    assert client.get(f"/jobs/{job}").json()["state"] == "done"
+    return job, int(client.get(f"/jobs/{job}/episodes").json()["items"][0]["id"])
+
+
+def states(client: TestClient, paths: list[str]) -> list[str]:
+    return [client.get(p).headers.get("x-read-cache", "none") for p in paths]
+
+
+def test_a_finished_jobs_pages_stay_cached_while_another_job_writes(client: TestClient) -> None:
+    done, episode = finish_one_job(client)
+    theirs = [f"/jobs/{done}", f"/jobs/{done}/results", f"/jobs/{done}/episodes", f"/jobs/{done}/results.csv",
+              f"/episodes/{episode}", f"/dashboard/jobs/{done}", f"/dashboard/episodes/{episode}"]
+    running = submit(client)
+    ours = [f"/jobs/{running}", f"/jobs/{running}/results", f"/dashboard/jobs/{running}", "/jobs", "/dashboard", "/workers"]
+    states(client, theirs + ours)
+    assert states(client, theirs + ours) == ["hit"] * len(theirs + ours)
+    s = scheduler_of(client)
+    g = s.request_lease("sim-1", ["agent-1"])  # the running job's lease (and the sim worker's last_seen)
+    assert g is not None and g.job_id == running
+    assert s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+    assert states(client, theirs) == ["hit"] * len(theirs)
+    assert states(client, ours) == ["miss"] * len(ours)
+    assert client.get(f"/jobs/{running}/results").json()["episodes"] == 1
+    assert client.get("/workers").json()[0]["id"] == "sim-1"
+    s.request_lease("sim-2", ["agent-1"])  # another lease of the running job: still nothing of the finished one
+    assert states(client, theirs) == ["hit"] * len(theirs)
+
+
+def test_writes_the_counter_cannot_place_drop_every_answer(client: TestClient) -> None:
+    done, episode = finish_one_job(client)
+    paths = [f"/jobs/{done}", f"/episodes/{episode}"]
+    states(client, paths)
+    s = scheduler_of(client)
+    with s.sessions.begin() as ses:  # raw SQL through a session: its rows are unknown
+        ses.execute(text("UPDATE jobs SET priority = 7 WHERE id = :id"), {"id": done})
+    assert states(client, paths) == ["miss", "miss"]
+    assert client.get(f"/jobs/{done}").json()["priority"] == 7
+    with s.engine.begin() as conn:  # not through the scheduler's sessions at all
+        conn.execute(text("UPDATE jobs SET priority = 3 WHERE id = :id"), {"id": done})
+    assert states(client, paths) == ["miss", "miss"]
+    assert client.get(f"/jobs/{done}").json()["priority"] == 3
+
+
+def test_write_counter_places_orm_writes_in_their_jobs(client: TestClient) -> None:
+    done, _ = finish_one_job(client)
+    running = submit(client)
+    counter = counter_of(client)
+    before_done, before_running, everything = counter.stamp(done), counter.stamp(running), counter.everything
+    s = scheduler_of(client)
+    g = s.request_lease("sim-1", ["agent-1"])
+    assert g is not None
+    assert counter.current(before_done, done) and not counter.current(before_running, running)
+    assert counter.everything == everything
+    idle = counter.stamp(running)
+    assert s.request_lease("sim-1", ["agent-1"]) is not None  # a second episode of it
+    assert not counter.current(idle, running)
+    mid, lists = counter.stamp(running), counter.stamp(None)
+    s.worker_alive("agent-7", "agent")
+    assert counter.current(mid, running)  # a worker's row only: no job's answers change...
+    assert not counter.current(lists, None)  # ...but the lists (/workers, /dashboard) do
+    assert counter.everything == everything

@@ -247,8 +247,12 @@ def agent_bus(request: pytest.FixtureRequest):
 def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
     from sim_worker.worker import RemoteAgent
 
+    from sim_worker.slots import WaitMeter
+
     sim, server = agent_bus
-    agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, timeout_s=5.0, writer=bus.ShmWriter(threshold=16)) for k in range(3)]
+    meter = WaitMeter()  # what the slot governor reads: every round trip of the agents that share it
+    agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, timeout_s=5.0, writer=bus.ShmWriter(threshold=16),
+                          meter=meter if k < 2 else None) for k in range(3)]
     assert agents[0].uses_observations is True and agents[0].describe() is False
     for k, a in enumerate(agents):
         a.reset(obs(99), seed=k)
@@ -259,6 +263,8 @@ def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
     assert server.episodes == {}
     rt = sorted(agents[0].round_trips)
     assert rt[len(rt) // 2] < 0.05
+    assert meter.take() == pytest.approx(sum(agents[0].round_trips) + sum(agents[1].round_trips))
+    assert meter.take() == 0.0
 
 
 def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pytest.LogCaptureFixture) -> None:

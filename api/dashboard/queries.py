@@ -6,7 +6,7 @@ episodes megabytes of JSON it does not show. These functions read the scheduler'
 factory, read-only, outside its lock (each is one short read transaction):
 
 - `job_overviews`: the jobs page, 3 queries: the jobs, their task counts per state, their result means;
-- `metric_rows`: a job's result rows as `result_rows` gives them, without the trajectories (1 query);
+- `metric_rows`: a job's result rows as `result_rows` gives them (`result_rows_of`, 2 queries);
 - `episode_page`: a job's episodes with failed ones first, then the unsuccessful, then the rest (2 queries).
 """
 
@@ -19,7 +19,7 @@ from typing import Any
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from api.scheduler import EpisodeInfo, EpisodePage, Scheduler, UnknownJob, result_row
+from api.scheduler import EpisodeInfo, EpisodePage, Scheduler, UnknownJob, result_rows_of
 from services.db.models import JOB_TERMINAL, TASK_STATES, TASK_TERMINAL, EpisodeTask, Job, Result, utcnow
 
 
@@ -99,15 +99,12 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
 
 
 def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:
-    """`Scheduler.result_rows(job_id)` (episode order, the same row keys) without loading the trajectories and the
-    landmark nodes, which no aggregate reads."""
+    """`Scheduler.result_rows(job_id)` (episode order, the same row keys), outside the scheduler's lock; like it,
+    without the trajectories and the landmark nodes, which no aggregate reads."""
     with _sessions(scheduler)() as s:
         if s.get(Job, job_id) is None:
             raise UnknownJob(job_id)
-        query = (select(Result).options(defer(Result.trajectory), defer(Result.landmarks))
-                 .join(EpisodeTask, EpisodeTask.id == Result.task_id)
-                 .where(Result.job_id == job_id).order_by(EpisodeTask.position))
-        return [result_row(r) for r in s.scalars(query)]
+        return result_rows_of(s, job_id)
 
 
 def episode_page(scheduler: Scheduler, job_id: int, limit: int = 100, offset: int = 0) -> EpisodePage:
@@ -117,6 +114,7 @@ def episode_page(scheduler: Scheduler, job_id: int, limit: int = 100, offset: in
         total = int(s.scalar(select(func.count()).select_from(EpisodeTask).where(EpisodeTask.job_id == job_id)) or 0)
         rows = s.execute(
             select(EpisodeTask, Result.success, Result.spl)
+            .options(defer(EpisodeTask.record))  # the episode's full record: _info reads none of it
             .outerjoin(Result, Result.task_id == EpisodeTask.id)
             .where(EpisodeTask.job_id == job_id)
             .order_by(order, EpisodeTask.position)

@@ -27,6 +27,7 @@ from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.templating import Jinja2Templates
 
 from api.dashboard import queries
+from api.read_cache import belongs_to_job
 from api.dashboard.episode_map import episode_map
 from api.dashboard.frames import frame_views
 from api.dashboard.plots import job_plots
@@ -67,7 +68,7 @@ def variant_text(variant: dict[str, Any]) -> str:
 
 
 def make_templates() -> Jinja2Templates:
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(HERE / "templates"), autoescape=True,
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(HERE / "templates"), autoescape=True, auto_reload=False,
                              undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
     env.filters.update(pct=pct, auc=auc, signed=signed, variant=variant_text)
     env.globals.update(COLUMNS=COLUMNS, CURVATURES=CURVATURES, DIFFICULTIES=DIFFICULTIES)
@@ -189,6 +190,7 @@ def router(scheduler: Scheduler) -> APIRouter:
             d = scheduler.episode_detail(episode_id)
         except UnknownEpisode:
             return not_found(request, f"no episode {episode_id}")
+        belongs_to_job(request, d.info.job_id)  # its job's rows and the house files only
         live = scheduler.current_lease(episode_id).hf_mode == "human" and d.info.state in ("queued", "leased")
         metrics = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in (d.metrics or {}).items()}
         settings = request.app.state.settings

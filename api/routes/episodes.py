@@ -6,6 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 
+from api.read_cache import belongs_to_job
 from api.routes.deps import ERRORS, EpisodeId, JobId, Offset, SchedulerDep, error, live_view
 from api.scheduler import finite_or_none
 from api.schemas import (
@@ -53,8 +54,9 @@ def get_episodes(
     responses=ERRORS,
     summary="One episode: record, state, metrics and trajectory",
 )
-def get_episode(episode_id: EpisodeId, scheduler: SchedulerDep) -> EpisodeDetailOut:
+def get_episode(episode_id: EpisodeId, scheduler: SchedulerDep, request: Request) -> EpisodeDetailOut:
     detail = scheduler.episode_detail(episode_id)
+    belongs_to_job(request, detail.info.job_id)  # reads its job's rows only: cached across other jobs' writes
     metrics = None
     if detail.metrics:
         metrics = {k: finite_or_none(v) if isinstance(v, float) else v for k, v in detail.metrics.items()}

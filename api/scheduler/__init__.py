@@ -50,7 +50,7 @@ from api.scheduler.records import (
     UnknownJob,
     WorkerInfo,
 )
-from api.scheduler.results import RESULT_FIELDS, finite_or_none, parse_metrics, parse_simulated_interventions, result_row
+from api.scheduler.results import RESULT_FIELDS, finite_or_none, parse_metrics, parse_simulated_interventions, result_row, result_rows_of
 from api.scheduler.workers import WorkersMixin
 
 
@@ -82,4 +82,5 @@ __all__ = [
     "parse_metrics",
     "parse_simulated_interventions",
     "result_row",
+    "result_rows_of",
 ]

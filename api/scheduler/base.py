@@ -63,6 +63,11 @@ class SchedulerBase:
                 raise
 
     @property
+    def sessions(self) -> sessionmaker[Session]:
+        """Its session factory (the api places the writes made through it in jobs: api/read_cache.py)."""
+        return self._sessions
+
+    @property
     def engine(self) -> Engine:
         """The engine its sessions are bound to (the api watches it for writes: api/read_cache.py)."""
         return self._sessions.kw["bind"]  # type: ignore[no-any-return]

@@ -10,7 +10,7 @@ from sqlalchemy.orm import defer
 
 from api.scheduler.base import SchedulerBase
 from api.scheduler.records import CurrentLease, EpisodeDetail, EpisodePage, FrameInfo, UnknownEpisode
-from api.scheduler.results import RESULT_FIELDS, result_row
+from api.scheduler.results import RESULT_FIELDS, result_row, result_rows_of
 from services.db.models import TASK_STATES, EpisodeFrame, EpisodeTask, Intervention, Job, Result
 from services.states import HfMode, TaskState
 
@@ -25,6 +25,7 @@ class ReadsMixin(SchedulerBase):
             total = int(s.scalar(select(func.count()).select_from(EpisodeTask).where(*where)) or 0)
             rows = s.execute(
                 select(EpisodeTask, Result.success, Result.spl)
+                .options(defer(EpisodeTask.record))  # the episode's full record: _info reads none of it
                 .outerjoin(Result, Result.task_id == EpisodeTask.id)
                 .where(*where)
                 .order_by(EpisodeTask.position)
@@ -88,14 +89,6 @@ class ReadsMixin(SchedulerBase):
         """Per-episode result rows of a job (in episode order), for summarize() and CSV."""
         with self._lock, self._sessions() as s:
             self._job(s, job_id)
-            query = (
-                select(Result)
-                .options(defer(Result.trajectory), defer(Result.landmarks))  # result_row reads neither
-                .join(EpisodeTask, EpisodeTask.id == Result.task_id)
-                .where(Result.job_id == job_id)
-                .order_by(EpisodeTask.position)
-            )
-            for column, values in ((Result.curvature, curvatures), (Result.difficulty, difficulties), (Result.scene_id, scenes)):
-                if values:
-                    query = query.where(column.in_(list(values)))
-            return [result_row(r) for r in s.scalars(query)]
+            where = [column.in_(list(values)) for column, values in
+                     ((Result.curvature, curvatures), (Result.difficulty, difficulties), (Result.scene_id, scenes)) if values]
+            return result_rows_of(s, job_id, where)

@@ -10,7 +10,10 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from services.db.models import INTERVENTION_KINDS, Result
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from services.db.models import INTERVENTION_KINDS, EpisodeTask, Result
 from services.results_csv import METRIC_COLUMNS
 
 RESULT_FIELDS = METRIC_COLUMNS
@@ -78,8 +81,21 @@ def parse_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def result_row(result: Result) -> dict[str, Any]:
-    """A stored result as one flat row (Table 1 inputs and CSV columns); NULL distances read back as inf."""
+# what result_row reads: every column but the trajectory and the landmark nodes, which no row carries
+ROW_COLUMNS = tuple(c for c in Result.__table__.c if c.name not in ("trajectory", "landmarks"))
+
+
+def result_rows_of(s: Session, job_id: int, where: Sequence[Any] = ()) -> list[dict[str, Any]]:
+    """The rows (result_row) of a job's stored results matching `where`, in episode order. Selected as plain rows,
+    no ORM object per result: every poll of a job page that is not answered from memory reads them all."""
+    query = (select(*ROW_COLUMNS).join(EpisodeTask, EpisodeTask.id == Result.task_id)
+             .where(Result.job_id == job_id, *where).order_by(EpisodeTask.position))
+    return [result_row(r) for r in s.execute(query)]
+
+
+def result_row(result: Any) -> dict[str, Any]:
+    """A stored result (a Result, or a row of ROW_COLUMNS) as one flat row (Table 1 inputs and CSV columns); NULL
+    distances read back as inf."""
     row: dict[str, Any] = {
         "job_id": result.job_id,
         "episode_key": result.episode_key,
