@@ -6,7 +6,9 @@ stopped), so no write happens while the pollers run. For each setting of the rea
 and 0: off) the api is started afresh and asked bench_rest_load.py's nine paths (a job, its episodes and results,
 an episode, the dashboard pages): first each path `--sequential` times by one client in turn (per-path figures),
 then for `--seconds` by `--clients` LeanClient pollers, each asking the paths in turn with `--think-ms` between
-its requests, as in bench_rest_load.py. The api's CPU comes from /proc (user + system of its process).
+its requests, as in bench_rest_load.py. The api's CPU comes from /proc (user + system of its process). Last, the
+floor: the same pollers against a bare ASGI app under the same uvicorn (httptools, uvloop, no access log) that
+answers every path with the same 1 KB, no framework and no cache.
 Records bench/results/<--out, default api_request_cost>.json; run from another checkout (with this file and
 lean_http.py copied in) it measures that checkout's api.
 Run: python bench/bench_api_request_cost.py [--clients 200] [--seconds 15] [--sequential 300] [--out NAME]
@@ -33,7 +35,36 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_rest_load import paths  # noqa: E402
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 from lean_http import LeanClient  # noqa: E402
-from service_tree import TOKEN, api, make_data, proc_cpu_s, run_job, start_workers, stop_workers  # noqa: E402
+from service_tree import TOKEN, api, free_port, make_data, proc_cpu_s, run_job, start_workers, stop_workers  # noqa: E402
+
+
+BARE_BODY = b"x" * 1024
+
+
+async def bare_app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+    """The floor: what uvicorn costs a request with nothing behind it."""
+    if scope["type"] != "http":
+        return
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-type", b"text/plain")]})
+    await send({"type": "http.response.body", "body": BARE_BODY})
+
+
+def bare_server(port: int, log: Path) -> subprocess.Popen[bytes]:
+    argv = [sys.executable, "-m", "uvicorn", "bench_api_request_cost:bare_app", "--app-dir", str(ROOT / "bench"),
+            "--host", "127.0.0.1", "--port", str(port), "--no-access-log", "--log-level", "warning",
+            "--http", "httptools", "--loop", "uvloop", "--lifespan", "off"]
+    with open(log, "ab") as fh:
+        proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/", timeout=2).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the bare uvicorn did not start; see {log}")
+        time.sleep(0.2)
 
 
 async def sequential(url: str, pid: int, targets: list[tuple[str, str]], n: int) -> dict[str, Any]:
@@ -129,10 +160,25 @@ def main() -> int:
                   f"{conc['clients']} pollers: {conc['requests_per_s']:.0f} requests/s, {conc['api_cpu_ms_per_request']:.2f} ms a request, "
                   f"the api {100 * conc['api_share_of_machine']:.1f} % of the machine, hits {conc['hits']}/{conc['requests']}, "
                   f"errors {conc['errors']}, steal {100 * (conc['cpu_steal'] or 0):.0f} %", flush=True)
+        port = free_port()
+        proc = bare_server(port, logs / "bare.log")
+        try:
+            url = f"http://127.0.0.1:{port}"
+            seq = asyncio.run(sequential(url, proc.pid, targets, args.sequential))
+            t0 = cpu_times()
+            conc = asyncio.run(concurrent(url, proc.pid, targets, args.clients, args.seconds, args.think_ms / 1000.0))
+            conc["cpu_steal"] = steal_fraction(t0, cpu_times())
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+        floor = {"sequential_api_cpu_ms": sum(v["api_cpu_ms"] for v in seq.values()) / len(seq), "concurrent": conc}
+        print(f"bare uvicorn (the floor): one client in turn {floor['sequential_api_cpu_ms']:.2f} ms a request; "
+              f"{conc['clients']} pollers: {conc['requests_per_s']:.0f} requests/s, {conc['api_cpu_ms_per_request']:.2f} ms a request, "
+              f"{100 * conc['api_share_of_machine']:.1f} % of the machine, steal {100 * (conc['cpu_steal'] or 0):.0f} %", flush=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip())
     path = record(args.out, {"machine": machine_info(("fastapi", "uvicorn", "sqlalchemy")), "commit": commit, "uncommitted_changes": dirty,
-                                       "cpu_steal_whole_run": steal_fraction(start, cpu_times()),
+                                       "floor_bare_uvicorn": floor, "cpu_steal_whole_run": steal_fraction(start, cpu_times()),
                                        "think_ms": args.think_ms, "turns": turns, "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")})
     print(f"recorded in {path}")
     return 0
