@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_rest_load import paths  # noqa: E402
+from bench_rest_load import client_loop, paths  # noqa: E402
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 from lean_http import LeanClient  # noqa: E402
-from service_tree import TOKEN, api, free_port, make_data, proc_cpu_s, run_job, start_workers, stop_workers  # noqa: E402
+from service_tree import TOKEN, api, free_port, make_data, proc_cpu_s, run_job, spawn, start_workers, stop_workers, wait_http  # noqa: E402
 
 
 BARE_BODY = b"x" * 1024
@@ -53,18 +54,9 @@ def bare_server(port: int, log: Path) -> subprocess.Popen[bytes]:
     argv = [sys.executable, "-m", "uvicorn", "bench_api_request_cost:bare_app", "--app-dir", str(ROOT / "bench"),
             "--host", "127.0.0.1", "--port", str(port), "--no-access-log", "--log-level", "warning",
             "--http", "httptools", "--loop", "uvloop", "--lifespan", "off"]
-    with open(log, "ab") as fh:
-        proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/", timeout=2).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"the bare uvicorn did not start; see {log}")
-        time.sleep(0.2)
+    proc = spawn(argv, log, dict(os.environ))
+    wait_http(f"http://127.0.0.1:{port}/", proc, log, "the bare uvicorn", timeout_s=30)
+    return proc
 
 
 async def sequential(url: str, pid: int, targets: list[tuple[str, str]], n: int) -> dict[str, Any]:
@@ -84,33 +76,24 @@ async def sequential(url: str, pid: int, targets: list[tuple[str, str]], n: int)
 
 
 async def concurrent(url: str, pid: int, targets: list[tuple[str, str]], clients: int, seconds: float, think_s: float) -> dict[str, Any]:
+    """bench_rest_load's pollers (client_loop) for `seconds` after every one has started."""
     stop = asyncio.Event()
-    counts = {"requests": 0, "hits": 0, "errors": 0}
-
-    async def poll(i: int) -> None:
-        c = LeanClient(url)
-        await asyncio.sleep(think_s * i / clients)
-        k = i
-        while not stop.is_set():
-            try:
-                r = await c.get(targets[k % len(targets)][1])
-                counts["requests"] += 1
-                counts["hits"] += r.headers.get("x-read-cache") == "hit"
-            except (OSError, asyncio.IncompleteReadError, TimeoutError):
-                counts["errors"] += 1
-            k += 1
-            await asyncio.sleep(think_s)
-        await c.aclose()
-
-    tasks = [asyncio.ensure_future(poll(i)) for i in range(clients)]
+    samples: list[tuple[str, float, int]] = []
+    errors: Counter[str] = Counter()
+    cache: Counter[str] = Counter()
+    pool = [LeanClient(url) for _ in range(clients)]
+    tasks = [asyncio.ensure_future(client_loop(c, targets, i, think_s * i / clients, think_s, stop, samples, errors, cache))
+             for i, c in enumerate(pool)]
     await asyncio.sleep(think_s)  # every poller started
-    cpu0, me0, t0, n0 = proc_cpu_s(pid), time.process_time(), time.perf_counter(), counts["requests"]
+    cpu0, me0, t0, n0 = proc_cpu_s(pid), time.process_time(), time.perf_counter(), len(samples)
     await asyncio.sleep(seconds)
-    cpu, me, wall, n = (proc_cpu_s(pid) or 0.0) - (cpu0 or 0.0), time.process_time() - me0, time.perf_counter() - t0, counts["requests"] - n0
+    cpu, me, wall, n = (proc_cpu_s(pid) or 0.0) - (cpu0 or 0.0), time.process_time() - me0, time.perf_counter() - t0, len(samples) - n0
     stop.set()
     await asyncio.gather(*tasks)
-    return {"clients": clients, "seconds": wall, "requests": n, "requests_per_s": n / wall, "hits": counts["hits"],
-            "errors": counts["errors"], "api_cpu_ms_per_request": 1000 * cpu / max(1, n),
+    for c in pool:
+        await c.aclose()
+    return {"clients": clients, "seconds": wall, "requests": n, "requests_per_s": n / wall, "hits": cache["hit"],
+            "errors": sum(errors.values()), "api_cpu_ms_per_request": 1000 * cpu / max(1, n),
             "api_share_of_machine": cpu / (wall * (os.cpu_count() or 1)), "clients_cpu_ms_per_request": 1000 * me / max(1, n)}
 
 

@@ -6,9 +6,9 @@ as for an image agent) and one agent worker runs the same random-agent job once 
 with N clients, in interleaved rounds (0, 10, 50, 200, 0, 10, ...: the VM's drift and the first job's warm-up touch
 every level alike); each level's figures are medians over its rounds, the baseline the median of the runs without
 clients. A round in which the VM's host stole more than `--max-steal` (5 %) of the CPU in any of its runs (a
-2-vCPU VM's neighbours took up to 24 % at times) is kept in the record, left out of the figures and run again,
+shared VM's neighbours can take a fifth of it at times) is kept in the record, left out of the figures and run again,
 at most `--extra-rounds` (3) times; errors are counted over every round. Each client has a connection of its own (bench/lean_http.py's LeanClient by default; `--client httpx`: an
-httpx.AsyncClient each, which costs about four times the CPU per request) and polls, in turn from its own starting
+httpx.AsyncClient each, about three times the CPU per request in rest_load_cache_httpx.json) and polls, in turn from its own starting
 point, what a dashboard user or a script watching the job reads: GET /jobs, /jobs/{id}, /jobs/{id}/episodes, /jobs/{id}/results, /episodes/{id}
 (a finished episode with its trajectory), /dashboard, /dashboard/jobs/{id} and /dashboard/episodes/{id}, waiting
 `--think-ms` between its requests (a closed loop: a slow answer slows its client). Clients run in this process

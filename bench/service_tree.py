@@ -84,6 +84,18 @@ class Api:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
 
+def wait_http(url: str, proc: subprocess.Popen[bytes], log: Path, what: str, timeout_s: float = 90.0) -> None:
+    """Until GET `url` answers 200; raises naming `what` and its log if `proc` exits or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"{what} did not start; see {log}")
+        time.sleep(0.2)
+
+
 @contextlib.contextmanager
 def api(data_dir: Path, env: dict[str, str], logs: Path, max_steps: int, zenoh_port: int | None = None) -> Iterator[Api]:
     """`feudalnav api` with its embedded router on loopback, until the block ends."""
@@ -92,14 +104,7 @@ def api(data_dir: Path, env: dict[str, str], logs: Path, max_steps: int, zenoh_p
                      "--max-steps", str(max_steps)), logs / "api.log", env)
     a = Api(f"http://127.0.0.1:{port}", zport, proc, data_dir, env, logs)
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{a.url}/health", timeout=2).status_code == 200:
-                    break
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"api did not start; see {logs / 'api.log'}")
-            time.sleep(0.2)
+        wait_http(f"{a.url}/health", proc, logs / "api.log", "api")
         yield a
     finally:
         stop([*a.workers, proc])

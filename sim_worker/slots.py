@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from pathlib import Path
 ADD_IDLE = 0.15  # host CPU idle fraction at or above which a slot may be added
 DROP_IDLE = 0.05  # below which an extra slot is let go
 ADD_WAITING = 0.5  # share of the slots' time spent waiting for agent replies at or above which a slot may be added
+HISTORY = 1000  # windows kept in SlotGovernor.history (a worker runs for days)
 
 
 @dataclass(frozen=True)
@@ -88,7 +90,7 @@ class SlotGovernor:
         self._meter, self._stop, self._window_s, self._cpu = meter, stop, window_s, cpu
         self._on_change = on_change
         self.slots: list[tuple[threading.Thread, threading.Event]] = []
-        self.history: list[int] = []  # slot count after each window, for tests and logs
+        self.history: deque[int] = deque(maxlen=HISTORY)  # slot count after the last windows, for tests
 
     def _add(self) -> None:
         retire = threading.Event()

@@ -45,7 +45,7 @@ from services.signals import stop_on_signals
 from services.states import HfMode
 from sim_worker.frames import FrameKeeper, landmark_nodes
 from sim_worker.remote_agent import AgentWorkerError, RemoteAgent
-from sim_worker.slots import SlotGovernor, WaitMeter
+from sim_worker.slots import SlotGovernor, WaitMeter, Window
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +131,7 @@ class SimWorker:
         self.settings = settings
         self.stop = stop
         self.writer = bus.ShmWriter(enabled=settings.shared_memory)
-        # pybullet comes in with these; imported here so that RemoteAgent alone needs none of it
+        # pybullet comes in with these; imported here so that the settings (cli, supervisor) need none of it
         from sim_worker.env import EnvCache
         from sim_worker.runner import build_agent, run_episode
 
@@ -141,7 +141,6 @@ class SimWorker:
         self.failed = 0
         self._lock = threading.Lock()
         self.wait_meter = WaitMeter()
-        self.governor: SlotGovernor | None = None
 
     # ------------------------------------------------------------------------------------ api calls
     def _ask(self, key: str, msg: m.Message, expected: type[m.Message], timeout: float) -> m.Message | None:
@@ -317,13 +316,12 @@ class SimWorker:
             t.start()
             return t
 
-        def changed(slots: int, w: Any) -> None:
+        def changed(slots: int, w: Window) -> None:
             log.info("sim worker %s: %d episodes in flight (host CPU %.0f %% idle, slots waiting on agent replies %.0f %% of the time)",
                      self.settings.worker_id, slots, 100 * w.host_idle, 100 * w.waiting)
 
         most = self.settings.max_concurrency or self.settings.concurrency
-        self.governor = SlotGovernor(start_slot, self.settings.concurrency, most, self.wait_meter, self.stop, on_change=changed)
-        self.governor.run()
+        SlotGovernor(start_slot, self.settings.concurrency, most, self.wait_meter, self.stop, on_change=changed).run()
 
 
 def _keeps_frames(run_options: m.RunOptions) -> bool:

@@ -103,7 +103,7 @@ def test_governor_grows_while_waiting_on_idle_host_then_lets_extra_slots_go() ->
     while len(running) > 2 and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(0.2)
-    assert len(running) == 2 and min(gov.history[-3:]) == 2
+    assert len(running) == 2 and min(list(gov.history)[-3:]) == 2
     assert len(finished_episodes) == 3
     stop.set()
     runner.join(timeout=10)
