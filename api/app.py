@@ -153,7 +153,7 @@ def create_app(
     app.include_router(dashboard_router(scheduler))
     writes = WriteCounter()
     writes.watch(scheduler.engine, scheduler.sessions)
-    app.add_middleware(ReadCache, counter=writes, max_age_s=settings.read_cache_s)
+    app.add_middleware(ReadCache, counter=writes, max_age_s=settings.read_cache_s, lag_s=settings.read_cache_lag_s)
     return app
 
 

@@ -49,6 +49,13 @@ class ApiSettings(BusAuthSettings):
         description="GETs of jobs, results, episodes and dashboard pages are answered from memory while no write that "
                     "can change them was committed since and the answer is at most this old (api/read_cache.py); 0: off",
     )
+    read_cache_lag_s: float = Field(
+        default=1.0, ge=0,
+        description="a cached answer stays in use up to this old through workers' progress (leases, results that do "
+                    "not end a job, frames, heartbeats), so a running job's pages are made about once per this "
+                    "instead of after each result; REST writes, job state changes and unplaced writes drop it at "
+                    "once; capped by read_cache_s; 0: every write that can change an answer drops it",
+    )
     access_log: bool = Field(
         default=False,
         description="uvicorn's line per request on the log; off by default: pollers of cached pages would each "

@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_rest_load import client_loop, paths  # noqa: E402
+from bench_rest_load import client_loop, paths, stop_clients  # noqa: E402
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
-from lean_http import LeanClient  # noqa: E402
+from lean_http import LeanClient, run as run_pollers  # noqa: E402
 from service_tree import TOKEN, api, free_port, make_data, proc_cpu_s, run_job, spawn, start_workers, stop_workers, wait_http  # noqa: E402
 
 
@@ -77,19 +77,17 @@ async def sequential(url: str, pid: int, targets: list[tuple[str, str]], n: int)
 
 async def concurrent(url: str, pid: int, targets: list[tuple[str, str]], clients: int, seconds: float, think_s: float) -> dict[str, Any]:
     """bench_rest_load's pollers (client_loop) for `seconds` after every one has started."""
-    stop = asyncio.Event()
     samples: list[tuple[str, float, int]] = []
     errors: Counter[str] = Counter()
     cache: Counter[str] = Counter()
     pool = [LeanClient(url) for _ in range(clients)]
-    tasks = [asyncio.ensure_future(client_loop(c, targets, i, think_s * i / clients, think_s, stop, samples, errors, cache))
+    tasks = [asyncio.ensure_future(client_loop(c, targets, i, think_s * i / clients, think_s, samples, errors, cache))
              for i, c in enumerate(pool)]
     await asyncio.sleep(think_s)  # every poller started
     cpu0, me0, t0, n0 = proc_cpu_s(pid), time.process_time(), time.perf_counter(), len(samples)
     await asyncio.sleep(seconds)
     cpu, me, wall, n = (proc_cpu_s(pid) or 0.0) - (cpu0 or 0.0), time.process_time() - me0, time.perf_counter() - t0, len(samples) - n0
-    stop.set()
-    await asyncio.gather(*tasks)
+    await stop_clients(tasks)
     for c in pool:
         await c.aclose()
     return {"clients": clients, "seconds": wall, "requests": n, "requests_per_s": n / wall, "hits": cache["hit"],
@@ -125,14 +123,14 @@ def main() -> int:
                         async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:
                             return [int((await run_job(c))["job_id"]) for _ in range(2)]
 
-                    job_ids = asyncio.run(two_jobs())
+                    job_ids = run_pollers(two_jobs())
                     stop_workers(a)
                 first, second = job_ids
                 episode = httpx.get(f"{a.url}/jobs/{first}/episodes", params={"limit": 1}).json()["items"][0]["id"]
                 targets = paths(second, episode, first)
-                seq = asyncio.run(sequential(a.url, a.proc.pid, targets, args.sequential))
+                seq = run_pollers(sequential(a.url, a.proc.pid, targets, args.sequential))
                 t0 = cpu_times()
-                conc = asyncio.run(concurrent(a.url, a.proc.pid, targets, args.clients, args.seconds, args.think_ms / 1000.0))
+                conc = run_pollers(concurrent(a.url, a.proc.pid, targets, args.clients, args.seconds, args.think_ms / 1000.0))
                 conc["cpu_steal"] = steal_fraction(t0, cpu_times())
             turns.append({"read_cache_s": cache_s, "sequential": seq, "concurrent": conc})
             mean_seq = sum(v["api_cpu_ms"] for v in seq.values()) / len(seq)
@@ -147,9 +145,9 @@ def main() -> int:
         proc = bare_server(port, logs / "bare.log")
         try:
             url = f"http://127.0.0.1:{port}"
-            seq = asyncio.run(sequential(url, proc.pid, targets, args.sequential))
+            seq = run_pollers(sequential(url, proc.pid, targets, args.sequential))
             t0 = cpu_times()
-            conc = asyncio.run(concurrent(url, proc.pid, targets, args.clients, args.seconds, args.think_ms / 1000.0))
+            conc = run_pollers(concurrent(url, proc.pid, targets, args.clients, args.seconds, args.think_ms / 1000.0))
             conc["cpu_steal"] = steal_fraction(t0, cpu_times())
         finally:
             proc.terminate()

@@ -3,9 +3,10 @@
 Issue 11: p50/p99 latency and errors at 10 / 50 / 200 clients, no 5xx, and the job's throughput drops by < 10 %.
 One api (`feudalnav api`, embedded router, SQLite) with one sim worker (P runner processes x K, every step rendering
 as for an image agent) and one agent worker runs the same random-agent job once per level, without clients and
-with N clients, in interleaved rounds (0, 10, 50, 200, 0, 10, ...: the VM's drift and the first job's warm-up touch
-every level alike); each level's figures are medians over its rounds, the baseline the median of the runs without
-clients. A round in which the VM's host stole more than `--max-steal` (5 %) of the CPU in any of its runs (a
+with N clients, in rounds where each level runs between two runs without clients (0, 10, 0, 50, 0, 200, 0, the
+levels' order reversed every other round: round_order): a level's drop in a round is against the mean of the two
+runs beside it, so the VM's drift of speed (20 % within minutes at times) touches a level and its baseline alike,
+and each level's figures are medians over its rounds. A round in which the VM's host stole more than `--max-steal` (5 %) of the CPU in any of its runs (a
 shared VM's neighbours can take a fifth of it at times) is kept in the record, left out of the figures and run again,
 at most `--extra-rounds` (3) times; errors are counted over every round. Each client has a connection of its own (bench/lean_http.py's LeanClient by default; `--client httpx`: an
 httpx.AsyncClient each, about three times the CPU per request in rest_load_cache_httpx.json) and polls, in turn from its own starting
@@ -16,7 +17,8 @@ on the same machine: the api, the workers and the clients share its cores, so th
 and the share of the machine's CPU that the api's extra work and the clients each took from the job.
 Records bench/results/<--out, default rest_load>.json.
 Run: python bench/bench_rest_load.py [--levels 10,50,200] [--rounds 3] [--per-cell 4] [--think-ms 1000]
-     [--read-cache-s S (0: the api's read cache off)] [--client lean|httpx] [--max-steal 0.05] [--out NAME]
+     [--read-cache-s S (0: the api's read cache off)] [--read-cache-lag-s S] [--client lean|httpx] [--max-steal 0.05]
+     [--out NAME]
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from lean_http import HTTPClientError, LeanClient  # noqa: E402
+from lean_http import HTTPClientError, LeanClient, run as run_pollers  # noqa: E402
 from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
 from api.settings import ApiSettings  # noqa: E402
 from service_tree import TOKEN, Api, api, make_data, proc_cpu_s, run_job, start_workers  # noqa: E402
@@ -57,20 +59,14 @@ NO_ANSWER = (httpx.HTTPError, OSError, asyncio.IncompleteReadError, HTTPClientEr
 
 
 async def client_loop(c: Poller, targets: list[tuple[str, str]], start: int, first_s: float, think_s: float,
-                      stop: asyncio.Event, samples: list[tuple[str, float, int]], errors: Counter[str],
-                      cache: Counter[str]) -> None:
-    """One client: after `first_s`, GET the targets in turn until `stop`; each answer (label, seconds, status) into
-    `samples` and its X-Read-Cache state (hit, miss, none) into `cache`; a request that got no answer counts in
-    `errors` by exception type."""
+                      samples: list[tuple[str, float, int]], errors: Counter[str], cache: Counter[str]) -> None:
+    """One client, until cancelled (stop_clients): after `first_s`, GET the targets in turn, `think_s` apart; each
+    answer (label, seconds, status) into `samples` and its X-Read-Cache state (hit, miss, none) into `cache`; a
+    request that got no answer counts in `errors` by exception type. (A plain sleep between requests: a wait_for
+    on a stop event would make a task and a timer per request, a fifth of a lean client's CPU.)"""
     i = start
-    wait_s = first_s
-    while not stop.is_set():
-        if wait_s > 0:
-            try:
-                await asyncio.wait_for(stop.wait(), timeout=wait_s)
-                return
-            except TimeoutError:
-                pass
+    await asyncio.sleep(first_s)
+    while True:
         label, path = targets[i % len(targets)]
         i += 1
         t0 = time.perf_counter()
@@ -80,7 +76,14 @@ async def client_loop(c: Poller, targets: list[tuple[str, str]], start: int, fir
             cache[r.headers.get("x-read-cache", "none")] += 1
         except NO_ANSWER as e:
             errors[type(e).__name__] += 1
-        wait_s = think_s
+        await asyncio.sleep(think_s)
+
+
+async def stop_clients(tasks: list[asyncio.Task[None]]) -> None:
+    """End client_loop tasks (a request in flight is dropped, uncounted)."""
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
 
 
 def quantile(values: list[float], q: float) -> float | None:
@@ -105,7 +108,6 @@ def latency_summary(samples: list[tuple[str, float, int]]) -> dict[str, Any]:
 
 async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_job: int, client: str) -> dict[str, Any]:
     """The job once, with `clients` pollers running from its submission to its end."""
-    stop = asyncio.Event()
     samples: list[tuple[str, float, int]] = []
     errors: Counter[str] = Counter()
     cache: Counter[str] = Counter()
@@ -119,15 +121,14 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     def on_submit(job_id: int) -> None:
         targets = paths(job_id, episode_id, finished_job)
         # each client starts at its own point of the first pause, as users who opened the page at different times
-        tasks.extend(asyncio.ensure_future(client_loop(c, targets, i, think_s * i / max(1, clients), think_s, stop, samples, errors, cache))
+        tasks.extend(asyncio.ensure_future(client_loop(c, targets, i, think_s * i / max(1, clients), think_s, samples, errors, cache))
                      for i, c in enumerate(pool))
 
     cpu0, api0, me0, t0 = cpu_times(), proc_cpu_s(a.proc.pid), time.process_time(), time.perf_counter()
     async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:
         job = await run_job(c, on_submit=on_submit)
     loaded_s = time.perf_counter() - t0
-    stop.set()
-    await asyncio.gather(*tasks)
+    await stop_clients(tasks)
     for c in pool:
         await c.aclose()
     api1 = proc_cpu_s(a.proc.pid)
@@ -139,10 +140,31 @@ async def level(a: Api, clients: int, think_s: float, episode_id: int, finished_
     return out
 
 
+def round_order(levels: list[int], round_no: int) -> list[int]:
+    """The runs of one round: each level between two runs without clients (its own baseline on either side, so a
+    drift of the VM's speed during the round touches a level and its baseline alike), the levels' order reversed
+    every other round (0, 10, 0, 50, 0, 200, 0; then 0, 200, 0, 50, ...)."""
+    order = levels if round_no % 2 == 0 else levels[::-1]
+    return [0, *(x for n in order for x in (n, 0))]
+
+
+def paired(runs: list[dict[str, Any]]) -> None:
+    """Give each run with clients (in the order of one round) the mean of the runs without clients on either side
+    of it: `baseline_steps_per_s`, `drop` (1 - its steps/s over that) and `baseline_api_cpu_s`."""
+    for i, r in enumerate(runs):
+        if r["clients"] == 0:
+            continue
+        sides = [runs[j] for j in (i - 1, i + 1) if 0 <= j < len(runs) and runs[j]["clients"] == 0]
+        r["baseline_steps_per_s"] = statistics.mean(b["steps_per_s"] for b in sides)
+        r["drop"] = 1 - r["steps_per_s"] / r["baseline_steps_per_s"]
+        api_s = [b["api_cpu_s"] for b in sides if b["api_cpu_s"] is not None]
+        r["baseline_api_cpu_s"] = statistics.mean(api_s) if api_s and len(api_s) == len(sides) else None
+
+
 def run_levels(a: Api, levels: list[int], think_s: float, rounds: int, client: str, max_steal: float,
                extra_rounds: int) -> list[dict[str, Any]]:
-    """`rounds` rounds over (0, *levels) in which no run lost more than `max_steal` of the CPU to the VM's host;
-    a round that did is kept in the record (`stolen_round`) and run again, at most `extra_rounds` times."""
+    """`rounds` rounds (round_order) in which no run lost more than `max_steal` of the CPU to the VM's host; a
+    round that did is kept in the record (`stolen_round`) and run again, at most `extra_rounds` times."""
     async def go() -> list[dict[str, Any]]:
         async with httpx.AsyncClient(base_url=a.url, timeout=60) as c:  # a finished job: its episodes have trajectories
             first = await run_job(c)
@@ -151,9 +173,10 @@ def run_levels(a: Api, levels: list[int], think_s: float, rounds: int, client: s
         clean = again = 0
         while clean < rounds and again <= extra_rounds:
             this = []
-            for n in (0, *levels):
+            for n in round_order(levels, clean + again):
                 this.append(await level(a, n, think_s, ep, first["job_id"], client))
                 print_run(this[-1])
+            paired(this)
             stolen = max(r["cpu_steal"] or 0.0 for r in this) > max_steal
             for r in this:
                 r.update(round=clean + again, stolen_round=stolen)
@@ -164,7 +187,7 @@ def run_levels(a: Api, levels: list[int], think_s: float, rounds: int, client: s
                       f"{'running it again' if again <= extra_rounds and clean < rounds else 'no rounds left'}", flush=True)
         return out
 
-    return asyncio.run(go())
+    return run_pollers(go())
 
 
 def print_run(r: dict[str, Any]) -> None:
@@ -188,6 +211,8 @@ def main() -> int:
     ap.add_argument("--logs", type=Path, help="keep the processes' logs in this folder (default: a temporary one)")
     ap.add_argument("--read-cache-s", type=float, default=None,
                     help="the api's read_cache_s (api/read_cache.py; 0: off; default: the api's own)")
+    ap.add_argument("--read-cache-lag-s", type=float, default=None,
+                    help="the api's read_cache_lag_s (how long workers' progress may lag in cached answers; 0: none; default: the api's own)")
     ap.add_argument("--client", choices=("lean", "httpx"), default="lean",
                     help="what each poller is: lean_http.LeanClient (default) or an httpx.AsyncClient")
     ap.add_argument("--max-steal", type=float, default=0.05,
@@ -200,6 +225,8 @@ def main() -> int:
     env.update(FEUDALNAV_API_TOKEN=TOKEN, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
     if args.read_cache_s is not None:
         env["FEUDALNAV_READ_CACHE_S"] = str(args.read_cache_s)
+    if args.read_cache_lag_s is not None:
+        env["FEUDALNAV_READ_CACHE_LAG_S"] = str(args.read_cache_lag_s)
     start = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         data_dir, logs = Path(tmp) / "data", args.logs or Path(tmp) / "logs"
@@ -221,13 +248,16 @@ def main() -> int:
         values = [r[key] for r in runs if r["clients"] == n and r[key] is not None]
         return statistics.median(values) if values else None
 
-    base_api_s = median_of(0, "api_cpu_s")
+    def api_extra_s(r: dict[str, Any]) -> float | None:
+        """The api's CPU in a run beyond what it spent on the job alone in the runs beside it."""
+        return None if r["api_cpu_s"] is None or r["baseline_api_cpu_s"] is None else r["api_cpu_s"] - r["baseline_api_cpu_s"]
 
     def api_cpu_per_request(mine: list[dict[str, Any]]) -> float | None:
-        """The api's CPU per request beyond what it spends on the job alone, ms (median over the rounds)."""
-        if base_api_s is None or any(r["api_cpu_s"] is None or not r["requests"] for r in mine):
+        """The api's extra CPU per request, ms (median over the rounds)."""
+        extra = [api_extra_s(r) for r in mine]
+        if any(e is None for e in extra) or any(not r["requests"] for r in mine):
             return None
-        return statistics.median(1000 * (r["api_cpu_s"] - base_api_s) / r["requests"] for r in mine)
+        return statistics.median(1000 * e / r["requests"] for e, r in zip(extra, mine))  # type: ignore[operator]
 
     cores = os.cpu_count() or 1
 
@@ -248,10 +278,14 @@ def main() -> int:
                         "client_errors_4xx": sum(r["client_errors_4xx"] for r in every),
                         "no_answer": sum(sum(r["transport_errors"].values()) for r in every),
                         "steps_per_s": steps, "steps_per_s_runs": [r["steps_per_s"] for r in mine],
-                        "throughput_drop": 1 - steps / baseline if steps else None,
+                        # the median over the rounds of each run's drop against the runs without clients beside it
+                        "throughput_drop": statistics.median(r["drop"] for r in mine) if mine else None,
+                        "throughput_drop_runs": [r["drop"] for r in mine],
+                        # the median level against the median of every run without clients (the records before 2026-12-21)
+                        "throughput_drop_unpaired": 1 - steps / baseline if steps else None,
                         "api_cpu_ms_per_request": api_cpu_per_request(mine),
                         # what of the machine's CPU the polling took from the job: the api's extra and the clients'
-                        "api_extra_share": share(mine, lambda r: r["api_cpu_s"] - base_api_s if base_api_s is not None else None),
+                        "api_extra_share": share(mine, api_extra_s),
                         "clients_share": share(mine, lambda r: r["clients_cpu_s"]),
                         "read_cache_hits": sum(r["read_cache"].get("hit", 0) for r in mine) / max(1, sum(r["requests"] for r in mine))})
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh", "fastapi", "uvicorn", "httpx")),
@@ -259,6 +293,8 @@ def main() -> int:
             "agent": "random", "images": True, "episodes": n_eps, "max_steps": args.max_steps,
             "sim_shape": {"processes": args.processes, "concurrency": args.concurrency}, "think_ms": args.think_ms,
             "client": args.client, "api_access_log": ApiSettings.model_fields["access_log"].default, "read_cache_s": args.read_cache_s if args.read_cache_s is not None else ApiSettings.model_fields["read_cache_s"].default,
+            "read_cache_lag_s": args.read_cache_lag_s if args.read_cache_lag_s is not None else ApiSettings.model_fields["read_cache_lag_s"].default,
+            "design": "paired: each level between two runs without clients, the order reversed every other round (round_order)",
             "rounds": args.rounds, "max_steal": args.max_steal, "rounds_run": len({r["round"] for r in all_runs}),
             "rounds_used": used_rounds, "every_round_stolen": not any(not r["stolen_round"] for r in all_runs),
             "baseline_steps_per_s": baseline,
@@ -269,7 +305,8 @@ def main() -> int:
     print()
     print(f"rounds: {body['rounds_run']} run, {used_rounds} used (a round is run again when the VM stole more than "
           f"{100 * args.max_steal:g} % of the CPU in one of its runs){'; every round was stolen from: all used' if body['every_round_stolen'] else ''}")
-    print(f"baseline (no clients, median of {used_rounds} runs): {baseline:.1f} steps/s ({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
+    print(f"runs without clients (each level's drop is against the two beside it): median {baseline:.1f} steps/s "
+          f"({', '.join(f'{x:.1f}' for x in body['baseline_runs_steps_per_s'])})")
     print(f"{'clients':>7} {'hits':>5} {'req/s':>6} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} {'4xx':>4} {'lost':>4} {'steps/s':>8} {'drop':>6} {'api ms/req':>10} {'api':>5} {'clients':>7}")
     for s in summary:
         print(f"{s['clients']:7d} {100 * s['read_cache_hits']:4.0f}% {s['requests_per_s']:6.0f} {s['p50_ms'] or 0:7.1f} {s['p99_ms'] or 0:7.1f} {s['server_errors_5xx']:4d} "

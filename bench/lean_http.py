@@ -10,8 +10,21 @@ chunked), a reconnect when the server closed an idle connection. Plain HTTP on a
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Coroutine
 from dataclasses import dataclass
+from typing import Any, TypeVar
 from urllib.parse import urlsplit
+
+import uvloop
+
+T = TypeVar("T")
+
+
+def run(main: Coroutine[Any, Any, T]) -> T:
+    """Run pollers to completion on uvloop's event loop (C, the one the api's uvicorn runs on; installed with it):
+    its per-request work is cheaper than asyncio's pure-Python loop, so the clients, which stand for other
+    machines, take less of the machine they measure."""
+    return uvloop.run(main)
 
 
 class HTTPClientError(Exception):
@@ -44,14 +57,17 @@ class LeanClient:
             request += f"{name}: {value}\r\n".encode()
         request += b"\r\n"
         reused = self._writer is not None
+        # (asyncio.timeout, not wait_for: no task made per request)
         try:
-            return await asyncio.wait_for(self._exchange(request), self._timeout)
+            async with asyncio.timeout(self._timeout):
+                return await self._exchange(request)
         except (ConnectionError, asyncio.IncompleteReadError):
             await self.aclose()
             if not reused:
                 raise
         # the server closed the idle connection we reused (its keep-alive timeout): once more on a new one
-        return await asyncio.wait_for(self._exchange(request), self._timeout)
+        async with asyncio.timeout(self._timeout):
+            return await self._exchange(request)
 
     async def _exchange(self, request: bytes) -> Response:
         if self._writer is None:

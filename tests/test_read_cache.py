@@ -262,3 +262,99 @@ def test_write_counter_places_orm_writes_in_their_jobs(client: TestClient) -> No
     assert counter.current(mid, running)  # a worker's row only: no job's answers change...
     assert not counter.current(lists, None)  # ...but the lists (/workers, /dashboard) do
     assert counter.everything == everything
+
+
+def lagging_client(tmp_path: Path, lag_s: float) -> tuple[TestClient, list[float]]:
+    """A client of an api whose read cache keeps answers 60 s, lets workers' progress lag by `lag_s`, and reads
+    the returned fake clock (seconds)."""
+    settings = api_settings(tmp_path, read_cache_s=60.0, read_cache_lag_s=lag_s)
+    make_split(settings.episodes_dir, per_cell=1)
+    client = TestClient(create_app(settings))
+    now = [0.0]
+    client.__enter__()
+    cache_of(client)._clock = lambda: now[0]  # type: ignore[attr-defined]
+    return client, now
+
+
+def test_workers_progress_lags_up_to_lag_s_and_a_jobs_end_shows_at_once(tmp_path: Path) -> None:
+    client, now = lagging_client(tmp_path, lag_s=5.0)
+    with client:
+        r = client.post("/jobs", json={"agent": "random", "split": "test", "max_episodes": 3}, headers=AUTH)
+        job = int(r.json()["id"])
+        s = scheduler_of(client)
+        leases = [s.request_lease("sim-1", ["agent-1"]) for _ in range(3)]  # the first starts the job: shown at once
+        assert all(g is not None and g.job_id == job for g in leases)
+        pages = [f"/jobs/{job}", f"/jobs/{job}/results", f"/dashboard/jobs/{job}", "/jobs", "/dashboard", "/workers"]
+        assert client.get(f"/jobs/{job}").json()["state"] == "running"
+        states(client, pages)
+        g = leases[0]
+        assert g is not None and s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+        s.worker_alive("agent-7", "agent")
+        now[0] = 4.9  # a result that does not end the job, a heartbeat: the answers stand until lag_s old
+        assert states(client, pages) == ["hit"] * len(pages)
+        assert client.get(f"/jobs/{job}/results").json()["episodes"] == 0
+        now[0] = 5.1
+        assert states(client, pages) == ["miss"] * len(pages)
+        assert client.get(f"/jobs/{job}/results").json()["episodes"] == 1
+        assert "agent-7" in [w["id"] for w in client.get("/workers").json()]
+        for g in leases[1:]:  # the last result ends the job: every page of it, and the lists, at once
+            assert g is not None and s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+        assert states(client, pages) == ["miss"] * len(pages)
+        assert client.get(f"/jobs/{job}").json()["state"] == "done"
+        assert client.get(f"/jobs/{job}/results").json()["episodes"] == 3
+
+
+def test_with_no_lag_every_progress_write_drops_its_answers(tmp_path: Path) -> None:
+    client, now = lagging_client(tmp_path, lag_s=0.0)
+    with client:
+        job = submit(client)
+        s = scheduler_of(client)
+        g = s.request_lease("sim-1", ["agent-1"])
+        pages = [f"/jobs/{job}/results", "/jobs"]
+        states(client, pages)
+        assert g is not None and s.report_result(g.lease_id, g.job_id, g.episode_key, metrics(), [[0, 0, 0]]).stored
+        assert states(client, pages) == ["miss", "miss"]
+
+
+def test_a_rest_write_shows_at_once_where_the_same_write_from_a_worker_may_lag(tmp_path: Path) -> None:
+    client, now = lagging_client(tmp_path, lag_s=5.0)
+    with client:
+        r = client.post("/jobs", json={"agent": "random", "split": "test", "hf_mode": "human"}, headers=AUTH)
+        job = int(r.json()["id"])
+        s = scheduler_of(client)
+        g = s.request_lease("sim-1", ["agent-1"])
+        assert g is not None
+        episode = next(e["id"] for e in client.get(f"/jobs/{job}/episodes").json()["items"] if e["episode_key"] == g.episode_key)
+        page = f"/episodes/{episode}"
+        states(client, [page])
+        s.add_intervention(job, g.episode_key, 3, "toward")  # as the bus bridge would store one: may lag
+        assert states(client, [page]) == ["hit"]
+        r = client.post(f"/jobs/{job}/interventions", json={"episode_key": g.episode_key, "node_id": 4, "kind": "away"},
+                        headers=AUTH)
+        assert r.status_code == 201, r.text
+        assert states(client, [page]) == ["miss"]  # the route's write, in the request's context: at once
+        assert [n["node_id"] for n in client.get(page).json()["interventions"]] == [3, 4]
+
+
+def test_a_finished_jobs_and_episodes_pages_outlive_the_age_limit_until_settled_max_age(tmp_path: Path) -> None:
+    settings = api_settings(tmp_path, read_cache_s=1.0, read_cache_lag_s=1.0)
+    make_split(settings.episodes_dir, per_cell=1)
+    with TestClient(create_app(settings)) as client:
+        now = [0.0]
+        cache_of(client)._clock = lambda: now[0]  # type: ignore[attr-defined]
+        done, episode = finish_one_job(client)
+        running = submit(client)
+        settled_pages = [f"/jobs/{done}", f"/jobs/{done}/results", f"/episodes/{episode}", f"/dashboard/jobs/{done}",
+                         f"/dashboard/episodes/{episode}"]
+        live_pages = [f"/jobs/{running}", f"/jobs/{running}/results", f"/dashboard/jobs/{running}", "/jobs",
+                      f"/jobs/{done}/episodes"]  # (a job's episode list is not marked settled)
+        states(client, settled_pages + live_pages)
+        now[0] = 59.0
+        assert states(client, settled_pages) == ["hit"] * len(settled_pages)
+        assert states(client, live_pages) == ["miss"] * len(live_pages)
+        now[0] = 61.0
+        assert states(client, settled_pages) == ["miss"] * len(settled_pages)
+        with scheduler_of(client).sessions.begin() as ses:  # a write it cannot place still drops them at once
+            ses.execute(text("UPDATE jobs SET priority = 5 WHERE id = :id"), {"id": done})
+        assert states(client, settled_pages) == ["miss"] * len(settled_pages)
+        assert client.get(f"/jobs/{done}").json()["priority"] == 5

@@ -27,7 +27,7 @@ from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.templating import Jinja2Templates
 
 from api.dashboard import queries
-from api.read_cache import belongs_to_job
+from api.read_cache import belongs_to_job, settled
 from api.dashboard.episode_map import episode_map
 from api.dashboard.frames import frame_views
 from api.dashboard.plots import job_plots
@@ -35,6 +35,7 @@ from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
 from services.agents import AGENTS
 from services.messages import HF_MODES
 from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, pooled_goal_auc, summarize
+from services.states import JOB_TERMINAL, TASK_TERMINAL
 
 HERE = Path(__file__).resolve().parent
 STATIC_FILES = {"dashboard.css": "text/css", "jobs.js": "text/javascript", "episode.js": "text/javascript",
@@ -161,6 +162,7 @@ def router(scheduler: Scheduler) -> APIRouter:
         summary = summarize(rows)
         episodes = queries.episode_page(scheduler, job_id, EPISODES_PER_PAGE, offset)
         running = job.state in ("queued", "running")
+        settled(request, job.state in JOB_TERMINAL)
         return page(request, "job.html", title=f"job {job_id}", job=job, label=job_label(job), table=table_rows(summary),
                     goal_auc=pooled_goal_auc(rows)[0], plots=job_plots(summary, rows), episodes=episodes,
                     refresh_s=REFRESH_S if running else None)
@@ -191,6 +193,7 @@ def router(scheduler: Scheduler) -> APIRouter:
         except UnknownEpisode:
             return not_found(request, f"no episode {episode_id}")
         belongs_to_job(request, d.info.job_id)  # its job's rows and the house files only
+        settled(request, d.info.state in TASK_TERMINAL)
         live = scheduler.current_lease(episode_id).hf_mode == "human" and d.info.state in ("queued", "leased")
         metrics = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in (d.metrics or {}).items()}
         settings = request.app.state.settings

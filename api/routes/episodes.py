@@ -6,7 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 
-from api.read_cache import belongs_to_job
+from api.read_cache import belongs_to_job, settled
 from api.routes.deps import ERRORS, EpisodeId, JobId, Offset, SchedulerDep, error, live_view
 from api.scheduler import finite_or_none
 from api.schemas import (
@@ -19,7 +19,7 @@ from api.schemas import (
     LiveViewOut,
     TaskState,
 )
-from services.states import HfMode
+from services.states import TASK_TERMINAL, HfMode
 
 router = APIRouter(tags=["episodes"])
 
@@ -57,6 +57,7 @@ def get_episodes(
 def get_episode(episode_id: EpisodeId, scheduler: SchedulerDep, request: Request) -> EpisodeDetailOut:
     detail = scheduler.episode_detail(episode_id)
     belongs_to_job(request, detail.info.job_id)  # reads its job's rows only: cached across other jobs' writes
+    settled(request, detail.info.state in TASK_TERMINAL)
     metrics = None
     if detail.metrics:
         metrics = {k: finite_or_none(v) if isinstance(v, float) else v for k, v in detail.metrics.items()}

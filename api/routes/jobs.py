@@ -6,14 +6,16 @@ import dataclasses
 import io
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 
+from api.read_cache import settled
 from api.routes.deps import AUTH, BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep
 from api.scheduler import JobSpec, Scheduler, finite_or_none
 from api.schemas import CellOut, Curvature, Difficulty, ErrorOut, JobIn, JobOut, JobState, ResultsOut
 from services.agent_options import check_options
 from services.metrics import format_table, pooled_goal_auc, summarize
 from services.results_csv import write_results_csv
+from services.states import JOB_TERMINAL
 
 router = APIRouter(tags=["jobs"])
 
@@ -75,8 +77,10 @@ def get_jobs(
     summary="A job's state and progress",
     description="State, per-state episode counts, progress and an ETA from the rate of finished episodes.",
 )
-def get_job(job_id: JobId, scheduler: SchedulerDep) -> JobOut:
-    return JobOut.model_validate(scheduler.job_status(job_id))
+def get_job(job_id: JobId, scheduler: SchedulerDep, request: Request) -> JobOut:
+    job = scheduler.job_status(job_id)
+    settled(request, job.state in JOB_TERMINAL)
+    return JobOut.model_validate(job)
 
 
 @router.delete(
@@ -117,6 +121,7 @@ def _csv(job_id: int, rows: list[dict[str, Any]]) -> Response:
 def get_results(
     job_id: JobId,
     scheduler: SchedulerDep,
+    request: Request,
     curvature: CurvatureQ = None,
     difficulty: DifficultyQ = None,
     scene: SceneQ = None,
@@ -125,7 +130,8 @@ def get_results(
     rows = _results(scheduler, job_id, curvature, difficulty, scene)
     if format == "csv":
         return _csv(job_id, rows)
-    job = scheduler.job_status(job_id)
+    job = scheduler.job_status(job_id)  # after the rows: a result stored between the two keeps the answer out of the cache
+    settled(request, job.state in JOB_TERMINAL)
     table = summarize(rows)
     goal_auc, goal_steps = pooled_goal_auc(rows)
     return ResultsOut(
