@@ -3,9 +3,11 @@
 `BusBridge(scheduler, settings).start()` opens a Zenoh session in the api process: a router listening on
 `settings.zenoh_listen` (the embedded default), or a client of `settings.zenoh_connect` when an external router
 is deployed. It then
-- answers LeaseRequest on Keys.LEASE with Scheduler.request_lease (the agent workers passed are those whose
-  liveliness tokens it sees), ResultReport on Keys.RESULT with Scheduler.report_result and FailureReport on
-  Keys.FAILURE with Scheduler.report_failure; each in its own thread, draining a channel (no work in callbacks);
+- answers LeaseRequest on each sim worker's Keys.api_key("lease", id) with Scheduler.request_lease (the agent
+  workers passed are those whose liveliness tokens it sees), ResultReport on its "result" key with
+  Scheduler.report_result and FailureReport on its "failure" key with Scheduler.report_failure; each in its own
+  thread, draining a channel (no work in callbacks). A message naming another sim worker than the key it came on
+  is refused (the key is what the router's access control binds to a user: services/bus_acl.py);
 - calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go;
 - keeps the newest LiveView of each human-feedback episode (Keys.LIVE_ALL, published by the sim worker running
   it) for the dashboard: `live_view(lease_id)`; a view is dropped when its lease ends or after LIVE_TTL_S silent;
@@ -104,10 +106,10 @@ class BusBridge:
         self.session = zenoh.open(conf)
         self._stop.clear()
         self.watcher = bus.LivelinessWatcher(self.session, self._on_worker).start()
-        for key, handler in ((bus.Keys.LEASE, self._lease), (bus.Keys.RESULT, self._result), (bus.Keys.FAILURE, self._failure)):
+        for verb, handler in (("lease", self._lease), ("result", self._result), ("failure", self._failure)):
             callback, inbox = bus.queue_handler()
-            self._declared.append(self.session.declare_queryable(key, callback))
-            self._spawn(f"bridge-{key.rsplit('/', 1)[-1]}", self._serve, key, inbox, handler)
+            self._declared.append(self.session.declare_queryable(bus.Keys.api_all(verb), callback))
+            self._spawn(f"bridge-{verb}", self._serve, verb, inbox, handler)
         callback, live_inbox = bus.queue_handler()
         self._declared.append(self.session.declare_subscriber(bus.Keys.LIVE_ALL, callback))
         self._spawn("bridge-live", self._serve_live, live_inbox)
@@ -159,14 +161,21 @@ class BusBridge:
                 log.warning("%s worker %s vanished: %d leases back in the queue", event.kind, event.worker_id, released)
 
     # ------------------------------------------------------------------------------------ queryables
-    def _serve(self, key: str, inbox: "queue.Queue[Any]", handler: Callable[[m.Message], m.Message]) -> None:
-        expected = {bus.Keys.LEASE: m.LeaseRequest, bus.Keys.RESULT: m.ResultReport, bus.Keys.FAILURE: m.FailureReport}[key]
+    def _serve(self, verb: str, inbox: "queue.Queue[Any]", handler: Callable[[m.Message], m.Message]) -> None:
+        expected = {"lease": m.LeaseRequest, "result": m.ResultReport, "failure": m.FailureReport}[verb]
         while not self._stop.is_set():
             try:
                 query = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
             with query:
+                key = str(query.key_expr)
+                asker = bus.Keys.parse_api(key)
+                if asker is None:  # a wildcard: no one worker's key
+                    self.rejected += 1
+                    log.error("rejected %s asked on %s: the key must name one sim worker", expected.KIND, key)
+                    query.reply_err(f"{expected.KIND}: ask on {bus.Keys.api_all(verb).replace('*', '<sim worker id>')}")
+                    continue
                 payload = query.payload
                 try:
                     msg = m.decode(payload.to_bytes() if payload is not None else b"", expected)
@@ -174,6 +183,12 @@ class BusBridge:
                     self.rejected += 1
                     log.error("rejected malformed message on %s: %s", key, err)
                     query.reply_err(f"malformed {expected.KIND}: {err}")
+                    continue
+                if getattr(msg, "sim_worker_id", None) != asker[0]:
+                    self.rejected += 1
+                    log.warning("rejected %s on %s: it names sim worker %r", expected.KIND, key, getattr(msg, "sim_worker_id", None))
+                    query.reply_err(f"{expected.KIND} names sim worker {getattr(msg, 'sim_worker_id', None)!r} but came on "
+                                    f"the key of {asker[0]!r}")
                     continue
                 try:
                     reply = handler(msg)

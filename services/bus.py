@@ -37,9 +37,9 @@ DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 class Keys:
     """All key expressions. Ids are checked so that no id can add a chunk or a wildcard to a key."""
 
-    LEASE = f"{ROOT}/api/lease"  # queryable (api): LeaseRequest -> LeaseReply
-    RESULT = f"{ROOT}/api/result"  # queryable (api): ResultReport -> ResultAck
-    FAILURE = f"{ROOT}/api/failure"  # queryable (api): FailureReport -> ResultAck
+    # queryables (api), asked by each sim worker on its own key (api_key): the key names the worker, and the router's
+    # access control (services/bus_acl.py) can bind it to the user the session authenticated as
+    API_VERBS = ("lease", "result", "failure")  # LeaseRequest -> LeaseReply, ResultReport / FailureReport -> ResultAck
     LIVELINESS_ALL = f"{ROOT}/liveliness/*/*"  # liveliness tokens of every worker
     LIVE_ALL = f"{ROOT}/live/*"  # live views of every human-feedback episode (the api subscribes)
 
@@ -48,6 +48,31 @@ class Keys:
         if not value or any(c in value for c in "/*$?#@ ") or len(value) > 128:
             raise ValueError(f"{what} {value!r} must be 1-128 characters without '/', '*', '$', '?', '#', '@' or spaces")
         return value
+
+    @classmethod
+    def api_key(cls, verb: str, worker_id: str) -> str:
+        """Where sim worker `worker_id` asks the api for a lease (verb "lease") or reports a result or failure."""
+        if verb not in cls.API_VERBS:
+            raise ValueError(f"api verb must be one of {cls.API_VERBS}, got {verb!r}")
+        return f"{ROOT}/api/{cls.check_id(worker_id, 'sim worker id')}/{verb}"
+
+    @classmethod
+    def api_all(cls, verb: str) -> str:
+        """The api's queryable of one verb, for every sim worker."""
+        if verb not in cls.API_VERBS:
+            raise ValueError(f"api verb must be one of {cls.API_VERBS}, got {verb!r}")
+        return f"{ROOT}/api/*/{verb}"
+
+    @classmethod
+    def parse_api(cls, key: str) -> tuple[str, str] | None:
+        """(sim worker id, verb) of a sim worker's api key; None for anything else, a wildcard key included."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[0] != ROOT or parts[1] != "api" or parts[3] not in cls.API_VERBS:
+            return None
+        try:
+            return cls.check_id(parts[2]), parts[3]
+        except ValueError:
+            return None
 
     @classmethod
     def agent_step(cls, worker_id: str) -> str:

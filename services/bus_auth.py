@@ -11,7 +11,9 @@ Settings (environment FEUDALNAV_*, or the CLI flags `add_cli_arguments` adds to 
 - `zenoh_auth_dictionary`: router side, the dictionary file;
 - `zenoh_credentials_file`: client side, a file whose first line is `user:password` (a dictionary file with one
   line is one, so `feudalnav up --bus-auth` gives the same file to both sides);
-- `zenoh_user` / `zenoh_password`: client side, given directly instead of the file.
+- `zenoh_user` / `zenoh_password`: client side, given directly instead of the file;
+- `zenoh_bind_worker_ids`: router side, with a dictionary: each user may act only as the worker whose id is its
+  user name (or name.N), through the access control services/bus_acl.py makes from the dictionary.
 
 TLS (`tls/HOST:PORT` endpoints: the traffic encrypted, the router's identity checked): the router is given a
 certificate and its private key (`zenoh_tls_cert`, `zenoh_tls_key`: `transport/link/tls/listen_certificate`,
@@ -33,6 +35,7 @@ from typing import Any
 
 from pydantic import Field
 
+from services.bus_acl import access_control, check_user
 from services.settings import CommonSettings
 
 CREDENTIALS_FILE_NAME = "zenoh_credentials"  # what `feudalnav up --bus-auth` writes in the data folder
@@ -45,6 +48,9 @@ class BusAuthSettings(CommonSettings):
     zenoh_credentials_file: Path | None = Field(default=None, description="file whose first line is user:password")
     zenoh_auth_dictionary: Path | None = Field(
         default=None, description="router: file of user:password lines that may connect; unset: anyone may"
+    )
+    zenoh_bind_worker_ids: bool = Field(
+        default=False, description="router: each dictionary user may act only as the worker whose id is its user name (or name.N)"
     )
     zenoh_tls_ca: Path | None = Field(default=None, description="client: CA certificate (PEM) the router's TLS certificate is checked against")
     zenoh_tls_cert: Path | None = Field(default=None, description="router: TLS certificate (PEM) of its tls/ listen endpoints")
@@ -80,6 +86,12 @@ def check_dictionary(path: Path) -> Path:
     return path
 
 
+def dictionary_users(path: Path) -> list[str]:
+    """The user names of a dictionary file, each checked to be usable as a worker id (services/bus_acl.py)."""
+    users = {ln.partition(":")[0].strip() for ln in check_dictionary(path).read_text().splitlines() if ln.strip()}
+    return sorted(check_user(u, f"zenoh auth dictionary {path}") for u in users)
+
+
 def ensure_credentials(path: Path, user: str = DEFAULT_USER) -> Path:
     """A credentials file `user:<random>` at `path`, mode 0600, written atomically if it is not there yet."""
     path = Path(path)
@@ -107,6 +119,7 @@ class BusAuth:
     tls_ca: Path | None = None
     tls_cert: Path | None = None
     tls_key: Path | None = None
+    bind_worker_ids: bool = False
 
     @classmethod
     def from_settings(cls, settings: Any) -> BusAuth:
@@ -124,7 +137,13 @@ class BusAuth:
         tls = {name: _pem(getattr(settings, f"zenoh_{name}", None), f"zenoh_{name}") for name in ("tls_ca", "tls_cert", "tls_key")}
         if (tls["tls_cert"] is None) != (tls["tls_key"] is None):
             raise ValueError("zenoh TLS: zenoh_tls_cert and zenoh_tls_key go together (one of them is unset)")
-        return cls(user or None, password or None, check_dictionary(Path(dictionary)) if dictionary is not None else None, **tls)
+        bind = bool(getattr(settings, "zenoh_bind_worker_ids", False))
+        if bind and dictionary is None:
+            raise ValueError("zenoh_bind_worker_ids binds worker ids to the users of a dictionary: give zenoh_auth_dictionary too")
+        dictionary_file = check_dictionary(Path(dictionary)) if dictionary is not None else None
+        if bind:
+            dictionary_users(dictionary_file)  # every user name must be usable as a worker id: say so at start
+        return cls(user or None, password or None, dictionary_file, **tls, bind_worker_ids=bind)
 
     @classmethod
     def from_environment(cls) -> BusAuth:
@@ -152,6 +171,8 @@ class BusAuth:
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
         if self.dictionary_file is not None and mode != "client":
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(self.dictionary_file)))
+            if self.bind_worker_ids:
+                conf.insert_json5("access_control", json.dumps(access_control(dictionary_users(self.dictionary_file))))
 
 
 def _pem(path: Any, what: str) -> Path | None:
@@ -197,6 +218,7 @@ CLI_FLAGS = {  # flag -> environment variable the settings read
     "zenoh_tls_ca": "FEUDALNAV_ZENOH_TLS_CA",
     "zenoh_tls_cert": "FEUDALNAV_ZENOH_TLS_CERT",
     "zenoh_tls_key": "FEUDALNAV_ZENOH_TLS_KEY",
+    "zenoh_bind_worker_ids": "FEUDALNAV_ZENOH_BIND_WORKER_IDS",
 }
 
 
@@ -213,6 +235,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser, *, router: bool) -> None:
         parser.add_argument("--zenoh-tls-cert", type=Path, metavar="PEM",
                             help="TLS certificate of the embedded router's tls/ listen endpoints (FEUDALNAV_ZENOH_TLS_CERT)")
         parser.add_argument("--zenoh-tls-key", type=Path, metavar="PEM", help="its private key (FEUDALNAV_ZENOH_TLS_KEY)")
+        parser.add_argument("--zenoh-bind-worker-ids", action="store_true", default=None,
+                            help="with --zenoh-auth-dictionary: each user may act only as the worker whose id is its user "
+                                 "name (or name.N); the router denies the rest (FEUDALNAV_ZENOH_BIND_WORKER_IDS)")
 
 
 def export_cli_arguments(args: argparse.Namespace) -> None:
@@ -221,6 +246,9 @@ def export_cli_arguments(args: argparse.Namespace) -> None:
     for name, env in CLI_FLAGS.items():
         value = getattr(args, name, None)
         if value is None:
+            continue
+        if name == "zenoh_bind_worker_ids":
+            os.environ[env] = "1"
             continue
         if name == "zenoh_credentials":
             read_credentials(value)

@@ -61,7 +61,7 @@ class Message(BaseModel):
 
 # ---------------------------------------------------------------------------------------------- api <-> sim
 class LeaseRequest(Message):
-    """Sim worker -> api (get on Keys.LEASE): give me an episode to run."""
+    """Sim worker -> api (get on its Keys.api_key("lease", id)): give me an episode to run."""
 
     KIND: ClassVar[str] = "lease_request"
     sim_worker_id: str = Field(min_length=1)
@@ -124,7 +124,7 @@ class RunOptions:
 
 
 class ResultReport(Message):
-    """Sim worker -> api (get on Keys.RESULT), repeated until a ResultAck with stored=True comes back."""
+    """Sim worker -> api (get on its Keys.api_key("result", id)), repeated until a ResultAck with stored=True comes back."""
 
     KIND: ClassVar[str] = "result_report"
     lease_id: str = Field(min_length=1)
@@ -145,7 +145,7 @@ class ResultReport(Message):
 
 
 class FailureReport(Message):
-    """Sim worker -> api (get on Keys.FAILURE): the lease could not be completed, and why."""
+    """Sim worker -> api (get on its Keys.api_key("failure", id)): the lease could not be completed, and why."""
 
     KIND: ClassVar[str] = "failure_report"
     lease_id: str = Field(min_length=1)

@@ -102,6 +102,20 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     s.add_argument("--json", action="store_true", help="print the results as JSON instead of the table")
     s.set_defaults(func=run_submit)
 
+    acl = sub.add_parser("zenoh-acl", help="print the access control that binds worker ids to the users of a Zenoh "
+                                           "dictionary, for an external router's config (services/bus_acl.py)")
+    acl.add_argument("dictionary", type=Path, help="the router's user:password dictionary file")
+    acl.add_argument("--api-user", help="the user an api connecting to this router authenticates as (all of feudalnav/**)")
+    acl.set_defaults(func=run_zenoh_acl)
+
+
+def run_zenoh_acl(args: argparse.Namespace) -> int:
+    from services.bus_acl import access_control
+    from services.bus_auth import dictionary_users
+
+    print(json.dumps({"access_control": access_control(dictionary_users(args.dictionary), api_user=args.api_user)}, indent=2))
+    return 0
+
 
 # ------------------------------------------------------------------------------------------------ up
 @dataclass

@@ -1,11 +1,11 @@
 """The sim worker: pulls leases from the api over Zenoh and runs their episodes, K at a time.
 
 Each of the K runner threads owns its own EnvCache (pybullet clients are not shared between threads) and loops:
-ask the api for a lease (a get on Keys.LEASE, so that idle workers pull work and the load balances itself),
+ask the api for a lease (a get on its own Keys.api_key("lease", id), so that idle workers pull work and the load balances itself),
 run the episode through sim_worker.runner.run_episode against a RemoteAgent (the agent worker the lease names)
-or the privileged agent built locally (oracle), then deliver the result: ResultReport on Keys.RESULT, repeated
+or the privileged agent built locally (oracle), then deliver the result: ResultReport on its "result" key, repeated
 with backoff until the api answers stored=True. A result is never dropped; a lease that cannot be completed is
-reported on Keys.FAILURE with its reason, and the api decides whether to retry it elsewhere.
+reported on its "failure" key with its reason, and the api decides whether to retry it elsewhere.
 
 While an episode runs, the thread listens on Keys.episode_all(lease_id): a Cancel stops the episode (reported as
 a failure with reason "cancelled"), an Intervention is handed to the agent (forwarded to the agent worker).
@@ -154,7 +154,7 @@ class SimWorker:
             return None
 
     def request_lease(self) -> m.LeaseReply | None:
-        reply = self._ask(bus.Keys.LEASE, m.LeaseRequest(sim_worker_id=self.settings.worker_id), m.LeaseReply, self.settings.lease_timeout_s)
+        reply = self._ask(bus.Keys.api_key("lease", self.settings.worker_id), m.LeaseRequest(sim_worker_id=self.settings.worker_id), m.LeaseReply, self.settings.lease_timeout_s)
         return reply if isinstance(reply, m.LeaseReply) else None
 
     def deliver(self, key: str, msg: m.ResultReport | m.FailureReport) -> bool:
@@ -184,7 +184,7 @@ class SimWorker:
             with self._lock:
                 self.failed += 1
         self.deliver(
-            bus.Keys.FAILURE,
+            bus.Keys.api_key("failure", self.settings.worker_id),
             m.FailureReport(lease_id=lease.lease_id or "?", job_id=lease.job_id, episode_key=lease.episode_key or "",
                             sim_worker_id=self.settings.worker_id, reason=reason[:2000], handed_back=handed_back),
         )
@@ -275,7 +275,7 @@ class SimWorker:
             landmarks=landmark_nodes(agent, result["trajectory"]) if extras else None,
             frames=(keeper.report() or None) if keeper is not None and extras else None,
         )
-        if self.deliver(bus.Keys.RESULT, report):
+        if self.deliver(bus.Keys.api_key("result", self.settings.worker_id), report):
             with self._lock:
                 self.completed += 1
 

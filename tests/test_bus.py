@@ -31,7 +31,16 @@ def test_keys() -> None:
             bus.Keys.agent_step(bad)
     with pytest.raises(ValueError, match="worker kind"):
         bus.Keys.liveliness("robot", "x")
-    for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE, bus.Keys.agent_step("a"), bus.Keys.episode_all("l")):
+    assert bus.Keys.api_key("lease", "s1.0") == "feudalnav/api/s1.0/lease"
+    assert bus.Keys.parse_api("feudalnav/api/s1.0/result") == ("s1.0", "result")
+    for other in ("feudalnav/api/*/lease", "feudalnav/api/s1/lease/x", "feudalnav/api/s1/steal", "feudalnav/agent/s1/lease"):
+        assert bus.Keys.parse_api(other) is None, other
+    with pytest.raises(ValueError, match="api verb"):
+        bus.Keys.api_key("steal", "s1")
+    with pytest.raises(ValueError, match="sim worker id"):
+        bus.Keys.api_key("lease", "*")
+    keys = [bus.Keys.api_key(v, "s") for v in bus.Keys.API_VERBS] + [bus.Keys.api_all(v) for v in bus.Keys.API_VERBS]
+    for key in (*keys, bus.Keys.agent_step("a"), bus.Keys.episode_all("l")):
         zenoh.KeyExpr(key)  # valid key expressions
 
 

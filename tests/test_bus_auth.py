@@ -147,8 +147,8 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
                            (BusAuth("intruder", password), "an unknown user")):
             with pytest.raises(zenoh.ZError, match="Unable to connect"):
                 with zenoh.open(_attacker_config(service.endpoint, auth)) as s:  # pragma: no cover - must not open
-                    s.get(bus.Keys.LEASE, payload=m.encode(m.LeaseRequest(sim_worker_id="intruder")), timeout=2.0)
-                    s.get(bus.Keys.RESULT, payload=m.encode(forged), timeout=2.0)
+                    s.get(bus.Keys.api_key("lease", "intruder"), payload=m.encode(m.LeaseRequest(sim_worker_id="intruder")), timeout=2.0)
+                    s.get(bus.Keys.api_key("result", "intruder"), payload=m.encode(forged), timeout=2.0)
                     s.put(bus.Keys.episode_intervention("f" * 32), m.encode(m.Intervention(
                         lease_id="f" * 32, intervention_id="x", node_id=0, kind="toward")))
                 pytest.fail(f"a session with {what} connected")
@@ -160,17 +160,22 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
 
         # the same requests from a credentialed session do reach the api: it is the handshake that kept them out
         with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password))) as s:
-            ack = m.decode(bus.get_one(s, bus.Keys.RESULT, m.encode(forged), 10.0) or b"", m.ResultAck)
+            ack = m.decode(bus.get_one(s, bus.Keys.api_key("result", "intruder"), m.encode(forged), 10.0) or b"", m.ResultAck)
             # answered, so it reached the api, which refuses a complete result for a lease it never granted
             assert ack.rejected and not ack.stored and "not granted" in ack.message, ack
-            reply = m.decode(bus.get_one(s, bus.Keys.LEASE, m.encode(m.LeaseRequest(sim_worker_id="intruder")), 10.0) or b"",
-                             m.LeaseReply)
+            reply = m.decode(bus.get_one(s, bus.Keys.api_key("lease", "intruder"), m.encode(m.LeaseRequest(sim_worker_id="intruder")),
+                                         10.0) or b"", m.LeaseReply)
             assert reply.job_id == job2["id"] and reply.lease_id
             # a second credentialed worker cannot report for the lease the first one holds (issue 11)
             foreign = forged.model_copy(update={"lease_id": reply.lease_id, "episode_key": reply.episode_key,
                                                 "sim_worker_id": "intruder-2"})
-            ack = m.decode(bus.get_one(s, bus.Keys.RESULT, m.encode(foreign), 10.0) or b"", m.ResultAck)
+            ack = m.decode(bus.get_one(s, bus.Keys.api_key("result", "intruder-2"), m.encode(foreign), 10.0) or b"", m.ResultAck)
             assert ack.rejected and not ack.stored and "intruder-2" in ack.message, ack
+            # nor on the holder's key while naming itself, nor name the holder on its own key
+            for key, named in (("intruder", "intruder-2"), ("intruder-2", "intruder")):
+                replies = list(s.get(bus.Keys.api_key("result", key), payload=m.encode(foreign.model_copy(update={"sim_worker_id": named})),
+                                     timeout=10.0))
+                assert len(replies) == 1 and replies[0].err is not None and f"came on the key of {key!r}" in replies[0].err.payload.to_string()
         with service.client() as c:
             assert c.get(f"/jobs/{job2['id']}/results").json()["episodes"] == 0
         assert [state for _, state in _stored(service, job2["id"])].count("leased") == 1
@@ -248,7 +253,8 @@ def test_tls_bus_with_credentials_runs_a_job_and_refuses_sessions_without_the_ca
                     pass
                 pytest.fail(f"a session with {what} connected")
         with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password, tls_ca=ca))) as s:  # both: answered
-            reply = m.decode(bus.get_one(s, bus.Keys.LEASE, m.encode(m.LeaseRequest(sim_worker_id="probe")), 10.0) or b"", m.LeaseReply)
+            reply = m.decode(bus.get_one(s, bus.Keys.api_key("lease", "probe"), m.encode(m.LeaseRequest(sim_worker_id="probe")), 10.0) or b"",
+                             m.LeaseReply)
             assert reply.lease_id is None  # connected and answered: no work left
     finally:
         service.stop()

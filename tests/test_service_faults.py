@@ -118,7 +118,8 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     junk = [b"", b"\x00garbage", m.encode(m.Cancel(lease_id="someone-else")), m.encode(m.StepReply(lease_id="x", step_index=0, action=1))]
     with zenoh.open(bus.client_config([service.endpoint])) as s:
         # the queryables: the api's lease/result/failure keys and the agent worker's step key answer with an error
-        for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE, bus.Keys.agent_step("agent-0")):
+        api_keys = [bus.Keys.api_key(verb, "sim-0") for verb in bus.Keys.API_VERBS]
+        for key in (*api_keys, bus.Keys.agent_step("agent-0")):
             for payload in junk[:2]:
                 replies = list(s.get(key, payload=payload, timeout=5.0))
                 assert len(replies) == 1, key
@@ -143,7 +144,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
     api_log, agent_log, sim_log = (service.procs[n].log() for n in ("api", "agent-0", "sim-0"))
-    for key in (bus.Keys.LEASE, bus.Keys.RESULT, bus.Keys.FAILURE):
+    for key in api_keys:
         assert f"rejected malformed message on {key}" in api_log
     assert api_log.count(f"rejected malformed message on {bus.Keys.live_view(lease)}") == len(junk)
     assert "rejected malformed step request" in agent_log
