@@ -27,9 +27,13 @@ For each sim worker shape (`--shapes K x P`: K episodes in flight per runner pro
 K, and up to M while the runner's episodes mostly wait on agent replies and the host has idle CPU, the sim
 worker's `--max-concurrency M`, sim_worker/slots.py; the record keeps the most in flight each runner reached), three
 runs in turn on the same job: straight to the router, through the proxy with no delay (its own cost), and through
-it at 10 ms each way. One api stays up; workers are started per run. `--out` names the record (default latency, or
-latency_<agent> for another agent).
+it at 10 ms each way. With `--rounds R` each shape runs R such rounds and one more direct run at the end, and each
+round's proxied runs are compared with the mean of the direct runs on either side of them (its own and the next
+round's): this VM's speed drifts by up to a fifth within minutes, which one direct run per shape cannot tell from
+the link; the summary gives the median of those ratios over the rounds. One api stays up; workers are started per
+run. `--out` names the record (default latency, or latency_<agent> for another agent).
 Run: python bench/bench_latency.py [--agent random|feudalnav] [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
+     [--rounds 1]
      e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2;  python bench/bench_latency.py --shapes 3-12x2
 """
 
@@ -39,6 +43,7 @@ import argparse
 import asyncio
 import os
 import re
+import statistics
 import sys
 import tempfile
 import time
@@ -51,8 +56,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E402
-from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers  # noqa: E402
+from benchlib import cpu_times, idle_fraction, machine_info, record, steal_fraction  # noqa: E402
+from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers, tree_cpu_s  # noqa: E402
 
 from services.service_cli import UP_CONCURRENCY, usable_cores  # noqa: E402
 from tests.delay_proxy import DelayProxy  # noqa: E402
@@ -139,9 +144,17 @@ def one_run(a: Api, tag: str, shape: Shape, delay_s: float | None, link: str, ag
                 raise RuntimeError(f"{agent} warm-up job {w['job_id']} ended {w['state']}; logs in {a.logs}")
             warm_s = w["wall_s"]
         t0, bytes0 = cpu_times(), proxied(proxies)  # the timed job's bytes only, not the warm-up's
+        # CPU per step of each process over the timed job (the sim worker with its runners; this process: its
+        # polling and the proxies' threads): where a slower run spent its cores, and what it left idle
+        who = {"api": a.proc.pid, "sim_worker": a.workers[0].pid, "agent_worker": a.workers[1].pid}
+        cpu0, me0 = {name: tree_cpu_s(pid) for name, pid in who.items()}, time.process_time()
         r = asyncio.run(job(job_body(agent)))
+        t1 = cpu_times()
+        cpu = {name: tree_cpu_s(pid) - cpu0[name] for name, pid in who.items()} | {"bench_and_proxies": time.process_time() - me0}
+        r["cpu_ms_per_step"] = {name: 1000 * v / max(1, r["steps"]) for name, v in cpu.items()}
+        r["host_idle"] = idle_fraction(t0, t1)
         r["agent_warm_up_s"] = warm_s
-        r["cpu_steal"] = steal_fraction(t0, cpu_times())
+        r["cpu_steal"] = steal_fraction(t0, t1)
         stop_workers(a)
         r["proxied_bytes"] = proxied(proxies) - bytes0
     finally:
@@ -154,6 +167,31 @@ def one_run(a: Api, tag: str, shape: Shape, delay_s: float | None, link: str, ag
              link=link if proxies else "direct",
              delay_ms_each_way=None if delay_s is None else 1000 * delay_s)
     return r
+
+
+def shape_summary(mine: list[dict[str, Any]], shape: Shape) -> dict[str, Any]:
+    """One shape's runs (in order): per round, its proxied runs over the mean of the direct runs of that round and
+    the next; medians over the rounds (the steps/s figures too)."""
+    k, p, most = shape
+    direct = {r["round"]: r["steps_per_s"] for r in mine if r["condition"] == "direct"}
+    ratios: dict[str, list[float]] = {"delayed": [], "proxy-0ms": []}
+    for r in mine:
+        if r["condition"] in ratios:
+            r["direct_beside_steps_per_s"] = (direct[r["round"]] + direct[r["round"] + 1]) / 2
+            ratios[r["condition"]].append(r["steps_per_s"] / r["direct_beside_steps_per_s"])
+
+    def median_steps(cond: str) -> float:
+        return statistics.median(r["steps_per_s"] for r in mine if r["condition"] == cond)
+
+    delayed = [r for r in mine if r["condition"] == "delayed"]
+    proxy = [r for r in mine if r["condition"] == "proxy-0ms"]
+    return {"concurrency": k, "processes": p, "max_concurrency": most, "in_flight": k * p, "rounds": len(delayed),
+            "most_in_flight_per_runner": {r["condition"] + f"-{r['round']}": r["most_in_flight_per_runner"] for r in mine},
+            "direct_steps_per_s": median_steps("direct"), "proxy_0ms_steps_per_s": median_steps("proxy-0ms"),
+            "delayed_steps_per_s": median_steps("delayed"),
+            "delayed_over_direct": statistics.median(ratios["delayed"]), "delayed_over_direct_rounds": ratios["delayed"],
+            "proxy_0ms_over_direct_rounds": ratios["proxy-0ms"],
+            "delayed_over_proxy_0ms": statistics.median(d["steps_per_s"] / x["steps_per_s"] for d, x in zip(delayed, proxy))}
 
 
 def warm_up(a: Api, k: int, p: int) -> None:
@@ -183,6 +221,7 @@ def main() -> int:
                          "episodes are left in flight, is a small part of it)")
     ap.add_argument("--max-steps", type=int, default=120, help="cap per episode (keeps the runs short)")
     ap.add_argument("--shared", action="store_true", help="note in the record that other jobs shared the machine")
+    ap.add_argument("--rounds", type=int, default=1, help="rounds per shape, each compared with the direct runs beside it (default 1)")
     ap.add_argument("--out", default=None, help="name of the record in bench/results/ (default latency, or latency_AGENT)")
     args = ap.parse_args()
     if args.shapes is None:
@@ -203,29 +242,26 @@ def main() -> int:
         with api(data_dir, env, logs, args.max_steps) as a:
             warm_up(a, *args.shapes[0][:2])
             for shape in args.shapes:
-                for cond, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0)):
-                    r = one_run(a, f"{label(shape)}-{cond}", shape, delay, args.link, args.agent)
-                    r["condition"] = cond
+                plan = [(n, cond, delay) for n in range(args.rounds)
+                        for cond, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0))]
+                for n, cond, delay in [*plan, (args.rounds, "direct", None)]:  # a direct run closes the last round
+                    r = one_run(a, f"{label(shape)}-{cond}-{n}", shape, delay, args.link, args.agent)
+                    r.update(condition=cond, round=n)
                     runs.append(r)
                     grown = f", most in flight {r['most_in_flight_per_runner']}" if r["most_in_flight_per_runner"] is not None else ""
+                    cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_step"].items())
                     print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
-                          f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown})", flush=True)
-    summary = []
-    for k, p, most in args.shapes:
-        by = {r["condition"]: r for r in runs if (r["concurrency"], r["processes"], r["max_concurrency"]) == (k, p, most)}
-        summary.append({"concurrency": k, "processes": p, "max_concurrency": most, "in_flight": k * p,
-                        "most_in_flight_per_runner": {c: by[c]["most_in_flight_per_runner"] for c in by},
-                        "direct_steps_per_s": by["direct"]["steps_per_s"], "proxy_0ms_steps_per_s": by["proxy-0ms"]["steps_per_s"],
-                        "delayed_steps_per_s": by["delayed"]["steps_per_s"],
-                        "delayed_over_direct": by["delayed"]["steps_per_s"] / by["direct"]["steps_per_s"],
-                        "delayed_over_proxy_0ms": by["delayed"]["steps_per_s"] / by["proxy-0ms"]["steps_per_s"]})
+                          f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown}; "
+                          f"CPU ms/step: {cpu}; host idle {100 * (r['host_idle'] or 0):.0f} %)", flush=True)
+    summary = [shape_summary([r for r in runs if (r["concurrency"], r["processes"], r["max_concurrency"]) == shape], shape)
+               for shape in args.shapes]
     best = max(summary, key=lambda s: s["delayed_steps_per_s"])
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh")), "machine_shared_with_other_jobs": args.shared,
             "cpu_steal_whole_run": steal_fraction(start, cpu_times()), "agent": args.agent,
             "job": job_body(args.agent), "always_render": args.agent == "random", "images": True, "shared_memory": False,
             "episodes": n_eps, "max_steps": args.max_steps, "link": args.link, "delay_ms_each_way": args.delay_ms,
             "round_trip_added_ms": 2 * args.delay_ms * (2 if args.link == "both" else 1), "target_ratio": 0.8,
-            "summary": summary, "best_delayed_shape": best, "runs": runs,
+            "rounds": args.rounds, "summary": summary, "best_delayed_shape": best, "runs": runs,
             "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     path = record(args.out, body)
     print()

@@ -52,17 +52,24 @@ def record(name: str, payload: dict[str, Any], results_dir: Path = RESULTS_DIR) 
     return path
 
 
-def cpu_times() -> tuple[float, float] | None:
-    """(total, steal) jiffies of all CPUs since boot, from /proc/stat; None where there is none."""
+def cpu_times() -> tuple[float, float, float] | None:
+    """(total, steal, idle + iowait) jiffies of all CPUs since boot, from /proc/stat; None where there is none."""
     try:
         fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
     except (OSError, IndexError):
         return None
     values = [float(v) for v in fields[:8]]
-    return sum(values), values[7] if len(values) > 7 else 0.0
+    return sum(values), values[7] if len(values) > 7 else 0.0, values[3] + (values[4] if len(values) > 4 else 0.0)
 
 
-def steal_fraction(before: tuple[float, float] | None, after: tuple[float, float] | None) -> float | None:
+def idle_fraction(before: tuple[float, ...] | None, after: tuple[float, ...] | None) -> float | None:
+    """Share of the machine's CPU time left idle between two cpu_times() readings."""
+    if before is None or after is None or after[0] <= before[0]:
+        return None
+    return (after[2] - before[2]) / (after[0] - before[0])
+
+
+def steal_fraction(before: tuple[float, ...] | None, after: tuple[float, ...] | None) -> float | None:
     """Share of CPU time the hypervisor gave to other guests between two cpu_times() readings: a VM's figures
     taken while this is high say more about the neighbours than about the code."""
     if before is None or after is None or after[0] <= before[0]:
