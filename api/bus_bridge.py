@@ -72,6 +72,11 @@ class BusBridge:
         self.connect: list[str] = list(getattr(settings, "zenoh_connect", None) or [])
         self.shared_memory = bool(getattr(settings, "shared_memory", True))
         self.auth = BusAuth.from_settings(settings)  # checked here: a bad credentials file fails before serving
+        if self.auth.bind_worker_ids:
+            if self.connect:
+                raise ValueError("zenoh_bind_worker_ids binds ids on the api's embedded router; an external router takes "
+                                 "the access control `feudalnav zenoh-acl DICTIONARY` prints, in its own config")
+            self.auth.check_endpoints(self.listen, "router")
         self.max_steps = max_steps
         self.run_options = run_options or m.RunOptions()
         self.sweep_interval_s = sweep_interval_s

@@ -261,8 +261,7 @@ class _Answer:
 class ReadCache:
     """ASGI middleware: GETs of CACHED_PATHS answered from memory (see the module docstring); `max_age_s` <= 0
     turns it off, `lag_s` <= 0 drops answers at every write that can change them, `settled_max_age_s` is the age
-    limit of settled answers. At most `max_bytes` of answers
-    are kept, the least recently used dropped first."""
+    limit of settled answers. At most `max_bytes` of answers are kept, the least recently used dropped first."""
 
     def __init__(
         self,

@@ -63,7 +63,7 @@ async def client_loop(c: Poller, targets: list[tuple[str, str]], start: int, fir
     """One client, until cancelled (stop_clients): after `first_s`, GET the targets in turn, `think_s` apart; each
     answer (label, seconds, status) into `samples` and its X-Read-Cache state (hit, miss, none) into `cache`; a
     request that got no answer counts in `errors` by exception type. (A plain sleep between requests: a wait_for
-    on a stop event would make a task and a timer per request, a fifth of a lean client's CPU.)"""
+    on a stop event would make a task and a timer per request, CPU the clients take from what they measure.)"""
     i = start
     await asyncio.sleep(first_s)
     while True:

@@ -137,11 +137,9 @@ class BusAuth:
         tls = {name: _pem(getattr(settings, f"zenoh_{name}", None), f"zenoh_{name}") for name in ("tls_ca", "tls_cert", "tls_key")}
         if (tls["tls_cert"] is None) != (tls["tls_key"] is None):
             raise ValueError("zenoh TLS: zenoh_tls_cert and zenoh_tls_key go together (one of them is unset)")
-        bind = bool(getattr(settings, "zenoh_bind_worker_ids", False))
-        if bind and dictionary is None:
-            raise ValueError("zenoh_bind_worker_ids binds worker ids to the users of a dictionary: give zenoh_auth_dictionary too")
+        bind = bool(getattr(settings, "zenoh_bind_worker_ids", False))  # (a router's setting: clients ignore it)
         dictionary_file = check_dictionary(Path(dictionary)) if dictionary is not None else None
-        if bind:
+        if bind and dictionary_file is not None:
             dictionary_users(dictionary_file)  # every user name must be usable as a worker id: say so at start
         return cls(user or None, password or None, dictionary_file, **tls, bind_worker_ids=bind)
 
@@ -154,9 +152,13 @@ class BusAuth:
         return self.user is not None
 
     def check_endpoints(self, endpoints: Sequence[str], mode: str) -> None:
-        """A router cannot listen on tls/ without its certificate and key: say so before Zenoh does."""
+        """A router cannot listen on tls/ without its certificate and key, nor bind ids without a dictionary: say
+        so before Zenoh does."""
         if mode != "client" and self.tls_cert is None and any(str(e).startswith("tls/") for e in endpoints):
             raise ValueError("zenoh TLS: a tls/ listen endpoint needs a certificate and key (--zenoh-tls-cert, --zenoh-tls-key)")
+        if mode != "client" and self.bind_worker_ids and self.dictionary_file is None:
+            raise ValueError("zenoh_bind_worker_ids binds worker ids to the users of a dictionary: give zenoh_auth_dictionary "
+                             "(--zenoh-auth-dictionary) too")
 
     def apply(self, conf: Any, mode: str) -> None:
         """Insert the usrpwd and TLS keys into a zenoh.Config: the dictionary and certificate for a router, the
@@ -248,6 +250,9 @@ def export_cli_arguments(args: argparse.Namespace) -> None:
         if value is None:
             continue
         if name == "zenoh_bind_worker_ids":
+            if getattr(args, "zenoh_auth_dictionary", None) is None and not os.environ.get(CLI_FLAGS["zenoh_auth_dictionary"]):
+                raise ValueError("--zenoh-bind-worker-ids binds worker ids to the users of a dictionary: give "
+                                 "--zenoh-auth-dictionary FILE too")
             os.environ[env] = "1"
             continue
         if name == "zenoh_credentials":

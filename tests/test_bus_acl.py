@@ -8,6 +8,7 @@ on an episode's keys; wildcards widen nothing. The real-process test runs a job 
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
@@ -71,8 +72,18 @@ def test_user_names_that_cannot_be_worker_ids_are_refused_naming_them(tmp_path: 
     dictionary = write_dictionary(tmp_path / "d", {"sim.1": "x"})
     with pytest.raises(ValueError, match=r"zenoh auth dictionary .*d: user 'sim.1' cannot be bound"):
         BusAuth.from_settings(BusAuthSettings(zenoh_auth_dictionary=dictionary, zenoh_bind_worker_ids=True))
-    with pytest.raises(ValueError, match="give zenoh_auth_dictionary too"):
-        BusAuth.from_settings(BusAuthSettings(zenoh_bind_worker_ids=True))
+    unbound = BusAuth.from_settings(BusAuthSettings(zenoh_bind_worker_ids=True))  # a worker's settings may carry it
+    bus.client_config(["tcp/127.0.0.1:7447"], auth=unbound)
+    with pytest.raises(ValueError, match="give zenoh_auth_dictionary"):
+        bus.router_config(["tcp/127.0.0.1:0"], auth=unbound)
+    from api.bus_bridge import BusBridge
+
+    for settings, what in ((BusAuthSettings(zenoh_bind_worker_ids=True), "give zenoh_auth_dictionary"),
+                           (argparse.Namespace(zenoh_bind_worker_ids=True, zenoh_auth_dictionary=tmp_path / "g",
+                                               zenoh_connect=["tcp/10.0.0.1:7447"]), "external router")):
+        write_dictionary(tmp_path / "g", USERS)
+        with pytest.raises(ValueError, match=what):
+            BusBridge(object(), settings)
     good = write_dictionary(tmp_path / "g", USERS)
     assert dictionary_users(good) == sorted(USERS)
     auth = BusAuth.from_settings(BusAuthSettings(zenoh_auth_dictionary=good, zenoh_bind_worker_ids=True))
@@ -81,6 +92,14 @@ def test_user_names_that_cannot_be_worker_ids_are_refused_naming_them(tmp_path: 
     assert inserted["enabled"] is True and inserted["default_permission"] == "deny"
     assert sorted(p["id"] for p in inserted["policies"]) == sorted(f"worker:{u}" for u in USERS)
     assert json.loads(bus.router_config(["tcp/127.0.0.1:0"], auth=BusAuth(dictionary_file=good)).get_json("access_control/enabled")) is False
+
+
+def test_the_api_flag_without_a_dictionary_stops_at_start_naming_what_is_missing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("FEUDALNAV_ZENOH_AUTH_DICTIONARY", raising=False)
+    monkeypatch.setenv("FEUDALNAV_ZENOH_BIND_WORKER_IDS", "0")  # recorded, so that the flag's export is undone
+    assert cli_main(["api", "--data-dir", str(tmp_path), "--zenoh-bind-worker-ids"]) == 2
+    assert "feudalnav api: error: --zenoh-bind-worker-ids binds worker ids to the users of a dictionary" in capsys.readouterr().err
 
 
 def test_zenoh_acl_command_prints_the_rules_for_an_external_router(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
