@@ -30,8 +30,11 @@ runs in turn on the same job: straight to the router, through the proxy with no 
 it at 10 ms each way. With `--rounds R` each shape runs R such rounds and one more direct run at the end, and each
 round's proxied runs are compared with the mean of the direct runs on either side of them (its own and the next
 round's): this VM's speed drifts by up to a fifth within minutes, which one direct run per shape cannot tell from
-the link; the summary gives the median of those ratios over the rounds. One api stays up; workers are started per
-run. `--out` names the record (default latency, or latency_<agent> for another agent).
+the link; the summary gives the median of those ratios over the rounds. The shapes take turns within each round,
+and with several shapes each one's delayed runs are also set against the fastest shape's direct runs of the same
+round (`delayed_over_best_direct`): what the delay leaves of the service's best undelayed throughput, when a shape
+that suits a far agent worker (more runner processes) is not the one that is fastest near it. One api stays up;
+workers are started per run. `--out` names the record (default latency, or latency_<agent> for another agent).
 Run: python bench/bench_latency.py [--agent random|feudalnav] [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
      [--rounds 1]
      e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2;  python bench/bench_latency.py --shapes 3-12x2
@@ -194,6 +197,22 @@ def shape_summary(mine: list[dict[str, Any]], shape: Shape) -> dict[str, Any]:
             "delayed_over_proxy_0ms": statistics.median(d["steps_per_s"] / x["steps_per_s"] for d, x in zip(delayed, proxy))}
 
 
+def over_best_direct(runs: list[dict[str, Any]], s: dict[str, Any]) -> list[float]:
+    """Per round, shape `s`'s delayed run over the best, among the shapes, of the mean of the direct runs of that
+    round and the next: what the delay leaves of the service's best undelayed throughput, whatever its shape."""
+    def key(r: dict[str, Any]) -> Shape:
+        return (r["concurrency"], r["processes"], r["max_concurrency"])
+
+    direct = {(key(r), r["round"]): r["steps_per_s"] for r in runs if r["condition"] == "direct"}
+    shapes = {key(r) for r in runs}
+    out = []
+    for r in runs:
+        if r["condition"] == "delayed" and key(r) == (s["concurrency"], s["processes"], s["max_concurrency"]):
+            n = r["round"]
+            out.append(r["steps_per_s"] / max((direct[(t, n)] + direct[(t, n + 1)]) / 2 for t in shapes))
+    return out
+
+
 def warm_up(a: Api, k: int, p: int) -> None:
     """A short job first, straight to the router, so that no measured run pays the api's first requests."""
     start_workers(a, "warm-up", agent_connect=a.router, sim_connect=a.router, concurrency=k, processes=p)
@@ -241,21 +260,26 @@ def main() -> int:
               f"delay {args.delay_ms:g} ms each way on the {args.link} link(s)", flush=True)
         with api(data_dir, env, logs, args.max_steps) as a:
             warm_up(a, *args.shapes[0][:2])
-            for shape in args.shapes:
-                plan = [(n, cond, delay) for n in range(args.rounds)
-                        for cond, delay in (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0))]
-                for n, cond, delay in [*plan, (args.rounds, "direct", None)]:  # a direct run closes the last round
-                    r = one_run(a, f"{label(shape)}-{cond}-{n}", shape, delay, args.link, args.agent)
-                    r.update(condition=cond, round=n)
-                    runs.append(r)
-                    grown = f", most in flight {r['most_in_flight_per_runner']}" if r["most_in_flight_per_runner"] is not None else ""
-                    cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_step"].items())
-                    print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
-                          f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown}; "
-                          f"CPU ms/step: {cpu}; host idle {100 * (r['host_idle'] or 0):.0f} %)", flush=True)
+            # the shapes interleaved within each round, so that every round holds each shape's runs side by side
+            conds = (("direct", None), ("proxy-0ms", 0.0), ("delayed", args.delay_ms / 1000.0))
+            plan = [(n, shape, cond, delay) for n in range(args.rounds) for shape in args.shapes for cond, delay in conds]
+            plan += [(args.rounds, shape, "direct", None) for shape in args.shapes]  # direct runs close the last round
+            for n, shape, cond, delay in plan:
+                r = one_run(a, f"{label(shape)}-{cond}-{n}", shape, delay, args.link, args.agent)
+                r.update(condition=cond, round=n)
+                runs.append(r)
+                grown = f", most in flight {r['most_in_flight_per_runner']}" if r["most_in_flight_per_runner"] is not None else ""
+                cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_step"].items())
+                print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
+                      f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown}; "
+                      f"CPU ms/step: {cpu}; host idle {100 * (r['host_idle'] or 0):.0f} %)", flush=True)
     summary = [shape_summary([r for r in runs if (r["concurrency"], r["processes"], r["max_concurrency"]) == shape], shape)
                for shape in args.shapes]
     best = max(summary, key=lambda s: s["delayed_steps_per_s"])
+    if len(args.shapes) > 1:
+        for s_ in summary:  # each shape's delayed runs against the fastest shape's direct runs of the same round
+            s_["delayed_over_best_direct_rounds"] = over_best_direct(runs, s_)
+            s_["delayed_over_best_direct"] = statistics.median(s_["delayed_over_best_direct_rounds"])
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh")), "machine_shared_with_other_jobs": args.shared,
             "cpu_steal_whole_run": steal_fraction(start, cpu_times()), "agent": args.agent,
             "job": job_body(args.agent), "always_render": args.agent == "random", "images": True, "shared_memory": False,
@@ -265,10 +289,11 @@ def main() -> int:
             "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     path = record(args.out, body)
     print()
-    print(f"{'shape K x P':12} {'direct':>8} {'proxy 0':>8} {'delayed':>8} {'ratio':>6} {'vs proxy 0':>10}")
+    print(f"{'shape K x P':12} {'direct':>8} {'proxy 0':>8} {'delayed':>8} {'ratio':>6} {'vs proxy 0':>10} {'vs best direct':>14}")
     for s in summary:
+        vs_best = f"{s['delayed_over_best_direct']:14.2f}" if "delayed_over_best_direct" in s else f"{'-':>14}"
         print(f"{label((s['concurrency'], s['processes'], s['max_concurrency'])):12} {s['direct_steps_per_s']:8.1f} {s['proxy_0ms_steps_per_s']:8.1f} "
-              f"{s['delayed_steps_per_s']:8.1f} {s['delayed_over_direct']:6.2f} {s['delayed_over_proxy_0ms']:10.2f}")
+              f"{s['delayed_steps_per_s']:8.1f} {s['delayed_over_direct']:6.2f} {s['delayed_over_proxy_0ms']:10.2f} {vs_best}")
     m = body["machine"]
     print(f"machine: {m['cpu']}, {m['cores_usable']} usable cores, load {m['load_average_1min']:.1f}"
           f"{', shared with other jobs' if args.shared else ''}; recorded in {path}")
