@@ -29,7 +29,7 @@ worker's `--max-concurrency M`, sim_worker/slots.py; the record keeps the most i
 runs in turn on the same job: straight to the router, through the proxy with no delay (its own cost), and through
 it at 10 ms each way. With `--rounds R` each shape runs R such rounds and one more direct run at the end, and each
 round's proxied runs are compared with the mean of the direct runs on either side of them (its own and the next
-round's): this VM's speed drifts by up to a fifth within minutes, which one direct run per shape cannot tell from
+round's): this VM's direct runs drifted from 142 to 202 steps/s within minutes (latency_adaptive_x4_rounds), which one direct run per shape cannot tell from
 the link; the summary gives the median of those ratios over the rounds. The shapes take turns within each round,
 and with several shapes each one's delayed runs are also set against the fastest shape's direct runs of the same
 round (`delayed_over_best_direct`): what the delay leaves of the service's best undelayed throughput, when a shape
@@ -102,6 +102,11 @@ def parse_shapes(text: str) -> list[Shape]:
         except ValueError:
             raise argparse.ArgumentTypeError(f"a shape is KxP or K-MxP (e.g. 3x2, 3-12x2), got {part!r}") from None
     return out
+
+
+def shape_of(r: dict[str, Any]) -> Shape:
+    """The shape a run was made with."""
+    return (r["concurrency"], r["processes"], r["max_concurrency"])
 
 
 def label(shape: Shape) -> str:
@@ -200,14 +205,11 @@ def shape_summary(mine: list[dict[str, Any]], shape: Shape) -> dict[str, Any]:
 def over_best_direct(runs: list[dict[str, Any]], s: dict[str, Any]) -> list[float]:
     """Per round, shape `s`'s delayed run over the best, among the shapes, of the mean of the direct runs of that
     round and the next: what the delay leaves of the service's best undelayed throughput, whatever its shape."""
-    def key(r: dict[str, Any]) -> Shape:
-        return (r["concurrency"], r["processes"], r["max_concurrency"])
-
-    direct = {(key(r), r["round"]): r["steps_per_s"] for r in runs if r["condition"] == "direct"}
-    shapes = {key(r) for r in runs}
+    direct = {(shape_of(r), r["round"]): r["steps_per_s"] for r in runs if r["condition"] == "direct"}
+    shapes = {shape_of(r) for r in runs}
     out = []
     for r in runs:
-        if r["condition"] == "delayed" and key(r) == (s["concurrency"], s["processes"], s["max_concurrency"]):
+        if r["condition"] == "delayed" and shape_of(r) == shape_of(s):
             n = r["round"]
             out.append(r["steps_per_s"] / max((direct[(t, n)] + direct[(t, n + 1)]) / 2 for t in shapes))
     return out
@@ -273,8 +275,7 @@ def main() -> int:
                 print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
                       f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown}; "
                       f"CPU ms/step: {cpu}; host idle {100 * (r['host_idle'] or 0):.0f} %)", flush=True)
-    summary = [shape_summary([r for r in runs if (r["concurrency"], r["processes"], r["max_concurrency"]) == shape], shape)
-               for shape in args.shapes]
+    summary = [shape_summary([r for r in runs if shape_of(r) == shape], shape) for shape in args.shapes]
     best = max(summary, key=lambda s: s["delayed_steps_per_s"])
     if len(args.shapes) > 1:
         for s_ in summary:  # each shape's delayed runs against the fastest shape's direct runs of the same round

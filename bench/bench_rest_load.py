@@ -5,7 +5,7 @@ One api (`feudalnav api`, embedded router, SQLite) with one sim worker (P runner
 as for an image agent) and one agent worker runs the same random-agent job once per level, without clients and
 with N clients, in rounds where each level runs between two runs without clients (0, 10, 0, 50, 0, 200, 0, the
 levels' order reversed every other round: round_order): a level's drop in a round is against the mean of the two
-runs beside it, so the VM's drift of speed (20 % within minutes at times) touches a level and its baseline alike,
+runs beside it, so the VM's drift of speed (129-187 steps/s within one record, rest_load_defaults) touches a level and its baseline alike,
 and each level's figures are medians over its rounds. A round in which the VM's host stole more than `--max-steal` (5 %) of the CPU in any of its runs (a
 shared VM's neighbours can take a fifth of it at times) is kept in the record, left out of the figures and run again,
 at most `--extra-rounds` (3) times; errors are counted over every round. Each client has a connection of its own (bench/lean_http.py's LeanClient by default; `--client httpx`: an
@@ -63,7 +63,7 @@ async def client_loop(c: Poller, targets: list[tuple[str, str]], start: int, fir
     """One client, until cancelled (stop_clients): after `first_s`, GET the targets in turn, `think_s` apart; each
     answer (label, seconds, status) into `samples` and its X-Read-Cache state (hit, miss, none) into `cache`; a
     request that got no answer counts in `errors` by exception type. (A plain sleep between requests: a wait_for
-    on a stop event would make a task and a timer per request, CPU the clients take from what they measure.)"""
+    on a stop event would make a task more per request, CPU the clients take from what they measure.)"""
     i = start
     await asyncio.sleep(first_s)
     while True:

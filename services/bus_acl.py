@@ -5,7 +5,7 @@ worker id it names. With `zenoh_bind_worker_ids` the embedded router also gets a
 here from the user names of its dictionary, in which everything is denied but what a worker whose id is its user
 name U (or U.N, the runner processes of a sim worker U) needs:
 
-- ask the api on its own keys, `feudalnav/api/U/lease|result|failure` (Keys.api_lease, ...), and get the replies:
+- ask the api on its own keys, `feudalnav/api/U/lease|result|failure` (Keys.api_key), and get the replies:
   the api takes the worker id from the key and refuses a message naming another, so a session of user U can
   neither take a lease for another worker nor report or fail one that another worker holds;
 - ask any agent worker for steps, and serve steps only on its own key `feudalnav/agent/U/step`: no session can

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from services import bus
+from services import bus, bus_acl
 from services import messages as m
 from services.bus_acl import access_control, check_user, own_ids
 from services.bus_auth import BusAuth, BusAuthSettings, dictionary_users
@@ -63,6 +63,8 @@ def test_the_rules_name_each_users_own_keys_and_match_the_keys_the_bus_spells() 
     assert allowed("sim-a", "put", "ingress", bus.Keys.live_view("0" * 32))
     assert not allowed("sim-a", "put", "ingress", bus.Keys.episode_cancel("0" * 32))
     assert own_ids("u") == ["u", "u.$*"]
+    # bus_acl spells the keys' root and verbs itself (services.bus imports bus_auth, which imports bus_acl)
+    assert (bus_acl.ROOT, bus_acl.API_VERBS) == (bus.ROOT, bus.Keys.API_VERBS)
 
 
 def test_user_names_that_cannot_be_worker_ids_are_refused_naming_them(tmp_path: Path) -> None:
