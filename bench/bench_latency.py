@@ -60,7 +60,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import cpu_times, idle_fraction, machine_info, record, steal_fraction  # noqa: E402
-from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers, tree_cpu_s  # noqa: E402
+from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers, tree_cpu_s, while_queued  # noqa: E402
 
 from services.service_cli import UP_CONCURRENCY, usable_cores  # noqa: E402
 from tests.delay_proxy import DelayProxy  # noqa: E402
@@ -158,6 +158,7 @@ def one_run(a: Api, tag: str, shape: Shape, delay_s: float | None, link: str, ag
         cpu0, me0 = {name: tree_cpu_s(pid) for name, pid in who.items()}, time.process_time()
         r = asyncio.run(job(job_body(agent)))
         t1 = cpu_times()
+        r.update(while_queued(a.data_dir / "feudalnav.sqlite", r["job_id"]))
         cpu = {name: tree_cpu_s(pid) - cpu0[name] for name, pid in who.items()} | {"bench_and_proxies": time.process_time() - me0}
         r["cpu_ms_per_step"] = {name: 1000 * v / max(1, r["steps"]) for name, v in cpu.items()}
         r["host_idle"] = idle_fraction(t0, t1)
@@ -177,41 +178,45 @@ def one_run(a: Api, tag: str, shape: Shape, delay_s: float | None, link: str, ag
     return r
 
 
+RATES = {"": "steps_per_s", "queued_": "queued_steps_per_s"}  # whole job; while episodes waited in the queue
+
+
 def shape_summary(mine: list[dict[str, Any]], shape: Shape) -> dict[str, Any]:
     """One shape's runs (in order): per round, its proxied runs over the mean of the direct runs of that round and
-    the next; medians over the rounds (the steps/s figures too)."""
+    the next; medians over the rounds (the steps/s figures too). Each figure twice: over the whole job, and
+    ("queued_" keys) while its episodes still waited in the queue (service_tree.while_queued)."""
     k, p, most = shape
-    direct = {r["round"]: r["steps_per_s"] for r in mine if r["condition"] == "direct"}
-    ratios: dict[str, list[float]] = {"delayed": [], "proxy-0ms": []}
-    for r in mine:
-        if r["condition"] in ratios:
-            r["direct_beside_steps_per_s"] = (direct[r["round"]] + direct[r["round"] + 1]) / 2
-            ratios[r["condition"]].append(r["steps_per_s"] / r["direct_beside_steps_per_s"])
+    out: dict[str, Any] = {"concurrency": k, "processes": p, "max_concurrency": most, "in_flight": k * p,
+                           "rounds": sum(1 for r in mine if r["condition"] == "delayed"),
+                           "most_in_flight_per_runner": {r["condition"] + f"-{r['round']}": r["most_in_flight_per_runner"] for r in mine},
+                           "tail_s": {c: statistics.median(r["tail_s"] for r in mine if r["condition"] == c) for c in ("direct", "delayed")}}
+    for pre, rate in RATES.items():
+        direct = {r["round"]: r[rate] for r in mine if r["condition"] == "direct"}
+        ratios: dict[str, list[float]] = {"delayed": [], "proxy-0ms": []}
+        for r in mine:
+            if r["condition"] in ratios:
+                r[f"{pre}direct_beside_steps_per_s"] = (direct[r["round"]] + direct[r["round"] + 1]) / 2
+                ratios[r["condition"]].append(r[rate] / r[f"{pre}direct_beside_steps_per_s"])
+        delayed = [r[rate] for r in mine if r["condition"] == "delayed"]
+        proxy = [r[rate] for r in mine if r["condition"] == "proxy-0ms"]
+        out |= {f"{pre}direct_steps_per_s": statistics.median(direct.values()),
+                f"{pre}proxy_0ms_steps_per_s": statistics.median(proxy), f"{pre}delayed_steps_per_s": statistics.median(delayed),
+                f"{pre}delayed_over_direct": statistics.median(ratios["delayed"]), f"{pre}delayed_over_direct_rounds": ratios["delayed"],
+                f"{pre}proxy_0ms_over_direct_rounds": ratios["proxy-0ms"],
+                f"{pre}delayed_over_proxy_0ms": statistics.median(d / x for d, x in zip(delayed, proxy))}
+    return out
 
-    def median_steps(cond: str) -> float:
-        return statistics.median(r["steps_per_s"] for r in mine if r["condition"] == cond)
 
-    delayed = [r for r in mine if r["condition"] == "delayed"]
-    proxy = [r for r in mine if r["condition"] == "proxy-0ms"]
-    return {"concurrency": k, "processes": p, "max_concurrency": most, "in_flight": k * p, "rounds": len(delayed),
-            "most_in_flight_per_runner": {r["condition"] + f"-{r['round']}": r["most_in_flight_per_runner"] for r in mine},
-            "direct_steps_per_s": median_steps("direct"), "proxy_0ms_steps_per_s": median_steps("proxy-0ms"),
-            "delayed_steps_per_s": median_steps("delayed"),
-            "delayed_over_direct": statistics.median(ratios["delayed"]), "delayed_over_direct_rounds": ratios["delayed"],
-            "proxy_0ms_over_direct_rounds": ratios["proxy-0ms"],
-            "delayed_over_proxy_0ms": statistics.median(d["steps_per_s"] / x["steps_per_s"] for d, x in zip(delayed, proxy))}
-
-
-def over_best_direct(runs: list[dict[str, Any]], s: dict[str, Any]) -> list[float]:
+def over_best_direct(runs: list[dict[str, Any]], s: dict[str, Any], rate: str = "steps_per_s") -> list[float]:
     """Per round, shape `s`'s delayed run over the best, among the shapes, of the mean of the direct runs of that
     round and the next: what the delay leaves of the service's best undelayed throughput, whatever its shape."""
-    direct = {(shape_of(r), r["round"]): r["steps_per_s"] for r in runs if r["condition"] == "direct"}
+    direct = {(shape_of(r), r["round"]): r[rate] for r in runs if r["condition"] == "direct"}
     shapes = {shape_of(r) for r in runs}
     out = []
     for r in runs:
         if r["condition"] == "delayed" and shape_of(r) == shape_of(s):
             n = r["round"]
-            out.append(r["steps_per_s"] / max((direct[(t, n)] + direct[(t, n + 1)]) / 2 for t in shapes))
+            out.append(r[rate] / max((direct[(t, n)] + direct[(t, n + 1)]) / 2 for t in shapes))
     return out
 
 
@@ -272,15 +277,17 @@ def main() -> int:
                 runs.append(r)
                 grown = f", most in flight {r['most_in_flight_per_runner']}" if r["most_in_flight_per_runner"] is not None else ""
                 cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["cpu_ms_per_step"].items())
-                print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s ({r['steps']} steps, "
+                print(f"{label(shape)}, {cond:9}: {r['steps_per_s']:6.1f} steps/s, {r['queued_steps_per_s']:6.1f} while queued, "
+                      f"tail {r['tail_s']:.1f} s ({r['steps']} steps, "
                       f"{r['episodes_done']}/{r['episodes']} done, {r['wall_s']:.1f} s, steal {100 * (r['cpu_steal'] or 0):.0f} %{grown}; "
                       f"CPU ms/step: {cpu}; host idle {100 * (r['host_idle'] or 0):.0f} %)", flush=True)
     summary = [shape_summary([r for r in runs if shape_of(r) == shape], shape) for shape in args.shapes]
     best = max(summary, key=lambda s: s["delayed_steps_per_s"])
     if len(args.shapes) > 1:
         for s_ in summary:  # each shape's delayed runs against the fastest shape's direct runs of the same round
-            s_["delayed_over_best_direct_rounds"] = over_best_direct(runs, s_)
-            s_["delayed_over_best_direct"] = statistics.median(s_["delayed_over_best_direct_rounds"])
+            for pre, rate in RATES.items():
+                s_[f"{pre}delayed_over_best_direct_rounds"] = over_best_direct(runs, s_, rate)
+                s_[f"{pre}delayed_over_best_direct"] = statistics.median(s_[f"{pre}delayed_over_best_direct_rounds"])
     body = {"machine": machine_info(("numpy", "pybullet", "eclipse-zenoh")), "machine_shared_with_other_jobs": args.shared,
             "cpu_steal_whole_run": steal_fraction(start, cpu_times()), "agent": args.agent,
             "job": job_body(args.agent), "always_render": args.agent == "random", "images": True, "shared_memory": False,
@@ -290,11 +297,15 @@ def main() -> int:
             "time_local": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     path = record(args.out, body)
     print()
-    print(f"{'shape K x P':12} {'direct':>8} {'proxy 0':>8} {'delayed':>8} {'ratio':>6} {'vs proxy 0':>10} {'vs best direct':>14}")
-    for s in summary:
-        vs_best = f"{s['delayed_over_best_direct']:14.2f}" if "delayed_over_best_direct" in s else f"{'-':>14}"
-        print(f"{label((s['concurrency'], s['processes'], s['max_concurrency'])):12} {s['direct_steps_per_s']:8.1f} {s['proxy_0ms_steps_per_s']:8.1f} "
-              f"{s['delayed_steps_per_s']:8.1f} {s['delayed_over_direct']:6.2f} {s['delayed_over_proxy_0ms']:10.2f} {vs_best}")
+    for pre, what in (("", "whole job"), ("queued_", "while episodes waited in the queue")):
+        print(f"steps/s, {what}:")
+        print(f"{'shape K x P':12} {'direct':>8} {'proxy 0':>8} {'delayed':>8} {'ratio':>6} {'vs proxy 0':>10} {'vs best direct':>14}")
+        for s in summary:
+            best_key = f"{pre}delayed_over_best_direct"
+            vs_best = f"{s[best_key]:14.2f}" if best_key in s else f"{'-':>14}"
+            print(f"{label((s['concurrency'], s['processes'], s['max_concurrency'])):12} {s[pre + 'direct_steps_per_s']:8.1f} "
+                  f"{s[pre + 'proxy_0ms_steps_per_s']:8.1f} {s[pre + 'delayed_steps_per_s']:8.1f} {s[pre + 'delayed_over_direct']:6.2f} "
+                  f"{s[pre + 'delayed_over_proxy_0ms']:10.2f} {vs_best}")
     m = body["machine"]
     print(f"machine: {m['cpu']}, {m['cores_usable']} usable cores, load {m['load_average_1min']:.1f}"
           f"{', shared with other jobs' if args.shared else ''}; recorded in {path}")

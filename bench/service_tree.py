@@ -8,11 +8,13 @@ import asyncio
 import contextlib
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +86,26 @@ def tree_cpu_s(pid: int) -> float:
         total += proc_cpu_s(p) or 0.0
         todo.extend(children.get(p, []))
     return total
+
+
+def while_queued(db: Path, job_id: int) -> dict[str, float]:
+    """Steps/s of a job while some of its episodes still waited in the queue (from its first lease to its last), and
+    the tail after it, from the api's SQLite file (read-only).
+
+    A job's wall time ends with a tail in which fewer episodes than slots are left: with an agent 20 ms away, each of
+    them runs at most one step per round trip, so a short job's steps/s mixes the service's throughput with its
+    tail. While episodes wait in the queue, every slot has work: that rate is what a long job runs at. Each episode's
+    steps are spread evenly over its lease (leased_at to finished_at), and the steps inside the window counted."""
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+        rows = con.execute("SELECT t.leased_at, t.finished_at, r.num_steps FROM episode_tasks t JOIN results r "
+                           "ON r.task_id = t.id WHERE t.job_id = ?", (job_id,)).fetchall()
+    spans = [(datetime.fromisoformat(a).timestamp(), datetime.fromisoformat(b).timestamp(), int(n)) for a, b, n in rows if a and b]
+    if not spans:
+        raise ValueError(f"job {job_id} has no finished leased episode in {db}")
+    first, last, end = min(s[0] for s in spans), max(s[0] for s in spans), max(s[1] for s in spans)
+    steps = sum(n * max(0.0, min(b, last) - a) / (b - a) if b > a else 0.0 for a, b, n in spans)
+    return {"queued_window_s": last - first, "queued_steps_per_s": steps / (last - first) if last > first else float("nan"),
+            "tail_s": end - last}
 
 
 @dataclass
