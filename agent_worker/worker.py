@@ -1,9 +1,11 @@
 """The agent worker: serves reset/step requests for many episodes at once over Zenoh.
 
-It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on Keys.agent_step(id). Each
-episode (named by its lease id) gets its own Agent, built at reset by services.agents.make_agent; requests that
-arrive together are answered together, up to a cap of half the batchable episodes (so that the episodes form two
-halves that alternate between the networks and the renderer, see AgentServer.batch_cap), and agents whose class offers
+It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on Keys.agent_serve(id): each sim
+worker asks on its own key, Keys.agent_step(id, sim worker id). Each episode (named by its lease id) gets its own
+Agent, built at reset by services.agents.make_agent and kept to the sim worker that reset it (a request for it on
+another sim worker's key gets an error reply, as does one on a wildcard key); requests that arrive together are
+answered together, up to a cap of half the batchable episodes (so that the episodes form two halves that alternate
+between the networks and the renderer, see AgentServer.batch_cap), and agents whose class offers
 `act_batch(agents, observations) -> list[Action]` (a classmethod or staticmethod) get their networks run once
 across all the episodes waiting (a module-level `act_batch` beside the agent class counts too, as in
 agent_worker/feudalnav/agent.py). A malformed request gets an error reply and a logged error; the worker keeps
@@ -62,6 +64,7 @@ class _Episode:
     interventions: set[str] = field(default_factory=set)
     landmarks_sent: int = 0  # landmark-graph nodes already reported to the sim worker
     want_waypoint: bool = False  # the reset asked for the agent's waypoint in each step reply (schema 3)
+    caller: str | None = None  # the sim worker whose key the reset came on (None: no key given, AgentServer.handle)
 
 
 @dataclass
@@ -171,8 +174,9 @@ class AgentServer:
         return batchable > 1 and pending < min(batchable, cap)
 
     # -------------------------------------------------------------------------------------- one batch
-    def handle(self, payloads: list[bytes]) -> list[bytes | str]:
-        """A reply payload per request; a str is a reply error (the request was not a StepRequest at all)."""
+    def handle(self, payloads: list[bytes], callers: list[str | None] | None = None) -> list[bytes | str]:
+        """A reply payload per request; a str is a reply error (the request was not a StepRequest at all).
+        `callers`: the sim worker each request's key named (None: unknown): an episode answers only its own."""
         self.batches += 1
         out: list[bytes | str | None] = [None] * len(payloads)
         steps: list[tuple[int, m.StepRequest, _Episode]] = []
@@ -186,14 +190,20 @@ class AgentServer:
                 out[i] = f"malformed step request: {err}"
                 continue
             assert isinstance(req, m.StepRequest)
-            out[i] = self._handle_one(i, req, now, steps)
+            caller = callers[i] if callers is not None else None
+            ep = self.episodes.get(req.lease_id)
+            if ep is not None and ep.caller != caller and req.op != "describe":
+                out[i] = self._error(req, f"episode {req.lease_id} belongs to sim worker {ep.caller!r}, not {caller!r}")
+                continue
+            out[i] = self._handle_one(i, req, now, steps, caller)
         self._run_steps(steps, out)
         for slot, ep in self._duplicates:
             out[slot] = ep.last_reply or None
         self._duplicates.clear()
         return [o if o is not None else "internal error: no reply" for o in out]
 
-    def _handle_one(self, slot: int, req: m.StepRequest, now: float, steps: list[tuple[int, m.StepRequest, _Episode]]) -> bytes | None:
+    def _handle_one(self, slot: int, req: m.StepRequest, now: float, steps: list[tuple[int, m.StepRequest, _Episode]],
+                    caller: str | None = None) -> bytes | None:
         ep = self.episodes.get(req.lease_id)
         if req.op == "describe":
             if not req.agent_name:
@@ -227,7 +237,7 @@ class AgentServer:
                 return self._error(req, f"cannot start agent {req.agent_name!r}: {err}")
             reply = self._reply(req, uses_observations=uses)
             self.episodes[req.lease_id] = _Episode(agent=agent, last_index=-1, last_reply=reply, last_seen=now,
-                                                   want_waypoint=req.want_waypoint)
+                                                   want_waypoint=req.want_waypoint, caller=caller)
             return reply
         if ep is None:
             return self._error(req, f"unknown episode {req.lease_id!r} (not reset here, ended, or forgotten)")
@@ -296,10 +306,17 @@ class AgentServer:
                 out[slot] = reply
 
 
+def _reply_err(query: Any, text: str) -> None:
+    try:
+        query.reply_err(text)
+    except Exception as err:  # the asker may be gone
+        log.warning("could not reply on %s: %s", query.key_expr, err)
+
+
 def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading.Event, server: AgentServer | None = None) -> AgentServer:
     """Answer step requests until `stop` is set."""
     server = server or AgentServer(max_episodes=settings.max_episodes, idle_timeout_s=settings.idle_timeout_s)
-    key = bus.Keys.agent_step(settings.worker_id)
+    key = bus.Keys.agent_serve(settings.worker_id)
     callback, inbox = bus.queue_handler()
     queryable = session.declare_queryable(key, callback)
     window = settings.batch_window_ms / 1000.0
@@ -333,20 +350,27 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
                 except queue.Empty:
                     break
             t_busy = time.perf_counter()
-            payloads = []
+            payloads, callers, asked = [], [], []
             for q in queries:
+                asker = bus.Keys.parse_agent_step(str(q.key_expr))
+                if asker is None:  # a wildcard key names no one sim worker (and a reply would reach every key's)
+                    with q:
+                        _reply_err(q, f"ask on {key.replace('*', '<sim worker id>')}")
+                    continue
                 p = q.payload
                 payloads.append(p.to_bytes() if p is not None else b"")
-            replies = server.handle(payloads)
-            for q, reply in zip(queries, replies):
+                callers.append(asker[1])
+                asked.append(q)
+            replies = server.handle(payloads, callers)
+            for q, reply in zip(asked, replies):
                 with q:
-                    try:
-                        if isinstance(reply, str):
-                            q.reply_err(reply)
-                        else:
-                            q.reply(key, reply)
-                    except Exception as err:  # the asker may be gone
-                        log.warning("could not reply on %s: %s", key, err)
+                    if isinstance(reply, str):
+                        _reply_err(q, reply)
+                    else:
+                        try:
+                            q.reply(q.key_expr, reply)
+                        except Exception as err:  # the asker may be gone
+                            log.warning("could not reply on %s: %s", q.key_expr, err)
             server.busy_s += time.perf_counter() - t_busy
     finally:
         queryable.undeclare()
@@ -360,7 +384,7 @@ def main(settings: AgentWorkerSettings, stop: threading.Event | None = None) -> 
     with zenoh.open(conf) as session:
         token = bus.declare_worker_token(session, "agent", settings.worker_id)
         try:
-            log.info("agent worker %s serving on %s", settings.worker_id, bus.Keys.agent_step(settings.worker_id))
+            log.info("agent worker %s serving on %s", settings.worker_id, bus.Keys.agent_serve(settings.worker_id))
             t0 = time.perf_counter()
             server = serve(session, settings, stop)
             log.info("agent worker %s stopping: %d steps in %d batches, %d rejected, busy %.1f s of %.1f s",

@@ -10,9 +10,10 @@ is deployed. It then
   is refused (the key is what the router's access control binds to a user: services/bus_acl.py);
 - calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go;
 - keeps the newest LiveView of each human-feedback episode (Keys.LIVE_ALL, published by the sim worker running
-  it) for the dashboard: `live_view(lease_id)`; a view is dropped when its lease ends or after LIVE_TTL_S silent;
-- publishes Cancel on Keys.episode_cancel(lease) once a lease it granted is no longer current (job cancelled,
-  lease revoked or timed out), and each intervention on Keys.episode_intervention(lease) (at once through the
+  it, on a key that names that worker: a view from any other is dropped) for the dashboard: `live_view(lease_id)`;
+  a view is dropped when its lease ends or after LIVE_TTL_S silent;
+- publishes Cancel on Keys.episode_cancel(holder, lease) once a lease it granted is no longer current (job cancelled,
+  lease revoked or timed out), and each intervention on Keys.episode_intervention(holder, lease) (at once through the
   scheduler's intervention listener, and again every second while undelivered: the sim worker drops repeats).
 `stop()` undeclares everything and closes the session. Malformed messages get a reply error and a logged error.
 """
@@ -214,8 +215,7 @@ class BusBridge:
         options = dict(grant.agent_options)
         if getattr(grant, "checkpoint", None):
             options.setdefault("checkpoint", grant.checkpoint)
-        with self._lock:
-            self._leases[grant.lease_id] = _Tracked(msg.sim_worker_id, getattr(grant, "hf_mode", HfMode.NONE), time.monotonic())
+        self.track(grant.lease_id, msg.sim_worker_id, getattr(grant, "hf_mode", HfMode.NONE))
         return m.LeaseReply(
             lease_id=grant.lease_id,
             job_id=int(grant.job_id),
@@ -275,6 +275,12 @@ class BusBridge:
         state = getattr(fack, "task_state", None)
         return m.ResultAck(lease_id=msg.lease_id, stored=True, duplicate=not getattr(fack, "current", True), message=f"episode now {state}" if state else "")
 
+    def track(self, lease_id: str, sim_worker_id: str, hf_mode: str = HfMode.NONE) -> None:
+        """A lease granted to `sim_worker_id`: its cancels and interventions go to that worker's keys, and only its live
+        views are kept."""
+        with self._lock:
+            self._leases[lease_id] = _Tracked(sim_worker_id, hf_mode, time.monotonic())
+
     def _tracked(self, lease_id: str) -> _Tracked | None:
         with self._lock:
             return self._leases.get(lease_id)
@@ -294,8 +300,9 @@ class BusBridge:
             self.store_live(str(sample.key_expr), sample.payload.to_bytes())
 
     def store_live(self, key: str, payload: bytes) -> bool:
-        """Keep a LiveView published on `key`; a malformed one, or one for another lease's key, is logged and dropped."""
-        parts = key.split("/")
+        """Keep a LiveView published on `key`; a malformed one, one for another lease's key, or one on the key of a
+        sim worker that does not hold the lease is logged and dropped."""
+        parsed = bus.Keys.parse_live(key)
         try:
             msg = m.decode(payload, m.LiveView)
         except m.MessageError as err:
@@ -303,9 +310,15 @@ class BusBridge:
             log.error("rejected malformed message on %s: %s", key, err)
             return False
         assert isinstance(msg, m.LiveView)
-        if parts[-1] != msg.lease_id:
+        if parsed is None or parsed[1] != msg.lease_id:
             self.rejected += 1
             log.error("rejected live view of lease %s on the key %s", msg.lease_id, key)
+            return False
+        tracked = self._tracked(msg.lease_id)
+        if tracked is None or tracked.sim_worker_id != parsed[0]:
+            self.rejected += 1
+            log.error("rejected live view of lease %s from sim worker %s: %s", msg.lease_id, parsed[0],
+                      "not a lease of this api" if tracked is None else f"held by {tracked.sim_worker_id}")
             return False
         with self._lock:
             self._live.pop(msg.lease_id, None)
@@ -321,20 +334,23 @@ class BusBridge:
         return None if got is None else (time.monotonic() - got[0], got[1])
 
     # ------------------------------------------------------------------------------------ cancel, interventions
-    def publish_cancel(self, lease_id: str, reason: str = "cancelled") -> None:
+    def publish_cancel(self, lease_id: str, sim_worker_id: str, reason: str = "cancelled") -> None:
         if self.session is not None:
-            self.session.put(bus.Keys.episode_cancel(lease_id), m.encode(m.Cancel(lease_id=lease_id, reason=reason)))
+            self.session.put(bus.Keys.episode_cancel(sim_worker_id, lease_id), m.encode(m.Cancel(lease_id=lease_id, reason=reason)))
 
-    def publish_intervention(self, lease_id: str, note: Any) -> None:
+    def publish_intervention(self, lease_id: str, sim_worker_id: str, note: Any) -> None:
         if self.session is None:
             return
         msg = m.Intervention(lease_id=lease_id, intervention_id=str(note.id), node_id=int(note.node_id), kind=note.kind, source=str(note.source))
-        self.session.put(bus.Keys.episode_intervention(lease_id), m.encode(msg))
+        self.session.put(bus.Keys.episode_intervention(sim_worker_id, lease_id), m.encode(msg))
 
     def _on_intervention(self, note: Any, lease_id: str | None) -> None:
         # Called by the scheduler from a REST handler's thread (not a Zenoh callback): publishing here is fine.
-        if lease_id is not None:
-            self.publish_intervention(lease_id, note)
+        tracked = self._tracked(lease_id) if lease_id is not None else None
+        if lease_id is not None and tracked is None:  # granted before this api started: requeued at its start
+            log.warning("intervention %s for lease %s, which this api did not grant: not published", note.id, lease_id)
+        elif lease_id is not None and tracked is not None:
+            self.publish_intervention(lease_id, tracked.sim_worker_id, note)
 
     def _sweep(self) -> None:
         while not self._stop.wait(self.sweep_interval_s):
@@ -349,11 +365,11 @@ class BusBridge:
                     if self.scheduler.is_cancelled(lease_id):
                         self._forget(lease_id)
                         log.info("lease %s is no longer current: telling sim worker %s to stop", lease_id, tracked.sim_worker_id)
-                        self.publish_cancel(lease_id, "lease no longer current (job cancelled, lease revoked or timed out)")
+                        self.publish_cancel(lease_id, tracked.sim_worker_id, "lease no longer current (job cancelled, lease revoked or timed out)")
                     elif tracked.hf_mode != HfMode.NONE and now - tracked.last_intervention_check >= 1.0:
                         tracked.last_intervention_check = now
                         for note in self.scheduler.pending_interventions(lease_id, mark_delivered=False):
-                            self.publish_intervention(lease_id, note)
+                            self.publish_intervention(lease_id, tracked.sim_worker_id, note)
                 except Exception:
                     log.exception("sweeping lease %s failed", lease_id)
 

@@ -165,14 +165,14 @@ def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, 
         with zenoh.open(bus.client_config([ep])) as session:
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:  # the worker answers even junk (with an error) once it serves
-                if list(session.get(bus.Keys.agent_step("bench-agent"), payload=b"", timeout=1.0)):
+                if list(session.get(bus.Keys.agent_step("bench-agent", "bench-sim"), payload=b"", timeout=1.0)):
                     break
                 time.sleep(0.2)
             rng = np.random.default_rng(0)
             for w, h in obs_sizes:
                 frames = [Observation(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), rng.uniform(0, 10, (h, w)).astype(np.float32)) for _ in range(4)]
                 for shm in (True, False):
-                    agent = RemoteAgent(session, "bench-agent", f"bench-{w}x{h}-{shm}", "random", {}, timeout_s=10.0, writer=bus.ShmWriter(enabled=shm))
+                    agent = RemoteAgent(session, "bench-agent", f"bench-{w}x{h}-{shm}", "random", {}, caller_id="bench-sim", timeout_s=10.0, writer=bus.ShmWriter(enabled=shm))
                     agent.reset(frames[0], seed=0)
                     agent.round_trips.clear()
                     for i in range(n):

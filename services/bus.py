@@ -41,7 +41,7 @@ class Keys:
     # access control (services/bus_acl.py) can bind it to the user the session authenticated as
     API_VERBS = ("lease", "result", "failure")  # LeaseRequest -> LeaseReply, ResultReport / FailureReport -> ResultAck
     LIVELINESS_ALL = f"{ROOT}/liveliness/*/*"  # liveliness tokens of every worker
-    LIVE_ALL = f"{ROOT}/live/*"  # live views of every human-feedback episode (the api subscribes)
+    LIVE_ALL = f"{ROOT}/live/*/*"  # live views of every human-feedback episode (the api subscribes)
 
     @staticmethod
     def check_id(value: str, what: str = "id") -> str:
@@ -75,29 +75,64 @@ class Keys:
             return None
 
     @classmethod
-    def agent_step(cls, worker_id: str) -> str:
-        """Queryable (agent worker): StepRequest -> StepReply."""
-        return f"{ROOT}/agent/{cls.check_id(worker_id, 'agent worker id')}/step"
+    def agent_step(cls, worker_id: str, caller_id: str) -> str:
+        """Where sim worker `caller_id` asks agent worker `worker_id` for steps (StepRequest -> StepReply): the key
+        names the caller, so that the router's access control can bind it to the asking session's user and the agent
+        worker can keep each episode to the sim worker that started it."""
+        return f"{ROOT}/agent/{cls.check_id(worker_id, 'agent worker id')}/step/{cls.check_id(caller_id, 'sim worker id')}"
 
     @classmethod
-    def episode_intervention(cls, lease_id: str) -> str:
-        """Publication (api or simulated human) -> subscriber (sim worker running the lease): Intervention."""
-        return f"{ROOT}/episode/{cls.check_id(lease_id, 'lease id')}/intervention"
+    def agent_serve(cls, worker_id: str) -> str:
+        """Agent worker `worker_id`'s queryable: the step keys of every caller."""
+        return f"{ROOT}/agent/{cls.check_id(worker_id, 'agent worker id')}/step/*"
 
     @classmethod
-    def episode_cancel(cls, lease_id: str) -> str:
+    def parse_agent_step(cls, key: str) -> tuple[str, str] | None:
+        """(agent worker id, sim worker id) of a step key; None for anything else, a wildcard key included."""
+        parts = str(key).split("/")
+        if len(parts) != 5 or parts[0] != ROOT or parts[1] != "agent" or parts[3] != "step":
+            return None
+        try:
+            return cls.check_id(parts[2]), cls.check_id(parts[4])
+        except ValueError:
+            return None
+
+    # An episode's keys name the sim worker that holds its lease, so that the router's access control can keep a
+    # lease's cancels and interventions to that worker, and its live views from it (services/bus_acl.py).
+    @classmethod
+    def episode_intervention(cls, sim_worker_id: str, lease_id: str) -> str:
+        """Publication (api) -> subscriber (sim worker running the lease): Intervention."""
+        return f"{cls._episode(sim_worker_id, lease_id)}/intervention"
+
+    @classmethod
+    def episode_cancel(cls, sim_worker_id: str, lease_id: str) -> str:
         """Publication (api) -> subscriber (sim worker running the lease): Cancel."""
-        return f"{ROOT}/episode/{cls.check_id(lease_id, 'lease id')}/cancel"
+        return f"{cls._episode(sim_worker_id, lease_id)}/cancel"
 
     @classmethod
-    def live_view(cls, lease_id: str) -> str:
+    def episode_all(cls, sim_worker_id: str, lease_id: str) -> str:
+        return f"{cls._episode(sim_worker_id, lease_id)}/*"
+
+    @classmethod
+    def _episode(cls, sim_worker_id: str, lease_id: str) -> str:
+        return f"{ROOT}/episode/{cls.check_id(sim_worker_id, 'sim worker id')}/{cls.check_id(lease_id, 'lease id')}"
+
+    @classmethod
+    def live_view(cls, sim_worker_id: str, lease_id: str) -> str:
         """Publication (sim worker running a human-feedback lease) -> subscriber (api): LiveView. Outside
-        episode/<lease>/*, which the sim worker itself listens to."""
-        return f"{ROOT}/live/{cls.check_id(lease_id, 'lease id')}"
+        episode/<sim worker>/<lease>/*, which the sim worker itself listens to."""
+        return f"{ROOT}/live/{cls.check_id(sim_worker_id, 'sim worker id')}/{cls.check_id(lease_id, 'lease id')}"
 
     @classmethod
-    def episode_all(cls, lease_id: str) -> str:
-        return f"{ROOT}/episode/{cls.check_id(lease_id, 'lease id')}/*"
+    def parse_live(cls, key: str) -> tuple[str, str] | None:
+        """(sim worker id, lease id) of a live-view key; None for anything else."""
+        parts = str(key).split("/")
+        if len(parts) != 4 or parts[0] != ROOT or parts[1] != "live":
+            return None
+        try:
+            return cls.check_id(parts[2]), cls.check_id(parts[3])
+        except ValueError:
+            return None
 
     @classmethod
     def liveliness(cls, kind: str, worker_id: str) -> str:
@@ -114,11 +149,11 @@ class Keys:
         return None
 
     @staticmethod
-    def parse_episode(key: str) -> tuple[str, str] | None:
-        """(lease id, topic) of an episode key."""
+    def parse_episode(key: str) -> tuple[str, str, str] | None:
+        """(sim worker id, lease id, topic) of an episode key."""
         parts = str(key).split("/")
-        if len(parts) == 4 and parts[0] == ROOT and parts[1] == "episode":
-            return parts[2], parts[3]
+        if len(parts) == 5 and parts[0] == ROOT and parts[1] == "episode":
+            return parts[2], parts[3], parts[4]
         return None
 
 

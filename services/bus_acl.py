@@ -8,11 +8,15 @@ name U (or U.N, the runner processes of a sim worker U) needs:
 - ask the api on its own keys, `feudalnav/api/U/lease|result|failure` (Keys.api_key), and get the replies:
   the api takes the worker id from the key and refuses a message naming another, so a session of user U can
   neither take a lease for another worker nor report or fail one that another worker holds;
-- ask any agent worker for steps, and serve steps only on its own key `feudalnav/agent/U/step`: no session can
-  pose as another agent worker and be sent its episodes;
+- ask any agent worker for steps on its own step keys, `feudalnav/agent/<agent>/step/U` (Keys.agent_step), and serve
+  steps only on its own key `feudalnav/agent/U/step/*`: no session can pose as another agent worker and be sent its
+  episodes, and an agent worker keeps each episode to the sim worker whose key reset it, so no session can step,
+  nudge or end another's episode;
 - hold only its own liveliness token (`feudalnav/liveliness/<kind>/U`);
-- hear the cancels and interventions of episodes (`feudalnav/episode/<lease>/*`), and publish live views
-  (`feudalnav/live/<lease>`): nothing but the api publishes on an episode's keys.
+- hear the cancels and interventions of its own leases only (`feudalnav/episode/U/<lease>/*`), and publish live views
+  only of its own (`feudalnav/live/U/<lease>`; the api also drops a view from a worker that does not hold the
+  lease): no session learns the lease ids of another worker's episodes, and nothing but the api publishes on an
+  episode's keys.
 
 A wildcard in a key a session asks on or declares is no match for these rules (Zenoh matches a message against a
 rule only when the rule's key expression includes the message's), so it falls to the default: denied.
@@ -51,31 +55,31 @@ def _rule(rule_id: str, messages: Sequence[str], flows: Sequence[str], keys: Seq
 def access_control(users: Sequence[str], api_user: str | None = None) -> dict[str, Any]:
     """The `access_control` section for a router whose clients are the workers named `users` (and, given
     `api_user`, an api connecting to it, which may do everything on feudalnav/**)."""
-    rules: list[dict[str, Any]] = [
-        _rule("steps-out", ["query"], ["ingress"], [f"{ROOT}/agent/*/step"]),
-        _rule("steps-out-replies", ["reply"], ["egress"], [f"{ROOT}/agent/*/step"]),
-        _rule("episode-messages", ["declare_subscriber"], ["ingress"], [f"{ROOT}/episode/*/*"]),
-        _rule("episode-messages-in", ["put"], ["egress"], [f"{ROOT}/episode/*/*"]),
-        _rule("live-views", ["put"], ["ingress"], [f"{ROOT}/live/*"]),
-    ]
-    shared = [r["id"] for r in rules]
+    rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for user in sorted(set(users)):
         check_user(user, "zenoh access control")
         ids = own_ids(user)
         api_keys = [f"{ROOT}/api/{i}/{verb}" for i in ids for verb in API_VERBS]
-        step_keys = [f"{ROOT}/agent/{i}/step" for i in ids]
+        steps_out = [f"{ROOT}/agent/*/step/{i}" for i in ids]  # this user's sim workers asking any agent worker
+        steps_in = [f"{ROOT}/agent/{i}/step/*" for i in ids]  # this user's agent worker, asked by any sim worker
+        episodes = [f"{ROOT}/episode/{i}/*/*" for i in ids]
         mine = [
             _rule(f"{user}:api", ["query"], ["ingress"], api_keys),
             _rule(f"{user}:api-replies", ["reply"], ["egress"], api_keys),
-            _rule(f"{user}:serve-steps", ["declare_queryable", "reply"], ["ingress"], step_keys),
-            _rule(f"{user}:steps-in", ["query"], ["egress"], step_keys),
+            _rule(f"{user}:steps-out", ["query"], ["ingress"], steps_out),
+            _rule(f"{user}:steps-out-replies", ["reply"], ["egress"], steps_out),
+            _rule(f"{user}:serve-steps", ["declare_queryable", "reply"], ["ingress"], steps_in),
+            _rule(f"{user}:steps-in", ["query"], ["egress"], steps_in),
             _rule(f"{user}:token", ["liveliness_token"], ["ingress"], [f"{ROOT}/liveliness/*/{i}" for i in ids]),
+            _rule(f"{user}:episodes", ["declare_subscriber"], ["ingress"], episodes),
+            _rule(f"{user}:episodes-in", ["put"], ["egress"], episodes),
+            _rule(f"{user}:live-views", ["put"], ["ingress"], [f"{ROOT}/live/{i}/*" for i in ids]),
         ]
         rules.extend(mine)
         subjects.append({"id": f"user:{user}", "usernames": [user]})
-        policies.append({"id": f"worker:{user}", "rules": shared + [r["id"] for r in mine], "subjects": [f"user:{user}"]})
+        policies.append({"id": f"worker:{user}", "rules": [r["id"] for r in mine], "subjects": [f"user:{user}"]})
     if api_user is not None:
         check_user(api_user, "zenoh access control api user")
         everything = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",

@@ -1,6 +1,6 @@
 """What a human partner sees of a running episode: the sim worker publishes it in human-feedback mode.
 
-Each step, before the agent acts, `LivePublisher.on_step` puts a LiveView on Keys.live_view(lease): the current
+Each step, before the agent acts, `LivePublisher.on_step` puts a LiveView on Keys.live_view(sim worker, lease): the current
 first-person view and the goal image as JPEG, and the agent's landmark graph as the agent worker last reported
 it (node ids, dead-reckoned positions, the current node). The api keeps the newest per episode for the
 dashboard, where the person picks a node and sends "toward" or "away" (POST /jobs/{id}/interventions).
@@ -53,9 +53,9 @@ def live_view(lease_id: str, step: int, view: Observation, goal_jpeg: str, agent
 class LivePublisher:
     """`on_step` for sim_worker.runner.run_episode: publish the live view, then wait out the step's pace."""
 
-    def __init__(self, session: Any, lease_id: str, goal: Observation, agent: Any, step_s: float) -> None:
+    def __init__(self, session: Any, sim_worker_id: str, lease_id: str, goal: Observation, agent: Any, step_s: float) -> None:
         self._session = session
-        self._key = bus.Keys.live_view(lease_id)
+        self._key = bus.Keys.live_view(sim_worker_id, lease_id)
         self.lease_id = lease_id
         self.goal_jpeg = jpeg_b64(goal.rgb)
         self.agent = agent

@@ -43,6 +43,7 @@ class RemoteAgent:
         agent_name: str,
         agent_options: dict[str, Any],
         *,
+        caller_id: str,
         timeout_s: float = 30.0,
         retries: int = 2,
         writer: bus.ShmWriter | None = None,
@@ -51,7 +52,7 @@ class RemoteAgent:
         self._session = session
         self._meter = meter
         self.worker_id = worker_id
-        self._key = bus.Keys.agent_step(worker_id)
+        self._key = bus.Keys.agent_step(worker_id, caller_id)  # the key names this sim worker (bus_acl)
         self.lease_id = lease_id
         self.agent_name = agent_name
         self.agent_options = dict(agent_options)

@@ -7,7 +7,7 @@ or the privileged agent built locally (oracle), then deliver the result: ResultR
 with backoff until the api answers stored=True. A result is never dropped; a lease that cannot be completed is
 reported on its "failure" key with its reason, and the api decides whether to retry it elsewhere.
 
-While an episode runs, the thread listens on Keys.episode_all(lease_id): a Cancel stops the episode (reported as
+While an episode runs, the thread listens on Keys.episode_all(its id, lease_id): a Cancel stops the episode (reported as
 a failure with reason "cancelled"), an Intervention is handed to the agent (forwarded to the agent worker).
 In human-feedback mode it also publishes what the partner sees each step (sim_worker.live_view), at their pace.
 With K > 1 the threads overlap simulation and agent work across the two processes.
@@ -79,7 +79,7 @@ class SimWorkerSettings(bus.BusSettings):
 
 
 class _LeaseInbox:
-    """Messages on a running lease's keys (Keys.episode_all): a Cancel sets `cancelled`, an Intervention goes to
+    """Messages on a running lease's keys (Keys.episode_all, which name this worker): a Cancel sets `cancelled`, an Intervention goes to
     the agent once (the api republishes undelivered ones; repeats are dropped). Drained between steps, never in the
     Zenoh callback, which only queues."""
 
@@ -193,7 +193,7 @@ class SimWorker:
     def run_lease(self, lease: m.LeaseReply, cache: Any) -> None:
         assert lease.lease_id is not None
         inbox = _LeaseInbox(lease)
-        sub = self.session.declare_subscriber(bus.Keys.episode_all(lease.lease_id), inbox.put)
+        sub = self.session.declare_subscriber(bus.Keys.episode_all(self.settings.worker_id, lease.lease_id), inbox.put)
         agent: Any = None
         try:
             try:
@@ -213,7 +213,8 @@ class SimWorker:
                     from sim_worker.live_view import DEFAULT_HUMAN_STEP_MS, LivePublisher
 
                     pace_ms = run_options.human_step_ms if run_options.human_step_ms is not None else DEFAULT_HUMAN_STEP_MS
-                    on_step = LivePublisher(self.session, lease.lease_id, env.observe(episode.goal), agent, pace_ms / 1000.0).on_step
+                    on_step = LivePublisher(self.session, self.settings.worker_id, lease.lease_id, env.observe(episode.goal), agent,
+                                            pace_ms / 1000.0).on_step
                 keeper = FrameKeeper(run_options.keep_frames, agent) if _keeps_frames(run_options) else None
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
@@ -249,7 +250,7 @@ class SimWorker:
         if not lease.agent_worker_id:
             raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
         agent = RemoteAgent(
-            self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options,
+            self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options, caller_id=self.settings.worker_id,
             timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
             meter=self.wait_meter,
         )

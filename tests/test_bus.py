@@ -19,16 +19,27 @@ def free_port() -> int:
 
 
 def test_keys() -> None:
-    assert bus.Keys.agent_step("a1") == "feudalnav/agent/a1/step"
-    assert bus.Keys.episode_intervention("L1") == "feudalnav/episode/L1/intervention"
-    assert bus.Keys.episode_cancel("L1") == "feudalnav/episode/L1/cancel"
+    assert bus.Keys.agent_step("a1", "s1.0") == "feudalnav/agent/a1/step/s1.0"
+    assert bus.Keys.agent_serve("a1") == "feudalnav/agent/a1/step/*"
+    assert bus.Keys.parse_agent_step("feudalnav/agent/a1/step/s1.0") == ("a1", "s1.0")
+    for other in ("feudalnav/agent/a1/step/*", "feudalnav/agent/a1/step", "feudalnav/agent/a1/step/s1/x", "feudalnav/api/a1/step/s1"):
+        assert bus.Keys.parse_agent_step(other) is None, other
+    assert bus.Keys.episode_intervention("s1", "L1") == "feudalnav/episode/s1/L1/intervention"
+    assert bus.Keys.episode_cancel("s1", "L1") == "feudalnav/episode/s1/L1/cancel"
+    assert bus.Keys.live_view("s1", "L1") == "feudalnav/live/s1/L1"
+    assert bus.Keys.parse_live("feudalnav/live/s1/L1") == ("s1", "L1")
+    for other in ("feudalnav/live/L1", "feudalnav/live/*/L1", "feudalnav/live/s1/L1/x"):
+        assert bus.Keys.parse_live(other) is None, other
     assert bus.Keys.liveliness("sim", "s1") == "feudalnav/liveliness/sim/s1"
     assert bus.Keys.parse_liveliness("feudalnav/liveliness/agent/x") == ("agent", "x")
     assert bus.Keys.parse_liveliness("feudalnav/liveliness/robot/x") is None
-    assert bus.Keys.parse_episode("feudalnav/episode/L1/cancel") == ("L1", "cancel")
+    assert bus.Keys.parse_episode("feudalnav/episode/s1/L1/cancel") == ("s1", "L1", "cancel")
+    assert bus.Keys.parse_episode("feudalnav/episode/L1/cancel") is None
     for bad in ("", "a/b", "*", "a b", "x$", "q?"):
-        with pytest.raises(ValueError, match="must be 1-128 characters"):
-            bus.Keys.agent_step(bad)
+        for key in (lambda v: bus.Keys.agent_step(v, "s1"), lambda v: bus.Keys.agent_step("a1", v),
+                    lambda v: bus.Keys.episode_all(v, "L1"), lambda v: bus.Keys.live_view("s1", v)):
+            with pytest.raises(ValueError, match="must be 1-128 characters"):
+                key(bad)
     with pytest.raises(ValueError, match="worker kind"):
         bus.Keys.liveliness("robot", "x")
     assert bus.Keys.api_key("lease", "s1.0") == "feudalnav/api/s1.0/lease"
@@ -40,7 +51,7 @@ def test_keys() -> None:
     with pytest.raises(ValueError, match="sim worker id"):
         bus.Keys.api_key("lease", "*")
     keys = [bus.Keys.api_key(v, "s") for v in bus.Keys.API_VERBS] + [bus.Keys.api_all(v) for v in bus.Keys.API_VERBS]
-    for key in (*keys, bus.Keys.agent_step("a"), bus.Keys.episode_all("l")):
+    for key in (*keys, bus.Keys.agent_step("a", "s"), bus.Keys.agent_serve("a"), bus.Keys.episode_all("s", "l"), bus.Keys.LIVE_ALL):
         zenoh.KeyExpr(key)  # valid key expressions
 
 

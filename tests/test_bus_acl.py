@@ -2,8 +2,9 @@
 
 On a real router made by bus.router_config with a dictionary and `bind_worker_ids`, credentialed sessions of
 three users show that each can do what its own worker does and nothing under another worker's id: ask the api on
-its own keys only, serve steps only on its own agent key, hold only its own liveliness token, and publish nothing
-on an episode's keys; wildcards widen nothing. The real-process test runs a job with bound ids through the api.
+its own keys only, ask for steps only on its own step keys and serve steps only on its own agent key, hold only
+its own liveliness token, hear only its own leases' cancels and publish nothing on an episode's keys; wildcards
+widen nothing. The real-process test runs a job with bound ids through the api.
 """
 
 from __future__ import annotations
@@ -54,14 +55,22 @@ def test_the_rules_name_each_users_own_keys_and_match_the_keys_the_bus_spells() 
         assert allowed("sim-a", "query", "ingress", bus.Keys.api_key(verb, "sim-a.3"))  # its runner processes
         assert not allowed("sim-a", "query", "ingress", bus.Keys.api_key(verb, "agent-a"))
         assert not allowed("sim-a", "query", "ingress", bus.Keys.api_key(verb, "sim-ab"))
-    assert allowed("sim-a", "query", "ingress", bus.Keys.agent_step("agent-a"))
-    assert allowed("agent-a", "declare_queryable", "ingress", bus.Keys.agent_step("agent-a"))
-    assert not allowed("sim-a", "declare_queryable", "ingress", bus.Keys.agent_step("agent-a"))
+    assert allowed("sim-a", "query", "ingress", bus.Keys.agent_step("agent-a", "sim-a"))
+    assert allowed("sim-a", "query", "ingress", bus.Keys.agent_step("agent-a", "sim-a.1"))
+    assert not allowed("sim-a", "query", "ingress", bus.Keys.agent_step("agent-a", "sim-b"))
+    assert not allowed("sim-a", "query", "ingress", bus.Keys.agent_serve("agent-a"))
+    assert allowed("agent-a", "declare_queryable", "ingress", bus.Keys.agent_serve("agent-a"))
+    assert allowed("agent-a", "query", "egress", bus.Keys.agent_step("agent-a", "sim-a"))
+    assert not allowed("sim-a", "declare_queryable", "ingress", bus.Keys.agent_serve("agent-a"))
     assert allowed("agent-a", "liveliness_token", "ingress", bus.Keys.liveliness("agent", "agent-a"))
     assert not allowed("agent-a", "liveliness_token", "ingress", bus.Keys.liveliness("sim", "sim-a"))
-    assert allowed("sim-a", "declare_subscriber", "ingress", bus.Keys.episode_all("0" * 32))
-    assert allowed("sim-a", "put", "ingress", bus.Keys.live_view("0" * 32))
-    assert not allowed("sim-a", "put", "ingress", bus.Keys.episode_cancel("0" * 32))
+    assert allowed("sim-a", "declare_subscriber", "ingress", bus.Keys.episode_all("sim-a.0", "0" * 32))
+    assert not allowed("sim-a", "declare_subscriber", "ingress", bus.Keys.episode_all("sim-b", "0" * 32))
+    assert not allowed("sim-a", "declare_subscriber", "ingress", "feudalnav/episode/*/*/*")
+    assert allowed("sim-a", "put", "egress", bus.Keys.episode_cancel("sim-a", "0" * 32))
+    assert allowed("sim-a", "put", "ingress", bus.Keys.live_view("sim-a", "0" * 32))
+    assert not allowed("sim-a", "put", "ingress", bus.Keys.live_view("sim-b", "0" * 32))
+    assert not allowed("sim-a", "put", "ingress", bus.Keys.episode_cancel("sim-a", "0" * 32))
     assert own_ids("u") == ["u", "u.$*"]
     # bus_acl spells the keys' root and verbs itself (services.bus imports bus_auth, which imports bus_acl)
     assert (bus_acl.ROOT, bus_acl.API_VERBS) == (bus.ROOT, bus.Keys.API_VERBS)
@@ -157,15 +166,19 @@ def test_each_user_acts_only_as_its_own_worker_on_a_bound_router(router: tuple[z
         assert answers(sim_a, bus.Keys.api_all("lease")) == []
         assert asked == [bus.Keys.api_key("lease", "sim-a"), bus.Keys.api_key("result", "sim-a.1")]
 
-        # steps: only agent-a serves agent-a's key; a pose on it, or on every agent's, is never asked
+        # steps: only agent-a serves agent-a's key; a pose on it, or on every agent's, is never asked; a sim worker
+        # asks on its own step key only, never on another's or through a wildcard
         served: list[str] = []
         posed: list[str] = []
-        real = agent_a.declare_queryable(bus.Keys.agent_step("agent-a"), lambda q: (served.append("real"), q.reply(q.key_expr, b"real")))
+        real = agent_a.declare_queryable(bus.Keys.agent_serve("agent-a"), lambda q: (served.append(str(q.key_expr)), q.reply(q.key_expr, b"real")))
         fakes = [sim_b.declare_queryable(k, lambda q: (posed.append(str(q.key_expr)), q.reply(q.key_expr, b"fake")))
-                 for k in (bus.Keys.agent_step("agent-a"), "feudalnav/agent/*/step")]
+                 for k in (bus.Keys.agent_serve("agent-a"), "feudalnav/agent/*/step/*", "feudalnav/agent/**")]
         time.sleep(0.5)
-        assert answers(sim_a, bus.Keys.agent_step("agent-a")) == [b"real"]
-        assert served == ["real"] and posed == []
+        assert answers(sim_a, bus.Keys.agent_step("agent-a", "sim-a")) == [b"real"]
+        assert answers(sim_a, bus.Keys.agent_step("agent-a", "sim-a.2")) == [b"real"]
+        assert answers(sim_a, bus.Keys.agent_step("agent-a", "sim-b")) == []
+        assert answers(sim_a, bus.Keys.agent_serve("agent-a")) == []
+        assert served == [bus.Keys.agent_step("agent-a", "sim-a"), bus.Keys.agent_step("agent-a", "sim-a.2")] and posed == []
 
         # liveliness: only one's own token is seen
         own = agent_a.liveliness().declare_token(bus.Keys.liveliness("agent", "agent-a"))
@@ -174,18 +187,26 @@ def test_each_user_acts_only_as_its_own_worker_on_a_bound_router(router: tuple[z
         time.sleep(0.5)
         assert sorted(tokens) == [bus.Keys.liveliness("agent", "agent-a"), bus.Keys.liveliness("sim", "sim-b")]
 
-        # an episode's keys: the api's cancel reaches the worker; a worker's does not; live views reach the api
+        # an episode's keys: the api's cancel reaches the worker that holds the lease, and no other (not through a
+        # wildcard either); a worker's own puts there go nowhere; live views reach the api from their own keys only
         heard: list[bytes] = []
+        overheard: list[str] = []
         lease = "c" * 32
-        sub = sim_a.declare_subscriber(bus.Keys.episode_all(lease), lambda s: heard.append(s.payload.to_bytes()))
+        sub = sim_a.declare_subscriber(bus.Keys.episode_all("sim-a", lease), lambda s: heard.append(s.payload.to_bytes()))
+        spies = [agent_a.declare_subscriber(k, lambda s: overheard.append(f"{s.key_expr}: {s.payload.to_string()}"))
+                 for k in (bus.Keys.episode_all("sim-a", lease), "feudalnav/episode/**", "feudalnav/**")]
         time.sleep(0.3)
-        api.put(bus.Keys.episode_cancel(lease), b"from the api")
-        sim_b.put(bus.Keys.episode_cancel(lease), b"from sim-b")
-        sim_b.put(bus.Keys.episode_intervention(lease), b"from sim-b")
-        sim_a.put(bus.Keys.live_view(lease), b"view")
+        api.put(bus.Keys.episode_cancel("sim-a", lease), b"from the api")
+        sim_b.put(bus.Keys.episode_cancel("sim-a", lease), b"from sim-b")
+        sim_b.put(bus.Keys.episode_intervention("sim-a", lease), b"from sim-b")
+        sim_a.put(bus.Keys.live_view("sim-a", lease), b"view")
+        sim_b.put(bus.Keys.live_view("sim-a", lease), b"posed view")
         time.sleep(0.5)
-        assert heard == [b"from the api"] and live == [bus.Keys.live_view(lease)]
-        for d in (real, *fakes, own, *forged, mine, sub):
+        assert heard == [b"from the api"] and live == [bus.Keys.live_view("sim-a", lease)] and overheard == []
+        sub.undeclare()
+        for spy in spies:
+            spy.undeclare()
+        for d in (real, *fakes, own, *forged, mine):
             d.undeclare()
     finally:
         for s in (sim_a, sim_b, agent_a):

@@ -129,7 +129,7 @@ def test_agent_worker_sends_the_waypoint_only_when_the_reset_asked() -> None:
 
 
 def test_remote_agent_resets_again_without_waypoints_for_a_schema_2_agent_worker() -> None:
-    agent = RemoteAgent(None, "aw", "lease", "feudalnav", {})  # type: ignore[arg-type]
+    agent = RemoteAgent(None, "aw", "lease", "feudalnav", {}, caller_id="sw")  # type: ignore[arg-type]
     sent: list[m.StepRequest] = []
 
     def old_worker(req: m.StepRequest) -> m.StepReply:

@@ -40,16 +40,22 @@ class QuietBridge(BusBridge):
         pass
 
 
-def test_bridge_keeps_the_newest_view_and_rejects_bad_ones() -> None:
+def test_bridge_keeps_the_newest_view_and_rejects_bad_ones(caplog: pytest.LogCaptureFixture) -> None:
     bridge = QuietBridge(object(), object())
-    assert bridge.store_live(bus.Keys.live_view("l1"), view("l1", step=0))
-    assert bridge.store_live(bus.Keys.live_view("l1"), view("l1", step=4, nodes=3))
+    bridge.track("l1", "sim-1", "human")
+    bridge.track("l2", "sim-2", "human")
+    assert bridge.store_live(bus.Keys.live_view("sim-1", "l1"), view("l1", step=0))
+    assert bridge.store_live(bus.Keys.live_view("sim-1", "l1"), view("l1", step=4, nodes=3))
     age, got = bridge.live_view("l1")  # type: ignore[misc]
     assert got.step_index == 4 and len(got.landmarks) == 3 and got.landmark_current == 2 and age >= 0
-    assert not bridge.store_live(bus.Keys.live_view("l2"), b"FNAV junk")
-    assert not bridge.store_live(bus.Keys.live_view("l2"), view("l1"))  # a view for another lease's key
-    assert not bridge.store_live(bus.Keys.live_view("l2"), bytes(m.encode(m.Cancel(lease_id="l2"))))
-    assert bridge.rejected == 3 and bridge.live_view("l2") is None
+    assert not bridge.store_live(bus.Keys.live_view("sim-2", "l2"), b"FNAV junk")
+    assert not bridge.store_live(bus.Keys.live_view("sim-2", "l2"), view("l1"))  # a view for another lease's key
+    assert not bridge.store_live(bus.Keys.live_view("sim-2", "l2"), bytes(m.encode(m.Cancel(lease_id="l2"))))
+    assert not bridge.store_live(bus.Keys.live_view("sim-1", "l2"), view("l2"))  # from a worker that does not hold it
+    assert not bridge.store_live(bus.Keys.live_view("sim-1", "l3"), view("l3"))  # a lease this api did not grant
+    assert not bridge.store_live("feudalnav/live/l2", view("l2"))  # the key names no sim worker
+    assert bridge.rejected == 6 and bridge.live_view("l2") is None and bridge.live_view("l3") is None
+    assert "rejected live view of lease l2 from sim worker sim-1: held by sim-2" in caplog.text
     bridge._forget("l1")  # the lease ended: its view goes with it
     assert bridge.live_view("l1") is None
 
@@ -76,7 +82,8 @@ def test_live_endpoint_dashboard_and_node_check(tmp_path: Path) -> None:
         grant = s.request_lease("sim-1", ["agent-1"])
         assert grant is not None and grant.job_id == job["id"]
         assert client.get(f"/episodes/{episode['id']}/live").status_code == 404  # running, no view yet
-        holder["bridge"].store_live(bus.Keys.live_view(grant.lease_id), view(grant.lease_id, step=7, nodes=2))
+        holder["bridge"].track(grant.lease_id, "sim-1", "human")  # as the bridge does when it grants a lease over the bus
+        assert holder["bridge"].store_live(bus.Keys.live_view("sim-1", grant.lease_id), view(grant.lease_id, step=7, nodes=2))
         live = client.get(f"/episodes/{episode['id']}/live").json()
         assert live["step_index"] == 7 and [n["node_id"] for n in live["landmarks"]] == [0, 1] and live["current_node"] == 1
         img = cv2.imdecode(np.frombuffer(base64.b64decode(live["view_jpeg"]), np.uint8), cv2.IMREAD_COLOR)
@@ -111,14 +118,14 @@ def test_publisher_sends_views_and_paces_the_episode() -> None:
     rng = np.random.default_rng(0)
     obs = Observation(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), np.ones((24, 32), np.float32))
     session, agent = FakeSession(), GraphAgent()
-    pub = LivePublisher(session, "lease-9", obs, agent, step_s=0.05)
+    pub = LivePublisher(session, "sim-9", "lease-9", obs, agent, step_s=0.05)
     t0 = time.monotonic()
     for step in range(3):
         pub.on_step(step, obs)
         agent.nodes[step + 1] = (0.25 * (step + 1), 0.0)
     assert time.monotonic() - t0 >= 0.1  # three steps: two waits of at least step_s
     pub.on_step(3, None)  # nothing rendered: nothing to show, still paced
-    assert pub.published == 3 and {k for k, _ in session.puts} == {bus.Keys.live_view("lease-9")}
+    assert pub.published == 3 and {k for k, _ in session.puts} == {bus.Keys.live_view("sim-9", "lease-9")}
     views = [m.decode(p, m.LiveView) for _, p in session.puts]
     assert [v.step_index for v in views] == [0, 1, 2]
     assert [len(v.landmarks) for v in views] == [1, 2, 3] and views[-1].landmark_current == 2

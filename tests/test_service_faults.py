@@ -119,7 +119,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
     with zenoh.open(bus.client_config([service.endpoint])) as s:
         # the queryables: the api's lease/result/failure keys and the agent worker's step key answer with an error
         api_keys = [bus.Keys.api_key(verb, "sim-0") for verb in bus.Keys.API_VERBS]
-        for key in (*api_keys, bus.Keys.agent_step("agent-0")):
+        for key in (*api_keys, bus.Keys.agent_step("agent-0", "sim-0")):
             for payload in junk[:2]:
                 replies = list(s.get(key, payload=payload, timeout=5.0))
                 assert len(replies) == 1, key
@@ -130,7 +130,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
         # the subscriptions: the sim worker's episode keys (a Cancel for another lease must not stop this one);
         # retried with a newer lease if the episode ended before the messages came
         for _ in range(10):
-            for key in (bus.Keys.episode_cancel(lease), bus.Keys.episode_intervention(lease)):
+            for key in (bus.Keys.episode_cancel("sim-0", lease), bus.Keys.episode_intervention("sim-0", lease)):
                 for payload in junk:
                     s.put(key, payload)
             time.sleep(0.5)
@@ -139,16 +139,16 @@ def test_malformed_messages_on_every_key_are_rejected_and_workers_keep_serving(d
             lease = re.findall(r"lease ([0-9a-f]{32}) episode", sim.log())[-1]
         # the api's live-view subscription (human-feedback episodes)
         for payload in junk:
-            s.put(bus.Keys.live_view(lease), payload)
+            s.put(bus.Keys.live_view("sim-0", lease), payload)
     done = service.wait_job(job["id"], timeout=240)
     assert done["state"] == "done", service.logs()
     check_exactly_once(service, job["id"], reference)
     api_log, agent_log, sim_log = (service.procs[n].log() for n in ("api", "agent-0", "sim-0"))
     for key in api_keys:
         assert f"rejected malformed message on {key}" in api_log
-    assert api_log.count(f"rejected malformed message on {bus.Keys.live_view(lease)}") == len(junk)
+    assert api_log.count(f"rejected malformed message on {bus.Keys.live_view('sim-0', lease)}") == len(junk)
     assert "rejected malformed step request" in agent_log
-    assert sim_log.count(f"rejected message on feudalnav/episode/{lease}/") >= 5
+    assert sim_log.count(f"rejected message on feudalnav/episode/sim-0/{lease}/") >= 5
     assert f"rejected cancel for lease someone-else on the key of lease {lease}" in sim_log
 
 

@@ -117,6 +117,21 @@ def test_end_and_idle_timeout_forget_episodes() -> None:
     assert server.episodes == {}
 
 
+def test_an_episode_answers_only_the_sim_worker_whose_key_reset_it() -> None:
+    """Another sim worker (another step key) can neither step, nudge, end nor reset again someone else's episode."""
+    server = AgentServer()
+    assert reply(server.handle([reset("a")], ["sim-0"])[0]).error is None
+    end = m.encode(m.StepRequest(op="end", lease_id="a", step_index=0))
+    nudge = m.encode(m.StepRequest(op="intervention", lease_id="a", step_index=0, intervention={"intervention_id": "i", "node_id": 0, "kind": "toward"}))
+    for foreign in (step("a", 0), end, nudge, reset("a")):
+        err = reply(server.handle([foreign], ["sim-1"])[0]).error
+        assert err == "episode a belongs to sim worker 'sim-0', not 'sim-1'"
+    assert reply(server.handle([step("a", 0)], [None])[0]).error  # no key named: not the holder either
+    assert server.rejected == 5 and server.episodes["a"].last_index == -1
+    assert reply(server.handle([step("a", 0)], ["sim-0"])[0]).error is None
+    assert reply(server.handle([end], ["sim-0"])[0]).error is None and server.episodes == {}
+
+
 class BatchAgent(RandomAgent):
     batches: list[int] = []
 
@@ -251,7 +266,7 @@ def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
 
     sim, server = agent_bus
     meter = WaitMeter()  # what the slot governor reads: every round trip of the agents that share it
-    agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, timeout_s=5.0, writer=bus.ShmWriter(threshold=16),
+    agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, caller_id="sw-test", timeout_s=5.0, writer=bus.ShmWriter(threshold=16),
                           meter=meter if k < 2 else None) for k in range(3)]
     assert agents[0].uses_observations is True and agents[0].describe() is False
     for k, a in enumerate(agents):
@@ -270,7 +285,10 @@ def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
 def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pytest.LogCaptureFixture) -> None:
     sim, server = agent_bus
     caplog.set_level(logging.ERROR)
-    key = bus.Keys.agent_step("aw-test")
+    key = bus.Keys.agent_step("aw-test", "sw-test")
+    wild = list(sim.get(bus.Keys.agent_serve("aw-test"), payload=reset("wild"), timeout=5.0))  # every caller's key at once
+    assert len(wild) == 1 and wild[0].err is not None and "ask on feudalnav/agent/aw-test/step/<sim worker id>" in wild[0].err.payload.to_string()
+    assert "wild" not in server.episodes
     for junk in (b"", b"junk", m.encode(m.Cancel(lease_id="x")), step("nobody", 0)):
         replies = list(sim.get(key, payload=junk, timeout=5.0))
         assert len(replies) == 1
@@ -282,6 +300,8 @@ def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pyt
     assert server.rejected == 4
     assert bus.get_one(sim, key, reset("fine"), 5.0) is not None
     assert m.decode(bus.get_one(sim, key, step("fine", 0), 5.0), m.StepReply).error is None
+    other = m.decode(bus.get_one(sim, bus.Keys.agent_step("aw-test", "sw-other"), step("fine", 1), 5.0), m.StepReply)
+    assert other.error == "episode fine belongs to sim worker 'sw-test', not 'sw-other'"
 
 
 @pytest.mark.parametrize("agent_bus", [lambda name, options: Confident()], indirect=True)
@@ -290,7 +310,7 @@ def test_remote_agent_exposes_the_goal_confidence(agent_bus) -> None:
     from sim_worker.worker import RemoteAgent
 
     sim, _ = agent_bus
-    remote = RemoteAgent(sim, "aw-test", "lease-c", "random", {}, timeout_s=5.0)
+    remote = RemoteAgent(sim, "aw-test", "lease-c", "random", {}, caller_id="sw-test", timeout_s=5.0)
     local = Confident()
     remote.reset(obs(99), seed=4)
     local.reset(obs(99), seed=4)
