@@ -35,9 +35,17 @@ and with several shapes each one's delayed runs are also set against the fastest
 round (`delayed_over_best_direct`): what the delay leaves of the service's best undelayed throughput, when a shape
 that suits a far agent worker (more runner processes) is not the one that is fastest near it. One api stays up;
 workers are started per run. `--out` names the record (default latency, or latency_<agent> for another agent).
+
+Each figure comes twice: over the whole job (submit to done), and while the job's episodes still waited in the
+queue (`queued_steps_per_s`, service_tree.while_queued; "queued_" keys in the summary), with the tail after the last
+lease (`tail_s`). Once the queue is empty fewer episodes than slots are left, each at most one step per round trip,
+so a short job's whole-job figure mixes the service's throughput with its tail; `--per-cell 16` (128 episodes)
+makes that tail a smaller share.
+
 Run: python bench/bench_latency.py [--agent random|feudalnav] [--shapes 1x2,3x2,8x2,12x2] [--delay-ms 10] [--link agent|both]
-     [--rounds 1]
-     e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2;  python bench/bench_latency.py --shapes 3-12x2
+     [--rounds 1] [--per-cell 8]
+     e.g. python bench/bench_latency.py --agent feudalnav --shapes 3x2,6x2;  python bench/bench_latency.py --shapes 3-12x2;
+     python bench/bench_latency.py --shapes 3-12x2,3-12x4 --per-cell 16 --rounds 4 --out latency_queued_final
 """
 
 from __future__ import annotations
