@@ -7,6 +7,8 @@ used only to render what the camera sees from the current pose.
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -133,3 +135,73 @@ class EnvCache:
         for env in self._envs.values():
             env.close()
         self._envs.clear()
+
+
+EnvKey = tuple[int | None, int | None, str]  # camera width, height (None: the renderer's default), scene id
+
+
+class EnvPool:
+    """House environments shared by the episode threads of one runner process (the tiny renderer's pybullet clients
+    have no thread affinity): a thread takes one for its episode and gives it back after, so that no other thread
+    uses it meanwhile, and the next episode of that house, on any thread, finds it built.
+
+    With an EnvCache per thread, every thread built every house it ran (about a quarter of a second each, a second
+    the first time its textures are made), and a thread that the slot governor added started with none. The pool
+    keeps at most `per_slot` x `slots` environments (in use and idle; the least recently used idle ones go first),
+    what the per-thread caches held at most; `slots` follows the governor. Not for the EGL renderer, whose GL
+    context belongs to the thread that made it.
+    """
+
+    def __init__(self, build: Callable[[int | None, int | None, str], HouseEnv], slots: int = 1, per_slot: int = 2) -> None:
+        self._build = build
+        self.slots, self.per_slot = max(1, slots), max(1, per_slot)
+        self._lock = threading.Lock()
+        self._idle: list[tuple[EnvKey, HouseEnv]] = []  # least recently used first
+        self._in_use: dict[int, EnvKey] = {}  # id(env) -> its key
+        self.built = 0
+
+    @classmethod
+    def of_houses(cls, houses_dir: Path, renderer: str = "tiny", slots: int = 1) -> "EnvPool":
+        def build(width: int | None, height: int | None, scene_id: str) -> HouseEnv:
+            return HouseEnv(load_house(house_file(houses_dir, scene_id)), width=width, height=height, renderer=renderer)
+
+        return cls(build, slots)
+
+    def take(self, width: int | None, height: int | None, scene_id: str) -> HouseEnv:
+        key = (width, height, scene_id)
+        with self._lock:
+            for i in range(len(self._idle) - 1, -1, -1):
+                if self._idle[i][0] == key:
+                    env = self._idle.pop(i)[1]
+                    self._in_use[id(env)] = key
+                    return env
+            self._trim(1)  # room for the one about to be built
+        env = self._build(width, height, scene_id)  # outside the lock: other threads take and give meanwhile
+        with self._lock:
+            self._in_use[id(env)] = key
+            self.built += 1
+        return env
+
+    def give_back(self, env: HouseEnv) -> None:
+        with self._lock:
+            key = self._in_use.pop(id(env), None)
+            if key is None:
+                raise ValueError("EnvPool.give_back: this environment was not taken from the pool (or given back twice)")
+            self._idle.append((key, env))
+            self._trim(0)
+
+    def _trim(self, room: int) -> None:
+        """Close least recently used idle environments while the pool holds more than its share (lock held)."""
+        while self._idle and len(self._in_use) + len(self._idle) + room > self.per_slot * self.slots:
+            self._idle.pop(0)[1].close()
+
+    def sizes(self) -> tuple[int, int]:
+        """(in use, idle)."""
+        with self._lock:
+            return len(self._in_use), len(self._idle)
+
+    def close(self) -> None:
+        with self._lock:
+            for _, env in self._idle:
+                env.close()
+            self._idle.clear()

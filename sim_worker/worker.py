@@ -1,6 +1,7 @@
 """The sim worker: pulls leases from the api over Zenoh and runs their episodes, K at a time.
 
-Each of the K runner threads owns its own EnvCache (pybullet clients are not shared between threads) and loops:
+Each of the K runner threads takes its episode's house env from the process's EnvPool (exclusively, until the
+episode ends; with the EGL renderer, whose GL context belongs to its thread, each thread keeps its own) and loops:
 ask the api for a lease (a get on its own Keys.api_key("lease", id), so that idle workers pull work and the load balances itself),
 run the episode through sim_worker.runner.run_episode against a RemoteAgent (the agent worker the lease names)
 or the privileged agent built locally (oracle), then deliver the result: ResultReport on its "result" key, repeated
@@ -132,11 +133,13 @@ class SimWorker:
         self.stop = stop
         self.writer = bus.ShmWriter(enabled=settings.shared_memory)
         # pybullet comes in with these; imported here so that the settings (cli, supervisor) need none of it
-        from sim_worker.env import EnvCache
+        from sim_worker.env import EnvCache, EnvPool
         from sim_worker.runner import build_agent, run_episode
 
         self._env_cache, self._build_agent, self._run_episode = EnvCache, build_agent, run_episode
         self.houses_dir = settings.houses_path or settings.houses_dir
+        # one pool for the process's episode threads (tiny renderer): a thread the governor adds finds the houses built
+        self.env_pool = EnvPool.of_houses(self.houses_dir, settings.renderer, settings.concurrency) if settings.renderer != "egl" else None
         self.completed = 0
         self.failed = 0
         self._lock = threading.Lock()
@@ -190,14 +193,15 @@ class SimWorker:
         )
 
     # ------------------------------------------------------------------------------------ one lease
-    def run_lease(self, lease: m.LeaseReply, cache: Any) -> None:
+    def run_lease(self, lease: m.LeaseReply, envs: Any) -> None:
         assert lease.lease_id is not None
         inbox = _LeaseInbox(lease)
         sub = self.session.declare_subscriber(bus.Keys.episode_all(self.settings.worker_id, lease.lease_id), inbox.put)
         agent: Any = None
+        env: Any = None
         try:
             try:
-                episode, env, agent, run_options = self._start_lease(lease, cache)
+                episode, env, agent, run_options = self._start_lease(lease, envs)
             except Exception as err:
                 self.report_failure(lease, f"cannot start episode: {type(err).__name__}: {err}")
                 return
@@ -234,9 +238,12 @@ class SimWorker:
             if isinstance(agent, RemoteAgent):
                 agent.end()
             sub.undeclare()
+            if env is not None:
+                envs.give_back(env)
 
-    def _start_lease(self, lease: m.LeaseReply, cache: Any) -> tuple[Episode, Any, Any, m.RunOptions]:
-        """The lease's episode, its house's env and its agent (built here, or a RemoteAgent); raises if it cannot run."""
+    def _start_lease(self, lease: m.LeaseReply, envs: Any) -> tuple[Episode, Any, Any, m.RunOptions]:
+        """The lease's episode, its house's env (taken from `envs`: given back by run_lease, or here if the start
+        fails) and its agent (built here, or a RemoteAgent); raises if it cannot run."""
         assert lease.lease_id is not None
         if lease.episode is None or not lease.agent_name:
             raise ValueError("lease carries no episode or no agent name")
@@ -244,9 +251,18 @@ class SimWorker:
         run_options = m.RunOptions.from_options(lease.options)
         width = run_options.width if run_options.width is not None else self.settings.width
         height = run_options.height if run_options.height is not None else self.settings.height
-        env = cache(width, height).env(episode.scene_id)
+        env = envs.take(width, height, episode.scene_id)
+        try:
+            return episode, env, self._start_agent(lease, env, episode, run_options), run_options
+        except BaseException:
+            envs.give_back(env)
+            raise
+
+    def _start_agent(self, lease: m.LeaseReply, env: Any, episode: Episode, run_options: m.RunOptions) -> Any:
+        """The privileged agent built here on `env`, or a RemoteAgent for the agent worker the lease names."""
+        assert lease.lease_id is not None and lease.agent_name
         if agent_spec(lease.agent_name).privileged:
-            return episode, env, self._build_agent(lease.agent_name, lease.agent_options, env, episode), run_options
+            return self._build_agent(lease.agent_name, lease.agent_options, env, episode)
         if not lease.agent_worker_id:
             raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
         agent = RemoteAgent(
@@ -257,7 +273,7 @@ class SimWorker:
         agent.want_waypoint = _keeps_frames(run_options)
         if not self.settings.always_render:
             agent.describe()
-        return episode, env, agent, run_options
+        return agent
 
     def _deliver_run(self, lease: m.LeaseReply, episode: Episode, run: Any, keeper: FrameKeeper | None, agent: Any,
                      run_options: m.RunOptions) -> None:
@@ -283,13 +299,7 @@ class SimWorker:
     # ------------------------------------------------------------------------------------ threads
     def runner_loop(self, slot: int, retire: threading.Event | None = None) -> None:
         """Lease, run, deliver, until the worker stops or (an extra slot) `retire` is set."""
-        caches: dict[tuple[int | None, int | None], Any] = {}
-
-        def cache(width: int | None, height: int | None) -> Any:
-            if (width, height) not in caches:
-                caches[(width, height)] = self._env_cache(self.houses_dir, width, height, renderer=self.settings.renderer)
-            return caches[(width, height)]
-
+        envs = self.env_pool if self.env_pool is not None else _ThreadEnvs(self._thread_cache)
         while not self.stop.is_set() and not (retire is not None and retire.is_set()):
             try:
                 lease = self.request_lease()
@@ -301,11 +311,14 @@ class SimWorker:
                 continue
             log.info("slot %d: lease %s episode %s agent %s on %s", slot, lease.lease_id, lease.episode_key, lease.agent_name, lease.agent_worker_id or "local")
             try:
-                self.run_lease(lease, cache)
+                self.run_lease(lease, envs)
             except Exception:
                 log.exception("lease %s crashed the runner thread's loop", lease.lease_id)
-        for c in caches.values():
-            c.close()
+        if envs is not self.env_pool:
+            envs.close()
+
+    def _thread_cache(self, width: int | None, height: int | None) -> Any:
+        return self._env_cache(self.houses_dir, width, height, renderer=self.settings.renderer)
 
     def run(self) -> None:
         started = 0
@@ -318,11 +331,38 @@ class SimWorker:
             return t
 
         def changed(slots: int, w: Window) -> None:
+            if self.env_pool is not None:
+                self.env_pool.slots = slots  # the pool keeps environments for the slots there are
             log.info("sim worker %s: %d episodes in flight (host CPU %.0f %% idle, slots waiting on agent replies %.0f %% of the time)",
                      self.settings.worker_id, slots, 100 * w.host_idle, 100 * w.waiting)
 
         most = self.settings.max_concurrency or self.settings.concurrency
-        SlotGovernor(start_slot, self.settings.concurrency, most, self.wait_meter, self.stop, on_change=changed).run()
+        try:
+            SlotGovernor(start_slot, self.settings.concurrency, most, self.wait_meter, self.stop, on_change=changed).run()
+        finally:
+            if self.env_pool is not None:
+                self.env_pool.close()
+
+
+class _ThreadEnvs:
+    """One thread's own house environments, for the EGL renderer (its GL context belongs to the thread that made
+    it): the EnvPool's take / give_back over an EnvCache per camera size."""
+
+    def __init__(self, make_cache: Callable[[int | None, int | None], Any]) -> None:
+        self._make = make_cache
+        self._caches: dict[tuple[int | None, int | None], Any] = {}
+
+    def take(self, width: int | None, height: int | None, scene_id: str) -> Any:
+        if (width, height) not in self._caches:
+            self._caches[(width, height)] = self._make(width, height)
+        return self._caches[(width, height)].env(scene_id)
+
+    def give_back(self, env: Any) -> None:
+        pass  # it stays in this thread's cache
+
+    def close(self) -> None:
+        for cache in self._caches.values():
+            cache.close()
 
 
 def _keeps_frames(run_options: m.RunOptions) -> bool:
