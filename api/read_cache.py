@@ -140,10 +140,6 @@ class WriteCounter:
         self._jobs: dict[int, int] = {}
         self._jobs_strict: dict[int, int] = {}
 
-    @property
-    def value(self) -> int:
-        return self.total
-
     def stamp(self, job_id: int | None) -> Stamp:
         if job_id is None:
             return Stamp(self.total, self.strict, self.everything, 0, 0)

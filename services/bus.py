@@ -52,27 +52,42 @@ class Keys:
     @classmethod
     def api_key(cls, verb: str, worker_id: str) -> str:
         """Where sim worker `worker_id` asks the api for a lease (verb "lease") or reports a result or failure."""
-        if verb not in cls.API_VERBS:
-            raise ValueError(f"api verb must be one of {cls.API_VERBS}, got {verb!r}")
-        return f"{ROOT}/api/{cls.check_id(worker_id, 'sim worker id')}/{verb}"
+        return f"{ROOT}/api/{cls.check_id(worker_id, 'sim worker id')}/{cls._verb(verb)}"
 
     @classmethod
     def api_all(cls, verb: str) -> str:
         """The api's queryable of one verb, for every sim worker."""
+        return f"{ROOT}/api/*/{cls._verb(verb)}"
+
+    @classmethod
+    def _verb(cls, verb: str) -> str:
         if verb not in cls.API_VERBS:
             raise ValueError(f"api verb must be one of {cls.API_VERBS}, got {verb!r}")
-        return f"{ROOT}/api/*/{verb}"
+        return verb
 
     @classmethod
     def parse_api(cls, key: str) -> tuple[str, str] | None:
         """(sim worker id, verb) of a sim worker's api key; None for anything else, a wildcard key included."""
+        ids = cls._ids(key, "api", None, None)
+        return (ids[0], ids[1]) if ids is not None and ids[1] in cls.API_VERBS else None
+
+    @classmethod
+    def _ids(cls, key: str, *pattern: str | None) -> list[str] | None:
+        """The chunks of `key` where `pattern` (after the root) has None, each a valid id, when the other chunks are
+        the pattern's; None for any other key, a wildcard key included."""
         parts = str(key).split("/")
-        if len(parts) != 4 or parts[0] != ROOT or parts[1] != "api" or parts[3] not in cls.API_VERBS:
+        if len(parts) != len(pattern) + 1 or parts[0] != ROOT:
             return None
-        try:
-            return cls.check_id(parts[2]), parts[3]
-        except ValueError:
-            return None
+        ids = []
+        for part, want in zip(parts[1:], pattern):
+            if want is None:
+                try:
+                    ids.append(cls.check_id(part))
+                except ValueError:
+                    return None
+            elif part != want:
+                return None
+        return ids
 
     @classmethod
     def agent_step(cls, worker_id: str, caller_id: str) -> str:
@@ -89,13 +104,8 @@ class Keys:
     @classmethod
     def parse_agent_step(cls, key: str) -> tuple[str, str] | None:
         """(agent worker id, sim worker id) of a step key; None for anything else, a wildcard key included."""
-        parts = str(key).split("/")
-        if len(parts) != 5 or parts[0] != ROOT or parts[1] != "agent" or parts[3] != "step":
-            return None
-        try:
-            return cls.check_id(parts[2]), cls.check_id(parts[4])
-        except ValueError:
-            return None
+        ids = cls._ids(key, "agent", None, "step", None)
+        return (ids[0], ids[1]) if ids is not None else None
 
     # An episode's keys name the sim worker that holds its lease, so that the router's access control can keep a
     # lease's cancels and interventions to that worker, and its live views from it (services/bus_acl.py).
@@ -126,13 +136,8 @@ class Keys:
     @classmethod
     def parse_live(cls, key: str) -> tuple[str, str] | None:
         """(sim worker id, lease id) of a live-view key; None for anything else."""
-        parts = str(key).split("/")
-        if len(parts) != 4 or parts[0] != ROOT or parts[1] != "live":
-            return None
-        try:
-            return cls.check_id(parts[2]), cls.check_id(parts[3])
-        except ValueError:
-            return None
+        ids = cls._ids(key, "live", None, None)
+        return (ids[0], ids[1]) if ids is not None else None
 
     @classmethod
     def liveliness(cls, kind: str, worker_id: str) -> str:
@@ -148,13 +153,11 @@ class Keys:
             return parts[2], parts[3]
         return None
 
-    @staticmethod
-    def parse_episode(key: str) -> tuple[str, str, str] | None:
+    @classmethod
+    def parse_episode(cls, key: str) -> tuple[str, str, str] | None:
         """(sim worker id, lease id, topic) of an episode key."""
-        parts = str(key).split("/")
-        if len(parts) == 5 and parts[0] == ROOT and parts[1] == "episode":
-            return parts[2], parts[3], parts[4]
-        return None
+        ids = cls._ids(key, "episode", None, None, None)
+        return (ids[0], ids[1], ids[2]) if ids is not None else None
 
 
 # ---------------------------------------------------------------------------------------------- settings

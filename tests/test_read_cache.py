@@ -112,27 +112,27 @@ def test_write_counter_moves_at_each_write_its_commit_and_after_it_not_at_reads(
     counter.watch(engine)
     with engine.begin() as conn:
         conn.execute(text("CREATE TABLE t (x INTEGER)"))
-    base = counter.value
+    base = counter.total
     with engine.begin() as conn:
         conn.execute(text("SELECT 1"))
-    assert counter.value == base
+    assert counter.total == base
     conn = engine.connect()
     conn.execute(text("INSERT INTO t VALUES (1)"))
-    assert counter.value == base + 1
+    assert counter.total == base + 1
     conn.commit()
-    assert counter.value == base + 2
+    assert counter.total == base + 2
     conn.close()  # back to the pool, after the database committed: an answer made in between is dropped too
-    assert counter.value == base + 3
+    assert counter.total == base + 3
     with engine.connect() as conn:
         conn.execute(text("  update t SET x = 2"))
         conn.rollback()
-    assert counter.value == base + 4  # the statement only: nothing was committed
+    assert counter.total == base + 4  # the statement only: nothing was committed
     with engine.begin() as conn:
         conn.execute(text("SELECT * FROM t"))
-    assert counter.value == base + 4  # the rolled-back write leaves no mark for the next commit
+    assert counter.total == base + 4  # the rolled-back write leaves no mark for the next commit
     with Session(engine) as s, s.begin():  # the scheduler's way: a session's transaction
         s.execute(text("DELETE FROM t"))
-    assert counter.value == base + 7
+    assert counter.total == base + 7
     engine.dispose()
 
 
