@@ -1,7 +1,7 @@
 """Which episodes a job runs: split, subset, curvature/difficulty filters and a cap, read from the episode files.
 
 All the reading of `<episodes_dir>/<split>/` happens in `select_episodes`. It follows the layout and order of
-sim_worker/episode_splits.py (which the api room may not import), so that a job runs the same episodes, in the
+sim_worker/episodes/splits.py (which the api room may not import), so that a job runs the same episodes, in the
 same order, as `feudalnav eval` with the same options; a test compares the two. What the two sides share, the
 sizes of the fixed subsets of each split and the episode generator's version, lives in services.episodes.
 """
@@ -96,7 +96,7 @@ def select_episodes(episodes_dir: Path, selection: EpisodeSelection) -> list[Epi
 
     Order: cell by cell in Table 1 order (straight easy/medium/hard, then curved), file order within a cell;
     `max_episodes` keeps the first n of that order (as `feudalnav eval --max-episodes` does). A subset is, in
-    this order of preference: its own cell files `<split>/subsets/<subset>/` (sim_worker.episode_splits
+    this order of preference: its own cell files `<split>/subsets/<subset>/` (sim_worker.episodes.splits
     writes them; a fixed subset keeps the first n of each, as the in-process reader does), the first
     n = services.episodes.subset_sizes(split)[subset] episodes of each full cell file (the same episodes, by
     that module's construction), or a key list `<split>/subsets/<subset>.json`. A fixed subset of another split

@@ -1,6 +1,6 @@
 """How the BC baseline should see the goal: siamese encoder or concatenated channels, by held-out action accuracy.
 
-Trains stage bc of `feudalnav train` (agent_worker/train_bc.py) twice on the same demonstrations, legs and epochs,
+Trains stage bc of `feudalnav train` (agent_worker/training/bc.py) twice on the same demonstrations, legs and epochs,
 once per goal input (the full preset's BC sizes unless overridden), and records the held-out figures of each with
 the machine in bench/results/bc_input.json (not a bench_*.py: run_all.py does not run it, it needs --demos). Make
 demonstrations first, e.g.
@@ -35,7 +35,7 @@ def main() -> int:
     ap.add_argument("--inputs", nargs="+", default=None, help="goal inputs to train (default: both)")
     args = ap.parse_args()
     from agent_worker.nn.bcnet import BC_INPUTS
-    from agent_worker.train import PRESETS, Trainer
+    from agent_worker.training.pipeline import PRESETS, Trainer
 
     preset = replace(PRESETS["full"], bc_epochs=args.epochs)
     work = args.work or Path(tempfile.mkdtemp(prefix="bc_input_"))

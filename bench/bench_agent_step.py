@@ -42,11 +42,11 @@ def main() -> int:
     import torch
 
     from agent_worker.feudalnav.agent import _depth_grid, make_agent
-    from agent_worker.lavn import rgbd_tensor_array
-    from agent_worker.matching import Matcher
+    from agent_worker.data.lavn import rgbd_tensor_array
+    from agent_worker.perception.matching import Matcher
     from agent_worker.nn.goalnet import encode_views
     from agent_worker.nn.resnet import ResNet18
-    from sim_worker.episode_splits import build_episodes, load_episodes
+    from sim_worker.episodes.splits import build_episodes, load_episodes
 
     torch.set_num_threads(1)
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()

@@ -17,8 +17,8 @@ from benchlib import machine_info, record  # noqa: E402
 
 from services.metrics import format_table, summarize  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
-from sim_worker.episode_splits import build_episodes, load_episodes  # noqa: E402
-from sim_worker.evaluate import EvalConfig, evaluate, result_rows  # noqa: E402
+from sim_worker.episodes.splits import build_episodes, load_episodes  # noqa: E402
+from sim_worker.evaluation.in_process import EvalConfig, evaluate, result_rows  # noqa: E402
 
 
 def main() -> int:

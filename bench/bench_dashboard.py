@@ -51,12 +51,12 @@ from sim_worker.house.schema import save_house  # noqa: E402
 
 TARGET_MS = 300.0
 SPLIT = "bench"
-FRAME_W, FRAME_H = 160, 120  # sim_worker/frames.py: frames are kept 160 px wide
+FRAME_W, FRAME_H = 160, 120  # sim_worker/service/frames.py: frames are kept 160 px wide
 TOKEN = "bench-token-0123456789"
 
 
 def frame_b64(rng: np.random.Generator) -> str:
-    """A kept frame as the sim worker sends it (sim_worker/frames.py: 160 px wide, JPEG quality 80): smooth walls
+    """A kept frame as the sim worker sends it (sim_worker/service/frames.py: 160 px wide, JPEG quality 80): smooth walls
     with texture noise, about the size of a rendered view's."""
     yy, xx = np.mgrid[0:FRAME_H, 0:FRAME_W]
     base = np.stack([(xx * 1.2 + c * 40) % 255 for c in range(3)], -1) * 0.6 + 60

@@ -181,7 +181,7 @@ def main() -> int:
     if args.processes < 1:
         ap.error("--processes must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from sim_worker.episode_splits import build_episodes, load_episodes
+    from sim_worker.episodes.splits import build_episodes, load_episodes
 
     options = _parse_options(args.option)
     if args.checkpoint:

@@ -1,5 +1,5 @@
 """What a sim worker's episode thread pays for a house environment: building one (a new pybullet client with the
-house's meshes and textures, sim_worker/env.py HouseEnv) against taking it again from the runner process's pool
+house's meshes and textures, sim_worker/world/env.py HouseEnv) against taking it again from the runner process's pool
 (EnvPool), both set against one render at the same resolution, measured side by side on the bench's houses.
 
 Before the pool, every episode thread built every house it ran, and each thread the slot governor added began
@@ -21,8 +21,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import machine_info, record  # noqa: E402
-from sim_worker.env import EnvPool  # noqa: E402
-from sim_worker.episode_splits import make_custom_split  # noqa: E402
+from sim_worker.world.env import EnvPool  # noqa: E402
+from sim_worker.episodes.splits import make_custom_split  # noqa: E402
 
 
 def main() -> int:

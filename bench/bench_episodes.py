@@ -23,12 +23,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchlib import machine_info  # noqa: E402
 
 from services.nav_types import Pose  # noqa: E402
-from sim_worker.episode_gen import CELLS, generate_house_episodes  # noqa: E402
-from sim_worker.episode_splits import DEFAULT_PER_CELL  # noqa: E402
-from sim_worker.follower import follow  # noqa: E402
-from sim_worker.geodesic import distance_field  # noqa: E402
+from sim_worker.episodes.generate import CELLS, generate_house_episodes  # noqa: E402
+from sim_worker.episodes.splits import DEFAULT_PER_CELL  # noqa: E402
+from sim_worker.world.follower import follow  # noqa: E402
+from sim_worker.world.geodesic import distance_field  # noqa: E402
 from sim_worker.house.schema import House  # noqa: E402
-from sim_worker.navgrid import NavGrid  # noqa: E402
+from sim_worker.world.navgrid import NavGrid  # noqa: E402
 
 TEST_HOUSES = 14
 

@@ -39,7 +39,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def _shard(job: tuple[list[Episode], dict[str, Any], str, str, str]) -> list[dict[str, Any]]:
-    from sim_worker.evaluate import EvalConfig, evaluate
+    from sim_worker.evaluation.in_process import EvalConfig, evaluate
 
     episodes, options, houses_dir, hf_mode, agent = job
     threads = {} if agent == "random" else {"threads": 1}
@@ -63,7 +63,7 @@ def walk_views(houses_dir: Path, episodes: list[Episode], n: int) -> list[tuple[
     import numpy as np
 
     from services.nav_types import Action
-    from sim_worker.env import EnvCache
+    from sim_worker.world.env import EnvCache
 
     cache = EnvCache(houses_dir)
     out = []
@@ -122,7 +122,7 @@ def main() -> int:
     if args.processes < 1:
         ap.error("--processes must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from sim_worker.episode_splits import build_episodes, load_episodes
+    from sim_worker.episodes.splits import build_episodes, load_episodes
 
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes("test", settings.houses_dir, settings.episodes_dir, subset=args.subset)

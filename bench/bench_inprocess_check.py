@@ -3,7 +3,7 @@ same results, episode by episode.
 
 Reads a finished job's per-episode results from the service's database (``--data-dir``, default the project's
 data folder), reruns the first ``--per-cell`` episodes of each cell of that job in process
-(sim_worker.evaluate, ``--processes`` processes), and compares success, SPL, steps, collisions, the stop and the
+(sim_worker.evaluation.in_process, ``--processes`` processes), and compares success, SPL, steps, collisions, the stop and the
 final distance. Records bench/results/inprocess_check.json.
 
 Run: python bench/bench_inprocess_check.py [--job N] [--per-cell 4] [--data-dir DIR]
@@ -72,7 +72,7 @@ def main() -> int:
     job, by_key = service_results(settings.data_dir, args.job)
     if job["hf_mode"] != "none" or job["seed"] != 0:
         raise SystemExit(f"job {job['id']}: only jobs without feedback and with seed 0 can be rerun here ({job})")
-    from sim_worker.episode_splits import load_episodes
+    from sim_worker.episodes.splits import load_episodes
 
     episodes = load_episodes(job["split"], subset=job["subset"], episodes_dir=settings.episodes_dir)
     picked, per_cell = [], {}

@@ -18,14 +18,14 @@ copy over in shared memory and only ~350 bytes a step would cross).
   keeps >= 80 % of its undelayed rate at 20 ms RTT. It observes every step by itself, so no `--always-render`. Default shape: `feudalnav
   up`'s (services/service_cli.py: one sim worker, `--sim-processes auto` = one runner process per usable core,
   `--concurrency` UP_CONCURRENCY = 3 episodes in flight per runner; 3x2 on this 2-core machine; the sim worker's own
-  defaults, sim_worker/worker.py, are concurrency 2 x processes 1, which `up` overrides), and the agent worker gets
+  defaults, sim_worker/service/worker.py, are concurrency 2 x processes 1, which `up` overrides), and the agent worker gets
   `--torch-threads` as `up` gives it (usable cores // (1 agent worker + P runners), at least 1). Before each timed
   job a one-episode job on the same workers loads torch and the weights, so that no timed run pays for them
   (`agent_warm_up_s` in each run). Records bench/results/latency_feudalnav.json.
 
 For each sim worker shape (`--shapes K x P`: K episodes in flight per runner process, P runner processes; `K-M x P`:
 K, and up to M while the runner's episodes mostly wait on agent replies and the host has idle CPU, the sim
-worker's `--max-concurrency M`, sim_worker/slots.py; the record keeps the most in flight each runner reached), three
+worker's `--max-concurrency M`, sim_worker/service/slots.py; the record keeps the most in flight each runner reached), three
 runs in turn on the same job: straight to the router, through the proxy with no delay (its own cost), and through
 it at 10 ms each way. With `--rounds R` each shape runs R such rounds and one more direct run at the end, and each
 round's proxied runs are compared with the mean of the direct runs on either side of them (its own and the next

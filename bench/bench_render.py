@@ -104,9 +104,9 @@ def main() -> int:
     core = pin_one_core()
     from services.nav_types import Action
     from sim_worker.house.splits import house_for, split_house_names
-    from sim_worker.motion import apply_action
-    from sim_worker.navgrid import NavGrid
-    from sim_worker.render import DEFAULT_RESOLUTION, HouseRenderer, probe_egl, visible_rooms
+    from sim_worker.world.motion import apply_action
+    from sim_worker.world.navgrid import NavGrid
+    from sim_worker.world.render import DEFAULT_RESOLUTION, HouseRenderer, probe_egl, visible_rooms
 
     names = split_house_names("test")
     gen_s = []

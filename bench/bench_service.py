@@ -6,7 +6,7 @@ The random agent ignores images, and the episode loop then skips rendering; to m
 agent (FeudalNav) uses it, the main figures make every step render and carry its RGB-D ("images": the
 in-process agent declares uses_observations, the sim workers run with --always-render). One pair of runs
 without images shows the bus alone against a loop that does almost nothing.
-- in-process: sim_worker.runner.run_episode over the episodes in order (render, act, step) -> steps/s;
+- in-process: sim_worker.evaluation.loop.run_episode over the episodes in order (render, act, step) -> steps/s;
 - stage rates alone: sim (render + step, no agent) and agent (act on a fixed observation) steps/s;
 - bus cost per step: RemoteAgent round trip to an agent worker process through a router process, minus the
   agent's own compute, median and p90, at the default resolution and at 640x480;
@@ -60,7 +60,7 @@ def machine() -> dict[str, Any]:
 
 
 def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
-    from sim_worker.episode_splits import make_custom_split
+    from sim_worker.episodes.splits import make_custom_split
 
     return make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="bench", first_seed=500)
 
@@ -85,8 +85,8 @@ def in_process(data_dir: Path, episodes: list[Episode], width: int | None, heigh
                compute_ms: float = 0.0, agent_name: str | None = None) -> dict[str, Any]:
     """The in-process loop (what `feudalnav eval` runs) over the episodes, one after the other."""
     from services.episodes import episode_seed
-    from sim_worker.env import EnvCache
-    from sim_worker.runner import run_episode
+    from sim_worker.world.env import EnvCache
+    from sim_worker.evaluation.loop import run_episode
 
     cache = EnvCache(data_dir / "houses", width, height, capacity=1)
     t0 = time.perf_counter()
@@ -106,7 +106,7 @@ def in_process(data_dir: Path, episodes: list[Episode], width: int | None, heigh
 
 
 def stage_rates(data_dir: Path, episodes: list[Episode], width: int | None, height: int | None, n: int = 300) -> dict[str, Any]:
-    from sim_worker.env import EnvCache
+    from sim_worker.world.env import EnvCache
 
     sim = n / _sim_stage_loop((str(data_dir / "houses"), episodes[0], width, height, n))
     cache = EnvCache(data_dir / "houses", width, height)
@@ -154,7 +154,7 @@ def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, 
     import zenoh
 
     from services.nav_types import Observation
-    from sim_worker.worker import RemoteAgent
+    from sim_worker.service.worker import RemoteAgent
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     procs = [spawn([sys.executable, "-c", ROUTER_SCRIPT, ep], logs / "router.log", env)]
@@ -196,7 +196,7 @@ def bus_cost(obs_sizes: list[tuple[int, int]], env: dict[str, str], logs: Path, 
 
 BUSY_AGENT_WORKER = """
 import signal, sys, threading, zenoh
-from agent_worker.worker import AgentServer, AgentWorkerSettings, serve
+from agent_worker.serve.worker import AgentServer, AgentWorkerSettings, serve
 from services import bus
 sys.path.insert(0, sys.argv[4])
 from bench_service import BusyRandom
@@ -237,7 +237,7 @@ class BusyRandom(ObservingRandom):
 def _sim_stage_loop(args: tuple[str, Episode, int | None, int | None, int]) -> float:
     """One process's render + step loop (the sim stage alone); returns its wall seconds."""
     houses, episode, width, height, n = args
-    from sim_worker.env import EnvCache
+    from sim_worker.world.env import EnvCache
 
     cache = EnvCache(Path(houses), width, height)
     try:

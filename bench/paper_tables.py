@@ -156,7 +156,7 @@ def write_cut(data_dir: Path, split: str, subset: str, per_cell: int) -> tuple[s
     try:
         episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))
     except SelectionError:  # not built yet: as `feudalnav episodes --split S --subset X` would
-        from sim_worker.episode_splits import build_episodes
+        from sim_worker.episodes.splits import build_episodes
 
         build_episodes(split, settings.houses_dir, settings.episodes_dir, subset=subset)
         episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))

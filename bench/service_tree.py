@@ -55,7 +55,7 @@ def stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 def make_data(data_dir: Path, houses: int, per_cell: int) -> int:
     """Generated houses and episodes of split `bench`; returns the number of episodes."""
-    from sim_worker.episode_splits import make_custom_split
+    from sim_worker.episodes.splits import make_custom_split
 
     return len(make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="bench", first_seed=500))
 

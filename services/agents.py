@@ -44,9 +44,9 @@ AGENTS: dict[str, AgentSpec] = {
     spec.name: spec
     for spec in (
         AgentSpec("random", "services.agents:RandomAgent", False, "uniform over forward/left/right, stops at random"),
-        AgentSpec("oracle", "sim_worker.baselines:OracleAgent", True, "shortest-path follower, stops at the goal"),
+        AgentSpec("oracle", "sim_worker.evaluation.baselines:OracleAgent", True, "shortest-path follower, stops at the goal"),
         AgentSpec("feudalnav", "agent_worker.feudalnav.agent:make_agent", False, "FeudalNav (paper), variant flags apply"),
-        AgentSpec("bc", "agent_worker.bc_agent:make_agent", False,
+        AgentSpec("bc", "agent_worker.bc.agent:make_agent", False,
                   "behaviour cloning (paper's BC w/ ResNet + GRU), trained by feudalnav train on the same demonstrations"),
     )
 }

@@ -22,7 +22,7 @@ from services.nav_types import Pose
 EPISODE_FILE_KEYS = ("scene_id", "episode_id", "start_position", "start_rotation", "goals", "length_shortest")
 
 # The fixed subsets of a split: the first n episodes of each curvature x difficulty cell in the house-interleaved
-# order of sim_worker.episode_splits. `smoke` and `standard` exist in every split; `dev` only in val, where
+# order of sim_worker.episodes.splits. `smoke` and `standard` exist in every split; `dev` only in val, where
 # thresholds and design choices are made, so that test is used for final numbers only.
 SUBSET_SIZES: dict[str, int] = {"smoke": 2, "standard": 100}
 SPLIT_SUBSET_SIZES: dict[str, dict[str, int]] = {"val": {"dev": 10}}
@@ -48,10 +48,10 @@ def subset_size(split: str, subset: str) -> int:
     return sizes[subset]
 
 
-# The version of the episode generator (sim_worker.episode_gen), recorded in every episode it makes as
+# The version of the episode generator (sim_worker.episodes.generate), recorded in every episode it makes as
 # `info.generator_version` and in each episode folder's manifest. Bump it when the candidate stream changes:
 # `feudalnav episodes` then rebuilds cached work files and episode files of another version, and both readers,
-# sim_worker.episode_splits.load_episodes and the api's episode selection, refuse them (check_generator_version).
+# sim_worker.episodes.splits.load_episodes and the api's episode selection, refuse them (check_generator_version).
 # 2: the geodesic (length_shortest) is never below the straight start-goal line.
 GENERATOR_VERSION = 2
 

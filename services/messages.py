@@ -139,7 +139,7 @@ class ResultReport(Message):
     goal_trace: dict[str, list[Any]] | None = None
     # version 3 (sent where the lease's result_extras says the api reads them): the agent's landmark-graph nodes as
     # [node_id, step, x_m, y_m], the world pose at the step that made each one; first-person frames kept
-    # (sim_worker.frames.FrameKeeper.report: step, w, h, jpeg as base64, waypoint [x, y] in 0..1 or None)
+    # (sim_worker.service.frames.FrameKeeper.report: step, w, h, jpeg as base64, waypoint [x, y] in 0..1 or None)
     landmarks: list[list[int | float]] | None = None
     frames: list[dict[str, Any]] | None = Field(default=None, max_length=MAX_KEEP_FRAMES)
 

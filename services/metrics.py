@@ -148,7 +148,7 @@ def goal_trace(
     if len(confidences) != len(distances):
         raise ValueError(f"{len(confidences)} confidences but {len(distances)} distances")
     conf = [None if c is None or isinstance(c, bool) or not math.isfinite(float(c)) else round(float(c), CONFIDENCE_DECIMALS)
-            for c in confidences]  # what the agent worker sends for the same values (agent_worker.worker)
+            for c in confidences]  # what the agent worker sends for the same values (agent_worker.serve.worker)
     if all(c is None for c in conf):
         return None
     return {"confidence": conf, "within": [int(d <= success_distance) for d in distances]}

@@ -182,7 +182,7 @@ class NetnsService(Service):
 
 def build_smoke(data_dir: Path) -> list[Any]:
     """The test split's houses and its smoke subset (12 episodes, 2 per cell) in data_dir; the episodes."""
-    from sim_worker.episode_splits import build_episodes, load_episodes
+    from sim_worker.episodes.splits import build_episodes, load_episodes
 
     build_episodes(SPLIT, data_dir / "houses", data_dir / "episodes", subset=SUBSET, workers=1)
     return load_episodes(SPLIT, subset=SUBSET, episodes_dir=data_dir / "episodes")

@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-import agent_worker.bc_agent as bc_agent
-from agent_worker.lavn import read_demonstrations, read_trajectory
-from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-from agent_worker.train import TimeBudgetExceeded, Trainer
-from agent_worker.train_bc import demo_legs
-from agent_worker.worker import AgentServer, batch_function
+import agent_worker.bc.agent as bc_agent
+from agent_worker.data.lavn import read_demonstrations, read_trajectory
+from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.training.pipeline import TimeBudgetExceeded, Trainer
+from agent_worker.training.bc import demo_legs
+from agent_worker.serve.worker import AgentServer, batch_function
 from services import messages as m
 from services.agents import make_agent
 from services.cli import main

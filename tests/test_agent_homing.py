@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent_worker.feudalnav.homing import GoalEstimate, bearing_of_x, x_of_bearing
-from agent_worker.goal_training import x_of_bearing as x_of_bearing_array
+from agent_worker.training.goal import x_of_bearing as x_of_bearing_array
 from services.nav_types import Action
 
 

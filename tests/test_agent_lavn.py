@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from agent_worker.lavn import LavnFormatError, LavnFrameDataset, read_demonstrations, read_trajectory, split_envs
+from agent_worker.data.lavn import LavnFormatError, LavnFrameDataset, read_demonstrations, read_trajectory, split_envs
 from services.nav_types import Action
 
 

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from agent_worker.clusters import build_clusters, thumbnail_descriptor
-from agent_worker.lavn import read_demonstrations
-from agent_worker.matching import Calibration, CalibrationPairs, Matcher, calibrate, fit_calibration
-from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.training.clusters import build_clusters, thumbnail_descriptor
+from agent_worker.data.lavn import read_demonstrations
+from agent_worker.perception.matching import Calibration, CalibrationPairs, Matcher, calibrate, fit_calibration
+from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from agent_worker.mpm import MemoryProxyMap, MpmConfig
+from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
 
 
 def _map(**kw) -> MemoryProxyMap:
@@ -82,7 +82,7 @@ def test_render_crop_has_no_subnormal_values() -> None:
     # Gaussian tails and a long-decayed recency channel underflow to subnormals, which slow the CPU's convolutions
     import numpy as np
 
-    from agent_worker.mpm import MemoryProxyMap
+    from agent_worker.perception.mpm import MemoryProxyMap
 
     m = MemoryProxyMap()
     for k in range(400):

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from agent_worker.isomap import Imitator
+from agent_worker.perception.isomap import Imitator
 from agent_worker.nn.resnet import ResNet18
 from agent_worker.nn.smog import Contrastive, Encoder, SMoG, SMoGConfig
 from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant, bin_targets, feature_grid

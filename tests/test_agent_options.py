@@ -12,14 +12,14 @@ from typing import Any
 
 import pytest
 
-from agent_worker import bc_agent
+from agent_worker.bc import agent as bc_agent
 from agent_worker.feudalnav import agent as feudalnav
 from agent_worker.nn.waynet import INPUTS
 from services.agent_options import OptionSpec, option_specs
 from services.agents import RandomAgent
 from services.nav_types import Pose
-from sim_worker.baselines import OracleAgent, build_privileged_agent
-from sim_worker.env import HouseEnv
+from sim_worker.evaluation.baselines import OracleAgent, build_privileged_agent
+from sim_worker.world.env import HouseEnv
 from tests.house_fixtures import apartment
 from tests.test_runner import StubCamera, _episode
 

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from agent_worker.feudalnav.agent import act_batch, make_agent
-from agent_worker.lavn import read_demonstrations
-from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-from agent_worker.train import TimeBudgetExceeded, Trainer, versioned
+from agent_worker.data.lavn import read_demonstrations
+from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.training.pipeline import TimeBudgetExceeded, Trainer, versioned
 from services.cli import main
 from services.nav_types import Action, Observation
 
@@ -50,7 +50,7 @@ def _obs(frame):
 
 
 def test_weights_manifest_reads_what_export_writes_and_names_what_is_wrong(trained):
-    from agent_worker.train_config import PRESETS, WeightsManifest
+    from agent_worker.training.config import PRESETS, WeightsManifest
 
     _, out = trained
     manifest = WeightsManifest.load(out / "manifest.json")
@@ -284,7 +284,7 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     # the views' features were cached per encoder; a cached read gives what encoding again gives
     assert sorted(p.name.split(".")[0] for p in (views / ".features").glob("*.pt")) == [npz.stem]
     from agent_worker.feudalnav.agent import _load_state
-    from agent_worker.goal_training import encode_goal_views
+    from agent_worker.training.goal import encode_goal_views
     from agent_worker.nn.smog import Encoder
 
     man = json.loads((ck / "manifest.json").read_text())
@@ -320,7 +320,7 @@ def test_only_waynet_adds_the_missing_no_mpm_variants_and_keeps_the_rest(trained
     variant that reads the MPM is refused: it needs a whole run."""
     import dataclasses
 
-    from agent_worker.train_config import PRESETS, WeightsManifest
+    from agent_worker.training.config import PRESETS, WeightsManifest
 
     demos, out = trained
     ck = tmp_path / "ck"
@@ -344,7 +344,7 @@ def test_only_waynet_adds_the_missing_no_mpm_variants_and_keeps_the_rest(trained
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(PRESETS, "tiny", dataclasses.replace(tiny, waynet_variants=(*tiny.waynet_variants, "rgb_mpm")))
         with pytest.raises(ValueError, match=r"lacks \['rgb_mpm'\], which read the memory proxy map"):
-            from agent_worker.train import train
+            from agent_worker.training.pipeline import train
 
             train("tiny", demos, ck, progress=False, only="waynet")
     with pytest.raises(ValueError, match="is of preset 'tiny'"):

@@ -235,7 +235,7 @@ def test_overview_eta_matches_the_scheduler(settings: ApiSettings) -> None:
 def _jpeg_b64(width: int = 32, height: int = 24) -> str:
     import base64
 
-    from sim_worker.frames import jpeg_bytes
+    from sim_worker.service.frames import jpeg_bytes
 
     import numpy as np
 

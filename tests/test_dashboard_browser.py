@@ -248,7 +248,7 @@ def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: 
 def feudalnav_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Service, Path]]:
     """A service with an agent worker, FeudalNav weights from `feudalnav train --preset tiny` on synthetic
     demonstrations, and human-feedback steps paced at 100 ms so that the partner can click in time."""
-    from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+    from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
     from services.cli import main
 
     demos, weights = tmp_path_factory.mktemp("hf-demos"), tmp_path_factory.mktemp("hf-weights")

@@ -14,17 +14,17 @@ import pytest
 
 from services.episodes import pose_to_habitat
 from services.nav_types import Action, Pose
-from sim_worker.camera_model import PinholeCamera
-from sim_worker.demos import (
+from sim_worker.world.camera_model import PinholeCamera
+from sim_worker.demos.record import (
     DATASET_DIR, MANIFEST, PARTIAL_DIR, DemoConfig, check_train_houses, frame_budgets, plan_trajectories, renderer_probe,
     run_demos,
 )
-from sim_worker.demos_det import det_first, det_moves
-from sim_worker.demos_teleop import TeleopConfig
-from sim_worker.demos_writer import GRAPH_FILE, depth_to_v2, habitat_heading, mm_to_depth
+from sim_worker.demos.det import det_first, det_moves
+from sim_worker.demos.teleop import TeleopConfig
+from sim_worker.demos.lavn_writer import GRAPH_FILE, depth_to_v2, habitat_heading, mm_to_depth
 from sim_worker.house.generator import generate_house
-from sim_worker.motion import apply_action
-from sim_worker.navgrid import NavGrid
+from sim_worker.world.motion import apply_action
+from sim_worker.world.navgrid import NavGrid
 from tests.house_fixtures import empty_room, room_with_box
 
 W, H = 160, 120
@@ -34,7 +34,7 @@ ACTIONS = {"move_forward": Action.MOVE_FORWARD, "turn_left": Action.TURN_LEFT, "
 
 # --- camera model ------------------------------------------------------------------------------------------
 def test_camera_model_matches_the_renderer() -> None:
-    from sim_worker.render import HouseRenderer
+    from sim_worker.world.render import HouseRenderer
 
     cam = PinholeCamera(W, H)
     assert cam.fx == pytest.approx((W / 2) / math.tan(math.radians(60)))
@@ -57,7 +57,7 @@ def test_camera_model_matches_the_renderer() -> None:
 
 
 def test_camera_model_sees_an_object_where_it_projects() -> None:
-    from sim_worker.render import HouseRenderer
+    from sim_worker.world.render import HouseRenderer
 
     cam = PinholeCamera(W, H)
     pose = Pose(1.0, 3.0, 0.0)  # the fixture's box stands at (3, 3), 0.8 m tall: straight ahead, 2 m away
@@ -197,7 +197,7 @@ def test_lavn_layout(run_a: Path, specs: list) -> None:
 
 
 def test_the_agent_side_reader_loads_them(run_a: Path) -> None:
-    lavn = pytest.importorskip("agent_worker.lavn")
+    lavn = pytest.importorskip("agent_worker.data.lavn")
     trajs = lavn.read_demonstrations(run_a)
     assert len(trajs) == 3
     for t in trajs:
@@ -258,7 +258,7 @@ def test_only_train_houses(houses: list, specs: list, cfg: DemoConfig, tmp_path:
     with pytest.raises(ValueError, match="only in train houses"):
         run_demos(tmp_path, [val], plan_trajectories([val.name], 1, 5), cfg, progress=False)
     assert not (tmp_path / DATASET_DIR).exists()
-    from sim_worker.cli_demos import run_demos_cli
+    from sim_worker.cli.demos import run_demos_cli
 
     args = argparse.Namespace(split="val", out=tmp_path, preset="tiny", trajectories=None, max_frames=None,
                               total_frames=None, seed=0, width=None, height=None, max_seconds=None, processes=1,
@@ -335,7 +335,7 @@ def test_one_run_per_output_folder(houses: list, specs: list, cfg: DemoConfig, t
 def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                capsys: pytest.CaptureFixture[str]) -> None:
     from services.cli import main
-    from sim_worker import cli_demos
+    from sim_worker.cli import demos as cli_demos
 
     monkeypatch.setattr(cli_demos, "_train_houses", lambda houses_dir: houses)  # skip building all 72
     argv = ["demos", "--out", str(tmp_path / "cli"), "--trajectories", "2", "--max-frames", "6", "--seed", "3",
@@ -355,8 +355,8 @@ def test_cli_makes_and_resumes(houses: list, tmp_path: Path, monkeypatch: pytest
 
 
 def test_view_geodesics_are_never_below_the_straight_line() -> None:
-    from sim_worker.demo_geodesics import trajectory_geodesics
-    from sim_worker.geodesic import distance_field, geodesic_distance, sample_field
+    from sim_worker.demos.geodesics import trajectory_geodesics
+    from sim_worker.world.geodesic import distance_field, geodesic_distance, sample_field
 
     grid = NavGrid.from_house(empty_room())  # in the open FMM's value often falls below the straight line
     rng = np.random.default_rng(0)
@@ -375,8 +375,8 @@ def test_view_geodesics_are_never_below_the_straight_line() -> None:
 
 
 def test_view_geodesics_of_an_older_version_are_recomputed(tmp_path: Path) -> None:
-    from sim_worker.demo_geodesics import GEODESICS_FILE, GEODESICS_VERSION, write_demo_geodesics
-    from sim_worker.geodesic import distance_field, sample_field
+    from sim_worker.demos.geodesics import GEODESICS_FILE, GEODESICS_VERSION, write_demo_geodesics
+    from sim_worker.world.geodesic import distance_field, sample_field
 
     house = empty_room()
     grid = NavGrid.from_house(house)
@@ -408,9 +408,9 @@ def test_view_geodesics_of_an_older_version_are_recomputed(tmp_path: Path) -> No
 
 
 def test_geodesics_between_kept_views(run_a: Path, houses: list, tmp_path: Path) -> None:
-    from sim_worker.demo_geodesics import GEODESICS_FILE, write_demo_geodesics
-    from sim_worker.geodesic import geodesic_distance
-    from sim_worker.navgrid import NavGrid
+    from sim_worker.demos.geodesics import GEODESICS_FILE, write_demo_geodesics
+    from sim_worker.world.geodesic import geodesic_distance
+    from sim_worker.world.navgrid import NavGrid
 
     root = tmp_path / "demos"
     shutil.copytree(run_a, root)
@@ -418,7 +418,7 @@ def test_geodesics_between_kept_views(run_a: Path, houses: list, tmp_path: Path)
     counts = write_demo_geodesics(root, 4, house=by_name.__getitem__)
     assert counts["written"] == 3 and counts["unreachable_pairs"] == 0
     assert write_demo_geodesics(root, 4, house=by_name.__getitem__)["kept"] == 3  # done once, resumable
-    lavn = pytest.importorskip("agent_worker.lavn")
+    lavn = pytest.importorskip("agent_worker.data.lavn")
     for t in lavn.read_demonstrations(root):
         assert (t.path / GEODESICS_FILE).is_file() and t.geodesic(0, 2) is None  # frame 2 is not a kept view
         grid = NavGrid.from_house(by_name[t.env_name])

@@ -1,4 +1,4 @@
-"""The runner process's pool of house environments (sim_worker/env.py, EnvPool): a thread has its env to itself
+"""The runner process's pool of house environments (sim_worker/world/env.py, EnvPool): a thread has its env to itself
 until it gives it back, the next episode of that house reuses it on any thread, and the pool keeps no more than
 its share, closing the least recently used idle ones (and never hands out a closed one)."""
 
@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from services.nav_types import Pose
-from sim_worker.env import EnvPool, HouseEnv
+from sim_worker.world.env import EnvPool, HouseEnv
 
 
 class FakeEnv:
@@ -84,7 +84,7 @@ def test_no_env_is_held_twice_handed_out_closed_or_kept_beyond_the_share(ops: li
 
 
 def test_threads_share_real_house_envs(tmp_path: Path) -> None:
-    from sim_worker.episode_splits import make_custom_split
+    from sim_worker.episodes.splits import make_custom_split
 
     episodes = make_custom_split(tmp_path, "pool", houses=1, per_cell=1, name_prefix="pool", first_seed=7)
     pool = EnvPool.of_houses(tmp_path / "houses", slots=2)

@@ -14,15 +14,15 @@ import cv2
 import numpy as np
 import pytest
 
-from agent_worker.worker import AgentServer
+from agent_worker.serve.worker import AgentServer
 from api.bus_bridge import BusBridge
 from api.scheduler import JobSpec
 from api.scheduler.frames import parse_frames, parse_landmarks
 from services import messages as m
 from services.agents import RandomAgent
 from services.nav_types import Observation
-from sim_worker.frames import FRAME_WIDTH, FrameKeeper, landmark_nodes
-from sim_worker.worker import AgentWorkerError, RemoteAgent
+from sim_worker.service.frames import FRAME_WIDTH, FrameKeeper, landmark_nodes
+from sim_worker.service.worker import AgentWorkerError, RemoteAgent
 from tests.test_api_support import api_settings, make_scheduler, make_split, metrics
 
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from services.episodes import EpisodeFormatError, read_episode_file, write_episode_file
 from services.metrics import DIFFICULTIES
-from sim_worker.episode_gen import (
+from sim_worker.episodes.generate import (
     CELLS,
     DIFFICULTY_BINS_M,
     FOLLOWER_GOAL_RADIUS_M,
@@ -27,11 +27,11 @@ from sim_worker.episode_gen import (
     make_start,
     rotation_deg,
 )
-from sim_worker.episode_splits import generate_split_episodes, interleave, load_episodes
-from sim_worker.follower import follow
-from sim_worker.geodesic import geodesic_distance, sample_field
+from sim_worker.episodes.splits import generate_split_episodes, interleave, load_episodes
+from sim_worker.world.follower import follow
+from sim_worker.world.geodesic import geodesic_distance, sample_field
 from sim_worker.house.splits import house_for
-from sim_worker.navgrid import NavGrid
+from sim_worker.world.navgrid import NavGrid
 from tests.house_fixtures import apartment
 
 HOUSES = [apartment(f"apt{i}", seed=100 + i) for i in range(3)]
@@ -140,7 +140,7 @@ def test_stale_subset_files_are_rebuilt_even_beside_fresh_full_files(
     import types
 
     import sim_worker.house
-    from sim_worker.episode_splits import build_episodes, subset_dir
+    from sim_worker.episodes.splits import build_episodes, subset_dir
 
     fake = types.ModuleType("sim_worker.house.splits")
     fake.load_split = lambda split, houses_dir: list(HOUSES)  # type: ignore[attr-defined]

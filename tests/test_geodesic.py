@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_worker.geodesic import distance_field, geodesic_at, geodesic_distance, path_length, sample_field, shortest_path
-from sim_worker.navgrid import NavGrid
+from sim_worker.world.geodesic import distance_field, geodesic_at, geodesic_distance, path_length, sample_field, shortest_path
+from sim_worker.world.navgrid import NavGrid
 from tests.house_fixtures import apartment, closed_pocket_room, empty_room, wall_room
 
 

@@ -176,7 +176,7 @@ def test_every_room_reachable_through_doors(houses: list[House]) -> None:
 
 def test_navigable_floor_connects_all_rooms(houses: list[House]) -> None:
     """With the real navigation grid (body radius 0.1 m): every room and doorway is in one free component."""
-    navgrid = pytest.importorskip("sim_worker.navgrid")
+    navgrid = pytest.importorskip("sim_worker.world.navgrid")
     for h in houses[:8]:
         grid = navgrid.NavGrid.from_house(h, radius=BODY_RADIUS_M)
         for d in h.doors:

@@ -18,7 +18,7 @@ from api.scheduler import Scheduler
 from services import bus
 from services import messages as m
 from services.nav_types import Observation
-from sim_worker.live_view import LivePublisher, jpeg_b64
+from sim_worker.service.live_view import LivePublisher, jpeg_b64
 from tests.test_api_support import TOKEN, api_settings, make_scheduler, make_split, metrics
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -1,4 +1,4 @@
-"""Mined goal views (sim_worker.mined_views, `feudalnav goal-views --from-runs`): the agent's own states where the stop
+"""Mined goal views (sim_worker.goal_views.mined, `feudalnav goal-views --from-runs`): the agent's own states where the stop
 decision matters, picked from its results, rendered with their goals and labelled; and the per-cell episode ranges."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from services.cli import main
 from services.episodes import parse_per_cell, per_cell_range
 from services.nav_types import Pose
-from sim_worker.mined_views import KINDS, MineConfig, group_by_house, mine_episode, read_results
+from sim_worker.goal_views.mined import KINDS, MineConfig, group_by_house, mine_episode, read_results
 
 GOAL = Pose(0.0, 0.0, 0.0)
 
@@ -114,7 +114,7 @@ def test_parse_per_cell_names_a_bad_range():
 
 def test_goal_views_from_runs_renders_and_labels_the_mined_states(tmp_path):
     """End to end on the sim side: val smoke episodes, a hand-made result for two of them, then the CLI."""
-    from sim_worker.episode_splits import load_episodes
+    from sim_worker.episodes.splits import load_episodes
 
     data = tmp_path / "data"
     assert main(["episodes", "--split", "val", "--subset", "smoke", "--data-dir", str(data)]) == 0

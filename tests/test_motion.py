@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.nav_types import FORWARD_STEP_M, Action, Pose
-from sim_worker.follower import ShortestPathFollower, follow
-from sim_worker.geodesic import geodesic_distance
+from sim_worker.world.follower import ShortestPathFollower, follow
+from sim_worker.world.geodesic import geodesic_distance
 from sim_worker.house.generator import generate_house
-from sim_worker.motion import apply_action
-from sim_worker.navgrid import NavGrid
+from sim_worker.world.motion import apply_action
+from sim_worker.world.navgrid import NavGrid
 from tests.house_fixtures import apartment, empty_room, l_shaped_house, room_with_box, wall_room
 
 _GRIDS = {

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim_worker.navgrid import NavGrid
+from sim_worker.world.navgrid import NavGrid
 from tests.house_fixtures import apartment, closed_pocket_room, empty_room, l_shaped_house, room_with_box
 
 

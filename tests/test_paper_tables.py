@@ -83,7 +83,7 @@ def test_tables_through_the_service_and_a_resumed_rerun(service: Service, tmp_pa
 def test_bc_runs_through_the_service(service: Service, tmp_path: Path) -> None:
     """The BC baseline trained by `feudalnav train --preset tiny` runs as a job (the agent worker batches its
     episodes: 4 run at once); its P(stop) is recorded as the goal confidence."""
-    from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+    from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
     from services.cli import main
 
     demos, weights = tmp_path / "demos", tmp_path / "weights"

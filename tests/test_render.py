@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from services.nav_types import DEPTH_MAX_M, Pose
-from sim_worker import render as render_mod
+from sim_worker.world import render as render_mod
 from sim_worker.house.schema import House, HouseObject, Material, Room, Wall
 from sim_worker.house.splits import house_for
-from sim_worker.render import (
+from sim_worker.world.render import (
     CAMERA_HEIGHT_M,
     DEFAULT_RESOLUTION,
     HFOV_DEG,

@@ -9,10 +9,10 @@ from services.agents import RandomAgent
 from services.episodes import Episode, episode_seed
 from services.metrics import roc_auc, summarize
 from services.nav_types import Action, Observation, Pose
-from sim_worker.baselines import OracleAgent
-from sim_worker.env import HouseEnv
-from sim_worker.geodesic import geodesic_distance
-from sim_worker.runner import build_agent, run_episode
+from sim_worker.evaluation.baselines import OracleAgent
+from sim_worker.world.env import HouseEnv
+from sim_worker.world.geodesic import geodesic_distance
+from sim_worker.evaluation.loop import build_agent, run_episode
 from tests.house_fixtures import apartment
 
 

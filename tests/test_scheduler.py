@@ -510,7 +510,7 @@ def test_selection_filters_subset_and_cap(tmp_path: Path) -> None:
 
 
 def test_selection_matches_the_in_process_evaluator(tmp_path: Path) -> None:
-    splits = pytest.importorskip("sim_worker.episode_splits")
+    splits = pytest.importorskip("sim_worker.episodes.splits")
     make_split(tmp_path, per_cell=3)
     make_split(tmp_path, split="val", per_cell=12)
     for split, subset, curvatures, difficulties in [

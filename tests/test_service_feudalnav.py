@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from agent_worker.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
 from services.cli import main
 from tests.test_service_support import Service, assert_table_equals, in_process_results, make_data
 

@@ -37,7 +37,7 @@ def free_port() -> int:
 
 def make_data(data_dir: Path, houses: int = 2, per_cell: int = 1) -> list[Episode]:
     """`houses` generated houses and `per_cell` episodes per (curvature, difficulty) cell each, on disk."""
-    from sim_worker.episode_splits import make_custom_split
+    from sim_worker.episodes.splits import make_custom_split
 
     return make_custom_split(data_dir, SPLIT, houses=houses, per_cell=per_cell, name_prefix="svc", first_seed=100)
 
@@ -204,7 +204,7 @@ def wait_for(pred: Any, timeout: float, what: str, svc: "Service") -> Any:
 def in_process_results(data_dir: Path, episodes: list[Episode], agent: str, seed: int = 0, options: dict[str, Any] | None = None,
                        **config_fields: Any) -> dict[str, dict[str, Any]]:
     """Reference: the in-process loop (what `feudalnav eval` runs) on the same episodes, keyed by episode key."""
-    from sim_worker.evaluate import EvalConfig, evaluate
+    from sim_worker.evaluation.in_process import EvalConfig, evaluate
 
     config = EvalConfig(agent=agent, options=options or {}, houses_dir=data_dir / "houses", width=WIDTH, height=HEIGHT, seed=seed,
                         **config_fields)

@@ -53,8 +53,8 @@ def test_only_the_first_signal_sets_the_event() -> None:
 
 @pytest.mark.parametrize("command", ["sim-worker", "agent-worker", "sim-runner"])
 def test_every_worker_entry_point_installs_the_once_only_handler(command: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    import agent_worker.worker
-    import sim_worker.worker
+    import agent_worker.serve.worker
+    import sim_worker.service.worker
     from services.cli import build_parser
 
     seen: list[bool] = []
@@ -63,11 +63,11 @@ def test_every_worker_entry_point_installs_the_once_only_handler(command: str, m
         seen.append(second_signal_inside_set_returns(stop))
         return 0
 
-    module = agent_worker.worker if command == "agent-worker" else sim_worker.worker
+    module = agent_worker.serve.worker if command == "agent-worker" else sim_worker.service.worker
     monkeypatch.setattr(module, "main", fake_main)
     if command == "sim-runner":  # one runner process of `sim-worker --processes N`
         with pytest.raises(SystemExit) as done:
-            sim_worker.worker._runner_process(sim_worker.worker.SimWorkerSettings().model_dump_json())  # noqa: SLF001
+            sim_worker.service.worker._runner_process(sim_worker.service.worker.SimWorkerSettings().model_dump_json())  # noqa: SLF001
         assert done.value.code == 0
     else:
         args = build_parser().parse_args([command])

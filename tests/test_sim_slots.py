@@ -1,4 +1,4 @@
-"""The sim worker's slot governor (sim_worker/slots.py): more episodes in flight only while the host has idle CPU
+"""The sim worker's slot governor (sim_worker/service/slots.py): more episodes in flight only while the host has idle CPU
 and the slots mostly wait on agent replies, extra ones let go when the host is saturated, never outside
 [concurrency, max_concurrency]; and the worker settings refuse a max below the base."""
 
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sim_worker.slots import ADD_IDLE, ADD_WAITING, DROP_IDLE, SlotGovernor, WaitMeter, Window, decide, host_cpu_jiffies
-from sim_worker.worker import SimWorkerSettings
+from sim_worker.service.slots import ADD_IDLE, ADD_WAITING, DROP_IDLE, SlotGovernor, WaitMeter, Window, decide, host_cpu_jiffies
+from sim_worker.service.worker import SimWorkerSettings
 
 fractions = st.floats(min_value=0.0, max_value=1.0)
 

@@ -6,10 +6,10 @@ import math
 import pytest
 
 from services.nav_types import Action, Pose
-from sim_worker.baselines import OracleAgent
-from sim_worker.env import HouseEnv
-from sim_worker.runner import run_episode
-from sim_worker.simulated_human import SimulatedHuman
+from sim_worker.evaluation.baselines import OracleAgent
+from sim_worker.world.env import HouseEnv
+from sim_worker.evaluation.loop import run_episode
+from sim_worker.evaluation.simulated_human import SimulatedHuman
 from tests.house_fixtures import apartment
 from tests.test_runner import StubCamera, _episode
 

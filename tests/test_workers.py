@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from agent_worker.worker import AgentServer, AgentWorkerSettings, serve
+from agent_worker.serve.worker import AgentServer, AgentWorkerSettings, serve
 from services import bus
 from services import messages as m
 from services.agents import RandomAgent, make_agent
@@ -163,7 +163,7 @@ def test_batch_cap_splits_the_episodes_in_two_halves() -> None:
 
 
 def test_module_level_act_batch_is_found() -> None:
-    from agent_worker.worker import batch_function
+    from agent_worker.serve.worker import batch_function
 
     assert batch_function(RandomAgent) is None
     assert batch_function(BatchAgent) is not None
@@ -260,9 +260,9 @@ def agent_bus(request: pytest.FixtureRequest):
 
 
 def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
-    from sim_worker.worker import RemoteAgent
+    from sim_worker.service.worker import RemoteAgent
 
-    from sim_worker.slots import WaitMeter
+    from sim_worker.service.slots import WaitMeter
 
     sim, server = agent_bus
     meter = WaitMeter()  # what the slot governor reads: every round trip of the agents that share it
@@ -307,7 +307,7 @@ def test_agent_worker_rejects_malformed_and_keeps_serving(agent_bus, caplog: pyt
 @pytest.mark.parametrize("agent_bus", [lambda name, options: Confident()], indirect=True)
 def test_remote_agent_exposes_the_goal_confidence(agent_bus) -> None:
     """The sim side reads `last_goal_confidence` of the proxy after each act, as of an in-process agent."""
-    from sim_worker.worker import RemoteAgent
+    from sim_worker.service.worker import RemoteAgent
 
     sim, _ = agent_bus
     remote = RemoteAgent(sim, "aw-test", "lease-c", "random", {}, caller_id="sw-test", timeout_s=5.0)

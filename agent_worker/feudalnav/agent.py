@@ -35,15 +35,15 @@ import cv2
 import numpy as np
 import torch
 
-from agent_worker.det import det_action
+from agent_worker.perception.det import det_action
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
-from agent_worker.goal_training import load_goal_matcher
-from agent_worker.isomap import Imitator
-from agent_worker.lavn import rgbd_tensor_array
-from agent_worker.matching import Calibration, Features, Matcher, MatchResult
-from agent_worker.mpm import MemoryProxyMap, MpmConfig
+from agent_worker.training.goal import load_goal_matcher
+from agent_worker.perception.isomap import Imitator
+from agent_worker.data.lavn import rgbd_tensor_array
+from agent_worker.perception.matching import Calibration, Features, Matcher, MatchResult
+from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 from agent_worker.feudalnav.landmarks import dead_reckon
-from agent_worker.goal_training import HFOV_DEG
+from agent_worker.training.goal import HFOV_DEG
 from services.nav_types import FORWARD_STEP_M, Action
 
 _TAN_HALF = math.tan(math.radians(HFOV_DEG / 2))

@@ -3,7 +3,7 @@
 Input channels by variant (the paper's 7 = RGB 3 + depth 1 + MPM 3):
 - ``rgbd`` + MPM: 7; ``rgb`` + MPM: 6; ``rgbd`` without MPM ("no MPM" ablation): 4;
 - ``3rgbd`` (the current and two previous RGB-D frames) + MPM: 15, without MPM 12.
-The MPM is 3 channels (agent_worker.mpm.render_crop): visit density, recency-weighted density, and the current
+The MPM is 3 channels (agent_worker.perception.mpm.render_crop): visit density, recency-weighted density, and the current
 position's marker; the paper feeds a rendered (3-channel) map image.
 
 Heads (``head``):

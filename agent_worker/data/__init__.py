@@ -1,0 +1,1 @@
+"""Demonstration data: the LAVN layout's reader and synthetic demonstrations for tests."""

@@ -1,0 +1,1 @@
+"""The agent worker of the service: serves reset / step requests for many episodes over the bus."""

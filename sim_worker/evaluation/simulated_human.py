@@ -1,0 +1,84 @@
+"""A simulated human partner for jobs with hf_mode "simulated" (the paper's human-feedback protocol, automated).
+
+The person of the paper watches the agent's landmark graph (nodes at dead-reckoned positions) and nudges it:
+"toward" a landmark to explore there again, "away" from one to leave it. The simulated partner does the same
+with what a person who knows the house would know, the true geodesic distances:
+- every ``check_every`` steps it looks at the agent's progress, the geodesic distance from its true pose to the
+  goal; if that fell by at least ``progress_m`` since the last look, it leaves the agent alone;
+- otherwise it places each landmark where the graph shows it (the dead-reckoned position, carried into the
+  world frame by the start pose, so dead-reckoning drift misleads it as it would a person) and picks the node
+  with the shortest geodesic distance to the goal: "toward" that node, unless the agent is already there, and
+  "away" from the agent's current node when that one is more than ``away_margin_m`` farther from the goal;
+- at most ``max_interventions`` per episode. Nodes placed inside obstacles or outside the house are ignored.
+The agent must offer ``landmark_view()`` (FeudalNav does, in process and through RemoteAgent) and
+``intervene(dict)``; any other agent is left alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.episodes import Episode
+from services.nav_types import Pose
+from sim_worker.world.env import HouseEnv
+
+
+@dataclass
+class SimulatedHuman:
+    env: HouseEnv
+    episode: Episode
+    agent: Any
+    check_every: int = 40
+    progress_m: float = 0.5
+    away_margin_m: float = 1.0
+    max_interventions: int = 8
+    log: list[dict[str, Any]] = field(default_factory=list)
+    _last_distance: float = field(default=math.inf, init=False)
+
+    def __post_init__(self) -> None:
+        if self.check_every < 1 or self.max_interventions < 0:
+            raise ValueError("check_every must be >= 1 and max_interventions >= 0")
+        self._last_distance = self.episode.geodesic_distance  # the first look compares with the start
+
+    @property
+    def _goal(self) -> tuple[float, float]:
+        return self.episode.goal.x, self.episode.goal.y
+
+    def _world(self, xy: tuple[float, float]) -> tuple[float, float]:
+        s = self.episode.start
+        c, si = math.cos(s.yaw), math.sin(s.yaw)
+        return s.x + c * xy[0] - si * xy[1], s.y + si * xy[0] + c * xy[1]
+
+    def _distance_from(self, xy: tuple[float, float]) -> float:
+        return self.env.geodesic_to(self._goal, Pose(xy[0], xy[1], 0.0))
+
+    def on_step(self, step: int) -> None:
+        """Called by run_episode before each action."""
+        view = getattr(self.agent, "landmark_view", None)
+        if step == 0 or step % self.check_every or view is None or len(self.log) >= self.max_interventions:
+            return
+        now = self.env.geodesic_to(self._goal)
+        progressed = now <= self._last_distance - self.progress_m
+        self._last_distance = now
+        if progressed:
+            return
+        nodes, current = view()
+        dist = {n: self._distance_from(self._world(xy)) for n, xy in nodes.items()}
+        dist = {n: d for n, d in dist.items() if math.isfinite(d)}
+        if not dist:
+            return
+        best = min(dist, key=lambda n: (dist[n], n))
+        if best != current:
+            self._send(step, best, "toward")
+        if current is not None and current in dist and dist[current] > dist[best] + self.away_margin_m:
+            self._send(step, current, "away")
+
+    def _send(self, step: int, node_id: int, kind: str) -> None:
+        if len(self.log) >= self.max_interventions:
+            return
+        k = len(self.log)
+        self.agent.intervene({"intervention_id": f"simulated-{k}", "node_id": node_id, "kind": kind,
+                              "source": "simulated"})
+        self.log.append({"step": step, "node_id": node_id, "kind": kind})
