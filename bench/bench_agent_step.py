@@ -42,7 +42,7 @@ def main() -> int:
     import torch
 
     from agent_worker.feudalnav.agent import _depth_grid, make_agent
-    from agent_worker.data.lavn import rgbd_tensor_array
+    from agent_worker.nn.inputs import rgbd_tensor_array
     from agent_worker.perception.matching import Matcher
     from agent_worker.nn.goalnet import encode_views
     from agent_worker.nn.resnet import ResNet18
@@ -57,13 +57,13 @@ def main() -> int:
     agent = make_agent(**extra, threads=1)
     m = agent.models
     size = m.image_size
-    bare = ResNet18(3, 0, int(m.manifest["width"])).eval().to(memory_format=torch.channels_last)
-    orb = Matcher(m.calibration, max_side=int(m.manifest.get("match_side", 320)))
+    bare = ResNet18(3, 0, m.manifest.width).eval().to(memory_format=torch.channels_last)
+    orb = Matcher(m.calibration, max_side=m.manifest.match_side)
     goal_feats = [orb.features(g.rgb) for g, _ in streams]
     views = [v for _, vs in streams for v in vs]
     arrs = [torch.from_numpy(rgbd_tensor_array(v.rgb, v.depth, size)[None]) for v in views]
     way_in = [torch.cat([a, torch.zeros(1, 3, size[1], size[0])], 1) for a in arrs]
-    depth = [torch.from_numpy(_depth_grid(v.depth, tuple(m.manifest["depth_grid"]))[None]) for v in views]
+    depth = [torch.from_numpy(_depth_grid(v.depth, m.manifest.depth_grid)[None]) for v in views]
 
     def timed(fn: Any) -> float:
         t0 = time.perf_counter()

@@ -21,11 +21,18 @@ from services.nav_types import Pose
 
 EPISODE_FILE_KEYS = ("scene_id", "episode_id", "start_position", "start_rotation", "goals", "length_shortest")
 
+# The splits of the seeded generator (72 / 14 / 14 houses, sim_worker/house/splits.py) and the split of every
+# house that was not generated for one of them (hand-made, converted, or generated for another purpose).
+GENERATED_SPLITS: tuple[str, ...] = ("train", "val", "test")
+CUSTOM_SPLIT = "custom"
+HOUSE_SPLITS: tuple[str, ...] = (*GENERATED_SPLITS, CUSTOM_SPLIT)
+
 # The fixed subsets of a split: the first n episodes of each curvature x difficulty cell in the house-interleaved
 # order of sim_worker.episodes.splits. `smoke` and `standard` exist in every split; `dev` only in val, where
 # thresholds and design choices are made, so that test is used for final numbers only.
 SUBSET_SIZES: dict[str, int] = {"smoke": 2, "standard": 100}
 SPLIT_SUBSET_SIZES: dict[str, dict[str, int]] = {"val": {"dev": 10}}
+SUBSET_NAMES: tuple[str, ...] = (*SUBSET_SIZES, *(s for subs in SPLIT_SUBSET_SIZES.values() for s in subs if s not in SUBSET_SIZES))
 
 
 def subset_sizes(split: str) -> dict[str, int]:

@@ -16,6 +16,9 @@ TURN_STEP_DEG = 15.0
 MAX_EPISODE_STEPS = 500
 SUCCESS_DISTANCE_M = 1.0
 DEPTH_MAX_M = 10.0
+# the camera (NRNS / habitat defaults): its height above the floor and horizontal field of view
+CAMERA_HEIGHT_M = 1.25
+HFOV_DEG = 120.0
 
 
 class Action(IntEnum):

@@ -26,7 +26,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from tests.test_service_support import Proc, Service, free_port, wait_for
+from tests.test_service_support import Proc, Service, wait_for
 
 SUBSET = "smoke"
 SPLIT = "test"

@@ -1,6 +1,6 @@
 import numpy as np
 
-from agent_worker.perception.det import det_action
+from services.det_rule import det_action
 from services.nav_types import Action
 
 W, H = 160, 120

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.metrics import roc_auc_score
 
-from agent_worker.training.goal import (GoalTrainConfig, PairLabels, ViewGroup, group_features, labels_from_poses,
+from agent_worker.training.goal import (GoalTrainConfig, ViewGroup, group_features, labels_from_poses,
                                         lavn_floor_pose, make_pairs, pair_classes, roc_auc, stop_weights,
                                         train_goalnet, x_of_bearing)
 from agent_worker.nn.goalnet import GoalNet, encode_views, pair_dim
@@ -117,7 +117,8 @@ def test_side_weights_keep_the_previous_side():
 
 
 def test_range_output_learns_the_distance_and_survives_save_and_load(tmp_path):
-    from agent_worker.training.goal import judge, load_goal_matcher, save_goal_matcher
+    from agent_worker.nn.goalnet import load_goal_matcher, save_goal_matcher
+    from agent_worker.training.goal import judge
 
     torch.manual_seed(0)
     enc = Encoder(3, 8)
@@ -157,7 +158,7 @@ def test_three_output_heads_still_load_and_have_no_range():
 def test_cross_pairing_reads_where_goal_cells_appear_and_survives_save_and_load(tmp_path):
     """``pairing=cross`` adds the K x K cell cosines: a goal view shifted by one cell column is told apart from the
     same view unshifted, which the per-cell comparison alone scores the same as any other mismatch."""
-    from agent_worker.training.goal import load_goal_matcher, save_goal_matcher
+    from agent_worker.nn.goalnet import load_goal_matcher, save_goal_matcher
     from agent_worker.nn.goalnet import ViewFeatures, pair_features
 
     torch.manual_seed(0)

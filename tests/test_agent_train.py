@@ -50,7 +50,8 @@ def _obs(frame):
 
 
 def test_weights_manifest_reads_what_export_writes_and_names_what_is_wrong(trained):
-    from agent_worker.training.config import PRESETS, WeightsManifest
+    from agent_worker.nn.manifest import WeightsManifest
+    from agent_worker.training.config import PRESETS
 
     _, out = trained
     manifest = WeightsManifest.load(out / "manifest.json")
@@ -320,7 +321,8 @@ def test_only_waynet_adds_the_missing_no_mpm_variants_and_keeps_the_rest(trained
     variant that reads the MPM is refused: it needs a whole run."""
     import dataclasses
 
-    from agent_worker.training.config import PRESETS, WeightsManifest
+    from agent_worker.nn.manifest import WeightsManifest
+    from agent_worker.training.config import PRESETS
 
     demos, out = trained
     ck = tmp_path / "ck"

@@ -19,7 +19,7 @@ from sim_worker.demos.record import (
     DATASET_DIR, MANIFEST, PARTIAL_DIR, DemoConfig, check_train_houses, frame_budgets, plan_trajectories, renderer_probe,
     run_demos,
 )
-from sim_worker.demos.det import det_first, det_moves
+from services.det_rule import det_first, det_moves
 from sim_worker.demos.teleop import TeleopConfig
 from sim_worker.demos.lavn_writer import GRAPH_FILE, depth_to_v2, habitat_heading, mm_to_depth
 from sim_worker.house.generator import generate_house

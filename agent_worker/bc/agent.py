@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agent_worker.data.lavn import rgbd_tensor_array
+from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_WEIGHTS, BCNet
 from services.nav_types import Action, Observation
 

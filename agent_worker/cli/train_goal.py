@@ -69,9 +69,9 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     from agent_worker.feudalnav.agent import _load_state
+    from agent_worker.nn.goalnet import save_goal_matcher
     from agent_worker.training.goal import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views,
-                                            encode_training_views, judge, make_pairs, orb_scores, save_goal_matcher,
-                                            train_goalnet)
+                                            encode_training_views, judge, make_pairs, orb_scores, train_goalnet)
     from agent_worker.nn.smog import Encoder
 
     if args.threads > 0:

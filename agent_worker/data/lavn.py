@@ -19,6 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from agent_worker.nn.inputs import resize_depth, resize_rgb, rgbd_tensor_array
 from services.nav_types import DEPTH_MAX_M, Action
 
 GRAPH_FILE = "worker_graph.json"
@@ -281,22 +282,6 @@ def split_envs(trajectories: Sequence[Trajectory], val_fraction: float = 0.2) ->
 class FrameRef:
     traj: int
     frame: int
-
-
-def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """size = (W, H)."""
-    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-
-
-def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    return cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-
-
-def rgbd_tensor_array(rgb: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(4, H, W) float32: RGB in [0, 1], depth / DEPTH_MAX_M."""
-    r = resize_rgb(rgb, size).astype(np.float32) / 255.0
-    d = resize_depth(depth, size).astype(np.float32) / DEPTH_MAX_M
-    return np.concatenate([r.transpose(2, 0, 1), d[None]], axis=0)
 
 
 class FrameCache:

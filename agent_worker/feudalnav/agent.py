@@ -22,7 +22,6 @@ agents built from the same checkpoint and variant, and ``act_batch`` runs them o
 
 from __future__ import annotations
 
-import json
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -35,16 +34,17 @@ import cv2
 import numpy as np
 import torch
 
-from agent_worker.perception.det import det_action
+from services.det_rule import det_action
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
-from agent_worker.training.goal import load_goal_matcher
+from agent_worker.nn.goalnet import load_goal_matcher
 from agent_worker.perception.isomap import Imitator
-from agent_worker.data.lavn import rgbd_tensor_array
+from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.perception.matching import Calibration, Features, Matcher, MatchResult
 from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
+from agent_worker.nn.manifest import MANIFEST, WeightsManifest
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
@@ -139,7 +139,7 @@ class Models:
     """Networks and settings loaded from one checkpoint folder (shared across agents)."""
 
     path: Path
-    manifest: dict[str, Any]
+    manifest: WeightsManifest
     encoder: Encoder
     imitator: Imitator
     waynet: WayNet
@@ -150,12 +150,11 @@ class Models:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        w, h = self.manifest["image_size"]
-        return int(w), int(h)
+        return self.manifest.image_size
 
     @property
     def mpm_config(self) -> MpmConfig:
-        return MpmConfig(**self.manifest["mpm"])
+        return self.manifest.mpm
 
 
 def _load_state(model: torch.nn.Module, path: Path) -> None:
@@ -170,31 +169,28 @@ def _load_state(model: torch.nn.Module, path: Path) -> None:
 
 @lru_cache(maxsize=8)
 def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net: bool = False) -> Models:
-    manifest_path = path / "manifest.json"
+    manifest_path = path / MANIFEST
     if not manifest_path.is_file():
         raise FileNotFoundError(
-            f"no FeudalNav weights at {path} (missing manifest.json): run `feudalnav train --preset full "
+            f"no FeudalNav weights at {path} (missing {MANIFEST}): run `feudalnav train --preset full "
             f"--demos DIR --out {path}` first, or pass checkpoint=<folder written by feudalnav train>"
         )
-    manifest = json.loads(manifest_path.read_text())
-    if variant_name not in manifest.get("waynet_variants", []):
+    manifest = WeightsManifest.load(manifest_path)
+    if variant_name not in manifest.waynet_variants:
         raise ValueError(f"checkpoint {path} has no WayNet variant {variant_name!r}; it holds "
-                         f"{manifest.get('waynet_variants')} (train a preset that includes it)")
-    width = int(manifest["width"])
-    enc = Encoder(3, width)
+                         f"{list(manifest.waynet_variants)} (train a preset that includes it)")
+    enc = Encoder(3, manifest.width)
     _load_state(enc, path / "encoder.pt")
-    imitator = Imitator(128, int(manifest.get("imitator_hidden", 256)))
+    imitator = Imitator(128, manifest.imitator_hidden)
     _load_state(imitator, path / "imitator.pt")
     # format 1 checkpoints (no "waynet_head"/"worker_waypoint"): regression WayNet, worker waypoint - 0.5
-    head = manifest.get("waynet_head", {"kind": "regression"})
-    w_img, h_img = manifest["image_size"]
-    waynet = WayNet(WayNetVariant.from_name(variant_name), width, head=head["kind"], image_size=(int(w_img), int(h_img)),
+    head = manifest.waynet_head
+    waynet = WayNet(WayNetVariant.from_name(variant_name), manifest.width, head=head["kind"], image_size=manifest.image_size,
                     nx=int(head.get("x_bins", X_BINS)), ny=int(head.get("y_bins", Y_BINS)))
     _load_state(waynet, path / f"waynet_{variant_name}.pt")
     worker = None
     if need_worker:
-        worker = WorkerNet(tuple(manifest["depth_grid"]),  # type: ignore[arg-type]
-                           waypoint_scale=manifest.get("worker_waypoint", "centred"))
+        worker = WorkerNet(manifest.depth_grid, waypoint_scale=manifest.worker_waypoint)
         _load_state(worker, path / "worker.pt")
     cal_path = path / "matcher_calibration.json"
     cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
@@ -225,7 +221,7 @@ class FeudalNavAgent:
     def __post_init__(self) -> None:
         self.mpm = MemoryProxyMap(self.models.mpm_config)
         self.landmarks = LandmarkGraph(self.models.mpm_config.px_per_unit, FEEDBACK_RADIUS_PX)
-        self.matcher = Matcher(self.models.calibration, max_side=int(self.models.manifest.get("match_side", 320)))
+        self.matcher = Matcher(self.models.calibration, max_side=self.models.manifest.match_side)
         learned = self.options.matcher == "learned" and self.options.goal_matching
         defaults = self.models.goal_alpha if learned else PAPER_ALPHA
         self.alpha_k = self.options.alpha_k if self.options.alpha_k is not None else float(defaults["alpha_k"])
@@ -233,7 +229,7 @@ class FeudalNavAgent:
         self._goal_view: ViewFeatures | None = None
         self._stop_run = 0  # consecutive steps on which the stop rule held
         # WayNet "3rgbd" was trained on frames frame_stride steps apart: keep enough history to match that
-        self._stride = max(1, int(self.models.manifest.get("frame_stride", 1)))
+        self._stride = max(1, self.models.manifest.frame_stride)
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps)
@@ -436,7 +432,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             if actions[i] is None and a.options.worker == "det":
                 actions[i] = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
             if actions[i] is None:
-                pending.append((i, final, _depth_grid(obs.depth, tuple(models.manifest["depth_grid"]))))
+                pending.append((i, final, _depth_grid(obs.depth, models.manifest.depth_grid)))
             a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, decision.confidence,
                               decision.area, decision.depth_m, actions[i] if actions[i] is not None else Action.STOP)
         if pending:

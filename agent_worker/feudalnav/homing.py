@@ -16,8 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 from agent_worker.feudalnav.landmarks import dead_reckon
-from agent_worker.training.goal import HFOV_DEG
-from services.nav_types import FORWARD_STEP_M, Action
+from services.nav_types import FORWARD_STEP_M, HFOV_DEG, Action
 
 _TAN_HALF = math.tan(math.radians(HFOV_DEG / 2))
 
@@ -29,7 +28,7 @@ def bearing_of_x(x: float) -> float:
 
 def x_of_bearing(bearing: float) -> float:
     """The inverse of bearing_of_x for one bearing, clipped to the image (0 = left border, 1 = right border); a
-    bearing outside the view goes to its border, where goal_training.x_of_bearing (the training targets) clips
+    bearing outside the view goes to its border, where agent_worker.training.goal.x_of_bearing (the training targets) clips
     tan's argument instead."""
     if abs(bearing) >= math.radians(HFOV_DEG / 2):
         return 0.0 if bearing > 0 else 1.0

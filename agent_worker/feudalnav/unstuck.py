@@ -17,16 +17,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent_worker.perception.det import ahead_window
+from services.det_rule import ahead_window
 from services.nav_types import Action
 
 # mean |depth change| (m) below which a forward move did not move the camera (a blocked move renders the same view)
 BLOCKED_CHANGE_M = 0.005
-CLEAR_AHEAD_M = 1.0  # mean depth of the Det rule's window (agent_worker.perception.det) that counts as a clear way ahead
+CLEAR_AHEAD_M = 1.0  # mean depth of the Det rule's window (services.det_rule) that counts as a clear way ahead
 
 
 def ahead_depth(depth: np.ndarray) -> float:
-    """Mean depth of the window the Det rule looks at (agent_worker.perception.det.ahead_window)."""
+    """Mean depth of the window the Det rule looks at (services.det_rule.ahead_window)."""
     window = ahead_window(depth)
     return float(window.mean()) if window.size else 0.0
 

@@ -22,7 +22,10 @@ way). The goal's features are computed once per episode, the current view's come
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -115,3 +118,33 @@ class GoalNet(nn.Module):
         """-> P(stop), P(near), x in [0, 1], range to the goal point in m (NaN for a 3-output head)."""
         rng = torch.exp(out[:, 3].clamp(-3.0, 3.0)) if out.shape[1] > 3 else torch.full_like(out[:, 0], float("nan"))
         return torch.sigmoid(out[:, 0]), torch.sigmoid(out[:, 1]), torch.sigmoid(out[:, 2]), rng
+
+
+# ---- the files of a trained goal matcher, beside the checkpoint it belongs to --------------------------------
+GOAL_MATCHER_FILE = "goal_matcher.pt"
+GOAL_MATCHER_CONFIG = "goal_matcher.json"
+
+
+def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
+    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs, "pairing": net.pairing,
+           "alpha_m": alpha_m, "alpha_k": alpha_k, "report": report}
+    (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
+
+
+def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
+    cfg_path, w_path = path / GOAL_MATCHER_CONFIG, path / GOAL_MATCHER_FILE
+    if not cfg_path.is_file() or not w_path.is_file():
+        raise FileNotFoundError(f"{path} has no learned goal matcher ({GOAL_MATCHER_FILE}, {GOAL_MATCHER_CONFIG}): run "
+                                f"`feudalnav train-goal --checkpoint {path} --views DIR`, or use matcher=orb")
+    cfg = json.loads(cfg_path.read_text())
+    try:
+        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]), outputs=int(cfg.get("outputs", 3)),
+                      pairing=str(cfg.get("pairing", "basic")))
+        alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None
+    state = torch.load(w_path, map_location="cpu", weights_only=True)
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    net.eval()
+    return net, alpha

@@ -9,7 +9,6 @@ the encoder is frozen: its features are computed once per view and the head trai
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 from collections.abc import Sequence
@@ -21,16 +20,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from agent_worker.data.lavn import rgbd_tensor_array
+from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
 from services import metrics
+from services.nav_types import HFOV_DEG
 
 log = logging.getLogger(__name__)
 
-GOAL_MATCHER_FILE = "goal_matcher.pt"
-GOAL_MATCHER_CONFIG = "goal_matcher.json"
-HFOV_DEG = 120.0  # the camera's horizontal field of view (services.nav_types / sim_worker.world.camera_model)
 STOP_RADIUS_M, STOP_YAW_DEG = 1.0, 30.0
 NEAR_RADIUS_M, NEAR_BEARING_DEG = 3.0, 55.0
 
@@ -457,28 +454,3 @@ def judge(net: GoalNet, feats: ViewFeatures, pairs: PairSet, alpha_m: float) -> 
                      float((s >= alpha_m).mean()) if len(s) else float("nan")))
     return {"pred": pred, "cos": cos, "auc": aucs, "near_auc": near_auc, "x_median_px": x_px,
             "range_median_rel_error": range_rel, "bins": bins}
-
-
-def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
-    cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs, "pairing": net.pairing,
-           "alpha_m": alpha_m, "alpha_k": alpha_k, "report": report}
-    (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
-
-
-def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
-    cfg_path, w_path = path / GOAL_MATCHER_CONFIG, path / GOAL_MATCHER_FILE
-    if not cfg_path.is_file() or not w_path.is_file():
-        raise FileNotFoundError(f"{path} has no learned goal matcher ({GOAL_MATCHER_FILE}, {GOAL_MATCHER_CONFIG}): run "
-                                f"`feudalnav train-goal --checkpoint {path} --views DIR`, or use matcher=orb")
-    cfg = json.loads(cfg_path.read_text())
-    try:
-        net = GoalNet(int(cfg["emb_dim"]), int(cfg["cells"]), int(cfg["hidden"]), outputs=int(cfg.get("outputs", 3)),
-                      pairing=str(cfg.get("pairing", "basic")))
-        alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
-    except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None
-    state = torch.load(w_path, map_location="cpu", weights_only=True)
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
-    net.eval()
-    return net, alpha

@@ -29,26 +29,16 @@ from pathlib import Path
 
 import torch
 
-from agent_worker.training.goal import GOAL_MATCHER_CONFIG, GOAL_MATCHER_FILE
+from agent_worker.nn.goalnet import GOAL_MATCHER_CONFIG, GOAL_MATCHER_FILE
 from agent_worker.perception.isomap import Imitator
 from agent_worker.perception.matching import Calibration
 from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNetVariant
+from agent_worker.nn.manifest import FORMAT_VERSION, MANIFEST, WeightsManifest
 from agent_worker.nn.worker import WorkerNet
 from agent_worker.training.report import write_bc_section, write_report, write_waynet_added_section
 from agent_worker.training.base import fp16_state, seed_all
 from agent_worker.training.bc import BcStages
-from agent_worker.training.config import (
-    FORMAT_VERSION,
-    MANIFEST,
-    PRESETS,
-    STAGE_VERSION,
-    WORK,
-    Preset,
-    TimeBudgetExceeded,
-    TrainState,
-    WeightsManifest,
-    versioned,
-)
+from agent_worker.training.config import PRESETS, STAGE_VERSION, WORK, Preset, TimeBudgetExceeded, TrainState, versioned
 from agent_worker.training.encoders import EncoderStages
 from agent_worker.training.policy import PolicyStages
 

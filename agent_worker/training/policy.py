@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent_worker.perception.det import det_action
+from services.det_rule import det_action
 from agent_worker.nn.waynet import WayNet, WayNetVariant
 from agent_worker.nn.worker import WorkerNet, action_to_class
 from agent_worker.training.base import TrainerBase, resume_epoch, save_epoch
@@ -251,8 +251,9 @@ class PolicyStages(TrainerBase):
         """The learned goal matcher on the frozen SMoG encoder, from pairs of demonstration frames with known poses
         (train environments; judged on the held-out ones). The default weights train it on the sim side's goal views
         instead (`feudalnav train-goal`), which match the evaluation camera and the protocol's goals."""
+        from agent_worker.nn.goalnet import save_goal_matcher
         from agent_worker.training.goal import (GoalTrainConfig, group_features, groups_from_frames, judge,
-                                                lavn_floor_pose, make_pairs, save_goal_matcher, train_goalnet)
+                                                lavn_floor_pose, make_pairs, train_goalnet)
 
         d = self._data()
         poses = np.array([lavn_floor_pose(d.frame(k).location, d.frame(k).yaw) for k in range(len(d.cache))])

@@ -17,19 +17,11 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import case, func, select
-from sqlalchemy.orm import Session, defer, sessionmaker
+from sqlalchemy.orm import defer
 
-from api.scheduler import EpisodeInfo, EpisodePage, Scheduler, UnknownJob, result_rows_of
-from services.db.models import JOB_TERMINAL, TASK_STATES, TASK_TERMINAL, EpisodeTask, Job, Result, utcnow
-
-
-def _sessions(scheduler: Scheduler) -> sessionmaker[Session]:
-    return scheduler._sessions  # the scheduler's own factory: the same database and engine, read-only here
-
-
-def _now(scheduler: Scheduler) -> datetime:
-    clock = getattr(scheduler, "_clock", utcnow)  # the scheduler's clock, so that ETAs agree with GET /jobs/{id}
-    return clock()
+from api.scheduler import EpisodePage, Scheduler, UnknownJob, eta_seconds, result_rows_of
+from services.db.models import JOB_TERMINAL, TASK_STATES, TASK_TERMINAL, EpisodeTask, Job, Result
+from services.states import TaskState
 
 
 @dataclass(frozen=True)
@@ -59,18 +51,9 @@ class JobOverview:
         return self.state not in JOB_TERMINAL
 
 
-def eta_seconds(state: str, started_at: datetime | None, now: datetime, finished: int, remaining: int) -> float | None:
-    """The scheduler's ETA: the remaining episodes at the rate of the finished ones since the job started."""
-    if state in JOB_TERMINAL:
-        return 0.0
-    if started_at is None or not finished:
-        return None
-    return remaining * max((now - started_at).total_seconds(), 1e-6) / finished
-
-
 def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> list[JobOverview]:
     """The newest jobs with progress and overall success/SPL, in three queries."""
-    with _sessions(scheduler)() as s:
+    with scheduler.sessions() as s:
         jobs = list(s.scalars(select(Job).order_by(Job.id.desc()).limit(limit).offset(offset)))
         if not jobs:
             return []
@@ -82,7 +65,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
         means = {job_id: (int(n), succ, spl) for job_id, n, succ, spl in s.execute(
             select(Result.job_id, func.count(), func.avg(Result.success), func.avg(Result.spl))
             .where(Result.job_id.in_(ids)).group_by(Result.job_id))}
-    now = _now(scheduler)
+    now = scheduler.now()
     out = []
     for j in jobs:
         c = counts[j.id]
@@ -93,7 +76,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             subset=j.subset, filters=dict(j.filters or {}), hf_mode=j.hf_mode, seed=j.seed, created_at=j.created_at,
             total=j.total_episodes, counts=c, finished=finished,
             progress=finished / j.total_episodes if j.total_episodes else 1.0,
-            eta_s=eta_seconds(j.state, j.started_at, now, finished, c["queued"] + c["leased"]),
+            eta_s=eta_seconds(j.state, j.started_at, now, finished, c[TaskState.QUEUED] + c[TaskState.LEASED]),
             results=n, success=None if succ is None else 100.0 * float(succ), spl=None if spl is None else 100.0 * float(spl)))
     return out
 
@@ -101,7 +84,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
 def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:
     """`Scheduler.result_rows(job_id)` (episode order, the same row keys), outside the scheduler's lock; like it,
     without the trajectories and the landmark nodes, which no aggregate reads."""
-    with _sessions(scheduler)() as s:
+    with scheduler.sessions() as s:
         if s.get(Job, job_id) is None:
             raise UnknownJob(job_id)
         return result_rows_of(s, job_id)
@@ -109,17 +92,17 @@ def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:
 
 def episode_page(scheduler: Scheduler, job_id: int, limit: int = 100, offset: int = 0) -> EpisodePage:
     """A job's episodes, failed first (with their last error), then those without success, then the rest."""
-    order = case((EpisodeTask.state == "failed", 0), (Result.success < 1.0, 1), else_=2)
-    with _sessions(scheduler)() as s:
+    order = case((EpisodeTask.state == TaskState.FAILED, 0), (Result.success < 1.0, 1), else_=2)
+    with scheduler.sessions() as s:
         total = int(s.scalar(select(func.count()).select_from(EpisodeTask).where(EpisodeTask.job_id == job_id)) or 0)
         rows = s.execute(
             select(EpisodeTask, Result.success, Result.spl)
-            .options(defer(EpisodeTask.record))  # the episode's full record: _info reads none of it
+            .options(defer(EpisodeTask.record))  # the episode's full record: episode_info reads none of it
             .outerjoin(Result, Result.task_id == EpisodeTask.id)
             .where(EpisodeTask.job_id == job_id)
             .order_by(order, EpisodeTask.position)
             .limit(limit)
             .offset(offset)
         ).all()
-        items = [Scheduler._info(t, succ, spl) for t, succ, spl in rows]
+        items = [Scheduler.episode_info(t, succ, spl) for t, succ, spl in rows]
     return EpisodePage(items, total, limit, offset)

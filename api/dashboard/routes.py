@@ -35,7 +35,7 @@ from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
 from services.agents import AGENTS
 from services.messages import HF_MODES
 from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, pooled_goal_auc, summarize
-from services.states import JOB_TERMINAL, TASK_TERMINAL
+from services.states import JOB_ACTIVE, JOB_TERMINAL, TASK_OPEN, TASK_TERMINAL, HfMode
 
 HERE = Path(__file__).resolve().parent
 STATIC_FILES = {"dashboard.css": "text/css", "jobs.js": "text/javascript", "episode.js": "text/javascript",
@@ -102,7 +102,7 @@ def job_label(job: Any) -> str:
     parts = [job.agent, variant_text(job.variant)]
     if job.checkpoint:
         parts.append(f"checkpoint={Path(job.checkpoint).name}")
-    if job.hf_mode != "none":
+    if job.hf_mode != HfMode.NONE:
         parts.append(f"hf={job.hf_mode}")
     return " ".join(p for p in parts if p)
 
@@ -161,7 +161,7 @@ def router(scheduler: Scheduler) -> APIRouter:
             return not_found(request, f"no job {job_id}")
         summary = summarize(rows)
         episodes = queries.episode_page(scheduler, job_id, EPISODES_PER_PAGE, offset)
-        running = job.state in ("queued", "running")
+        running = job.state in JOB_ACTIVE
         settled(request, job.state in JOB_TERMINAL)
         return page(request, "job.html", title=f"job {job_id}", job=job, label=job_label(job), table=table_rows(summary),
                     goal_auc=pooled_goal_auc(rows)[0], plots=job_plots(summary, rows), episodes=episodes,
@@ -194,7 +194,7 @@ def router(scheduler: Scheduler) -> APIRouter:
             return not_found(request, f"no episode {episode_id}")
         belongs_to_job(request, d.info.job_id)  # its job's rows and the house files only
         settled(request, d.info.state in TASK_TERMINAL)
-        live = scheduler.current_lease(episode_id).hf_mode == "human" and d.info.state in ("queued", "leased")
+        live = scheduler.current_lease(episode_id).hf_mode == HfMode.HUMAN and d.info.state in TASK_OPEN
         metrics = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in (d.metrics or {}).items()}
         settings = request.app.state.settings
         return page(request, "episode.html", title=f"episode {episode_id}", d=d, metrics=metrics,

@@ -49,6 +49,7 @@ from api.scheduler.records import (
     UnknownEpisode,
     UnknownJob,
     WorkerInfo,
+    eta_seconds,
 )
 from api.scheduler.results import RESULT_FIELDS, finite_or_none, parse_metrics, parse_simulated_interventions, result_row, result_rows_of
 from api.scheduler.workers import WorkersMixin
@@ -78,6 +79,7 @@ __all__ = [
     "UnknownEpisode",
     "UnknownJob",
     "WorkerInfo",
+    "eta_seconds",
     "finite_or_none",
     "parse_metrics",
     "parse_simulated_interventions",

@@ -72,6 +72,10 @@ class SchedulerBase:
         """The engine its sessions are bound to (the api watches it for writes: api/read_cache.py)."""
         return self._sessions.kw["bind"]  # type: ignore[no-any-return]
 
+    def now(self) -> datetime:
+        """Its clock (the dashboard's ETAs agree with GET /jobs/{id} through it)."""
+        return self._clock()
+
     def ping(self) -> None:
         """Raise if the database cannot be reached."""
         with self._sessions() as s:
@@ -138,7 +142,8 @@ class SchedulerBase:
             log.info("job %d %s: %s", job_id, state, counts)
 
     @staticmethod
-    def _info(task: EpisodeTask, success: float | None, spl: float | None) -> EpisodeInfo:
+    def episode_info(task: EpisodeTask, success: float | None, spl: float | None) -> EpisodeInfo:
+        """An episode task and its result's success / SPL as the record REST and the dashboard show."""
         return EpisodeInfo(
             id=task.id,
             job_id=task.job_id,

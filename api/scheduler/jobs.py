@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
 from api.scheduler.base import SchedulerBase
-from api.scheduler.records import JobSpec, JobStatus
+from api.scheduler.records import JobSpec, JobStatus, eta_seconds
 from services.agents import AGENTS
 from services.messages import MAX_KEEP_FRAMES
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
@@ -126,12 +126,7 @@ class JobsMixin(SchedulerBase):
         total = job.total_episodes
         finished = sum(counts[state] for state in TASK_TERMINAL)
         remaining = counts[TaskState.QUEUED] + counts[TaskState.LEASED]
-        eta: float | None = None
-        if job.state in JOB_TERMINAL:
-            eta = 0.0
-        elif job.started_at is not None and finished:
-            elapsed = max((self._clock() - job.started_at).total_seconds(), 1e-6)
-            eta = remaining * elapsed / finished
+        eta = eta_seconds(job.state, job.started_at, self._clock(), finished, remaining)
         return JobStatus(
             id=job.id,
             state=job.state,

@@ -32,7 +32,7 @@ class ReadsMixin(SchedulerBase):
                 .limit(limit)
                 .offset(offset)
             ).all()
-            return EpisodePage([self._info(t, succ, spl) for t, succ, spl in rows], total, limit, offset)
+            return EpisodePage([self.episode_info(t, succ, spl) for t, succ, spl in rows], total, limit, offset)
 
     def episode_detail(self, episode_id: int) -> EpisodeDetail:
         with self._lock, self._sessions() as s:
@@ -45,7 +45,7 @@ class ReadsMixin(SchedulerBase):
                 row = result_row(result)
                 metrics = {name: row[name] for name in RESULT_FIELDS}
             return EpisodeDetail(
-                info=self._info(task, result.success if result else None, result.spl if result else None),
+                info=self.episode_info(task, result.success if result else None, result.spl if result else None),
                 record=dict(task.record),
                 metrics=metrics,
                 trajectory=list(result.trajectory) if result else None,

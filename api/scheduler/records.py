@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Protocol
 
-from services.states import HfMode
+from services.states import JOB_TERMINAL, HfMode
 
 
 class SchedulerSettings(Protocol):
@@ -207,3 +207,13 @@ class InterventionNote:
 
 
 InterventionListener = Callable[[InterventionNote, str | None], None]
+
+
+def eta_seconds(state: str, started_at: datetime | None, now: datetime, finished: int, remaining: int) -> float | None:
+    """A job's ETA: its remaining episodes at the rate of the finished ones since it started (0 once it ended,
+    None until an episode finished)."""
+    if state in JOB_TERMINAL:
+        return 0.0
+    if started_at is None or not finished:
+        return None
+    return remaining * max((now - started_at).total_seconds(), 1e-6) / finished

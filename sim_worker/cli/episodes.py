@@ -6,8 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-SPLITS = ("train", "val", "test")
-SUBSET_NAMES = ("smoke", "standard", "dev")  # sizes live in services.episodes (dev: val only)
+from services.episodes import GENERATED_SPLITS, SUBSET_NAMES
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -22,7 +21,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
             "interrupted builds resume from DATA_DIR/episodes/SPLIT/.work/."
         ),
     )
-    p.add_argument("--split", choices=SPLITS, default="test")
+    p.add_argument("--split", choices=GENERATED_SPLITS, default="test")
     p.add_argument(
         "--subset",
         choices=SUBSET_NAMES,

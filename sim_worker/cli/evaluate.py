@@ -10,13 +10,13 @@ from typing import Any
 
 from services.agents import AGENTS
 from services.cli import parse_key_values
-from services.episodes import parse_per_cell, per_cell_range
+from services.episodes import GENERATED_SPLITS, parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
 from services.settings import CommonSettings
 
 
 def add_episode_selection(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--split", default="test", choices=GENERATED_SPLITS)
     p.add_argument("--subset", default="smoke", help="smoke (2 per cell), standard (100 per cell), dev (val only: 10 per "
                    "cell, where thresholds and design choices are made) or all")
     p.add_argument("--curvature", action="append", choices=CURVATURES, help="repeatable; default both")

@@ -7,11 +7,11 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from services.episodes import GENERATED_SPLITS
+
 if TYPE_CHECKING:
     from services.settings import CommonSettings
     from sim_worker.house.schema import House
-
-SPLITS = ("train", "val", "test")
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -21,7 +21,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="Generate the fixed houses of a split into DATA_DIR/houses/SPLIT/NAME.json "
         "(train 72, val 14, test 14, from fixed seeds). Files that already hold the same house are kept.",
     )
-    p.add_argument("--split", choices=SPLITS, default="test")
+    p.add_argument("--split", choices=GENERATED_SPLITS, default="test")
     p.add_argument("--force", action="store_true", help="rewrite every file")
     p.add_argument("--data-dir", type=Path, default=None, help="overrides FEUDALNAV_DATA_DIR")
     p.set_defaults(func=run_houses)

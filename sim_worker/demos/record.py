@@ -7,7 +7,7 @@ within an optional time budget, and keeps `<out>/manifest.json` up to date. Each
 complete one is never redone. Everything follows from the seed: the same seed gives the same clicks,
 actions and image bytes (TinyRenderer is deterministic), whichever process or run makes a trajectory.
 
-The teleoperator is in sim_worker/demos/teleop.py (its Det rule in demos_det.py, its paths in demos_paths.py), the
+The teleoperator is in sim_worker/demos/teleop.py (its Det rule in services/det_rule.py, its paths in sim_worker/demos/paths.py), the
 file layout in sim_worker/demos/lavn_writer.py, the one-run-per-folder lock in sim_worker/demos/output_lock.py; see
 docs/demonstrations.md.
 """

@@ -30,7 +30,7 @@ from scipy import ndimage
 
 from services.nav_types import TURN_STEP_DEG, Action, Pose
 from sim_worker.world.camera_model import PinholeCamera
-from sim_worker.demos.det import DET_FORWARD_ROW, DET_OBSTACLE_DEPTH_M, DET_TURN_BAND, det_first, det_window_mean
+from services.det_rule import DET_FORWARD_ROW, DET_OBSTACLE_DEPTH_M, DET_TURN_BAND, det_first, det_window_mean
 from sim_worker.demos.paths import comfort_field, path_ahead, visible_prefix
 from sim_worker.world.follower import descent_pointers
 from sim_worker.house.schema import House

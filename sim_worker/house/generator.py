@@ -42,6 +42,7 @@ from sim_worker.house.layout import (  # noqa: F401  (ROOM_*, DOOR_*_M: the gene
     room_edges,
     spine_layout,
 )
+from services.episodes import HOUSE_SPLITS
 from sim_worker.house.materials import FLOOR_KINDS, Materials, house_materials
 from sim_worker.house.placement import (  # noqa: F401  (the clearances the generator keeps)
     BODY_RADIUS_M,
@@ -55,7 +56,7 @@ from sim_worker.house.placement import (  # noqa: F401  (the clearances the gene
 from sim_worker.house.schema import Door, House, HouseObject, Room, Wall
 
 DOOR_HEIGHT_M = 2.1
-SPLITS = ("train", "val", "test", "custom")
+SPLITS = HOUSE_SPLITS  # the index of a house's split is mixed into its random stream: never reorder them
 _KIND_ORDER = ("living", "kitchen", "bedroom", "bedroom", "office", "dining", "bedroom", "office")
 
 

@@ -18,6 +18,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from services.episodes import CUSTOM_SPLIT, HOUSE_SPLITS
 from services.floorplan import blocks_motion, object_footprint, wall_outline
 
 FORMAT_NAME = "feudalnav-house"
@@ -147,7 +148,7 @@ class House(_Strict):
     format: Literal["feudalnav-house"] = FORMAT_NAME
     version: Literal[1] = FORMAT_VERSION
     name: str = Field(min_length=1)
-    split: Literal["train", "val", "test", "custom"] = "custom"
+    split: Literal[HOUSE_SPLITS] = CUSTOM_SPLIT  # type: ignore[valid-type]
     seed: int | None = Field(default=None, description="generator seed, if generated")
     wall_height: float = Field(default=2.7, gt=1.6, le=6.0)
     materials: dict[str, Material]

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from services.episodes import GENERATED_SPLITS
 from sim_worker.house.generator import generate_house
 from sim_worker.house.schema import House, HouseFormatError, load_house, save_house
 
-SPLIT_SIZES = {"train": 72, "val": 14, "test": 14}
+SPLIT_SIZES = dict(zip(GENERATED_SPLITS, (72, 14, 14)))
 SPLIT_SEED_BASE = {"train": 100_000, "val": 200_000, "test": 300_000}
 
 

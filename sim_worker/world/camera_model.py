@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.nav_types import Pose
-from sim_worker.world.render import CAMERA_HEIGHT_M, HFOV_DEG
+from services.nav_types import CAMERA_HEIGHT_M, HFOV_DEG
 
 # Points closer than this along the optical axis count as behind the camera (the renderer's near plane is 0.05).
 _MIN_DEPTH_M = 1e-3

@@ -40,12 +40,10 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
-from services.nav_types import DEPTH_MAX_M, Observation, Pose
+from services.nav_types import CAMERA_HEIGHT_M, DEPTH_MAX_M, HFOV_DEG, Observation, Pose
 from sim_worker.house.schema import House, HouseObject, Material
 from sim_worker.house.textures import default_texture_dir, texture_file
 
-CAMERA_HEIGHT_M = 1.25
-HFOV_DEG = 120.0
 NEAR_M = 0.05
 FAR_M = 30.0  # RGB keeps far geometry; depth is clipped at DEPTH_MAX_M
 DEFAULT_RESOLUTION = (120, 90)  # (width, height); see the module docstring for the measurement
