@@ -35,8 +35,7 @@ log = logging.getLogger(__name__)
 DEFAULT_API = "http://127.0.0.1:8000"
 # `up`'s default shape follows the machine: one sim runner process per core (pybullet renders under the GIL, so
 # processes, not threads, render in parallel), each with 3 episodes in flight, so that the agent worker's batch
-# always has work while the other half renders; bench_service.py measured 2 processes x 3 as the best FeudalNav
-# shape on 2 cores (README "Measured").
+# always has work while the other half renders (bench/bench_service.py compares the shapes: README "Measured").
 UP_CONCURRENCY = 3
 
 
@@ -233,8 +232,8 @@ def wait_healthy(url: str, timeout: float, proc: subprocess.Popen[bytes] | None 
     return False
 
 
-# Each stage of a stop gets this long before what is left of it is killed; `up` measured 1-2 s for the whole tree
-# mid-job on 2 cores (tests/test_service_cli.py holds it to 5 s).
+# Each stage of a stop gets this long before what is left of it is killed; the whole tree normally stops in far
+# less (tests/test_service_cli.py holds it to 5 s).
 STOP_GRACE_S = 10.0
 
 

@@ -11,7 +11,7 @@ to the goal image:
   replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or matched
   area fraction >= psi) the agent stops.
 The stop comes once the rule has held ``stop_steps`` steps in a row. Otherwise the worker turns the waypoint
-(+ depth) into an action. Three deviations from the paper, each measured on val dev (agent README): with a goal
+(+ depth) into an action. Three deviations from the paper, each kept because val dev said so (agent README): with a goal
 head that has a range output, sightings place the goal point in the dead-reckoned frame and the waypoint follows
 that estimate (``homing``), with a turn in place where it puts the goal within reach (``look_around``); and after
 ``unstuck_steps`` steps without a forward move that changed the view the agent escapes (feudalnav.unstuck).
@@ -73,8 +73,8 @@ class AgentOptions:
     psi: float = 0.85  # matched area fraction that allows a stop (orb)
     stop_depth_m: float = 1.0  # median depth at the matched keypoints that allows a stop (orb)
     # WayNet's x mode keeps to the previous waypoint's side unless the other side is (1 + this) times as likely
-    # (agent_worker.nn.waynet.side_weights); 0 = the plain mode, as trained. 1.0 measured on val dev: left-right
-    # turn pairs 51 % -> 5 % of consecutive actions, reach 27 -> 42 %, success 18 -> 32 % (bench/results/dev.json)
+    # (agent_worker.nn.waynet.side_weights); 0 = the plain mode, as trained. It stops left-right dithering between
+    # the bins head's two modes (agent README, "Dithering")
     waypoint_hysteresis: float = 1.0
     # stop once the stop rule has held on this many consecutive steps (1 = the paper: at the first)
     stop_steps: int = 1
@@ -83,7 +83,7 @@ class AgentOptions:
     unstuck_steps: int = 12
     # learned matcher with a range output: place the goal point in the dead-reckoned frame from the head's column
     # and range and steer to it while the estimate lasts (agent_worker.feudalnav.homing, a deviation); also stop
-    # within home_stop_m of the estimate (0 = P(stop) alone stops: 0.6 m measured worse on val dev, README)
+    # within home_stop_m of the estimate (0 = P(stop) alone stops, which val dev chose: agent README)
     homing: bool = True
     home_stop_m: float = 0.0
     # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the

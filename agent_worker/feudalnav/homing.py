@@ -1,11 +1,11 @@
-"""Homing on the goal point: a deviation from the paper (agent README), measured on val dev.
+"""Homing on the goal point: a deviation from the paper, kept because val dev said so (agent README).
 
-In the paper the matched keypoints' mean steers the agent for the step they are seen; here half of the
-episodes whose path came within 1 m of the goal did not end there (the goal slips out of view as the agent turns
-or slides along a wall near it). The goal head's ``x`` (the goal point's image column) and ``range`` (its
+In the paper the matched keypoints' mean steers the agent for the step they are seen; here many of the episodes
+whose path came within 1 m of the goal did not end there (the goal slips out of view as the agent turns or
+slides along a wall near it). The goal head's ``x`` (the goal point's image column) and ``range`` (its
 distance) place the goal point in the agent's own dead-reckoned frame each step it is in sight; the estimate is
 a decaying, confidence-weighted mean of those placements, kept while the goal is out of view, and the waypoint
-follows it. P(stop) still decides the stop (stopping on the estimate itself measured worse on val dev), and
+follows it. P(stop) still decides the stop (stopping on the estimate itself did worse on val dev), and
 ``LookAround`` turns the agent in place where the estimate says it has arrived. Dead reckoning integrates the
 agent's own actions; a forward move that did not change the view (agent_worker.feudalnav.unstuck) is taken back.
 """

@@ -1,7 +1,7 @@
-"""Getting unstuck: a deviation from the paper (agent README), measured on val dev.
+"""Getting unstuck: a deviation from the paper, kept because val dev said so (agent README).
 
-Closed-loop probes on the val dev subset found 20 of the 24 episodes that ran out of steps motionless for their
-last 300 steps: either pressing forward into an obstacle the camera does not show (below its field of view, or a
+Closed-loop probes on the val dev subset found most episodes that ran out of steps motionless for their last
+hundreds of steps: either pressing forward into an obstacle the camera does not show (below its field of view, or a
 corner the body catches; the view is clear, the move is blocked) or turning left and right in place around a
 waypoint that flips sides. The agent can tell both apart from its own frames: a forward move that leaves the
 depth image unchanged did not move. After ``window`` steps without a single forward move that changed the

@@ -1,7 +1,7 @@
 """Keypoint matching with OpenCV in place of SuperGlue, and the calibrated confidence used for alpha_c/k/m.
 
 Pipeline: ORB keypoints (on a grey copy resized so that its longest side is ``max_side`` px, at most 2x up) -> brute-force Hamming kNN with
-Lowe's ratio test -> RANSAC homography (OpenCV USAC_FAST: ~15x faster than plain RANSAC at low inlier ratios, and
+Lowe's ratio test -> RANSAC homography (OpenCV USAC_FAST: much faster than plain RANSAC at low inlier ratios, and
 deterministic); its inliers are the matches.
 
 Confidence: ``sigmoid(w0 + w1 * log1p(inliers) + w2 * inlier_ratio)`` where inlier_ratio = inliers / ratio-test
@@ -84,9 +84,9 @@ class Matcher:
     ratio: float = 0.8
 
     def __post_init__(self) -> None:
-        # measured on the simulator's 160x120 demonstrations: 2x upsampling, 8 pyramid levels and 15 px patches
-        # give about 2.4x the inliers one step apart (65 vs 27, median) at the same count between unrelated
-        # views (9 vs 8) as 500 features, 4 levels, no upsampling
+        # on the simulator's small frames, 2x upsampling, 8 pyramid levels and 15 px patches give far more inliers
+        # between views one step apart than 500 features, 4 levels, no upsampling, and no more between unrelated
+        # views (agent README, "Matcher confidence")
         self._orb = cv2.ORB_create(nfeatures=self.n_features, scaleFactor=1.2, nlevels=8,
                                    edgeThreshold=15, patchSize=15, fastThreshold=7)
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)

@@ -98,8 +98,8 @@ class MemoryProxyMap:
         if size is not None and (size[0], size[1]) != (c.crop, c.crop):
             img = np.stack([cv2.resize(ch, size, interpolation=cv2.INTER_LINEAR) for ch in img])
         img = img.astype(np.float32)
-        # Gaussian tails and decayed recency reach subnormal floats, which make the CPU's convolutions ~15 % slower
-        # (bench_agent_step); below float32's smallest normal number they add nothing to WayNet's sums
+        # Gaussian tails and decayed recency reach subnormal floats, which slow the CPU's convolutions down
+        # (bench/bench_agent_step.py shows it); below float32's smallest normal number they add nothing to WayNet's sums
         img[img < _TINY] = 0.0
         return img
 

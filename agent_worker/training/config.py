@@ -49,7 +49,7 @@ class Preset:
     depth_grid: tuple[int, int] = (16, 12)
     figure5_pairs: int = 3000
     # torch threads; 0 = torch's default. OpenMP threads spin-wait, so on a shared or busy CPU one thread can
-    # be many times faster than two (measured here: 1.8 s vs 13 s per WayNet step under load)
+    # be many times faster than two
     threads: int = 0
     # epochs of the ablation WayNets (every variant after the first); None = waynet_epochs
     waynet_ablation_epochs: int | None = None
@@ -61,7 +61,7 @@ class Preset:
     goal_epochs: int = 12  # the learned goal matcher's head (agent_worker.training.goal)
     # the behaviour-cloning baseline (agent_worker.training.bc, stage ``bc``): its own frames, every bc_stride-th step
     # of the first bc_max_frames_per_traj of each trajectory, at bc_image_size; GRU windows of bc_seq_len steps
-    bc_input: str = "concat"  # concat | siamese (agent_worker.nn.bcnet); concat measured better (bench/bc_input.py)
+    bc_input: str = "concat"  # concat | siamese (agent_worker.nn.bcnet); concat: bench/bc_input.py compares them
     bc_image_size: tuple[int, int] = (64, 48)
     bc_width: int = 32
     bc_hidden: int = 256
@@ -82,7 +82,7 @@ PRESETS: dict[str, Preset] = {
         worker_epochs=15, worker_batch=64, mpm=MpmConfig(grid=128, crop=24, px_per_unit=16.0), threads=1,
         worker_min_steps=100, goal_epochs=2, bc_width=8, bc_hidden=32, bc_seq_len=8, bc_batch=4, bc_epochs=2,
     ),
-    # default weights: sized for about 1.5 h on 2 CPU cores (see the report for measured stage times)
+    # default weights: sized for the 2-hour training budget on 2 CPU cores (the report gives each stage's time)
     "full": Preset(
         name="full", image_size=(128, 96), width=32, frame_stride=3, max_train_frames=12000, max_val_frames=2500,
         match_side=320, calib_pairs=4000, smog_epochs=8, smog_batch=16, contrastive_epochs=4, n_groups=128, lr=3e-4,

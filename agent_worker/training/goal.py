@@ -300,8 +300,8 @@ class GoalTrainConfig:
     weight_decay: float = 1e-4
     hidden: int = 256
     seed: int = 0
-    # weight of the hard negatives (1-2 m away facing the same way) in the stop loss. 5 lifts their val-pair ROC
-    # AUC 0.840 -> 0.850 but lowers closed-loop success on 180 val episodes 55.6 -> 49.4 % (REPORT.md), so 1
+    # weight of the hard negatives (1-2 m away facing the same way) in the stop loss; a higher weight separates them
+    # better offline but lowered closed-loop success on val (weights/REPORT.md), so 1
     hard_weight: float = 1.0
     # where the stop label ends (success: within 1 m); a smaller radius makes the agent stop deeper inside
     stop_radius_m: float = STOP_RADIUS_M

@@ -5,8 +5,8 @@ acted on, with the waypoint the agent reported for it (FeudalNav's, after goal m
 one). It keeps a downscaled copy (FRAME_WIDTH pixels wide) of every s-th one, starting with s = 1 and doubling s
 (dropping every other kept frame) whenever 2N are held, so memory stays bounded whatever the episode's length;
 the last observation is kept too. `report()` picks N of them evenly spaced over the episode, the last one
-included, and encodes them as JPEG (JPEG_QUALITY), base64 for the ResultReport: 1 to 5 kB a frame (median 2.2 kB
-at the default 120 x 90 camera, 2.7 kB at 160 x 120), and 0.04 to 0.4 ms a step. Agents that ignore images (random, oracle) are not rendered for, and keep no frames.
+included, and encodes them as JPEG (JPEG_QUALITY), base64 for the ResultReport (their sizes and cost: docs/service.md).
+Agents that ignore images (random, oracle) are not rendered for, and keep no frames.
 
 Landmark nodes: the step replies of an agent worker bring each node of the agent's landmark graph with the step
 that made it (RemoteAgent.landmark_steps); `landmark_nodes` places each at the world pose the robot had at that

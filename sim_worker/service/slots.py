@@ -4,7 +4,7 @@
 Each episode waits one agent round trip per step, so a runner whose agent worker is across a 20 ms link spends
 most of its time waiting and its host's cores sit idle (Little's law: steps/s = episodes in flight / time per
 step). More slots hide the round trip, but on a host whose cores are already busy they only add contention
-(12 x 2 ran 28 % slower than 3 x 2 undelayed, before the runner's threads shared one EnvPool, docs/service.md). So the
+(docs/service.md, "A 20 ms round trip"). So the
 governor adds a slot only while both hold over its last window: the host has idle CPU, and the runner's slots
 spent most of their time waiting for agent replies; it lets an extra slot go (after that slot's episode) when
 the host has no idle CPU left. Decisions come from measurements of this host and process only.

@@ -145,7 +145,7 @@ class EnvPool:
     have no thread affinity): a thread takes one for its episode and gives it back after, so that no other thread
     uses it meanwhile, and the next episode of that house, on any thread, finds it built.
 
-    With an EnvCache per thread, every thread built every house it ran (0.17-0.32 s each, some 40 renders:
+    With an EnvCache per thread, every thread built every house it ran (a build costs tens of renders:
     bench/bench_env_pool.py), and a thread that the slot governor added started with none. The pool
     keeps at most `per_slot` x `slots` environments (in use and idle; the least recently used idle ones go first),
     what the per-thread caches held at most; `slots` follows the governor. Not for the EGL renderer, whose GL

@@ -14,13 +14,11 @@ DEPTH_MAX_M. The far plane lies beyond that clip so that far walls still show in
 TinyRenderer (CPU, deterministic: the same house and pose give the same bits) is the default. EGL is
 optional: its plugin calls exit() when it cannot start, so `probe_egl()` tries it in a subprocess first.
 
-DEFAULT_RESOLUTION is 120x90: the largest 4:3 size that meets the 8 ms per step target on this project's
-2-vCPU Xeon. bench/bench_render.py (motion step + render, one pinned core, 3 test houses x 40 free-floor poses;
-figures and machine in bench/results/render.json) measured TinyRenderer at about 0.6 us per pixel scanned
-(floor, walls and ceiling fill every pixel): 7.9 ms per step at 120x90, 8.4-8.5 ms at 128x96 (the size the
-FeudalNav networks of agent_worker's `full` preset consume; the agent resizes 120x90 up to it), 12.2 ms at
-160x120. Any size up to 640x480 can be asked for (goal images and README pictures included); demonstrations are
-recorded at 160x120 (sim_worker.demos.record.DEMO_RESOLUTION).
+DEFAULT_RESOLUTION is 120x90: TinyRenderer's cost grows with the pixels scanned (floor, walls and ceiling fill
+every one), and 120x90 is the largest 4:3 size that meets the per-step render target (bench/bench_render.py, its
+figures in README "Measured"); FeudalNav's networks resize it to their own input size. Any size up to 640x480
+can be asked for (goal images and README pictures included); demonstrations are recorded at 160x120
+(sim_worker.demos.record.DEMO_RESOLUTION).
 """
 
 from __future__ import annotations
@@ -81,9 +79,8 @@ class _Mesh:
     def quad(self, corners: np.ndarray, normal: np.ndarray, uv: np.ndarray) -> None:
         """Corners (4, 3) counter-clockwise seen from the side the normal points to.
 
-        Faces stay whole: cutting big faces into tiles saved only ~5 % of TinyRenderer's time and put
-        vertices on grid lines where a camera can stand exactly in their plane, which its near-plane
-        clipping turns into NaN depth.
+        Faces stay whole: tiles would put vertices on grid lines where a camera can stand exactly in their
+        plane, which TinyRenderer's near-plane clipping turns into NaN depth, for little time saved.
         """
         base = len(self.vertices)
         self.vertices += corners.tolist()
