@@ -27,6 +27,7 @@ from benchlib import machine_info, record  # noqa: E402
 from services.episodes import Episode  # noqa: E402
 from services.metrics import format_table, summarize  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
+from services.signals import die_with_parent  # noqa: E402
 
 # the paper's ablations (WayNet inputs, no MPM, the Det worker) and the full model
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -51,7 +52,7 @@ def run_variant(episodes: list[Episode], options: dict[str, Any], houses_dir: Pa
                 hf_mode: str = "none", agent: str = "feudalnav") -> tuple[list[dict[str, Any]], float]:
     shards = [episodes[i::processes] for i in range(processes) if episodes[i::processes]]
     t0 = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(len(shards)) as pool:
+    with multiprocessing.get_context("spawn").Pool(len(shards), initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         parts = pool.map(_shard, [(s, options, str(houses_dir), hf_mode, agent) for s in shards])
     seconds = time.perf_counter() - t0
     by_key = {r["episode_key"]: r for part in parts for r in part}

@@ -50,6 +50,7 @@ from services import bus  # noqa: E402
 from services.agents import make_agent  # noqa: E402
 from services.episodes import Episode  # noqa: E402
 from services.nav_types import Action  # noqa: E402
+from services.signals import die_with_parent  # noqa: E402
 
 SPLIT = "bench"
 TOKEN = "bench-token-0123456789"
@@ -259,7 +260,7 @@ def sim_stage_parallel(data_dir: Path, episodes: list[Episode], width: int | Non
     """Steps/s of `processes` sim-stage loops at once (spawned processes, each on its own house client)."""
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+    with multiprocessing.get_context("spawn").Pool(processes, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         walls = pool.map(_sim_stage_loop, [(str(data_dir / "houses"), episodes[0], width, height, n)] * processes)
     return processes * n / max(walls)
 
@@ -355,7 +356,7 @@ def feudalnav_stage_beside_sim_ms(data_dir: Path, eps: list[Episode], width: int
     other on this machine (shared caches, memory bandwidth, or vCPUs that are one physical core's threads)."""
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(1) as pool:
+    with multiprocessing.get_context("spawn").Pool(1, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         pending = pool.apply_async(_sim_stage_loop, ((str(data_dir / "houses"), eps[0], width, height, 100_000),))
         time.sleep(3.0)  # the loop is rendering
         ms = feudalnav_stage_ms(streams, 1)

@@ -29,6 +29,7 @@ from benchlib import cpu_times, machine_info, record, steal_fraction  # noqa: E4
 
 from services.service_cli import table_text, wait_healthy  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
+from services.signals import parent_death_preexec  # noqa: E402
 
 
 def free_port() -> int:
@@ -45,7 +46,7 @@ def submit(api: str, data_dir: Path, split: str, subset: str, agent: str, varian
     argv = feudalnav("submit", "--agent", agent, "--split", split, "--subset", subset, "--wait", "--json",
                      "--api", api, "--data-dir", str(data_dir), *[a for v in variant for a in ("--variant", v)])
     t0 = time.perf_counter()
-    out = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=ROOT, preexec_fn=parent_death_preexec())
     return json.loads(out.stdout), time.perf_counter() - t0
 
 
@@ -97,7 +98,7 @@ def main() -> int:
     log = open(data_dir / "bench_test_standard_up.log", "wb")
     shape = [] if args.agent_workers is None else ["--agent-workers", str(args.agent_workers)]
     up = subprocess.Popen(feudalnav("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport), *shape),
-                          stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True)
+                          stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True, preexec_fn=parent_death_preexec())
     jobs: dict[str, Any] = {}
     try:
         if not wait_healthy(api, 180.0, up):

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from services.signals import parent_death_preexec
+
 
 # the arguments the README's figures were recorded with
 ARGS = {"bench_service.py": ["--feudalnav"]}
@@ -16,7 +18,9 @@ def main() -> int:
     failed = []
     for script in sorted(here.glob("bench_*.py")):
         print(f"== {script.name}", flush=True)
-        if subprocess.run([sys.executable, str(script), *ARGS.get(script.name, [])], cwd=here.parent).returncode != 0:
+        # each bench stops if this one is killed (and takes what it started with it: services.signals)
+        if subprocess.run([sys.executable, str(script), *ARGS.get(script.name, [])], cwd=here.parent,
+                          preexec_fn=parent_death_preexec()).returncode != 0:
             failed.append(script.name)
     if failed:
         print(f"failed: {', '.join(failed)}", file=sys.stderr)

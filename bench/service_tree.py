@@ -20,6 +20,8 @@ from typing import Any
 
 import httpx
 
+from services.signals import parent_death_preexec
+
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "bench"
 TOKEN = "bench-token-0123456789"
@@ -38,7 +40,9 @@ def cli(*args: str) -> list[str]:
 
 def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
     with open(log, "ab") as fh:
-        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+        # a session of its own (stopped in order by `stop`), and SIGTERM if the bench dies, however it dies
+        return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
+                                preexec_fn=parent_death_preexec())
 
 
 def stop(procs: list[subprocess.Popen[bytes]]) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 from services.agents import AGENTS
 from services.service_cli import wait_healthy
 from services.settings import CommonSettings
+from services.signals import parent_death_preexec
 
 
 def _cli(*args: str) -> list[str]:
@@ -48,6 +49,7 @@ def run_demo(args: argparse.Namespace) -> int:
     up = subprocess.Popen(
         _cli("up", "--data-dir", str(data_dir), "--port", str(args.port), "--zenoh-port", str(args.zenoh_port)),
         start_new_session=True,  # its own group: the last resort below kills the whole service tree
+        preexec_fn=parent_death_preexec(),  # and it stops if the demo is killed
     )
     try:
         url = f"http://127.0.0.1:{args.port}"

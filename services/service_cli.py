@@ -18,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,7 @@ from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.progress import ProgressBar, overall_success
 from services.settings import CommonSettings
+from services.signals import parent_death_preexec
 from services.states import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, HfMode, JobState
 
 log = logging.getLogger(__name__)
@@ -135,7 +136,7 @@ class Child:
     def start(self) -> None:
         env = {**os.environ, **self.env}
         self.proc = subprocess.Popen(
-            self.argv, env=env, start_new_session=self.own_session, preexec_fn=_parent_death_signal()
+            self.argv, env=env, start_new_session=self.own_session, preexec_fn=parent_death_preexec()
         )
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -153,22 +154,6 @@ class Child:
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
-
-
-def _parent_death_signal() -> Callable[[], None] | None:
-    """A preexec_fn that asks Linux for SIGTERM when the parent dies (prctl PR_SET_PDEATHSIG); None elsewhere.
-
-    libc is looked up here, in the parent, so that the forked child only makes the call before exec.
-    """
-    if not sys.platform.startswith("linux"):
-        return None
-    import ctypes
-
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return lambda: prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
 
 
 def agent_torch_threads(args: argparse.Namespace) -> int:

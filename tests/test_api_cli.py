@@ -12,6 +12,7 @@ from pathlib import Path
 
 import httpx
 
+from services.signals import parent_death_preexec
 from tests.test_api_support import make_split
 
 
@@ -29,6 +30,7 @@ def test_api_command_serves_and_stops(tmp_path: Path) -> None:
         [sys.executable, "-m", "services.cli", "api", "--no-bus", "--port", str(port), "--data-dir", str(tmp_path)],
         env=env,
         cwd=tmp_path,  # nothing may depend on the current directory
+        preexec_fn=parent_death_preexec(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

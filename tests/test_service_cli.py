@@ -16,6 +16,7 @@ import pytest
 
 from services.cli import build_parser
 from services.service_cli import job_body, parse_variant, table_text, up_commands
+from services.signals import parent_death_preexec
 from tests.test_service_support import ROOT, SPLIT, free_port, make_data
 
 pytestmark = pytest.mark.slow
@@ -102,7 +103,8 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
     env["PYTHONUNBUFFERED"] = "1"
     log = open(tmp_path / "up.log", "wb")
     up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port), "--zenoh-port", str(zport),
-                           "--width", "64", "--height", "48"], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+                           "--width", "64", "--height", "48"], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
+                              preexec_fn=parent_death_preexec())
     try:
         deadline = time.monotonic() + 90
         while "bearer token in" not in (tmp_path / "up.log").read_text():
@@ -168,7 +170,8 @@ def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, sig
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),
                                "--zenoh-port", str(zport), "--width", "64", "--height", "48", "--sim-processes", "2"],
-                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
+                              preexec_fn=parent_death_preexec())
         try:
             deadline = time.monotonic() + 90
             while True:
@@ -204,7 +207,8 @@ def test_sigterm_mid_job_stops_the_tree_in_reverse_order_of_dependence_within_5_
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),
                                "--zenoh-port", str(zport), "--width", "64", "--height", "48", "--sim-processes", "2", "-k", "2"],
-                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+                              stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
+                              preexec_fn=parent_death_preexec())
         try:
             deadline = time.monotonic() + 90
             while "bearer token in" not in (tmp_path / "up.log").read_text():

@@ -22,6 +22,7 @@ from typing import Any
 import httpx
 
 from services.episodes import Episode
+from services.signals import parent_death_preexec
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "svc"
@@ -51,7 +52,9 @@ class Proc:
 
     def start(self, env: dict[str, str]) -> None:
         fh = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True)
+        # a session of its own (tests signal it alone), and SIGTERM if the test process dies, however it dies
+        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
+                                     preexec_fn=parent_death_preexec())
         fh.close()
 
     def alive(self) -> bool:

@@ -6,6 +6,7 @@ one's set(), which holds the event's lock (Ctrl-C to the terminal's group, then 
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -66,9 +67,11 @@ def test_every_worker_entry_point_installs_the_once_only_handler(command: str, m
     module = agent_worker.serve.worker if command == "agent-worker" else sim_worker.service.worker
     monkeypatch.setattr(module, "main", fake_main)
     if command == "sim-runner":  # one runner process of `sim-worker --processes N`
+        parents: list[int] = []  # it asks to die with its supervisor (not done here: this is pytest's process)
+        monkeypatch.setattr(sim_worker.service.worker, "die_with_parent", parents.append)
         with pytest.raises(SystemExit) as done:
-            sim_worker.service.worker._runner_process(sim_worker.service.worker.SimWorkerSettings().model_dump_json())  # noqa: SLF001
-        assert done.value.code == 0
+            sim_worker.service.worker._runner_process(sim_worker.service.worker.SimWorkerSettings().model_dump_json(), os.getppid())  # noqa: SLF001
+        assert done.value.code == 0 and parents == [os.getppid()]
     else:
         args = build_parser().parse_args([command])
         assert args.func(args) == 0

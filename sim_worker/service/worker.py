@@ -27,6 +27,7 @@ busy (sim_worker/service/slots.py).
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -42,7 +43,7 @@ from services import messages as m
 from services.agents import agent_spec
 from services.episodes import Episode
 from services.bus_auth import BusAuth
-from services.signals import stop_on_signals
+from services.signals import die_with_parent, stop_on_signals
 from services.states import HfMode
 from sim_worker.service.frames import FrameKeeper, landmark_nodes
 from sim_worker.service.remote_agent import AgentWorkerError, RemoteAgent
@@ -369,9 +370,11 @@ def _keeps_frames(run_options: m.RunOptions) -> bool:
     return bool(run_options.result_extras and run_options.keep_frames)
 
 
-def _runner_process(settings_json: str) -> None:
+def _runner_process(settings_json: str, supervisor_pid: int) -> None:
     """Entry point of one runner process (spawned): stops on SIGTERM/SIGINT like the command (a terminal's
-    Ctrl-C reaches the runners too, and the supervisor's SIGTERM follows it: only the first one counts)."""
+    Ctrl-C reaches the runners too, and the supervisor's SIGTERM follows it: only the first one counts), and when
+    its supervisor dies without stopping it (SIGKILL): the parent-death signal."""
+    die_with_parent(supervisor_pid)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = stop_on_signals()
     raise SystemExit(main(SimWorkerSettings.model_validate_json(settings_json), stop))
@@ -388,7 +391,7 @@ def supervise(settings: SimWorkerSettings, stop: threading.Event, restart_delay_
     restarts = 0
 
     def start(wid: str) -> None:
-        procs[wid] = ctx.Process(target=_runner_process, args=(child_settings[wid],), name=f"sim-runner-{wid}", daemon=False)
+        procs[wid] = ctx.Process(target=_runner_process, args=(child_settings[wid], os.getpid()), name=f"sim-runner-{wid}", daemon=False)
         procs[wid].start()
 
     for wid in ids:
@@ -425,8 +428,6 @@ def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_re
             raise ValueError("on_ready needs an in-process worker (processes=1)")
         return supervise(settings, stop)
     if settings.nice:
-        import os
-
         os.nice(settings.nice)  # the runner's process (each supervised runner comes through here too)
     conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory, auth=BusAuth.from_settings(settings))
     log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
