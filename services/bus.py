@@ -201,6 +201,9 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
         # waits for it instead of failing.
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/exit_on_failure", "false")
+        # and try again soon: Zenoh's default backs off to 4 s between tries, so a worker would sit idle for up to
+        # that long after the api came back; a try a second at most costs a refused TCP connection
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     return conf
 
 
@@ -208,6 +211,10 @@ def router_config(listen: Sequence[str], *, shared_memory: bool = True, auth: Bu
     """A router (the api embeds one by default): listens on `listen`, no multicast scouting; with
     `auth.dictionary_file` only the users it lists may connect (None: from the environment)."""
     return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory, auth=auth)
+
+
+# a client's tries to reach its router: the first 0.25 s after it went, then doubling up to 1 s
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def client_config(connect: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None) -> zenoh.Config:

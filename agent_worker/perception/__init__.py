@@ -1,1 +1,1 @@
-"""What the agent computes from images without learning at run time: keypoint matching, the memory proxy map, the isomap imitator, the Det rule."""
+"""What the agent computes beside its networks: keypoint matching and its calibration, the memory proxy map, the isomap embedding and its imitator."""
