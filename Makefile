@@ -16,9 +16,12 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(BIN)/feudalnav demo
 
+# compileall first: where PYTHONDONTWRITEBYTECODE is set (CI's images set it), every process a test starts would
+# otherwise compile the project's modules again
 test: setup browser
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q -n auto --dist loadfile
+	$(BIN)/python -m compileall -q services sim_worker agent_worker api migrations
+	$(BIN)/pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
 # the browser tests drive Debian's chromium (Playwright's own browser download is not used); installed when absent
 browser:

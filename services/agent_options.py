@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, TypeVar
 
 from services.nav_types import FORWARD_STEP_M
 
@@ -152,3 +152,16 @@ def check_options(agent: str, options: Mapping[str, Any]) -> None:
             problems[name] = why
     if problems:
         raise OptionError(agent, problems)
+
+
+T = TypeVar("T")
+
+
+def options_dataclass(cls: type[T], options: Mapping[str, Any], agent: str) -> T:
+    """An agent's options dataclass built from keyword options; a name that is not one of its fields is a
+    ValueError naming it and the known ones (an agent factory's first check)."""
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"unknown {agent} options {unknown}: expected some of {sorted(known)}")
+    return cls(**options)

@@ -119,6 +119,7 @@ def _stored(service: Service, job_id: int) -> list[tuple[str, str]]:
     return sorted((e["episode_key"], e["state"]) for e in service.episodes(job_id))
 
 
+@pytest.mark.slow
 def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     for var in [v for v in os.environ if v.startswith("FEUDALNAV_ZENOH_")]:
         monkeypatch.delenv(var)  # the attacker's sessions below must have no credentials from the environment
@@ -225,6 +226,7 @@ class TlsService(Service):
         return f"tls/localhost:{self.zenoh_port}"
 
 
+@pytest.mark.slow
 def test_tls_bus_with_credentials_runs_a_job_and_refuses_sessions_without_the_ca(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     for var in [v for v in os.environ if v.startswith("FEUDALNAV_ZENOH_")]:
         monkeypatch.delenv(var)

@@ -244,15 +244,10 @@ def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: 
 
 
 @pytest.fixture(scope="module")
-def feudalnav_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Service, Path]]:
+def feudalnav_service(tmp_path_factory: pytest.TempPathFactory, tiny_weights: Path) -> Iterator[tuple[Service, Path]]:
     """A service with an agent worker, FeudalNav weights from `feudalnav train --preset tiny` on synthetic
     demonstrations, and human-feedback steps paced at 100 ms so that the partner can click in time."""
-    from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-    from services.cli import main
-
-    demos, weights = tmp_path_factory.mktemp("hf-demos"), tmp_path_factory.mktemp("hf-weights")
-    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3, lossless_depth=True))
-    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(weights), "--no-progress"]) == 0
+    weights = tiny_weights
     data_dir = tmp_path_factory.mktemp("hf-data")
     make_data(data_dir, houses=1, per_cell=1)
     svc = Service(data_dir=data_dir, log_dir=tmp_path_factory.mktemp("hf-logs"))

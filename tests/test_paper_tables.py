@@ -82,16 +82,10 @@ def test_tables_through_the_service_and_a_resumed_rerun(service: Service, tmp_pa
     assert rerun["t1_bc"]["job_id"] != rows["t1_bc"]["job_id"] and rerun["t1_bc"]["state"] == "failed"  # failed: resubmitted
 
 
-def test_bc_runs_through_the_service(service: Service, tmp_path: Path) -> None:
+def test_bc_runs_through_the_service(service: Service, tiny_weights: Path) -> None:
     """The BC baseline trained by `feudalnav train --preset tiny` runs as a job (the agent worker batches its
     episodes: 4 run at once); its P(stop) is recorded as the goal confidence."""
-    from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-    from services.cli import main
-
-    demos, weights = tmp_path / "demos", tmp_path / "weights"
-    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=5, lossless_depth=True))
-    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(weights), "--no-progress"]) == 0
-    job = service.submit(agent="bc", split=SPLIT, subset="smoke", checkpoint=str(weights), variant={"threads": 1})
+    job = service.submit(agent="bc", split=SPLIT, subset="smoke", checkpoint=str(tiny_weights), variant={"threads": 1})
     done = service.wait_job(job["id"], timeout=120)
     assert done["state"] == "done", service.logs()
     with service.client() as c:

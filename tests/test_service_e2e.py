@@ -39,6 +39,7 @@ def _same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or a == b or (math.isinf(a) and math.isinf(b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("agent", "images"), [("random", False), ("random", True), ("oracle", False)])
 def test_service_results_equal_in_process(agent: str, images: bool, data, service: Service) -> None:
     """images: the sim worker renders and sends every observation over the bus although random ignores them."""

@@ -12,8 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
-from services.cli import main
 from tests.test_service_support import Service, assert_table_equals, in_process_results, make_data
 
 pytestmark = pytest.mark.slow
@@ -23,11 +21,8 @@ NO_STOP = {"stop_steps": MAX_STEPS + 1}
 
 
 @pytest.fixture(scope="module")
-def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    demos, out = tmp_path_factory.mktemp("fn-demos"), tmp_path_factory.mktemp("fn-weights")
-    write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3, lossless_depth=True))
-    assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]) == 0
-    return out
+def weights(tiny_weights: Path) -> Path:
+    return tiny_weights
 
 
 @pytest.fixture(scope="module")

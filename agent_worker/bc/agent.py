@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ import torch
 
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_WEIGHTS, BCNet
+from services.agent_options import options_dataclass
 from services.nav_types import Action, Observation
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -139,10 +140,6 @@ def act_batch(agents: Sequence[BcAgent], observations: Sequence[Observation]) ->
 
 def make_agent(**options: Any) -> BcAgent:
     """Build a BC agent; options are the fields of BcOptions (unknown names are an error)."""
-    known = {f.name for f in fields(BcOptions)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ValueError(f"unknown BC options {unknown}: expected some of {sorted(known)}")
-    opts = BcOptions(**options)
+    opts = options_dataclass(BcOptions, options, "BC")
     path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
     return BcAgent(opts, load_bc(path))

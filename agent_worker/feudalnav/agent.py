@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import torch
 
+from services.agent_options import options_dataclass
 from services.det_rule import det_action
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
@@ -464,11 +465,7 @@ def _depth_grid(depth: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
 
 def make_agent(**options: Any) -> FeudalNavAgent:
     """Build a FeudalNav agent; options are the fields of AgentOptions (unknown names are an error)."""
-    known = {f.name for f in fields(AgentOptions)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ValueError(f"unknown FeudalNav options {unknown}: expected some of {sorted(known)}")
-    opts = AgentOptions(**options)
+    opts = options_dataclass(AgentOptions, options, "FeudalNav")
     path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
     models = load_models(path, opts.variant.name, opts.worker == "classifier",
                          opts.goal_matching and opts.matcher == "learned")

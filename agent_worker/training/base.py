@@ -60,6 +60,16 @@ def fp16_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
 
 
+def optimizer_step(loss: torch.Tensor, opt: torch.optim.Optimizer, sched: Any = None) -> float:
+    """One step of `opt` (and of `sched`, if any) down `loss`; returns the loss's value."""
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    if sched is not None:
+        sched.step()
+    return float(loss.item())
+
+
 def save_epoch(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch: int,
                **extra: Any) -> None:
     """An epoch loop's checkpoint: model, optimiser (and schedule) state, the epochs done and ``extra`` (curves)."""

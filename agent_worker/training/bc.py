@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from agent_worker.data.lavn import GRAPH_FILE, FrameCache, FrameRef, Trajectory, read_demonstrations, split_envs
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_INPUTS, BC_WEIGHTS, N_ACTIONS, BCNet
-from agent_worker.training.base import TrainerBase, fp16_state, resume_epoch, save_epoch
+from agent_worker.training.base import TrainerBase, fp16_state, optimizer_step, resume_epoch, save_epoch
 from services.nav_types import SUCCESS_DISTANCE_M, Action
 
 STOP = int(Action.STOP)
@@ -249,11 +249,7 @@ class BcStages(TrainerBase):
                 continue  # BatchNorm needs two samples
             logits = net(views, goals)
             loss = F.cross_entropy(logits.reshape(-1, N_ACTIONS), labels.reshape(-1), weight=weights, ignore_index=-1)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += loss.item()
+            total += optimizer_step(loss, opt, sched)
             n += 1
         return total / max(n, 1)
 

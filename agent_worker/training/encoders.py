@@ -22,7 +22,7 @@ from agent_worker.perception.isomap import isomap_embed, train_imitator
 from agent_worker.perception.matching import Calibration, Matcher, fit_calibration, sample_calibration_pairs
 from agent_worker.perception.mpm import MemoryProxyMap
 from agent_worker.nn.smog import Contrastive, SMoG, SMoGConfig
-from agent_worker.training.base import TrainerBase, log, resume_epoch, save_epoch
+from agent_worker.training.base import TrainerBase, log, optimizer_step, resume_epoch, save_epoch
 
 
 class EncoderStages(TrainerBase):
@@ -117,11 +117,8 @@ class EncoderStages(TrainerBase):
             batches = self._pairs(labels, rng, self.p.smog_batch)
             for a, b in tqdm(batches, desc=f"{kind} {epoch + 1}/{epochs}", disable=not self.progress, leave=False):
                 loss = model.loss(self._images(a), self._images(b), group_phase)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
+                total += optimizer_step(loss, opt)
                 model.momentum_update()
-                total += loss.item()
                 n += 1
             losses.append(total / max(n, 1))
             save_epoch(ck, model, opt, None, epoch + 1, losses=losses, groups_ready=getattr(model, "groups_ready", False))

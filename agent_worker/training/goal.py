@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
+from agent_worker.training.base import optimizer_step
 from services import metrics
 from services.nav_types import HFOV_DEG
 
@@ -355,11 +356,7 @@ def train_goalnet(feats: ViewFeatures, pairs: PairSet, config: GoalTrainConfig =
         for s in range(steps_per_epoch):
             idx = order[s * config.batch : (s + 1) * config.batch]
             loss = _loss(net, feats, pairs, idx, pos_weight)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach())
+            total += optimizer_step(loss, opt, sched)
         losses.append(total / steps_per_epoch)
         if progress:
             log.info("goal matcher epoch %d: loss %.4f", epoch + 1, losses[-1])

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from services.det_rule import det_action
 from agent_worker.nn.waynet import WayNet, WayNetVariant
 from agent_worker.nn.worker import WorkerNet, action_to_class
-from agent_worker.training.base import TrainerBase, resume_epoch, save_epoch
+from agent_worker.training.base import TrainerBase, optimizer_step, resume_epoch, save_epoch
 from agent_worker.training.config import versioned
 from services.nav_types import DEPTH_MAX_M
 
@@ -124,11 +124,7 @@ class PolicyStages(TrainerBase):
                 if self.p.waynet_flip:
                     x, y = self._flip(x, y, widths[b], mask)
                 loss = net.loss(net.logits(x), y)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                sched.step()
-                total += loss.item()
+                total += optimizer_step(loss, opt, sched)
                 n += 1
             losses.append(total / max(n, 1))
             # tracked for the report only: the exported weights are the last epoch's, never picked on val
@@ -208,11 +204,7 @@ class PolicyStages(TrainerBase):
             for s in range(0, len(perm), self.p.worker_batch):
                 b = perm[s : s + self.p.worker_batch]
                 loss = F.cross_entropy(net(depth_all[b], wp[b]), y[b])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                sched.step()
-                total += loss.item()
+                total += optimizer_step(loss, opt, sched)
                 n += 1
             losses.append(total / max(n, 1))
         torch.save(net.state_dict(), self.work / f"{versioned('worker')}.pt")

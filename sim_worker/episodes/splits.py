@@ -368,15 +368,21 @@ def _load_or_build_houses(splits_module: object, split: str, houses_dir: Path) -
     return list(splits_module.load_split(split, houses_dir))  # type: ignore[attr-defined]
 
 
+def _episode_source(split: str, episodes_dir: Path, subset: str | None) -> tuple[Path, int | None]:
+    """Where a split's (or subset's) episodes are read from, and how many per cell: a subset's own files where
+    they exist, else the first `limit` of each cell of the full split's files."""
+    if subset is None:
+        return split_dir(episodes_dir, split), None
+    limit = _subset_size(split, subset)
+    if episodes_exist(split, episodes_dir, subset):
+        return subset_dir(episodes_dir, split, subset), limit
+    return split_dir(episodes_dir, split), limit
+
+
 def summarize_existing(split: str, episodes_dir: Path, subset: str | None = None) -> BuildReport:
     """A report of episode files already on disk (nothing generated); a subset may be cut from the full files."""
     t0 = time.perf_counter()
-    limit: int | None = None
-    d = split_dir(episodes_dir, split)
-    if subset is not None:
-        limit = _subset_size(split, subset)
-        if episodes_exist(split, episodes_dir, subset):
-            d = subset_dir(episodes_dir, split, subset)
+    d, limit = _episode_source(split, episodes_dir, subset)
     report = BuildReport(split=split, per_cell=0, subset=subset)
     scenes: set[str] = set()
     for cell in CELLS:
@@ -419,12 +425,7 @@ def load_episodes(
     for d in difficulties:
         if d not in DIFFICULTIES:
             raise ValueError(f"difficulties: unknown difficulty {d!r}, expected one of {DIFFICULTIES}")
-    limit: int | None = None
-    directory = split_dir(episodes_dir, split)
-    if subset is not None:
-        limit = _subset_size(split, subset)
-        if episodes_exist(split, episodes_dir, subset):
-            directory = subset_dir(episodes_dir, split, subset)
+    directory, limit = _episode_source(split, episodes_dir, subset)
     out: list[Episode] = []
     for c in CURVATURES:
         for d in DIFFICULTIES:

@@ -1,0 +1,47 @@
+"""What the whole suite shares: the order files run in, and trained weights built once per run.
+
+- Files with `slow` tests run first. `make test` hands whole files to the pytest-xdist workers (`--dist
+  loadfile`) in collection order; a long file that starts last keeps one worker busy while the other has nothing
+  left, so the long ones go first and the many short files fill in at the end.
+- `-n auto` starts one and a half workers per usable core (3 on 2 cores): the service tests spend a good part of
+  their time waiting on the processes and sockets they start, and a third worker fills those waits (README, "Set-up
+  on a fresh machine", gives the suite's time both ways).
+- `tiny_weights`: FeudalNav (and BC) weights of `feudalnav train --preset tiny` on the synthetic LAVN fixture,
+  trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
+  tests that only need some trained weights use these; the training tests train their own.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from filelock import FileLock
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores + cores // 2)
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    slow_files = {item.path for item in items if item.get_closest_marker("slow") is not None}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within each group is kept
+
+
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
+    """A checkpoint folder of `feudalnav train --preset tiny` (synthetic demonstrations, seed 3). Read only."""
+    from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+    from services.cli import main
+
+    shared = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+    out, demos = shared / "tiny-weights", shared / "tiny-demos"
+    done = shared / "tiny-weights.done"
+    with FileLock(str(shared / "tiny-weights.lock")):
+        if not done.is_file():
+            write_synthetic_lavn(demos, SyntheticSpec(n_envs=3, trajs_per_env=2, frames_per_traj=24, seed=3, lossless_depth=True))
+            assert main(["train", "--preset", "tiny", "--demos", str(demos), "--out", str(out), "--no-progress"]) == 0
+            done.touch()
+    return out
