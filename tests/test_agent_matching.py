@@ -3,7 +3,7 @@ import pytest
 
 from agent_worker.training.clusters import build_clusters, thumbnail_descriptor
 from agent_worker.data.lavn import read_demonstrations
-from agent_worker.perception.matching import Calibration, CalibrationPairs, Matcher, calibrate, fit_calibration
+from agent_worker.perception.matching import Calibration, CalibrationPairs, Matcher, fit_calibration, sample_calibration_pairs
 from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
 
 
@@ -45,7 +45,7 @@ def test_calibration_confidence_falls_with_distance(demos, tmp_path):
     feats = [m.features(f.load_rgb()) for _, f in frames]
     locs = np.asarray([f.location for _, f in frames])
     yaws = np.asarray([f.yaw for _, f in frames])
-    rep = calibrate(feats, locs, yaws, [ti for ti, _ in frames], m, n_pairs=300)
+    rep = fit_calibration(sample_calibration_pairs(feats, locs, yaws, [ti for ti, _ in frames], m, n_pairs=300))
     assert rep.calibration.n_pairs > 200 and 0 < rep.positive_rate < 1
     def pooled(rows):
         return sum(r["mean_conf"] * r["pairs"] for r in rows) / sum(r["pairs"] for r in rows)

@@ -6,7 +6,7 @@ restart `PRAGMA integrity_check` is "ok", the journal is WAL, every result store
 there (count and ids never decrease) and no episode has two results; at the end the job is done with exactly
 one result per episode (a second job is submitted if the first runs out of episodes before the last kill).
 
-The issue asks for 20 kills, which is the default here (about 50 s on a 2-core VM);
+The issue asks for 20 kills, which is the default here;
 FEUDALNAV_DB_CRASH_ROUNDS sets another number (e.g. 3 for a quick run, 100 for a soak).
 """
 

@@ -5,7 +5,7 @@ Lowe's ratio test -> RANSAC homography (OpenCV USAC_FAST: much faster than plain
 deterministic); its inliers are the matches.
 
 Confidence: ``sigmoid(w0 + w1 * log1p(inliers) + w2 * inlier_ratio)`` where inlier_ratio = inliers / ratio-test
-matches. Meaning: once calibrated (``calibrate``), it estimates the probability that the two views show the same
+matches. Meaning: once calibrated (``fit_calibration`` on ``sample_calibration_pairs``), it estimates the probability that the two views show the same
 place, i.e. were taken within ``radius_m`` metres and ``max_yaw_deg`` degrees of heading of each other in the
 demonstrations. The default weights (before calibration) put 0.7 at about 45 inliers at a 0.6 ratio.
 """
@@ -177,7 +177,7 @@ def sample_calibration_pairs(
     by_group: dict[int, np.ndarray] = {g: np.flatnonzero(groups_arr == g) for g in np.unique(groups_arr)}
     usable = [g for g, idx in by_group.items() if len(idx) >= 2]
     if not usable:
-        raise ValueError("calibrate needs at least one group with two frames")
+        raise ValueError("calibration needs at least one group with two frames")
     rows = []
     for k in range(n_pairs):
         idx = by_group[usable[int(rng.integers(len(usable)))]]
@@ -223,20 +223,3 @@ def fit_calibration(pairs: CalibrationPairs, *, radius_m: float = 1.0, max_yaw_d
                           "mean_conf": float(conf[sel].mean()), "frac_ge_0.7": float((conf[sel] >= 0.7).mean())})
         lo = hi
     return CalibrationReport(cal, table, float(y.mean()))
-
-
-def calibrate(
-    features: Sequence[Features],
-    locations: np.ndarray,
-    yaws: np.ndarray,
-    groups: Sequence[int],
-    matcher: Matcher,
-    *,
-    n_pairs: int = 2000,
-    radius_m: float = 1.0,
-    max_yaw_deg: float = 45.0,
-    seed: int = 0,
-) -> CalibrationReport:
-    """sample_calibration_pairs then fit_calibration: confidence ~ P(same place) on pairs from the same group."""
-    pairs = sample_calibration_pairs(features, locations, yaws, groups, matcher, n_pairs=n_pairs, seed=seed)
-    return fit_calibration(pairs, radius_m=radius_m, max_yaw_deg=max_yaw_deg)
