@@ -3,9 +3,6 @@
 - Files with `slow` tests run first. `make test` hands whole files to the pytest-xdist workers (`--dist
   loadfile`) in collection order; a long file that starts last keeps one worker busy while the other has nothing
   left, so the long ones go first and the many short files fill in at the end.
-- `-n auto` starts one and a half workers per usable core (3 on 2 cores): the service tests spend a good part of
-  their time waiting on the processes and sockets they start, and a third worker fills those waits (README, "Set-up
-  on a fresh machine", gives the suite's time both ways).
 - `tiny_weights`: FeudalNav (and BC) weights of `feudalnav train --preset tiny` on the synthetic LAVN fixture,
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
@@ -13,16 +10,10 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 from filelock import FileLock
-
-
-def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores + cores // 2)
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
