@@ -18,7 +18,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
             "({straight|curved}_{easy|medium|hard}.json.gz, plus subsets/smoke and subsets/standard, and for val "
             "subsets/dev). "
             "Houses of the split are built first when missing. Existing files are kept unless --force; "
-            "interrupted builds resume from DATA_DIR/episodes/SPLIT/.work/."
+            "episode files this command did not make from the split's houses (hand-made, other houses) are never "
+            "replaced without --force: it refuses and names them. "
+            "Interrupted builds resume from DATA_DIR/episodes/SPLIT/.work/."
         ),
     )
     p.add_argument("--split", choices=GENERATED_SPLITS, default="test")
@@ -32,7 +34,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--per-cell", type=int, default=None, help="episodes per cell for the full split "
                    "(default: test 1000, val 100, train 100)")
     p.add_argument("--workers", type=int, default=2, help="processes generating houses in parallel")
-    p.add_argument("--force", action="store_true", help="regenerate even if the files exist")
+    p.add_argument("--force", action="store_true", help="regenerate even if the files exist, replacing files it did not make")
     p.add_argument("--data-dir", type=Path, default=None, help="overrides FEUDALNAV_DATA_DIR")
     p.set_defaults(func=run)
 

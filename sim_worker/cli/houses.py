@@ -19,10 +19,11 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         "houses",
         help="build the house files of a split and print what was made",
         description="Generate the fixed houses of a split into DATA_DIR/houses/SPLIT/NAME.json "
-        "(train 72, val 14, test 14, from fixed seeds). Files that already hold the same house are kept.",
+        "(train 72, val 14, test 14, from fixed seeds). Files that already hold the same house are kept; a file "
+        "the generator did not write (hand-made, converted) is never replaced without --force: it refuses and names it.",
     )
     p.add_argument("--split", choices=GENERATED_SPLITS, default="test")
-    p.add_argument("--force", action="store_true", help="rewrite every file")
+    p.add_argument("--force", action="store_true", help="rewrite every file, also those the generator did not write")
     p.add_argument("--data-dir", type=Path, default=None, help="overrides FEUDALNAV_DATA_DIR")
     p.set_defaults(func=run_houses)
 

@@ -18,7 +18,6 @@ cut from a full build.
 from __future__ import annotations
 
 import gzip
-import hashlib
 import json
 import logging
 import math
@@ -42,6 +41,7 @@ from services.episodes import (
 )
 from services.metrics import CURVATURES, DIFFICULTIES
 from sim_worker.episodes.generate import CELLS, HouseEpisodes, cell_name, generate_house_episodes
+from sim_worker.episodes.manifest import check_ours, house_digest, manifest_version, up_to_date, write_manifest
 from sim_worker.house.schema import House
 
 log = logging.getLogger(__name__)
@@ -116,11 +116,6 @@ def interleave(states: Sequence[HouseEpisodes], cell: str, n: int) -> list[Episo
     return out
 
 
-def _house_digest(house: House) -> str:
-    text = json.dumps(house.model_dump(mode="json"), sort_keys=True)
-    return hashlib.sha256(f"{GENERATOR_VERSION}:{text}".encode()).hexdigest()[:16]
-
-
 def _work_path(episodes_dir: Path, split: str, house_name: str) -> Path:
     return split_dir(episodes_dir, split) / ".work" / f"{house_name}.json.gz"
 
@@ -130,7 +125,7 @@ def _load_work(path: Path, house: House, split: str) -> HouseEpisodes | None:
         data = json.loads(gzip.decompress(path.read_bytes()))
     except (OSError, EOFError, json.JSONDecodeError):
         return None
-    if data.get("format") != _WORK_FORMAT or data.get("house_digest") != _house_digest(house):
+    if data.get("format") != _WORK_FORMAT or data.get("house_digest") != house_digest(house):
         return None  # another house or generator version: start again
     try:
         state = HouseEpisodes.from_json(data["state"])
@@ -141,7 +136,7 @@ def _load_work(path: Path, house: House, split: str) -> HouseEpisodes | None:
 
 def _save_work(path: Path, house: House, state: HouseEpisodes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": _WORK_FORMAT, "house_digest": _house_digest(house), "state": state.to_json()}
+    payload = {"format": _WORK_FORMAT, "house_digest": house_digest(house), "state": state.to_json()}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(gzip.compress(json.dumps(payload).encode(), mtime=0))
     tmp.replace(path)
@@ -206,45 +201,6 @@ def _run_jobs(
             yield fut.result()
 
 
-def _manifest_path(directory: Path) -> Path:
-    return directory / "manifest.json"
-
-
-def _write_manifest(directory: Path, houses: Sequence[House], n: int) -> None:
-    """What the files were made from, so that a changed house or generator is noticed and rebuilt."""
-    data = {
-        "generator_version": GENERATOR_VERSION,
-        "per_cell": n,
-        "houses": {h.name: _house_digest(h) for h in sorted(houses, key=lambda h: h.name)},
-    }
-    _manifest_path(directory).write_text(json.dumps(data, indent=1) + "\n")
-
-
-def _manifest_version(directory: Path) -> object:
-    """The generator version a folder's manifest records (None without a readable manifest)."""
-    try:
-        return json.loads(_manifest_path(directory).read_text()).get("generator_version")
-    except (OSError, json.JSONDecodeError, AttributeError):
-        return None
-
-
-def _up_to_date(directory: Path, houses: Sequence[House], min_per_cell: int, exact_per_cell: int | None) -> bool:
-    if not all((directory / episode_file_name(*c.split("_", 1))).is_file() for c in CELLS):
-        return False
-    try:
-        data = json.loads(_manifest_path(directory).read_text())
-    except (OSError, json.JSONDecodeError):
-        return False
-    per_cell = data.get("per_cell")
-    return (
-        data.get("generator_version") == GENERATOR_VERSION
-        and data.get("houses") == {h.name: _house_digest(h) for h in houses}
-        and isinstance(per_cell, int)
-        and per_cell >= min_per_cell
-        and (exact_per_cell is None or per_cell == exact_per_cell)
-    )
-
-
 def _write_cells(
     directory: Path, states: Sequence[HouseEpisodes], n: int, report: BuildReport, record: bool
 ) -> None:
@@ -294,14 +250,14 @@ def generate_split_episodes(
     states = _fill(houses, split, n, episodes_dir, workers, report)
     if subset is not None:
         _write_cells(subset_dir(episodes_dir, split, subset), states, n, report, record=True)
-        _write_manifest(subset_dir(episodes_dir, split, subset), houses, n)
+        write_manifest(subset_dir(episodes_dir, split, subset), houses, n)
     else:
         _write_cells(split_dir(episodes_dir, split), states, n, report, record=True)
-        _write_manifest(split_dir(episodes_dir, split), houses, n)
+        write_manifest(split_dir(episodes_dir, split), houses, n)
         for name, size in subset_sizes(split).items():
             if size <= n:
                 _write_cells(subset_dir(episodes_dir, split, name), states, size, report, record=False)
-                _write_manifest(subset_dir(episodes_dir, split, name), houses, size)
+                write_manifest(subset_dir(episodes_dir, split, name), houses, size)
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -309,6 +265,16 @@ def generate_split_episodes(
 def episodes_exist(split: str, episodes_dir: Path, subset: str | None = None) -> bool:
     d = split_dir(episodes_dir, split) if subset is None else subset_dir(episodes_dir, split, subset)
     return all((d / episode_file_name(*c.split("_", 1))).is_file() for c in CELLS)
+
+
+def _check_ours(split: str, episodes_dir: Path, houses: Sequence[House], subset: str | None, per_cell: int | None) -> None:
+    """The folders this build writes must hold no episode files it did not make (manifest.check_ours)."""
+    if subset is not None:
+        targets = [subset_dir(episodes_dir, split, subset)]
+    else:
+        n = per_cell if per_cell is not None else DEFAULT_PER_CELL.get(split, 100)
+        targets = [split_dir(episodes_dir, split)] + [subset_dir(episodes_dir, split, s) for s, size in subset_sizes(split).items() if size <= n]
+    check_ours(split, targets, houses)
 
 
 def build_episodes(
@@ -324,7 +290,9 @@ def build_episodes(
 
     Files already there are kept when their manifest says they were made from these very houses by this
     generator version (and, for the full split, with `per_cell` when given); otherwise they are rebuilt,
-    reusing the per-house work of unchanged houses. `force` discards that work and rebuilds everything.
+    reusing the per-house work of unchanged houses. Episode files this command did not make from these houses
+    are never replaced: ForeignEpisodesError says so before anything is written. `force` discards the work,
+    replaces whatever is there and rebuilds everything.
     """
     from sim_worker.house import splits  # the house generator's module, needed only here
 
@@ -333,22 +301,23 @@ def build_episodes(
         _subset_size(split, subset)  # before any house is built
     houses = _load_or_build_houses(splits, split, Path(houses_dir))
     target = split_dir(episodes_dir, split) if subset is None else subset_dir(episodes_dir, split, subset)
-    old = _manifest_version(target)
+    old = manifest_version(target)
     if old is not None and old != GENERATOR_VERSION:
         log.warning(
             "%s was made by episode generator version %s; this checkout's is %s: rebuilding it", target, old, GENERATOR_VERSION
         )
     if not force:
         if subset is None:
-            if _up_to_date(split_dir(episodes_dir, split), houses, 1, per_cell):
+            if up_to_date(split_dir(episodes_dir, split), houses, 1, per_cell):
                 return summarize_existing(split, episodes_dir)
         else:
             size = _subset_size(split, subset)
-            if _up_to_date(subset_dir(episodes_dir, split, subset), houses, size, size):
+            if up_to_date(subset_dir(episodes_dir, split, subset), houses, size, size):
                 return summarize_existing(split, episodes_dir, subset)
             own_files = episodes_exist(split, episodes_dir, subset)  # stale ones: readers prefer them, so rebuild
-            if not own_files and _up_to_date(split_dir(episodes_dir, split), houses, size, None):
+            if not own_files and up_to_date(split_dir(episodes_dir, split), houses, size, None):
                 return summarize_existing(split, episodes_dir, subset)  # cut from the full files, same episodes
+        _check_ours(split, episodes_dir, houses, subset, per_cell)
     else:
         for p in (split_dir(episodes_dir, split) / ".work").glob("*.json.gz"):
             p.unlink()

@@ -47,29 +47,52 @@ def split_dir(split: str, houses_dir: Path) -> Path:
     return Path(houses_dir) / split
 
 
+class ForeignHouseError(ValueError):
+    """A house file in a split's folder that the generator did not write; it is not replaced without `force`."""
+
+
 def build_split(split: str, houses_dir: Path, force: bool = False) -> list[Path]:
     """Write `<houses_dir>/<split>/<name>.json` for every house of the split; returns the paths.
 
-    Existing files are kept when they hold exactly what the generator would write (so a stale or edited
-    file is regenerated); `force` rewrites every file.
+    Existing files are kept when they hold exactly what the generator would write; a file the generator wrote
+    for that name (its seed and split) that differs now (an older generator, an edit) is written again. A file
+    it did not write (hand-made, converted, unreadable) is never replaced: ForeignHouseError names it and how
+    to proceed, before anything is written. `force` rewrites every file.
     """
     out = split_dir(split, houses_dir)
+    plan = [(out / f"{name}.json", house_for(name)) for name in split_house_names(split)]
+    if not force:
+        foreign = [f"{path} ({why})" for path, house in plan if (why := _not_generated(path, house)) is not None]
+        if foreign:
+            raise ForeignHouseError(
+                f"{len(foreign)} house file(s) of split {split!r} were not made by the generator and would be "
+                f"replaced: {'; '.join(foreign)}. Keep them by using another --data-dir, or pass --force to "
+                f"replace them"
+            )
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name in split_house_names(split):
-        path = out / f"{name}.json"
-        house = house_for(name)
+    for path, house in plan:
         if force or not path.is_file() or _stale(path, house):
             save_house(house, path)
         paths.append(path)
     return paths
 
 
-def _stale(path: Path, house: House) -> bool:
+def _not_generated(path: Path, house: House) -> str | None:
+    """Why the file at `path` is not the generator's own for `house`'s name; None when it is (or is absent)."""
+    if not path.is_file():
+        return None
     try:
-        return load_house(path) != house
-    except HouseFormatError:
-        return True
+        on_disk = load_house(path)
+    except HouseFormatError as err:
+        return f"not a readable house file: {str(err).splitlines()[0]}"
+    if (on_disk.name, on_disk.split, on_disk.seed) != (house.name, house.split, house.seed):
+        return f"name {on_disk.name!r}, split {on_disk.split!r}, seed {on_disk.seed}; the generator's is seed {house.seed}"
+    return None
+
+
+def _stale(path: Path, house: House) -> bool:
+    return load_house(path) != house
 
 
 def load_split(split: str, houses_dir: Path) -> list[House]:
