@@ -4,7 +4,7 @@ All measured in one run, on the same generated episodes and the same agent (rand
 so the agent worker's time is the bus's), at the renderer's default resolution unless --width/--height.
 The random agent ignores images, and the episode loop then skips rendering; to measure the service as an image
 agent (FeudalNav) uses it, the main figures make every step render and carry its RGB-D ("images": the
-in-process agent declares uses_observations, the sim workers run with --always-render). One pair of runs
+in-process agent declares that it observes images, the sim workers run with --always-render). One pair of runs
 without images shows the bus alone against a loop that does almost nothing.
 - in-process: sim_worker.evaluation.loop.run_episode over the episodes in order (render, act, step) -> steps/s;
 - stage rates alone: sim (render + step, no agent) and agent (act on a fixed observation) steps/s;
@@ -47,7 +47,7 @@ from benchlib import cpu_times, machine_info, steal_fraction  # noqa: E402
 from service_tree import cli, free_port, spawn  # noqa: E402
 
 from services import bus  # noqa: E402
-from services.agents import make_agent  # noqa: E402
+from services.agents import Capabilities, make_agent  # noqa: E402
 from services.episodes import Episode  # noqa: E402
 from services.nav_types import Action  # noqa: E402
 from services.signals import die_with_parent  # noqa: E402
@@ -70,7 +70,7 @@ def make_data(data_dir: Path, houses: int, per_cell: int) -> list[Episode]:
 class ObservingRandom:
     """The random agent, declared as looking at images: the loop renders every step, as for FeudalNav."""
 
-    uses_observations = True
+    capabilities = Capabilities(observes=True)
 
     def __init__(self) -> None:
         self.inner = make_agent("random", {})

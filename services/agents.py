@@ -1,6 +1,7 @@
 """The agent interface every navigator implements, the registry of agents by name, and the random baseline.
 
-An agent sees only observations (never ground truth). Privileged baselines (the oracle) live on the sim
+An agent sees only observations (never ground truth). `Agent` is the interface: `reset` and `act`, and the
+optional capabilities an agent declares (`Capabilities`). Privileged baselines (the oracle) live on the sim
 side and are marked here so that a job can name them; the registry resolves factories by module path so
 that this room imports neither torch nor pybullet.
 """
@@ -19,7 +20,13 @@ from services.nav_types import Action, Observation
 
 @runtime_checkable
 class Agent(Protocol):
-    """One navigator instance serving one episode at a time."""
+    """One navigator instance serving one episode at a time: the two methods every agent has.
+
+    What else an agent offers it declares in a class (or instance) attribute ``capabilities``
+    (`Capabilities`); the episode loop, the sim worker and the agent worker read that declaration, and use the
+    members it promises, never members they guess at. An agent that declares nothing observes images and offers
+    nothing more.
+    """
 
     def reset(self, goal: Observation, *, seed: int) -> None:
         """Start an episode towards the goal image; `seed` makes any randomness reproducible."""
@@ -28,8 +35,50 @@ class Agent(Protocol):
         """Choose the next action from the current observation."""
 
 
-# An agent class may set `uses_observations = False` (it ignores images): the episode loop then skips
-# rendering and passes None, which changes no action and no metric.
+@dataclass(frozen=True)
+class Capabilities:
+    """What an agent offers beyond `reset` / `act`; each flag promises the members named beside it."""
+
+    observes: bool = True  # False: it ignores images; reset and act get None, and the loop renders nothing for it
+    goal_confidence: bool = False  # `last_goal_confidence`: float | None, the goal-match confidence behind the last act
+    waypoint: bool = False  # `last_waypoint`: (x, y) in 0..1 of the image | None, the waypoint behind the last act
+    landmarks: bool = False  # `landmark_view()` -> ({node: (x, y) m, dead-reckoned}, current node | None) and
+    #                          `landmark_steps()` -> {node: the step that made it}: the human partner's graph
+    interventions: bool = False  # `intervene(intervention: dict)`: a partner's click (node_id, kind toward | away)
+    episode_info: bool = False  # `episode_info()` -> dict of per-episode diagnostics, read when the episode ends
+    batched: bool = False  # `act_batch(agents, observations) -> actions` on the class: one call for many episodes
+
+
+CAPABILITY_MEMBERS: dict[str, tuple[str, ...]] = {
+    "goal_confidence": ("last_goal_confidence",),
+    "waypoint": ("last_waypoint",),
+    "landmarks": ("landmark_view", "landmark_steps"),
+    "interventions": ("intervene",),
+    "episode_info": ("episode_info",),
+    "batched": ("act_batch",),
+}
+NO_CAPABILITIES = Capabilities()
+
+
+def capabilities(agent: object) -> Capabilities:
+    """The capabilities an agent (or its class, or its factory) declares; the defaults where it declares none."""
+    declared = getattr(agent, "capabilities", NO_CAPABILITIES)
+    if not isinstance(declared, Capabilities):
+        raise TypeError(f"{agent!r}: `capabilities` must be a services.agents.Capabilities, got {type(declared).__name__}")
+    return declared
+
+
+def check_agent(agent: object) -> Capabilities:
+    """An agent's capabilities, after checking that it has `reset` / `act` and every member they promise; a
+    TypeError names what is missing (a plugin's author sees it when the agent is first built)."""
+    missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
+    caps = capabilities(agent)
+    for flag, members in CAPABILITY_MEMBERS.items():
+        if getattr(caps, flag):
+            missing += [f"{m} (for {flag})" for m in members if not hasattr(agent, m)]
+    if missing:
+        raise TypeError(f"agent {type(agent).__name__} lacks {', '.join(missing)}")
+    return caps
 
 
 @dataclass(frozen=True)
@@ -66,16 +115,19 @@ def resolve_factory(name: str) -> Any:
 
 
 def make_agent(name: str, options: Mapping[str, Any] | None = None) -> Agent:
+    """Agent `name` built with `options`, its interface checked (check_agent)."""
     spec = agent_spec(name)
     if spec.privileged:
         raise ValueError(f"agent {name!r} needs ground truth and is built by the sim side, not make_agent")
-    return resolve_factory(name)(**dict(options or {}))
+    agent = resolve_factory(name)(**dict(options or {}))
+    check_agent(agent)
+    return agent  # type: ignore[no-any-return]
 
 
 class RandomAgent:
     """NRNS-style random baseline: uniform over the three motion actions, stop with small probability."""
 
-    uses_observations = False
+    capabilities = Capabilities(observes=False)
 
     def __init__(self, stop_probability: float = 0.01) -> None:
         if not 0.0 <= stop_probability <= 1.0:

@@ -183,7 +183,7 @@ def test_act_batch_matches_single_steps(trained: tuple[Path, Path]) -> None:
 def test_agent_worker_batches_bc_episodes(trained: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch) -> None:
     demos, out = trained
     traj = read_demonstrations(demos)[2]
-    assert batch_function(bc_agent.BcAgent) is bc_agent.act_batch
+    assert batch_function(bc_agent.BcAgent) is bc_agent.BcAgent.act_batch  # declared batched; it runs the module's act_batch
     sizes: list[int] = []
     original = bc_agent.act_batch
 

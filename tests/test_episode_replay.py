@@ -19,7 +19,7 @@ from api.bus_bridge import BusBridge
 from api.scheduler import JobSpec
 from api.scheduler.frames import parse_frames, parse_landmarks
 from services import messages as m
-from services.agents import RandomAgent
+from services.agents import Capabilities, RandomAgent
 from services.nav_types import Observation
 from sim_worker.service.frames import FRAME_WIDTH, FrameKeeper, landmark_nodes
 from sim_worker.service.worker import AgentWorkerError, RemoteAgent
@@ -34,6 +34,8 @@ def view(i: int, h: int = 120, w: int = 160) -> Observation:
 
 class Pointing:
     """An agent stand-in with a waypoint that moves with the step."""
+
+    capabilities = Capabilities(waypoint=True)
 
     def __init__(self) -> None:
         self.last_waypoint: tuple[float, float] | None = None
@@ -74,16 +76,18 @@ def test_frame_keeper_refuses_a_bad_count() -> None:
 
 def test_landmark_nodes_sit_at_the_world_pose_of_their_step() -> None:
     trajectory = [[1.0, 2.0, 0.0, -1, 0], [1.25, 2.0, 0.0, 1, 0], [1.25, 2.0, 0.26, 2, 0], [1.5, 2.1, 0.26, 1, 0]]
-    remote = types.SimpleNamespace(landmark_steps=lambda: {0: 0, 1: 2, 2: 9})
+    graph_caps = Capabilities(landmarks=True)
+    remote = types.SimpleNamespace(capabilities=graph_caps, landmark_steps=lambda: {0: 0, 1: 2, 2: 9})
     assert landmark_nodes(remote, trajectory) == [[0, 0, 1.0, 2.0], [1, 2, 1.25, 2.0], [2, 9, 1.5, 2.1]]  # past the end: last
     from agent_worker.feudalnav.landmarks import LandmarkGraph
 
     graph = LandmarkGraph(px_per_unit=10.0)
     for x in (0.0, 0.05, 5.0):  # steps 0 and 2 make nodes
         graph.observe((x, 0.0))
-    assert landmark_nodes(types.SimpleNamespace(landmarks=graph), trajectory) == [[0, 0, 1.0, 2.0], [1, 2, 1.25, 2.0]]
-    assert landmark_nodes(RandomAgent(), trajectory) is None
-    assert landmark_nodes(types.SimpleNamespace(landmark_steps=dict), trajectory) is None  # a remote agent without a graph
+    in_process = types.SimpleNamespace(capabilities=graph_caps, landmark_steps=lambda: {n.node_id: n.step for n in graph.nodes})
+    assert landmark_nodes(in_process, trajectory) == [[0, 0, 1.0, 2.0], [1, 2, 1.25, 2.0]]
+    assert landmark_nodes(RandomAgent(), trajectory) is None  # no landmarks capability
+    assert landmark_nodes(types.SimpleNamespace(capabilities=graph_caps, landmark_steps=dict), trajectory) is None  # a remote agent without a graph
 
 
 # ------------------------------------------------------------------------------------------------ the wire
@@ -113,6 +117,7 @@ def test_messages_use_schema_3_only_for_its_fields() -> None:
 
 def test_agent_worker_sends_the_waypoint_only_when_the_reset_asked() -> None:
     class Aiming(RandomAgent):
+        capabilities = Capabilities(observes=False, waypoint=True)
         last_waypoint = (0.3, 0.6)
 
     server = AgentServer(factory=lambda name, options: Aiming())

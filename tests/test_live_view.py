@@ -18,6 +18,7 @@ from api.bus_bridge import BusBridge
 from api.scheduler import Scheduler
 from services import bus
 from services import messages as m
+from services.agents import Capabilities
 from services.nav_types import Observation
 from sim_worker.service.live_view import LivePublisher, jpeg_b64
 from tests.test_api_support import TOKEN, api_settings, make_scheduler, make_split, metrics
@@ -108,6 +109,8 @@ class FakeSession:
 
 
 class GraphAgent:
+    capabilities = Capabilities(landmarks=True)
+
     def __init__(self) -> None:
         self.nodes = {0: (0.0, 0.0)}
 

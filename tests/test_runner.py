@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.agents import RandomAgent
+from services.agents import Capabilities, RandomAgent
 from services.episodes import Episode, episode_seed
 from services.metrics import roc_auc, summarize
 from services.nav_types import Action, Observation, Pose
@@ -127,6 +127,8 @@ def test_build_agent_routes_privileged_agents(env):
 class WalkPast:
     """Walks straight along the corridor for `forwards` steps, then stops; its goal confidence (if it has one)
     falls off with the distance it will have walked, without looking at the world."""
+
+    capabilities = Capabilities(goal_confidence=True)
 
     def __init__(self, forwards: int, goal_x: float | None = None, start_x: float = 1.0):
         self.forwards, self.goal_x, self.start_x = forwards, goal_x, start_x

@@ -5,6 +5,7 @@ import math
 
 import pytest
 
+from services.agents import Capabilities
 from services.nav_types import Action, Pose
 from sim_worker.evaluation.baselines import OracleAgent
 from sim_worker.world.env import HouseEnv
@@ -22,7 +23,7 @@ def env():
 class Spinner:
     """Turns forever; its landmark graph holds its start (node 0, where it is) and one node near the goal."""
 
-    uses_observations = False
+    capabilities = Capabilities(observes=False, landmarks=True, interventions=True)
 
     def __init__(self, near_goal_start_frame: tuple[float, float]) -> None:
         self.nodes = {0: (0.0, 0.0), 1: near_goal_start_frame}
@@ -37,13 +38,21 @@ class Spinner:
     def landmark_view(self):
         return dict(self.nodes), 0
 
+    def landmark_steps(self):
+        return dict.fromkeys(self.nodes, 0)
+
     def intervene(self, intervention: dict) -> None:
         self.received.append(intervention)
 
 
 class ObservedOracle(OracleAgent):
+    capabilities = Capabilities(observes=False, landmarks=True, interventions=True)
+
     def landmark_view(self):
         return {0: (0.0, 0.0)}, 0
+
+    def landmark_steps(self):
+        return {0: 0}
 
     def intervene(self, intervention: dict) -> None:
         raise AssertionError("a progressing agent must be left alone")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import socket
-import sys
 import threading
 import time
 
@@ -15,7 +14,7 @@ import zenoh
 from agent_worker.serve.worker import AgentServer, AgentWorkerSettings, serve
 from services import bus
 from services import messages as m
-from services.agents import RandomAgent, make_agent
+from services.agents import Capabilities, RandomAgent, make_agent
 from services.nav_types import Action, Observation
 
 
@@ -99,7 +98,7 @@ def test_describe_and_agents_that_ignore_images() -> None:
     assert bare_steps == reference_actions(4, 10)
 
     class Looking(RandomAgent):
-        uses_observations = True
+        capabilities = Capabilities(observes=True)
 
     looking = AgentServer(factory=lambda name, options: Looking())
     assert "needs the goal observation" in reply(looking.handle([bare_reset])[0]).error
@@ -133,6 +132,7 @@ def test_an_episode_answers_only_the_sim_worker_whose_key_reset_it() -> None:
 
 
 class BatchAgent(RandomAgent):
+    capabilities = Capabilities(observes=False, batched=True)
     batches: list[int] = []
 
     @classmethod
@@ -162,25 +162,24 @@ def test_batch_cap_splits_the_episodes_in_two_halves() -> None:
     assert plain.batch_cap() == 1 and not plain.wants_more(1)  # agents without act_batch are not batched
 
 
-def test_module_level_act_batch_is_found() -> None:
+def test_only_a_declared_act_batch_is_used() -> None:
     from agent_worker.serve.worker import batch_function
 
-    assert batch_function(RandomAgent) is None
-    assert batch_function(BatchAgent) is not None
-    mod = type(sys.modules[__name__])("fake_agents")
-    exec("class A:\n    pass\ndef act_batch(agents, observations):\n    return []\n", mod.__dict__)
-    mod.A.__module__ = "fake_agents"
-    sys.modules["fake_agents"] = mod
-    try:
-        assert batch_function(mod.A) is mod.act_batch
-    finally:
-        del sys.modules["fake_agents"]
+    class Undeclared(RandomAgent):  # an act_batch the agent does not declare is not guessed at
+        @staticmethod
+        def act_batch(agents: list, observations: list) -> list:
+            raise AssertionError("not declared")
+
+    assert batch_function(RandomAgent) is None and batch_function(Undeclared) is None
+    assert batch_function(BatchAgent) == BatchAgent.act_batch
 
 
 def test_intervention_reaches_agent_once() -> None:
     seen: list[dict] = []
 
     class Listening(RandomAgent):
+        capabilities = Capabilities(observes=False, interventions=True)
+
         def intervene(self, note: dict) -> None:
             seen.append(note)
 
@@ -196,9 +195,17 @@ def test_step_replies_carry_new_landmarks_once() -> None:
     from agent_worker.feudalnav.landmarks import LandmarkGraph
 
     class Mapping(RandomAgent):
+        capabilities = Capabilities(observes=False, landmarks=True)
+
         def __init__(self) -> None:
             super().__init__()
             self.landmarks = LandmarkGraph(px_per_unit=10.0)
+
+        def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
+            return {n.node_id: n.position_m for n in self.landmarks.nodes}, self.landmarks.current
+
+        def landmark_steps(self) -> dict[int, int]:
+            return {n.node_id: n.step for n in self.landmarks.nodes}
 
         def act(self, observation):
             self.landmarks.observe((float(len(self.landmarks.nodes)) if observation.rgb[0, 0, 0] % 2 else 0.0, 0.0))
@@ -216,6 +223,8 @@ def test_step_replies_carry_new_landmarks_once() -> None:
 
 class Confident(RandomAgent):
     """A random agent that exposes a goal confidence (a function of its step count), None before its first step."""
+
+    capabilities = Capabilities(observes=False, goal_confidence=True)
 
     def __init__(self) -> None:
         super().__init__()
@@ -268,7 +277,8 @@ def test_remote_agent_equals_in_process_agent(agent_bus) -> None:
     meter = WaitMeter()  # what the slot governor reads: every round trip of the agents that share it
     agents = [RemoteAgent(sim, "aw-test", f"lease-{k}", "random", {}, caller_id="sw-test", timeout_s=5.0, writer=bus.ShmWriter(threshold=16),
                           meter=meter if k < 2 else None) for k in range(3)]
-    assert agents[0].uses_observations is True and agents[0].describe() is False
+    assert agents[0].capabilities.observes is True and agents[0].describe() is False
+    assert agents[0].capabilities.observes is False
     for k, a in enumerate(agents):
         a.reset(obs(99), seed=k)
     got = [[int(a.act(obs(i))) for i in range(20)] for a in agents]

@@ -24,6 +24,7 @@ import torch
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_WEIGHTS, BCNet
 from services.agent_options import options_dataclass
+from services.agents import Capabilities
 from services.nav_types import Action, Observation
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -79,6 +80,12 @@ def load_bc(path: Path) -> BcModels:
 
 class BcAgent:
     """One episode at a time; the GRU state, the goal's code and the last P(stop) are per episode."""
+
+    capabilities = Capabilities(goal_confidence=True, batched=True)
+
+    @staticmethod
+    def act_batch(agents: Sequence[BcAgent], observations: Sequence[Observation]) -> list[Action]:
+        return act_batch(agents, observations)
 
     def __init__(self, options: BcOptions, models: BcModels) -> None:
         self.options, self.models = options, models

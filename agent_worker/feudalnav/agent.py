@@ -28,13 +28,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 import torch
 
 from services.agent_options import options_dataclass
+from services.agents import Capabilities
 from services.det_rule import det_action
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
@@ -214,10 +215,16 @@ class StepInfo:
 
 @dataclass
 class FeudalNavAgent:
+    capabilities: ClassVar[Capabilities] = Capabilities(goal_confidence=True, waypoint=True, landmarks=True,
+                                                        interventions=True, episode_info=True, batched=True)
     options: AgentOptions
     models: Models
     mpm: MemoryProxyMap = field(init=False)
     last: StepInfo | None = field(init=False, default=None)
+
+    @staticmethod
+    def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observation]) -> list[Action]:
+        return act_batch(agents, observations)
 
     def __post_init__(self) -> None:
         self.mpm = MemoryProxyMap(self.models.mpm_config)
@@ -281,6 +288,10 @@ class FeudalNavAgent:
     def landmark_view(self) -> tuple[dict[int, tuple[float, float]], int | None]:
         """Node -> dead-reckoned (x, y) in the start frame, and the current node: what the human partner sees."""
         return {n.node_id: n.position_m for n in self.landmarks.nodes}, self.landmarks.current
+
+    def landmark_steps(self) -> dict[int, int]:
+        """Node -> the step that made it."""
+        return {n.node_id: n.step for n in self.landmarks.nodes}
 
     def intervene(self, intervention: dict[str, Any]) -> None:
         """An Intervention message (services.messages): ``node_id`` of the landmark graph, ``kind`` toward|away."""

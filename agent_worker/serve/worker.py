@@ -5,10 +5,9 @@ worker asks on its own key, Keys.agent_step(id, sim worker id). Each episode (na
 Agent, built at reset by services.agents.make_agent and kept to the sim worker that reset it (a request for it on
 another sim worker's key gets an error reply, as does one on a wildcard key); requests that arrive together are
 answered together, up to a cap of half the batchable episodes (so that the episodes form two halves that alternate
-between the networks and the renderer, see AgentServer.batch_cap), and agents whose class offers
-`act_batch(agents, observations) -> list[Action]` (a classmethod or staticmethod) get their networks run once
-across all the episodes waiting (a module-level `act_batch` beside the agent class counts too, as in
-agent_worker/feudalnav/agent.py). A malformed request gets an error reply and a logged error; the worker keeps
+between the networks and the renderer, see AgentServer.batch_cap), and agents whose capabilities declare
+`batched` (services.agents.Capabilities: the class's `act_batch(agents, observations) -> list[Action]`) get their
+networks run once across all the episodes waiting. A malformed request gets an error reply and a logged error; the worker keeps
 serving. An episode is forgotten at "end" or after `idle_timeout_s` without requests.
 
 A request repeating the step index last answered gets the same reply again (the sender may retry after a
@@ -21,7 +20,6 @@ from __future__ import annotations
 import logging
 import math
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -33,7 +31,7 @@ from pydantic import Field
 
 from services import bus
 from services import messages as m
-from services.agents import Agent, agent_spec, make_agent, resolve_factory
+from services.agents import Agent, agent_spec, capabilities, check_agent, make_agent, resolve_factory
 from services.nav_types import Action
 
 log = logging.getLogger(__name__)
@@ -48,11 +46,8 @@ class AgentWorkerSettings(bus.BusSettings):
 
 
 def batch_function(cls: type) -> Callable[[list[Any], list[Any]], list[Any]] | None:
-    """The class's act_batch, or the act_batch of the module that defines the class; None if neither."""
-    fn = getattr(cls, "act_batch", None)
-    if fn is None:
-        fn = getattr(sys.modules.get(cls.__module__), "act_batch", None)
-    return fn if callable(fn) else None
+    """The class's act_batch where its capabilities declare it (batched); None otherwise."""
+    return cls.act_batch if capabilities(cls).batched else None  # type: ignore[attr-defined, no-any-return]
 
 
 @dataclass
@@ -62,7 +57,7 @@ class _Episode:
     last_reply: bytes = b""
     last_seen: float = field(default_factory=time.monotonic)
     interventions: set[str] = field(default_factory=set)
-    landmarks_sent: int = 0  # landmark-graph nodes already reported to the sim worker
+    landmarks_sent: set[int] = field(default_factory=set)  # landmark-graph nodes already reported to the sim worker
     want_waypoint: bool = False  # the reset asked for the agent's waypoint in each step reply (schema 3)
     caller: str | None = None  # the sim worker whose key the reset came on (None: no key given, AgentServer.handle)
 
@@ -105,7 +100,7 @@ class AgentServer:
     @staticmethod
     def _waypoint(ep: _Episode) -> list[float] | None:
         """The agent's ``last_waypoint`` ((x, y) in 0..1 of the image) when the episode's reset asked for it."""
-        value = getattr(ep.agent, "last_waypoint", None) if ep.want_waypoint else None
+        value = ep.agent.last_waypoint if ep.want_waypoint and capabilities(ep.agent).waypoint else None  # type: ignore[attr-defined]
         try:
             xy = [float(value[0]), float(value[1])] if value is not None else None
         except (TypeError, ValueError, IndexError):
@@ -115,7 +110,7 @@ class AgentServer:
     @staticmethod
     def _goal_confidence(agent: Agent) -> float | None:
         """The agent's ``last_goal_confidence`` after its step; None when it has none (or not a finite number)."""
-        value = getattr(agent, "last_goal_confidence", None)
+        value = agent.last_goal_confidence if capabilities(agent).goal_confidence else None  # type: ignore[attr-defined]
         if value is None or isinstance(value, bool):
             return None
         try:
@@ -126,22 +121,22 @@ class AgentServer:
 
     @staticmethod
     def _new_landmarks(ep: _Episode) -> tuple[list[list[float]], int | None] | None:
-        """Nodes the agent's landmark graph (FeudalNav's ``landmarks``) made since the last reply, and its current node."""
-        graph = getattr(ep.agent, "landmarks", None)
-        nodes = getattr(graph, "nodes", None)
-        if nodes is None:
+        """Nodes the agent's landmark graph (its ``landmark_view()``) made since the last reply, and its current node."""
+        if not capabilities(ep.agent).landmarks:
             return None
-        new = [[float(n.node_id), float(n.position_m[0]), float(n.position_m[1])] for n in nodes[ep.landmarks_sent :]]
-        ep.landmarks_sent = len(nodes)
-        return new, getattr(graph, "current", None)
+        nodes, current = ep.agent.landmark_view()  # type: ignore[attr-defined]
+        new = [[float(k), float(x), float(y)] for k, (x, y) in nodes.items() if k not in ep.landmarks_sent]
+        ep.landmarks_sent.update(nodes)
+        return new, current
 
     def uses_observations(self, agent_name: str) -> bool:
-        """From the agent's factory (a class attribute `uses_observations = False`), without building one."""
+        """Whether agent `agent_name` observes images, from the capabilities its factory declares (a class's
+        `capabilities`), without building one."""
         if agent_spec(agent_name).privileged:
             raise ValueError(f"agent {agent_name!r} needs ground truth and is built by the sim side, not make_agent")
         if self._factory is not make_agent:
             return True
-        return bool(getattr(resolve_factory(agent_name), "uses_observations", True))
+        return capabilities(resolve_factory(agent_name)).observes
 
     def _error(self, req: m.StepRequest, text: str) -> bytes:
         self.rejected += 1
@@ -229,7 +224,7 @@ class AgentServer:
                     return self._error(req, f"worker at capacity ({self.max_episodes} episodes)")
             try:
                 agent = self._factory(req.agent_name, req.agent_options)
-                uses = bool(getattr(agent, "uses_observations", True))
+                uses = check_agent(agent).observes
                 if uses and req.observation is None:
                     return self._error(req, f"reset needs the goal observation (agent {req.agent_name!r} uses images)")
                 agent.reset(req.observation, seed=req.seed)  # type: ignore[arg-type]
@@ -248,12 +243,11 @@ class AgentServer:
             iid = str(req.intervention.get("intervention_id", ""))
             if iid and iid in ep.interventions:
                 return self._reply(req)
-            intervene = getattr(ep.agent, "intervene", None)
-            if intervene is None:
+            if not capabilities(ep.agent).interventions:
                 log.info("agent of episode %s takes no interventions; ignoring %s", req.lease_id, iid)
             else:
                 try:
-                    intervene(req.intervention)
+                    ep.agent.intervene(req.intervention)  # type: ignore[attr-defined]
                 except Exception as err:
                     return self._error(req, f"intervention failed: {err}")
             ep.interventions.add(iid)
@@ -263,7 +257,7 @@ class AgentServer:
             return ep.last_reply  # a retried step: same answer, agent not advanced
         if req.step_index != ep.last_index + 1:
             return self._error(req, f"step {req.step_index} out of order (last answered {ep.last_index})")
-        if req.observation is None and getattr(ep.agent, "uses_observations", True):
+        if req.observation is None and capabilities(ep.agent).observes:
             return self._error(req, "step needs an observation")
         for _, other, other_ep in steps:
             if other_ep is ep and other.step_index == req.step_index:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from services.agents import Agent
+from services.agents import Agent, Capabilities
 from services.episodes import Episode
 from services.nav_types import FORWARD_STEP_M, Action, Observation
 from sim_worker.world.env import HouseEnv
@@ -19,7 +19,7 @@ class OracleAgent:
     failures can only come from the follower (a bug) rather than from where it chooses to stop.
     """
 
-    uses_observations = False  # the episode loop need not render for it
+    capabilities = Capabilities(observes=False)  # the episode loop need not render for it
 
     def __init__(self, env: HouseEnv, episode: Episode, goal_radius: float = FORWARD_STEP_M) -> None:
         self.env = env

@@ -11,7 +11,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.agents import Agent, agent_spec, make_agent
+from services.agents import Agent, agent_spec, capabilities, make_agent
 from services.episodes import Episode
 from services.metrics import EpisodeMetrics, episode_metrics, goal_trace
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation
@@ -86,7 +86,7 @@ def run_episode(
     agent (sim_worker.evaluation.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
     interventions come from outside (the service forwards them); "none" runs the agent alone.
 
-    After each action the agent's ``last_goal_confidence`` (None or absent: no confidence) is recorded with the
+    After each action the agent's ``last_goal_confidence`` (None, or no such capability: no confidence) is recorded with the
     distance to the goal of the pose the observation was taken at: the run's goal trace (AUC diagnostics).
     """
     if hf_mode not in HF_MODES:
@@ -101,7 +101,8 @@ def run_episode(
         raise ValueError(f"episode {episode.key} is for scene {episode.scene_id!r}, env holds {env.house.name!r}")
     goal_xy = (episode.goal.x, episode.goal.y)
     # Agents that ignore images (oracle, random) say so; rendering is most of a step's cost.
-    observes = bool(getattr(agent, "uses_observations", True))
+    caps = capabilities(agent)
+    observes = caps.observes
     agent.reset(env.observe(episode.goal) if observes else None, seed=seed)  # type: ignore[arg-type]
     env.reset(episode.start)
     trajectory = [StepRecord(episode.start.x, episode.start.y, episode.start.yaw, -1, False)]
@@ -119,7 +120,7 @@ def run_episode(
             human.on_step(steps)
         seen_from.append(math.hypot(env.pose.x - goal_xy[0], env.pose.y - goal_xy[1]))
         action = Action.parse(agent.act(obs))  # type: ignore[arg-type]
-        confidences.append(getattr(agent, "last_goal_confidence", None))
+        confidences.append(agent.last_goal_confidence if caps.goal_confidence else None)  # type: ignore[attr-defined]
         if after_act is not None:
             after_act(steps, obs)
         steps += 1
@@ -133,8 +134,7 @@ def run_episode(
         trajectory.append(StepRecord(out.pose.x, out.pose.y, out.pose.yaw, int(action), out.collided))
     metrics = _final_metrics(env, episode, trajectory, path_length=path_length, steps=steps, collisions=collisions,
                              stopped=stopped, max_steps=max_steps)
-    info = getattr(agent, "episode_info", None)
-    agent_info = dict(info()) if callable(info) else {}
+    agent_info = dict(agent.episode_info()) if caps.episode_info else {}  # type: ignore[attr-defined]
     if human is not None:
         agent_info["interventions"] = list(human.log)
     return EpisodeRun(episode, metrics, trajectory, cancelled, agent_info, goal_trace(confidences, seen_from))

@@ -10,8 +10,8 @@ with what a person who knows the house would know, the true geodesic distances:
   with the shortest geodesic distance to the goal: "toward" that node, unless the agent is already there, and
   "away" from the agent's current node when that one is more than ``away_margin_m`` farther from the goal;
 - at most ``max_interventions`` per episode. Nodes placed inside obstacles or outside the house are ignored.
-The agent must offer ``landmark_view()`` (FeudalNav does, in process and through RemoteAgent) and
-``intervene(dict)``; any other agent is left alone.
+The agent must declare the landmarks and interventions capabilities (services.agents.Capabilities: FeudalNav does, in
+process and through RemoteAgent); any other agent is left alone.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from services.agents import capabilities
 from services.episodes import Episode
 from services.nav_types import Pose
 from sim_worker.world.env import HouseEnv
@@ -56,15 +57,15 @@ class SimulatedHuman:
 
     def on_step(self, step: int) -> None:
         """Called by run_episode before each action."""
-        view = getattr(self.agent, "landmark_view", None)
-        if step == 0 or step % self.check_every or view is None or len(self.log) >= self.max_interventions:
+        caps = capabilities(self.agent)
+        if step == 0 or step % self.check_every or not (caps.landmarks and caps.interventions) or len(self.log) >= self.max_interventions:
             return
         now = self.env.geodesic_to(self._goal)
         progressed = now <= self._last_distance - self.progress_m
         self._last_distance = now
         if progressed:
             return
-        nodes, current = view()
+        nodes, current = self.agent.landmark_view()
         dist = {n: self._distance_from(self._world(xy)) for n, xy in nodes.items()}
         dist = {n: d for n, d in dist.items() if math.isfinite(d)}
         if not dist:

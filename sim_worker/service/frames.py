@@ -24,6 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services.agents import capabilities
 from services.messages import MAX_KEEP_FRAMES
 from services.nav_types import Observation
 
@@ -54,7 +55,7 @@ def jpeg_bytes(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
 
 
 def _waypoint(agent: Any) -> tuple[float, float] | None:
-    wp = getattr(agent, "last_waypoint", None)
+    wp = agent.last_waypoint if capabilities(agent).waypoint else None
     if wp is None:
         return None
     try:
@@ -112,14 +113,9 @@ class FrameKeeper:
 def landmark_nodes(agent: Any, trajectory: Sequence[Sequence[float]]) -> list[list[float]] | None:
     """[node_id, step, x_m, y_m] per landmark node, at the world pose of the step that made it; None: the agent has
     no landmark graph (or made no node). `trajectory`: the run's rows [x, y, yaw, action, collided], row k the pose of step k."""
-    steps = getattr(agent, "landmark_steps", None)
-    if callable(steps):
-        made = steps()
-    else:
-        nodes = getattr(getattr(agent, "landmarks", None), "nodes", None)
-        if nodes is None:
-            return None
-        made = {int(n.node_id): int(n.step) for n in nodes}
+    if not capabilities(agent).landmarks:
+        return None
+    made = {int(node): int(step) for node, step in agent.landmark_steps().items()}
     if not made or not trajectory:
         return None
     out = []

@@ -21,6 +21,7 @@ import numpy as np
 
 from services import bus
 from services import messages as m
+from services.agents import capabilities
 from services.nav_types import Observation
 
 log = logging.getLogger(__name__)
@@ -42,9 +43,8 @@ def live_view(lease_id: str, step: int, view: Observation, goal_jpeg: str, agent
     """The LiveView of one step; the landmark graph comes from the agent's `landmark_view()` if it has one."""
     nodes: dict[int, tuple[float, float]] = {}
     current = None
-    graph = getattr(agent, "landmark_view", None)
-    if callable(graph):
-        nodes, current = graph()
+    if capabilities(agent).landmarks:
+        nodes, current = agent.landmark_view()
     return m.LiveView(lease_id=lease_id, step_index=step,
                       landmarks=[[float(k), float(x), float(y)] for k, (x, y) in sorted(nodes.items())],
                       landmark_current=current, view_jpeg=jpeg_b64(view.rgb), goal_jpeg=goal_jpeg)

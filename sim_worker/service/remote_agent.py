@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Any
@@ -11,6 +12,7 @@ import zenoh
 
 from services import bus
 from services import messages as m
+from services.agents import Capabilities
 from services.nav_types import Action, Observation
 from sim_worker.service.slots import WaitMeter
 
@@ -24,13 +26,15 @@ class AgentWorkerError(RuntimeError):
 class RemoteAgent:
     """An Agent whose decisions come from an agent worker over the bus (one request-reply per step).
 
-    `uses_observations` is True until `describe()` asks the agent worker: an agent that ignores images (random)
-    then gets none, so the episode loop skips rendering exactly as it does in process. `last_goal_confidence` is
+    Its `capabilities` observe images until `describe()` asks the agent worker: an agent that ignores images
+    (random) then gets none, so the episode loop skips rendering exactly as it does in process. It offers the
+    other capabilities whatever the remote agent is (their values are None, or empty, where the remote agent has
+    none). `last_goal_confidence` is
     the remote agent's, as its last step reply told it (None when it exposes none), read by the episode loop
     after each act as it reads an in-process agent's.
     """
 
-    uses_observations = True
+    capabilities = Capabilities(observes=True, goal_confidence=True, waypoint=True, landmarks=True, interventions=True)
     last_goal_confidence: float | None = None
     last_waypoint: list[float] | None = None  # the agent's, when `want_waypoint` asked for it (kept frames)
     want_waypoint = False
@@ -90,8 +94,9 @@ class RemoteAgent:
 
     def describe(self) -> bool:
         reply = self._call(m.StepRequest(op="describe", lease_id=self.lease_id, step_index=-1, agent_name=self.agent_name, agent_options=self.agent_options))
-        self.uses_observations = bool(reply.uses_observations) if reply.uses_observations is not None else True
-        return self.uses_observations
+        observes = bool(reply.uses_observations) if reply.uses_observations is not None else True
+        self.capabilities = dataclasses.replace(self.capabilities, observes=observes)
+        return observes
 
     def reset(self, goal: Observation | None, *, seed: int) -> None:
         self._index = 0

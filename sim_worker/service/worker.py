@@ -40,7 +40,7 @@ from pydantic import Field, model_validator
 
 from services import bus
 from services import messages as m
-from services.agents import agent_spec
+from services.agents import agent_spec, capabilities
 from services.episodes import Episode
 from services.bus_auth import BusAuth
 from services.signals import die_with_parent, stop_on_signals
@@ -115,12 +115,11 @@ class _LeaseInbox:
                 self._intervene(msg)
 
     def _intervene(self, msg: m.Intervention) -> None:
-        intervene = getattr(self.agent, "intervene", None)
-        if intervene is None:
+        if not capabilities(self.agent).interventions:
             log.info("agent %s takes no interventions; ignoring %s", self.lease.agent_name, msg.intervention_id)
             return
         try:
-            intervene(msg.model_dump(mode="json"))
+            self.agent.intervene(msg.model_dump(mode="json"))
         except (AgentWorkerError, ValueError, KeyError) as err:  # e.g. a node the graph lacks
             log.warning("intervention %s of lease %s refused, episode goes on: %s", msg.intervention_id, self.lease.lease_id, err)
 
