@@ -1,4 +1,5 @@
-"""The options (variant flags) each registered agent takes, as data: names, types, defaults, allowed values.
+"""The options (variant flags) an agent takes, as data: names, types, defaults, allowed values; each registered
+agent's spec (services.agents.AgentSpec.options) carries its own.
 
 The api checks a job's `variant` against these at submission, so that a job whose options cannot build its
 agent is refused at the door (422 naming the option and what it accepts) instead of failing later at a worker.
@@ -120,26 +121,20 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
     )
 
 
-AGENT_OPTIONS: dict[str, tuple[OptionSpec, ...]] = {
-    "random": (OptionSpec("stop_probability", float, 0.01, "probability of stopping at each step",
-                          minimum=0.0, maximum=1.0),),
-    "oracle": (OptionSpec("goal_radius", float, FORWARD_STEP_M, "stop within this distance of the goal (m)",
-                          minimum=0.0, exclusive_minimum=True),),
-    "feudalnav": _feudalnav(),
-    "bc": (OptionSpec("stop_threshold", float, None, "stop when P(stop) reaches this (null: the most likely of the 4 actions)",
-                      nullable=True, minimum=0.0, maximum=1.0),
-           OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)")),
-}
+# The built-in agents' options; each AgentSpec of services.agents carries its agent's (an agent declares its
+# options with itself, so that no agent can be registered without them).
+RANDOM_OPTIONS = (OptionSpec("stop_probability", float, 0.01, "probability of stopping at each step", minimum=0.0, maximum=1.0),)
+ORACLE_OPTIONS = (OptionSpec("goal_radius", float, FORWARD_STEP_M, "stop within this distance of the goal (m)",
+                             minimum=0.0, exclusive_minimum=True),)
+FEUDALNAV_OPTIONS = _feudalnav()
+BC_OPTIONS = (OptionSpec("stop_threshold", float, None, "stop when P(stop) reaches this (null: the most likely of the 4 actions)",
+                         nullable=True, minimum=0.0, maximum=1.0),
+              OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"))
 
 
-def option_specs(agent: str) -> dict[str, OptionSpec]:
-    """The options of a registered agent by name (KeyError for an agent without a schema)."""
-    return {spec.name: spec for spec in AGENT_OPTIONS[agent]}
-
-
-def check_options(agent: str, options: Mapping[str, Any]) -> None:
-    """Raise OptionError naming every option of `options` that agent `agent` cannot be built with."""
-    specs = option_specs(agent)
+def check_options(agent: str, specs: Mapping[str, OptionSpec], options: Mapping[str, Any]) -> None:
+    """Raise OptionError naming every option of `options` that agent `agent`, whose options are `specs` (by
+    name), cannot be built with; an agent that declares none takes none."""
     problems: dict[str, str] = {}
     for name, value in options.items():
         spec = specs.get(name)

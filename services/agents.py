@@ -15,6 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from services.agent_options import BC_OPTIONS, FEUDALNAV_OPTIONS, ORACLE_OPTIONS, RANDOM_OPTIONS, OptionSpec, check_options
 from services.nav_types import Action, Observation
 
 
@@ -87,16 +88,28 @@ class AgentSpec:
     factory: str  # "module:callable" taking keyword options and returning an Agent
     privileged: bool  # needs ground truth: runs inside the sim worker, never on an agent worker
     description: str
+    options: tuple[OptionSpec, ...] = ()  # what a job's `variant` may set; POST /jobs refuses anything else (422)
+
+    def option_specs(self) -> dict[str, OptionSpec]:
+        return {spec.name: spec for spec in self.options}
+
+    def check_options(self, options: Mapping[str, Any]) -> None:
+        """OptionError naming every option this agent cannot be built with."""
+        check_options(self.name, self.option_specs(), options)
 
 
 AGENTS: dict[str, AgentSpec] = {
     spec.name: spec
     for spec in (
-        AgentSpec("random", "services.agents:RandomAgent", False, "uniform over forward/left/right, stops at random"),
-        AgentSpec("oracle", "sim_worker.evaluation.baselines:OracleAgent", True, "shortest-path follower, stops at the goal"),
-        AgentSpec("feudalnav", "agent_worker.feudalnav.agent:make_agent", False, "FeudalNav (paper), variant flags apply"),
+        AgentSpec("random", "services.agents:RandomAgent", False, "uniform over forward/left/right, stops at random",
+                  RANDOM_OPTIONS),
+        AgentSpec("oracle", "sim_worker.evaluation.baselines:OracleAgent", True, "shortest-path follower, stops at the goal",
+                  ORACLE_OPTIONS),
+        AgentSpec("feudalnav", "agent_worker.feudalnav.agent:make_agent", False, "FeudalNav (paper), variant flags apply",
+                  FEUDALNAV_OPTIONS),
         AgentSpec("bc", "agent_worker.bc.agent:make_agent", False,
-                  "behaviour cloning (paper's BC w/ ResNet + GRU), trained by feudalnav train on the same demonstrations"),
+                  "behaviour cloning (paper's BC w/ ResNet + GRU), trained by feudalnav train on the same demonstrations",
+                  BC_OPTIONS),
     )
 }
 

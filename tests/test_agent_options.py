@@ -15,7 +15,8 @@ import pytest
 from agent_worker.bc import agent as bc_agent
 from agent_worker.feudalnav import agent as feudalnav
 from agent_worker.nn.waynet import INPUTS
-from services.agent_options import OptionSpec, option_specs
+from services.agent_options import OptionSpec
+from services.agents import agent_spec
 from services.agents import RandomAgent
 from services.nav_types import Pose
 from sim_worker.evaluation.baselines import OracleAgent, build_privileged_agent
@@ -51,7 +52,7 @@ def probes(spec: OptionSpec) -> tuple[list[Any], list[Any]]:
 
 
 def test_feudalnav_schema_has_the_fields_types_defaults_and_choices_of_agent_options() -> None:
-    specs = option_specs("feudalnav")
+    specs = agent_spec("feudalnav").option_specs()
     fields = {f.name: f for f in dataclasses.fields(feudalnav.AgentOptions)}
     hints = typing.get_type_hints(feudalnav.AgentOptions)
     assert set(specs) == set(fields) - {"checkpoint"}  # the checkpoint is the job's own field
@@ -61,9 +62,9 @@ def test_feudalnav_schema_has_the_fields_types_defaults_and_choices_of_agent_opt
         assert spec.choices == FEUDALNAV_CHOICES.get(name), name
 
 
-@pytest.mark.parametrize("name", sorted(option_specs("feudalnav")))
+@pytest.mark.parametrize("name", sorted(agent_spec("feudalnav").option_specs()))
 def test_feudalnav_schema_accepts_what_agent_options_accepts(name: str) -> None:
-    spec = option_specs("feudalnav")[name]
+    spec = agent_spec("feudalnav").option_specs()[name]
     good, bad = probes(spec)
     for value in good:
         assert spec.problem(value) is None, (name, value)
@@ -74,9 +75,9 @@ def test_feudalnav_schema_accepts_what_agent_options_accepts(name: str) -> None:
             feudalnav.AgentOptions(**{name: value})
 
 
-@pytest.mark.parametrize("name", sorted(option_specs("bc")))
+@pytest.mark.parametrize("name", sorted(agent_spec("bc").option_specs()))
 def test_bc_schema_matches_bc_options_and_accepts_what_they_accept(name: str) -> None:
-    specs = option_specs("bc")
+    specs = agent_spec("bc").option_specs()
     fields = {f.name: f for f in dataclasses.fields(bc_agent.BcOptions)}
     assert set(specs) == set(fields) - {"checkpoint"}  # the checkpoint is the job's own field
     spec = specs[name]
@@ -95,11 +96,11 @@ def test_random_and_oracle_schemas_match_their_constructors() -> None:
     for cls, agent, skip in ((RandomAgent, "random", {"self"}), (OracleAgent, "oracle", {"self", "env", "episode"})):
         params = {n: p for n, p in inspect.signature(cls.__init__).parameters.items() if n not in skip}
         hints = typing.get_type_hints(cls.__init__)
-        specs = option_specs(agent)
+        specs = agent_spec(agent).option_specs()
         assert set(specs) == set(params), agent
         for name, spec in specs.items():
             assert params[name].default == spec.default and hints[name] == annotation(spec), (agent, name)
-    good, bad = probes(option_specs("random")["stop_probability"])
+    good, bad = probes(agent_spec("random").option_specs()["stop_probability"])
     for value in good:
         RandomAgent(stop_probability=value)
     for value in bad:
@@ -110,7 +111,7 @@ def test_random_and_oracle_schemas_match_their_constructors() -> None:
 def test_oracle_refuses_what_its_schema_refuses() -> None:
     env = HouseEnv(apartment(), camera=StubCamera())
     episode = _episode(env, Pose(1.0, 4.0, 0.0), (10.5, 3.2))
-    good, bad = probes(option_specs("oracle")["goal_radius"])
+    good, bad = probes(agent_spec("oracle").option_specs()["goal_radius"])
     for value in good:
         build_privileged_agent("oracle", {"goal_radius": value}, env, episode)
     for value in bad:

@@ -11,8 +11,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.app import create_app
-from services.agent_options import AGENT_OPTIONS, OptionError, check_options
-from services.agents import AGENTS
+from services.agent_options import OptionError
+from services.agents import AGENTS, AgentSpec, agent_spec
 from tests.test_api_support import TOKEN, api_settings, make_split
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -30,8 +30,16 @@ def post(client: TestClient, agent: str, variant: dict[str, Any]) -> Any:
     return client.post("/jobs", json={"agent": agent, "split": "test", "variant": variant}, headers=AUTH)
 
 
-def test_every_registered_agent_has_an_options_schema() -> None:
-    assert set(AGENT_OPTIONS) == set(AGENTS)
+def test_an_agent_registered_without_options_refuses_any_option_with_422_not_500(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An agent added to the registry with no options declared (it used to be a KeyError, a 500, here)."""
+    monkeypatch.setitem(AGENTS, "plain", AgentSpec("plain", "services.agents:RandomAgent", False, "no options"))
+    response = post(client, "plain", {"stop_probability": 0.5})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"][0]["loc"] == ["body", "variant", "stop_probability"]
+    assert "agent 'plain' has no option 'stop_probability'; its options are: none" in response.text
+    assert post(client, "plain", {}).status_code == 201
 
 
 @pytest.mark.parametrize(
@@ -99,7 +107,7 @@ def test_the_other_agents_are_checked_too(client: TestClient, agent: str, varian
 def test_non_finite_numbers_are_refused() -> None:
     for value in (float("nan"), float("inf")):
         with pytest.raises(OptionError, match="waypoint_hysteresis: expected a finite number >= 0"):
-            check_options("feudalnav", {"waypoint_hysteresis": value})
+            agent_spec("feudalnav").check_options({"waypoint_hysteresis": value})
 
 
 def test_the_openapi_schema_documents_the_check(client: TestClient) -> None:

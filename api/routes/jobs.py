@@ -12,7 +12,7 @@ from api.read_cache import settled
 from api.routes.deps import AUTH, BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep
 from api.scheduler import JobSpec, Scheduler, finite_or_none
 from api.schemas import CellOut, Curvature, Difficulty, ErrorOut, JobIn, JobOut, JobState, ResultsOut
-from services.agent_options import check_options
+from services.agents import agent_spec
 from services.metrics import format_table, pooled_goal_auc, summarize
 from services.results_csv import write_results_csv
 from services.states import JOB_TERMINAL
@@ -34,11 +34,11 @@ STALE_EPISODES = {409: {"model": ErrorOut, "description": "the selected episode 
     responses={**BODY_ERRORS, **STALE_EPISODES},
     summary="Submit a job",
     description="Stores the job and splits it into one task per selected episode; workers pick them up. "
-    "`variant` is checked against the agent's options (services/agent_options.py): an unknown option, or a value "
+    "`variant` is checked against the options its agent declares (services.agents.AgentSpec.options): an unknown option, or a value "
     "of the wrong type or out of range, gets 422 naming the option and the values it accepts.",
 )
 def post_job(body: JobIn, response: Response, scheduler: SchedulerDep) -> JobOut:
-    check_options(body.agent, body.variant)  # OptionError: 422 naming each option at fault and what it accepts
+    agent_spec(body.agent).check_options(body.variant)  # OptionError: 422 naming each option at fault and what it accepts
     job_id = scheduler.create_job(
         JobSpec(
             agent=body.agent,
