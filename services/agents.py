@@ -78,7 +78,8 @@ def check_agent(agent: object) -> Capabilities:
         if getattr(caps, flag):
             missing += [f"{m} (for {flag})" for m in members if not hasattr(agent, m)]
     if missing:
-        raise TypeError(f"agent {type(agent).__name__} lacks {', '.join(missing)}")
+        name = agent.__name__ if isinstance(agent, type) else type(agent).__name__
+        raise TypeError(f"agent {name} lacks {', '.join(missing)}")
     return caps
 
 

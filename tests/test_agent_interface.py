@@ -31,6 +31,8 @@ def test_a_promised_member_that_is_missing_is_named(flag: str) -> None:
 
     with pytest.raises(TypeError, match=rf"Promising lacks .*{CAPABILITY_MEMBERS[flag][0]} \(for {flag}\)"):
         check_agent(Promising())
+    with pytest.raises(TypeError, match=r"agent Promising lacks"):  # the class itself, as the registry may hold it
+        check_agent(Promising)
 
 
 def test_an_agent_without_a_declaration_observes_and_offers_nothing_more() -> None:
