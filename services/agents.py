@@ -43,7 +43,7 @@ class Capabilities:
     observes: bool = True  # False: it ignores images; reset and act get None, and the loop renders nothing for it
     goal_confidence: bool = False  # `last_goal_confidence`: float | None, the goal-match confidence behind the last act
     waypoint: bool = False  # `last_waypoint`: (x, y) in 0..1 of the image | None, the waypoint behind the last act
-    landmarks: bool = False  # `landmark_view()` -> ({node: (x, y) m, dead-reckoned}, current node | None) and
+    landmarks: bool = False  # `landmark_view()` -> ({node: (x, y) m, dead-reckoned, in the order made}, current | None) and
     #                          `landmark_steps()` -> {node: the step that made it}: the human partner's graph
     interventions: bool = False  # `intervene(intervention: dict)`: a partner's click (node_id, kind toward | away)
     episode_info: bool = False  # `episode_info()` -> dict of per-episode diagnostics, read when the episode ends

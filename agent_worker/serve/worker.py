@@ -31,7 +31,7 @@ from pydantic import Field
 
 from services import bus
 from services import messages as m
-from services.agents import Agent, agent_spec, capabilities, check_agent, make_agent, resolve_factory
+from services.agents import Agent, agent_spec, capabilities, make_agent, resolve_factory
 from services.nav_types import Action
 
 log = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ class _Episode:
     last_reply: bytes = b""
     last_seen: float = field(default_factory=time.monotonic)
     interventions: set[str] = field(default_factory=set)
-    landmarks_sent: set[int] = field(default_factory=set)  # landmark-graph nodes already reported to the sim worker
+    landmarks_sent: int = 0  # landmark-graph nodes already reported to the sim worker
     want_waypoint: bool = False  # the reset asked for the agent's waypoint in each step reply (schema 3)
     caller: str | None = None  # the sim worker whose key the reset came on (None: no key given, AgentServer.handle)
 
@@ -125,8 +125,9 @@ class AgentServer:
         if not capabilities(ep.agent).landmarks:
             return None
         nodes, current = ep.agent.landmark_view()  # type: ignore[attr-defined]
-        new = [[float(k), float(x), float(y)] for k, (x, y) in nodes.items() if k not in ep.landmarks_sent]
-        ep.landmarks_sent.update(nodes)
+        # the view lists nodes in the order they were made, so the new ones are its tail
+        new = [[float(k), float(x), float(y)] for k, (x, y) in list(nodes.items())[ep.landmarks_sent :]]
+        ep.landmarks_sent = len(nodes)
         return new, current
 
     def uses_observations(self, agent_name: str) -> bool:
@@ -224,7 +225,7 @@ class AgentServer:
                     return self._error(req, f"worker at capacity ({self.max_episodes} episodes)")
             try:
                 agent = self._factory(req.agent_name, req.agent_options)
-                uses = check_agent(agent).observes
+                uses = capabilities(agent).observes  # make_agent checked it against its declaration
                 if uses and req.observation is None:
                     return self._error(req, f"reset needs the goal observation (agent {req.agent_name!r} uses images)")
                 agent.reset(req.observation, seed=req.seed)  # type: ignore[arg-type]
