@@ -8,7 +8,8 @@ is deployed. It then
   Scheduler.report_result and FailureReport on its "failure" key with Scheduler.report_failure; each in its own
   thread, draining a channel (no work in callbacks). A message naming another sim worker than the key it came on
   is refused (the key is what the router's access control binds to a user: services/bus_acl.py);
-- calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go;
+- calls Scheduler.worker_alive / worker_gone as liveliness tokens come and go, and asks each new agent worker for the
+  agents it serves (Keys.agent_catalog -> AgentCatalog, Scheduler.worker_offers);
 - keeps the newest LiveView of each human-feedback episode (Keys.LIVE_ALL, published by the sim worker running
   it, on a key that names that worker: a view from any other is dropped) for the dashboard: `live_view(lease_id)`;
   a view is dropped when its lease ends or after LIVE_TTL_S silent;
@@ -46,6 +47,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+CATALOG_TRIES = 5  # asks for a new agent worker's catalog, 0.2 s more apart each time
+CATALOG_TIMEOUT_S = 2.0
 LIVE_TTL_S = 120.0  # a live view this old is forgotten (its sim worker went quiet)
 MAX_LIVE_VIEWS = 1024  # live views kept at once (the oldest go first)
 
@@ -151,6 +154,7 @@ class BusBridge:
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
         t = threading.Thread(target=target, args=args, name=name, daemon=True)
+        self._threads = [other for other in self._threads if other.is_alive()]  # the catalog fetches come and go
         t.start()
         self._threads.append(t)
 
@@ -161,10 +165,42 @@ class BusBridge:
                 (self._gone_sims.discard if event.alive else self._gone_sims.add)(event.worker_id)
         if event.alive:
             self.scheduler.worker_alive(event.worker_id, event.kind)
+            if event.kind == "agent":
+                self._spawn(f"catalog-{event.worker_id}", self._fetch_catalog, event.worker_id)
         else:
             released = self.scheduler.worker_gone(event.worker_id)
             if released:
                 log.warning("%s worker %s vanished: %d leases back in the queue", event.kind, event.worker_id, released)
+
+    def _fetch_catalog(self, worker_id: str) -> None:
+        """Ask a new agent worker which agents it serves (AgentCatalog); one that never answers (a build before
+        catalogs) is taken to serve the built-in agents (api.scheduler.catalog)."""
+        from api.scheduler.catalog import offers_of
+
+        key = bus.Keys.agent_catalog(worker_id)
+        for attempt in range(CATALOG_TRIES):
+            if self._stop.is_set() or self.session is None:
+                return
+            try:
+                data = bus.get_one(self.session, key, b"", timeout=CATALOG_TIMEOUT_S)
+                msg = m.decode(data, m.AgentCatalog) if data is not None else None
+            except m.MessageError as err:
+                log.error("agent worker %s sent a catalog that cannot be read: %s", worker_id, err)
+                return
+            except Exception as err:  # the session is closing
+                log.debug("catalog query to %s failed: %s", worker_id, err)
+                msg = None
+            if msg is not None:
+                assert isinstance(msg, m.AgentCatalog)
+                if msg.agent_worker_id != worker_id:
+                    log.error("the catalog on %s names agent worker %r: ignored", key, msg.agent_worker_id)
+                    return
+                offers = offers_of(msg)
+                self.scheduler.worker_offers(worker_id, offers)
+                log.info("agent worker %s serves %s", worker_id, ", ".join(o.name for o in offers) or "no agent")
+                return
+            self._stop.wait(0.2 * (attempt + 1))
+        log.info("agent worker %s announces no catalog (an older build?): taken to serve the built-in agents", worker_id)
 
     # ------------------------------------------------------------------------------------ queryables
     def _serve(self, verb: str, inbox: "queue.Queue[Any]", handler: Callable[[m.Message], m.Message]) -> None:

@@ -9,12 +9,12 @@ sizes of the fixed subsets of each split and the episode generator's version, li
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from services.episodes import (
+    SPLIT_NAME_PATTERN,
     Episode,
     EpisodeFormatError,
     StaleEpisodesError,
@@ -26,7 +26,7 @@ from services.episodes import (
 )
 from services.metrics import CURVATURES, DIFFICULTIES
 
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")  # split and subset names: no path separators
+NAME_PATTERN = SPLIT_NAME_PATTERN  # split and subset names: no path separators
 SUBSETS_DIR = "subsets"
 
 

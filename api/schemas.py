@@ -9,7 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from api.episode_selection import NAME_PATTERN
-from services.agents import AGENTS
+from services.agent_registry import NAME_PATTERN as AGENT_NAME_PATTERN
 from services.messages import MAX_KEEP_FRAMES
 from services.states import HfMode, InterventionKind, InterventionSource, JobState, TaskState
 
@@ -26,7 +26,8 @@ class JobIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    agent: str = Field(description=f"agent name, one of {sorted(AGENTS)}", examples=["random"])
+    agent: str = Field(pattern=AGENT_NAME_PATTERN.pattern, description="agent name: one installed beside the api or offered by a "
+                       "live agent worker (GET /agents lists them)", examples=["random"])
     variant: dict[str, FlagValue] = Field(
         default_factory=dict, max_length=64, description="agent variant flags, passed to the agent as options"
     )
@@ -50,13 +51,6 @@ class JobIn(BaseModel):
                     "(JPEG, 1 to 5 kB each, up to the api's frames_max_bytes_per_job per job); 0: none. Agents that ignore "
                     "images keep none",
     )
-
-    @field_validator("agent")
-    @classmethod
-    def _known_agent(cls, value: str) -> str:
-        if value not in AGENTS:
-            raise ValueError(f"unknown agent {value!r}: expected one of {sorted(AGENTS)}")
-        return value
 
 
 class JobOut(BaseModel):
@@ -82,6 +76,8 @@ class JobOut(BaseModel):
     counts: dict[str, int] = Field(description="episodes per state: queued, leased, done, failed, cancelled")
     progress: float = Field(description="finished episodes / total, 0..1")
     eta_s: float | None = Field(description="seconds until done at the rate so far; null until an episode finished")
+    waiting_for: str | None = Field(default=None, description="why queued episodes get no lease, e.g. \"waiting for a worker "
+                                    "that serves NAME\" while no live agent worker serves the job's agent; null otherwise")
 
 
 class EpisodeOut(BaseModel):
@@ -194,6 +190,59 @@ class ResultsOut(BaseModel):
     goal_auc: float | None = Field(default=None, description="goal-confidence ROC AUC pooled over every step of the results; null: undefined")
     goal_steps: int = Field(default=0, description="steps goal_auc pools")
     text: str = Field(description="the same table as text")
+
+
+class OptionOut(BaseModel):
+    name: str
+    type: Literal["boolean", "integer", "number", "string"]
+    default: Any = None
+    description: str
+    accepts: str = Field(description="the values it accepts, in words")
+    choices: list[str] | None = None
+    minimum: float | None = None
+    maximum: float | None = None
+    exclusive_minimum: bool = False
+    nullable: bool = Field(default=False, description="null means the agent's own default")
+
+
+class AgentOut(BaseModel):
+    name: str
+    description: str
+    privileged: bool = Field(description="needs ground truth: the sim workers run it (no human feedback)")
+    version: str | None = Field(description="version of the package that registers it (installed here, or as a worker offers it)")
+    distribution: str | None = Field(description="the package that registers it; null when only a worker offers it")
+    installed: bool = Field(description="installed beside the api; false: known only from the agent workers that offer it")
+    served_by: list[str] = Field(description="live agent workers that serve it (a privileged agent: every sim worker runs it)")
+    options: list[OptionOut] = Field(description="what a job's variant may set (POST /jobs refuses anything else with 422)")
+
+
+class LeaderboardRowOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    agent: str
+    variant: dict[str, Any]
+    checkpoint: str | None = Field(description="the job's checkpoint (a path on the agent workers); null: the default weights")
+    job_id: int
+    job: str = Field(description="the job's REST path")
+    finished_at: datetime | None
+    episodes: int
+    success: float = Field(description="% of the episodes")
+    success_ci: tuple[float, float] = Field(description="95 % Wilson interval of success, %")
+    spl: float = Field(description="mean SPL, %")
+    spl_ci: tuple[float, float] = Field(description="95 % normal-approximation interval of the mean SPL, %")
+    averages: dict[str, dict[str, float]] = Field(description="per curvature, Table 1's Average column: success and SPL, %")
+
+
+class LeaderboardTableOut(BaseModel):
+    episode_set: str = Field(description="digest of the episode keys the table's jobs ran: tables never mix episode sets")
+    episodes: int
+    rows: list[LeaderboardRowOut] = Field(description="one per agent, variant and checkpoint, its latest done job; by success")
+
+
+class LeaderboardOut(BaseModel):
+    split: str
+    subset: str | None
+    tables: list[LeaderboardTableOut] = Field(description="one per episode set, the largest first")
 
 
 class WorkerOut(BaseModel):

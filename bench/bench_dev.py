@@ -143,7 +143,7 @@ def effective_options(agent: str, options: dict[str, Any]) -> dict[str, Any]:
     """The options the agent is really built with (its defaults filled in; FeudalNav's thresholds resolved)."""
     from dataclasses import asdict
 
-    from services.agents import make_agent
+    from services.agent_registry import make_agent
 
     resolved = make_agent(agent, options)
     if agent == "feudalnav":

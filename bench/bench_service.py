@@ -47,7 +47,8 @@ from benchlib import cpu_times, machine_info, steal_fraction  # noqa: E402
 from service_tree import cli, free_port, spawn  # noqa: E402
 
 from services import bus  # noqa: E402
-from services.agents import Capabilities, make_agent  # noqa: E402
+from services.agent_registry import make_agent  # noqa: E402
+from services.agents import Capabilities  # noqa: E402
 from services.episodes import Episode  # noqa: E402
 from services.nav_types import Action  # noqa: E402
 from services.signals import die_with_parent  # noqa: E402

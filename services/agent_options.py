@@ -76,6 +76,39 @@ class OptionSpec:
         return isinstance(value, self.type)
 
 
+TYPES_BY_NAME = {"boolean": bool, "integer": int, "number": float, "string": str}
+
+
+def option_json(spec: OptionSpec) -> dict[str, Any]:
+    """An option as JSON data (GET /agents, an agent worker's announcement): type is boolean|integer|number|string."""
+    out: dict[str, Any] = {"name": spec.name, "type": TYPE_NAMES[spec.type].split()[-1], "default": spec.default,
+                           "description": spec.description, "accepts": spec.accepts()}
+    for key in ("choices", "minimum", "maximum"):
+        if getattr(spec, key) is not None:
+            out[key] = list(spec.choices) if key == "choices" else getattr(spec, key)  # type: ignore[arg-type]
+    if spec.exclusive_minimum:
+        out["exclusive_minimum"] = True
+    if spec.nullable:
+        out["nullable"] = True
+    return out
+
+
+def option_from_json(data: Mapping[str, Any]) -> OptionSpec:
+    """The OptionSpec of option_json's data; a ValueError names what is wrong with it."""
+    if not isinstance(data, Mapping) or not isinstance(data.get("name"), str) or data.get("type") not in TYPES_BY_NAME:
+        raise ValueError(f"an option must be an object with a name and a type of {sorted(TYPES_BY_NAME)}, got {data!r}")
+    choices = data.get("choices")
+    bounds = {k: data.get(k) for k in ("minimum", "maximum")}
+    if choices is not None and not (isinstance(choices, list) and all(isinstance(c, str) for c in choices)):
+        raise ValueError(f"option {data['name']!r}: choices must be a list of strings, got {choices!r}")
+    for key, value in bounds.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ValueError(f"option {data['name']!r}: {key} must be a number, got {value!r}")
+    return OptionSpec(data["name"], TYPES_BY_NAME[data["type"]], data.get("default"), str(data.get("description", "")),
+                      tuple(choices) if choices is not None else None, bounds["minimum"], bounds["maximum"],
+                      bool(data.get("exclusive_minimum", False)), bool(data.get("nullable", False)))
+
+
 def _json_type(value: Any) -> str:
     for t, name in TYPE_NAMES.items():
         if isinstance(value, t):

@@ -1,22 +1,24 @@
-"""The agent interface every navigator implements, the registry of agents by name, and the random baseline.
+"""The agent interface every navigator implements (docs/agents.md), an agent's spec, and the random baseline.
 
 An agent sees only observations (never ground truth). `Agent` is the interface: `reset` and `act`, and the
-optional capabilities an agent declares (`Capabilities`). Privileged baselines (the oracle) live on the sim
-side and are marked here so that a job can name them; the registry resolves factories by module path so
-that this room imports neither torch nor pybullet.
+optional capabilities an agent declares (`Capabilities`). Agents are found by name in services.agent_registry.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from services.agent_options import BC_OPTIONS, FEUDALNAV_OPTIONS, ORACLE_OPTIONS, RANDOM_OPTIONS, OptionSpec, check_options
+from services.agent_options import RANDOM_OPTIONS, OptionSpec, check_options
 from services.nav_types import Action, Observation
+
+
+# the version of this interface (docs/agents.md): a change that breaks an agent written for it raises it
+INTERFACE_VERSION = 1
 
 
 @runtime_checkable
@@ -83,13 +85,28 @@ def check_agent(agent: object) -> Capabilities:
     return caps
 
 
+# factory wrappers by AgentSpec.interface, for agents written to another interface (services.habitat_adapter adds
+# "habitat" when imported, as services.agent_registry does)
+FACTORY_ADAPTERS: dict[str, Callable[[Any], Any]] = {}
+
+
 @dataclass(frozen=True)
 class AgentSpec:
+    """An agent as the registry knows it (services.agent_registry): how to build it and what it declares.
+
+    The built-ins are AgentSpecs named by the entry points of this project's pyproject.toml, their factories
+    given as strings so that the api, which must import neither torch nor pybullet, can read their options
+    without importing them. A plugin's entry point may name an AgentSpec too, or just its factory.
+    """
+
     name: str
     factory: str  # "module:callable" taking keyword options and returning an Agent
     privileged: bool  # needs ground truth: runs inside the sim worker, never on an agent worker
     description: str
     options: tuple[OptionSpec, ...] = ()  # what a job's `variant` may set; POST /jobs refuses anything else (422)
+    version: str | None = None  # the version of the distribution that registers it (the registry sets it)
+    distribution: str | None = None  # the distribution that registers it
+    interface: str = "feudalnav"  # "habitat": the factory builds habitat-lab style agents (services.habitat_adapter)
 
     def option_specs(self) -> dict[str, OptionSpec]:
         return {spec.name: spec for spec in self.options}
@@ -98,50 +115,29 @@ class AgentSpec:
         """OptionError naming every option this agent cannot be built with."""
         check_options(self.name, self.option_specs(), options)
 
+    def resolve(self) -> Any:
+        """The callable that builds this agent (imports its module only now)."""
+        module_name, _, attr = self.factory.partition(":")
+        target: Any = importlib.import_module(module_name)
+        for part in attr.split("."):
+            target = getattr(target, part)
+        if self.interface == "feudalnav":
+            return target
+        adapter = FACTORY_ADAPTERS.get(self.interface)
+        if adapter is None:
+            raise ValueError(f"agent {self.name!r}: no adapter for agents of the {self.interface!r} interface")
+        return adapter(target)
 
-AGENTS: dict[str, AgentSpec] = {
-    spec.name: spec
-    for spec in (
-        AgentSpec("random", "services.agents:RandomAgent", False, "uniform over forward/left/right, stops at random",
-                  RANDOM_OPTIONS),
-        AgentSpec("oracle", "sim_worker.evaluation.baselines:OracleAgent", True, "shortest-path follower, stops at the goal",
-                  ORACLE_OPTIONS),
-        AgentSpec("feudalnav", "agent_worker.feudalnav.agent:make_agent", False, "FeudalNav (paper), variant flags apply",
-                  FEUDALNAV_OPTIONS),
-        AgentSpec("bc", "agent_worker.bc.agent:make_agent", False,
-                  "behaviour cloning (paper's BC w/ ResNet + GRU), trained by feudalnav train on the same demonstrations",
-                  BC_OPTIONS),
-    )
-}
-
-
-def agent_spec(name: str) -> AgentSpec:
-    try:
-        return AGENTS[name]
-    except KeyError:
-        raise ValueError(f"unknown agent {name!r}: expected one of {sorted(AGENTS)}") from None
-
-
-def resolve_factory(name: str) -> Any:
-    """The callable that builds agent `name` (imports its room only now)."""
-    module_name, _, attr = agent_spec(name).factory.partition(":")
-    return getattr(importlib.import_module(module_name), attr)
-
-
-def make_agent(name: str, options: Mapping[str, Any] | None = None) -> Agent:
-    """Agent `name` built with `options`, its interface checked (check_agent)."""
-    spec = agent_spec(name)
-    if spec.privileged:
-        raise ValueError(f"agent {name!r} needs ground truth and is built by the sim side, not make_agent")
-    agent = resolve_factory(name)(**dict(options or {}))
-    check_agent(agent)
-    return agent  # type: ignore[no-any-return]
+    def __call__(self, **options: Any) -> Any:
+        """An agent built with `options` (an AgentSpec is itself an entry point's factory)."""
+        return self.resolve()(**options)
 
 
 class RandomAgent:
     """NRNS-style random baseline: uniform over the three motion actions, stop with small probability."""
 
     capabilities = Capabilities(observes=False)
+    options = RANDOM_OPTIONS
 
     def __init__(self, stop_probability: float = 0.01) -> None:
         if not 0.0 <= stop_probability <= 1.0:
@@ -156,3 +152,8 @@ class RandomAgent:
         if self._rng.random() < self.stop_probability:
             return Action.STOP
         return (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)[int(self._rng.integers(3))]
+
+
+# what a plugin needs, from one module (docs/agents.md)
+__all__ = ["INTERFACE_VERSION", "Action", "Agent", "AgentSpec", "CAPABILITY_MEMBERS", "Capabilities", "Observation", "OptionSpec", "RandomAgent",
+           "capabilities", "check_agent"]

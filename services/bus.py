@@ -102,6 +102,11 @@ class Keys:
         return f"{ROOT}/agent/{cls.check_id(worker_id, 'agent worker id')}/step/*"
 
     @classmethod
+    def agent_catalog(cls, worker_id: str) -> str:
+        """Agent worker `worker_id`'s queryable: the agents it serves (empty query -> AgentCatalog), asked by the api."""
+        return f"{ROOT}/agent/{cls.check_id(worker_id, 'agent worker id')}/catalog"
+
+    @classmethod
     def parse_agent_step(cls, key: str) -> tuple[str, str] | None:
         """(agent worker id, sim worker id) of a step key; None for anything else, a wildcard key included."""
         ids = cls._ids(key, "agent", None, "step", None)

@@ -12,6 +12,7 @@ name U (or U.N, the runner processes of a sim worker U) needs:
   steps only on its own key `feudalnav/agent/U/step/*`: no session can pose as another agent worker and be sent its
   episodes, and an agent worker keeps each episode to the sim worker whose key reset it, so no session can step,
   nudge or end another's episode;
+- announce, as an agent worker, the agents it serves only on its own key `feudalnav/agent/U/catalog` (Keys.agent_catalog);
 - hold only its own liveliness token (`feudalnav/liveliness/<kind>/U`);
 - hear the cancels and interventions of its own leases only (`feudalnav/episode/U/<lease>/*`), and publish live views
   only of its own (`feudalnav/live/U/<lease>`; the api also drops a view from a worker that does not hold the
@@ -65,6 +66,7 @@ def access_control(users: Sequence[str], api_user: str | None = None) -> dict[st
         steps_out = [f"{ROOT}/agent/*/step/{i}" for i in ids]  # this user's sim workers asking any agent worker
         steps_in = [f"{ROOT}/agent/{i}/step/*" for i in ids]  # this user's agent worker, asked by any sim worker
         episodes = [f"{ROOT}/episode/{i}/*/*" for i in ids]
+        catalog = [f"{ROOT}/agent/{i}/catalog" for i in ids]  # this user's agent worker, asked by the api
         mine = [
             _rule(f"{user}:api", ["query"], ["ingress"], api_keys),
             _rule(f"{user}:api-replies", ["reply"], ["egress"], api_keys),
@@ -72,6 +74,8 @@ def access_control(users: Sequence[str], api_user: str | None = None) -> dict[st
             _rule(f"{user}:steps-out-replies", ["reply"], ["egress"], steps_out),
             _rule(f"{user}:serve-steps", ["declare_queryable", "reply"], ["ingress"], steps_in),
             _rule(f"{user}:steps-in", ["query"], ["egress"], steps_in),
+            _rule(f"{user}:serve-catalog", ["declare_queryable", "reply"], ["ingress"], catalog),
+            _rule(f"{user}:catalog-in", ["query"], ["egress"], catalog),
             _rule(f"{user}:token", ["liveliness_token"], ["ingress"], [f"{ROOT}/liveliness/*/{i}" for i in ids]),
             _rule(f"{user}:episodes", ["declare_subscriber"], ["ingress"], episodes),
             _rule(f"{user}:episodes-in", ["put"], ["egress"], episodes),

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli")
+ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli", "services.agents_cli")
 
 
 def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:
@@ -30,6 +30,16 @@ def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def agent_name(value: str) -> str:
+    """An argparse type: the name of a registered agent (services.agent_registry), or the registry's reason why not."""
+    from services.agent_registry import agent_spec
+
+    try:
+        return agent_spec(value).name
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def register_modules(sub: "argparse._SubParsersAction[argparse.ArgumentParser]", names: Sequence[str]) -> None:

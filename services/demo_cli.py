@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.agents import AGENTS
+from services.cli import agent_name
 from services.service_cli import wait_healthy
 from services.settings import CommonSettings
 from services.signals import parent_death_preexec
@@ -90,7 +90,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("demo", help="the main job: build test houses + smoke episodes, run the oracle then FeudalNav through the embedded service, print Table 1 of each")
-    p.add_argument("--agent", default="oracle", choices=sorted(AGENTS), help="agent to evaluate (default oracle)")
+    p.add_argument("--agent", default="oracle", type=agent_name, help="agent to evaluate (default oracle)")
     p.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="agent variant flag (repeatable)")
     p.add_argument("--subset", default="smoke", help="test subset (default smoke: 2 episodes per cell)")
     p.add_argument("--no-feudalnav", dest="feudalnav", action="store_false",

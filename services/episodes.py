@@ -11,6 +11,7 @@ import gzip
 import hashlib
 import json
 import math
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,7 @@ EPISODE_FILE_KEYS = ("scene_id", "episode_id", "start_position", "start_rotation
 # The splits of the seeded generator (72 / 14 / 14 houses, sim_worker/house/splits.py) and the split of every
 # house that was not generated for one of them (hand-made, converted, or generated for another purpose).
 GENERATED_SPLITS: tuple[str, ...] = ("train", "val", "test")
+SPLIT_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")  # split and subset names: folder names, no path separators
 CUSTOM_SPLIT = "custom"
 HOUSE_SPLITS: tuple[str, ...] = (*GENERATED_SPLITS, CUSTOM_SPLIT)
 

@@ -13,7 +13,7 @@ an in-process agent sees, and service results equal in-process results.
 Decoding rejects, with a MessageError naming the problem: a wrong magic, an unknown schema version, an unknown
 or unexpected kind, a missing / extra / mistyped field, an observation whose body does not match its header.
 
-Versions: 3 adds optional fields (V3_FIELDS: the step request's ``want_waypoint``, the step reply's ``waypoint``, the
+Versions: 4 adds the kind agent_catalog (V4_KINDS), always encoded as version 4. 3 adds optional fields (V3_FIELDS: the step request's ``want_waypoint``, the step reply's ``waypoint``, the
 result report's ``landmarks`` and ``frames``). A message is encoded as version 2 unless it sets one of them, so a
 peer of this build that uses none of them talks to a version-2 peer as before; a peer asks for them only where the
 other side said it reads them (the lease's ``result_extras`` option, a reset with ``want_waypoint`` that a version-2
@@ -38,13 +38,15 @@ from services.states import HF_MODES, HfMode, InterventionSource  # noqa: F401  
 MAGIC = b"FNAV"
 # 2: the step messages name the lease `lease_id` (1 called it episode_id, which the REST api uses for its episode ids)
 # 3: optional waypoint in step replies, landmark nodes and first-person frames in result reports (V3_FIELDS)
-SCHEMA_VERSION = 3
-SUPPORTED_VERSIONS = (2, 3)
+# 4: the agent worker's catalog (AgentCatalog, V4_KINDS), the agents it serves; the other kinds are as in 3
+SCHEMA_VERSION = 4
+SUPPORTED_VERSIONS = (2, 3, 4)
 V3_FIELDS: dict[str, frozenset[str]] = {
     "step_request": frozenset({"want_waypoint"}),
     "step_reply": frozenset({"waypoint"}),
     "result_report": frozenset({"landmarks", "frames"}),
 }
+V4_KINDS = frozenset({"agent_catalog"})
 MAX_KEEP_FRAMES = 32  # first-person frames a job may keep per episode (the job option keep_frames)
 _PREFIX = struct.Struct("<4sHI")
 MAX_HEADER_BYTES = 4 << 20
@@ -252,22 +254,45 @@ class StepReply(Message):
         return Action.parse(self.action)
 
 
+class AgentOfferData(BaseModel):
+    """One agent an agent worker serves: its name, the version of the package that registers it, and its options
+    (services.agent_options.option_json: name, type boolean|integer|number|string, default, choices, minimum, ...)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str = Field(pattern=r"^[a-z][a-z0-9_.-]{0,63}$")
+    version: str | None = Field(default=None, max_length=128)
+    description: str = Field(default="", max_length=2000)
+    options: list[dict[str, Any]] = Field(default_factory=list, max_length=256)
+
+
+class AgentCatalog(Message):
+    """Agent worker -> api (reply to a get on Keys.agent_catalog(id), asked when its liveliness token appears): the
+    agents it serves. Version 4."""
+
+    KIND: ClassVar[str] = "agent_catalog"
+    agent_worker_id: str = Field(min_length=1)
+    agents: list[AgentOfferData] = Field(max_length=1024)
+
+
 KINDS: dict[str, type[Message]] = {
     cls.KIND: cls
     for cls in (LeaseRequest, LeaseReply, ResultReport, FailureReport, ResultAck, Intervention, Cancel, LiveView, StepRequest,
-                StepReply)
+                StepReply, AgentCatalog)
 }
 
 
 # ---------------------------------------------------------------------------------------------- codec
 def _versioned_header(msg: Message) -> tuple[int, dict[str, Any]]:
-    """The header and the version it needs: 2 unless a version-3 field is set (those at their default are left out)."""
+    """The header and the version it needs: 4 for a kind of version 4, else 2 unless a version-3 field is set (those
+    at their default are left out)."""
     header = msg.model_dump(mode="json")
     newer = V3_FIELDS.get(msg.KIND, frozenset())
     for name in newer:
         if header.get(name) == type(msg).model_fields[name].get_default(call_default_factory=True):
             header.pop(name, None)
     header["type"] = msg.KIND
+    if msg.KIND in V4_KINDS:
+        return 4, header
     return (3 if newer & header.keys() else 2), header
 
 
@@ -329,6 +354,8 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | tuple
     cls = KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r} (known: {sorted(KINDS)})")
+    if kind in V4_KINDS and version < 4:
+        raise MessageError(f"a {kind} message needs schema version 4, got {version}")
     too_new = sorted(V3_FIELDS.get(kind, frozenset()) & header.keys()) if version < 3 else []
     if too_new:
         raise MessageError(f"a version {version} {kind} message carries {too_new}, which need schema version 3")

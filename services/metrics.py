@@ -269,6 +269,33 @@ def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values) if values else float("nan")
 
 
+Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile: two-sided 95 % intervals
+
+
+def wilson_interval(successes: float, n: int, z: float = Z_95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (successes of n trials), in [0, 1]; (nan, nan) for n = 0. Unlike
+    the normal approximation it stays inside [0, 1] and is not empty at 0 % or 100 %."""
+    if n <= 0:
+        return math.nan, math.nan
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    # at 0 % and 100 % the bound is the rate itself, exactly (the formula's rounding would put it a hair inside)
+    return (0.0 if successes <= 0 else max(0.0, centre - half)), (1.0 if successes >= n else min(1.0, centre + half))
+
+
+def mean_interval(values: Sequence[float], z: float = Z_95, low: float = 0.0, high: float = 1.0) -> tuple[float, float, float]:
+    """The mean of `values` and its normal-approximation interval (sample standard deviation), clipped to
+    [low, high]; (nan, nan, nan) for no values, the mean alone (an empty width) for one."""
+    n = len(values)
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    half = z * sd / math.sqrt(n)
+    return mean, max(low, mean - half), min(high, mean + half)
+
+
 def _known_mean(values: Iterable[float | None]) -> float:
     """Mean of the known (non-None, non-NaN) values; NaN when there are none."""
     return _mean([v for v in values if v is not None and not math.isnan(v)])

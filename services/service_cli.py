@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.agents import AGENTS
 from services.cli import parse_key_values
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.progress import ProgressBar, overall_success
@@ -82,7 +81,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.set_defaults(func=run_up)
 
     s = sub.add_parser("submit", help="submit an evaluation job to the api; --wait prints the results table")
-    s.add_argument("--agent", required=True, choices=sorted(AGENTS), help="agent to evaluate")
+    s.add_argument("--agent", required=True, help="agent to evaluate: one the api knows (GET /agents), installed there or served by a worker")
     s.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE", help="agent variant flag (repeatable)")
     s.add_argument("--checkpoint", help="checkpoint path on the agent workers")
     s.add_argument("--split", default="test", help="episode split (default test)")

@@ -17,7 +17,7 @@ from agent_worker.training.pipeline import TimeBudgetExceeded, Trainer
 from agent_worker.training.bc import demo_legs
 from agent_worker.serve.worker import AgentServer, batch_function
 from services import messages as m
-from services.agents import make_agent
+from services.agent_registry import make_agent
 from services.cli import main
 from services.nav_types import Action, Observation
 

@@ -16,7 +16,7 @@ from agent_worker.bc import agent as bc_agent
 from agent_worker.feudalnav import agent as feudalnav
 from agent_worker.nn.waynet import INPUTS
 from services.agent_options import OptionSpec
-from services.agents import agent_spec
+from services.agent_registry import agent_spec
 from services.agents import RandomAgent
 from services.nav_types import Pose
 from sim_worker.evaluation.baselines import OracleAgent, build_privileged_agent

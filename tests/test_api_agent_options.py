@@ -12,7 +12,9 @@ from fastapi.testclient import TestClient
 
 from api.app import create_app
 from services.agent_options import OptionError
-from services.agents import AGENTS, AgentSpec, agent_spec
+from services import agent_registry
+from services.agent_registry import Registry, agent_spec, agents
+from services.agents import AgentSpec
 from tests.test_api_support import TOKEN, api_settings, make_split
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -34,7 +36,8 @@ def test_an_agent_registered_without_options_refuses_any_option_with_422_not_500
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """An agent added to the registry with no options declared (it used to be a KeyError, a 500, here)."""
-    monkeypatch.setitem(AGENTS, "plain", AgentSpec("plain", "services.agents:RandomAgent", False, "no options"))
+    plain = Registry({**agents(), "plain": AgentSpec("plain", "services.agents:RandomAgent", False, "no options")})
+    monkeypatch.setattr(agent_registry, "registry", lambda: plain)
     response = post(client, "plain", {"stop_probability": 0.5})
     assert response.status_code == 422, response.text
     assert response.json()["detail"][0]["loc"] == ["body", "variant", "stop_probability"]

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from urllib.parse import quote
 
+import httpx
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, settings, strategies as st
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.schemas import APIOperation
@@ -95,4 +97,51 @@ def test_every_operation_answers_without_server_errors_and_as_documented(
 def test_the_schema_lists_every_rest_operation(api_schema: schemathesis.BaseSchema) -> None:
     paths = set(api_schema.raw_schema["paths"])
     assert {"/jobs", "/jobs/{job_id}", "/jobs/{job_id}/results", "/jobs/{job_id}/episodes", "/episodes/{episode_id}",
-            "/jobs/{job_id}/interventions", "/workers", "/health"} <= paths, paths
+            "/jobs/{job_id}/interventions", "/workers", "/health", "/agents", "/leaderboard"} <= paths, paths
+
+
+# ---------------------------------------------------------------------------------------------- the dashboard
+# Its pages are not in the OpenAPI schema (include_in_schema=False), so the routes are read from the app itself and
+# their path and query parameters fuzzed with hypothesis: any text, numbers of any size and sign, repeated and
+# unknown parameters; no answer may be a server error.
+ANY_VALUE = st.one_of(st.integers(-(2**70), 2**70).map(str), st.text(max_size=40), st.sampled_from(["", "0", "1", "-1", "all",
+                      "smoke", "svc", "1,2", "../..", "%00", "1e309", "nan"]))
+
+
+def dashboard_routes() -> list[tuple[str, list[str], list[str]]]:
+    """(path template, path parameters, query parameters) of every dashboard page."""
+    from fastapi.routing import APIRoute
+
+    from api.dashboard import router
+
+    routes = []
+    for route in router(None).routes:  # type: ignore[arg-type]  (the routes only, never called)
+        if isinstance(route, APIRoute) and "GET" in route.methods:
+            routes.append((route.path, [p.name for p in route.dependant.path_params], [q.alias for q in route.dependant.query_params]))
+    return routes
+
+
+def test_every_dashboard_page_answers_any_parameters_without_a_server_error(live: Service) -> None:
+    routes = dashboard_routes()
+    assert {"/dashboard", "/dashboard/jobs/{job_id}", "/dashboard/compare", "/dashboard/episodes/{episode_id}",
+            "/dashboard/leaderboard"} <= {r[0] for r in routes}, routes
+    failures: list[str] = []
+    seen: dict[str, set[int]] = {}
+    with httpx.Client(base_url=live.url, timeout=30.0) as client:
+        for path, path_params, query_params in routes:
+            names = st.sampled_from([*query_params, "x", "jobs", "offset"]) if query_params else st.sampled_from(["x", "offset"])
+
+            @BUDGET
+            @given(values=st.fixed_dictionaries({p: st.one_of(st.sampled_from(["1", "2", "3"]), ANY_VALUE) for p in path_params}),
+                   query=st.lists(st.tuples(names, ANY_VALUE), max_size=4))
+            def run(values: dict[str, str], query: list[tuple[str, str]]) -> None:
+                url = path.format(**{k: quote(v, safe="") or "0" for k, v in values.items()})
+                response = client.get(url, params=query)
+                seen.setdefault(path, set()).add(response.status_code)
+                if response.status_code >= 500:
+                    failures.append(f"GET {url} {query}: {response.status_code} {response.text[:300]}")
+
+            run()
+    assert not failures, "\n".join(failures[:20]) + "\n" + live.logs()[-4000:]
+    # the fuzz reached the pages themselves, not only their refusals
+    assert all(codes & {200} for path, codes in seen.items() if path != "/dashboard/static/{name}"), seen

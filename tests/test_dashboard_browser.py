@@ -201,6 +201,31 @@ def test_compare_page_shows_the_difference_between_two_jobs(page: Any, service: 
     screenshot(page, "compare")
 
 
+def test_leaderboard_ranks_agents_with_intervals_and_links_their_jobs(page: Any, service: Service) -> None:
+    with service.client() as c:
+        good = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "subset": "smoke"}).json()
+        # an oracle that stops 2 m short of the goal never succeeds: it ranks below
+        short = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "subset": "smoke", "variant": {"goal_radius": 2.0}}).json()
+    for j in (good, short):
+        assert service.wait_job(j["id"], timeout=180)["state"] == "done", service.logs()
+    page.goto(f"{service.url}/dashboard")
+    page.locator("nav a", has_text="leaderboard").click()
+    page.wait_for_url("**/dashboard/leaderboard")
+    page.locator("a", has_text=f"{SPLIT}/smoke").click()
+    page.wait_for_url("**/dashboard/leaderboard?split=*")
+    table = page.locator("table.leaderboard").first
+    ranked = [int(tr.get_attribute("data-job")) for tr in table.locator("tbody tr").all()]
+    assert ranked.index(good["id"]) < ranked.index(short["id"])
+    best = table.locator(f"tr[data-job='{good['id']}']")
+    assert best.locator("td[data-col=success]").inner_text() == "100.0"
+    low, high = (float(v) for v in best.locator("td[data-col=success-ci]").inner_text().split(" - "))
+    assert low < 100.0 and high == 100.0
+    assert table.locator(f"tr[data-job='{short['id']}'] td[data-col=success]").inner_text() == "0.0"
+    screenshot(page, "leaderboard")
+    best.locator("a").click()
+    page.wait_for_url(f"**/dashboard/jobs/{good['id']}")
+
+
 def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: Any, service: Service) -> None:
     with service.client() as c:
         job = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "curvatures": ["curved"], "difficulties": ["medium"]}).json()

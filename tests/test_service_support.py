@@ -86,6 +86,7 @@ class Service:
     http_port: int = field(default_factory=free_port)
     zenoh_port: int = field(default_factory=free_port)
     procs: dict[str, Proc] = field(default_factory=dict)
+    agent_env: dict[str, str] = field(default_factory=dict)  # more environment for the agent workers only
 
     @property
     def url(self) -> str:
@@ -101,9 +102,9 @@ class Service:
                    FEUDALNAV_LEASE_CHECK_INTERVAL_S="1", OMP_NUM_THREADS="1")
         return env
 
-    def _spawn(self, name: str, *args: str) -> Proc:
+    def _spawn(self, name: str, *args: str, extra_env: dict[str, str] | None = None) -> Proc:
         p = Proc(name, [sys.executable, "-m", "services.cli", *args], self.log_dir / f"{name}.log")
-        p.start(self.env())
+        p.start({**self.env(), **(extra_env or {})})
         self.procs[name] = p
         return p
 
@@ -127,7 +128,7 @@ class Service:
                            "--concurrency", str(concurrency), "--step-timeout", "5", *extra)
 
     def start_agent(self, name: str = "agent-0", *extra: str) -> Proc:
-        return self._spawn(name, "agent-worker", "--connect", self.endpoint, "--id", name, *extra)
+        return self._spawn(name, "agent-worker", "--connect", self.endpoint, "--id", name, *extra, extra_env=self.agent_env)
 
     def stop(self) -> None:
         for name in [n for n in self.procs if n != "api"] + (["api"] if "api" in self.procs else []):

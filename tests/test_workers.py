@@ -14,7 +14,8 @@ import zenoh
 from agent_worker.serve.worker import AgentServer, AgentWorkerSettings, serve
 from services import bus
 from services import messages as m
-from services.agents import Capabilities, RandomAgent, make_agent
+from services.agent_registry import make_agent
+from services.agents import Capabilities, RandomAgent
 from services.nav_types import Action, Observation
 
 

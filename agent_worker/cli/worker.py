@@ -16,6 +16,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--max-batch", type=int, help="requests handled together (default 0 = half the batchable episodes, rounded up)")
     p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s", help="forget an idle episode after SECONDS")
     p.add_argument("--no-shm", action="store_true", help="do not use Zenoh shared memory")
+    p.add_argument("--agents", help="comma-separated agents to serve (default: every non-privileged agent installed here; "
+                   "`feudalnav agents` lists them); the worker announces them to the api")
     p.add_argument("--torch-threads", type=int, default=0,
                    help="torch CPU threads (default 0 = torch's own: every core). Beside other busy processes use "
                         "fewer: OpenMP threads spin while they wait, and oversubscribed cores slow every step")
@@ -35,5 +37,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "max_batch", "idle_timeout_s") if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False
+    if args.agents is not None:
+        overrides["agents"] = [a.strip() for a in args.agents.split(",") if a.strip()]
     settings = AgentWorkerSettings(**overrides)
     return main(settings, stop_on_signals())  # the first SIGTERM/SIGINT stops it; later ones cannot deadlock it

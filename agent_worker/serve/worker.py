@@ -2,7 +2,7 @@
 
 It declares a liveliness token (Keys.liveliness("agent", id)) and a queryable on Keys.agent_serve(id): each sim
 worker asks on its own key, Keys.agent_step(id, sim worker id). Each episode (named by its lease id) gets its own
-Agent, built at reset by services.agents.make_agent and kept to the sim worker that reset it (a request for it on
+Agent, built at reset by services.agent_registry.make_agent and kept to the sim worker that reset it (a request for it on
 another sim worker's key gets an error reply, as does one on a wildcard key); requests that arrive together are
 answered together, up to a cap of half the batchable episodes (so that the episodes form two halves that alternate
 between the networks and the renderer, see AgentServer.batch_cap), and agents whose capabilities declare
@@ -22,7 +22,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,7 +31,9 @@ from pydantic import Field
 
 from services import bus
 from services import messages as m
-from services.agents import Agent, agent_spec, capabilities, make_agent, resolve_factory
+from services.agent_options import option_json
+from services.agent_registry import agent_spec, agents, make_agent, resolve_factory
+from services.agents import Agent, AgentSpec, capabilities
 from services.nav_types import Action
 
 log = logging.getLogger(__name__)
@@ -43,6 +45,28 @@ class AgentWorkerSettings(bus.BusSettings):
     batch_window_ms: float = Field(default=2.0, ge=0.0, description="how long to wait for more steps to batch")
     max_batch: int = Field(default=0, ge=0, description="requests handled together; 0 = half the batchable episodes, rounded up")
     idle_timeout_s: float = Field(default=300.0, gt=0.0, description="forget an episode after this long without requests")
+    agents: list[str] = Field(default_factory=list, description="agents to serve (empty: every non-privileged one installed)")
+
+
+def served_agents(names: Sequence[str] = ()) -> list[AgentSpec]:
+    """The specs of the agents a worker serves: `names`, or every non-privileged registered agent; a ValueError
+    names an agent that is unknown or privileged (the sim workers run those)."""
+    if not names:
+        return [spec for spec in agents().values() if not spec.privileged]
+    out = []
+    for name in names:
+        spec = agent_spec(name)
+        if spec.privileged:
+            raise ValueError(f"agent {name!r} needs ground truth: the sim workers run it, not an agent worker")
+        out.append(spec)
+    return out
+
+
+def catalog(worker_id: str, specs: Sequence[AgentSpec]) -> m.AgentCatalog:
+    """What the worker announces: each agent's name, version and options (its factory is not imported for it)."""
+    return m.AgentCatalog(agent_worker_id=worker_id, agents=[
+        m.AgentOfferData(name=s.name, version=s.version, description=s.description[:2000],
+                         options=[option_json(o) for o in s.options]) for s in specs])
 
 
 def batch_function(cls: type) -> Callable[[list[Any], list[Any]], list[Any]] | None:
@@ -77,8 +101,10 @@ class AgentServer:
         max_episodes: int = 64,
         idle_timeout_s: float = 300.0,
         factory: Callable[[str, Mapping[str, Any]], Agent] = make_agent,
+        served: Sequence[str] | None = None,
     ) -> None:
         self.max_episodes = max_episodes
+        self.served = None if served is None else frozenset(served)  # None: any agent the factory builds
         self.idle_timeout_s = idle_timeout_s
         self._factory = factory
         self.episodes: dict[str, _Episode] = {}
@@ -217,6 +243,8 @@ class AgentServer:
                 return ep.last_reply  # a retried reset
             if not req.agent_name:
                 return self._error(req, "reset needs agent_name")
+            if self.served is not None and req.agent_name not in self.served:
+                return self._error(req, f"this agent worker does not serve agent {req.agent_name!r} (it serves {sorted(self.served)})")
             if req.step_index != -1:
                 return self._error(req, f"reset must have step_index -1, got {req.step_index}")
             if req.lease_id not in self.episodes and len(self.episodes) >= self.max_episodes:
@@ -308,12 +336,26 @@ def _reply_err(query: Any, text: str) -> None:
         log.warning("could not reply on %s: %s", query.key_expr, err)
 
 
-def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading.Event, server: AgentServer | None = None) -> AgentServer:
-    """Answer step requests until `stop` is set."""
-    server = server or AgentServer(max_episodes=settings.max_episodes, idle_timeout_s=settings.idle_timeout_s)
+def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading.Event, server: AgentServer | None = None,
+          *, declare_token: bool = False) -> AgentServer:
+    """Answer step requests until `stop` is set. `declare_token`: declare the worker's liveliness token once its
+    queryables are up (the api asks for the catalog as soon as it sees the token)."""
+    specs = served_agents(settings.agents)
+    server = server or AgentServer(max_episodes=settings.max_episodes, idle_timeout_s=settings.idle_timeout_s,
+                                   served=[s.name for s in specs])
     key = bus.Keys.agent_serve(settings.worker_id)
     callback, inbox = bus.queue_handler()
     queryable = session.declare_queryable(key, callback)
+    announcement = bytes(m.encode(catalog(settings.worker_id, specs)))
+
+    def answer_catalog(query: Any) -> None:
+        try:
+            query.reply(query.key_expr, announcement)
+        except Exception as err:  # the asker may be gone
+            log.warning("could not answer the catalog query on %s: %s", query.key_expr, err)
+
+    catalog_queryable = session.declare_queryable(bus.Keys.agent_catalog(settings.worker_id), answer_catalog)
+    token = bus.declare_worker_token(session, "agent", settings.worker_id) if declare_token else None
     window = settings.batch_window_ms / 1000.0
     last_evict = time.monotonic()
     try:
@@ -368,22 +410,22 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
                             log.warning("could not reply on %s: %s", q.key_expr, err)
             server.busy_s += time.perf_counter() - t_busy
     finally:
+        if token is not None:
+            token.undeclare()
         queryable.undeclare()
+        catalog_queryable.undeclare()
     return server
 
 
 def main(settings: AgentWorkerSettings, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
+    names = ", ".join(s.name for s in served_agents(settings.agents))  # an unknown agent fails here, before connecting
     conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
     log.info("agent worker %s connecting to %s", settings.worker_id, ", ".join(settings.connect))
     with zenoh.open(conf) as session:
-        token = bus.declare_worker_token(session, "agent", settings.worker_id)
-        try:
-            log.info("agent worker %s serving on %s", settings.worker_id, bus.Keys.agent_serve(settings.worker_id))
-            t0 = time.perf_counter()
-            server = serve(session, settings, stop)
-            log.info("agent worker %s stopping: %d steps in %d batches, %d rejected, busy %.1f s of %.1f s",
-                     settings.worker_id, server.steps, server.batches, server.rejected, server.busy_s, time.perf_counter() - t0)
-        finally:
-            token.undeclare()
+        log.info("agent worker %s serving %s on %s", settings.worker_id, names, bus.Keys.agent_serve(settings.worker_id))
+        t0 = time.perf_counter()
+        server = serve(session, settings, stop, declare_token=True)
+        log.info("agent worker %s stopping: %d steps in %d batches, %d rejected, busy %.1f s of %.1f s",
+                 settings.worker_id, server.steps, server.batches, server.rejected, server.busy_s, time.perf_counter() - t0)
     return 0

@@ -21,7 +21,7 @@ from sqlalchemy.orm import defer
 
 from api.scheduler import EpisodePage, Scheduler, UnknownJob, eta_seconds, result_rows_of
 from services.db.models import JOB_TERMINAL, TASK_STATES, TASK_TERMINAL, EpisodeTask, Job, Result
-from services.states import TaskState
+from services.states import JOB_ACTIVE, JobState, TaskState
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,7 @@ class JobOverview:
     results: int  # stored results
     success: float | None  # percent over the stored results (episode mean), None without results
     spl: float | None
+    waiting_for: str | None = None  # why its queued episodes get no lease (no live worker serves its agent)
 
     @property
     def running(self) -> bool:
@@ -66,6 +67,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             select(Result.job_id, func.count(), func.avg(Result.success), func.avg(Result.spl))
             .where(Result.job_id.in_(ids)).group_by(Result.job_id))}
     now = scheduler.now()
+    waiting = {a: scheduler.waiting_for(a) for a in {j.agent for j in jobs if j.state in JOB_ACTIVE}}
     out = []
     for j in jobs:
         c = counts[j.id]
@@ -77,8 +79,22 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             total=j.total_episodes, counts=c, finished=finished,
             progress=finished / j.total_episodes if j.total_episodes else 1.0,
             eta_s=eta_seconds(j.state, j.started_at, now, finished, c[TaskState.QUEUED] + c[TaskState.LEASED]),
-            results=n, success=None if succ is None else 100.0 * float(succ), spl=None if spl is None else 100.0 * float(spl)))
+            results=n, success=None if succ is None else 100.0 * float(succ), spl=None if spl is None else 100.0 * float(spl),
+            waiting_for=waiting.get(j.agent) if c[TaskState.QUEUED] else None))
     return out
+
+
+@dataclass(frozen=True)
+class BoardChoice:
+    split: str
+    subset: str | None
+
+
+def leaderboard_choices(scheduler: Scheduler) -> list[BoardChoice]:
+    """The (split, subset) pairs some job finished on: the leaderboards there are."""
+    with scheduler.sessions() as s:
+        pairs = s.execute(select(Job.split, Job.subset).where(Job.state == JobState.DONE).distinct()).all()
+    return [BoardChoice(split, subset) for split, subset in sorted(pairs, key=lambda p: (p[0], p[1] or ""))]
 
 
 def metric_rows(scheduler: Scheduler, job_id: int) -> list[dict[str, Any]]:

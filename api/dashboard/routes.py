@@ -6,6 +6,8 @@
 - `/dashboard/jobs/{id}`: Table 1, the diagnostics on the same grid, plots (success/SPL per cell, SPL against
   geodesic length, closest approach, reach / stop precision / false stops) and the episodes, failed first;
 - `/dashboard/compare?jobs=4,5,6`: the jobs' Table 1 rows side by side with the difference to the first job;
+- `/dashboard/leaderboard?split=&subset=`: agents ranked by success with 95 % intervals, a table per episode set
+  (api/leaderboard.py);
 - `/dashboard/episodes/{id}`: the episode's path over the house's floor plan with a step slider, the agent's
   landmark nodes and the interventions on them, its metrics, the first-person frames the job kept (keep_frames)
   with the agent's waypoint drawn on each and, while a human-feedback episode runs, the live partner panel.
@@ -16,7 +18,7 @@ buttons, the step slider, the frames' stepping (without it they are shown side b
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +29,13 @@ from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.templating import Jinja2Templates
 
 from api.dashboard import queries
+from api.episode_selection import NAME_PATTERN
+from api.leaderboard import leaderboard
 from api.read_cache import belongs_to_job, settled
 from api.dashboard.episode_map import episode_map
 from api.dashboard.frames import frame_views
 from api.dashboard.plots import job_plots
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
-from services.agents import AGENTS
 from services.messages import HF_MODES
 from services.metrics import CURVATURES, DIFFICULTIES, CellSummary, pooled_goal_auc, summarize
 from services.states import JOB_ACTIVE, JOB_TERMINAL, TASK_OPEN, TASK_TERMINAL, HfMode
@@ -126,6 +129,23 @@ def compare_rows(summaries: Sequence[tuple[Any, Sequence[CellSummary]]]) -> list
     return out
 
 
+def add_leaderboard_page(r: APIRouter, scheduler: Scheduler, page: Callable[..., HTMLResponse]) -> None:
+    """/dashboard/leaderboard on `r`: the form, the boards there are, and the tables of one split and subset."""
+
+    @r.get("/dashboard/leaderboard", response_class=HTMLResponse)
+    def leaderboard_page(request: Request, split: str = Query(""), subset: str = Query("")) -> HTMLResponse:
+        choices = queries.leaderboard_choices(scheduler)
+        context: dict[str, Any] = {"title": "leaderboard", "split": split, "subset": subset, "choices": choices, "tables": [],
+                                   "error": None}
+        bad = [f"{name}: {value!r} is not a valid name (letters, digits, '_', '.', '-')"
+               for name, value in (("split", split), ("subset", subset)) if value and not NAME_PATTERN.match(value)]
+        if bad:
+            return page(request, "leaderboard.html", 422, **{**context, "error": "; ".join(bad)})
+        if split:
+            context["tables"] = leaderboard(scheduler, split, subset or None)
+        return page(request, "leaderboard.html", **context)
+
+
 def router(scheduler: Scheduler) -> APIRouter:
     r = APIRouter(include_in_schema=False)
     templates = make_templates()
@@ -150,7 +170,7 @@ def router(scheduler: Scheduler) -> APIRouter:
         jobs = queries.job_overviews(scheduler, limit=200)
         return page(request, "jobs.html", title="jobs", jobs=jobs, workers=scheduler.list_workers(),
                     refresh_s=REFRESH_S if any(j.running for j in jobs) else None,
-                    agents=sorted(AGENTS), hf_modes=HF_MODES)
+                    agents=[a.spec.name for a in scheduler.agent_listing()], hf_modes=HF_MODES)
 
     @r.get("/dashboard/jobs/{job_id}", response_class=HTMLResponse)
     def job_page(request: Request, job_id: int = PathParam(ge=1), offset: int = Query(0, ge=0)) -> HTMLResponse:
@@ -201,4 +221,5 @@ def router(scheduler: Scheduler) -> APIRouter:
                     map=episode_map(d.record, d.trajectory, houses_dir(request), d.landmarks, d.interventions), live=live,
                     frames=frame_views(d.frames), frame_cap_mib=getattr(settings, "frames_max_bytes_per_job", 0) / (1 << 20))
 
+    add_leaderboard_page(r, scheduler, page)
     return r

@@ -12,7 +12,6 @@ from api.read_cache import settled
 from api.routes.deps import AUTH, BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep
 from api.scheduler import JobSpec, Scheduler, finite_or_none
 from api.schemas import CellOut, Curvature, Difficulty, ErrorOut, JobIn, JobOut, JobState, ResultsOut
-from services.agents import agent_spec
 from services.metrics import format_table, pooled_goal_auc, summarize
 from services.results_csv import write_results_csv
 from services.states import JOB_TERMINAL
@@ -38,7 +37,8 @@ STALE_EPISODES = {409: {"model": ErrorOut, "description": "the selected episode 
     "of the wrong type or out of range, gets 422 naming the option and the values it accepts.",
 )
 def post_job(body: JobIn, response: Response, scheduler: SchedulerDep) -> JobOut:
-    agent_spec(body.agent).check_options(body.variant)  # OptionError: 422 naming each option at fault and what it accepts
+    # SelectionError for an agent neither installed nor offered; OptionError: 422 naming each option at fault
+    scheduler.agent_spec(body.agent).check_options(body.variant)
     job_id = scheduler.create_job(
         JobSpec(
             agent=body.agent,

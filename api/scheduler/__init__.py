@@ -23,17 +23,21 @@ Decisions the workers can rely on:
 
 The package, one idea a module: records.py (settings, errors, the frozen records), results.py (reported metrics
 checked, stored results as rows), base.py (sessions, lock, lease set, shared internals), and the parts of the
-life cycle, each a mixin of Scheduler: jobs.py, leases.py, workers.py, interventions.py, reads.py.
+life cycle, each a mixin of Scheduler: jobs.py, leases.py, workers.py, catalog.py (which agents, served where),
+interventions.py, reads.py.
 """
 
 from __future__ import annotations
 
 from api.episode_selection import SelectionError
+from api.scheduler.catalog import CatalogMixin
 from api.scheduler.interventions import InterventionsMixin
 from api.scheduler.jobs import JobsMixin
 from api.scheduler.leases import LeasesMixin
 from api.scheduler.reads import ReadsMixin
 from api.scheduler.records import (
+    AgentListing,
+    AgentOffer,
     CurrentLease,
     EpisodeDetail,
     EpisodeInfo,
@@ -55,13 +59,15 @@ from api.scheduler.results import RESULT_FIELDS, finite_or_none, parse_metrics, 
 from api.scheduler.workers import WorkersMixin
 
 
-class Scheduler(JobsMixin, LeasesMixin, WorkersMixin, InterventionsMixin, ReadsMixin):
+class Scheduler(JobsMixin, LeasesMixin, WorkersMixin, CatalogMixin, InterventionsMixin, ReadsMixin):
     """Jobs, leases, workers, interventions and reads over one database; construct with
     `Scheduler(sessions, settings, clock=...)` (api.scheduler.base.SchedulerBase)."""
 
 
 __all__ = [
     "RESULT_FIELDS",
+    "AgentListing",
+    "AgentOffer",
     "CurrentLease",
     "EpisodeDetail",
     "EpisodeInfo",

@@ -8,6 +8,7 @@ import logging
 import threading
 from collections.abc import Callable, Iterator
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -41,6 +42,7 @@ class SchedulerBase:
         self._lock = threading.RLock()
         self._listeners: list[InterventionListener] = []
         self._active: dict[str, int] = {}  # current lease id -> task id, so that is_cancelled needs no query
+        self._offers: dict[str, dict[str, Any]] = {}  # agent worker id -> the agents it announced (api.scheduler.catalog)
         self._load_memory()
 
     def _load_memory(self) -> None:

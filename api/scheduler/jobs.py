@@ -10,10 +10,9 @@ from sqlalchemy.orm import Session
 from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
 from api.scheduler.base import SchedulerBase
 from api.scheduler.records import JobSpec, JobStatus, eta_seconds
-from services.agents import AGENTS
 from services.messages import MAX_KEEP_FRAMES
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
-from services.states import TASK_OPEN, HfMode, JobState, TaskState
+from services.states import JOB_ACTIVE, TASK_OPEN, HfMode, JobState, TaskState
 
 log = logging.getLogger("api.scheduler")
 
@@ -34,11 +33,10 @@ class JobsMixin(SchedulerBase):
 
     def create_job(self, spec: JobSpec) -> int:
         """Store a job and one queued task per selected episode; SelectionError names the field at fault."""
-        if spec.agent not in AGENTS:
-            raise SelectionError("agent", f"unknown agent {spec.agent!r}: expected one of {sorted(AGENTS)}")
+        agent = self.agent_spec(spec.agent)  # type: ignore[attr-defined]
         if spec.hf_mode not in HF_MODES:
             raise SelectionError("hf_mode", f"must be one of {list(HF_MODES)}, got {spec.hf_mode!r}")
-        if AGENTS[spec.agent].privileged and spec.hf_mode != HfMode.NONE:
+        if agent.privileged and spec.hf_mode != HfMode.NONE:
             raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
         if isinstance(spec.keep_frames, bool) or not isinstance(spec.keep_frames, int) or not 0 <= spec.keep_frames <= MAX_KEEP_FRAMES:
             raise SelectionError("keep_frames", f"must be an integer in 0..{MAX_KEEP_FRAMES}, got {spec.keep_frames!r}")
@@ -148,4 +146,5 @@ class JobsMixin(SchedulerBase):
             progress=finished / total if total else 1.0,
             eta_s=eta,
             keep_frames=job.keep_frames,
+            waiting_for=self._waiting_for(s, job.agent) if job.state in JOB_ACTIVE and counts[TaskState.QUEUED] else None,  # type: ignore[attr-defined]
         )

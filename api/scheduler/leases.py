@@ -17,7 +17,7 @@ from api.scheduler.base import SchedulerBase
 from api.scheduler.frames import DEFAULT_MAX_BYTES, parse_frames, parse_landmarks, store_frames
 from api.scheduler.records import FailureAck, LeaseGrant, ResultOutcome
 from api.scheduler.results import parse_metrics, parse_simulated_interventions
-from services.agents import AGENTS
+from services.agent_registry import agents as installed_agents
 from services.db.models import EpisodeTask, Intervention, Job, LeaseRecord, Result, Worker
 from services.metrics import validate_goal_trace
 from services.states import JOB_ACTIVE, InterventionSource, JobState, TaskState, WorkerKind
@@ -30,7 +30,7 @@ class LeasesMixin(SchedulerBase):
         """The next episode for `sim_worker_id`, or None when nothing is runnable.
 
         `alive_agent_workers`: the agent workers the caller sees alive; None means those registered alive
-        through worker_alive. Jobs of non-privileged agents wait while there is none.
+        through worker_alive. A job of a non-privileged agent waits while none of them serves it (api.scheduler.catalog).
         """
         with self._tx() as s:
             now = self._clock()
@@ -44,8 +44,10 @@ class LeasesMixin(SchedulerBase):
                 .order_by(Job.priority.desc(), Job.last_served_seq, Job.id)
             ).all()
             for job in jobs:
-                spec = AGENTS.get(job.agent)
-                if spec is None or (not spec.privileged and not agents):
+                spec = installed_agents().get(job.agent)
+                privileged = spec is not None and spec.privileged
+                serving = [] if privileged else [a for a in agents if self.serves(a, job.agent)]  # type: ignore[attr-defined]
+                if not privileged and not serving:
                     continue
                 task = s.scalars(
                     select(EpisodeTask)
@@ -55,7 +57,7 @@ class LeasesMixin(SchedulerBase):
                 ).first()
                 if task is None:
                     continue
-                agent_worker = None if spec.privileged else self._least_loaded(s, agents)
+                agent_worker = None if privileged else self._least_loaded(s, serving)
                 lease_id = uuid.uuid4().hex
                 deadline = now + timedelta(seconds=self._settings.lease_timeout_s)
                 task.state = TaskState.LEASED
@@ -79,7 +81,7 @@ class LeasesMixin(SchedulerBase):
                     episode=dict(task.record),
                     agent=job.agent,
                     agent_options=dict(job.variant),
-                    privileged=spec.privileged,
+                    privileged=privileged,
                     checkpoint=job.checkpoint,
                     agent_worker_id=agent_worker,
                     hf_mode=job.hf_mode,

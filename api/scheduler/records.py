@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Protocol
 
+from services.agent_options import OptionSpec
+from services.agents import AgentSpec
 from services.states import JOB_TERMINAL, HfMode
 
 
@@ -117,6 +119,7 @@ class JobStatus:
     progress: float  # finished episodes / total, in [0, 1]
     eta_s: float | None  # from the rate of finished episodes since the job started; None until one finished
     keep_frames: int = 0  # first-person frames kept per episode (0: none)
+    waiting_for: str | None = None  # why its queued episodes get no lease: no live worker serves its agent
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,23 @@ class FrameInfo:
     height: int
     waypoint: list[float] | None
     jpeg: bytes | None
+
+
+@dataclass(frozen=True)
+class AgentOffer:
+    """An agent a live agent worker announces it serves (its AgentCatalog)."""
+
+    name: str
+    version: str | None
+    description: str
+    options: tuple[OptionSpec, ...]
+
+
+@dataclass(frozen=True)
+class AgentListing:
+    spec: AgentSpec
+    installed: bool  # installed beside the api (else known only from the workers that offer it)
+    served_by: tuple[str, ...]  # the live agent workers that serve it (a privileged agent: the sim workers run it)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ class WorkersMixin(SchedulerBase):
     def worker_gone(self, worker_id: str) -> int:
         """The worker's liveliness token vanished: its leases (as sim or agent worker) go back to the queue."""
         with self._tx() as s:
+            self._offers.pop(worker_id, None)
             worker = s.get(Worker, worker_id)
             if worker is not None:
                 worker.alive = False

@@ -8,15 +8,24 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.agents import AGENTS
-from services.cli import parse_key_values
-from services.episodes import GENERATED_SPLITS, parse_per_cell, per_cell_range
+from services.agent_registry import agent_spec
+from services.cli import agent_name, parse_key_values
+from services.episodes import GENERATED_SPLITS, SPLIT_NAME_PATTERN, parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
 from services.settings import CommonSettings
 
 
+def split_name(value: str) -> str:
+    """An argparse type: a split name that can be a folder name (letters, digits, '_', '.', '-')."""
+    if not SPLIT_NAME_PATTERN.match(value):
+        raise argparse.ArgumentTypeError(f"{value!r} is not a split name (letters, digits, '_', '.', '-', at most 128)")
+    return value
+
+
 def add_episode_selection(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="test", choices=GENERATED_SPLITS)
+    p.add_argument("--split", default="test", type=split_name,
+                   help=f"{', '.join(GENERATED_SPLITS)} (built when missing), or the name of a split of your own under "
+                        "DATA/episodes (`feudalnav episodes --split NAME --houses DIR` builds one)")
     p.add_argument("--subset", default="smoke", help="smoke (2 per cell), standard (100 per cell), dev (val only: 10 per "
                    "cell, where thresholds and design choices are made) or all")
     p.add_argument("--curvature", action="append", choices=CURVATURES, help="repeatable; default both")
@@ -35,7 +44,11 @@ def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
     subset = None if args.subset == "all" else args.subset
-    build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=subset)
+    if args.split in GENERATED_SPLITS:
+        build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=subset)
+    elif not (settings.episodes_dir / args.split).is_dir():
+        raise ValueError(f"--split {args.split}: no such split ({settings.episodes_dir / args.split} does not exist); "
+                         f"`feudalnav episodes --split {args.split} --houses DIR` builds it from a folder of house files")
     episodes = load_episodes(
         args.split, subset=subset, curvatures=args.curvature, difficulties=args.difficulty,
         episodes_dir=settings.episodes_dir,
@@ -54,9 +67,11 @@ def run_eval(args: argparse.Namespace) -> int:
     from sim_worker.evaluation.in_process import EvalConfig, evaluate, result_rows, write_results
 
     settings = settings_from(args)
+    options = parse_key_values(args.option or [], "--option")
+    agent_spec(args.agent).check_options(options)  # an OptionError names each option at fault, before any episode runs
     episodes = select_episodes(args, settings)
     config = EvalConfig(
-        agent=args.agent, options=parse_key_values(args.option or [], "--option"), houses_dir=settings.houses_dir,
+        agent=args.agent, options=options, houses_dir=settings.houses_dir,
         width=args.width, height=args.height, renderer=args.renderer, seed=args.seed, hf_mode=args.hf_mode,
     )
     t0 = time.perf_counter()
@@ -80,7 +95,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     p = sub.add_parser("eval", help="evaluate an agent in-process and print the Table 1 layout")
-    p.add_argument("--agent", required=True, choices=sorted(AGENTS))
+    p.add_argument("--agent", required=True, type=agent_name, help="a registered agent (`feudalnav agents` lists them)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="agent option / variant flag (repeatable)")
     add_episode_selection(p)
     p.add_argument("--width", type=int, default=None, help="camera width (default: the renderer's default)")

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.episodes import (
+    GENERATED_SPLITS,
     GENERATOR_VERSION,
     SUBSET_SIZES,
     Episode,
@@ -402,12 +403,16 @@ def load_episodes(
                 continue
             path = directory / episode_file_name(c, d)
             if not path.is_file():
+                if split not in GENERATED_SPLITS:
+                    continue  # a split of the user's houses has the cells its houses could fill
                 what = f"{split}" + (f" --subset {subset}" if subset else "")
                 raise FileNotFoundError(f"episode file {path} is missing: run `feudalnav episodes --split {what}`")
             eps = read_episode_file(path)
             eps = eps if limit is None else eps[:limit]
             check_generator_version(eps, path, split, subset)
             out.extend(eps)
+    if not out and not any(directory.glob("*.json.gz")):
+        raise FileNotFoundError(f"no episode files in {directory}: `feudalnav episodes --split {split} --houses DIR` builds them")
     return out
 
 

@@ -11,7 +11,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.agents import Agent, agent_spec, capabilities, make_agent
+from services.agent_registry import agent_spec, make_agent
+from services.agents import Agent, capabilities
 from services.episodes import Episode
 from services.metrics import EpisodeMetrics, episode_metrics, goal_trace
 from services.nav_types import MAX_EPISODE_STEPS, Action, Observation

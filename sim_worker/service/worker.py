@@ -40,7 +40,8 @@ from pydantic import Field, model_validator
 
 from services import bus
 from services import messages as m
-from services.agents import agent_spec, capabilities
+from services.agent_registry import agent_spec
+from services.agents import capabilities
 from services.episodes import Episode
 from services.bus_auth import BusAuth
 from services.signals import die_with_parent, stop_on_signals
@@ -259,12 +260,13 @@ class SimWorker:
             raise
 
     def _start_agent(self, lease: m.LeaseReply, env: Any, episode: Episode, run_options: m.RunOptions) -> Any:
-        """The privileged agent built here on `env`, or a RemoteAgent for the agent worker the lease names."""
+        """The privileged agent built here on `env`, or a RemoteAgent for the agent worker the lease names (which
+        may serve an agent that is not installed here)."""
         assert lease.lease_id is not None and lease.agent_name
-        if agent_spec(lease.agent_name).privileged:
+        if not lease.agent_worker_id:  # the api names no agent worker for a privileged agent only
+            if not agent_spec(lease.agent_name).privileged:
+                raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
             return self._build_agent(lease.agent_name, lease.agent_options, env, episode)
-        if not lease.agent_worker_id:
-            raise ValueError(f"lease names no agent worker for agent {lease.agent_name!r}")
         agent = RemoteAgent(
             self.session, lease.agent_worker_id, lease.lease_id, lease.agent_name, lease.agent_options, caller_id=self.settings.worker_id,
             timeout_s=self.settings.step_timeout_s, retries=self.settings.step_retries, writer=self.writer,
