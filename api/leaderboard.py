@@ -1,4 +1,5 @@
-"""The leaderboard: per split and subset, one row per agent, variant and checkpoint, from its latest finished job.
+"""The leaderboard: per split and subset, one row per agent, variant and checkpoint (its path, and the digest of the
+default weights its agent workers announced), from its latest finished job.
 
 A row is a job that finished with every episode done (state done). Jobs are grouped by the set of episodes they
 ran (a digest of their episode keys), and each group is a table of its own: a job cut by filters, `max_episodes`
@@ -8,7 +9,7 @@ Within a table the latest job of each (agent, variant, checkpoint) stands; rows 
 Each row has the Table 1 averages (the mean of the three difficulty cells, per curvature, in %), success and SPL
 over all its episodes (episode means, in %) with 95 % intervals over the episodes (Wilson for success, the normal
 approximation for SPL), the episodes run, when it finished, and its job. The checkpoint is the job's own field (a
-path on the agent workers; null: the agent's default weights).
+path on the agent workers; null: the agent's default weights, told apart by their digest, Job.checkpoint_digest).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class LeaderboardRow:
     agent: str
     variant: dict[str, Any]
     checkpoint: str | None
+    checkpoint_digest: str | None
     job_id: int
     finished_at: datetime | None
     episodes: int
@@ -62,7 +64,8 @@ def _row(job: Job, rows: list[dict[str, Any]]) -> LeaderboardRow:
     spl_mean, p_lo, p_hi = mean_interval(spl)
     averages = {c.curvature: {"success": c.success, "spl": c.spl} for c in summarize(rows) if c.difficulty == "average"}
     return LeaderboardRow(
-        agent=job.agent, variant=dict(job.variant or {}), checkpoint=job.checkpoint, job_id=job.id, finished_at=job.finished_at,
+        agent=job.agent, variant=dict(job.variant or {}), checkpoint=job.checkpoint, checkpoint_digest=job.checkpoint_digest,
+        job_id=job.id, finished_at=job.finished_at,
         episodes=len(rows), success=100.0 * sum(success) / len(success), success_ci=(100.0 * s_lo, 100.0 * s_hi),
         spl=100.0 * spl_mean, spl_ci=(100.0 * p_lo, 100.0 * p_hi),
         averages={c: averages[c] for c in CURVATURES if c in averages},
@@ -77,10 +80,10 @@ def leaderboard(scheduler: Scheduler, split: str, subset: str | None) -> list[Le
                               Job.subset.is_(None) if subset is None else Job.subset == subset)
             .order_by(Job.finished_at.desc(), Job.id.desc())
         ))
-        groups: dict[str, dict[tuple[str, str, str | None], tuple[Job, int]]] = {}
+        groups: dict[str, dict[tuple[str, str, str | None, str | None], tuple[Job, int]]] = {}
         for job in jobs:
             keys = list(s.scalars(select(EpisodeTask.episode_key).where(EpisodeTask.job_id == job.id)))
-            entry = (job.agent, json.dumps(job.variant or {}, sort_keys=True), job.checkpoint)
+            entry = (job.agent, json.dumps(job.variant or {}, sort_keys=True), job.checkpoint, job.checkpoint_digest)
             groups.setdefault(episode_set_digest(keys), {}).setdefault(entry, (job, len(keys)))  # newest first: the latest stays
         tables = []
         for digest, entries in groups.items():

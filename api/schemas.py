@@ -76,6 +76,8 @@ class JobOut(BaseModel):
     counts: dict[str, int] = Field(description="episodes per state: queued, leased, done, failed, cancelled")
     progress: float = Field(description="finished episodes / total, 0..1")
     eta_s: float | None = Field(description="seconds until done at the rate so far; null until an episode finished")
+    checkpoint_digest: str | None = Field(default=None, description="digest of the default weights the job runs on, as its "
+                                          "agent workers announced them; null: a checkpoint of its own, or an agent without weights")
     waiting_for: str | None = Field(default=None, description="why queued episodes get no lease, e.g. \"waiting for a worker "
                                     "that serves NAME\" while no live agent worker serves the job's agent; null otherwise")
 
@@ -222,6 +224,7 @@ class LeaderboardRowOut(BaseModel):
     agent: str
     variant: dict[str, Any]
     checkpoint: str | None = Field(description="the job's checkpoint (a path on the agent workers); null: the default weights")
+    checkpoint_digest: str | None = Field(description="digest of the default weights the job ran on (null: unknown, or a checkpoint path)")
     job_id: int
     job: str = Field(description="the job's REST path")
     finished_at: datetime | None
@@ -243,6 +246,18 @@ class LeaderboardOut(BaseModel):
     split: str
     subset: str | None
     tables: list[LeaderboardTableOut] = Field(description="one per episode set, the largest first")
+
+
+class SplitOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    name: str
+    episodes: int
+    houses: int = Field(description="distinct houses (scenes) of its episodes")
+    house_files: int = Field(description="house files in DATA/houses/<name>/")
+    cells: dict[str, int] = Field(description="episodes per curvature_difficulty cell; a cell its houses could not fill is 0 or absent")
+    subsets: list[str] = Field(description="named subsets a job may ask for")
+    problem: str | None = Field(default=None, description="why some of its files could not be read")
 
 
 class WorkerOut(BaseModel):

@@ -51,11 +51,11 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import RESULTS_DIR, machine_info  # noqa: E402
 
+from agent_worker.nn.checkpoints import BC_FILES, WEIGHTS_DIR, bc_files, digest_of, feudalnav_files  # noqa: E402
 from services.metrics import CURVATURES, DIFFICULTIES  # noqa: E402
 from services.states import JOB_TERMINAL  # noqa: E402
 
-DEFAULT_WEIGHTS = ROOT / "agent_worker" / "weights"
-BC_FILES = ("bc.pt", "bc.json")
+DEFAULT_WEIGHTS = WEIGHTS_DIR
 
 
 @dataclass(frozen=True)
@@ -100,20 +100,13 @@ PAPER_T3 = {"without": (67.87, 49.51), "with": (80.78, 56.19),
 # ---- checkpoints ---------------------------------------------------------------------------------------------
 def checkpoint_files(agent: str, folder: Path) -> list[Path]:
     """What an agent loads from a checkpoint folder: bc's two files; FeudalNav's weights and configs."""
-    if agent == "bc":
-        return [folder / f for f in BC_FILES]
-    return sorted(p for p in folder.glob("*") if p.suffix in (".pt", ".json") and p.name not in BC_FILES)
+    return bc_files(folder) if agent == "bc" else feudalnav_files(folder)
 
 
 def digest(agent: str, folder: Path) -> str | None:
-    """sha256 (16 hex) over the names and bytes of what `agent` loads; None when something is missing here."""
-    files = checkpoint_files(agent, folder)
-    if not files or not all(f.is_file() for f in files):
-        return None
-    h = hashlib.sha256()
-    for f in files:
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()[:16]
+    """sha256 (16 hex) over the names and bytes of what `agent` loads (what its agent workers announce for it);
+    None when something is missing here."""
+    return digest_of(checkpoint_files(agent, folder))
 
 
 def file_digests(agent: str, folder: Path) -> dict[str, str]:

@@ -5,7 +5,9 @@ and returns an Agent (services.agents); what it declares as attributes is the ag
 
 - ``options``: a sequence of services.agents.OptionSpec, what a job's ``variant`` may set (none: it takes none);
 - ``capabilities``: a services.agents.Capabilities (on a class, or on the factory function);
-- ``description``: a line of text (else the first line of its docstring).
+- ``description``: a line of text (else the first line of its docstring);
+- ``checkpoint_digest(checkpoint)``: the digest of the weights it loads from a checkpoint (None: its default ones),
+  which its agent workers announce, so that results of different weights are told apart.
 
 An entry point of the group `feudalnav.habitat_agents` names the factory of habitat-lab style agents instead,
 run through services.habitat_adapter. An entry point may instead name an AgentSpec (this project's own four do, services.builtin_agents: their
@@ -101,7 +103,8 @@ def spec_from_entry_point(name: str, value: str, loaded: Any, distribution: str 
     description = getattr(loaded, "description", None)
     if not isinstance(description, str):
         description = ((getattr(loaded, "__doc__", None) or "").strip().splitlines() or [""])[0]
-    return AgentSpec(name, value, False, description, options, version=version, distribution=distribution)
+    digest = f"{value}.checkpoint_digest" if callable(getattr(loaded, "checkpoint_digest", None)) else None
+    return AgentSpec(name, value, False, description, options, version=version, distribution=distribution, digest=digest)
 
 
 def build_registry(entry_points: Iterable[metadata.EntryPoint], habitat_entry_points: Iterable[metadata.EntryPoint] = ()) -> Registry:

@@ -107,6 +107,20 @@ class AgentSpec:
     version: str | None = None  # the version of the distribution that registers it (the registry sets it)
     distribution: str | None = None  # the distribution that registers it
     interface: str = "feudalnav"  # "habitat": the factory builds habitat-lab style agents (services.habitat_adapter)
+    # "module:callable" (checkpoint: str | None) -> str | None: the digest of the weights it would load, without
+    # importing the agent (its agent workers announce the default's); None: it has no weights to tell apart
+    digest: str | None = None
+
+    def checkpoint_digest(self, checkpoint: str | None = None) -> str | None:
+        """The digest of the weights this agent loads from `checkpoint` (None: its default ones), if it tells one."""
+        if self.digest is None:
+            return None
+        module_name, _, attr = self.digest.partition(":")
+        target: Any = importlib.import_module(module_name)
+        for part in attr.split("."):
+            target = getattr(target, part)
+        value = target(checkpoint)
+        return None if value is None else str(value)
 
     def option_specs(self) -> dict[str, OptionSpec]:
         return {spec.name: spec for spec in self.options}

@@ -15,9 +15,9 @@ RANDOM = AgentSpec("random", "services.agents:RandomAgent", False, "uniform over
 ORACLE = AgentSpec("oracle", "sim_worker.evaluation.baselines:OracleAgent", True, "shortest-path follower, stops at the goal",
                    ORACLE_OPTIONS)
 FEUDALNAV = AgentSpec("feudalnav", "agent_worker.feudalnav.agent:make_agent", False, "FeudalNav (paper), variant flags apply",
-                      FEUDALNAV_OPTIONS)
+                      FEUDALNAV_OPTIONS, digest="agent_worker.nn.checkpoints:feudalnav_digest")
 BC = AgentSpec("bc", "agent_worker.bc.agent:make_agent", False,
                "behaviour cloning (paper's BC w/ ResNet + GRU), trained by feudalnav train on the same demonstrations",
-               BC_OPTIONS)
+               BC_OPTIONS, digest="agent_worker.nn.checkpoints:bc_digest")
 
 BUILTIN_AGENTS: dict[str, AgentSpec] = {spec.name: spec for spec in (RANDOM, ORACLE, FEUDALNAV, BC)}

@@ -263,6 +263,7 @@ class AgentOfferData(BaseModel):
     version: str | None = Field(default=None, max_length=128)
     description: str = Field(default="", max_length=2000)
     options: list[dict[str, Any]] = Field(default_factory=list, max_length=256)
+    checkpoint_digest: str | None = Field(default=None, max_length=128)  # of the weights it loads without a checkpoint
 
 
 class AgentCatalog(Message):

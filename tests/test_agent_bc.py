@@ -209,3 +209,14 @@ def test_agent_worker_batches_bc_episodes(trained: tuple[Path, Path], monkeypatc
         assert [r.to_action() for r in replies] == original(reference, obs)
         assert all(r.goal_confidence is not None and 0 <= r.goal_confidence <= 1 for r in replies)
     assert sizes == [3, 3, 3, 3] and server.steps == 12
+
+
+def test_bc_without_a_checkpoint_loads_the_committed_weights() -> None:
+    """The packaged weights are agent_worker/weights (agent_worker/nn/checkpoints.py), whichever module loads them."""
+    from agent_worker.nn.checkpoints import WEIGHTS_DIR
+
+    assert bc_agent.DEFAULT_WEIGHTS == WEIGHTS_DIR and (WEIGHTS_DIR / "bc.pt").is_file()
+    agent = make_agent("bc", {"threads": 1})
+    obs = Observation(rgb=np.zeros((48, 64, 3), np.uint8), depth=np.ones((48, 64), np.float32))
+    agent.reset(obs, seed=0)
+    assert Action.parse(agent.act(obs)) in set(Action)

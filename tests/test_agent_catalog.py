@@ -131,3 +131,35 @@ def test_an_agent_worker_serves_only_what_it_announces() -> None:
     reset = m.encode(m.StepRequest(op="reset", lease_id="l1", step_index=-1, agent_name="random"))
     reply = m.decode(server.handle([bytes(reset)])[0], m.StepReply)
     assert "this agent worker does not serve agent 'random' (it serves ['bc'])" in reply.error  # type: ignore[attr-defined]
+
+
+def test_a_job_keeps_to_the_weights_it_started_on(sched: Scheduler) -> None:
+    old, new = AgentOffer("random", None, "", (), "aaaa"), AgentOffer("random", None, "", (), "bbbb")
+    sched.worker_alive("agent-old", "agent")
+    sched.worker_offers("agent-old", [old])
+    job = sched.create_job(JobSpec(agent="random", split="test"))
+    first = sched.request_lease("sim-1", ["agent-old"])
+    assert first is not None and sched.job_status(job).checkpoint_digest == "aaaa"
+    sched.worker_gone("agent-old")
+    sched.worker_alive("agent-new", "agent")
+    sched.worker_offers("agent-new", [new])  # other default weights: not the same job's agent
+    assert sched.request_lease("sim-1", ["agent-new"]) is None
+    assert sched.job_status(job).waiting_for == "waiting for a worker that serves random with the weights aaaa it started on"
+    other = sched.create_job(JobSpec(agent="random", split="test"))
+    grant = sched.request_lease("sim-1", ["agent-new"])
+    assert grant is not None and grant.job_id == other and sched.job_status(other).checkpoint_digest == "bbbb"
+    with_path = sched.create_job(JobSpec(agent="random", split="test", checkpoint="/weights/mine", priority=5))
+    assert sched.request_lease("sim-1", ["agent-new"]).job_id == with_path  # type: ignore[union-attr]
+    assert sched.job_status(with_path).checkpoint_digest is None  # a path of its own: no default weights' digest
+
+
+def test_the_default_weights_digest_is_announced_without_importing_torch() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys; from agent_worker.serve.worker import catalog, served_agents; c = catalog('a', served_agents()); "
+            "print({o.name: o.checkpoint_digest for o in c.agents}); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    digests = eval(out[0])  # noqa: S307  (our own subprocess's dict)
+    assert len(digests["feudalnav"]) == 16 and len(digests["bc"]) == 16 and digests["random"] is None
+    assert out[1] == "False"

@@ -112,3 +112,16 @@ def test_rest_and_dashboard_show_the_same_table(tmp_path: Path) -> None:
         assert client.get("/dashboard/leaderboard", params={"split": "a/b"}).status_code == 422
         assert "no job finished on val/all yet" in client.get("/dashboard/leaderboard", params={"split": "val"}).text
         assert "test/all" in client.get("/dashboard/leaderboard").text  # the boards there are
+
+
+def test_jobs_on_other_default_weights_are_rows_of_their_own(board: tuple[Scheduler, FakeClock, Path]) -> None:
+    from api.scheduler import AgentOffer
+
+    s, clock, _ = board
+    s.worker_alive("agent-1", "agent")
+    s.worker_offers("agent-1", [AgentOffer("random", None, "", (), "weights-a")])
+    run_job(s, clock, [1.0] * 6 + [0.0] * 6, agent="random")
+    s.worker_offers("agent-1", [AgentOffer("random", None, "", (), "weights-b")])  # retrained, same name
+    run_job(s, clock, [1.0] * 3 + [0.0] * 9, agent="random")
+    (table,) = leaderboard(s, "test", None)
+    assert [(r.agent, r.checkpoint_digest, r.success) for r in table.rows] == [("random", "weights-a", 50.0), ("random", "weights-b", 25.0)]

@@ -23,11 +23,13 @@ import torch
 
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_WEIGHTS, BCNet
+from agent_worker.nn.checkpoints import WEIGHTS_DIR
 from services.agent_options import options_dataclass
 from services.agents import Capabilities
 from services.nav_types import Action, Observation
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights"
+# the committed weights (agent_worker/weights): one definition for every agent that loads them
+DEFAULT_WEIGHTS = WEIGHTS_DIR
 
 
 @dataclass(frozen=True)

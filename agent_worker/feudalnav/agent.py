@@ -47,12 +47,13 @@ from agent_worker.perception.matching import Calibration, Features, Matcher, Mat
 from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.manifest import MANIFEST, WeightsManifest
+from agent_worker.nn.checkpoints import WEIGHTS_DIR
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
 from services.nav_types import DEPTH_MAX_M, Action, Observation
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR  # the committed weights (agent_worker/nn/checkpoints.py)
 # MPM pixels: a landmark node stands for the region this close to it, which is also what toward/away edit
 FEEDBACK_RADIUS_PX = 3.0
 WORKERS = ("classifier", "det")

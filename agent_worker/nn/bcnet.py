@@ -16,7 +16,7 @@ from torch import nn
 from agent_worker.nn.resnet import ResNet18
 
 BC_INPUTS = ("siamese", "concat")
-BC_WEIGHTS, BC_CONFIG = "bc.pt", "bc.json"  # what `feudalnav train` (stage bc) writes beside the FeudalNav weights
+from agent_worker.nn.checkpoints import BC_CONFIG, BC_WEIGHTS  # noqa: E402,F401  (what `feudalnav train`, stage bc, writes)
 BC_FORMAT = 1
 N_ACTIONS = 4  # services.nav_types.Action: STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
 

@@ -63,10 +63,19 @@ def served_agents(names: Sequence[str] = ()) -> list[AgentSpec]:
 
 
 def catalog(worker_id: str, specs: Sequence[AgentSpec]) -> m.AgentCatalog:
-    """What the worker announces: each agent's name, version and options (its factory is not imported for it)."""
+    """What the worker announces: each agent's name, version, options and the digest of its default weights (its
+    factory is not imported for it)."""
     return m.AgentCatalog(agent_worker_id=worker_id, agents=[
         m.AgentOfferData(name=s.name, version=s.version, description=s.description[:2000],
-                         options=[option_json(o) for o in s.options]) for s in specs])
+                         options=[option_json(o) for o in s.options], checkpoint_digest=_default_digest(s)) for s in specs])
+
+
+def _default_digest(spec: AgentSpec) -> str | None:
+    try:
+        return spec.checkpoint_digest(None)
+    except Exception as err:  # a plugin's digest that fails: announced without one
+        log.warning("agent %s: no checkpoint digest (%s: %s)", spec.name, type(err).__name__, err)
+        return None
 
 
 def batch_function(cls: type) -> Callable[[list[Any], list[Any]], list[Any]] | None:

@@ -67,7 +67,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             select(Result.job_id, func.count(), func.avg(Result.success), func.avg(Result.spl))
             .where(Result.job_id.in_(ids)).group_by(Result.job_id))}
     now = scheduler.now()
-    waiting = {a: scheduler.waiting_for(a) for a in {j.agent for j in jobs if j.state in JOB_ACTIVE}}
+    waiting = {(j.agent, j.checkpoint_digest): scheduler.waiting_for(j.agent, j.checkpoint_digest) for j in jobs if j.state in JOB_ACTIVE}
     out = []
     for j in jobs:
         c = counts[j.id]
@@ -80,7 +80,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             progress=finished / j.total_episodes if j.total_episodes else 1.0,
             eta_s=eta_seconds(j.state, j.started_at, now, finished, c[TaskState.QUEUED] + c[TaskState.LEASED]),
             results=n, success=None if succ is None else 100.0 * float(succ), spl=None if spl is None else 100.0 * float(spl),
-            waiting_for=waiting.get(j.agent) if c[TaskState.QUEUED] else None))
+            waiting_for=waiting.get((j.agent, j.checkpoint_digest)) if c[TaskState.QUEUED] else None))
     return out
 
 

@@ -40,7 +40,7 @@ def offers_of(catalog: AgentCatalog) -> list[AgentOffer]:
             log.warning("agent worker %s offers agent %s with options that cannot be read (%s): not used",
                         catalog.agent_worker_id, agent.name, err)
             continue
-        out.append(AgentOffer(agent.name, agent.version, agent.description, options))
+        out.append(AgentOffer(agent.name, agent.version, agent.description, options, agent.checkpoint_digest))
     return out
 
 
@@ -53,6 +53,11 @@ class CatalogMixin(SchedulerBase):
         """Agent worker `worker_id` serves these agents (its announcement replaces any earlier one)."""
         with self._lock:
             self._offers[worker_id] = {o.name: o for o in offers}
+
+    def offered_digest(self, worker_id: str, agent: str) -> str | None:
+        """The digest of the default weights agent worker `worker_id` announced for `agent` (None: none, or unknown)."""
+        offer = self._offers.get(worker_id, {}).get(agent)
+        return offer.checkpoint_digest if offer is not None else None
 
     def serves(self, worker_id: str, agent: str) -> bool:
         offered = self._offers.get(worker_id)
@@ -78,18 +83,20 @@ class CatalogMixin(SchedulerBase):
         more = f"; live agent workers also offer {offered}" if offered else ""
         raise SelectionError("agent", local_error + more)
 
-    def waiting_for(self, agent: str) -> str | None:
-        """Why a job of `agent` gets no leases although it has queued episodes (no live agent worker serves it), or None."""
+    def waiting_for(self, agent: str, digest: str | None = None) -> str | None:
+        """Why a job of `agent` (that ran on weights `digest`) gets no leases although it has queued episodes: no live
+        agent worker serves it (with those weights); None when one does."""
         with self._lock, self._sessions() as s:
-            return self._waiting_for(s, agent)
+            return self._waiting_for(s, agent, digest)
 
-    def _waiting_for(self, s: Session, agent: str) -> str | None:
+    def _waiting_for(self, s: Session, agent: str, digest: str | None = None) -> str | None:
         spec = agents().get(agent)
         if spec is not None and spec.privileged:
             return None  # the sim workers run it
-        if any(self.serves(w, agent) for w in self._alive_agent_workers(s)):
+        serving = [w for w in self._alive_agent_workers(s) if self.serves(w, agent)]
+        if any(digest is None or self.offered_digest(w, agent) in (None, digest) for w in serving):
             return None
-        return waiting_text(agent)
+        return waiting_text(agent) + (f" with the weights {digest} it started on" if serving else "")
 
     def agent_listing(self) -> list[AgentListing]:
         """Every agent a job may name: installed here and/or offered by live agent workers (GET /agents)."""

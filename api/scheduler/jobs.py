@@ -146,5 +146,6 @@ class JobsMixin(SchedulerBase):
             progress=finished / total if total else 1.0,
             eta_s=eta,
             keep_frames=job.keep_frames,
-            waiting_for=self._waiting_for(s, job.agent) if job.state in JOB_ACTIVE and counts[TaskState.QUEUED] else None,  # type: ignore[attr-defined]
+            checkpoint_digest=job.checkpoint_digest,
+            waiting_for=self._waiting_for(s, job.agent, job.checkpoint_digest) if job.state in JOB_ACTIVE and counts[TaskState.QUEUED] else None,  # type: ignore[attr-defined]
         )

@@ -46,7 +46,8 @@ class LeasesMixin(SchedulerBase):
             for job in jobs:
                 spec = installed_agents().get(job.agent)
                 privileged = spec is not None and spec.privileged
-                serving = [] if privileged else [a for a in agents if self.serves(a, job.agent)]  # type: ignore[attr-defined]
+                serving = [] if privileged else [a for a in agents if self.serves(a, job.agent)  # type: ignore[attr-defined]
+                                                 and self._same_weights(job, a)]
                 if not privileged and not serving:
                     continue
                 task = s.scalars(
@@ -58,6 +59,8 @@ class LeasesMixin(SchedulerBase):
                 if task is None:
                     continue
                 agent_worker = None if privileged else self._least_loaded(s, serving)
+                if agent_worker is not None and job.checkpoint is None and job.checkpoint_digest is None:
+                    job.checkpoint_digest = self.offered_digest(agent_worker, job.agent)  # type: ignore[attr-defined]
                 lease_id = uuid.uuid4().hex
                 deadline = now + timedelta(seconds=self._settings.lease_timeout_s)
                 task.state = TaskState.LEASED
@@ -249,6 +252,12 @@ class LeasesMixin(SchedulerBase):
             if tasks:
                 log.info("resumed: %d outstanding leases back in the queue", len(tasks))
             return len(tasks)
+
+    def _same_weights(self, job: Job, worker_id: str) -> bool:
+        """A job that ran on some weights runs on them only: a worker announcing other default weights does not serve it
+        (one whose announcement has no digest, an older build's, is not told apart)."""
+        offered = self.offered_digest(worker_id, job.agent)  # type: ignore[attr-defined]
+        return job.checkpoint_digest is None or offered is None or offered == job.checkpoint_digest
 
     @staticmethod
     def _least_loaded(s: Session, agents: Sequence[str]) -> str:

@@ -120,6 +120,7 @@ class JobStatus:
     eta_s: float | None  # from the rate of finished episodes since the job started; None until one finished
     keep_frames: int = 0  # first-person frames kept per episode (0: none)
     waiting_for: str | None = None  # why its queued episodes get no lease: no live worker serves its agent
+    checkpoint_digest: str | None = None  # the default weights it runs on, as its agent workers announced them
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,7 @@ class AgentOffer:
     version: str | None
     description: str
     options: tuple[OptionSpec, ...]
+    checkpoint_digest: str | None = None  # of the weights it loads for a job without a checkpoint
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,9 @@ class Job(Base):
     seed: Mapped[int] = mapped_column(default=0)
     priority: Mapped[int] = mapped_column(default=0)
     keep_frames: Mapped[int] = mapped_column(default=0)  # first-person frames kept per episode (revision 0004; 0 = none)
+    # the digest of the default weights its first lease's agent worker announced (revision 0005; None: a checkpoint
+    # of its own, or an agent without weights); later leases go only to workers with the same weights
+    checkpoint_digest: Mapped[str | None] = mapped_column(String(128), default=None)
     total_episodes: Mapped[int] = mapped_column(default=0)
     # Fairness: the job served longest ago gets the next lease (a global, monotonically increasing counter).
     last_served_seq: Mapped[int] = mapped_column(default=0)

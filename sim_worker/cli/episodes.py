@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import Any
 
 from services.episodes import GENERATED_SPLITS, SUBSET_NAMES
+from sim_worker.cli.evaluate import split_name
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -23,7 +25,11 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
             "Interrupted builds resume from DATA_DIR/episodes/SPLIT/.work/."
         ),
     )
-    p.add_argument("--split", choices=GENERATED_SPLITS, default="test")
+    p.add_argument("--split", default="test", type=split_name,
+                   help=f"{', '.join(GENERATED_SPLITS)} (the generator's houses), or a name of your own with --houses")
+    p.add_argument("--houses", type=Path, default=None, metavar="DIR",
+                   help="build split NAME from the house files in DIR (docs/house-format.md): copied to DATA/houses/NAME, "
+                        "episodes of all six cells where the houses allow it (default 20 per cell)")
     p.add_argument(
         "--subset",
         choices=SUBSET_NAMES,
@@ -46,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir is not None else CommonSettings()
     if args.per_cell is not None and args.per_cell <= 0:
         raise ValueError(f"--per-cell must be > 0, got {args.per_cell}")
+    if args.houses is not None or args.split not in GENERATED_SPLITS:
+        return run_user_split(args, settings)
     report = build_episodes(
         args.split,
         settings.houses_dir,
@@ -55,8 +63,28 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         workers=max(1, args.workers),
     )
-    what = f"{args.split}" + (f" subset {args.subset}" if args.subset else "")
-    folder = Path(report.files[0]).parent if report.files else settings.episodes_dir
+    print_report(report, f"{args.split}" + (f" subset {args.subset}" if args.subset else ""), settings.episodes_dir)
+    return 0
+
+
+def run_user_split(args: argparse.Namespace, settings: Any) -> int:
+    from sim_worker.episodes.user_splits import build_user_split
+
+    if args.houses is None:
+        raise ValueError(f"--split {args.split}: a split of your own needs --houses DIR, the folder of its house files")
+    if args.subset is not None:
+        raise ValueError("--subset: a split of your own is built whole (its smoke subset comes with it)")
+    result = build_user_split(args.split, args.houses, settings.houses_dir, settings.episodes_dir, per_cell=args.per_cell,
+                              force=args.force, workers=max(1, args.workers))
+    print(f"{len(result.houses)} houses of {args.houses} in {settings.houses_dir / args.split}")
+    print_report(result.build, args.split, settings.episodes_dir, shortfall=False)
+    for cell, why in result.unfilled.items():
+        print(f"{cell}: {result.build.cells[cell].count} of {result.build.per_cell}: {why}")
+    return 0
+
+
+def print_report(report: Any, what: str, episodes_dir: Path, shortfall: bool = True) -> None:
+    folder = Path(report.files[0]).parent if report.files else episodes_dir
     print(f"episodes of {what} in {folder}")
     print(f"{'cell':<17}{'episodes':>9}{'houses':>8}{'mean geodesic (m)':>19}")
     for cell, s in report.cells.items():
@@ -72,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         print("nothing generated: made earlier from the same houses (use --force to rebuild)")
-    for cell, missing in report.shortfall.items():
+    for cell, missing in report.shortfall.items() if shortfall else ():
         print(f"warning: {cell} is {missing} short: the houses ran out of such episodes")
     print(f"time taken: {report.seconds:.1f} s")
-    return 0

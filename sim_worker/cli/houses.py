@@ -26,6 +26,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--force", action="store_true", help="rewrite every file, also those the generator did not write")
     p.add_argument("--data-dir", type=Path, default=None, help="overrides FEUDALNAV_DATA_DIR")
     p.set_defaults(func=run_houses)
+    actions = p.add_subparsers(dest="action", metavar="import")
+    imp = actions.add_parser("import", help="convert floor plans into house files (then `feudalnav episodes --houses`)")
+    imp.add_argument("--format", choices=("houseexpo",), required=True, help="the plans' format: HouseExpo JSON")
+    imp.add_argument("plans", nargs="+", type=Path, metavar="FILE", help="the floor-plan files to convert")
+    imp.add_argument("--out", type=Path, required=True, help="the folder the house files are written to")
+    imp.add_argument("--force", action="store_true", help="replace house files already in --out")
+    imp.set_defaults(func=run_import)
 
     p = sub.add_parser("map", help="draw the top-down map of a house as a PNG")
     _house_args(p)
@@ -70,9 +77,38 @@ def _resolve_house(args: argparse.Namespace) -> "House":
     return load_house(path) if path.is_file() else house_for(args.house)
 
 
+def run_import(args: argparse.Namespace) -> int:
+    """Convert floor plans into house files in --out; a plan that cannot be converted fails the command, naming it,
+    and no file is written over without --force."""
+    import json
+
+    from sim_worker.house.houseexpo import HouseExpoError, convert_houseexpo
+    from sim_worker.house.schema import save_house
+
+    converted = []
+    for plan in args.plans:
+        try:
+            house, report = convert_houseexpo(json.loads(Path(plan).read_text()))
+        except (OSError, json.JSONDecodeError, HouseExpoError) as err:
+            raise ValueError(f"{plan}: cannot convert: {err}") from None
+        converted.append((plan, house, report))
+    names = [h.name for _, h, _ in converted]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two plans convert to one house name: {sorted(n for n in names if names.count(n) > 1)}")
+    taken = [str(args.out / f"{n}.json") for n in names if (args.out / f"{n}.json").exists()]
+    if taken and not args.force:
+        raise ValueError(f"would replace {', '.join(taken)}: pass --force, or another --out")
+    for plan, house, report in converted:
+        path = save_house(house, args.out / f"{house.name}.json")
+        dropped = f"; left out: {', '.join(report.dropped)}" if report.dropped else ""
+        print(f"{plan} -> {path}: {report.rooms} rooms, {report.doors} doorways{dropped}")
+    return 0
+
+
 def run_houses(args: argparse.Namespace) -> int:
     from sim_worker.house.schema import load_house
     from sim_worker.house.splits import build_split
+
 
     settings = _settings(args)
     t0 = time.perf_counter()

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.episodes import (
+    CUSTOM_SPLIT,
     GENERATED_SPLITS,
     GENERATOR_VERSION,
     SUBSET_SIZES,
@@ -41,7 +42,7 @@ from services.episodes import (
     write_episode_file,
 )
 from services.metrics import CURVATURES, DIFFICULTIES
-from sim_worker.episodes.generate import CELLS, HouseEpisodes, cell_name, generate_house_episodes
+from sim_worker.episodes.generate import CELLS, SPLIT_CODES, HouseEpisodes, cell_name, generate_house_episodes
 from sim_worker.episodes.manifest import check_ours, house_digest, manifest_version, up_to_date, write_manifest
 from sim_worker.house.schema import House
 
@@ -151,17 +152,19 @@ def _generate(args: tuple[House, str, dict[str, int], HouseEpisodes | None]) -> 
 def _fill(
     houses: Sequence[House], split: str, n: int, episodes_dir: Path, workers: int, report: BuildReport
 ) -> list[HouseEpisodes]:
-    """Extend every house's streams until each cell's interleave can hold n episodes (or nothing grows)."""
+    """Extend every house's streams until each cell's interleave can hold n episodes (or nothing grows). A split of
+    the user's houses (any other name than the generated splits') draws its candidates as the "custom" split."""
+    code = split if split in SPLIT_CODES else CUSTOM_SPLIT
     states: dict[str, HouseEpisodes] = {}
     for h in houses:
-        states[h.name] = _load_work(_work_path(episodes_dir, split, h.name), h, split) or HouseEpisodes(h.name, split)
+        states[h.name] = _load_work(_work_path(episodes_dir, split, h.name), h, code) or HouseEpisodes(h.name, code)
     by_name = {h.name: h for h in houses}
     quotas = {h.name: {c: math.ceil(n / len(houses)) for c in CELLS} for h in houses}
     generated: set[str] = set()
     while True:
         todo = [name for name in sorted(states) if not states[name].satisfied(quotas[name])]
         if todo:
-            jobs = [(by_name[name], split, quotas[name], states[name]) for name in todo]
+            jobs = [(by_name[name], code, quotas[name], states[name]) for name in todo]
             # in-process jobs extend the state in place: take the counters before they run
             before = {name: (states[name].candidates_run, states[name].seconds) for name in todo}
             for state in _run_jobs(jobs, workers):
