@@ -215,9 +215,11 @@ def test_sigterm_mid_job_stops_the_tree_in_reverse_order_of_dependence_within_5_
                 assert up.poll() is None and time.monotonic() < deadline, (tmp_path / "up.log").read_text()
                 time.sleep(0.2)
             auth = {"Authorization": f"Bearer {(data / 'api_token').read_text().strip()}"}
-            # never stops by itself: every episode runs to the step cap, so the job is mid-flight at the signal
-            job = httpx.post(f"{url}/jobs", json={"agent": "random", "split": SPLIT, "variant": {"stop_probability": 0}},
-                             headers=auth, timeout=10).json()
+            # never stops by itself, and a human-feedback job runs at most a step per 200 ms (`up`'s default pace): the
+            # job is mid-flight at the signal however fast the machine (random's steps render nothing: a plain job of
+            # 8 x 500 steps ended within the second the test waits, on a fast VM)
+            job = httpx.post(f"{url}/jobs", json={"agent": "random", "split": SPLIT, "variant": {"stop_probability": 0},
+                                                  "hf_mode": "human"}, headers=auth, timeout=10).json()
             while True:
                 counts = httpx.get(f"{url}/jobs/{job['id']}", timeout=10).json()["counts"]
                 assert time.monotonic() < deadline + 60, counts
