@@ -62,9 +62,27 @@ def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[
     return episodes
 
 
+def processes_arg(value: str) -> int:
+    """An argparse type: a number of processes, or auto (one per usable core)."""
+    from sim_worker.evaluation.parallel import usable_cores
+
+    if value == "auto":
+        return usable_cores()
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of processes or auto, got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1 process, got {n}")
+    return n
+
+
 def run_eval(args: argparse.Namespace) -> int:
+    import os
+
     from services.metrics import pooled_goal_auc
-    from sim_worker.evaluation.in_process import EvalConfig, evaluate, result_rows, write_results
+    from sim_worker.evaluation.in_process import EvalConfig, result_rows, write_results
+    from sim_worker.evaluation.parallel import evaluate_parallel, set_torch_threads, usable_cores
 
     settings = settings_from(args)
     options = parse_key_values(args.option or [], "--option")
@@ -83,7 +101,15 @@ def run_eval(args: argparse.Namespace) -> int:
               f"reach={int(m.reach)} closest={m.min_euclidean_to_goal:.2f} m",
               file=sys.stderr, flush=True)
 
-    runs = evaluate(episodes, config, progress=None if args.quiet else progress)
+    if args.torch_threads is not None and args.torch_threads < 0:
+        raise ValueError(f"--torch-threads must be >= 0, got {args.torch_threads}")
+    if args.processes == 1:
+        if args.torch_threads is not None:
+            set_torch_threads(args.torch_threads or usable_cores())
+        elif "OMP_NUM_THREADS" not in os.environ:
+            set_torch_threads(1)
+    runs = evaluate_parallel(episodes, config, args.processes, progress=None if args.quiet else progress,
+                             threads=args.torch_threads or None)
     elapsed = time.perf_counter() - t0
     out = args.out or settings.runs_dir / f"eval_{args.agent}_{args.split}_{args.subset}"
     title = f"agent={args.agent} split={args.split} subset={args.subset} ({len(runs)} episodes, {elapsed:.1f} s)"
@@ -106,5 +132,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="simulated: a simulated human partner nudges the agent through its landmark graph")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: <data>/runs/eval_...)")
     p.add_argument("--no-pictures", action="store_true", help="skip the per-episode top-down pictures")
+    p.add_argument("--processes", type=processes_arg, default=1, metavar="N|auto",
+                   help="spread the episodes over N processes (auto: one per usable core), each with its share of the "
+                        "usable cores for torch; results are those of one process, episode by episode")
+    p.add_argument("--torch-threads", type=int, default=None, metavar="N",
+                   help="torch threads per process (0: every usable core). Default: one (OMP_NUM_THREADS, when set, "
+                        "decides): on the 2-core VM FeudalNav ran as fast on one thread as on two, and two evaluations "
+                        "side by side with two threads each (OpenMP threads spinning on 2 cores) took more than 3 times "
+                        "as long as one after the other (bench/eval_peer.py, bench/results/service.json 'peer')")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run_eval)

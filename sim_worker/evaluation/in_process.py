@@ -40,8 +40,10 @@ def evaluate(
     episodes: Sequence[Episode],
     config: EvalConfig,
     progress: Callable[[int, int, EpisodeRun], None] | None = None,
+    on_episode: Callable[[int, EpisodeRun], None] | None = None,
 ) -> list[EpisodeRun]:
-    """Run every episode in order (grouped by house so each house is built once)."""
+    """Run every episode in order (grouped by house so each house is built once); `on_episode(i, run)` hears of
+    each as it ends, with its index in `episodes`."""
     order = sorted(range(len(episodes)), key=lambda i: (episodes[i].scene_id, i))
     runs: dict[int, EpisodeRun] = {}
     cache = EnvCache(config.houses_dir, config.width, config.height, config.renderer, capacity=1)
@@ -53,6 +55,8 @@ def evaluate(
             run = run_episode(env, ep, agent, seed=episode_seed(config.seed, ep.key), max_steps=config.max_steps,
                               hf_mode=config.hf_mode)
             runs[i] = run
+            if on_episode is not None:
+                on_episode(i, run)
             if progress is not None:
                 progress(n, len(episodes), run)
     finally:
