@@ -14,6 +14,8 @@ without images shows the bus alone against a loop that does almost nothing.
   REST, steps/s from submit to done; ratio to the in-process loop; scaling with sim workers x concurrency;
 - pipelining: the same with an agent that spends --agent-compute-ms of CPU per step (a stand-in for a network),
   in process (render + compute in turn) and through the service with 1 sim worker x K = 1, 2, 3 threads;
+- --peer (--peer-only: just it): the alternative a user would pick, `feudalnav eval --processes auto`, against
+  the service at `feudalnav up`'s defaults, FeudalNav on the same episodes (bench/eval_peer.py; issue 28);
 - --feudalnav: the real agent (committed weights): its stage alone at batch sizes 1..4 and beside a sim-stage
   loop on the other core, the in-process loop, and the service in several shapes (threads x runner processes,
   the agent worker's batch cap, a niced sim worker).
@@ -461,6 +463,10 @@ def main() -> int:
                     help="run only the FeudalNav section and replace it in --out (the other sections are kept as recorded)")
     ap.add_argument("--feudalnav-episodes", type=int, default=8, help="episodes of the FeudalNav runs")
     ap.add_argument("--feudalnav-max-steps", type=int, default=100, help="step cap of the FeudalNav runs")
+    ap.add_argument("--peer", action="store_true", help="also time the alternative a user would pick (bench/eval_peer.py): "
+                    "feudalnav eval --processes auto against the service at feudalnav up's defaults, FeudalNav")
+    ap.add_argument("--peer-only", action="store_true", help="run only that comparison and replace it in --out")
+    ap.add_argument("--peer-rounds", type=int, default=3, help="turns of eval --processes auto against the service")
     ap.add_argument("--processes", type=int, default=2, help="runner processes of the multi-process sim worker runs")
     ap.add_argument("--repeats", type=int, default=2, help="turns of each measurement; the best counts")
     ap.add_argument("--width", type=int)
@@ -475,6 +481,15 @@ def main() -> int:
         logs.mkdir()
         episodes = make_data(data_dir, args.houses, args.per_cell)
         env["FEUDALNAV_DATA_DIR"] = str(data_dir)
+        if args.peer_only:
+            from eval_peer import peer_comparison
+
+            record = json.loads(args.out.read_text()) if args.out.is_file() else {}
+            record["peer"] = {"machine": machine(), **peer_comparison(data_dir, env, logs, TOKEN, args.peer_rounds)}
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(record, indent=2) + "\n")
+            print(f"recorded the peer section in {args.out}")
+            return 0
         if args.feudalnav_only:
             record = json.loads(args.out.read_text()) if args.out.is_file() else {}
             record["feudalnav"] = feudalnav_pipelining(data_dir, episodes, env, logs, args, args.processes)
@@ -526,6 +541,11 @@ def main() -> int:
         feudalnav = None
         if args.feudalnav:
             feudalnav = feudalnav_pipelining(data_dir, episodes, env, logs, args, P)
+        peer = None
+        if args.peer:
+            from eval_peer import peer_comparison
+
+            peer = peer_comparison(data_dir, env, logs, TOKEN, args.peer_rounds)
         no_images = {"in_process": in_process(data_dir, episodes, args.width, args.height, args.max_steps, images=False),
                      "service_1x2": service_run(data_dir, env, logs, 1, 2, 1, args.width, args.height, args.max_steps, images=False)}
     raw = {"stages": stage_runs, "sim_stage_parallel": par_runs, "in_process": seq_runs, "service": list(runs)}
@@ -557,7 +577,7 @@ def main() -> int:
               "cpu_steal_whole_run": steal_fraction(times_start, cpu_times()), "episodes": len(episodes),
               "max_steps": args.max_steps, "agent": "random", "stages": stages, f"sim_stage_{P}_processes_steps_per_s": sim_parallel,
               "in_process": sequential, "bus_cost": costs,
-              "service": runs, "no_images": no_images, "pipelining": pipelining, "feudalnav": feudalnav, "summary": summary,
+              "service": runs, "no_images": no_images, "pipelining": pipelining, "feudalnav": feudalnav, "peer": peer, "summary": summary,
               "repeats": args.repeats, "raw": raw}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")

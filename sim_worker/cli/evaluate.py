@@ -137,8 +137,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                         "usable cores for torch; results are those of one process, episode by episode")
     p.add_argument("--torch-threads", type=int, default=None, metavar="N",
                    help="torch threads per process (0: every usable core). Default: one (OMP_NUM_THREADS, when set, "
-                        "decides): on the 2-core VM FeudalNav ran as fast on one thread as on two, and two evaluations "
-                        "side by side with two threads each (OpenMP threads spinning on 2 cores) took more than 3 times "
-                        "as long as one after the other (bench/eval_peer.py, bench/results/service.json 'peer')")
+                        "decides): on the 2-core VM FeudalNav ran no faster on two threads than on one, and two "
+                        "evaluations side by side with two threads each took longer than one after the other, with one "
+                        "thread each less (bench/eval_peer.py; bench/results/service.json, 'peer')")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run_eval)
