@@ -131,7 +131,7 @@ def build_registry(entry_points: Iterable[metadata.EntryPoint], habitat_entry_po
                 spec = spec_from_entry_point(ep.name, ep.value, loaded, dist, version)
         except Exception as err:  # a plugin's import error must not take the api or a worker down
             problems[label] = f"{ep.value} cannot be loaded: {type(err).__name__}: {err}"
-            broken.setdefault(ep.name, f"agent {ep.name!r} ({dist}) cannot be loaded: {problems[label]}")
+            broken.setdefault(ep.name, f"agent {ep.name!r} of {dist or 'an unknown distribution'}: {problems[label]}")
             continue
         other = specs.get(ep.name)
         if other is not None and other.factory != spec.factory:
