@@ -70,7 +70,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchlib import cpu_times, idle_fraction, machine_info, record, steal_fraction  # noqa: E402
 from service_tree import SPLIT, TOKEN, Api, api, make_data, run_job, start_workers, stop_workers, tree_cpu_s, while_queued  # noqa: E402
 
-from services.service_cli import UP_CONCURRENCY, usable_cores  # noqa: E402
+from services.cli import usable_cores  # noqa: E402
+from services.service_cli import UP_CONCURRENCY  # noqa: E402
 from tests.delay_proxy import DelayProxy  # noqa: E402
 
 RANDOM_SHAPES = "1x2,3x2,8x2,12x2"

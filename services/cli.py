@@ -11,8 +11,9 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli", "services.agents_cli")
@@ -30,6 +31,33 @@ def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), not the machine's count."""
+    return max(1, len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else max(1, os.cpu_count() or 1)
+
+
+def count_or_auto(flag: str) -> Callable[[str], str]:
+    """An argparse type for `flag`: 'auto' or a positive integer, kept as the text (the caller resolves auto)."""
+    def parse(value: str) -> str:
+        if value == "auto":
+            return value
+        try:
+            n = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive integer or 'auto', got {value!r}") from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"{flag} must be >= 1, got {n}")
+        return str(n)
+
+    return parse
+
+
+def processes_or_auto(flag: str) -> Callable[[str], int]:
+    """An argparse type for `flag`: a number of processes, 'auto' being one per usable core."""
+    text = count_or_auto(flag)
+    return lambda value: usable_cores() if text(value) == "auto" else int(value)
 
 
 def agent_name(value: str) -> str:

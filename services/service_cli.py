@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.cli import parse_key_values
+from services.cli import count_or_auto, parse_key_values, usable_cores
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.progress import ProgressBar, overall_success
 from services.settings import CommonSettings
@@ -39,23 +39,6 @@ DEFAULT_API = "http://127.0.0.1:8000"
 UP_CONCURRENCY = 3
 
 
-def sim_processes(value: str) -> str:
-    """`--sim-processes`: 'auto' (the sim worker starts one runner per usable core) or a positive integer."""
-    if value == "auto":
-        return value
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--sim-processes must be a positive integer or 'auto', got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--sim-processes must be >= 1, got {n}")
-    return str(n)
-
-
-def usable_cores() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     up = sub.add_parser("up", help="run the whole service on this machine (api + router, sim and agent workers)")
     up.add_argument("--data-dir", type=Path, help="houses, episodes, SQLite database, token (default: FEUDALNAV_DATA_DIR or ./data)")
@@ -67,7 +50,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--agent-torch-threads", type=int, default=None,
                     help="torch threads per agent worker (default: the cores left per process once every agent worker "
                          "and sim runner has one, at least 1; on 2 cores with the default shape, 1)")
-    up.add_argument("--sim-processes", type=sim_processes, default="auto",
+    up.add_argument("--sim-processes", type=count_or_auto("--sim-processes"), default="auto",
                     help="runner processes per sim worker, or 'auto': one per usable core (default auto)")
     up.add_argument("--concurrency", "-k", type=int, default=UP_CONCURRENCY,
                     help=f"episodes each sim runner process runs at once (default {UP_CONCURRENCY})")

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from services.agent_registry import agent_spec
-from services.cli import agent_name, parse_key_values
+from services.cli import agent_name, parse_key_values, processes_or_auto, usable_cores
 from services.episodes import GENERATED_SPLITS, SPLIT_NAME_PATTERN, parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
 from services.settings import CommonSettings
@@ -62,27 +62,12 @@ def select_episodes(args: argparse.Namespace, settings: CommonSettings) -> list[
     return episodes
 
 
-def processes_arg(value: str) -> int:
-    """An argparse type: a number of processes, or auto (one per usable core)."""
-    from sim_worker.evaluation.parallel import usable_cores
-
-    if value == "auto":
-        return usable_cores()
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of processes or auto, got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1 process, got {n}")
-    return n
-
-
 def run_eval(args: argparse.Namespace) -> int:
     import os
 
     from services.metrics import pooled_goal_auc
     from sim_worker.evaluation.in_process import EvalConfig, result_rows, write_results
-    from sim_worker.evaluation.parallel import evaluate_parallel, set_torch_threads, usable_cores
+    from sim_worker.evaluation.parallel import evaluate_parallel, set_torch_threads
 
     settings = settings_from(args)
     options = parse_key_values(args.option or [], "--option")
@@ -132,7 +117,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="simulated: a simulated human partner nudges the agent through its landmark graph")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: <data>/runs/eval_...)")
     p.add_argument("--no-pictures", action="store_true", help="skip the per-episode top-down pictures")
-    p.add_argument("--processes", type=processes_arg, default=1, metavar="N|auto",
+    p.add_argument("--processes", type=processes_or_auto("--processes"), default=1, metavar="N|auto",
                    help="spread the episodes over N processes (auto: one per usable core), each with its share of the "
                         "usable cores for torch; results are those of one process, episode by episode")
     p.add_argument("--torch-threads", type=int, default=None, metavar="N",

@@ -3,22 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
+from services.cli import processes_or_auto
 from services.signals import stop_on_signals
-
-
-def _processes(value: str) -> int:
-    if value == "auto":
-        return max(1, len(os.sched_getaffinity(0)))
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--processes must be a positive integer or 'auto', got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--processes must be >= 1, got {n}")
-    return n
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -27,7 +15,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--id", dest="worker_id", help="worker id (default sim-HOST-PID)")
     p.add_argument("--concurrency", "-k", type=int, help="episodes run at once per runner process (default 2)")
     p.add_argument("--max-concurrency", type=int, help="up to this many episodes per runner process while they wait on a far agent worker and the host has idle CPU (default: --concurrency)")
-    p.add_argument("--processes", "-p", type=_processes, help="runner processes, or 'auto' for one per usable core (default 1)")
+    p.add_argument("--processes", "-p", type=processes_or_auto("--processes"), help="runner processes, or 'auto' for one per usable core (default 1)")
     p.add_argument("--width", type=int, help="camera width (default 120, sim_worker.world.render.DEFAULT_RESOLUTION)")
     p.add_argument("--height", type=int, help="camera height (default 90)")
     p.add_argument("--renderer", choices=("tiny", "egl"), help="pybullet renderer (default tiny)")

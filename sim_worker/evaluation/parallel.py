@@ -16,13 +16,10 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from services.cli import usable_cores
 from services.episodes import Episode
 from sim_worker.evaluation.in_process import EvalConfig, evaluate
 from sim_worker.evaluation.loop import EpisodeRun
-
-
-def usable_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def shares(n_episodes: int, processes: int) -> list[range]:
