@@ -3,6 +3,7 @@ serves the job's agent, a visible wait while none does, and jobs of agents only 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -157,9 +158,9 @@ def test_the_default_weights_digest_is_announced_without_importing_torch() -> No
     import subprocess
     import sys
 
-    code = ("import sys; from agent_worker.serve.worker import catalog, served_agents; c = catalog('a', served_agents()); "
-            "print({o.name: o.checkpoint_digest for o in c.agents}); print('torch' in sys.modules)")
+    code = ("import json, sys; from agent_worker.serve.worker import catalog, served_agents; c = catalog('a', served_agents()); "
+            "print(json.dumps({o.name: o.checkpoint_digest for o in c.agents})); print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
-    digests = eval(out[0])  # noqa: S307  (our own subprocess's dict)
+    digests = json.loads(out[0])
     assert len(digests["feudalnav"]) == 16 and len(digests["bc"]) == 16 and digests["random"] is None
     assert out[1] == "False"
