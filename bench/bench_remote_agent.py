@@ -23,6 +23,8 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "remote_agent"))
+from harness import isolated_argv  # noqa: E402
 from benchlib import machine_info, record  # noqa: E402
 from service_tree import HEADERS, SPLIT, TOKEN, api, cli, make_data, run_job, spawn, stop  # noqa: E402
 
@@ -33,26 +35,12 @@ EXAMPLE = ROOT / "examples" / "remote_agent"
 BUILTIN = """
 import sys, threading, signal, zenoh
 sys.path.insert(0, {example!r})
-from policy import DepthWalker
+from harness import SPEC
 from services import agent_registry, bus
 from services.agent_registry import Registry, agents
-from services.agents import Action, AgentSpec, Capabilities, OptionSpec
 from agent_worker.serve.worker import AgentWorkerSettings, serve
 
-OPTIONS = (OptionSpec("stop_probability", float, 0.02, "", minimum=0.0, maximum=1.0),
-           OptionSpec("clearance_m", float, 0.6, "", minimum=0.0, exclusive_minimum=True))
-
-class Walker:
-    capabilities = Capabilities(observes=True)
-    def __init__(self, **options):
-        self.policy = DepthWalker(**options)
-    def reset(self, goal, *, seed):
-        self.policy.reset(seed)
-    def act(self, observation):
-        return Action(self.policy.act(observation.depth))
-
-sys.modules["walker_twin"] = sys.modules["__main__"]
-reg = Registry({{**agents(), "depth_walker": AgentSpec("depth_walker", "walker_twin:Walker", False, "the example's policy", OPTIONS)}})
+reg = Registry({{**agents(), "depth_walker": SPEC}})
 agent_registry.registry = lambda: reg
 settings = AgentWorkerSettings(connect=[{connect!r}], worker_id={worker!r}, agents=["depth_walker"])
 stop = threading.Event()
@@ -60,21 +48,6 @@ signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with zenoh.open(bus.client_config(settings.connect)) as session:
     serve(session, settings, stop, declare_token=True)
 """
-
-REMOTE = """
-import importlib.util, runpy, sys
-sys.path[:0] = {paths!r}
-assert importlib.util.find_spec("services") is None
-sys.argv = [{script!r}, "--connect", {connect!r}, "--id", {worker!r}]
-runpy.run_path({script!r}, run_name="__main__")
-"""
-
-
-def package_dirs() -> list[str]:
-    import numpy
-    import zenoh
-
-    return sorted({str(Path(m.__file__).resolve().parent.parent) for m in (numpy, zenoh)})
 
 
 def wait_served(url: str, worker: str, timeout_s: float = 60.0) -> None:
@@ -113,8 +86,7 @@ def main() -> int:
                 if kind == "builtin":
                     argv = [sys.executable, "-c", BUILTIN.format(example=str(EXAMPLE), connect=a.router, worker=worker)]
                 else:
-                    argv = [sys.executable, "-I", "-S", "-c", REMOTE.format(paths=package_dirs(), script=str(EXAMPLE / "server.py"),
-                                                                             connect=a.router, worker=worker)]
+                    argv = isolated_argv("--connect", a.router, "--id", worker)
                 proc = spawn(argv, logs / f"{worker}.log", env)
                 try:
                     wait_served(a.url, worker)

@@ -11,12 +11,15 @@ A job's checkpoint is its own field (`checkpoint`), never a variant option.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
 from services.nav_types import FORWARD_STEP_M
 
+# agent names travel in URLs, bus messages and database rows (services.agent_registry, services.messages)
+AGENT_NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_.-]{0,63}$")
 TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
 
 

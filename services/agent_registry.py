@@ -24,14 +24,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 from typing import Any
 
-from services.agent_options import TYPE_NAMES, OptionSpec, option_json
-from services.agents import Agent, AgentSpec, Capabilities, capabilities, check_agent
+from services.agent_options import AGENT_NAME_PATTERN, TYPE_NAMES, OptionSpec, option_json
+from services.agents import Agent, AgentSpec, Capabilities, capabilities, check_agent, described
 from services.builtin_agents import BUILTIN_AGENTS
 from services.habitat_adapter import HABITAT_ENTRY_POINT_GROUP, HabitatFactory
 
@@ -39,8 +38,7 @@ log = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "feudalnav.agents"
 PROJECT_DISTRIBUTION = "feudalnav"
-# agent names travel in URLs, bus messages and database rows
-NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_.-]{0,63}$")
+NAME_PATTERN = AGENT_NAME_PATTERN
 
 
 class UnknownAgent(ValueError):
@@ -100,9 +98,7 @@ def spec_from_entry_point(name: str, value: str, loaded: Any, distribution: str 
     except TypeError as err:
         raise ValueError(str(err)) from None
     options = check_option_specs(name, getattr(loaded, "options", ()))
-    description = getattr(loaded, "description", None)
-    if not isinstance(description, str):
-        description = ((getattr(loaded, "__doc__", None) or "").strip().splitlines() or [""])[0]
+    description = described(loaded)
     digest = f"{value}.checkpoint_digest" if callable(getattr(loaded, "checkpoint_digest", None)) else None
     return AgentSpec(name, value, False, description, options, version=version, distribution=distribution, digest=digest)
 
@@ -187,7 +183,18 @@ def make_agent(name: str, options: Mapping[str, Any] | None = None) -> Agent:
     spec = agent_spec(name)
     if spec.privileged:
         raise ValueError(f"agent {name!r} needs ground truth and is built by the sim side, not make_agent")
-    agent = spec.resolve()(**dict(options or {}))
+    factory = spec.resolve()
+    agent = factory(**dict(options or {}))
+    declared = capabilities(factory)
+    if not hasattr(agent, "capabilities"):
+        # a factory function's declaration is its agents' (the agent worker reads the factory's to answer describe)
+        try:
+            agent.capabilities = declared
+        except AttributeError:
+            raise TypeError(f"agent {name}: its factory declares capabilities, which its {type(agent).__name__} cannot carry "
+                            "(declare `capabilities` on the agent's class)") from None
+    elif getattr(factory, "capabilities", None) is not None and capabilities(agent) != declared:
+        raise TypeError(f"agent {name}: the {type(agent).__name__} it builds declares {capabilities(agent)}, its factory {declared}")
     check_agent(agent)
     return agent  # type: ignore[no-any-return]
 

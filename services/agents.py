@@ -85,6 +85,23 @@ def check_agent(agent: object) -> Capabilities:
     return caps
 
 
+def import_target(path: str) -> Any:
+    """The object a "module:attr.attr" path names (an entry point's value), its module imported now."""
+    module_name, _, attr = path.partition(":")
+    target: Any = importlib.import_module(module_name)
+    for part in attr.split("."):
+        target = getattr(target, part)
+    return target
+
+
+def described(factory: Any) -> str:
+    """A factory's `description`, else the first line of its docstring ('' without either)."""
+    text = getattr(factory, "description", None)
+    if isinstance(text, str):
+        return text
+    return ((getattr(factory, "__doc__", None) or "").strip().splitlines() or [""])[0]
+
+
 # factory wrappers by AgentSpec.interface, for agents written to another interface (services.habitat_adapter adds
 # "habitat" when imported, as services.agent_registry does)
 FACTORY_ADAPTERS: dict[str, Callable[[Any], Any]] = {}
@@ -115,11 +132,7 @@ class AgentSpec:
         """The digest of the weights this agent loads from `checkpoint` (None: its default ones), if it tells one."""
         if self.digest is None:
             return None
-        module_name, _, attr = self.digest.partition(":")
-        target: Any = importlib.import_module(module_name)
-        for part in attr.split("."):
-            target = getattr(target, part)
-        value = target(checkpoint)
+        value = import_target(self.digest)(checkpoint)
         return None if value is None else str(value)
 
     def option_specs(self) -> dict[str, OptionSpec]:
@@ -131,10 +144,7 @@ class AgentSpec:
 
     def resolve(self) -> Any:
         """The callable that builds this agent (imports its module only now)."""
-        module_name, _, attr = self.factory.partition(":")
-        target: Any = importlib.import_module(module_name)
-        for part in attr.split("."):
-            target = getattr(target, part)
+        target = import_target(self.factory)
         if self.interface == "feudalnav":
             return target
         adapter = FACTORY_ADAPTERS.get(self.interface)

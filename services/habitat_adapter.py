@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from services.agents import FACTORY_ADAPTERS, Capabilities
+from services.agents import FACTORY_ADAPTERS, Capabilities, described
 from services.nav_types import DEPTH_MAX_M, Action, Observation
 
 HABITAT_ENTRY_POINT_GROUP = "feudalnav.habitat_agents"
@@ -83,7 +83,7 @@ class HabitatFactory:
     def __init__(self, inner: Callable[..., Any]) -> None:
         self.inner = inner
         self.options = getattr(inner, "options", ())
-        self.description = getattr(inner, "description", None) or ((inner.__doc__ or "").strip().splitlines() or [""])[0]
+        self.description = described(inner)
 
     def __call__(self, **options: Any) -> HabitatAgent:
         return HabitatAgent(self.inner(**options), depth_normalized=bool(getattr(self.inner, "depth_normalized", False)))

@@ -31,6 +31,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from services.agent_options import AGENT_NAME_PATTERN
 from services.nav_types import Action, Observation
 from services.states import HF_MODES, HfMode, InterventionSource  # noqa: F401  (HF_MODES re-exported)
 
@@ -259,7 +260,7 @@ class AgentOfferData(BaseModel):
     (services.agent_options.option_json: name, type boolean|integer|number|string, default, choices, minimum, ...)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    name: str = Field(pattern=r"^[a-z][a-z0-9_.-]{0,63}$")
+    name: str = Field(pattern=AGENT_NAME_PATTERN.pattern)
     version: str | None = Field(default=None, max_length=128)
     description: str = Field(default="", max_length=2000)
     options: list[dict[str, Any]] = Field(default_factory=list, max_length=256)

@@ -19,7 +19,7 @@ from services.agent_registry import (
     registry,
     spec_from_entry_point,
 )
-from services.agents import AgentSpec, Capabilities, RandomAgent
+from services.agents import AgentSpec, RandomAgent
 from services.builtin_agents import BUILTIN_AGENTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,4 +154,39 @@ def test_bad_capabilities_and_privileged_plugins_are_refused() -> None:
     spec = AgentSpec("peeker", "m:Peeker", True, "wants ground truth")
     with pytest.raises(ValueError, match="privileged agents run inside the sim worker"):
         spec_from_entry_point("peeker", "m:peeker", spec, "someone-else", "1.0")
-    assert Capabilities().observes
+
+
+def test_a_factory_functions_capabilities_are_its_agents(plugin_modules: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A function that declares capabilities builds agents that carry them (an outside package's agent that ignores
+    images was sent none at describe but asked for them at reset, before)."""
+    from services import agent_registry
+
+    (plugin_modules / "function_plugin.py").write_text(textwrap.dedent('''
+        from services.agents import Action, Capabilities
+
+        class Plain:
+            def reset(self, goal, *, seed):
+                pass
+            def act(self, observation):
+                return Action.STOP
+
+        class Claims(Plain):
+            capabilities = Capabilities(observes=True)
+
+        def make():
+            return Plain()
+        make.capabilities = Capabilities(observes=False)
+
+        def make_claims():
+            return Claims()
+        make_claims.capabilities = Capabilities(observes=False)
+    '''))
+    try:
+        reg = build_registry([ep("blind", "function_plugin:make"), ep("claims", "function_plugin:make_claims")])
+        monkeypatch.setattr(agent_registry, "registry", lambda: reg)
+        agent = agent_registry.make_agent("blind")
+        assert agent_registry.capabilities(agent).observes is False
+        with pytest.raises(TypeError, match="the Claims it builds declares .*observes=True.*its factory .*observes=False"):
+            agent_registry.make_agent("claims")
+    finally:
+        sys.modules.pop("function_plugin", None)

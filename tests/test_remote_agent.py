@@ -6,55 +6,18 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
-
 import numpy as np
 import pytest
 
 from services import agent_registry
 from services.agent_registry import Registry, agents
-from services.agents import AgentSpec, Capabilities
-from services.nav_types import Action, Observation
 from tests.test_service_support import Proc, Service, assert_table_equals, in_process_results, make_data, wait_for
 
 pytestmark = pytest.mark.slow
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "remote_agent"
 sys.path.insert(0, str(EXAMPLE))
-from policy import DepthWalker  # noqa: E402  (the example's own policy: the in-process twin runs the same code)
-
-# -I -S: no site processing, so neither the project's editable install nor PYTHONPATH is seen; only the folders of
-# the two packages the example needs are put on the path, and the launcher checks the project stays out of reach
-LAUNCHER = """
-import importlib.util, runpy, sys
-sys.path[:0] = {paths!r}
-assert importlib.util.find_spec("services") is None and importlib.util.find_spec("sim_worker") is None, "feudalnav is importable"
-import numpy, zenoh
-sys.argv = [{script!r}, *{args!r}]
-runpy.run_path({script!r}, run_name="__main__")
-"""
-
-
-class InProcessWalker:
-    """The example's policy as an in-process Agent, for the reference run."""
-
-    capabilities = Capabilities(observes=True)
-
-    def __init__(self, **options: Any) -> None:
-        self.policy = DepthWalker(**options)
-
-    def reset(self, goal: Observation, *, seed: int) -> None:
-        self.policy.reset(seed)
-
-    def act(self, observation: Observation) -> Action:
-        return Action(self.policy.act(observation.depth))
-
-
-def package_dirs() -> list[str]:
-    import numpy
-    import zenoh
-
-    return sorted({str(Path(m.__file__).resolve().parent.parent) for m in (numpy, zenoh)})
+from harness import SPEC, isolated_argv  # noqa: E402  (the example's policy in process, and its isolated launcher)
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +32,7 @@ def test_the_remote_agent_completes_a_job_equal_to_in_process(data, tmp_path: Pa
     try:
         svc.start_api()
         svc.start_sim("sim-0", 2)
-        script = str(EXAMPLE / "server.py")
-        code = LAUNCHER.format(paths=package_dirs(), script=script, args=["--connect", svc.endpoint, "--id", "remote-0"])
-        remote = Proc("remote-0", [sys.executable, "-I", "-S", "-c", code], tmp_path / "remote-0.log")
+        remote = Proc("remote-0", isolated_argv("--connect", svc.endpoint, "--id", "remote-0"), tmp_path / "remote-0.log")
         remote.start(svc.env())
         svc.procs["remote-0"] = remote
 
@@ -88,8 +49,7 @@ def test_the_remote_agent_completes_a_job_equal_to_in_process(data, tmp_path: Pa
         done = svc.wait_job(job["id"], timeout=240)
         assert done["state"] == "done", svc.logs()
 
-        twin = AgentSpec("depth_walker", "tests.test_remote_agent:InProcessWalker", False, "the example's policy in process")
-        reg = Registry({**agents(), "depth_walker": twin})
+        reg = Registry({**agents(), "depth_walker": SPEC})
         monkeypatch.setattr(agent_registry, "registry", lambda: reg)
         reference = in_process_results(data_dir, episodes, "depth_walker", seed=3, options=options)
         assert_table_equals(svc, job["id"], reference)

@@ -63,11 +63,13 @@ def install_houses(split: str, houses: list[House], houses_dir: Path, force: boo
     """Copy the houses into houses_dir/split/, refusing to replace different files there (without force) or to take
     a name another split's house has (a scene is found by name across splits)."""
     target = split_dir(houses_dir, split)
-    problems = []
+    problems, to_write = [], []
     for house in houses:
         path = target / f"{house.name}.json"
-        if path.exists() and not force and not _same(path, house):
-            problems.append(f"{path} holds another house of that name")
+        if not path.exists() or not _same(path, house):
+            to_write.append(house)
+            if path.exists() and not force:
+                problems.append(f"{path} holds another house of that name")
         for other in Path(houses_dir).glob(f"*/{house.name}.json"):
             if other.parent.name != split and not _same(other, house):
                 problems.append(f"house name {house.name!r} is taken by split {other.parent.name!r} ({other}): rename it")
@@ -75,9 +77,8 @@ def install_houses(split: str, houses: list[House], houses_dir: Path, force: boo
         raise UserHousesError("; ".join(problems) + ("" if force else ". Keep them by using another --split or --data-dir, "
                                                      "or pass --force to replace the files of this split"))
     target.mkdir(parents=True, exist_ok=True)
-    for house in houses:
-        if not (target / f"{house.name}.json").exists() or not _same(target / f"{house.name}.json", house):
-            save_house(house, target / f"{house.name}.json")
+    for house in to_write:  # files that already hold the house are left as they are
+        save_house(house, target / f"{house.name}.json")
 
 
 def why_unfilled(cell: str) -> str:
