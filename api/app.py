@@ -21,6 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from api.auth import Authenticator
 from api.dashboard import router as dashboard_router
 from api.episode_selection import SelectionError
 from api.read_cache import ReadCache, WriteCounter
@@ -28,6 +29,7 @@ from api.routes import ROUTERS
 from api.routes.deps import error, option_error
 from api.scheduler import Scheduler, UnknownEpisode, UnknownJob
 from api.settings import ApiSettings, ensure_api_token
+from api.users import sync_legacy_admin
 from services.agent_options import OptionError
 from services.db import make_engine, session_factory, upgrade_to_head
 
@@ -103,6 +105,7 @@ def create_app(
     token, token_file = ensure_api_token(settings)
     if token_file is not None:
         log.info("api token: %s", token_file)
+    auth = Authenticator(scheduler.sessions, token, sync_legacy_admin(scheduler.sessions, token))
     sched = scheduler  # bound for the lifespan below
 
     @contextlib.asynccontextmanager
@@ -136,7 +139,8 @@ def create_app(
         description=(
             "Distributed evaluation of FeudalNav image-goal navigation agents. Submit a job (an agent x a set "
             "of episodes), follow its progress, read its results in the paper's Table 1 layout or as CSV. "
-            "Mutating endpoints need `Authorization: Bearer <token>`."
+            "Mutating endpoints need `Authorization: Bearer <token>`: a user's token (`feudalnav users add`), or the api "
+            "token of the first admin. Reads need none."
         ),
         lifespan=lifespan,
     )
@@ -146,6 +150,7 @@ def create_app(
     app.state.bridge = None
     app.state.bus_configured = bridge_factory is not None
     app.state.api_token = token
+    app.state.auth = auth
     app.state.api_token_file = token_file
     _install_error_handlers(app)
     for router in ROUTERS:

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from api.episode_selection import NAME_PATTERN
 from services.agent_registry import NAME_PATTERN as AGENT_NAME_PATTERN
 from services.messages import MAX_KEEP_FRAMES
-from services.states import HfMode, InterventionKind, InterventionSource, JobState, TaskState
+from services.states import AuditAction, HfMode, InterventionKind, InterventionSource, JobState, Role, TaskState
 
 Curvature = Literal["straight", "curved"]
 Difficulty = Literal["easy", "medium", "hard"]
@@ -78,6 +78,7 @@ class JobOut(BaseModel):
     eta_s: float | None = Field(description="seconds until done at the rate so far; null until an episode finished")
     checkpoint_digest: str | None = Field(default=None, description="digest of the default weights the job runs on, as its "
                                           "agent workers announced them; null: a checkpoint of its own, or an agent without weights")
+    owner: str | None = Field(default=None, description="the user who submitted it")
     waiting_for: str | None = Field(default=None, description="why queued episodes get no lease, e.g. \"waiting for a worker "
                                     "that serves NAME\" while no live agent worker serves the job's agent; null otherwise")
 
@@ -303,3 +304,19 @@ class InterventionOut(BaseModel):
 class ErrorOut(BaseModel):
     detail: Any
     message: str = Field(description="one line naming the field at fault")
+
+
+class MeOut(BaseModel):
+    name: str = Field(description="the user of the bearer token")
+    role: Role = Field(description="admin: everything; submitter: submit, cancel and steer its own jobs; viewer: read")
+
+
+class AuditOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    at: datetime
+    actor: str = Field(description="the user who did it (\"api\": the api itself; \"local:NAME\": `feudalnav users` run by NAME)")
+    action: AuditAction
+    target: str = Field(description="what it was done to, e.g. \"job 3\" or \"user alice\"")
+    detail: dict[str, Any]

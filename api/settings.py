@@ -2,7 +2,7 @@
 
 There is no default token: when FEUDALNAV_API_TOKEN is unset the api uses the token in <data_dir>/api_token,
 creating it (random, mode 0600) on first start, and logs where it is; clients such as `feudalnav submit` read
-that file.
+that file. That token is the first admin's (api/users.py); `feudalnav users add` makes the tokens of other users.
 """
 
 from __future__ import annotations
@@ -61,6 +61,16 @@ class ApiSettings(BusAuthSettings):
         description="uvicorn's line per request on the log; off by default: pollers of cached pages would each "
                     "cost a formatted line more than their answer",
     )
+    fair_share: bool = Field(
+        default=True,
+        description="lease across users by fair share: the user with the fewest episodes in flight gets the next lease, "
+                    "then priority and age within a user's jobs (api/scheduler/fair_share.py); false: priority and age "
+                    "over all jobs, whoever owns them",
+    )
+    max_queued_episodes_per_user: int | None = Field(
+        default=None, ge=1,
+        description="a job that would bring its user's queued episodes past this gets 429 naming the limit; unset: no limit",
+    )
     frames_max_bytes_per_job: int = Field(
         default=16 << 20, ge=0,
         description="first-person frames a job keeps (its keep_frames option) are stored up to this many JPEG bytes; "
@@ -96,10 +106,15 @@ def ensure_api_token(settings: ApiSettings) -> tuple[str, Path | None]:
             return token, path
     path.parent.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(32)
+    write_token_file(path, token)
+    log.info("generated an api token in %s (mode 0600); send it as 'Authorization: Bearer <token>'", path)
+    return token, path
+
+
+def write_token_file(path: Path, token: str) -> None:
+    """Replace ``path`` atomically by a file of mode 0600 holding ``token``, unreadable by others at every moment."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as fh:
         fh.write(token + "\n")
     os.replace(tmp, path)
-    log.info("generated an api token in %s (mode 0600); send it as 'Authorization: Bearer <token>'", path)
-    return token, path

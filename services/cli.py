@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "services.service_cli", "services.demo_cli", "services.agents_cli")
+ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "api.users_cli", "services.service_cli", "services.demo_cli", "services.agents_cli")
 
 
 def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:

@@ -52,6 +52,26 @@ class InterventionSource(StrEnum):
     SIMULATED = "simulated"
 
 
+class Role(StrEnum):
+    """What a user's token may do (api/auth.py): an admin everything, a submitter submit and steer its own jobs,
+    a viewer only read."""
+
+    ADMIN = "admin"
+    SUBMITTER = "submitter"
+    VIEWER = "viewer"
+
+
+class AuditAction(StrEnum):
+    """The mutations the audit trail records (services.db.models.AuditEntry)."""
+
+    JOB_SUBMITTED = "job.submitted"
+    JOB_CANCELLED = "job.cancelled"
+    INTERVENTION_SENT = "intervention.sent"
+    USER_ADDED = "user.added"
+    USER_REVOKED = "user.revoked"
+    USER_ROTATED = "user.rotated"
+
+
 JOB_STATES: tuple[str, ...] = tuple(s.value for s in JobState)
 JOB_TERMINAL: tuple[str, ...] = (JobState.DONE.value, JobState.CANCELLED.value, JobState.FAILED.value)
 JOB_ACTIVE: tuple[str, ...] = (JobState.QUEUED.value, JobState.RUNNING.value)  # jobs that may still lease
@@ -62,3 +82,5 @@ HF_MODES: tuple[str, ...] = tuple(s.value for s in HfMode)
 WORKER_KINDS: tuple[str, ...] = tuple(s.value for s in WorkerKind)
 INTERVENTION_KINDS: tuple[str, ...] = tuple(s.value for s in InterventionKind)
 INTERVENTION_SOURCES: tuple[str, ...] = tuple(s.value for s in InterventionSource)
+ROLES: tuple[str, ...] = tuple(r.value for r in Role)
+AUDIT_ACTIONS: tuple[str, ...] = tuple(a.value for a in AuditAction)

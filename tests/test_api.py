@@ -207,7 +207,8 @@ def test_auth_missing_and_wrong_token(client: TestClient) -> None:
     missing = client.post("/jobs", json=body)
     assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer"
     wrong = client.post("/jobs", json=body, headers={"Authorization": "Bearer nope"})
-    assert wrong.status_code == 403
+    assert wrong.status_code == 401 and wrong.json()["message"] == "invalid bearer token: unknown token"
+    assert wrong.headers["www-authenticate"] == 'Bearer error="invalid_token"'
     not_bearer = client.post("/jobs", json=body, headers={"Authorization": f"Basic {TOKEN}"})
     assert not_bearer.status_code == 401
     assert client.delete("/jobs/1").status_code == 401
@@ -339,7 +340,7 @@ def test_generated_token_file(tmp_path: Path) -> None:
     with TestClient(create_app(s)) as c:
         body = {"agent": "random", "split": "test"}
         assert c.post("/jobs", json=body, headers={"Authorization": f"Bearer {token}"}).status_code == 201
-        assert c.post("/jobs", json=body, headers=AUTH).status_code == 403
+        assert c.post("/jobs", json=body, headers=AUTH).status_code == 401
 
 
 def test_background_sweep_requeues_expired_leases(tmp_path: Path) -> None:

@@ -1,38 +1,55 @@
-"""What the route modules share: the scheduler and bridge of the app, the bearer-token check, error replies."""
+"""What the route modules share: the scheduler and bridge of the app, the user of the bearer token and what it may
+do, error replies."""
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Path, Query, Request, status
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from api.auth import InvalidToken, Principal
 from api.scheduler import Scheduler
 from api.schemas import DB_INT_MAX, ErrorOut
 from services.agent_options import OptionError
+from services.states import Role
 
-bearer = HTTPBearer(auto_error=False, description="the api token (see ApiSettings.api_token)")
+bearer = HTTPBearer(auto_error=False, description="a user's token (`feudalnav users add`), or the api token of the first admin")
 
 
 def get_scheduler(request: Request) -> Scheduler:
     return request.app.state.scheduler  # type: ignore[no-any-return]
 
 
-def require_token(
+def current_user(
     request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-) -> None:
-    """Mutating endpoints: 401 without a bearer token, 403 with another than the api's."""
+) -> Principal:
+    """The user whose bearer token came with the request: 401 without one, or with one that is unknown, revoked or
+    rotated (api/auth.py)."""
     if credentials is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "missing bearer token: send 'Authorization: Bearer <token>'",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    token: str = request.app.state.api_token
-    if not hmac.compare_digest(credentials.credentials.encode(), token.encode()):
-        raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong bearer token")
+    try:
+        return request.app.state.auth.principal(credentials.credentials)  # type: ignore[no-any-return]
+    except InvalidToken as err:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, f"invalid bearer token: {err}",
+                            headers={"WWW-Authenticate": 'Bearer error="invalid_token"'}) from None
+
+
+def forbidden(message: str) -> HTTPException:
+    """403: the token is good, its user may not do this; ``message`` says why."""
+    return HTTPException(status.HTTP_403_FORBIDDEN, message)
+
+
+def require_steer(user: Principal, job_id: int, owner: str | None, what: str) -> None:
+    """403 unless ``user`` owns the job or is an admin; ``what``: the action refused, e.g. "cancel it"."""
+    if not user.may_steer(owner):
+        why = "viewers submit and steer no jobs" if user.role == Role.VIEWER else f"only its owner or an admin may {what}"
+        raise forbidden(f"user {user.name} ({user.role}) may not {what}: job {job_id} is {owner or 'nobody'}'s; {why}")
 
 
 def live_view(request: Request, lease_id: str | None) -> Any:
@@ -54,13 +71,13 @@ def option_error(exc: OptionError) -> JSONResponse:
 
 
 SchedulerDep = Annotated[Scheduler, Depends(get_scheduler)]
-AUTH = [Depends(require_token)]
+UserDep = Annotated[Principal, Depends(current_user)]
 JobId = Annotated[int, Path(ge=1, le=DB_INT_MAX, description="job id")]
 EpisodeId = Annotated[int, Path(ge=1, le=DB_INT_MAX, description="episode id")]
 Offset = Annotated[int, Query(ge=0, le=DB_INT_MAX, description="skip this many")]
 ERRORS: dict[int | str, dict[str, Any]] = {
-    401: {"description": "missing bearer token"},
-    403: {"description": "wrong bearer token"},
+    401: {"model": ErrorOut, "description": "missing bearer token, or one that is unknown, revoked or rotated"},
+    403: {"model": ErrorOut, "description": "the token's user may not do this (its role, or another user's job); `message` says why"},
     404: {"model": ErrorOut, "description": "no such job"},
     422: {"model": ErrorOut, "description": "invalid input; `message` names the field"},
 }

@@ -9,8 +9,8 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query, Request, Response
 
 from api.read_cache import settled
-from api.routes.deps import AUTH, BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep
-from api.scheduler import JobSpec, Scheduler, finite_or_none
+from api.routes.deps import BODY_ERRORS, ERRORS, JobId, Offset, SchedulerDep, UserDep, error, forbidden, require_steer
+from api.scheduler import JobSpec, QueueLimit, Scheduler, finite_or_none
 from api.schemas import CellOut, Curvature, Difficulty, ErrorOut, JobIn, JobOut, JobState, ResultsOut
 from services.metrics import format_table, pooled_goal_auc, summarize
 from services.results_csv import write_results_csv
@@ -21,6 +21,8 @@ router = APIRouter(tags=["jobs"])
 CurvatureQ = Annotated[list[Curvature] | None, Query(description="only these curvatures")]
 DifficultyQ = Annotated[list[Difficulty] | None, Query(description="only these difficulties")]
 SceneQ = Annotated[list[str] | None, Query(description="only these scenes")]
+QUEUE_LIMIT = {429: {"model": ErrorOut, "description": "the job would bring its user's queued episodes past the api's "
+                     "max_queued_episodes_per_user; `message` names the limit"}}
 STALE_EPISODES = {409: {"model": ErrorOut, "description": "the selected episode files were made by another episode "
                         "generator version; `message` names the `feudalnav episodes` command that rebuilds them"}}
 
@@ -29,18 +31,21 @@ STALE_EPISODES = {409: {"model": ErrorOut, "description": "the selected episode 
     "/jobs",
     response_model=JobOut,
     status_code=201,
-    dependencies=AUTH,
-    responses={**BODY_ERRORS, **STALE_EPISODES},
+    responses={**BODY_ERRORS, **STALE_EPISODES, **QUEUE_LIMIT},
     summary="Submit a job",
-    description="Stores the job and splits it into one task per selected episode; workers pick them up. "
+    description="Stores the job, owned by the token's user (a submitter or an admin), and splits it into one task per "
+    "selected episode; workers pick them up, sharing the workers fairly between users. "
     "`variant` is checked against the options its agent declares (services.agents.AgentSpec.options): an unknown option, or a value "
     "of the wrong type or out of range, gets 422 naming the option and the values it accepts.",
 )
-def post_job(body: JobIn, response: Response, scheduler: SchedulerDep) -> JobOut:
+def post_job(body: JobIn, response: Response, scheduler: SchedulerDep, user: UserDep) -> Any:
+    if not user.may_submit:
+        raise forbidden(f"user {user.name} is a {user.role}: viewers read results and submit no jobs")
     # SelectionError for an agent neither installed nor offered; OptionError: 422 naming each option at fault
     scheduler.agent_spec(body.agent).check_options(body.variant)
-    job_id = scheduler.create_job(
-        JobSpec(
+    try:
+        job_id = scheduler.create_job(JobSpec(
+            owner=user.name,
             agent=body.agent,
             split=body.split,
             variant=body.variant,
@@ -54,8 +59,9 @@ def post_job(body: JobIn, response: Response, scheduler: SchedulerDep) -> JobOut
             keep_frames=body.keep_frames,
             priority=body.priority,
             failures_of=body.failures_of,
-        )
-    )
+        ))
+    except QueueLimit as err:
+        return error(429, None, str(err))
     response.headers["Location"] = f"/jobs/{job_id}"
     return JobOut.model_validate(scheduler.job_status(job_id))
 
@@ -86,13 +92,14 @@ def get_job(job_id: JobId, scheduler: SchedulerDep, request: Request) -> JobOut:
 @router.delete(
     "/jobs/{job_id}",
     response_model=JobOut,
-    dependencies=AUTH,
     responses=ERRORS,
     summary="Cancel a job",
-    description="Queued and running episodes are cancelled (running ones are told to stop); stored results stay.",
+    description="Queued and running episodes are cancelled (running ones are told to stop); stored results stay. "
+    "Its owner or an admin only.",
 )
-def delete_job(job_id: JobId, scheduler: SchedulerDep) -> JobOut:
-    return JobOut.model_validate(scheduler.cancel_job(job_id))
+def delete_job(job_id: JobId, scheduler: SchedulerDep, user: UserDep) -> JobOut:
+    require_steer(user, job_id, scheduler.job_status(job_id).owner, "cancel it")
+    return JobOut.model_validate(scheduler.cancel_job(job_id, actor=user.name))
 
 
 def _results(

@@ -16,7 +16,8 @@ Decisions the workers can rely on:
   marks the episode done and revokes any other lease on it. A cancelled job stays cancelled.
 - `is_cancelled(lease_id)` is true for every lease that is not current (cancelled, revoked, timed out, finished,
   unknown): the sim worker running it should stop.
-- Fairness: the next lease goes to the runnable job served longest ago (higher `priority` first), which is
+- Fairness (api.scheduler.fair_share): the next lease goes to the user with the fewest leases in flight, and within
+  their jobs to the runnable job served longest ago (higher `priority` first), which is
   round robin between concurrent jobs; the agent worker named is the alive one holding fewest leases.
 - A job is done when every episode has a result, failed when every episode is finished and some failed,
   cancelled when cancelled.
@@ -48,6 +49,7 @@ from api.scheduler.records import (
     JobSpec,
     JobStatus,
     LeaseGrant,
+    QueueLimit,
     ResultOutcome,
     SchedulerSettings,
     UnknownEpisode,
@@ -78,6 +80,7 @@ __all__ = [
     "JobSpec",
     "JobStatus",
     "LeaseGrant",
+    "QueueLimit",
     "ResultOutcome",
     "Scheduler",
     "SchedulerSettings",

@@ -7,10 +7,11 @@ import logging
 
 from sqlalchemy import select
 
+from api.audit import record
 from api.scheduler.base import SchedulerBase
 from api.scheduler.records import InterventionListener, InterventionNote, UnknownEpisode
 from services.db.models import INTERVENTION_KINDS, INTERVENTION_SOURCES, EpisodeTask, Intervention
-from services.states import InterventionSource, TaskState
+from services.states import AuditAction, InterventionSource, TaskState
 
 log = logging.getLogger("api.scheduler")
 
@@ -22,8 +23,10 @@ class InterventionsMixin(SchedulerBase):
         self._listeners.append(listener)
 
     def add_intervention(
-        self, job_id: int, episode_key: str, node_id: int, kind: str, source: str = InterventionSource.HUMAN
+        self, job_id: int, episode_key: str, node_id: int, kind: str, source: str = InterventionSource.HUMAN,
+        actor: str | None = None,
     ) -> InterventionNote:
+        """``actor``: the user who sends it, for the audit trail."""
         if kind not in INTERVENTION_KINDS:
             raise ValueError(f"kind: must be one of {list(INTERVENTION_KINDS)}, got {kind!r}")
         if source not in INTERVENTION_SOURCES:
@@ -47,6 +50,9 @@ class InterventionsMixin(SchedulerBase):
             s.add(row)
             s.flush()
             note = self._note(row)
+            if actor is not None:
+                record(s, actor, AuditAction.INTERVENTION_SENT, f"job {job_id}", at=row.created_at,
+                       episode_key=episode_key, node_id=int(node_id), kind=kind, intervention=row.id)
             lease_id = task.lease_id if task.state == TaskState.LEASED else None
         for listener in list(self._listeners):
             try:

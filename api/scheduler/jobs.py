@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import logging
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from api.episode_selection import EpisodeSelection, SelectionError, select_episodes
 from api.scheduler.base import SchedulerBase
-from api.scheduler.records import JobSpec, JobStatus, eta_seconds
+from api.audit import record
+from api.scheduler.records import JobSpec, JobStatus, QueueLimit, eta_seconds
 from services.messages import MAX_KEEP_FRAMES
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
-from services.states import JOB_ACTIVE, TASK_OPEN, HfMode, JobState, TaskState
+from services.states import JOB_ACTIVE, TASK_OPEN, AuditAction, HfMode, JobState, TaskState
 
 log = logging.getLogger("api.scheduler")
 
@@ -54,7 +55,9 @@ class JobsMixin(SchedulerBase):
             **({"failures_of": spec.failures_of} if spec.failures_of is not None else {}),
         }
         with self._tx() as s:
+            self._check_queue_limit(s, spec.owner, len(episodes))
             job = Job(
+                owner=spec.owner,
                 created_at=self._clock(),
                 state=JobState.QUEUED,
                 agent=spec.agent,
@@ -88,11 +91,26 @@ class JobsMixin(SchedulerBase):
                 for i, e in enumerate(episodes)
             )
             job_id = job.id
+            if spec.owner is not None:
+                record(s, spec.owner, AuditAction.JOB_SUBMITTED, f"job {job_id}", at=job.created_at, agent=spec.agent,
+                       split=spec.split, subset=spec.subset, episodes=len(episodes), priority=spec.priority)
         log.info("job %d: %s on %d episodes of %s", job_id, spec.agent, len(episodes), spec.split)
         return job_id
 
-    def cancel_job(self, job_id: int) -> JobStatus:
-        """Cancel queued and leased episodes (their leases become is_cancelled); stored results stay."""
+    def _check_queue_limit(self, s: Session, owner: str | None, requested: int) -> None:
+        limit = getattr(self._settings, "max_queued_episodes_per_user", None)
+        if limit is None or owner is None:
+            return
+        queued = int(s.scalar(
+            select(func.count()).select_from(EpisodeTask).join(Job, Job.id == EpisodeTask.job_id)
+            .where(Job.owner == owner, EpisodeTask.state == TaskState.QUEUED)
+        ) or 0)
+        if queued + requested > limit:
+            raise QueueLimit(owner, limit, queued, requested)
+
+    def cancel_job(self, job_id: int, actor: str | None = None) -> JobStatus:
+        """Cancel queued and leased episodes (their leases become is_cancelled); stored results stay.
+        ``actor``: who cancels it, for the audit trail."""
         with self._tx() as s:
             job = self._job(s, job_id)
             if job.state not in JOB_TERMINAL:
@@ -105,6 +123,8 @@ class JobsMixin(SchedulerBase):
                     task.finished_at = now
                 job.state = JobState.CANCELLED
                 job.finished_at = now
+                if actor is not None:
+                    record(s, actor, AuditAction.JOB_CANCELLED, f"job {job_id}", at=now, owner=job.owner)
                 log.info("job %d cancelled", job_id)
             return self._status(s, job)
 
@@ -147,5 +167,6 @@ class JobsMixin(SchedulerBase):
             eta_s=eta,
             keep_frames=job.keep_frames,
             checkpoint_digest=job.checkpoint_digest,
+            owner=job.owner,
             waiting_for=self._waiting_for(s, job.agent, job.checkpoint_digest) if job.state in JOB_ACTIVE and counts[TaskState.QUEUED] else None,  # type: ignore[attr-defined]
         )

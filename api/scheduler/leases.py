@@ -14,6 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.scheduler.base import SchedulerBase
+from api.scheduler.fair_share import Candidate, lease_order
 from api.scheduler.frames import DEFAULT_MAX_BYTES, parse_frames, parse_landmarks, store_frames
 from api.scheduler.records import FailureAck, LeaseGrant, ResultOutcome
 from api.scheduler.results import parse_metrics, parse_simulated_interventions
@@ -38,12 +39,14 @@ class LeasesMixin(SchedulerBase):
             agents = list(alive_agent_workers) if alive_agent_workers is not None else list(
                 s.scalars(select(Worker.id).where(Worker.kind == WorkerKind.AGENT, Worker.alive.is_(True)))
             )
-            jobs = s.scalars(
-                select(Job)
-                .where(Job.state.in_(JOB_ACTIVE))
-                .order_by(Job.priority.desc(), Job.last_served_seq, Job.id)
-            ).all()
-            for job in jobs:
+            active = {job.id: job for job in s.scalars(select(Job).where(Job.state.in_(JOB_ACTIVE)))}
+            in_flight = dict(s.execute(
+                select(Job.owner, func.count()).join(EpisodeTask, EpisodeTask.job_id == Job.id)
+                .where(EpisodeTask.state == TaskState.LEASED).group_by(Job.owner)
+            ).all())
+            order = lease_order([Candidate(j.id, j.owner, j.priority, j.last_served_seq) for j in active.values()],
+                                in_flight, fair_share=getattr(self._settings, "fair_share", True))
+            for job in (active[c.job_id] for c in order):
                 spec = installed_agents().get(job.agent)
                 privileged = spec is not None and spec.privileged
                 serving = [] if privileged else [a for a in agents if self.serves(a, job.agent)  # type: ignore[attr-defined]

@@ -50,6 +50,16 @@ class JobSpec:
     priority: int = 0
     failures_of: int | None = None  # only the episodes that job failed (the paper's human-feedback protocol)
     keep_frames: int = 0  # first-person frames kept per episode for the episode page (0: none)
+    owner: str | None = None  # the user who submits it (api/auth.py); recorded, and its fair share of the workers
+
+
+class QueueLimit(Exception):
+    """A user's queued episodes would pass ApiSettings.max_queued_episodes_per_user (the api answers 429)."""
+
+    def __init__(self, owner: str, limit: int, queued: int, requested: int) -> None:
+        super().__init__(f"user {owner} has {queued} episodes queued; {requested} more would pass the limit of {limit} "
+                         f"queued episodes per user (max_queued_episodes_per_user): wait for some to run, or cancel a job")
+        self.owner, self.limit, self.queued, self.requested = owner, limit, queued, requested
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,7 @@ class JobStatus:
     keep_frames: int = 0  # first-person frames kept per episode (0: none)
     waiting_for: str | None = None  # why its queued episodes get no lease: no live worker serves its agent
     checkpoint_digest: str | None = None  # the default weights it runs on, as its agent workers announced them
+    owner: str | None = None  # the user who submitted it
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from services.states import (  # noqa: F401
     TASK_STATES,
     TASK_TERMINAL,
     WORKER_KINDS,
+    ROLES,
     HfMode,
     JobState,
     TaskState,
@@ -107,6 +108,8 @@ class Job(Base):
     # of its own, or an agent without weights); later leases go only to workers with the same weights
     checkpoint_digest: Mapped[str | None] = mapped_column(String(128), default=None)
     total_episodes: Mapped[int] = mapped_column(default=0)
+    # the user who submitted it (revision 0006; jobs stored before belong to "admin", the one token of then)
+    owner: Mapped[str | None] = mapped_column(String(64), default=None, index=True)
     # Fairness: the job served longest ago gets the next lease (a global, monotonically increasing counter).
     last_served_seq: Mapped[int] = mapped_column(default=0)
 
@@ -236,3 +239,34 @@ class Intervention(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     delivered: Mapped[bool] = mapped_column(Boolean, default=False)
     delivered_at: Mapped[datetime | None]
+
+
+class User(Base):
+    """A holder of an api token (revision 0006). Only a salted KDF hash of the token's secret is stored
+    (api/auth.py); ``token_id``, the public part of the token, finds the row. ``legacy``: the user of the api token
+    of before users (<data_dir>/api_token or FEUDALNAV_API_TOKEN), whose hash the api keeps equal to that token."""
+
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    role: Mapped[str] = mapped_column(String(16))  # one of ROLES
+    token_id: Mapped[str] = mapped_column(String(32), unique=True)
+    token_hash: Mapped[str] = mapped_column(String(256))  # "scrypt$n$r$p$salt_hex$hash_hex"
+    legacy: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    rotated_at: Mapped[datetime | None]
+    revoked_at: Mapped[datetime | None]
+
+
+class AuditEntry(Base):
+    """One mutation of the service (revision 0006): who did what to which object, when; never changed."""
+
+    __tablename__ = "audit"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    actor: Mapped[str] = mapped_column(String(128))
+    action: Mapped[str] = mapped_column(String(32), index=True)  # one of AUDIT_ACTIONS
+    target: Mapped[str] = mapped_column(String(256))  # "job 3", "user alice"
+    detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
