@@ -37,6 +37,7 @@ class LeaderboardRow:
     checkpoint: str | None
     checkpoint_digest: str | None
     job_id: int
+    owner: str | None  # who submitted the job
     finished_at: datetime | None
     episodes: int
     success: float  # % over the episodes
@@ -65,7 +66,7 @@ def _row(job: Job, rows: list[dict[str, Any]]) -> LeaderboardRow:
     averages = {c.curvature: {"success": c.success, "spl": c.spl} for c in summarize(rows) if c.difficulty == "average"}
     return LeaderboardRow(
         agent=job.agent, variant=dict(job.variant or {}), checkpoint=job.checkpoint, checkpoint_digest=job.checkpoint_digest,
-        job_id=job.id, finished_at=job.finished_at,
+        job_id=job.id, owner=job.owner, finished_at=job.finished_at,
         episodes=len(rows), success=100.0 * sum(success) / len(success), success_ci=(100.0 * s_lo, 100.0 * s_hi),
         spl=100.0 * spl_mean, spl_ci=(100.0 * p_lo, 100.0 * p_hi),
         averages={c: averages[c] for c in CURVATURES if c in averages},

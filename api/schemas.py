@@ -228,6 +228,7 @@ class LeaderboardRowOut(BaseModel):
     checkpoint_digest: str | None = Field(description="digest of the default weights the job ran on (null: unknown, or a checkpoint path)")
     job_id: int
     job: str = Field(description="the job's REST path")
+    owner: str | None = Field(default=None, description="the user who submitted the job")
     finished_at: datetime | None
     episodes: int
     success: float = Field(description="% of the episodes")

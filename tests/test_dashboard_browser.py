@@ -98,11 +98,31 @@ def episode_weighted(table: list[dict[str, Any]], key: str) -> float:
     return sum(c[key] * c["episodes"] for c in cells) / sum(c["episodes"] for c in cells)
 
 
+def sign_in(page: Any, token: str = TOKEN) -> str:
+    """Sign in with the bar at the top of the page; returns what it says (\"signed in as NAME (ROLE)\" or why not)."""
+    page.locator("#signin-token").fill(token)
+    page.evaluate("document.getElementById('signin-who').textContent = ''")  # what an earlier sign-in said
+    page.locator("#signin-go").click()
+    page.wait_for_function("document.getElementById('signin-who').textContent !== ''")
+    return str(page.locator("#signin-who").inner_text())
+
+
+def add_user(service: Service, name: str, role: str) -> str:
+    """`feudalnav users add` on the running api's data folder, as its operator would; returns the printed token."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "services.cli", "users", "add", name, "--role", role, "--data-dir",
+                          str(service.data_dir)], env=service.env(), capture_output=True, text=True, check=True)
+    return out.stdout.strip()
+
+
 def submit_through_form(page: Any, service: Service, **fields: str) -> int:
     """Fill the jobs page's form (agent, split, subset, variant, ...) and submit it; returns the new job's id."""
     page.goto(f"{service.url}/dashboard")
+    if page.locator("#signin-out").is_hidden():
+        assert sign_in(page) == "signed in as admin (admin)"
     form = page.locator("#submit-form")
-    form.locator("input[name=token]").fill(TOKEN)
     form.locator("select[name=agent]").select_option(fields.pop("agent", "oracle"))
     form.locator("input[name=split]").fill(fields.pop("split", SPLIT))
     form.locator("input[name=subset]").fill(fields.pop("subset", ""))
@@ -118,20 +138,25 @@ def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: A
     # a bad value first: the api's field error shows beside the field, and nothing is submitted
     page.goto(f"{service.url}/dashboard")
     form = page.locator("#submit-form")
-    form.locator("input[name=token]").fill(TOKEN)
     form.locator("input[name=split]").fill(SPLIT)
     form.locator("input[name=subset]").fill("")
+    form.locator("#submit").click()  # not signed in: nothing is sent
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('sign in first')")
+    assert sign_in(page, "wrong-token").startswith("refused (401): invalid bearer token: unknown token")
+    # a viewer signs in, and is refused with the reason
+    assert sign_in(page, add_user(service, "vera", "viewer")) == "signed in as vera (viewer)"
+    form.locator("#submit").click()
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('403')")
+    assert "viewers read results and submit no jobs" in page.locator("#submit-msg").inner_text()
+    page.locator("#signin-out").click()
+    assert sign_in(page) == "signed in as admin (admin)"
     form.locator("input[name=max_episodes]").fill("0")
     form.locator("#submit").click()
     page.wait_for_function("document.getElementById('submit-msg').textContent.includes('refused')")
     error = form.locator("[data-field=max_episodes] .err").inner_text()
     assert "greater than or equal to 1" in error, error
     assert "422" in page.locator("#submit-msg").inner_text()
-    form.locator("input[name=token]").fill("wrong-token")
     form.locator("input[name=max_episodes]").fill("")
-    form.locator("#submit").click()
-    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('403')")
-    assert "wrong bearer token" in form.locator("[data-field=token] .err").inner_text()
     with service.client() as c:
         assert c.get("/jobs").json() == []
 
@@ -146,10 +171,14 @@ def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: A
     assert row.locator("td[data-col=spl]").inner_text() == f"{episode_weighted(table, 'spl'):.1f}"
     assert row.locator("td[data-col=results]").inner_text() == str(done["total"])
     assert row.get_attribute("data-state") == "done" and "goal_radius=1.1" in row.inner_text()
+    assert row.locator("td[data-col=owner]").inner_text() == "admin"
     screenshot(page, "jobs")
 
     page.locator(f"#jobs tr[data-job='{job_id}'] a").first.click()
     page.wait_for_url(f"**/dashboard/jobs/{job_id}")
+    # signed in once for this browser session: another page knows it without asking again
+    page.wait_for_function("document.getElementById('signin-who').textContent === 'signed in as admin (admin)'")
+    assert page.locator("#job-owner").inner_text() == "admin"
     for c in table:
         tr = page.locator(f"#table1 tr[data-curvature={c['curvature']}]")
         assert tr.locator(f"td[data-cell={c['difficulty']}-success]").inner_text() == f"{c['success']:.1f}"
@@ -164,8 +193,17 @@ def test_cancel_button_cancels_a_queued_job(page: Any, service: Service) -> None
     with service.client() as c:  # the random agent runs on agent workers, and this service has none: it stays queued
         job = c.post("/jobs", json={"agent": "random", "split": SPLIT}).json()
     page.goto(f"{service.url}/dashboard")
-    page.locator("input[name=token]").fill(TOKEN)
+    # another submitter may not cancel it: the reason shows, and the job stays queued
+    assert sign_in(page, add_user(service, "sam", "submitter")) == "signed in as sam (submitter)"
     row = page.locator(f"#jobs tr[data-job='{job['id']}']")
+    row.locator("input[name=jobs]").check()  # a ticked box holds the page's reload, which would clear the message
+    row.locator("button.cancel").click()
+    page.wait_for_function("document.getElementById('submit-msg').textContent.includes('cancel refused (403)')")
+    assert "only its owner or an admin may cancel it" in page.locator("#submit-msg").inner_text()
+    assert service.job(job["id"])["state"] == "queued"
+    row.locator("input[name=jobs]").uncheck()
+    page.locator("#signin-out").click()
+    assert sign_in(page) == "signed in as admin (admin)"
     assert row.get_attribute("data-state") == "queued"
     row.locator("button.cancel").click()
     page.wait_for_selector(f"#jobs tr[data-job='{job['id']}'][data-state=cancelled]")
@@ -292,7 +330,7 @@ def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, 
                          variant={"stop_steps": 1000}, keep_frames=4)
     episode = service.episodes(job["id"])[0]
     page.goto(f"{service.url}/dashboard/episodes/{episode['id']}")
-    page.locator("#live-token").fill(TOKEN)
+    assert sign_in(page) == "signed in as admin (admin)"
     node = page.locator("#live-graph g.node").first
     node.wait_for(timeout=120_000)  # the first live view with a landmark node
     assert page.locator("#live-view").get_attribute("src").startswith("data:image/jpeg;base64,")  # type: ignore[union-attr]

@@ -46,6 +46,7 @@ class JobOverview:
     success: float | None  # percent over the stored results (episode mean), None without results
     spl: float | None
     waiting_for: str | None = None  # why its queued episodes get no lease (no live worker serves its agent)
+    owner: str | None = None  # the user who submitted it
 
     @property
     def running(self) -> bool:
@@ -80,7 +81,7 @@ def job_overviews(scheduler: Scheduler, limit: int = 200, offset: int = 0) -> li
             progress=finished / j.total_episodes if j.total_episodes else 1.0,
             eta_s=eta_seconds(j.state, j.started_at, now, finished, c[TaskState.QUEUED] + c[TaskState.LEASED]),
             results=n, success=None if succ is None else 100.0 * float(succ), spl=None if spl is None else 100.0 * float(spl),
-            waiting_for=waiting.get((j.agent, j.checkpoint_digest)) if c[TaskState.QUEUED] else None))
+            waiting_for=waiting.get((j.agent, j.checkpoint_digest)) if c[TaskState.QUEUED] else None, owner=j.owner))
     return out
 
 

@@ -42,7 +42,7 @@ from services.states import JOB_ACTIVE, JOB_TERMINAL, TASK_OPEN, TASK_TERMINAL, 
 
 HERE = Path(__file__).resolve().parent
 STATIC_FILES = {"dashboard.css": "text/css", "jobs.js": "text/javascript", "episode.js": "text/javascript",
-                "live.js": "text/javascript", "frames.js": "text/javascript"}
+                "live.js": "text/javascript", "frames.js": "text/javascript", "auth.js": "text/javascript"}
 COLUMNS = (*DIFFICULTIES, "average")
 MAX_COMPARED = 12
 EPISODES_PER_PAGE = 100

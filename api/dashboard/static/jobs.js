@@ -1,19 +1,13 @@
 // The jobs page: submit a job through POST /jobs (the field errors beside the fields), cancel through
-// DELETE /jobs/{id}, both with the bearer token typed in (kept for this browser tab), and reload while jobs run
+// DELETE /jobs/{id}, both as the user signed in at the top of the page (auth.js), and reload while jobs run
 // unless the form is being filled in.
 (function () {
   const form = document.getElementById('submit-form');
   const msg = document.getElementById('submit-msg');
-  const token = document.getElementById('token');
-  token.value = sessionStorage.getItem('feudalnav_token') || '';
+  const auth = window.feudalnavAuth;
   let editing = false;
   form.addEventListener('input', () => { editing = true; });
 
-  function auth() {
-    const t = token.value.trim();
-    sessionStorage.setItem('feudalnav_token', t);
-    return { 'Authorization': 'Bearer ' + t, 'Content-Type': 'application/json' };
-  }
   function clearErrors() {
     form.querySelectorAll('[data-field]').forEach(el => { el.classList.remove('invalid'); el.querySelector('.err').textContent = ''; });
     msg.textContent = ''; msg.className = '';
@@ -51,13 +45,13 @@
   form.addEventListener('submit', async (ev) => {
     ev.preventDefault();
     clearErrors();
-    if (!token.value.trim()) { fieldError('token', 'the api token is needed (data/api_token)'); return; }
+    if (!auth.signedIn()) { msg.textContent = 'sign in first (top of the page)'; msg.className = 'bad'; auth.ask(); return; }
     let payload;
     try { payload = body(); } catch (e) { fieldError(e.field, e.message); return; }
     msg.textContent = 'submitting...';
     let r, j = {};
     try {
-      r = await fetch('/jobs', { method: 'POST', headers: auth(), body: JSON.stringify(payload) });
+      r = await fetch('/jobs', { method: 'POST', headers: auth.headers(), body: JSON.stringify(payload) });
       j = await r.json().catch(() => ({}));
     } catch (e) { msg.textContent = 'api unreachable: ' + e; msg.className = 'bad'; return; }
     if (r.ok) {
@@ -72,13 +66,12 @@
       const loc = (d.loc || []).filter(p => p !== 'body');
       if (loc.length) placed = fieldError(String(loc[0]), d.msg || 'invalid') || placed;
     }
-    if (r.status === 401 || r.status === 403) placed = fieldError('token', typeof j.detail === 'string' ? j.detail : 'refused') || placed;
     msg.textContent = `refused (${r.status}): ${j.message || (typeof j.detail === 'string' ? j.detail : '')}`;
     msg.className = 'bad';
   });
   document.querySelectorAll('button.cancel').forEach(b => b.addEventListener('click', async () => {
-    if (!token.value.trim()) { clearErrors(); fieldError('token', 'the api token is needed to cancel a job'); token.focus(); return; }
-    const r = await fetch(`/jobs/${b.dataset.job}`, { method: 'DELETE', headers: auth() });
+    if (!auth.signedIn()) { clearErrors(); msg.textContent = 'sign in first to cancel a job'; msg.className = 'bad'; auth.ask(); return; }
+    const r = await fetch(`/jobs/${b.dataset.job}`, { method: 'DELETE', headers: auth.headers() });
     const j = await r.json().catch(() => ({}));
     if (r.ok) { location.reload(); return; }
     clearErrors();

@@ -5,7 +5,6 @@
   const EP = Number(panel.dataset.episode), JOB = Number(panel.dataset.job), KEY = panel.dataset.key;
   const $ = id => document.getElementById(id);
   const SVG = 'http://www.w3.org/2000/svg';
-  $('live-token').value = sessionStorage.getItem('feudalnav_token') || '';
   let running = false;
   function el(name, attrs) { const e = document.createElementNS(SVG, name); for (const k in attrs) e.setAttribute(k, attrs[k]); return e; }
   function draw(nodes, current) {
@@ -48,11 +47,11 @@
     setTimeout(poll, 500);
   }
   async function send(kind) {
-    const token = $('live-token').value.trim(); sessionStorage.setItem('feudalnav_token', token);
+    if (!window.feudalnavAuth.signedIn()) { $('live-msg').textContent = 'sign in first (top of the page)'; window.feudalnavAuth.ask(); return; }
     const node = $('live-node').value;
     if (node === '') { $('live-msg').textContent = 'no landmark node yet'; return; }
     const r = await fetch(`/jobs/${JOB}/interventions`, { method: 'POST',
-      headers: { 'Authorization': 'Bearer ' + token, 'Content-Type': 'application/json' },
+      headers: window.feudalnavAuth.headers(),
       body: JSON.stringify({ episode_key: KEY, node_id: Number(node), kind: kind }) });
     const j = await r.json().catch(() => ({}));
     $('live-msg').textContent = r.ok ? `sent: ${kind} node ${j.node_id}` : `refused (${r.status}): ${j.message || JSON.stringify(j)}`;
