@@ -20,11 +20,12 @@ class Candidate:
     last_served_seq: int
 
 
-def lease_order(jobs: Sequence[Candidate], in_flight: Mapping[str | None, int], fair_share: bool = True) -> list[Candidate]:
-    """``jobs`` in the order to try them; ``in_flight``: leased episodes per owner."""
+def lease_order(jobs: Sequence[Candidate], in_flight: Mapping[str | None, int], owner_served: Mapping[str | None, int],
+                fair_share: bool = True) -> list[Candidate]:
+    """``jobs`` in the order to try them; ``in_flight``: leased episodes per owner; ``owner_served``: the serve sequence
+    number of each owner's latest lease, over all its jobs (finished ones too, or a user whose job just ran out would
+    seem never served)."""
     if not fair_share:
         return sorted(jobs, key=lambda j: (-j.priority, j.last_served_seq, j.job_id))
-    served: dict[str | None, int] = {}
-    for j in jobs:
-        served[j.owner] = max(served.get(j.owner, 0), j.last_served_seq)
-    return sorted(jobs, key=lambda j: (in_flight.get(j.owner, 0), served[j.owner], -j.priority, j.last_served_seq, j.job_id))
+    return sorted(jobs, key=lambda j: (in_flight.get(j.owner, 0), owner_served.get(j.owner, 0), -j.priority,
+                                       j.last_served_seq, j.job_id))

@@ -44,8 +44,9 @@ class LeasesMixin(SchedulerBase):
                 select(Job.owner, func.count()).join(EpisodeTask, EpisodeTask.job_id == Job.id)
                 .where(EpisodeTask.state == TaskState.LEASED).group_by(Job.owner)
             ).all())
+            owner_served = dict(s.execute(select(Job.owner, func.max(Job.last_served_seq)).group_by(Job.owner)).all())
             order = lease_order([Candidate(j.id, j.owner, j.priority, j.last_served_seq) for j in active.values()],
-                                in_flight, fair_share=getattr(self._settings, "fair_share", True))
+                                in_flight, owner_served, fair_share=getattr(self._settings, "fair_share", True))
             for job in (active[c.job_id] for c in order):
                 spec = installed_agents().get(job.agent)
                 privileged = spec is not None and spec.privileged
