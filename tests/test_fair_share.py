@@ -79,7 +79,7 @@ def test_shares_stay_equal_while_leases_turn_over(jobs: list[tuple[int, int, int
     grant, once the first round of grants has filled the slots."""
     for g in simulate(jobs, slots, [0] * 200)[slots:]:
         after = {**g.holding, g.owner: g.holding[g.owner] + 1}
-        assert max(after.values()) - min(after.values()) <= 1 or g.holding[g.owner] == min(g.holding.values()), g
+        assert max(after.values()) - min(after.values()) <= 1, g
 
 
 def test_within_a_user_priority_then_round_robin_and_without_fair_share_the_order_of_before() -> None:
