@@ -1,5 +1,5 @@
-"""Schemathesis over the live OpenAPI schema of a running `feudalnav api` (uvicorn, embedded router), with and
-without the bearer token, on a bounded budget: no server error (5xx), every response conforms to the schema
+"""Schemathesis over the live OpenAPI schema of a running `feudalnav api` (uvicorn, embedded router), with the token of
+each role (admin, submitter, viewer) and without one, on a bounded budget: no server error (5xx), every response conforms to the schema
 (status code, content type, headers, body), and input the schema forbids is refused with a 4xx.
 
 Before the fuzzing a random-agent job runs to the end on real workers, so that the ids the fuzzer tries (jobs,
@@ -9,6 +9,8 @@ episodes from 1 up) find stored results and trajectories, not only 404s.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from urllib.parse import quote
 
@@ -32,10 +34,11 @@ from tests.test_service_support import TOKEN, Service, make_data
 pytestmark = pytest.mark.slow
 
 # cases per operation, auth and generation mode (positive: valid input; negative: input the schema forbids):
-# 11 operations x 2 x 2 x 25 stay under a minute on the 2-core VM; FEUDALNAV_FUZZ_EXAMPLES=200 for a deeper run
+# 15 operations x 4 roles x 2 x 25; FEUDALNAV_FUZZ_EXAMPLES=200 for a deeper run
 MAX_EXAMPLES = int(os.environ.get("FEUDALNAV_FUZZ_EXAMPLES", "25"))
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
           response_schema_conformance, negative_data_rejection]
+ROLE_TOKENS: dict[str, str] = {}  # role -> token of a user the live service was given (admin: the api token)
 BUDGET = settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
                   suppress_health_check=list(HealthCheck))
 
@@ -52,6 +55,10 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         job = svc.submit(agent="random", seed=1)
         assert svc.wait_job(job["id"], timeout=120)["state"] == "done", svc.logs()
         svc.procs.pop("sim-0").stop()  # nothing runs while the fuzzer submits jobs
+        for name, role in (("sub", "submitter"), ("view", "viewer")):
+            added = subprocess.run([sys.executable, "-m", "services.cli", "users", "add", name, "--role", role, "--data-dir",
+                                    str(data)], env=svc.env(), capture_output=True, text=True, check=True)
+            ROLE_TOKENS[role] = added.stdout.strip()
         yield svc
     finally:
         svc.stop()
@@ -74,11 +81,12 @@ def fuzz_operation(operation: APIOperation, mode: GenerationMode, headers: dict[
 
 
 @pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE], ids=str)
-@pytest.mark.parametrize("token", [True, False], ids=["with-token", "without-token"])
+@pytest.mark.parametrize("role", ["admin", "submitter", "viewer", "no-token"])
 def test_every_operation_answers_without_server_errors_and_as_documented(
-    api_schema: schemathesis.BaseSchema, live: Service, mode: GenerationMode, token: bool
+    api_schema: schemathesis.BaseSchema, live: Service, mode: GenerationMode, role: str
 ) -> None:
-    headers = {"Authorization": f"Bearer {TOKEN}"} if token else {}
+    token = TOKEN if role == "admin" else ROLE_TOKENS.get(role)
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
     operations = [result.ok() for result in api_schema.get_all_operations()]
     assert len(operations) >= 11, [op.label for op in operations]
     if mode == GenerationMode.NEGATIVE:  # an operation that takes no input has no input the schema forbids

@@ -123,7 +123,7 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
         assert json.loads(as_json.stdout)["state"] == "done" and "job " in as_json.stderr  # progress on stderr only
         bad = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "random", "--split", SPLIT, "--api", f"http://127.0.0.1:{port}",
                               "--token", "wrong"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
-        assert bad.returncode == 2 and "wrong bearer token" in bad.stderr
+        assert bad.returncode == 2 and "invalid bearer token: unknown token" in bad.stderr
         workers = httpx.get(f"http://127.0.0.1:{port}/workers", timeout=10).json()
         kinds = sorted(w["kind"] for w in workers if w["alive"])
         assert kinds == ["agent"] + ["sim"] * len(os.sched_getaffinity(0))  # the default: one sim runner per core

@@ -31,7 +31,7 @@ def test_missing_and_wrong_token_are_refused(service: Service) -> None:
     r = post(service, body, token=None)
     assert r.status_code == 401 and "token" in r.text
     r = post(service, body, token="not-the-token")
-    assert r.status_code == 403 and "wrong" in r.text
+    assert r.status_code == 401 and "invalid bearer token: unknown token" in r.text
     r = httpx.delete(f"{service.url}/jobs/1", timeout=30)
     assert r.status_code == 401
     assert httpx.get(f"{service.url}/jobs", timeout=30).status_code == 200  # reading needs no token
