@@ -98,16 +98,18 @@ def test_rest_and_dashboard_show_the_same_table(tmp_path: Path) -> None:
         scheduler: Scheduler = client.app.state.scheduler  # type: ignore[attr-defined]
         clock = FakeClock()
         scheduler._clock = clock  # the jobs' order in time
-        run_job(scheduler, clock, [1.0] * 12, agent="oracle")
-        run_job(scheduler, clock, [1.0] * 3 + [0.0] * 9, agent="random", variant={"stop_probability": 0.1})
+        run_job(scheduler, clock, [1.0] * 12, agent="oracle", owner="alice")
+        run_job(scheduler, clock, [1.0] * 3 + [0.0] * 9, agent="random", variant={"stop_probability": 0.1}, owner="bob")
         body = client.get("/leaderboard", params={"split": "test"}).json()
         (table,) = body["tables"]
-        assert [(r["agent"], r["success"], r["job"]) for r in table["rows"]] == [("oracle", 100.0, "/jobs/1"), ("random", 25.0, "/jobs/2")]
+        assert [(r["agent"], r["success"], r["job"], r["owner"]) for r in table["rows"]] == [
+            ("oracle", 100.0, "/jobs/1", "alice"), ("random", 25.0, "/jobs/2", "bob")]
         assert table["rows"][1]["success_ci"][0] < 25.0 < table["rows"][1]["success_ci"][1]
         assert client.get("/leaderboard", params={"split": "../etc"}).status_code == 422
         assert client.get("/leaderboard").status_code == 422  # split is required
         page = client.get("/dashboard/leaderboard", params={"split": "test"}).text
         assert 'data-agent="oracle"' in page and 'data-agent="random"' in page and "stop_probability=0.1" in page
+        assert '<td class="l" data-col="owner">alice</td>' in page and '<td class="l" data-col="owner">bob</td>' in page
         assert page.index('data-agent="oracle"') < page.index('data-agent="random"')
         assert client.get("/dashboard/leaderboard", params={"split": "a/b"}).status_code == 422
         assert "no job finished on val/all yet" in client.get("/dashboard/leaderboard", params={"split": "val"}).text

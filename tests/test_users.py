@@ -222,6 +222,12 @@ def test_permission_matrix(caller: str, client: TestClient, people: dict[str, st
     assert client.get(f"/jobs/{job['id']}").json()["state"] == ("cancelled" if cancel == 200 else "queued")
 
 
+def test_the_rest_version_says_users_came(client: TestClient) -> None:
+    schema = client.get("/openapi.json").json()
+    assert schema["info"]["version"] == "0.2.0" and {"/me", "/audit"} <= set(schema["paths"])
+    assert "owner" in schema["components"]["schemas"]["JobOut"]["properties"]
+
+
 def test_the_audit_trail_records_every_mutation(client: TestClient, people: dict[str, str]) -> None:
     job = _job(client, people["alice"])
     assert _intervene(client, job, bearer(people["alice"])).status_code == 201
