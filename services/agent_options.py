@@ -128,6 +128,13 @@ class OptionError(ValueError):
         super().__init__("; ".join(f"variant.{name}: {why}" for name, why in self.problems.items()))
 
 
+# where a learned agent's networks run (agent_worker/nn/backends.py); the api checks a job's choice without torch
+INFERENCE_BACKENDS = ("torch", "onnx")
+DEFAULT_BACKEND = "torch"
+BACKEND_OPTION = OptionSpec("backend", str, DEFAULT_BACKEND, "where the networks run: torch, or ONNX Runtime on graphs "
+                            "exported from the same weights", choices=INFERENCE_BACKENDS)
+
+
 def _feudalnav() -> tuple[OptionSpec, ...]:
     unit = {"minimum": 0.0, "maximum": 1.0}
     return (
@@ -154,6 +161,7 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
+        BACKEND_OPTION,
     )
 
 
@@ -165,7 +173,7 @@ ORACLE_OPTIONS = (OptionSpec("goal_radius", float, FORWARD_STEP_M, "stop within 
 FEUDALNAV_OPTIONS = _feudalnav()
 BC_OPTIONS = (OptionSpec("stop_threshold", float, None, "stop when P(stop) reaches this (null: the most likely of the 4 actions)",
                          nullable=True, minimum=0.0, maximum=1.0),
-              OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"))
+              OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"), BACKEND_OPTION)
 
 
 def check_options(agent: str, specs: Mapping[str, OptionSpec], options: Mapping[str, Any]) -> None:

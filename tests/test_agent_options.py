@@ -14,6 +14,7 @@ import pytest
 
 from agent_worker.bc import agent as bc_agent
 from agent_worker.feudalnav import agent as feudalnav
+from agent_worker.nn.backends import BACKENDS
 from agent_worker.nn.waynet import INPUTS
 from services.agent_options import OptionSpec
 from services.agent_registry import agent_spec
@@ -24,7 +25,7 @@ from sim_worker.world.env import HouseEnv
 from tests.house_fixtures import apartment
 from tests.test_runner import StubCamera, _episode
 
-FEUDALNAV_CHOICES = {"waynet_input": INPUTS, "worker": feudalnav.WORKERS, "matcher": feudalnav.MATCHERS}
+FEUDALNAV_CHOICES = {"waynet_input": INPUTS, "worker": feudalnav.WORKERS, "matcher": feudalnav.MATCHERS, "backend": BACKENDS}
 
 
 def annotation(spec: OptionSpec) -> Any:

@@ -99,7 +99,7 @@ def test_good_options_are_accepted_and_stored_as_given(client: TestClient) -> No
         ("oracle", {"goal_radius": 0}, "goal_radius: expected a finite number > 0, got 0"),
         ("oracle", {"goal_radius": "far"}, "goal_radius: expected a finite number > 0, got 'far' (string)"),
         ("bc", {"stop_threshold": 1.5}, "stop_threshold: expected a finite number in [0, 1] or null (the default), got 1.5"),
-        ("bc", {"mpm": False}, "agent 'bc' has no option 'mpm'; its options are: stop_threshold, threads"),
+        ("bc", {"mpm": False}, "agent 'bc' has no option 'mpm'; its options are: backend, stop_threshold, threads"),
     ],
 )
 def test_the_other_agents_are_checked_too(client: TestClient, agent: str, variant: dict[str, Any], accepts: str) -> None:

@@ -23,8 +23,9 @@ import torch
 
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.nn.bcnet import BC_CONFIG, BC_FORMAT, BC_WEIGHTS, BCNet
-from agent_worker.nn.checkpoints import WEIGHTS_DIR
-from services.agent_options import options_dataclass
+from agent_worker.nn.backends import BACKENDS, Net, compile_net, export_key
+from agent_worker.nn.checkpoints import WEIGHTS_DIR, bc_digest
+from services.agent_options import DEFAULT_BACKEND, options_dataclass
 from services.agents import Capabilities
 from services.nav_types import Action, Observation
 
@@ -38,8 +39,11 @@ class BcOptions:
     # None: the head's most likely of the 4 actions; a number: stop exactly when P(stop) >= it
     stop_threshold: float | None = None
     threads: int = 0  # torch threads; 0 = leave torch's default
+    backend: str = DEFAULT_BACKEND  # where the network runs (agent_worker.nn.backends): torch, or ONNX Runtime
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         t = self.stop_threshold
         if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)
                               or not 0.0 <= t <= 1.0):
@@ -50,11 +54,34 @@ class BcOptions:
             raise ValueError(f"checkpoint must be a folder path or None, got {self.checkpoint!r}")
 
 
+class _GoalCode(torch.nn.Module):
+    def __init__(self, net: BCNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, goal: torch.Tensor) -> torch.Tensor:
+        return self.net.goal_code(goal)
+
+
+class _Step(torch.nn.Module):
+    """One step as probabilities: views, goal codes, hidden -> P(action) (B, 4), new hidden."""
+
+    def __init__(self, net: BCNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, views: torch.Tensor, code: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits, h_new = self.net.step(views, code, h)
+        return torch.softmax(logits, dim=1), h_new
+
+
 @dataclass(frozen=True)
 class BcModels:
     path: Path
     config: dict[str, Any]
     net: BCNet
+    goal_code: Net  # the network's parts on the chosen backend
+    step: Net
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -63,7 +90,7 @@ class BcModels:
 
 
 @lru_cache(maxsize=8)
-def load_bc(path: Path) -> BcModels:
+def load_bc(path: Path, backend: str = DEFAULT_BACKEND, threads: int = 0) -> BcModels:
     cfg_path, weights = path / BC_CONFIG, path / BC_WEIGHTS
     if not cfg_path.is_file() or not weights.is_file():
         raise FileNotFoundError(
@@ -77,7 +104,15 @@ def load_bc(path: Path) -> BcModels:
     net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     net.eval()
     net.to(memory_format=torch.channels_last)
-    return BcModels(path, config, net)
+    w, h = (int(v) for v in config["image_size"])
+    key = export_key(bc_digest(str(path)) or str(path), "bc", f"{w}x{h}") if backend == "onnx" else ""
+    goal = np.zeros((1, 4, h, w), np.float32)
+    with torch.no_grad():
+        code = net.goal_code(torch.from_numpy(goal)).numpy()
+    goal_code = compile_net(_GoalCode(net), [goal], backend=backend, key=key, name="bc_goal", outputs=("code",), threads=threads)
+    step = compile_net(_Step(net), [goal, code, np.zeros((1, net.hidden), np.float32)], backend=backend, key=key,
+                       name="bc_step", outputs=("probs", "hidden"), threads=threads)
+    return BcModels(path, config, net, goal_code, step)
 
 
 class BcAgent:
@@ -91,8 +126,8 @@ class BcAgent:
 
     def __init__(self, options: BcOptions, models: BcModels) -> None:
         self.options, self.models = options, models
-        self._goal: torch.Tensor | None = None
-        self.hidden = torch.zeros(models.net.hidden)
+        self._goal: np.ndarray | None = None
+        self.hidden = np.zeros(models.net.hidden, np.float32)
         self.p_stop: float | None = None
         self.steps = 0
         if options.threads > 0:
@@ -101,9 +136,8 @@ class BcAgent:
     def reset(self, goal: Observation, *, seed: int) -> None:
         self.seed = seed  # deterministic; kept for logs
         arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
-        with torch.no_grad():
-            self._goal = self.models.net.goal_code(torch.from_numpy(arr[None]))[0]
-        self.hidden = torch.zeros(self.models.net.hidden)
+        self._goal = self.models.goal_code(arr[None])[0][0]
+        self.hidden = np.zeros(self.models.net.hidden, np.float32)
         self.p_stop, self.steps = None, 0
 
     def act(self, observation: Observation) -> Action:
@@ -136,13 +170,11 @@ def act_batch(agents: Sequence[BcAgent], observations: Sequence[Observation]) ->
     for idx in groups.values():
         models = agents[idx[0]].models
         views = np.stack([rgbd_tensor_array(observations[i].rgb, observations[i].depth, models.image_size) for i in idx])
-        with torch.no_grad():
-            logits, hidden = models.net.step(torch.from_numpy(views), torch.stack([agents[i]._goal for i in idx]),
-                                             torch.stack([agents[i].hidden for i in idx]))
-            probs = torch.softmax(logits, dim=1).numpy()
+        probs, hidden = models.step(views, np.stack([agents[i]._goal for i in idx]),  # type: ignore[misc]
+                                    np.stack([agents[i].hidden for i in idx]))
         for k, i in enumerate(idx):
             a = agents[i]
-            a.hidden, a.p_stop, a.steps = hidden[k].clone(), float(probs[k, int(Action.STOP)]), a.steps + 1
+            a.hidden, a.p_stop, a.steps = hidden[k].copy(), float(probs[k, int(Action.STOP)]), a.steps + 1
             out[i] = a.decide(probs[k])
     return [a if a is not None else Action.STOP for a in out]
 
@@ -151,4 +183,4 @@ def make_agent(**options: Any) -> BcAgent:
     """Build a BC agent; options are the fields of BcOptions (unknown names are an error)."""
     opts = options_dataclass(BcOptions, options, "BC")
     path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
-    return BcAgent(opts, load_bc(path))
+    return BcAgent(opts, load_bc(path, opts.backend, opts.threads))

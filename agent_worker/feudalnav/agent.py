@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import torch
 
-from services.agent_options import options_dataclass
+from services.agent_options import DEFAULT_BACKEND, options_dataclass
 from services.agents import Capabilities
 from services.det_rule import det_action
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
@@ -45,9 +45,11 @@ from agent_worker.perception.isomap import Imitator
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.perception.matching import Calibration, Features, Matcher, MatchResult
 from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
-from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
+from agent_worker.feudalnav.networks import Networks, build_networks
+from agent_worker.nn.backends import BACKENDS
+from agent_worker.nn.goalnet import GoalNet, ViewFeatures
 from agent_worker.nn.manifest import MANIFEST, WeightsManifest
-from agent_worker.nn.checkpoints import WEIGHTS_DIR
+from agent_worker.nn.checkpoints import WEIGHTS_DIR, digest_of, feudalnav_files
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
@@ -93,9 +95,14 @@ class AgentOptions:
     # goal only facing its way); at most 3 times an episode, 1 m apart
     look_around: bool = True
     threads: int = 0  # torch threads; 0 = leave torch's default
+    # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
+    # same weights into the data folder's cache at first use
+    backend: str = DEFAULT_BACKEND
 
     def __post_init__(self) -> None:
         _check_types(self)
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.stop_depth_m < 0:
             raise ValueError(f"stop_depth_m must be >= 0, got {self.stop_depth_m}")
         if self.waynet_input not in INPUTS:
@@ -150,6 +157,12 @@ class Models:
     calibration: Calibration
     goal_net: GoalNet | None = None
     goal_alpha: dict[str, float] = field(default_factory=dict)  # thresholds stored with the goal matcher
+    nets: Networks | None = None  # the networks above on the chosen backend (feudalnav.networks)
+
+    @property
+    def run(self) -> Networks:
+        assert self.nets is not None  # load_models always builds them
+        return self.nets
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -171,7 +184,8 @@ def _load_state(model: torch.nn.Module, path: Path) -> None:
 
 
 @lru_cache(maxsize=8)
-def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net: bool = False) -> Models:
+def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net: bool = False, backend: str = DEFAULT_BACKEND,
+                threads: int = 0) -> Models:
     manifest_path = path / MANIFEST
     if not manifest_path.is_file():
         raise FileNotFoundError(
@@ -198,7 +212,10 @@ def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net:
     cal_path = path / "matcher_calibration.json"
     cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
     goal_net, goal_alpha = load_goal_matcher(path) if need_goal_net else (None, {})
-    return Models(path, manifest, enc, imitator, waynet, worker, cal, goal_net, goal_alpha)
+    nets = build_networks(enc, imitator, waynet, goal_net, worker, image_size=manifest.image_size,
+                          depth_grid=manifest.depth_grid, weights_digest=digest_of(feudalnav_files(path)) or str(path),
+                          variant=variant_name, backend=backend, threads=threads)
+    return Models(path, manifest, enc, imitator, waynet, worker, cal, goal_net, goal_alpha, nets)
 
 
 @dataclass(frozen=True)
@@ -260,8 +277,7 @@ class FeudalNavAgent:
         self.look.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
-            with torch.no_grad():
-                self._goal_view = encode_views(self.models.encoder, torch.from_numpy(arr[None]))
+            self._goal_view = self.models.run.views(arr[None])[0]
             self._goal = _NO_ORB_FEATURES
         else:
             self._goal = self.matcher.features(goal.rgb)
@@ -400,14 +416,14 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
         groups.setdefault(id(a.models), []).append(i)
     for idx in groups.values():
         models = agents[idx[0]].models
+        nets = models.run
         arrs = np.stack([agents[i]._prepare(observations[i]) for i in idx])
         with torch.no_grad():
-            views = encode_views(models.encoder, torch.from_numpy(arrs))
-            latent = models.imitator(views.emb).numpy()
+            views, latent = nets.views(arrs)
             for k, i in enumerate(idx):
                 agents[i].mpm.add((float(latent[k, 0]), float(latent[k, 1])))
                 agents[i].landmarks.observe((float(latent[k, 0]), float(latent[k, 1])))
-            way_logits = models.waynet.logits(torch.from_numpy(np.stack([agents[i]._waynet_input() for i in idx])))
+            way_logits = torch.from_numpy(nets.waynet(np.stack([agents[i]._waynet_input() for i in idx]))[0])
             prev = [agents[i]._prev_waypoint_x() for i in idx]
             hyst = torch.tensor([agents[i].options.waypoint_hysteresis for i in idx])
             prev_x = torch.tensor([0.5 if p is None else p for p in prev])
@@ -416,10 +432,11 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
                        and agents[i].options.matcher == "learned" and agents[i]._goal_view is not None]
             heads: dict[int, tuple[float, float, float, float]] = {}
             if learned:
-                assert models.goal_net is not None  # loaded with need_goal_net for the learned matcher
+                assert nets.goal is not None  # loaded with need_goal_net for the learned matcher
                 cur = views.index(torch.tensor(learned))
                 goal = ViewFeatures.cat([agents[idx[k]]._goal_view for k in learned])  # type: ignore[misc]
-                p_stop, p_near, gx, grange = (t.tolist() for t in GoalNet.decode(models.goal_net(cur, goal)))
+                out = nets.goal(*(t.numpy() for t in (*cur.parts(), *goal.parts())))[0]
+                p_stop, p_near, gx, grange = (t.tolist() for t in GoalNet.decode(torch.from_numpy(out)))
                 heads = {k: (p_stop[n], p_near[n], gx[n], grange[n]) for n, k in enumerate(learned)}
         pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
         for k, i in enumerate(idx):
@@ -449,10 +466,8 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, decision.confidence,
                               decision.area, decision.depth_m, actions[i] if actions[i] is not None else Action.STOP)
         if pending:
-            assert models.worker is not None  # built with need_worker for the classifier worker
-            with torch.no_grad():
-                logits = models.worker(torch.from_numpy(np.stack([p[2] for p in pending])),
-                                       torch.tensor([p[1] for p in pending], dtype=torch.float32))
+            assert nets.worker is not None  # built with need_worker for the classifier worker
+            logits = nets.worker(np.stack([p[2] for p in pending]), np.array([p[1] for p in pending], dtype=np.float32))[0]
             for (i, _, _), c in zip(pending, logits.argmax(1).tolist()):
                 actions[i] = WORKER_ACTIONS[c]
                 agents[i].last = _replace_action(agents[i].last, actions[i])
@@ -480,5 +495,5 @@ def make_agent(**options: Any) -> FeudalNavAgent:
     opts = options_dataclass(AgentOptions, options, "FeudalNav")
     path = Path(opts.checkpoint).expanduser().resolve() if opts.checkpoint else DEFAULT_WEIGHTS
     models = load_models(path, opts.variant.name, opts.worker == "classifier",
-                         opts.goal_matching and opts.matcher == "learned")
+                         opts.goal_matching and opts.matcher == "learned", opts.backend, opts.threads)
     return FeudalNavAgent(opts, models)

@@ -46,6 +46,9 @@ class ViewFeatures:
     pooled: torch.Tensor  # (B, C) mean of the map, L2-normalised
     depth: torch.Tensor  # (B, 48) depth / DEPTH_MAX_M, area-averaged
 
+    def parts(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.emb, self.cells, self.pooled, self.depth
+
     def index(self, idx: torch.Tensor) -> "ViewFeatures":
         return ViewFeatures(self.emb[idx], self.cells[idx], self.pooled[idx], self.depth[idx])
 
