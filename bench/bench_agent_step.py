@@ -5,7 +5,9 @@ On rendered views along random walks of a few test episodes (120x90, the evaluat
 - the bare forward passes at batch 1 on the same inputs: the encoder (ResNet-18, 128x96), WayNet (ResNet-18,
   7 channels), the goal head, the worker; their sum is the networks' cost, and act / sum the agent's overhead;
 - ORB goal matching alone (the matcher=orb path), for comparison;
-- a bare ResNet-18 forward at the same size, the guide's reference unit.
+- a bare ResNet-18 forward at the same size, the guide's reference unit;
+- the same act() with `backend=onnx` (agent_worker/nn/backends.py: ONNX Runtime on graphs exported from the same
+  weights) and its networks' forward passes through ONNX Runtime: act_onnx / act is issue 27's figure (<= 0.6).
 Interleaves the measurements in rounds so that this VM's drifting speed affects each alike; medians over rounds.
 Records to bench/results/agent_step.json.
 
@@ -39,6 +41,7 @@ def main() -> int:
     ap.add_argument("--data-dir", type=Path, default=None)
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import numpy as np
     import torch
 
     from agent_worker.feudalnav.agent import _depth_grid, make_agent
@@ -55,7 +58,8 @@ def main() -> int:
     streams = walk_views(settings.houses_dir, episodes, args.steps)
     extra = {"checkpoint": args.checkpoint} if args.checkpoint else {}
     agent = make_agent(**extra, threads=1)
-    m = agent.models
+    onnx_agent = make_agent(**extra, threads=1, backend="onnx")
+    m, mo = agent.models, onnx_agent.models.run
     size = m.image_size
     bare = ResNet18(3, 0, m.manifest.width).eval().to(memory_format=torch.channels_last)
     orb = Matcher(m.calibration, max_side=m.manifest.match_side)
@@ -72,7 +76,9 @@ def main() -> int:
         return 1000 * (time.perf_counter() - t0) / len(views)
 
     rounds: dict[str, list[float]] = {k: [] for k in ("act", "encoder", "waynet", "goal_head", "worker", "orb_match",
-                                                      "bare_resnet18")}
+                                                      "bare_resnet18", "act_onnx", "onnx_networks")}
+    np_arrs = [a.numpy() for a in arrs]
+    np_way, np_depth = [w.numpy() for w in way_in], [d.numpy() for d in depth]
     with torch.no_grad():
         goal_view = encode_views(m.encoder, arrs[0])
         cur_views = [encode_views(m.encoder, a) for a in arrs]
@@ -91,16 +97,31 @@ def main() -> int:
                 rounds["worker"].append(timed(lambda k: m.worker(depth[k], torch.tensor([[0.5, 0.5]]))))
             rounds["orb_match"].append(timed(lambda k: orb.match_features(orb.features(views[k].rgb), goal_feats[0])))
             rounds["bare_resnet18"].append(timed(lambda k: bare(arrs[k][:, :3])))
+            t0 = time.perf_counter()
+            for goal, vs in streams:
+                onnx_agent.reset(goal, seed=0)
+                for v in vs:
+                    onnx_agent.act(v)
+            rounds["act_onnx"].append(1000 * (time.perf_counter() - t0) / len(views))
+            goal_np = [t.numpy() for t in goal_view.parts()]
+            rounds["onnx_networks"].append(timed(lambda k: (
+                feats := mo.view(np_arrs[k]), mo.waynet(np_way[k]),
+                mo.goal(*feats[:4], *goal_np) if mo.goal is not None else None,
+                mo.worker(np_depth[k], np.array([[0.5, 0.5]], np.float32)) if mo.worker is not None else None)))
     med = {k: statistics.median(v) for k, v in rounds.items() if v}
     nets = sum(med.get(k, 0.0) for k in ("encoder", "waynet", "goal_head", "worker"))
     figures = {"ms": med, "networks_ms": nets, "act_over_networks": med["act"] / nets,
+               "act_onnx_over_act": med["act_onnx"] / med["act"],
+               "act_onnx_over_onnx_networks": med["act_onnx"] / med["onnx_networks"],
                "act_over_bare_resnet18": med["act"] / med["bare_resnet18"], "rounds": rounds,
                "options": {**extra, "matcher": agent.options.matcher, "worker": agent.options.worker}}
     for k, v in med.items():
         print(f"{k:>14}: {v:6.2f} ms")
     print(f"networks at batch 1: {nets:.2f} ms; act / networks = {figures['act_over_networks']:.2f}; "
           f"act / bare ResNet-18 = {figures['act_over_bare_resnet18']:.2f}")
-    path = record("agent_step", {"machine": machine_info(("torch",)), "views": len(views), **figures})
+    print(f"backend onnx: act_onnx / act = {figures['act_onnx_over_act']:.2f}; act_onnx / its networks = "
+          f"{figures['act_onnx_over_onnx_networks']:.2f}")
+    path = record("agent_step", {"machine": machine_info(("torch", "onnxruntime")), "views": len(views), **figures})
     print(f"recorded {path}")
     return 0
 

@@ -1,6 +1,7 @@
 """The same answers from both inference backends (issue 27, item 3): each agent's episodes run in process with
 `backend=torch` and `backend=onnx` on the same episodes and seeds, compared step by step: how many episodes took
-another action anywhere, at which step they first parted, how far the goal confidences were apart before that, and
+another action anywhere, at which step they first parted, how far the goal confidences were apart before that (as the goal traces keep them: rounded to
+services.metrics.CONFIDENCE_DECIMALS, 3; tests/test_agent_backends.py compares the networks' raw outputs), and
 success / SPL of both with 95 % intervals (Wilson; normal approximation), with each backend's wall time.
 
 Run: python bench/bench_backends.py [--targets feudalnav:test/smoke,feudalnav:val/dev,bc:test/smoke] [--processes 2]
@@ -87,7 +88,7 @@ def main() -> int:
         c = compare(runs["torch"][0], runs["onnx"][0])
         print(f"  {c['episodes_with_another_action']} of {c['episodes']} episodes took another action "
               f"(first at steps {c['first_other_action_at_step']}); goal confidences within "
-              f"{c['max_goal_confidence_difference_before_parting']:.2e} over {c['steps_compared_before_parting']} steps", flush=True)
+              f"{c['max_goal_confidence_difference_before_parting']:.3f} (3 decimals kept) over {c['steps_compared_before_parting']} steps", flush=True)
         out.append({"agent": agent, "split": split, "subset": subset, "comparison": c,
                     **{b: figures(*runs[b]) for b in INFERENCE_BACKENDS},
                     "onnx_over_torch_wall": runs["onnx"][1] / runs["torch"][1]})

@@ -130,9 +130,9 @@ class OptionError(ValueError):
 
 # where a learned agent's networks run (agent_worker/nn/backends.py); the api checks a job's choice without torch
 INFERENCE_BACKENDS = ("torch", "onnx")
-DEFAULT_BACKEND = "torch"
-BACKEND_OPTION = OptionSpec("backend", str, DEFAULT_BACKEND, "where the networks run: torch, or ONNX Runtime on graphs "
-                            "exported from the same weights", choices=INFERENCE_BACKENDS)
+DEFAULT_BACKEND = "onnx"  # verified against torch: bench/results/backends.json (no action differed on smoke and val dev)
+BACKEND_OPTION = OptionSpec("backend", str, DEFAULT_BACKEND, "where the networks run: ONNX Runtime on graphs "
+                            "exported from the same weights, or torch", choices=INFERENCE_BACKENDS)
 
 
 def _feudalnav() -> tuple[OptionSpec, ...]:

@@ -6,14 +6,22 @@
 - `tiny_weights`: FeudalNav (and BC) weights of `feudalnav train --preset tiny` on the synthetic LAVN fixture,
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
+- FEUDALNAV_ONNX_CACHE: one export cache of the agents' ONNX graphs for the whole run (below).
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
 from filelock import FileLock
+
+
+# the agents' ONNX exports (agent_worker/nn/backends.py), shared by every test and the processes they start: the
+# files are named by the weights' digest and the versions that shape them, so one test run exports each network once
+os.environ.setdefault("FEUDALNAV_ONNX_CACHE", str(Path(tempfile.gettempdir()) / f"feudalnav-test-onnx-{os.getuid()}"))
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:

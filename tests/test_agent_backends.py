@@ -114,3 +114,17 @@ def test_an_episode_takes_the_same_actions_on_both_backends() -> None:
     finally:
         env.close()
     assert os.environ["FEUDALNAV_DATA_DIR"]
+
+
+def test_the_agent_worker_backend_applies_where_a_job_names_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    from agent_worker.serve import worker
+    from agent_worker.serve.worker import served_agents, with_backend
+
+    built: list[tuple[str, dict[str, object]]] = []
+    monkeypatch.setattr(worker, "make_agent", lambda name, options: built.append((name, dict(options))))
+    factory = with_backend("onnx", served_agents())
+    factory("feudalnav", {"mpm": False})
+    factory("bc", {"backend": "torch"})  # the job's own choice wins
+    factory("random", {})  # no backend option: nothing added
+    assert built == [("feudalnav", {"backend": "onnx", "mpm": False}), ("bc", {"backend": "torch"}), ("random", {})]
+    assert with_backend(None, served_agents()) is worker.make_agent

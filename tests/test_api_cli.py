@@ -14,6 +14,7 @@ import httpx
 
 from services.signals import parent_death_preexec
 from tests.test_api_support import make_split
+from tests.test_service_support import clean_env
 
 
 def _free_port() -> int:
@@ -25,7 +26,7 @@ def _free_port() -> int:
 def test_api_command_serves_and_stops(tmp_path: Path) -> None:
     make_split(tmp_path / "episodes", per_cell=1, cells=[("straight", "easy")])
     port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "api", "--no-bus", "--port", str(port), "--data-dir", str(tmp_path)],
         env=env,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from services.signals import parent_death_preexec
-from tests.test_service_support import ROOT, SPLIT, TOKEN, Service, make_data
+from tests.test_service_support import ROOT, SPLIT, Service, TOKEN, clean_env, make_data
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +37,7 @@ def run_tables(svc: Service, out: Path, bc: Path) -> subprocess.CompletedProcess
             "--data-dir", str(svc.data_dir), "--split", SPLIT, "--subset", "smoke", "--cut-per-cell", "1",
             "--rows", "t1_oracle", "t1_random", "t1_bc", "t2_nompm_rgb_det", "t3_feedback",
             "--bc-checkpoint", str(bc), "--checkpoint", str(out.parent / "no_rgb_nompm"), "--out", str(out), "--timeout", "120"]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     return subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, timeout=180, env={**env, "OMP_NUM_THREADS": "1"},
                           preexec_fn=parent_death_preexec())
 

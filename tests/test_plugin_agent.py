@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from tests.test_service_support import HEIGHT, SPLIT, TOKEN, WIDTH, Service, make_data, wait_for
+from tests.test_service_support import HEIGHT, SPLIT, Service, TOKEN, WIDTH, clean_env, make_data, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -39,7 +39,7 @@ def plugin_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def with_plugin(plugin_path: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     env["PYTHONPATH"] = os.pathsep.join([str(plugin_path), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
 

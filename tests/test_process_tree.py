@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_service_support import ROOT, free_port
+from tests.test_service_support import ROOT, clean_env, free_port
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
 
@@ -96,7 +96,7 @@ def wait_for_tree(pid: int, want: int, timeout_s: float) -> set[int]:
 @pytest.mark.parametrize("harness", ["tests", "bench"])
 def test_the_service_tree_dies_with_its_harness_even_when_sigkilled(harness: str, tmp_path: Path) -> None:
     code, args = (TEST_HARNESS, []) if harness == "tests" else (BENCH_HARNESS, [str(free_port()), str(free_port())])
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path), *args], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     tree: set[int] = set()

@@ -17,7 +17,7 @@ import pytest
 from services.cli import build_parser
 from services.service_cli import job_body, parse_variant, table_text, up_commands
 from services.signals import parent_death_preexec
-from tests.test_service_support import ROOT, SPLIT, free_port, make_data
+from tests.test_service_support import ROOT, SPLIT, clean_env, free_port, make_data
 
 pytestmark = pytest.mark.slow
 
@@ -99,7 +99,7 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
     data = tmp_path / "data"
     make_data(data, houses=1, per_cell=1)
     port, zport = free_port(), free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     env["PYTHONUNBUFFERED"] = "1"
     log = open(tmp_path / "up.log", "wb")
     up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port), "--zenoh-port", str(zport),
@@ -165,7 +165,7 @@ def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, sig
     data = tmp_path / "data"
     make_data(data, houses=1, per_cell=1)
     port, zport = free_port(), free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     env["PYTHONUNBUFFERED"] = "1"
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),
@@ -202,7 +202,7 @@ def test_sigterm_mid_job_stops_the_tree_in_reverse_order_of_dependence_within_5_
     make_data(data, houses=1, per_cell=2)
     port, zport = free_port(), free_port()
     url = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+    env = clean_env()
     env["PYTHONUNBUFFERED"] = "1"
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--data-dir", str(data), "--port", str(port),

@@ -30,6 +30,12 @@ TOKEN = "test-token-0123456789"
 WIDTH, HEIGHT = 64, 48
 
 
+def clean_env() -> dict[str, str]:
+    """This process's environment without FEUDALNAV_ settings, but for the suite's shared ONNX export cache
+    (conftest.py), so that the processes a test starts export the agents' networks once per test run."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_") or k == "FEUDALNAV_ONNX_CACHE"}
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -97,7 +103,7 @@ class Service:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def env(self) -> dict[str, str]:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
+        env = clean_env()
         env.update(FEUDALNAV_API_TOKEN=TOKEN, FEUDALNAV_DATA_DIR=str(self.data_dir), PYTHONUNBUFFERED="1",
                    FEUDALNAV_LEASE_CHECK_INTERVAL_S="1", OMP_NUM_THREADS="1")
         return env

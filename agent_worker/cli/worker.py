@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from services.agent_options import INFERENCE_BACKENDS
 from services.signals import stop_on_signals
 
 
@@ -21,6 +22,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--torch-threads", type=int, default=0,
                    help="torch CPU threads (default 0 = torch's own: every core). Beside other busy processes use "
                         "fewer: OpenMP threads spin while they wait, and oversubscribed cores slow every step")
+    p.add_argument("--backend", choices=INFERENCE_BACKENDS,
+                   help="where the agents' networks run, for jobs whose options name no backend (default: each agent's "
+                        "own, onnx); onnx exports the weights once into DATA_DIR/cache/onnx")
     p.set_defaults(func=run)
 
 
@@ -34,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.torch_threads)
 
-    overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "max_batch", "idle_timeout_s") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("connect", "worker_id", "max_episodes", "batch_window_ms", "max_batch", "idle_timeout_s",
+                                               "backend") if getattr(args, k) is not None}
     if args.no_shm:
         overrides["shared_memory"] = False
     if args.agents is not None:

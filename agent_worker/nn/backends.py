@@ -63,6 +63,11 @@ class OrtNet:
 
 
 def cache_dir() -> Path:
+    """FEUDALNAV_ONNX_CACHE where set (one cache for several data folders, as the test suite shares), else
+    <data_dir>/cache/onnx."""
+    override = os.environ.get("FEUDALNAV_ONNX_CACHE")
+    if override:
+        return Path(override)
     from services.settings import CommonSettings
 
     return CommonSettings().data_dir / "cache" / "onnx"
@@ -90,6 +95,8 @@ def export(module: torch.nn.Module, examples: Sequence[np.ndarray], path: Path, 
             # the TorchScript exporter is deprecated since torch 2.9; the dynamo one needs onnxscript, which this
             # project does not install (docs/agents.md, "Inference backends")
             warnings.simplefilter("ignore", DeprecationWarning)
+            # about GRUs traced at another batch size: the hidden state is an input here, so any batch runs
+            warnings.filterwarnings("ignore", message=".*batch_size other than 1.*", category=UserWarning)
             torch.onnx.export(module, tuple(torch.from_numpy(x) for x in examples), str(tmp), input_names=names,
                               output_names=list(outputs), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
         os.replace(tmp, path)

@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from services import bus
 from services import messages as m
-from services.agent_options import option_json
+from services.agent_options import INFERENCE_BACKENDS, option_json
 from services.agent_registry import agent_spec, agents, make_agent, resolve_factory
 from services.agents import Agent, AgentSpec, capabilities
 from services.nav_types import Action
@@ -46,6 +46,16 @@ class AgentWorkerSettings(bus.BusSettings):
     max_batch: int = Field(default=0, ge=0, description="requests handled together; 0 = half the batchable episodes, rounded up")
     idle_timeout_s: float = Field(default=300.0, gt=0.0, description="forget an episode after this long without requests")
     agents: list[str] = Field(default_factory=list, description="agents to serve (empty: every non-privileged one installed)")
+    backend: str | None = Field(
+        default=None, description="inference backend of the agents that declare a `backend` option, where a job's "
+                                  "options name none (agent_worker/nn/backends.py); unset: each agent's own default")
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str | None) -> str | None:
+        if value is not None and value not in INFERENCE_BACKENDS:
+            raise ValueError(f"backend must be one of {INFERENCE_BACKENDS}, got {value!r}")
+        return value
 
 
 def served_agents(names: Sequence[str] = ()) -> list[AgentSpec]:
@@ -60,6 +70,18 @@ def served_agents(names: Sequence[str] = ()) -> list[AgentSpec]:
             raise ValueError(f"agent {name!r} needs ground truth: the sim workers run it, not an agent worker")
         out.append(spec)
     return out
+
+
+def with_backend(backend: str | None, specs: Sequence[AgentSpec]) -> Callable[[str, Mapping[str, Any]], Agent]:
+    """make_agent, giving the agents that declare a `backend` option this worker's backend where a job names none."""
+    if backend is None:
+        return make_agent
+    takes = {s.name for s in specs if any(o.name == "backend" for o in s.options)}
+
+    def factory(name: str, options: Mapping[str, Any]) -> Agent:
+        return make_agent(name, {"backend": backend, **options} if name in takes else options)
+
+    return factory
 
 
 def catalog(worker_id: str, specs: Sequence[AgentSpec]) -> m.AgentCatalog:
@@ -351,7 +373,7 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
     queryables are up (the api asks for the catalog as soon as it sees the token)."""
     specs = served_agents(settings.agents)
     server = server or AgentServer(max_episodes=settings.max_episodes, idle_timeout_s=settings.idle_timeout_s,
-                                   served=[s.name for s in specs])
+                                   served=[s.name for s in specs], factory=with_backend(settings.backend, specs))
     key = bus.Keys.agent_serve(settings.worker_id)
     callback, inbox = bus.queue_handler()
     queryable = session.declare_queryable(key, callback)
