@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.agent_options import INFERENCE_BACKENDS
 from services.cli import count_or_auto, parse_key_values, usable_cores
 from services.metrics import CURVATURES, DIFFICULTIES, cells_from_json, format_table
 from services.progress import ProgressBar, overall_success
@@ -50,6 +51,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     up.add_argument("--agent-torch-threads", type=int, default=None,
                     help="torch threads per agent worker (default: the cores left per process once every agent worker "
                          "and sim runner has one, at least 1; on 2 cores with the default shape, 1)")
+    up.add_argument("--agent-backend", choices=INFERENCE_BACKENDS,
+                    help="where the agent workers run the agents' networks for jobs that name no backend (default: the "
+                         "agents' own, onnx)")
     up.add_argument("--sim-processes", type=count_or_auto("--sim-processes"), default="auto",
                     help="runner processes per sim worker, or 'auto': one per usable core (default auto)")
     up.add_argument("--concurrency", "-k", type=int, default=UP_CONCURRENCY,
@@ -172,9 +176,10 @@ def up_commands(args: argparse.Namespace, data_dir: Path) -> tuple[list[str], li
     else:
         auth = []
     threads = str(agent_torch_threads(args))
+    backend = ["--backend", args.agent_backend] if getattr(args, "agent_backend", None) else []
     workers = [
         (f"agent-worker-{i}", cli_argv("agent-worker", "--connect", endpoint, "--id", f"agent-{i}-{os.getpid()}",
-                                       "--torch-threads", threads, *auth))
+                                       "--torch-threads", threads, "--data-dir", str(data_dir), *backend, *auth))
         for i in range(args.agent_workers)
     ] + [
         (f"sim-worker-{i}", cli_argv("sim-worker", "--connect", endpoint, "--id", f"sim-{i}-{os.getpid()}", "--data-dir", str(data_dir), "--concurrency", str(args.concurrency), "--processes", str(args.sim_processes), *camera, *auth))

@@ -27,6 +27,7 @@ TOL = 1e-4  # float32 kernels of two runtimes: measured differences are about 1e
 @pytest.fixture(autouse=True)
 def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("FEUDALNAV_DATA_DIR", str(tmp_path))  # the export cache goes under it
+    monkeypatch.delenv("FEUDALNAV_ONNX_CACHE", raising=False)  # not the suite's shared one (conftest.py)
     return tmp_path
 
 
@@ -80,6 +81,11 @@ def test_exports_are_cached_per_weights_and_reused(data_dir: Path) -> None:
     assert {f: f.stat().st_mtime_ns for f in sorted(cache_dir().glob("*/*.onnx"))} == stamps
     load_models(WEIGHTS_DIR, "rgb_mpm", True, True, "onnx", 1)  # another variant: its own WayNet graph
     assert len({f.parent for f in cache_dir().glob("*/*.onnx")}) == 2
+
+
+def test_the_cache_can_live_elsewhere(data_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FEUDALNAV_ONNX_CACHE", str(data_dir / "shared"))
+    assert cache_dir() == data_dir / "shared"
 
 
 def test_a_failed_export_names_the_network_and_the_way_around(data_dir: Path) -> None:

@@ -33,6 +33,10 @@ def test_up_commands_parse_with_the_cli(tmp_path: Path) -> None:
         if parsed.command != "api":
             assert parsed.connect == ["tcp/127.0.0.1:7447"]
     assert build_parser().parse_args(api[3:]).listen == ["tcp/127.0.0.1:7447"]
+    agents = [build_parser().parse_args(w[3:]) for _, w in workers if w[3] == "agent-worker"]
+    assert [(a.data_dir, a.backend) for a in agents] == [(tmp_path, None)] * 3  # the agents' default backend, onnx
+    torch_up = up_commands(build_parser().parse_args(["up", "--agent-backend", "torch"]), tmp_path)[1]
+    assert {build_parser().parse_args(w[3:]).backend for _, w in torch_up if w[3] == "agent-worker"} == {"torch"}
     paced = up_commands(build_parser().parse_args(["up", "--human-step-ms", "50"]), tmp_path)[0]
     assert build_parser().parse_args(paced[3:]).human_step_ms == 50.0
     with pytest.raises(SystemExit):  # argparse names the option and exits

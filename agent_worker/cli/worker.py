@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from services.agent_options import INFERENCE_BACKENDS
 from services.signals import stop_on_signals
@@ -25,11 +27,16 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--backend", choices=INFERENCE_BACKENDS,
                    help="where the agents' networks run, for jobs whose options name no backend (default: each agent's "
                         "own, onnx); onnx exports the weights once into DATA_DIR/cache/onnx")
+    p.add_argument("--data-dir", type=Path, help="data folder whose cache/onnx holds the exported networks "
+                   "(default: FEUDALNAV_DATA_DIR or ./data)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from agent_worker.serve.worker import AgentWorkerSettings, main
+
+    if args.data_dir is not None:
+        os.environ["FEUDALNAV_DATA_DIR"] = str(args.data_dir)  # the export cache (agent_worker/nn/backends.py)
 
     if args.torch_threads < 0:
         raise ValueError(f"--torch-threads must be >= 0, got {args.torch_threads}")
