@@ -69,6 +69,15 @@ def main() -> int:
     way_in = [torch.cat([a, torch.zeros(1, 3, size[1], size[0])], 1) for a in arrs]
     depth = [torch.from_numpy(_depth_grid(v.depth, m.manifest.depth_grid)[None]) for v in views]
 
+    def act_all(a: Any) -> float:
+        """ms per act() over every stream, each from its reset."""
+        t0 = time.perf_counter()
+        for goal, vs in streams:
+            a.reset(goal, seed=0)
+            for v in vs:
+                a.act(v)
+        return 1000 * (time.perf_counter() - t0) / len(views)
+
     def timed(fn: Any) -> float:
         t0 = time.perf_counter()
         for k in range(len(views)):
@@ -83,12 +92,7 @@ def main() -> int:
         goal_view = encode_views(m.encoder, arrs[0])
         cur_views = [encode_views(m.encoder, a) for a in arrs]
         for _ in range(args.rounds):
-            t0 = time.perf_counter()
-            for goal, vs in streams:
-                agent.reset(goal, seed=0)
-                for v in vs:
-                    agent.act(v)
-            rounds["act"].append(1000 * (time.perf_counter() - t0) / len(views))
+            rounds["act"].append(act_all(agent))
             rounds["encoder"].append(timed(lambda k: m.imitator(encode_views(m.encoder, arrs[k]).emb)))
             rounds["waynet"].append(timed(lambda k: m.waynet.logits(way_in[k])))
             if m.goal_net is not None:
@@ -97,12 +101,7 @@ def main() -> int:
                 rounds["worker"].append(timed(lambda k: m.worker(depth[k], torch.tensor([[0.5, 0.5]]))))
             rounds["orb_match"].append(timed(lambda k: orb.match_features(orb.features(views[k].rgb), goal_feats[0])))
             rounds["bare_resnet18"].append(timed(lambda k: bare(arrs[k][:, :3])))
-            t0 = time.perf_counter()
-            for goal, vs in streams:
-                onnx_agent.reset(goal, seed=0)
-                for v in vs:
-                    onnx_agent.act(v)
-            rounds["act_onnx"].append(1000 * (time.perf_counter() - t0) / len(views))
+            rounds["act_onnx"].append(act_all(onnx_agent))
             goal_np = [t.numpy() for t in goal_view.parts()]
             rounds["onnx_networks"].append(timed(lambda k: (
                 feats := mo.view(np_arrs[k]), mo.waynet(np_way[k]),

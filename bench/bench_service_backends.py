@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import machine_info, record  # noqa: E402
-from service_tree import SPLIT, TOKEN, cli, free_port, make_data, spawn, stop, tree_cpu_s  # noqa: E402
+from service_tree import SPLIT, TOKEN, make_data, start_up, stop, tree_cpu_s  # noqa: E402
 
 from services.agent_options import INFERENCE_BACKENDS  # noqa: E402
 
@@ -74,22 +74,9 @@ def run_job(url: str, body: dict[str, Any]) -> tuple[float, int]:
 
 
 def service_run(data: Path, env: dict[str, str], logs: Path, backend: str, tag: str) -> dict[str, Any]:
-    port, zport = free_port(), free_port()
     log = logs / f"up-{tag}.log"
-    proc = spawn(cli("up", "--data-dir", str(data), "--port", str(port), "--zenoh-port", str(zport), "--agent-backend", backend),
-                 log, {**env, "FEUDALNAV_API_TOKEN": TOKEN})
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_up(data, env, log, TOKEN, "--agent-backend", backend)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if {w["kind"] for w in httpx.get(f"{url}/workers", timeout=5).json() if w["alive"]} >= {"sim", "agent"}:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"feudalnav up did not come up; see {log}")
-            time.sleep(0.3)
         run_job(url, {"agent": "feudalnav", "split": SPLIT, "max_episodes": 1})  # weights loaded, graphs exported
         parts = children(proc.pid)
         before = cpu(parts)

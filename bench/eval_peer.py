@@ -27,7 +27,7 @@ from typing import Any
 
 import httpx
 
-from service_tree import SPLIT, cli, free_port, spawn, stop
+from service_tree import SPLIT, cli, start_up, stop
 
 
 def _steps(out: Path) -> int:
@@ -84,23 +84,10 @@ def side_by_side(data_dir: Path, env: dict[str, str], logs: Path, halves: tuple[
 
 def up_runs(data_dir: Path, env: dict[str, str], logs: Path, token: str) -> list[dict[str, Any]]:
     """`feudalnav up` at its defaults; the same job twice (cold, then warm)."""
-    port, zport = free_port(), free_port()
-    proc = spawn(cli("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport)), logs / "up.log",
-                 {**env, "FEUDALNAV_API_TOKEN": token})
-    url, headers = f"http://127.0.0.1:{port}", {"Authorization": f"Bearer {token}"}
+    proc, url = start_up(data_dir, env, logs / "up.log", token)
+    headers = {"Authorization": f"Bearer {token}"}
     out = []
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                workers = httpx.get(f"{url}/workers", timeout=5).json()
-                if {w["kind"] for w in workers if w["alive"]} >= {"sim", "agent"}:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"feudalnav up did not come up; see {logs / 'up.log'}")
-            time.sleep(0.3)
         for tag in ("cold", "warm"):
             t0 = time.perf_counter()
             job = httpx.post(f"{url}/jobs", json={"agent": "feudalnav", "split": SPLIT}, headers=headers, timeout=30).json()

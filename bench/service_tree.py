@@ -205,3 +205,20 @@ async def run_job(client: httpx.AsyncClient, body: dict[str, Any] | None = None,
     return {"job_id": job["id"], "state": state["state"], "episodes": len(rows),
             "episodes_done": sum(1 for r in rows if r["state"] == "done"), "steps": steps, "wall_s": wall,
             "steps_per_s": steps / wall, "episodes_per_s": len(rows) / wall}
+
+
+def start_up(data_dir: Path, env: dict[str, str], log: Path, token: str, *extra: str) -> tuple[subprocess.Popen[bytes], str]:
+    """`feudalnav up` at its defaults (plus `extra`) on free ports; returns once a sim and an agent worker are alive."""
+    port, zport = free_port(), free_port()
+    proc = spawn(cli("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport), *extra), log,
+                 {**env, "FEUDALNAV_API_TOKEN": token})
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while True:
+        with contextlib.suppress(httpx.HTTPError):
+            if {w["kind"] for w in httpx.get(f"{url}/workers", timeout=5).json() if w["alive"]} >= {"sim", "agent"}:
+                return proc, url
+        if proc.poll() is not None or time.monotonic() > deadline:
+            stop([proc])
+            raise RuntimeError(f"feudalnav up did not come up; see {log}")
+        time.sleep(0.3)
