@@ -7,7 +7,9 @@ On rendered views along random walks of a few test episodes (120x90, the evaluat
 - ORB goal matching alone (the matcher=orb path), for comparison;
 - a bare ResNet-18 forward at the same size, the guide's reference unit;
 - the same act() with `backend=onnx` (agent_worker/nn/backends.py: ONNX Runtime on graphs exported from the same
-  weights) and its networks' forward passes through ONNX Runtime: act_onnx / act is issue 27's figure (<= 0.6).
+  weights) and its networks' forward passes through ONNX Runtime: act_onnx / act is issue 27's figure (<= 0.6);
+- act_batch over 1..3 episodes at once on each backend (batchB_BACKEND, ms per step): what the agent worker's
+  batches cost per step at the sizes the service reaches (bench_service_backends.py: about 2.3).
 Interleaves the measurements in rounds so that this VM's drifting speed affects each alike; medians over rounds.
 Records to bench/results/agent_step.json.
 
@@ -57,7 +59,7 @@ def main() -> int:
     episodes = load_episodes("test", subset="smoke", episodes_dir=settings.episodes_dir)[:3]
     streams = walk_views(settings.houses_dir, episodes, args.steps)
     extra = {"checkpoint": args.checkpoint} if args.checkpoint else {}
-    agent = make_agent(**extra, threads=1)
+    agent = make_agent(**extra, threads=1, backend="torch")
     onnx_agent = make_agent(**extra, threads=1, backend="onnx")
     m, mo = agent.models, onnx_agent.models.run
     size = m.image_size
@@ -78,6 +80,16 @@ def main() -> int:
                 a.act(v)
         return 1000 * (time.perf_counter() - t0) / len(views)
 
+    def batched(backend: str, b: int) -> float:
+        """ms per step of act_batch over b episodes at once (the agent worker's batches), each on its own stream."""
+        group = [make_agent(**extra, threads=1, backend=backend) for _ in range(b)]
+        for a, (goal, _) in zip(group, streams):
+            a.reset(goal, seed=0)
+        t0 = time.perf_counter()
+        for t in range(args.steps):
+            type(group[0]).act_batch(group, [vs[t] for _, vs in streams[:b]])
+        return 1000 * (time.perf_counter() - t0) / (args.steps * b)
+
     def timed(fn: Any) -> float:
         t0 = time.perf_counter()
         for k in range(len(views)):
@@ -86,6 +98,9 @@ def main() -> int:
 
     rounds: dict[str, list[float]] = {k: [] for k in ("act", "encoder", "waynet", "goal_head", "worker", "orb_match",
                                                       "bare_resnet18", "act_onnx", "onnx_networks")}
+    for b in range(1, len(streams) + 1):
+        for backend in ("torch", "onnx"):
+            rounds[f"batch{b}_{backend}"] = []
     np_arrs = [a.numpy() for a in arrs]
     np_way, np_depth = [w.numpy() for w in way_in], [d.numpy() for d in depth]
     with torch.no_grad():
@@ -102,6 +117,9 @@ def main() -> int:
             rounds["orb_match"].append(timed(lambda k: orb.match_features(orb.features(views[k].rgb), goal_feats[0])))
             rounds["bare_resnet18"].append(timed(lambda k: bare(arrs[k][:, :3])))
             rounds["act_onnx"].append(act_all(onnx_agent))
+            for b in range(1, len(streams) + 1):
+                for backend in ("torch", "onnx"):
+                    rounds[f"batch{b}_{backend}"].append(batched(backend, b))
             goal_np = [t.numpy() for t in goal_view.parts()]
             rounds["onnx_networks"].append(timed(lambda k: (
                 feats := mo.view(np_arrs[k]), mo.waynet(np_way[k]),
