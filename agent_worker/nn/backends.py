@@ -54,6 +54,9 @@ class OrtNet:
         opts.intra_op_num_threads = max(1, threads)
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # with several threads, ORT's workers otherwise spin between runs and take the cores that the renderer in the
+        # same process (feudalnav eval) or the sim workers beside it need (docs/agents.md, "Inference backends")
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]
 
