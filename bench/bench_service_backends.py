@@ -10,7 +10,8 @@ fraction of that bound says how much of the machine it leaves idle. (The parts a
 not each alone: what they cost there, contention included.)
 
 Run: python bench/bench_service_backends.py [--houses 2] [--per-cell 2] [--rounds 2]
-Records bench/results/service_backends.json.
+     python bench/bench_service_backends.py --concurrency 3,4,5,6   (the onnx backend at each `up -k K`)
+Records bench/results/service_backends.json (or service_backends_concurrency.json).
 """
 
 from __future__ import annotations
@@ -73,9 +74,10 @@ def run_job(url: str, body: dict[str, Any]) -> tuple[float, int]:
     return wall, sum(int(row["num_steps"]) for row in csv.DictReader(io.StringIO(text)))
 
 
-def service_run(data: Path, env: dict[str, str], logs: Path, backend: str, tag: str) -> dict[str, Any]:
+def service_run(data: Path, env: dict[str, str], logs: Path, backend: str, tag: str, concurrency: int | None = None) -> dict[str, Any]:
     log = logs / f"up-{tag}.log"
-    proc, url = start_up(data, env, log, TOKEN, "--agent-backend", backend)
+    shape = ["--concurrency", str(concurrency)] if concurrency else []
+    proc, url = start_up(data, env, log, TOKEN, "--agent-backend", backend, *shape)
     try:
         run_job(url, {"agent": "feudalnav", "split": SPLIT, "max_episodes": 1})  # weights loaded, graphs exported
         parts = children(proc.pid)
@@ -91,8 +93,22 @@ def service_run(data: Path, env: dict[str, str], logs: Path, backend: str, tag: 
     mean_batch = sum(int(s) for s, _ in batches) / max(1, sum(int(b) for _, b in batches)) if batches else None
     cores = len(os.sched_getaffinity(0))
     bound = cores / sum(per_step.values())
-    return {"backend": backend, "wall_s": wall, "steps": steps, "steps_per_s": steps / wall, "cpu_s_per_step": per_step,
+    return {"backend": backend, "concurrency": concurrency, "wall_s": wall, "steps": steps, "steps_per_s": steps / wall, "cpu_s_per_step": per_step,
             "agent_mean_batch": mean_batch, "cpu_bound_steps_per_s": bound, "fraction_of_bound": steps / wall / bound}
+
+
+def concurrency_turns(data: Path, env: dict[str, str], logs: Path, shapes: list[int], rounds: int, out: str) -> int:
+    turns = []
+    for turn in range(rounds):
+        runs = {k: service_run(data, env, logs, "onnx", f"k{k}-{turn}", concurrency=k) for k in shapes}
+        for k, r in runs.items():
+            print(f"turn {turn + 1} K={k}: {r['steps_per_s']:.1f} steps/s; mean batch {r['agent_mean_batch'] or float('nan'):.2f}; "
+                  f"{r['fraction_of_bound']:.2f} of the CPU bound", flush=True)
+        turns.append({str(k): r for k, r in runs.items()})
+    summary = {str(k): statistics.median(t[str(k)]["steps_per_s"] for t in turns) for k in shapes}
+    path = record(out, {"turns": turns, "median_steps_per_s": summary, "machine": machine_info(("torch", "onnxruntime"))})
+    print(f"median steps/s by K: {summary}; recorded {path}")
+    return 0
 
 
 def main() -> int:
@@ -101,7 +117,11 @@ def main() -> int:
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--out", default="service_backends")
+    ap.add_argument("--concurrency", default="",
+                    help="K,K,...: instead, the onnx backend at each of these episodes in flight per sim runner (`up -k`), "
+                         "in turns; recorded as <out>_concurrency")
     args = ap.parse_args()
+    shapes = [int(k) for k in args.concurrency.split(",") if k]
     turns: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench-backends-") as tmp:
         data, logs = Path(tmp) / "data", Path(tmp) / "logs"
@@ -109,6 +129,8 @@ def main() -> int:
         n = make_data(data, args.houses, args.per_cell)
         env = {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")}
         print(f"{n} episodes; {len(os.sched_getaffinity(0))} cores", flush=True)
+        if shapes:
+            return concurrency_turns(data, env, logs, shapes, args.rounds, f"{args.out}_concurrency")
         for turn in range(args.rounds):
             runs = {b: service_run(data, env, logs, b, f"{b}-{turn}") for b in INFERENCE_BACKENDS}
             for r in runs.values():

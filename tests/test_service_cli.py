@@ -15,7 +15,7 @@ import httpx
 import pytest
 
 from services.cli import build_parser
-from services.service_cli import job_body, parse_variant, table_text, up_commands
+from services.service_cli import UP_CONCURRENCY, job_body, parse_variant, table_text, up_commands
 from services.signals import parent_death_preexec
 from tests.test_service_support import ROOT, SPLIT, clean_env, free_port, make_data
 
@@ -52,7 +52,7 @@ def test_up_defaults_follow_the_machine_and_flags_override(tmp_path: Path) -> No
 
     default = build_parser().parse_args(sim_argv()[3:])
     assert default.processes == len(os.sched_getaffinity(0))  # one runner per usable core, as `sim-worker -p auto`
-    assert default.concurrency == 3
+    assert default.concurrency == UP_CONCURRENCY == 4
     assert "--processes" in (argv := sim_argv()) and argv[argv.index("--processes") + 1] == "auto"
     shaped = build_parser().parse_args(sim_argv("--sim-processes", "1", "-k", "2")[3:])
     assert (shaped.processes, shaped.concurrency) == (1, 2)
