@@ -37,7 +37,7 @@ DEFAULT_API = "http://127.0.0.1:8000"
 # `up`'s default shape follows the machine: one sim runner process per core (pybullet renders under the GIL, so
 # processes, not threads, render in parallel), each with 4 episodes in flight, so that the agent worker's batch
 # always has work while the other half renders: with the agent on ONNX Runtime the agent worker's batches grow from
-# 2.2 to 2.9 and the service gains about 8 % over 3 (README "Measured").
+# 2.2 to 2.9 and the service gains about 9 % over 3, 4 % over 6 (docs/service.md, "Running it").
 UP_CONCURRENCY = 4
 
 
