@@ -69,7 +69,8 @@ def people(client: TestClient, settings: ApiSettings, capsys: pytest.CaptureFixt
 def test_a_hash_verifies_its_secret_only(secret: str) -> None:
     stored = hash_secret(secret)
     assert verify_secret(secret, stored) and not verify_secret(secret + "x", stored)
-    assert secret.encode().hex() not in stored and (len(secret) < 4 or secret not in stored)
+    scheme, n, r, p, salt, digest = stored.split("$")  # nothing but the parameters, the salt and the hash is kept
+    assert (scheme, n, r, p) == ("scrypt", "16384", "8", "1") and len(bytes.fromhex(salt)) == 16 and len(bytes.fromhex(digest)) == 32
     assert hash_secret(secret) != stored  # salted: the same secret hashes differently each time
     assert not verify_secret(secret, "md5$" + stored.partition("$")[2]) and not verify_secret(secret, "garbage")
 
