@@ -5,9 +5,9 @@ episodes, FeudalNav with the committed weights, every step rendering,
   user waits for it: from the command to its table;
 - the service at `feudalnav up`'s defaults, the job submitted over REST and timed from submit to done; once cold
   (the agent worker loads torch and the weights at its first episode) and once warm (a service that stays up);
-- one process on two torch threads against one (the default);
+- one process on two threads (a single eval's default on 2 cores) against one;
 - two plain `feudalnav eval` processes side by side, each on half of the episodes, against one after the other, with
-  one torch thread each (the default) and with two each (stopped at 3x the sequential time).
+  one thread each and with two each (a plain eval's default on 2 cores; stopped at 3x the sequential time).
 
 Each figure is steps/s over the same steps (the runs are deterministic: the step counts are checked equal)."""
 
@@ -119,9 +119,9 @@ def peer_comparison(data_dir: Path, env: dict[str, str], logs: Path, token: str,
         print(f"turn {turn + 1}: eval --processes auto {peer_t['steps_per_s']:.1f}, service cold {service_t[0]['steps_per_s']:.1f}, "
               f"warm {service_t[-1]['steps_per_s']:.1f} steps/s: {turns[-1]['service_warm_over_eval_processes_auto']:.2f}", flush=True)
     peer, service = turns[-1]["eval_processes_auto"], turns[-1]["service"]
-    single = eval_run(data_dir, env, logs, "one-process")
+    single = eval_run(data_dir, env, logs, "one-process", "--torch-threads", "1")
     single_2 = eval_run(data_dir, env, logs, "one-process-2-threads", "--torch-threads", "2")
-    pair = side_by_side(data_dir, env, logs, ("0:1", "1:2"))  # the per-cell halves, one torch thread each (the default)
+    pair = side_by_side(data_dir, env, logs, ("0:1", "1:2"), "--torch-threads", "1")  # the per-cell halves, one thread each
     pair_2 = side_by_side(data_dir, env, logs, ("0:1", "1:2"), "--torch-threads", "2")
     steps = {r["steps"] for t in turns for r in [t["eval_processes_auto"], *t["service"]]} | {single["steps"], single_2["steps"]}
     warm = service[-1]

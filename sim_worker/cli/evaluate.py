@@ -92,7 +92,7 @@ def run_eval(args: argparse.Namespace) -> int:
         if args.torch_threads is not None:
             set_torch_threads(args.torch_threads or usable_cores())
         elif "OMP_NUM_THREADS" not in os.environ:
-            set_torch_threads(1)
+            set_torch_threads(usable_cores())
     runs = evaluate_parallel(episodes, config, args.processes, progress=None if args.quiet else progress,
                              threads=args.torch_threads or None)
     elapsed = time.perf_counter() - t0
@@ -121,9 +121,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="spread the episodes over N processes (auto: one per usable core), each with its share of the "
                         "usable cores for torch; results are those of one process, episode by episode")
     p.add_argument("--torch-threads", type=int, default=None, metavar="N",
-                   help="torch threads per process (0: every usable core). Default: one (OMP_NUM_THREADS, when set, "
-                        "decides): on the 2-core VM FeudalNav ran no faster on two threads than on one, and two "
-                        "evaluations side by side with two threads each took longer than one after the other, with one "
-                        "thread each less (bench/eval_peer.py; bench/results/service.json, 'peer')")
+                   help="threads of the agent's networks (torch's, and ONNX Runtime's on the onnx backend) per process "
+                        "(0: every usable core). Default: every usable core for one process (OMP_NUM_THREADS, when set, "
+                        "decides), one each with --processes: on the 2-core VM one FeudalNav process ran 1.11x faster "
+                        "on two threads than on one, and two evaluations side by side with two threads each took as "
+                        "long as one after the other (bench/eval_peer.py; bench/results/service.json, 'peer')")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run_eval)
