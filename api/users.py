@@ -71,6 +71,8 @@ def _user(s: Session, name: str) -> User:
 def add_user(sessions: sessionmaker[Session], name: str, role: str, actor: str) -> str:
     """Store a new user; returns its token (shown to the caller once, kept nowhere)."""
     check_name(name)
+    if name == LEGACY_ADMIN:
+        raise UserError(f"{LEGACY_ADMIN!r} is the api token's user (the first admin); choose another name")
     role = check_role(role)
     token_id, token = new_token()
     with sessions.begin() as s:
@@ -97,18 +99,20 @@ def revoke_user(sessions: sessionmaker[Session], name: str, actor: str) -> UserI
         return _info(user)
 
 
-def rotate_user(sessions: sessionmaker[Session], name: str, actor: str) -> str:
-    """A new token for the user; the old one stops working. Returns the new token (shown once)."""
+def rotate_user(sessions: sessionmaker[Session], name: str, actor: str) -> tuple[str, bool]:
+    """A new token for the user; the old one stops working. Returns the new token (shown once), and whether the
+    user's token was the api token of before users (its file then wants the new one)."""
     token_id, token = new_token()
     with sessions.begin() as s:
         user = _user(s, name)
         if user.revoked_at is not None:
             raise UserError(f"user {name!r} is revoked; add a user under a new name instead")
+        was_api_token = user.legacy
         user.token_id, user.token_hash = token_id, hash_secret(parse_token(token).secret)
         user.legacy = False  # the api token of before is no longer this user's
         user.rotated_at = utcnow()
         record(s, actor, AuditAction.USER_ROTATED, f"user {name}", at=user.rotated_at)
-    return token
+    return token, was_api_token
 
 
 def list_users(sessions: sessionmaker[Session]) -> list[UserInfo]:

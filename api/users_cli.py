@@ -61,10 +61,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _add(args: argparse.Namespace, settings: Any, sessions: Any, actor: str) -> int:
-    from api.users import LEGACY_ADMIN, UserError, add_user
+    from api.users import add_user
 
-    if args.name == LEGACY_ADMIN:
-        raise UserError(f"{LEGACY_ADMIN!r} is the api token's user (the first admin); choose another name")
     token = add_user(sessions, args.name, args.role, actor)
     print(f"user {args.name} ({args.role}) added; its token, shown this once (only its hash is stored):", file=sys.stderr)
     print(token)
@@ -100,13 +98,12 @@ def _revoke(args: argparse.Namespace, settings: Any, sessions: Any, actor: str) 
 
 def _rotate(args: argparse.Namespace, settings: Any, sessions: Any, actor: str) -> int:
     from api.settings import write_token_file
-    from api.users import LEGACY_ADMIN, list_users, rotate_user
+    from api.users import rotate_user
 
-    was_api_token = any(u.legacy and u.name == args.name for u in list_users(sessions))
-    token = rotate_user(sessions, args.name, actor)
+    token, was_api_token = rotate_user(sessions, args.name, actor)
     print(f"user {args.name}: new token, shown this once; the old one is refused from now on:", file=sys.stderr)
     print(token)
-    if was_api_token and args.name == LEGACY_ADMIN:
+    if was_api_token:
         if settings.api_token is None and settings.api_token_file.is_file():
             write_token_file(settings.api_token_file, token)
             print(f"(written into {settings.api_token_file} as well, for the clients that read it)", file=sys.stderr)

@@ -61,7 +61,7 @@ def main() -> int:
     extra = {"checkpoint": args.checkpoint} if args.checkpoint else {}
     agent = make_agent(**extra, threads=1, backend="torch")
     onnx_agent = make_agent(**extra, threads=1, backend="onnx")
-    m, mo = agent.models, onnx_agent.models.run
+    m, mo = agent.models, onnx_agent.models.nets
     size = m.image_size
     bare = ResNet18(3, 0, m.manifest.width).eval().to(memory_format=torch.channels_last)
     orb = Matcher(m.calibration, max_side=m.manifest.match_side)

@@ -4,7 +4,6 @@ backend in a rendered house takes the same actions."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +37,8 @@ def _close(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> float:
 
 @pytest.mark.parametrize("batch", [1, 3])
 def test_feudalnav_networks_answer_alike(batch: int) -> None:
-    torch_nets = load_models(WEIGHTS_DIR, "rgbd_mpm", True, True, "torch", 1).run
-    onnx_nets = load_models(WEIGHTS_DIR, "rgbd_mpm", True, True, "onnx", 1).run
+    torch_nets = load_models(WEIGHTS_DIR, "rgbd_mpm", True, True, "torch", 1).nets
+    onnx_nets = load_models(WEIGHTS_DIR, "rgbd_mpm", True, True, "onnx", 1).nets
     manifest = load_models(WEIGHTS_DIR, "rgbd_mpm", True, True, "torch", 1).manifest
     w, h = manifest.image_size
     rng = np.random.default_rng(batch)
@@ -119,7 +118,6 @@ def test_an_episode_takes_the_same_actions_on_both_backends() -> None:
         assert ct.shape == co.shape and float(np.abs(ct - co).max()) < TOL
     finally:
         env.close()
-    assert os.environ["FEUDALNAV_DATA_DIR"]
 
 
 def test_the_agent_worker_backend_applies_where_a_job_names_none(monkeypatch: pytest.MonkeyPatch) -> None:

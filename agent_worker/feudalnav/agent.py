@@ -49,7 +49,7 @@ from agent_worker.feudalnav.networks import Networks, build_networks
 from agent_worker.nn.backends import BACKENDS
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures
 from agent_worker.nn.manifest import MANIFEST, WeightsManifest
-from agent_worker.nn.checkpoints import WEIGHTS_DIR, digest_of, feudalnav_files
+from agent_worker.nn.checkpoints import WEIGHTS_DIR
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
 from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
@@ -155,14 +155,9 @@ class Models:
     waynet: WayNet
     worker: WorkerNet | None
     calibration: Calibration
+    nets: Networks  # the networks above on the chosen backend (feudalnav.networks): what the agent runs
     goal_net: GoalNet | None = None
     goal_alpha: dict[str, float] = field(default_factory=dict)  # thresholds stored with the goal matcher
-    nets: Networks | None = None  # the networks above on the chosen backend (feudalnav.networks)
-
-    @property
-    def run(self) -> Networks:
-        assert self.nets is not None  # load_models always builds them
-        return self.nets
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -213,9 +208,9 @@ def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net:
     cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
     goal_net, goal_alpha = load_goal_matcher(path) if need_goal_net else (None, {})
     nets = build_networks(enc, imitator, waynet, goal_net, worker, image_size=manifest.image_size,
-                          depth_grid=manifest.depth_grid, weights_digest=digest_of(feudalnav_files(path)) or str(path),
-                          variant=variant_name, backend=backend, threads=threads)
-    return Models(path, manifest, enc, imitator, waynet, worker, cal, goal_net, goal_alpha, nets)
+                          depth_grid=manifest.depth_grid, weights=path, variant=variant_name, backend=backend,
+                          threads=threads)
+    return Models(path, manifest, enc, imitator, waynet, worker, cal, nets, goal_net, goal_alpha)
 
 
 @dataclass(frozen=True)
@@ -277,7 +272,7 @@ class FeudalNavAgent:
         self.look.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
-            self._goal_view = self.models.run.views(arr[None])[0]
+            self._goal_view = self.models.nets.views(arr[None])[0]
             self._goal = _NO_ORB_FEATURES
         else:
             self._goal = self.matcher.features(goal.rgb)
@@ -416,7 +411,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
         groups.setdefault(id(a.models), []).append(i)
     for idx in groups.values():
         models = agents[idx[0]].models
-        nets = models.run
+        nets = models.nets
         arrs = np.stack([agents[i]._prepare(observations[i]) for i in idx])
         with torch.no_grad():
             views, latent = nets.views(arrs)

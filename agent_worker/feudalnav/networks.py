@@ -6,12 +6,14 @@ wrappers below only fuse and flatten them into the tensors an exported graph can
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
 from agent_worker.nn.backends import Net, compile_net, export_key
+from agent_worker.nn.checkpoints import feudalnav_digest
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import WayNet
@@ -69,9 +71,11 @@ class Networks:
 
 def build_networks(encoder: Encoder, imitator: Imitator, waynet: WayNet, goal_net: GoalNet | None,
                    worker: WorkerNet | None, *, image_size: tuple[int, int], depth_grid: tuple[int, int],
-                   weights_digest: str, variant: str, backend: str, threads: int = 0) -> Networks:
+                   weights: Path, variant: str, backend: str, threads: int = 0) -> Networks:
+    """``weights``: the checkpoint folder, whose digest names the exports (read only for the onnx backend)."""
     w, h = image_size
-    key = export_key(weights_digest, variant, f"{w}x{h}", f"depth={depth_grid}") if backend == "onnx" else ""
+    key = export_key(feudalnav_digest(str(weights)) or str(weights), variant, f"{w}x{h}", f"depth={depth_grid}") \
+        if backend == "onnx" else ""
 
     def net(module: nn.Module, examples: list[np.ndarray], name: str, outputs: tuple[str, ...]) -> Net:
         return compile_net(module.eval(), examples, backend=backend, key=key, name=name, outputs=outputs, threads=threads)

@@ -6,6 +6,7 @@ Light on purpose: the agent worker computes the digests when it starts, before a
 from __future__ import annotations
 
 import hashlib
+from functools import lru_cache
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -19,11 +20,19 @@ def folder_of(checkpoint: str | Path | None) -> Path:
 
 
 def digest_of(files: Sequence[Path]) -> str | None:
-    """sha256 (16 hex) over the names and bytes of `files`; None when one is missing (or there are none)."""
+    """sha256 (16 hex) over the names and bytes of `files`; None when one is missing (or there are none).
+    Remembered per process while the files keep their size and mtime: the agent worker's announcement and the
+    ONNX export cache's key both ask for it at start."""
     if not files or not all(f.is_file() for f in files):
         return None
+    return _digest(tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files))
+
+
+@lru_cache(maxsize=32)
+def _digest(stamped: tuple[tuple[str, int, int], ...]) -> str:
     h = hashlib.sha256()
-    for f in files:
+    for name, _, _ in stamped:
+        f = Path(name)
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
 
