@@ -50,6 +50,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import RESULTS_DIR, machine_info  # noqa: E402
+from paper_paired import claim_lines, difference_lines, lift, per_episode  # noqa: E402
 
 from agent_worker.nn.checkpoints import BC_FILES, WEIGHTS_DIR, bc_files, digest_of, feudalnav_files  # noqa: E402
 from services.metrics import CURVATURES, DIFFICULTIES  # noqa: E402
@@ -93,6 +94,11 @@ ROWS: tuple[Row, ...] = (
     Row("t3_feedback", 3, "FeudalNav + simulated partner, on its Table 1 failures", "feudalnav", hf_mode="simulated",
         failures_of="t1_feudalnav"),
 )
+# the order the rows run in (their jobs' priorities): FeudalNav and its Table 2 twin first (every paired comparison
+# and Table 3 need them), then the rows the paper's claims compare, the baselines, the rest; the slowest (ORB) last
+RUN_ORDER = ("t1_feudalnav", "t2_mpm_rgbd_cl", "t3_feedback", "t2_mpm_rgbd_det", "t2_nompm_rgbd_det", "t1_bc",
+             "t1_oracle", "t1_random", "t2_mpm_3rgbd_det", "t2_nompm_3rgbd_det", "t2_mpm_3rgbd_cl", "t2_nompm_rgb_det",
+             "t2_mpm_rgb_cl", "t2_matcher_orb")
 PAPER_T3 = {"without": (67.87, 49.51), "with": (80.78, 56.19),
             "interventions": {"easy": 6.11, "medium": 4.33, "hard": 3.91}}
 
@@ -298,29 +304,11 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
             print(f"[{row.id}] reusing job {job['id']} ({job['state']})", flush=True)
             ledger.rows[row.id] = {**prev, "reused": True, "run": ledger.run}
             return int(job["id"])
-    job = api.submit(body)
+    job = api.submit({**body, "priority": -RUN_ORDER.index(row.id)})  # 0 first: a job of before ran at 0
     print(f"[{row.id}] submitted job {job['id']}: {job['total']} episodes, {body}", flush=True)
     ledger.rows[row.id] = {**rec, "job_id": job["id"], "reused": False, "submitted": time.time()}
     ledger.save()
     return int(job["id"])
-
-
-def wait_jobs(api: Api, job_ids: list[int], timeout: float, poll: float = 2.0) -> dict[int, dict[str, Any]]:
-    """Follow the jobs until each is done, failed or cancelled (or the timeout); their last status."""
-    deadline = time.monotonic() + timeout
-    last: dict[int, dict[str, Any]] = {}
-    shown = ""
-    while True:
-        for j in job_ids:
-            if last.get(j, {}).get("state") not in JOB_TERMINAL:
-                last[j] = api.get(f"/jobs/{j}")
-        line = ", ".join(f"{j}: {last[j]['state']} {100 * last[j]['progress']:.0f}%" for j in job_ids)
-        if line != shown:
-            print(f"  jobs {line}", flush=True)
-            shown = line
-        if all(last[j]["state"] in JOB_TERMINAL for j in job_ids) or time.monotonic() > deadline:
-            return last
-        time.sleep(poll)
 
 
 def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None:
@@ -330,6 +318,9 @@ def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None
     results = api.get(f"/jobs/{job['id']}/results")
     rec.update(state=job["state"], total=job["total"], counts=job["counts"], episodes=results["episodes"],
                table_cells=results["table"], goal_auc=results.get("goal_auc"))
+    rec.pop("per_episode", None)
+    if job["state"] == "done":
+        rec["per_episode"] = per_episode(api.episodes(job["id"]))
     if job["state"] == "failed":
         failed = [e for e in api.episodes(job["id"]) if e["state"] == "failed"]
         rec["error"] = failed[0]["last_error"] if failed else "job failed"
@@ -337,25 +328,50 @@ def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None
         rec["error"] = f"still {job['state']} when the script stopped waiting"
 
 
-def run_rows(api: Api, ledger: Ledger, plan: Plan, rows: list[Row], timeout: float) -> dict[str, int]:
-    """Tables 1 and 2 together, then the rows that rerun another row's failures; every row's outcome recorded."""
-    job_ids: dict[str, int] = {}
+def run_rows(api: Api, ledger: Ledger, plan: Plan, rows: list[Row], timeout: float, poll: float = 2.0,
+             on_row: Any = None) -> dict[str, int]:
+    """Every row's job submitted at once, with priorities in RUN_ORDER (the service runs a higher priority first,
+    so each row's episodes are in flight together and batch on the agent workers, and the next row fills the slots
+    of one that is ending); a row that reruns another's failures once that row is done. Each row is recorded, and
+    `on_row(job_ids)` called, as soon as its job ends; at the timeout the rows still running are recorded so."""
+    job_ids: dict[str, int] = {}  # rows whose job ended (done, failed or cancelled)
+    pending: dict[str, int] = {}
+    by_id = {r.id: r for r in rows}
+    waiting = sorted((r for r in rows if r.failures_of is not None), key=lambda r: RUN_ORDER.index(r.id))
+    for row in sorted((r for r in rows if r.failures_of is None), key=lambda r: RUN_ORDER.index(r.id)):
+        if (j := start_row(api, ledger, plan, row, job_ids)) is not None:
+            pending[row.id] = j
+    ledger.save()
     deadline = time.monotonic() + timeout
-    for phase in ([r for r in rows if r.failures_of is None], [r for r in rows if r.failures_of is not None]):
-        started = {}
-        for row in phase:
-            j = start_row(api, ledger, plan, row, job_ids)
-            if j is not None:
-                started[row.id] = j
-        ledger.save()
-        status = wait_jobs(api, sorted(set(started.values())), max(0.0, deadline - time.monotonic())) if started else {}
-        for row in phase:
-            if row.id in started:
-                collect_row(api, ledger, row, status[started[row.id]])
-                if status[started[row.id]]["state"] in JOB_TERMINAL:
-                    job_ids[row.id] = started[row.id]
-        ledger.save()
-    return job_ids
+    shown = ""
+    while True:
+        for row in list(waiting):  # its source row ended, or will never run here
+            if row.failures_of in job_ids or row.failures_of not in pending:
+                waiting.remove(row)
+                if (j := start_row(api, ledger, plan, row, job_ids)) is not None:
+                    pending[row.id] = j
+        if not pending:
+            return job_ids
+        status = {j: api.get(f"/jobs/{j}") for j in set(pending.values())}
+        line = ", ".join(f"{rid} (job {j}): {status[j]['state']} {100 * status[j]['progress']:.0f}%"
+                         for rid, j in pending.items())
+        if line != shown:
+            print(f"  {line}", flush=True)
+            shown = line
+        ended = [rid for rid, j in pending.items() if status[j]["state"] in JOB_TERMINAL]
+        for rid in ended:
+            collect_row(api, ledger, by_id[rid], status[pending[rid]])
+            job_ids[rid] = pending.pop(rid)
+        if ended:
+            ledger.save()
+            if on_row is not None:
+                on_row(job_ids)
+        if time.monotonic() > deadline:
+            for rid, j in pending.items():
+                collect_row(api, ledger, by_id[rid], status[j])
+            ledger.save()
+            return job_ids
+        time.sleep(poll)
 
 
 def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
@@ -382,6 +398,7 @@ def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
             "with": [_pct(e["success"] for e in merged), _pct(e["spl"] for e in merged)],
             "interventions_per_trial": sum(again) / len(again) if again else None}
     cells = [out["cells"][d] for d in DIFFICULTIES if out["cells"][d]["episodes"]]
+    out["lift"] = lift(per_episode(list(base.values())), per_episode(list(reruns.values())))
     out["average"] = {k: [sum(c[k][i] for c in cells) / len(cells) for i in (0, 1)] if cells else None
                       for k in ("without", "with")}
     return out
@@ -484,7 +501,21 @@ def table3_lines(t3: dict[str, Any] | None, rec: dict[str, Any]) -> list[str]:
             "| interventions per rerun trial | " + " | ".join(_f(cells[d]["interventions_per_trial"], 2) for d in DIFFICULTIES)
             + " | - | " + " / ".join(f"{PAPER_T3['interventions'][d]:.2f}" for d in DIFFICULTIES) + " |",
             "", f"{t3['recovered']} of {t3['rerun_episodes']} failures succeeded with the partner. Success and SPL pool "
-            "both curvatures per difficulty; the average is the mean of the difficulty cells.", *failure_lines(t3)]
+            "both curvatures per difficulty; the average is the mean of the difficulty cells.", *lift_lines(t3),
+            *failure_lines(t3)]
+
+
+def lift_lines(t3: dict[str, Any]) -> list[str]:
+    """The partner's lift on the average, with its paired interval, beside the paper's."""
+    got = t3.get("lift")
+    if not got:
+        return []
+    paper = [PAPER_T3["with"][i] - PAPER_T3["without"][i] for i in (0, 1)]
+    figures = "; ".join(f"{name} {v[0]:+.1f} [{v[1]:+.1f}, {v[2]:+.1f}]" for name, v in
+                        (("success", got.get("success")), ("SPL", got.get("spl"))) if v)
+    return ["", f"The lift (with the partner minus without, points, 95 % interval from a paired bootstrap over the "
+            f"{sum(c['episodes'] for c in t3['cells'].values())} episodes by difficulty): {figures}; the paper: "
+            f"success {paper[0]:+.1f}, SPL {paper[1]:+.1f}."]
 
 
 def failure_lines(t3: dict[str, Any]) -> list[str]:
@@ -545,6 +576,20 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
             lines += [f"Determinism: row mpm_rgbd_cl (job {same['table2_job']}) against FeudalNav's Table 1 job "
                       f"{same['table1_job']} on the same {same['episodes']} episodes: {same['identical']} with the same "
                       "success and SPL.", ""]
+        if n == 2:
+            lines += ["### Each row against FeudalNav, on the same episodes", "",
+                      "Row minus FeudalNav's defaults (row mpm_rgbd_cl), in points, averaged over the difficulty cells "
+                      "as the table averages; 95 % interval from a paired bootstrap over episodes (resampled within "
+                      "each cell); won / lost: episodes the row succeeds in and FeudalNav fails, and the reverse.", "",
+                      *difference_lines(chosen, ledger.rows, "t2_mpm_rgbd_cl"), "",
+                      "### The paper's findings, one by one", "",
+                      "Each claim is that the second row does better than the first; the paper's difference from its "
+                      "Gibson averages; here, with the 95 % paired interval. holds: the interval excludes 0 on the "
+                      "paper's side; reversed: it excludes 0 on the other side; cannot tell: it holds 0; where the paper's "
+                      "rows differ by under 2 points, its finding is no difference, which holds while the interval "
+                      "holds 0, else the rows differ. Both verdicts take the side of the paper's success "
+                      "difference.", "",
+                      *claim_lines({r.id: r for r in rows}, ledger.rows), ""]
     t3 = ledger.rows.get("t3_feedback", {})
     made = ledger.extra.get("table3")
     if made is not None and (t3.get("state") != "done" or made.get("feedback_job") != t3.get("job_id")):
@@ -563,6 +608,10 @@ def report_only(api: Api, out: Path) -> int:
     ledger = Ledger(path, {k: body.get(k) for k in ("command", "api", "split", "subset", "episodes", "cut", "machine",
                                                     "workers", "checkpoints", "rows_spec")})
     ledger.runs.pop()  # this invocation runs nothing
+    for rec in ledger.rows.values():  # rows recorded before the ledger kept per-episode outcomes
+        if rec.get("state") == "done" and "per_episode" not in rec and (
+                (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"])):
+            rec["per_episode"] = per_episode(api.episodes(rec["job_id"]))
     base, hf = ledger.rows.get("t1_feudalnav", {}), ledger.rows.get("t3_feedback", {})
     if base.get("state") == hf.get("state") == "done" and all(
             (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"]) for rec in (base, hf)):
@@ -592,8 +641,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, default=RESULTS_DIR, help="where paper_tables.md/.json go (default bench/results)")
     ap.add_argument("--timeout", type=float, default=0.0, help="stop waiting after this many seconds (0: never)")
     ap.add_argument("--report-only", action="store_true",
-                    help="submit nothing: rewrite the tables from the JSON (Table 3 again from its jobs when the "
-                         "service still holds them)")
+                    help="submit nothing: rewrite the tables from the JSON (Table 3, and the per-episode outcomes "
+                         "of rows recorded without them, again from their jobs when the service still holds them)")
     return ap.parse_args(argv)
 
 
@@ -621,15 +670,19 @@ def main(argv: list[str] | None = None) -> int:
               "rows_spec": [asdict(r) for r in rows]}
     ledger = Ledger(args.out / "paper_tables.json", header)
     ledger.mark_other_episodes(plan)
-    job_ids = run_rows(api, ledger, plan, rows, args.timeout if args.timeout > 0 else float("inf"))
-    if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids:
-        ledger.extra["table3"] = table3(api, job_ids["t1_feudalnav"], job_ids["t3_feedback"])
-    ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+
+    def report(job_ids: dict[str, int]) -> str:  # after each row: the tables so far, on disk
+        if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids:
+            ledger.extra["table3"] = table3(api, job_ids["t1_feudalnav"], job_ids["t3_feedback"])
+        ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+        ledger.save()
+        text = markdown(ledger, list(ROWS))
+        (args.out / "paper_tables.md").write_text(text + "\n")
+        return text
+
+    job_ids = run_rows(api, ledger, plan, rows, args.timeout if args.timeout > 0 else float("inf"), on_row=report)
     ledger.extra["finished"] = ledger.runs[-1]["finished"] = _now()
-    ledger.save()
-    text = markdown(ledger, list(ROWS))
-    (args.out / "paper_tables.md").write_text(text + "\n")
-    print(text)
+    print(report(job_ids))
     print(f"recorded {args.out / 'paper_tables.md'} and .json")
     bad = [r.id for r in rows if ledger.rows.get(r.id, {}).get("state") not in ("done", None)]
     return 1 if bad else 0

@@ -140,3 +140,10 @@ def test_same_episodes_compares_the_table2_defaults_row_with_table1(tmp_path: Pa
     assert pt.same_episodes(Service(), ledger) == {"table1_job": 1, "table2_job": 5, "episodes": 3, "identical": 2}
     ledger.rows["t2_mpm_rgbd_cl"]["state"] = "running"
     assert pt.same_episodes(Service(), ledger) is None
+
+
+def test_every_row_has_its_place_in_the_run_order() -> None:
+    assert sorted(pt.RUN_ORDER) == sorted(r.id for r in pt.ROWS) and len(set(pt.RUN_ORDER)) == len(pt.ROWS)
+    for row in pt.ROWS:  # a row that reruns another's failures comes after it
+        if row.failures_of is not None:
+            assert pt.RUN_ORDER.index(row.failures_of) < pt.RUN_ORDER.index(row.id)
