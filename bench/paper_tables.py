@@ -3,8 +3,9 @@
 - Table 1: oracle, random, BC (`bc`), FeudalNav on the test subset (`--subset`, default `standard`: 600 episodes).
 - Table 2: every ablation row of the paper (MPM or not; WayNet RGB / RGBD / 3 RGBD; Det or classifier worker), plus
   RGB WayNet with the classifier and the paper's keypoint matcher (`matcher=orb`), each with its options, on a fixed
-  cut of the subset: the first `--cut-per-cell` episodes (default 20) of each of its 6 cells, in the order the
-  service and `feudalnav eval` read them (20 per cell: 120 of `standard`). The script writes the cut as a subset
+  cut of the subset: the first `--cut-per-cell` episodes (default 50) of each of its 6 cells, in the order the
+  service and `feudalnav eval` read them (50 per cell: 300 of `standard`, all rows on the same episodes, so that
+  each row's difference to FeudalNav is a paired comparison). The script writes the cut as a subset
   of its own, `<data-dir>/episodes/<split>/subsets/<subset>_cut<N>/` (cell files, byte-reproducible; the api reads
   subsets from its data folder: with `--api` elsewhere, point `--data-dir` at that folder, or copy the folder
   there). `--cut-per-cell 0`: the whole subset.
@@ -12,8 +13,15 @@
   (`failures_of=<its job>`, `hf_mode=simulated`): success and SPL per difficulty without and with feedback (the
   reruns replace the failures), and interventions per rerun episode by difficulty.
 Beside each row: reach (the path came within 1 m), stop precision, mean steps, collisions, and the paper's Gibson
-averages. Writes `<out>/paper_tables.md` and `.json` (default bench/results/): date, machine, the service's
-workers, checkpoint digests, job ids.
+averages. Paired comparisons (bench/paper_paired.py), each with a 95 % interval from a paired bootstrap over
+episodes: every Table 2 row against FeudalNav's defaults on the same episodes, the paper's findings claim by claim
+(holds / reversed / cannot tell), and Table 3's lift. Writes `<out>/paper_tables.md` and `.json` (default
+bench/results/): date, machine, the service's workers, checkpoint digests, job ids, each row's wall time and its
+per-episode outcomes (so the intervals can be made again from the JSON alone).
+
+All rows are submitted at once with priorities in RUN_ORDER: the service runs a row's episodes together (they
+batch on the agent workers), the next row fills the slots of one that is ending, and each row is recorded, and the
+tables rewritten, as soon as its job ends: a run cut short keeps every row that finished.
 
 Resumable: the JSON is rewritten after every submission; a rerun reuses each row's job when the service still has
 it with the same options and the checkpoint's digest is unchanged, waiting for it when it is still running, and
@@ -29,7 +37,7 @@ and new jobs of the random and FeudalNav rows gave the same cells. tests/test_pa
 service with the random and oracle agents.
 
 Run: feudalnav up (or any deployment), then
-  python bench/paper_tables.py [--api URL] [--data-dir DIR] [--subset standard] [--cut-per-cell 20]
+  python bench/paper_tables.py [--api URL] [--data-dir DIR] [--subset standard] [--cut-per-cell 50]
       [--rows ID ...] [--checkpoint DIR] [--bc-checkpoint DIR] [--out DIR] [--timeout S]
 """
 
@@ -319,6 +327,7 @@ def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None
     rec.update(state=job["state"], total=job["total"], counts=job["counts"], episodes=results["episodes"],
                table_cells=results["table"], goal_auc=results.get("goal_auc"))
     rec.pop("per_episode", None)
+    rec["wall_s"] = _span_s(job.get("started_at"), job.get("finished_at"))
     if job["state"] == "done":
         rec["per_episode"] = per_episode(api.episodes(job["id"]))
     if job["state"] == "failed":
@@ -326,6 +335,15 @@ def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None
         rec["error"] = failed[0]["last_error"] if failed else "job failed"
     elif job["state"] not in JOB_TERMINAL:
         rec["error"] = f"still {job['state']} when the script stopped waiting"
+
+
+def _span_s(start: str | None, end: str | None) -> float | None:
+    """Seconds from a job's started_at to its finished_at (ISO 8601 as the api gives them), None while either is."""
+    from datetime import datetime
+
+    if not start or not end:
+        return None
+    return (datetime.fromisoformat(end.replace("Z", "+00:00")) - datetime.fromisoformat(start.replace("Z", "+00:00"))).total_seconds()
 
 
 def run_rows(api: Api, ledger: Ledger, plan: Plan, rows: list[Row], timeout: float, poll: float = 2.0,
@@ -466,7 +484,7 @@ def _status(rec: dict[str, Any]) -> str | None:
 def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[str]:
     head = ["curvature", "model", *(["options"] if options_column else []),
             *(f"{d} {m}" for d in ("easy", "medium", "hard", "avg") for m in ("succ", "SPL")),
-            "paper avg succ / SPL", "reach %", "stop precision %", "mean steps", "collisions", "job"]
+            "paper avg succ / SPL", "reach %", "stop precision %", "mean steps", "collisions", "wall min", "job"]
     lines = ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|"]
     for curvature in CURVATURES:
         for row in rows:
@@ -481,7 +499,8 @@ def table_lines(rows: list[Row], ledger: Ledger, options_column: bool) -> list[s
             lines.append("| " + " | ".join([curvature, row.name, *([_options(row)] if options_column else []), *figures,
                                             f"{paper[0]:.1f} / {paper[1]:.1f}" if paper else "-",
                                             _f(avg.get("reach")), _f(avg.get("stop_precision")),
-                                            _f(avg.get("num_steps"), 0), _f(avg.get("collisions"), 1), job]) + " |")
+                                            _f(avg.get("num_steps"), 0), _f(avg.get("collisions"), 1),
+                                            _f(rec["wall_s"] / 60 if rec.get("wall_s") else None, 0), job]) + " |")
     return lines
 
 
@@ -564,7 +583,9 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
              + (f"the fixed cut `{h['cut']['name']}`, the first {h['cut']['per_cell']} episodes of each cell of "
                 f"{h['subset']} ({h['cut']['episodes']} episodes)" if h["cut"]["per_cell"] > 0 else f"all of {h['subset']}")
              + ". Success, SPL, reach and stop precision in %; reach: the path came within 1 m of the goal; stop "
-             "precision: of the episodes that stopped, those within 1 m; mean steps and collisions per episode. "
+             "precision: of the episodes that stopped, those within 1 m; mean steps and collisions per episode; wall: "
+             "the row's job from its first episode to its last, in minutes (rows overlap where one fills the slots "
+             "of another that is ending; the machine is its run's). "
              "Diagnostics are the curvature's averages (mean of its difficulty cells). Paper: its Gibson averages "
              "(NRNS protocol). Every job has seed 0: a rerun of a row gives the same numbers.", ""]
     for n, title, opts in ((1, "Table 1: FeudalNav against baselines", False),
@@ -608,10 +629,11 @@ def report_only(api: Api, out: Path) -> int:
     ledger = Ledger(path, {k: body.get(k) for k in ("command", "api", "split", "subset", "episodes", "cut", "machine",
                                                     "workers", "checkpoints", "rows_spec")})
     ledger.runs.pop()  # this invocation runs nothing
-    for rec in ledger.rows.values():  # rows recorded before the ledger kept per-episode outcomes
-        if rec.get("state") == "done" and "per_episode" not in rec and (
+    for rec in ledger.rows.values():  # rows recorded before the ledger kept per-episode outcomes and wall times
+        if rec.get("state") == "done" and ("per_episode" not in rec or "wall_s" not in rec) and (
                 (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"])):
             rec["per_episode"] = per_episode(api.episodes(rec["job_id"]))
+            rec["wall_s"] = _span_s(job.get("started_at"), job.get("finished_at"))
     base, hf = ledger.rows.get("t1_feudalnav", {}), ledger.rows.get("t3_feedback", {})
     if base.get("state") == hf.get("state") == "done" and all(
             (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"]) for rec in (base, hf)):
@@ -632,8 +654,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--data-dir", type=Path, default=None, help="the api's data folder (default: FEUDALNAV_DATA_DIR or ./data)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--subset", default="standard", help="Tables 1 and 3 (default standard: 600 episodes)")
-    ap.add_argument("--cut-per-cell", type=int, default=20,
-                    help="Table 2 on the first N episodes of each cell of the subset (default 20; 0: the whole subset)")
+    ap.add_argument("--cut-per-cell", type=int, default=50,
+                    help="Table 2 on the first N episodes of each cell of the subset (default 50; 0: the whole subset)")
     ap.add_argument("--rows", nargs="+", default=None, choices=[r.id for r in ROWS], metavar="ROW",
                     help=f"only these rows (default all): {', '.join(r.id for r in ROWS)}")
     ap.add_argument("--checkpoint", default=None, help="FeudalNav weights folder on the agent workers (default: theirs)")
@@ -642,7 +664,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--timeout", type=float, default=0.0, help="stop waiting after this many seconds (0: never)")
     ap.add_argument("--report-only", action="store_true",
                     help="submit nothing: rewrite the tables from the JSON (Table 3, and the per-episode outcomes "
-                         "of rows recorded without them, again from their jobs when the service still holds them)")
+                         "and wall times of rows recorded without them, again from their jobs when the service "
+                         "still holds them)")
     return ap.parse_args(argv)
 
 

@@ -160,6 +160,7 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
+        OptionSpec("feedback_beacon", bool, False, "a partner's toward click also makes the node a target to go to"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
         BACKEND_OPTION,
     )
@@ -191,6 +192,22 @@ def check_options(agent: str, specs: Mapping[str, OptionSpec], options: Mapping[
             problems[name] = why
     if problems:
         raise OptionError(agent, problems)
+
+
+def check_field_types(options: Any) -> None:
+    """Each field of an options dataclass has its declared type (bool is not a number, a number is finite); None
+    only where the type allows it. Raises ValueError naming the field."""
+    for f in fields(options):
+        v, kind = getattr(options, f.name), str(f.type)
+        if v is None and kind.endswith("| None"):
+            continue
+        base = kind.removesuffix(" | None")
+        ok = {"bool": isinstance(v, bool), "str": isinstance(v, str),
+              "int": isinstance(v, int) and not isinstance(v, bool),
+              "float": isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}.get(base, True)
+        if not ok:
+            what = {"float": "a finite number", "int": "an integer", "bool": "true or false", "str": "a string"}[base]
+            raise ValueError(f"{f.name} must be {what}{' or None' if kind.endswith('| None') else ''}, got {v!r}")
 
 
 T = TypeVar("T")

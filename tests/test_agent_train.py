@@ -1,6 +1,7 @@
 """`feudalnav train --preset tiny` end to end on a synthetic LAVN-layout folder, then the agent it feeds."""
 
 import json
+import math
 import shutil
 
 import numpy as np
@@ -164,6 +165,32 @@ def test_interventions_edit_the_mpm_at_a_landmark(trained):
         agent.intervene({"kind": "toward"})
     with pytest.raises(ValueError, match="toward"):
         agent.intervene({"node_id": 0, "kind": "sideways"})
+
+
+def test_a_toward_click_with_the_beacon_steers_to_the_node_and_scans_there(trained):
+    demos, out = trained
+    traj = read_demonstrations(demos)[0]
+    plain, beacon = (make_agent(checkpoint=str(out), goal_matching=False, feedback_beacon=on) for on in (False, True))
+    for agent in (plain, beacon):
+        agent.reset(_obs(traj.frames[-1]), seed=0)
+        for f in traj.frames[:8]:
+            agent.act(_obs(f))
+        agent.intervene({"node_id": 0, "kind": "toward", "intervention_id": "t"})
+    assert plain.beacon.target is None  # the paper's click edits the MPM only
+    # the graph and the steering frame differ by the forward moves taken back (0.25 m each)
+    slack = 0.25 * beacon.unstuck.bumps + 1e-9
+    assert math.dist(beacon.beacon.target, beacon.landmarks.nodes[0].position_m) <= slack
+    assert beacon.beacon.node_id == 0
+    beacon.intervene({"node_id": 0, "kind": "away", "intervention_id": "a"})
+    assert beacon.beacon.target is None
+    beacon.home.pose = (5.0, 0.0, 0.0)  # the node (near the start) is behind the agent: the waypoint turns
+    beacon.beacon.target, beacon.beacon.node_id = (0.0, 0.0), 0
+    beacon.act(_obs(traj.frames[8]))
+    assert beacon.last.waypoint[0] in (0.0, 1.0)  # at the border toward the turn
+    beacon.home.pose = (*beacon.beacon.target, 0.0)  # there: dropped, and a turn in place starts
+    beacon.look.cancel()
+    assert beacon.act(_obs(traj.frames[9])) == Action.TURN_LEFT and beacon.look.scans == 1
+    assert beacon.episode_info()["beacons_reached"] == 1 and beacon.beacon.target is None
 
 
 def test_act_batch_matches_single_steps(trained):

@@ -92,3 +92,22 @@ def test_agents_without_a_landmark_graph_and_bad_modes(env):
         run_episode(env, ep, OracleAgent(env, ep), seed=0, hf_mode="sometimes")
     with pytest.raises(ValueError, match="check_every"):
         SimulatedHuman(env, ep, agent=object(), check_every=0)
+
+
+class Lingerer(Spinner):
+    """Turns in place at the goal: its only node, where it is, is the one nearest the goal."""
+
+    def __init__(self) -> None:
+        super().__init__((0.0, 0.0))
+        self.nodes = {0: (0.0, 0.0)}
+
+
+def test_an_agent_at_the_goal_that_does_not_stop_is_told_to_look_here_again(env):
+    start = Pose(1.0, 4.0, 0.0)
+    ep = _episode(env, start, (1.5, 4.0))  # 0.5 m ahead: within here_m, the agent's node is the best one
+    agent = Lingerer()
+    run = run_episode(env, ep, agent, seed=0, max_steps=100, hf_mode="simulated")
+    assert run.agent_info["interventions"][:2] == [{"step": 40, "node_id": 0, "kind": "toward"},
+                                                   {"step": 80, "node_id": 0, "kind": "toward"}]
+    far = _episode(env, start, (10.5, 3.2))  # the same agent far from the goal: nothing to point at
+    assert run_episode(env, far, Lingerer(), seed=0, max_steps=100, hf_mode="simulated").agent_info["interventions"] == []

@@ -34,9 +34,10 @@ import cv2
 import numpy as np
 import torch
 
-from services.agent_options import DEFAULT_BACKEND, options_dataclass
+from services.agent_options import DEFAULT_BACKEND, check_field_types, options_dataclass
 from services.agents import Capabilities
 from services.det_rule import det_action
+from agent_worker.feudalnav.beacon import Beacon
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
@@ -94,13 +95,16 @@ class AgentOptions:
     # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the
     # goal only facing its way); at most 3 times an episode, 1 m apart
     look_around: bool = True
+    # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
+    # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone)
+    feedback_beacon: bool = False
     threads: int = 0  # torch threads; 0 = leave torch's default
     # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
     # same weights into the data folder's cache at first use
     backend: str = DEFAULT_BACKEND
 
     def __post_init__(self) -> None:
-        _check_types(self)
+        check_field_types(self)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.stop_depth_m < 0:
@@ -127,21 +131,6 @@ class AgentOptions:
     @property
     def variant(self) -> WayNetVariant:
         return WayNetVariant(self.waynet_input, self.mpm)
-
-
-def _check_types(options: AgentOptions) -> None:
-    """Each option has its field's type (bool is not a number, a number is finite); None only where allowed."""
-    for f in fields(options):
-        v, kind = getattr(options, f.name), str(f.type)
-        if v is None and kind.endswith("| None"):
-            continue
-        base = kind.removesuffix(" | None")
-        ok = {"bool": isinstance(v, bool), "str": isinstance(v, str),
-              "int": isinstance(v, int) and not isinstance(v, bool),
-              "float": isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}.get(base, True)
-        if not ok:
-            what = {"float": "a finite number", "int": "an integer", "bool": "true or false", "str": "a string"}[base]
-            raise ValueError(f"{f.name} must be {what}{' or None' if kind.endswith('| None') else ''}, got {v!r}")
 
 
 @dataclass
@@ -256,6 +245,7 @@ class FeudalNavAgent:
         self.unstuck = Unstuck(window=self.options.unstuck_steps)
         self.home = GoalEstimate()
         self.look = LookAround(turns=23 if self.options.look_around else 0)
+        self.beacon = Beacon(enabled=self.options.feedback_beacon)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -270,6 +260,7 @@ class FeudalNavAgent:
         self.unstuck.reset()
         self.home.reset()
         self.look.reset()
+        self.beacon.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             self._goal_view = self.models.nets.views(arr[None])[0]
@@ -284,7 +275,8 @@ class FeudalNavAgent:
         """Per-episode diagnostics for in-process results: escapes started, forward moves that were blocked, goal
         sightings that placed the goal point, look-arounds."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
-                "goal_sightings": self.home.sightings, "look_arounds": self.look.scans}
+                "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
+                "beacons_reached": self.beacon.arrivals}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -311,7 +303,12 @@ class FeudalNavAgent:
             node_id, kind = int(intervention["node_id"]), str(intervention["kind"])
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"intervention needs an integer node_id and a kind: {err}") from None
-        self.feedback(kind, self.landmarks.node(node_id).latent_xy)
+        node = self.landmarks.node(node_id)
+        self.feedback(kind, node.latent_xy)
+        if kind == "toward":
+            self.beacon.point_to(node_id, node.position_m, self.landmarks.pose, self.home.pose)
+        else:
+            self.beacon.leave(node_id)
 
     def feedback(self, kind: str, latent_xy: tuple[float, float], radius_px: float = FEEDBACK_RADIUS_PX) -> None:
         """"toward": forget visits around a landmark (explore it again); "away": fill it in (avoid it)."""
@@ -445,10 +442,14 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
                 if m is not None:
                     decision = a._orb_decision(m, obs, wp)
             final = decision.waypoint
+            if (to := a.beacon.steer(a.home.pose)) is not None and a.home.relative() is None:
+                final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
+            if a.beacon.arrived:
+                a.look.start(a.home.pose)
             a._stop_run = a._stop_run + 1 if decision.stop else 0
             if a._stop_run >= a.options.stop_steps:
                 actions[i] = Action.STOP
-            if actions[i] is None and k in heads and a.options.homing:
+            if actions[i] is None and (a.look.active or (k in heads and a.options.homing)):
                 actions[i] = a.look.step(a.home.relative(), a.home.pose)
                 if actions[i] is not None:
                     a.unstuck.hold()

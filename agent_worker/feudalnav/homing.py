@@ -121,6 +121,14 @@ class LookAround:
         self._left = self.turns - 1
         return Action.TURN_LEFT
 
+    def start(self, pose: tuple[float, float, float]) -> None:
+        """A scan here now, whatever the estimate says (the partner's beacon reached: agent_worker.feudalnav.beacon);
+        counted, and its spot kept, like the others."""
+        if self.turns > 0 and self._left == 0:
+            self._spots.append((pose[0], pose[1]))
+            self.scans += 1
+            self._left = self.turns
+
     def cancel(self) -> None:
         self._left = 0
 

@@ -8,7 +8,9 @@ with what a person who knows the house would know, the true geodesic distances:
 - otherwise it places each landmark where the graph shows it (the dead-reckoned position, carried into the
   world frame by the start pose, so dead-reckoning drift misleads it as it would a person) and picks the node
   with the shortest geodesic distance to the goal: "toward" that node, unless the agent is already there, and
-  "away" from the agent's current node when that one is more than ``away_margin_m`` farther from the goal;
+  "away" from the agent's current node when that one is more than ``away_margin_m`` farther from the goal; when
+  the agent is at that best node and within ``here_m`` of the goal (it is there and does not stop), "toward" the
+  node it is at: look here again;
 - at most ``max_interventions`` per episode. Nodes placed inside obstacles or outside the house are ignored.
 The agent must declare the landmarks and interventions capabilities (services.agents.Capabilities: FeudalNav does, in
 process and through RemoteAgent); any other agent is left alone.
@@ -34,6 +36,7 @@ class SimulatedHuman:
     check_every: int = 40
     progress_m: float = 0.5
     away_margin_m: float = 1.0
+    here_m: float = 1.5
     max_interventions: int = 8
     log: list[dict[str, Any]] = field(default_factory=list)
     _last_distance: float = field(default=math.inf, init=False)
@@ -71,7 +74,7 @@ class SimulatedHuman:
         if not dist:
             return
         best = min(dist, key=lambda n: (dist[n], n))
-        if best != current:
+        if best != current or now <= self.here_m:
             self._send(step, best, "toward")
         if current is not None and current in dist and dist[current] > dist[best] + self.away_margin_m:
             self._send(step, current, "away")
