@@ -160,7 +160,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
-        OptionSpec("feedback_beacon", bool, False, "a partner's toward click also makes the node a target to go to"),
+        OptionSpec("feedback_beacon", bool, True, "a partner's toward click also makes the node a place to go "
+                   "(False: the paper's MPM edit alone)"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
         BACKEND_OPTION,
     )

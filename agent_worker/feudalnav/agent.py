@@ -96,8 +96,8 @@ class AgentOptions:
     # goal only facing its way); at most 3 times an episode, 1 m apart
     look_around: bool = True
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
-    # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone)
-    feedback_beacon: bool = False
+    # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
+    feedback_beacon: bool = True
     threads: int = 0  # torch threads; 0 = leave torch's default
     # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
     # same weights into the data folder's cache at first use

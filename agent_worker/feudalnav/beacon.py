@@ -1,4 +1,5 @@
-"""A landmark the human partner pointed the agent toward, as a place to go (a deviation from the paper, an option).
+"""A landmark the human partner pointed the agent toward, as a place to go (a deviation from the paper, kept because
+val said so: agent README, "Human feedback that counts"; option feedback_beacon, on by default).
 
 In the paper a "toward" click on a landmark removes its points from the MPM, so that WayNet's exploration drifts
 back there. Most of FeudalNav's failures here are stop decisions near the goal (it passed within 1 m and went on),
