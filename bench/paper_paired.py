@@ -22,11 +22,17 @@ def per_episode(episodes: list[dict[str, Any]]) -> dict[str, list[Any]]:
             for e in episodes if e.get("success") is not None and e.get("spl") is not None}
 
 
+BOTH = "both"  # a claim over both curvatures: the mean of all six cells
+
+
 def _values(rec: dict[str, Any], curvature: str | None, metric: str) -> dict[str, tuple[str, float]]:
-    """episode_key -> (stratum, value): the difficulty cell of one curvature, or (curvature None) the difficulty
-    pooled over both curvatures, as Table 3 pools them."""
+    """episode_key -> (stratum, value): the difficulty cell of one curvature; with BOTH, every curvature x difficulty
+    cell; with None, the difficulty pooled over both curvatures, as Table 3 pools them."""
     i = 2 + METRICS.index(metric)
-    return {k: (v[1], v[i]) for k, v in (rec.get("per_episode") or {}).items() if curvature is None or v[0] == curvature}
+    eps = (rec.get("per_episode") or {}).items()
+    if curvature == BOTH:
+        return {k: (f"{v[0]}/{v[1]}", v[i]) for k, v in eps}
+    return {k: (v[1], v[i]) for k, v in eps if curvature is None or v[0] == curvature}
 
 
 def compare(a: dict[str, Any], b: dict[str, Any], curvature: str | None, metric: str) -> PairedDifference | None:
@@ -83,9 +89,14 @@ CLAIMS: tuple[Claim, ...] = (
 
 
 def paper_difference(rows_by_id: dict[str, Any], claim: Claim, curvature: str) -> float | None:
-    """The paper's success difference (treatment - baseline, points) for the claim, from its Gibson averages."""
+    """The paper's success difference (treatment - baseline, points) for the claim, from its Gibson averages (BOTH:
+    the mean of its two curvatures' differences)."""
     a, b = rows_by_id[claim.baseline].paper, rows_by_id[claim.treatment].paper
-    return None if a is None or b is None else b[curvature][0] - a[curvature][0]
+    if a is None or b is None:
+        return None
+    if curvature == BOTH:
+        return sum(b[c][0] - a[c][0] for c in CURVATURES) / len(CURVATURES)
+    return b[curvature][0] - a[curvature][0]
 
 
 def claim_lines(rows_by_id: dict[str, Any], ledger_rows: dict[str, dict[str, Any]]) -> list[str]:
@@ -98,7 +109,7 @@ def claim_lines(rows_by_id: dict[str, Any], ledger_rows: dict[str, dict[str, Any
     lines = ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|"]
     for claim in CLAIMS:
         a, b = ledger_rows.get(claim.baseline, {}), ledger_rows.get(claim.treatment, {})
-        for curvature in CURVATURES:
+        for curvature in (*CURVATURES, BOTH):
             paper = paper_difference(rows_by_id, claim, curvature)
             if not a.get("per_episode") or not b.get("per_episode") or "other_episodes" in a or "other_episodes" in b:
                 lines.append(f"| {claim.text} | {curvature} | {_num(paper)} | not both rows run | - | - | - |")

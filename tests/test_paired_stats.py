@@ -114,6 +114,8 @@ def test_table2_differences_and_claims_in_the_markdown(tmp_path: Path) -> None:
     assert "| 3 frames help WayNet with the Det rule (MPM) | straight | +3.5 | not both rows run |" in md
     rgb = next(line for line in md.splitlines() if line.startswith("| RGBD WayNet input beats RGB (no MPM, Det) | curved"))
     assert "| -0.2 |" in rgb and rgb.endswith("| differs | differs |")  # the paper: no difference; here RGB +50
+    both = next(line for line in md.splitlines() if line.startswith("| the memory proxy map helps (Det worker, RGBD WayNet) | both"))
+    assert "| +16.6 |" in both and "+50.0 [" in both and both.endswith("| holds | holds |")  # (20.4 + 12.9) / 2
     json.dumps(ledger.rows)  # what the ledger keeps is JSON
 
 
