@@ -105,19 +105,20 @@ def claim_lines(rows_by_id: dict[str, Any], ledger_rows: dict[str, dict[str, Any
     the paper's rows differ by under EQUAL_POINTS, its finding is "no difference", which holds while the interval
     holds 0. Both verdicts take the side of the paper's success difference."""
     head = ["claim", "curvature", "paper succ diff", "here succ diff [95 % CI]", "here SPL diff [95 % CI]", "success",
-            "SPL"]
+            "SPL", "paper's succ diff in the interval"]
     lines = ["| " + " | ".join(head) + " |", "| --- " * len(head) + "|"]
     for claim in CLAIMS:
         a, b = ledger_rows.get(claim.baseline, {}), ledger_rows.get(claim.treatment, {})
         for curvature in (*CURVATURES, BOTH):
             paper = paper_difference(rows_by_id, claim, curvature)
             if not a.get("per_episode") or not b.get("per_episode") or "other_episodes" in a or "other_episodes" in b:
-                lines.append(f"| {claim.text} | {curvature} | {_num(paper)} | not both rows run | - | - | - |")
+                lines.append(f"| {claim.text} | {curvature} | {_num(paper)} | not both rows run | - | - | - | - |")
                 continue
             succ, spl = (compare(a, b, curvature, m) for m in METRICS)
             sign = 1 if paper is None or paper >= EQUAL_POINTS else -1 if paper <= -EQUAL_POINTS else 0
+            inside = "-" if paper is None or succ is None else "yes" if 100 * succ.low <= paper <= 100 * succ.high else "no"
             lines.append(f"| {claim.text} | {curvature} | {_num(paper)} | {_ci(succ)} | {_ci(spl)} | "
-                         f"{succ.verdict(sign) if succ else '-'} | {spl.verdict(sign) if spl else '-'} |")
+                         f"{succ.verdict(sign) if succ else '-'} | {spl.verdict(sign) if spl else '-'} | {inside} |")
     return lines
 
 

@@ -609,7 +609,9 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
                       "paper's side; reversed: it excludes 0 on the other side; cannot tell: it holds 0; where the paper's "
                       "rows differ by under 2 points, its finding is no difference, which holds while the interval "
                       "holds 0, else the rows differ. Both verdicts take the side of the paper's success "
-                      "difference; `both`: the two curvatures together, the mean of all six cells.", "",
+                      "difference; `both`: the two curvatures together, the mean of all six cells. The last column says "
+                      "whether an effect of the paper's size is within the interval (no: this world's effect, "
+                      "whatever its sign, is not the paper's).", "",
                       *claim_lines({r.id: r for r in rows}, ledger.rows), ""]
     t3 = ledger.rows.get("t3_feedback", {})
     made = ledger.extra.get("table3")

@@ -108,14 +108,16 @@ def test_table2_differences_and_claims_in_the_markdown(tmp_path: Path) -> None:
     assert "+50.0 [" in row and "| 15 / 0 |" in row  # FeudalNav succeeds in half of them
     assert "| straight | mpm_rgbd_det | 30 | +0.0 [+0.0, +0.0] |" in md  # identical outcomes: an empty interval
     mpm = next(line for line in md.splitlines() if line.startswith("| the memory proxy map helps (Det worker, RGBD WayNet) | curved"))
-    assert "| +12.9 |" in mpm and mpm.endswith("| holds | holds |")  # the paper's 28.30 -> 41.20
+    assert "| +12.9 |" in mpm and mpm.endswith("| holds | holds | no |")  # the paper's 28.30 -> 41.20; here +50
     learned = next(line for line in md.splitlines() if line.startswith("| goal detection") and "| straight |" in line)
-    assert learned.endswith("| reversed | reversed |")  # here ORB succeeds everywhere: the claim turns round
+    assert learned.endswith("| reversed | reversed | - |")  # here ORB succeeds everywhere: the claim turns round
     assert "| 3 frames help WayNet with the Det rule (MPM) | straight | +3.5 | not both rows run |" in md
+    same = next(line for line in md.splitlines() if line.startswith("| the classifier worker beats the Det rule (MPM, RGBD) | straight"))
+    assert same.endswith("| +0.0 [+0.0, +0.0] | +0.0 [+0.0, +0.0] | cannot tell | cannot tell | no |")
     rgb = next(line for line in md.splitlines() if line.startswith("| RGBD WayNet input beats RGB (no MPM, Det) | curved"))
-    assert "| -0.2 |" in rgb and rgb.endswith("| differs | differs |")  # the paper: no difference; here RGB +50
+    assert "| -0.2 |" in rgb and rgb.endswith("| differs | differs | no |")  # the paper: no difference; here RGB +50
     both = next(line for line in md.splitlines() if line.startswith("| the memory proxy map helps (Det worker, RGBD WayNet) | both"))
-    assert "| +16.6 |" in both and "+50.0 [" in both and both.endswith("| holds | holds |")  # (20.4 + 12.9) / 2
+    assert "| +16.6 |" in both and "+50.0 [" in both and both.endswith("| holds | holds | no |")  # (20.4 + 12.9) / 2
     json.dumps(ledger.rows)  # what the ledger keeps is JSON
 
 
