@@ -621,16 +621,9 @@ def markdown(ledger: Ledger, rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def report_only(api: Api, out: Path) -> int:
-    """--report-only: the tables again from <out>/paper_tables.json, no job submitted and no run added."""
-    path = out / "paper_tables.json"
-    if not path.is_file():
-        print(f"--report-only: {path} does not exist: run the script without it first", file=sys.stderr)
-        return 2
-    body = json.loads(path.read_text())
-    ledger = Ledger(path, {k: body.get(k) for k in ("command", "api", "split", "subset", "episodes", "cut", "machine",
-                                                    "workers", "checkpoints", "rows_spec")})
-    ledger.runs.pop()  # this invocation runs nothing
+def refresh_from_service(api: Api, ledger: Ledger) -> None:
+    """What --report-only takes again from the service where it still holds the jobs: the per-episode outcomes and
+    wall times of rows recorded without them, Table 3 and the determinism check."""
     for rec in ledger.rows.values():  # rows recorded before the ledger kept per-episode outcomes and wall times
         if rec.get("state") == "done" and ("per_episode" not in rec or "wall_s" not in rec) and (
                 (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"])):
@@ -641,6 +634,25 @@ def report_only(api: Api, out: Path) -> int:
             (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"]) for rec in (base, hf)):
         ledger.extra["table3"] = table3(api, base["job_id"], hf["job_id"])
     ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+
+
+def report_only(api: Api, out: Path) -> int:
+    """--report-only: the tables again from <out>/paper_tables.json, no job submitted and no run added."""
+    path = out / "paper_tables.json"
+    if not path.is_file():
+        print(f"--report-only: {path} does not exist: run the script without it first", file=sys.stderr)
+        return 2
+    body = json.loads(path.read_text())
+    ledger = Ledger(path, {k: body.get(k) for k in ("command", "api", "split", "subset", "episodes", "cut", "machine",
+                                                    "workers", "checkpoints", "rows_spec")})
+    ledger.runs.pop()  # this invocation runs nothing
+    import httpx
+
+    try:
+        refresh_from_service(api, ledger)
+    except httpx.TransportError as err:  # the service is gone: the JSON's own records make the tables
+        print(f"--report-only: the service at {api.base} did not answer ({err}): the tables come from the JSON "
+              "alone (its stored Table 3 and per-episode outcomes)", file=sys.stderr)
     ledger.extra["finished"] = body.get("finished")
     ledger.save()
     text = markdown(ledger, list(ROWS))
@@ -677,7 +689,13 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     data_dir = (args.data_dir or CommonSettings().data_dir).resolve()
-    api = Api(args.api, resolve_token(argparse.Namespace(token=args.token, data_dir=data_dir)))
+    try:
+        token = resolve_token(argparse.Namespace(token=args.token, data_dir=data_dir))
+    except ValueError:
+        if not args.report_only:
+            raise
+        token = ""  # --report-only makes the tables from the JSON alone when there is no service to ask
+    api = Api(args.api, token)
     if args.report_only:
         return report_only(api, args.out)
     rows = [r for r in ROWS if args.rows is None or r.id in args.rows]

@@ -147,3 +147,22 @@ def test_every_row_has_its_place_in_the_run_order() -> None:
     for row in pt.ROWS:  # a row that reruns another's failures comes after it
         if row.failures_of is not None:
             assert pt.RUN_ORDER.index(row.failures_of) < pt.RUN_ORDER.index(row.id)
+
+
+def test_report_only_without_the_service_makes_the_tables_from_the_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    feudalnav = {**done_row("t2_mpm_rgbd_cl", 3, "standard_cut20"), "run": 0,
+                 "per_episode": {f"e{i}": ["straight", "easy", float(i % 2), 0.5 * (i % 2)] for i in range(10)}}
+    det = {**done_row("t2_mpm_rgbd_det", 4, "standard_cut20"), "run": 0,
+           "per_episode": {f"e{i}": ["straight", "easy", 1.0, 0.5] for i in range(10)}}
+    (out / "paper_tables.json").write_text(json.dumps({**header("python bench/paper_tables.py"), "runs": [],
+                                                       "rows": {"t2_mpm_rgbd_cl": feudalnav, "t2_mpm_rgbd_det": det}}))
+    # port 9 (discard) refuses at once; no token anywhere: neither is needed to rewrite the tables
+    argv = ["--report-only", "--out", str(out), "--api", "http://127.0.0.1:9", "--data-dir", str(tmp_path / "none")]
+    assert pt.main(argv) == 0
+    assert "did not answer" in capsys.readouterr().err
+    md = (out / "paper_tables.md").read_text()
+    assert "| straight | mpm_rgbd_det | 10 | +50.0 [" in md and "| 5 / 0 |" in md
+    with pytest.raises(ValueError, match="no api token"):  # a run that submits jobs still needs one
+        pt.main(["--out", str(out), "--api", "http://127.0.0.1:9", "--data-dir", str(tmp_path / "none")])
