@@ -28,8 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_feudalnav import run_variant  # noqa: E402
 from benchlib import machine_info, record  # noqa: E402
 from paper_paired import lift  # noqa: E402
-from paper_tables import FAILURE_KINDS, failure_kind  # noqa: E402
+from paper_tables import FAILURE_KINDS, failure_kind, failures_by_kind  # noqa: E402
 
+from services.episodes import parse_per_cell, per_cell_range  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
 
 VARIANTS: dict[str, dict[str, Any]] = {"paper": {"feedback_beacon": False}, "beacon": {"feedback_beacon": True}}
@@ -58,23 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.processes < 1:
         ap.error("--processes must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from collections import defaultdict
-
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes(args.split, settings.houses_dir, settings.episodes_dir, subset=args.subset)
     episodes = load_episodes(args.split, subset=args.subset, episodes_dir=settings.episodes_dir)
     if args.per_cell:
-        a, b = (int(v) for v in args.per_cell.split(":"))
-        seen: dict[tuple[str, str], int] = defaultdict(int)
-        kept = []
-        for e in episodes:
-            i = seen[(e.curvature, e.difficulty)]
-            seen[(e.curvature, e.difficulty)] += 1
-            if a <= i < b:
-                kept.append(e)
-        episodes = kept
+        episodes = per_cell_range(episodes, *parse_per_cell(args.per_cell))
     base, base_s = run_variant(episodes, {}, settings.houses_dir, args.processes)
     failed = [(e, r) for e, r in zip(episodes, base) if not r["metrics"]["success"]]
     kinds = {r["episode_key"]: failure_kind(r["metrics"]) for _, r in failed}
@@ -86,11 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                                       hf_mode="simulated")
         again = {r["episode_key"]: r for r in reruns}
         merged = [again.get(r["episode_key"], r) for r in base]
-        by_kind = {k: {"episodes": 0, "recovered": 0} for k in FAILURE_KINDS}
-        for key, kind in kinds.items():
-            if kind is not None:
-                by_kind[kind]["episodes"] += 1
-                by_kind[kind]["recovered"] += int(again[key]["metrics"]["success"] >= 1.0)
+        by_kind = failures_by_kind(kinds, {k: r["metrics"]["success"] >= 1.0 for k, r in again.items()})
         interventions = [len(r["agent_info"].get("interventions", [])) for r in reruns]
         figures[name] = {
             "options": VARIANTS[name], "rerun_episodes": len(reruns), "rerun_seconds": seconds,

@@ -49,7 +49,9 @@ import json
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -339,15 +341,13 @@ def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None
 
 def _span_s(start: str | None, end: str | None) -> float | None:
     """Seconds from a job's started_at to its finished_at (ISO 8601 as the api gives them), None while either is."""
-    from datetime import datetime
-
     if not start or not end:
         return None
     return (datetime.fromisoformat(end.replace("Z", "+00:00")) - datetime.fromisoformat(start.replace("Z", "+00:00"))).total_seconds()
 
 
 def run_rows(api: Api, ledger: Ledger, plan: Plan, rows: list[Row], timeout: float, poll: float = 2.0,
-             on_row: Any = None) -> dict[str, int]:
+             on_row: Callable[[dict[str, int]], object] | None = None) -> dict[str, int]:
     """Every row's job submitted at once, with priorities in RUN_ORDER (the service runs a higher priority first,
     so each row's episodes are in flight together and batch on the agent workers, and the next row fills the slots
     of one that is ending); a row that reruns another's failures once that row is done. Each row is recorded, and
@@ -398,14 +398,11 @@ def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
     reruns = {e["episode_key"]: e for e in api.episodes(hf_job) if e["success"] is not None}
     details = {k: api.get(f"/episodes/{e['id']}") for k, e in reruns.items()}
     counts = {k: len(d["interventions"]) for k, d in details.items()}
+    # what went wrong without the partner, and whether the partner fixed it
+    kinds = {k: failure_kind(api.get(f"/episodes/{base[k]['id']}")["metrics"]) for k in reruns if k in base}
     out: dict[str, Any] = {"base_job": base_job, "feedback_job": hf_job, "rerun_episodes": len(reruns),
                            "recovered": sum(int(e["success"] >= 1.0) for e in reruns.values()), "cells": {},
-                           "failures": {kind: {"episodes": 0, "recovered": 0} for kind in FAILURE_KINDS}}
-    for k, e in reruns.items():  # what went wrong without the partner, and whether the partner fixed it
-        kind = failure_kind(api.get(f"/episodes/{base[k]['id']}")["metrics"]) if k in base else None
-        if kind is not None:
-            out["failures"][kind]["episodes"] += 1
-            out["failures"][kind]["recovered"] += int(e["success"] >= 1.0)
+                           "failures": failures_by_kind(kinds, {k: e["success"] >= 1.0 for k, e in reruns.items()})}
     for d in DIFFICULTIES:
         keys = [k for k, e in base.items() if e["difficulty"] == d]
         merged = [reruns.get(k, base[k]) for k in keys]
@@ -425,6 +422,17 @@ def table3(api: Api, base_job: int, hf_job: int) -> dict[str, Any]:
 FAILURE_KINDS = {"false_stop": "stopped more than 1 m from the goal",
                  "passed": "came within 1 m of the goal but never stopped",
                  "never_near": "never came within 1 m and never stopped"}
+
+
+def failures_by_kind(kinds: dict[str, str | None], recovered: dict[str, bool]) -> dict[str, dict[str, int]]:
+    """For each FAILURE_KINDS kind, the failures of that kind (episode key -> kind; None: not a failure) and how
+    many of them `recovered` says were recovered."""
+    out = {kind: {"episodes": 0, "recovered": 0} for kind in FAILURE_KINDS}
+    for key, kind in kinds.items():
+        if kind is not None:
+            out[kind]["episodes"] += 1
+            out[kind]["recovered"] += int(recovered.get(key, False))
+    return out
 
 
 def failure_kind(metrics: dict[str, Any]) -> str | None:
@@ -714,10 +722,17 @@ def main(argv: list[str] | None = None) -> int:
     ledger = Ledger(args.out / "paper_tables.json", header)
     ledger.mark_other_episodes(plan)
 
+    made: set[tuple[Any, ...]] = set()  # what this run has made already (Table 3: ~500 requests to the api)
+
     def report(job_ids: dict[str, int]) -> str:  # after each row: the tables so far, on disk
-        if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids:
+        if "t1_feudalnav" in job_ids and "t3_feedback" in job_ids and \
+                ("t3", job_ids["t1_feudalnav"], job_ids["t3_feedback"]) not in made:
             ledger.extra["table3"] = table3(api, job_ids["t1_feudalnav"], job_ids["t3_feedback"])
-        ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
+            made.add(("t3", job_ids["t1_feudalnav"], job_ids["t3_feedback"]))
+        pair = ("same", *(job_ids.get(r, -1) for r in ("t1_feudalnav", "t2_mpm_rgbd_cl")))
+        if pair not in made and (same := same_episodes(api, ledger)) is not None:
+            ledger.extra["same_episodes"] = same
+            made.add(pair)
         ledger.save()
         text = markdown(ledger, list(ROWS))
         (args.out / "paper_tables.md").write_text(text + "\n")

@@ -166,3 +166,10 @@ def test_report_only_without_the_service_makes_the_tables_from_the_json(tmp_path
     assert "| straight | mpm_rgbd_det | 10 | +50.0 [" in md and "| 5 / 0 |" in md
     with pytest.raises(ValueError, match="no api token"):  # a run that submits jobs still needs one
         pt.main(["--out", str(out), "--api", "http://127.0.0.1:9", "--data-dir", str(tmp_path / "none")])
+
+
+def test_failures_by_kind_counts_each_kind_and_its_recoveries() -> None:
+    kinds = {"a": "false_stop", "b": "false_stop", "c": "passed", "d": None}
+    got = pt.failures_by_kind(kinds, {"a": True, "b": False, "c": True, "d": True})
+    assert got == {"false_stop": {"episodes": 2, "recovered": 1}, "passed": {"episodes": 1, "recovered": 1},
+                   "never_near": {"episodes": 0, "recovered": 0}}
