@@ -171,12 +171,11 @@ def write_cut(data_dir: Path, split: str, subset: str, per_cell: int) -> tuple[s
         episodes = select_episodes(settings.episodes_dir, EpisodeSelection(split, subset))
     if per_cell <= 0:
         return subset, len(episodes)
-    from services.episodes import episode_file_name, write_episode_file
+    from services.episodes import episode_file_name, per_cell_range, write_episode_file
 
     cells: dict[tuple[str, str], list[Any]] = defaultdict(list)
-    for e in episodes:
-        if len(cells[(e.curvature, e.difficulty)]) < per_cell:
-            cells[(e.curvature, e.difficulty)].append(e)
+    for e in per_cell_range(episodes, 0, per_cell):
+        cells[(e.curvature, e.difficulty)].append(e)
     name = f"{subset}_cut{per_cell}"
     folder = settings.episodes_dir / split / "subsets" / name
     for old in folder.glob("*.json.gz"):
