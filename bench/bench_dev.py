@@ -7,6 +7,8 @@ Appends each run, labelled, with the machine, to bench/results/dev.json (runs of
 Run: python bench/bench_dev.py --label NAME [--agent feudalnav|bc|random] [--option KEY=VALUE ...] [--checkpoint DIR]
      [--processes 2]
      python bench/bench_dev.py --table | --pooled LABEL LABEL ...   (the recorded runs, as markdown / pooled)
+     python bench/bench_dev.py --compare BASE LABEL [--compare BASE2 LABEL2 ...]   (paired: LABEL minus BASE, and all
+     the pairs pooled, each with its 95 % stratified paired bootstrap interval)
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_feudalnav import _rows, run_variant  # noqa: E402
 from benchlib import RESULTS_DIR, machine_info  # noqa: E402
+from paper_paired import BOTH, compare, per_episode  # noqa: E402
+from paper_tables import FAILURE_KINDS, failure_kind  # noqa: E402
 
 from services.episodes import parse_per_cell, per_cell_range  # noqa: E402
 from services.metrics import format_table, pooled_goal_auc, summarize  # noqa: E402
@@ -38,7 +42,14 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
     """Figures over episodes from their trajectories: what the README and REPORT.md quote for the dev runs."""
     n = max(len(results), 1)
     reach, closest, dither, forward, stops, good_stops, coll, false_at = 0, [], [], [], 0, 0, [], []
+    kinds, passed_best = dict.fromkeys(FAILURE_KINDS, 0), []
     for r in results:
+        if (kind := failure_kind(r["metrics"])) is not None:
+            kinds[kind] += 1
+            trace = r.get("goal_trace") or {}
+            near = [c for c, w in zip(trace.get("confidence", []), trace.get("within", [])) if w and c is not None]
+            if kind == "passed" and near:
+                passed_best.append(round(max(near), 3))
         gx, gy = goals[r["episode_key"]]
         traj = r["trajectory"]
         d = [math.hypot(p[0] - gx, p[1] - gy) for p in traj]
@@ -68,6 +79,10 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         "dither_pct": 100 * sum(dither) / n,
         "forward_pct": 100 * sum(forward) / n,
         "mean_collisions": sum(coll) / n,
+        "failures": kinds,
+        # per episode that came within 1 m and never stopped: the highest goal confidence it had there (against
+        # alpha_m: how far the stop rule was from holding)
+        "passed_best_confidence": sorted(passed_best, reverse=True),
         "mean_steps": sum(r["metrics"]["num_steps"] for r in results) / n,
         # agent_worker.feudalnav.unstuck: escapes started and forward moves that did not move the camera
         "mean_escapes": sum(r.get("agent_info", {}).get("escapes", 0) for r in results) / n,
@@ -91,6 +106,41 @@ def pooled(path: Path, labels: list[str]) -> dict[str, Any]:
             "spl_pct": sum(r["spl_pct"] * r["episodes"] for r in chosen) / n,
             "stop_precision_pct": 100 * good / stops if stops else float("nan"),
             "false_stop_pct": 100 * (stops - good) / n}
+
+
+def run_episodes(label: str, run: dict[str, Any], runs_dir: Path) -> dict[str, list[Any]]:
+    """A recorded run's per-episode outcomes: from dev.json, or (runs recorded before it kept them) from the
+    run's per-episode file in the data folder."""
+    if run.get("per_episode"):
+        return run["per_episode"]
+    path = runs_dir / f"dev_{label}.jsonl"
+    if not path.is_file():
+        raise SystemExit(f"--compare: run {label!r} has no per-episode outcomes in dev.json and {path} is missing")
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return per_episode([{**r, **r["metrics"]} for r in rows])
+
+
+def paired_lines(path: Path, pairs: list[list[str]], runs_dir: Path) -> list[str]:
+    """Success and SPL of each LABEL minus its BASE, episode by episode, and of all pairs pooled (dev with the second
+    val sample, say: each episode paired with itself, the six cells as strata)."""
+    runs = json.loads(path.read_text())["runs"]
+    for pair in pairs:
+        for lab in pair:
+            if lab not in runs:
+                raise SystemExit(f"--compare: no run {lab!r} in {path} (recorded: {', '.join(runs)})")
+    recs = [[{"per_episode": run_episodes(lab, runs[lab], runs_dir)} for lab in pair] for pair in pairs]
+    pooled_recs = [{"per_episode": {f"{n}:{k}": v for n, (a, _) in enumerate(recs) for k, v in a["per_episode"].items()}},
+                   {"per_episode": {f"{n}:{k}": v for n, (_, b) in enumerate(recs) for k, v in b["per_episode"].items()}}]
+    lines = []
+    for name, (a, b) in [*((f"{b} - {a}", r) for (a, b), r in zip(pairs, recs)),
+                         *([("pooled", pooled_recs)] if len(pairs) > 1 else [])]:
+        parts = []
+        for metric in ("success", "spl"):
+            d = compare(a, b, BOTH, metric)
+            parts.append("-" if d is None else f"{metric} {100 * d.difference:+.1f} [{100 * d.low:+.1f}, "
+                         f"{100 * d.high:+.1f}] over {d.episodes} episodes, {d.better} better, {d.worse} worse")
+        lines.append(f"{name}: " + "; ".join(parts))
+    return lines
 
 
 def _parse_options(items: list[str]) -> dict[str, Any]:
@@ -155,6 +205,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="print bench/results/dev.json's runs as markdown and exit")
     ap.add_argument("--pooled", nargs="+", metavar="LABEL", help="print the recorded runs LABEL... pooled and exit")
+    ap.add_argument("--compare", nargs=2, action="append", metavar=("BASE", "LABEL"),
+                    help="print LABEL minus BASE (recorded runs on the same episodes), paired, and exit")
     ap.add_argument("--label", help="name of this run in bench/results/dev.json")
     ap.add_argument("--agent", default="feudalnav", choices=("feudalnav", "bc", "random"),
                     help="the agent (default feudalnav; bc: the behaviour-cloning baseline)")
@@ -175,6 +227,10 @@ def main() -> int:
     if args.pooled:
         print(json.dumps({k: round(v, 1) if isinstance(v, float) else v
                           for k, v in pooled(RESULTS_DIR / "dev.json", args.pooled).items()}))
+        return 0
+    if args.compare:
+        data_dir = args.data_dir or CommonSettings().data_dir
+        print("\n".join(paired_lines(RESULTS_DIR / "dev.json", args.compare, data_dir / "runs")))
         return 0
     if not args.label:
         ap.error("--label is required to run")
@@ -214,6 +270,8 @@ def main() -> int:
         "options": options,
         "effective_options": effective,
         "machine": machine_info(("torch", "pybullet")), **figures, "table": [c.__dict__ for c in table],
+        # [curvature, difficulty, success, spl] by episode: what --compare pairs
+        "per_episode": per_episode([{**r, **r["metrics"]} for r in results]),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(body, indent=1, default=float) + "\n")

@@ -10,11 +10,13 @@ to the goal image:
 - ``matcher="orb"`` (the paper's shape): with keypoint confidence >= alpha_k the mean of the matched keypoints
   replaces the waypoint; with confidence >= alpha_m and (median depth at the matched keypoints <= 1 m or matched
   area fraction >= psi) the agent stops.
-The stop comes once the rule has held ``stop_steps`` steps in a row. Otherwise the worker turns the waypoint
-(+ depth) into an action. Three deviations from the paper, each kept because val dev said so (agent README): with a goal
-head that has a range output, sightings place the goal point in the dead-reckoned frame and the waypoint follows
-that estimate (``homing``), with a turn in place where it puts the goal within reach (``look_around``); and after
-``unstuck_steps`` steps without a forward move that changed the view the agent escapes (feudalnav.unstuck).
+The stop comes once the rule has held ``stop_steps`` steps in a row, after up to ``close_in_steps`` steps toward the
+goal estimate where one leads (feudalnav.close_in). Otherwise the worker turns the waypoint (+ depth) into an action.
+The deviations from the paper, each kept because val said so (agent README): with a goal head that has a range
+output, sightings place the goal point in the dead-reckoned frame and the waypoint follows that estimate
+(``homing``), with a turn in place where it puts the goal within reach (``look_around``) and the closing in before a
+stop; and after ``unstuck_steps`` steps without a forward move that changed the view the agent escapes
+(feudalnav.unstuck).
 
 Per-episode state (MPM, frame history, goal features) lives in the agent instance; networks are shared by all
 agents built from the same checkpoint and variant, and ``act_batch`` runs them once for many episodes.
@@ -38,6 +40,7 @@ from services.agent_options import DEFAULT_BACKEND, check_field_types, options_d
 from services.agents import Capabilities
 from services.det_rule import det_action
 from agent_worker.feudalnav.beacon import Beacon
+from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
@@ -95,6 +98,11 @@ class AgentOptions:
     # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the
     # goal only facing its way); at most 3 times an episode, 1 m apart
     look_around: bool = True
+    # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
+    # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
+    close_in_steps: int = 2
+    # closing in without a usable estimate (none, within a step, off to the side): straight ahead (False: stop)
+    close_in_ahead: bool = False
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
@@ -119,6 +127,8 @@ class AgentOptions:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
         if self.home_stop_m < 0:
             raise ValueError(f"home_stop_m must be >= 0 (0 = off), got {self.home_stop_m}")
+        if self.close_in_steps < 0:
+            raise ValueError(f"close_in_steps must be >= 0 (0 = off), got {self.close_in_steps}")
         if self.unstuck_steps < 0:
             raise ValueError(f"unstuck_steps must be >= 0 (0 = off), got {self.unstuck_steps}")
         if self.waypoint_hysteresis < 0:
@@ -246,6 +256,7 @@ class FeudalNavAgent:
         self.home = GoalEstimate()
         self.look = LookAround(turns=23 if self.options.look_around else 0)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
+        self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -261,6 +272,7 @@ class FeudalNavAgent:
         self.home.reset()
         self.look.reset()
         self.beacon.reset()
+        self.close_in.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             self._goal_view = self.models.nets.views(arr[None])[0]
@@ -276,7 +288,8 @@ class FeudalNavAgent:
         sightings that placed the goal point, look-arounds."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
-                "beacons_reached": self.beacon.arrivals}
+                "beacons_reached": self.beacon.arrivals,
+                "close_ins": self.close_in.started}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -447,8 +460,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             if a.beacon.arrived:
                 a.look.start(a.home.pose)
             a._stop_run = a._stop_run + 1 if decision.stop else 0
-            if a._stop_run >= a.options.stop_steps:
-                actions[i] = Action.STOP
+            actions[i] = a.close_in.step(a._stop_run >= a.options.stop_steps, a.home.relative(), a.unstuck.bumped)
             if actions[i] is None and (a.look.active or (k in heads and a.options.homing)):
                 actions[i] = a.look.step(a.home.relative(), a.home.pose)
                 if actions[i] is not None:

@@ -1,0 +1,63 @@
+"""Closing in before a stop: a deviation from the paper, kept because val said so (agent README, "Closing in").
+
+P(stop) is trained as "the goal pose within 1 m and 30 deg", and a view from a little farther back, facing the
+goal, looks much the same, so many false stops end just beyond the success radius. Where the stop rule holds the
+agent can first take a few steps toward the goal estimate (agent_worker.feudalnav.homing): it turns to the
+estimate's bearing and moves forward, and stops once the steps are made, the estimate is within a step or gone, or
+a forward move was blocked. Without an estimate that leads (none, within a step, off to the side) it stops at once,
+or, with ``ahead``, moves straight on instead.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.nav_types import FORWARD_STEP_M, TURN_STEP_DEG, Action
+
+_HALF_TURN = math.radians(TURN_STEP_DEG / 2)
+MAX_TURNS = 6  # an approach makes at most its forward moves and this many turns
+
+
+@dataclass
+class CloseIn:
+    steps: int = 0  # forward moves toward the estimate before the stop (0: stop where the rule holds)
+    max_bearing_deg: float = 45.0  # close in on an estimate within this bearing
+    # without such an estimate (none, within a step, off to the side: the stop rule held during a turn in place)
+    # move straight ahead instead, the way the view that matched the goal faces; False: stop at once
+    ahead: bool = False
+    _left: int = field(default=0, init=False)  # forward moves still to make
+    _moves: int = field(default=0, init=False)  # actions of this approach so far (turns included)
+    _blind: bool = field(default=False, init=False)  # straight ahead, not on the estimate
+    active: bool = field(default=False, init=False)
+    started: int = field(default=0, init=False)  # approaches this episode
+
+    def reset(self) -> None:
+        self._left, self._moves, self._blind, self.active, self.started = 0, 0, False, False, 0
+
+    def _usable(self, relative: tuple[float, float] | None) -> bool:
+        return (relative is not None and relative[0] > FORWARD_STEP_M
+                and abs(relative[1]) <= math.radians(self.max_bearing_deg))
+
+    def step(self, stop_rule: bool, relative: tuple[float, float] | None, bumped: bool) -> Action | None:
+        """STOP, an action of the approach under way or starting now, or None (no stop: the hierarchy decides).
+        ``relative``: the goal estimate's (distance m, bearing rad); ``bumped``: the last forward move was blocked."""
+        if not self.active:
+            if not stop_rule:
+                return None
+            if self.steps <= 0 or not (self.ahead or self._usable(relative)):
+                return Action.STOP
+            self.active, self._left, self._moves, self._blind = True, self.steps, 0, not self._usable(relative)
+            self.started += 1
+        elif bumped or self._left <= 0 or (not self._blind and (relative is None or relative[0] <= FORWARD_STEP_M)):
+            return Action.STOP
+        self._moves += 1
+        if self._moves > self.steps + MAX_TURNS:  # turns that never line up (an estimate that keeps moving)
+            return Action.STOP
+        bearing = 0.0 if self._blind or relative is None else relative[1]
+        if bearing > _HALF_TURN:
+            return Action.TURN_LEFT
+        if bearing < -_HALF_TURN:
+            return Action.TURN_RIGHT
+        self._left -= 1
+        return Action.MOVE_FORWARD

@@ -1,0 +1,64 @@
+"""bench/bench_dev.py --compare: two recorded dev runs paired episode by episode, from dev.json or, for runs
+recorded before it kept per-episode outcomes, from their per-episode files; pairs pooled across samples."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.test_service_support import ROOT
+
+sys.path.insert(0, str(ROOT / "bench"))
+import bench_dev  # noqa: E402
+
+CELLS = [(c, d) for c in ("straight", "curved") for d in ("easy", "medium", "hard")]
+
+
+def outcomes(successes: list[int], prefix: str = "ep") -> dict[str, list[Any]]:
+    """Ten episodes per cell; the first successes[i] of cell i succeed (SPL 0.5 each)."""
+    return {f"{prefix}_{c}_{d}_{k}": [c, d, float(k < s), 0.5 * (k < s)]
+            for (c, d), s in zip(CELLS, successes) for k in range(10)}
+
+
+def write_runs(tmp_path: Path, runs: dict[str, dict[str, Any]]) -> Path:
+    path = tmp_path / "dev.json"
+    path.write_text(json.dumps({"benchmark": "dev", "runs": runs}))
+    return path
+
+
+def test_a_better_run_is_ahead_and_the_interval_is_on_its_side(tmp_path: Path) -> None:
+    path = write_runs(tmp_path, {"base": {"per_episode": outcomes([5] * 6)}, "new": {"per_episode": outcomes([8] * 6)}})
+    [line] = bench_dev.paired_lines(path, [["base", "new"]], tmp_path)
+    assert line.startswith("new - base: success +30.0 [")
+    low = float(line.split("[")[1].split(",")[0])
+    assert low > 0
+    assert "over 60 episodes, 18 better, 0 worse" in line
+    assert "spl +15.0" in line
+
+
+def test_runs_without_per_episode_outcomes_are_read_from_their_files_and_pairs_pool(tmp_path: Path) -> None:
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    rows = [{"episode_key": k, "curvature": v[0], "difficulty": v[1], "metrics": {"success": v[2], "spl": v[3]}}
+            for k, v in outcomes([5] * 6).items()]
+    (runs_dir / "dev_old.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    path = write_runs(tmp_path, {"old": {}, "new": {"per_episode": outcomes([5] * 6)},
+                                 "v2_old": {"per_episode": outcomes([2] * 6, "v2")},
+                                 "v2_new": {"per_episode": outcomes([4] * 6, "v2")}})
+    lines = bench_dev.paired_lines(path, [["old", "new"], ["v2_old", "v2_new"]], runs_dir)
+    assert lines[0].startswith("new - old: success +0.0 [+0.0, +0.0]")
+    assert lines[1].startswith("v2_new - v2_old: success +20.0")
+    # pooled: 120 episodes, the same key in both samples kept apart
+    assert lines[2].startswith("pooled: success +10.0") and "over 120 episodes, 12 better" in lines[2]
+
+
+def test_an_unknown_run_or_one_without_outcomes_is_named(tmp_path: Path) -> None:
+    path = write_runs(tmp_path, {"base": {"per_episode": outcomes([5] * 6)}, "bare": {}})
+    with pytest.raises(SystemExit, match="no run 'nope'"):
+        bench_dev.paired_lines(path, [["base", "nope"]], tmp_path)
+    with pytest.raises(SystemExit, match="'bare' has no per-episode outcomes"):
+        bench_dev.paired_lines(path, [["base", "bare"]], tmp_path)
