@@ -290,6 +290,13 @@ def _now() -> str:
     return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
 
 
+def agent_defaults(agent: str) -> dict[str, Any]:
+    """The agent's options and their defaults, as this checkout's registry declares them."""
+    from services.agent_registry import agent_spec
+
+    return {o.name: o.default for o in agent_spec(agent).options}
+
+
 def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str, int]) -> int | None:
     """The row's job: the recorded one when the service still has it as specified and it did not fail, else a new
     one; None (recorded as not run) when the local checkpoint cannot build it or its source row has no job."""
@@ -300,14 +307,16 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
     folder = plan.local.get(row.agent)
     reason = unavailable(row, folder) if folder is not None else None
     body = plan.body(row, job_ids)
-    spec = {"body": body, "digest": plan.digests.get(row.agent)}
+    # a job's variant names only what differs from the agent's defaults: a job made under other defaults (an option
+    # whose default changed since) is not this row's
+    spec = {"body": body, "digest": plan.digests.get(row.agent), "defaults": agent_defaults(row.agent)}
     rec = {"name": row.name, "table": row.table, "options": row.variant, **spec, "run": ledger.run}
     if reason is not None:
         ledger.rows[row.id] = {**rec, "not_run": reason}
         ledger.save()
         return None
     prev = ledger.rows.get(row.id, {})
-    if prev.get("job_id") and prev.get("body") == body and prev.get("digest") == spec["digest"]:
+    if prev.get("job_id") and all(prev.get(k) == v for k, v in spec.items()):
         job = api.get(f"/jobs/{prev['job_id']}")
         if job is not None and job_matches(job, body) and job["state"] not in ("failed", "cancelled"):
             print(f"[{row.id}] reusing job {job['id']} ({job['state']})", flush=True)

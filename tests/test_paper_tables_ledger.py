@@ -173,3 +173,37 @@ def test_failures_by_kind_counts_each_kind_and_its_recoveries() -> None:
     got = pt.failures_by_kind(kinds, {"a": True, "b": False, "c": True, "d": True})
     assert got == {"false_stop": {"episodes": 2, "recovered": 1}, "passed": {"episodes": 1, "recovered": 1},
                    "never_near": {"episodes": 0, "recovered": 0}}
+
+
+class FakeApi:
+    """Just enough of paper_tables.Api for start_row: one stored job, and submissions counted."""
+
+    def __init__(self, job: dict[str, Any]) -> None:
+        self.job, self.submitted = job, []
+
+    def get(self, path: str, **params: Any) -> Any:
+        return self.job if path == f"/jobs/{self.job['id']}" else None
+
+    def submit(self, body: dict[str, Any]) -> dict[str, Any]:
+        self.submitted.append(body)
+        return {"id": 100 + len(self.submitted), "total": 8}
+
+
+def test_a_recorded_job_is_reused_only_under_the_same_agent_defaults(tmp_path: Path) -> None:
+    """A row's variant names only what differs from the defaults: once a default changed, the job recorded under
+    the old one is not the row's any more, and a new one is submitted."""
+    row = next(r for r in pt.ROWS if r.id == "t1_feudalnav")
+    plan = pt.Plan("test", "standard", "standard_cut50", {}, {}, {"feudalnav": "d1"})
+    body = plan.body(row, {})
+    job = {"id": 7, "state": "done", "agent": "feudalnav", "variant": {}, "split": "test", "subset": "standard",
+           "hf_mode": "none", "seed": 0, "checkpoint": None, "filters": {}}
+    defaults = pt.agent_defaults("feudalnav")
+    assert defaults["close_in_steps"] == 2
+    for recorded, reused in ((defaults, True), ({**defaults, "close_in_steps": 0}, False), (None, False)):
+        ledger = pt.Ledger(tmp_path / f"l{reused}{recorded is None}.json", header("x"))
+        ledger.rows["t1_feudalnav"] = {"job_id": 7, "body": body, "digest": "d1",
+                                       **({"defaults": recorded} if recorded is not None else {})}
+        api = FakeApi(job)
+        got = pt.start_row(api, ledger, plan, row, {})  # type: ignore[arg-type]
+        assert (got == 7) == reused and len(api.submitted) == (0 if reused else 1)
+        assert ledger.rows["t1_feudalnav"]["defaults"] == defaults
