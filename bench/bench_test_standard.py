@@ -5,7 +5,11 @@ Starts `feudalnav up` (the embedded default shape for this machine), then `feuda
 stop_probability=0: the reach baseline), and records both jobs' Table 1 with the diagnostics (reach, stop
 precision, false stops, goal AUC), the wall time of each job and the machine in bench/results/test_standard.json.
 
-Run: python bench/bench_test_standard.py [--subset standard] [--skip-random] [--data-dir DIR]
+With --paired-with JOB, also FeudalNav's success and SPL minus those of an earlier job of the same data dir on the
+same episodes (an earlier version's defaults, say), paired by episode: the difference with a 95 % stratified paired
+bootstrap interval, per curvature and over both.
+
+Run: python bench/bench_test_standard.py [--subset standard] [--skip-random] [--data-dir DIR] [--paired-with JOB]
 """
 
 from __future__ import annotations
@@ -63,6 +67,36 @@ def job_results(api: str, job_id: int) -> tuple[dict[str, Any], float]:
     return httpx.get(f"{api}/jobs/{job_id}/results", timeout=30).json(), (t[1] - t[0]).total_seconds()
 
 
+def job_episodes(api: str, job_id: int) -> list[dict[str, Any]]:
+    import httpx
+
+    out: list[dict[str, Any]] = []
+    offset: int | None = 0
+    while offset is not None:
+        page = httpx.get(f"{api}/jobs/{job_id}/episodes", params={"limit": 1000, "offset": offset}, timeout=60).json()
+        out += page["items"]
+        offset = page["next_offset"]
+    return out
+
+
+def paired_with(api: str, job_id: int, earlier: int) -> dict[str, Any]:
+    """Job ``job_id`` minus job ``earlier``, episode by episode: success and SPL differences (points) with their
+    95 % intervals, per curvature and over both (the six cells as strata)."""
+    from paper_paired import BOTH, compare, per_episode
+
+    a, b = ({"per_episode": per_episode(job_episodes(api, j))} for j in (earlier, job_id))
+    out: dict[str, Any] = {"job": job_id, "earlier_job": earlier}
+    for curvature in ("straight", "curved", BOTH):
+        for metric in ("success", "spl"):
+            d = compare(a, b, curvature, metric)
+            if d is None:
+                raise SystemExit(f"--paired-with {earlier}: no episode in common with job {job_id}")
+            out[f"{curvature}_{metric}"] = {"difference": round(100 * d.difference, 2), "low": round(100 * d.low, 2),
+                                            "high": round(100 * d.high, 2), "episodes": d.episodes,
+                                            "better": d.better, "worse": d.worse}
+    return out
+
+
 def earlier_random_walk(path: Path, split: str, subset: str) -> dict[str, Any]:
     """The random walk's job of an earlier record, refused when it was of other episodes."""
     try:
@@ -87,6 +121,8 @@ def main() -> int:
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
     ap.add_argument("--agent-workers", type=int, default=None, help="passed to feudalnav up (default: up's own)")
+    ap.add_argument("--paired-with", type=int, default=None, metavar="JOB",
+                    help="also FeudalNav's job minus this earlier job of the same data dir, paired by episode")
     ap.add_argument("--feudalnav-job", type=int, default=None,
                     help="take FeudalNav's results from this finished job of the same data dir instead of submitting")
     args = ap.parse_args()
@@ -100,6 +136,7 @@ def main() -> int:
     up = subprocess.Popen(feudalnav("up", "--data-dir", str(data_dir), "--port", str(port), "--zenoh-port", str(zport), *shape),
                           stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True, preexec_fn=parent_death_preexec())
     jobs: dict[str, Any] = {}
+    paired: dict[str, Any] | None = None
     try:
         if not wait_healthy(api, 180.0, up):
             raise SystemExit(f"feudalnav up did not answer at {api}; see {log.name}")
@@ -120,13 +157,19 @@ def main() -> int:
             print(f"{name}: {results.get('episodes')} episodes in {seconds:.0f} s\n", flush=True)
             jobs[name] = {"agent": agent, "variant": variant, "seconds": round(seconds, 1), "cpu_steal": steal,
                           "results": results}
+        if args.paired_with is not None:
+            paired = paired_with(api, int(jobs["feudalnav"]["results"]["job_id"]), args.paired_with)
+            for key, d in paired.items():
+                if isinstance(d, dict):
+                    print(f"{key} - job {args.paired_with}: {d['difference']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}] "
+                          f"over {d['episodes']} episodes ({d['better']} better, {d['worse']} worse)")
     finally:
         os.kill(up.pid, signal.SIGTERM)
         try:
             up.wait(60)
         except subprocess.TimeoutExpired:
             os.killpg(up.pid, signal.SIGKILL)
-    figures: dict[str, Any] = {}
+    figures: dict[str, Any] = {} if paired is None else {"paired_with": paired}
     if "random_walk" in jobs:
         def reach(name: str, difficulty: str) -> list[float]:
             return [c["reach"] for c in jobs[name]["results"]["table"] if c["difficulty"] == difficulty]
