@@ -311,13 +311,13 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     assert agent.alpha_m == 0.6
     # the views' features were cached per encoder; a cached read gives what encoding again gives
     assert sorted(p.name.split(".")[0] for p in (views / ".features").glob("*.pt")) == [npz.stem]
-    from agent_worker.feudalnav.agent import _load_state
+    from agent_worker.feudalnav.models import load_state
     from agent_worker.training.goal import encode_goal_views
     from agent_worker.nn.smog import Encoder
 
     man = json.loads((ck / "manifest.json").read_text())
     enc = Encoder(3, int(man["width"]))
-    _load_state(enc, ck / "encoder.pt")
+    load_state(enc, ck / "encoder.pt")
     size = tuple(man["image_size"])
     cached, _, groups = encode_goal_views(views, enc, size)
     fresh, _, fresh_groups = encode_goal_views(views, enc, size, cache=False)

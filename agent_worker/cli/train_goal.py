@@ -68,7 +68,7 @@ def choose_alpha_m(p_stop: Any, positive: Any, precision: float = 0.8) -> float:
 def _run(args: argparse.Namespace) -> int:
     import torch
 
-    from agent_worker.feudalnav.agent import _load_state
+    from agent_worker.feudalnav.models import load_state
     from agent_worker.nn.goalnet import save_goal_matcher
     from agent_worker.training.goal import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views,
                                             encode_training_views, judge, make_pairs, orb_scores, train_goalnet)
@@ -83,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     manifest = json.loads(manifest_path.read_text())
     size = tuple(int(v) for v in manifest["image_size"])
     enc = Encoder(3, int(manifest["width"]))
-    _load_state(enc, ck / "encoder.pt")
+    load_state(enc, ck / "encoder.pt")
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
     given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight),

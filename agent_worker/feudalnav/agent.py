@@ -28,7 +28,6 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -44,19 +43,15 @@ from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
-from agent_worker.nn.goalnet import load_goal_matcher
-from agent_worker.perception.isomap import Imitator
 from agent_worker.nn.inputs import rgbd_tensor_array
-from agent_worker.perception.matching import Calibration, Features, Matcher, MatchResult
-from agent_worker.perception.mpm import MemoryProxyMap, MpmConfig
-from agent_worker.feudalnav.networks import Networks, build_networks
+from agent_worker.perception.matching import Features, Matcher, MatchResult
+from agent_worker.perception.mpm import MemoryProxyMap
+from agent_worker.feudalnav.models import Models, load_models
 from agent_worker.nn.backends import BACKENDS
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures
-from agent_worker.nn.manifest import MANIFEST, WeightsManifest
 from agent_worker.nn.checkpoints import WEIGHTS_DIR
-from agent_worker.nn.smog import Encoder
-from agent_worker.nn.waynet import INPUTS, X_BINS, Y_BINS, WayNet, WayNetVariant
-from agent_worker.nn.worker import WORKER_ACTIONS, WorkerNet
+from agent_worker.nn.waynet import INPUTS, WayNetVariant
+from agent_worker.nn.worker import WORKER_ACTIONS
 from services.nav_types import DEPTH_MAX_M, Action, Observation
 
 DEFAULT_WEIGHTS = WEIGHTS_DIR  # the committed weights (agent_worker/nn/checkpoints.py)
@@ -141,75 +136,6 @@ class AgentOptions:
     @property
     def variant(self) -> WayNetVariant:
         return WayNetVariant(self.waynet_input, self.mpm)
-
-
-@dataclass
-class Models:
-    """Networks and settings loaded from one checkpoint folder (shared across agents)."""
-
-    path: Path
-    manifest: WeightsManifest
-    encoder: Encoder
-    imitator: Imitator
-    waynet: WayNet
-    worker: WorkerNet | None
-    calibration: Calibration
-    nets: Networks  # the networks above on the chosen backend (feudalnav.networks): what the agent runs
-    goal_net: GoalNet | None = None
-    goal_alpha: dict[str, float] = field(default_factory=dict)  # thresholds stored with the goal matcher
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self.manifest.image_size
-
-    @property
-    def mpm_config(self) -> MpmConfig:
-        return self.manifest.mpm
-
-
-def _load_state(model: torch.nn.Module, path: Path) -> None:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: the checkpoint is incomplete, rerun `feudalnav train`")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
-    model.eval()
-    # inference only: torch 2.13's CPU max pooling and convolutions are slower on NCHW than on channels-last
-    model.to(memory_format=torch.channels_last)
-
-
-@lru_cache(maxsize=8)
-def load_models(path: Path, variant_name: str, need_worker: bool, need_goal_net: bool = False, backend: str = DEFAULT_BACKEND,
-                threads: int = 0) -> Models:
-    manifest_path = path / MANIFEST
-    if not manifest_path.is_file():
-        raise FileNotFoundError(
-            f"no FeudalNav weights at {path} (missing {MANIFEST}): run `feudalnav train --preset full "
-            f"--demos DIR --out {path}` first, or pass checkpoint=<folder written by feudalnav train>"
-        )
-    manifest = WeightsManifest.load(manifest_path)
-    if variant_name not in manifest.waynet_variants:
-        raise ValueError(f"checkpoint {path} has no WayNet variant {variant_name!r}; it holds "
-                         f"{list(manifest.waynet_variants)} (train a preset that includes it)")
-    enc = Encoder(3, manifest.width)
-    _load_state(enc, path / "encoder.pt")
-    imitator = Imitator(128, manifest.imitator_hidden)
-    _load_state(imitator, path / "imitator.pt")
-    # format 1 checkpoints (no "waynet_head"/"worker_waypoint"): regression WayNet, worker waypoint - 0.5
-    head = manifest.waynet_head
-    waynet = WayNet(WayNetVariant.from_name(variant_name), manifest.width, head=head["kind"], image_size=manifest.image_size,
-                    nx=int(head.get("x_bins", X_BINS)), ny=int(head.get("y_bins", Y_BINS)))
-    _load_state(waynet, path / f"waynet_{variant_name}.pt")
-    worker = None
-    if need_worker:
-        worker = WorkerNet(manifest.depth_grid, waypoint_scale=manifest.worker_waypoint)
-        _load_state(worker, path / "worker.pt")
-    cal_path = path / "matcher_calibration.json"
-    cal = Calibration.load(cal_path) if cal_path.is_file() else Calibration()
-    goal_net, goal_alpha = load_goal_matcher(path) if need_goal_net else (None, {})
-    nets = build_networks(enc, imitator, waynet, goal_net, worker, image_size=manifest.image_size,
-                          depth_grid=manifest.depth_grid, weights=path, variant=variant_name, backend=backend,
-                          threads=threads)
-    return Models(path, manifest, enc, imitator, waynet, worker, cal, nets, goal_net, goal_alpha)
 
 
 @dataclass(frozen=True)
