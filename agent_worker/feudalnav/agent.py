@@ -211,7 +211,7 @@ class FeudalNavAgent:
 
     def episode_info(self) -> dict[str, Any]:
         """Per-episode diagnostics for in-process results: escapes started, forward moves that were blocked, goal
-        sightings that placed the goal point, look-arounds."""
+        sightings that placed the goal point, look-arounds, beacons reached, approaches closing in on a stop."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
                 "beacons_reached": self.beacon.arrivals,
