@@ -5,11 +5,14 @@ Starts `feudalnav up` (the embedded default shape for this machine), then `feuda
 stop_probability=0: the reach baseline), and records both jobs' Table 1 with the diagnostics (reach, stop
 precision, false stops, goal AUC), the wall time of each job and the machine in bench/results/test_standard.json.
 
-With --paired-with JOB, also FeudalNav's success and SPL minus those of an earlier job of the same data dir on the
+With --feedback, also the paper's Table 3 on that job: its failures rerun with the simulated partner (hf_mode
+simulated), the lift with its paired interval, the failures recovered by kind and the interventions per rerun
+(bench/paper_tables.table3). With --paired-with JOB, also FeudalNav's success and SPL minus those of an earlier job of the same data dir on the
 same episodes (an earlier version's defaults, say), paired by episode: the difference with a 95 % stratified paired
 bootstrap interval, per curvature and over both.
 
 Run: python bench/bench_test_standard.py [--subset standard] [--skip-random] [--data-dir DIR] [--paired-with JOB]
+     [--feedback]
 """
 
 from __future__ import annotations
@@ -46,9 +49,10 @@ def feudalnav(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", *args]
 
 
-def submit(api: str, data_dir: Path, split: str, subset: str, agent: str, variant: list[str]) -> tuple[dict[str, Any], float]:
+def submit(api: str, data_dir: Path, split: str, subset: str, agent: str, variant: list[str],
+           extra: tuple[str, ...] = ()) -> tuple[dict[str, Any], float]:
     argv = feudalnav("submit", "--agent", agent, "--split", split, "--subset", subset, "--wait", "--json",
-                     "--api", api, "--data-dir", str(data_dir), *[a for v in variant for a in ("--variant", v)])
+                     "--api", api, "--data-dir", str(data_dir), *[a for v in variant for a in ("--variant", v)], *extra)
     t0 = time.perf_counter()
     out = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=ROOT, preexec_fn=parent_death_preexec())
     return json.loads(out.stdout), time.perf_counter() - t0
@@ -97,6 +101,23 @@ def paired_with(api: str, job_id: int, earlier: int) -> dict[str, Any]:
     return out
 
 
+def table3_of(api: str, data_dir: Path, args: argparse.Namespace, base_job: int) -> dict[str, Any]:
+    """The base job's failures rerun with the simulated partner, and Table 3 of the two jobs."""
+    from paper_tables import Api, table3
+
+    hf, seconds = submit(api, data_dir, args.split, args.subset, "feudalnav", args.variant,
+                         ("--failures-of", str(base_job), "--hf-mode", "simulated"))
+    token = os.environ.get("FEUDALNAV_API_TOKEN") or (data_dir / "api_token").read_text().strip()
+    out = {**table3(Api(api, token), base_job, int(hf["job_id"])), "seconds": round(seconds, 1)}
+    lift = out["lift"]
+    print(f"Table 3: {out['recovered']} of {out['rerun_episodes']} failures recovered; lift success "
+          f"{lift['success'][0]:+.1f} [{lift['success'][1]:+.1f}, {lift['success'][2]:+.1f}], SPL {lift['spl'][0]:+.1f} "
+          f"[{lift['spl'][1]:+.1f}, {lift['spl'][2]:+.1f}]; interventions per rerun by difficulty: "
+          + ", ".join(f"{d} {c['interventions_per_trial']:.2f}" for d, c in out["cells"].items()
+                      if c["interventions_per_trial"] is not None), flush=True)
+    return out
+
+
 def earlier_random_walk(path: Path, split: str, subset: str) -> dict[str, Any]:
     """The random walk's job of an earlier record, refused when it was of other episodes."""
     try:
@@ -121,6 +142,8 @@ def main() -> int:
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--name", default="test_standard", help="bench/results/<name>.json")
     ap.add_argument("--agent-workers", type=int, default=None, help="passed to feudalnav up (default: up's own)")
+    ap.add_argument("--feedback", action="store_true",
+                    help="also FeudalNav's failures rerun with the simulated partner: Table 3 and its lift")
     ap.add_argument("--paired-with", type=int, default=None, metavar="JOB",
                     help="also FeudalNav's job minus this earlier job of the same data dir, paired by episode")
     ap.add_argument("--feudalnav-job", type=int, default=None,
@@ -137,6 +160,7 @@ def main() -> int:
                           stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, start_new_session=True, preexec_fn=parent_death_preexec())
     jobs: dict[str, Any] = {}
     paired: dict[str, Any] | None = None
+    feedback: dict[str, Any] | None = None
     try:
         if not wait_healthy(api, 180.0, up):
             raise SystemExit(f"feudalnav up did not answer at {api}; see {log.name}")
@@ -157,6 +181,8 @@ def main() -> int:
             print(f"{name}: {results.get('episodes')} episodes in {seconds:.0f} s\n", flush=True)
             jobs[name] = {"agent": agent, "variant": variant, "seconds": round(seconds, 1), "cpu_steal": steal,
                           "results": results}
+        if args.feedback:
+            feedback = table3_of(api, data_dir, args, int(jobs["feudalnav"]["results"]["job_id"]))
         if args.paired_with is not None:
             paired = paired_with(api, int(jobs["feudalnav"]["results"]["job_id"]), args.paired_with)
             for key, d in paired.items():
@@ -170,6 +196,8 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             os.killpg(up.pid, signal.SIGKILL)
     figures: dict[str, Any] = {} if paired is None else {"paired_with": paired}
+    if feedback is not None:
+        figures["table3"] = feedback
     if "random_walk" in jobs:
         def reach(name: str, difficulty: str) -> list[float]:
             return [c["reach"] for c in jobs[name]["results"]["table"] if c["difficulty"] == difficulty]
