@@ -71,24 +71,21 @@ def job_results(api: str, job_id: int) -> tuple[dict[str, Any], float]:
     return httpx.get(f"{api}/jobs/{job_id}/results", timeout=30).json(), (t[1] - t[0]).total_seconds()
 
 
-def job_episodes(api: str, job_id: int) -> list[dict[str, Any]]:
-    import httpx
+def service_api(api: str, data_dir: Path) -> Any:
+    """paper_tables' client of the api, with the token `feudalnav submit` would use."""
+    from paper_tables import Api
 
-    out: list[dict[str, Any]] = []
-    offset: int | None = 0
-    while offset is not None:
-        page = httpx.get(f"{api}/jobs/{job_id}/episodes", params={"limit": 1000, "offset": offset}, timeout=60).json()
-        out += page["items"]
-        offset = page["next_offset"]
-    return out
+    from services.service_cli import resolve_token
+
+    return Api(api, resolve_token(argparse.Namespace(token=None, data_dir=data_dir)))
 
 
-def paired_with(api: str, job_id: int, earlier: int) -> dict[str, Any]:
+def paired_with(api: Any, job_id: int, earlier: int) -> dict[str, Any]:
     """Job ``job_id`` minus job ``earlier``, episode by episode: success and SPL differences (points) with their
     95 % intervals, per curvature and over both (the six cells as strata)."""
     from paper_paired import BOTH, compare, per_episode
 
-    a, b = ({"per_episode": per_episode(job_episodes(api, j))} for j in (earlier, job_id))
+    a, b = ({"per_episode": per_episode(api.episodes(j))} for j in (earlier, job_id))
     out: dict[str, Any] = {"job": job_id, "earlier_job": earlier}
     for curvature in ("straight", "curved", BOTH):
         for metric in ("success", "spl"):
@@ -103,12 +100,11 @@ def paired_with(api: str, job_id: int, earlier: int) -> dict[str, Any]:
 
 def table3_of(api: str, data_dir: Path, args: argparse.Namespace, base_job: int) -> dict[str, Any]:
     """The base job's failures rerun with the simulated partner, and Table 3 of the two jobs."""
-    from paper_tables import Api, table3
+    from paper_tables import table3
 
     hf, seconds = submit(api, data_dir, args.split, args.subset, "feudalnav", args.variant,
                          ("--failures-of", str(base_job), "--hf-mode", "simulated"))
-    token = os.environ.get("FEUDALNAV_API_TOKEN") or (data_dir / "api_token").read_text().strip()
-    out = {**table3(Api(api, token), base_job, int(hf["job_id"])), "seconds": round(seconds, 1)}
+    out = {**table3(service_api(api, data_dir), base_job, int(hf["job_id"])), "seconds": round(seconds, 1)}
     lift = out["lift"]
     print(f"Table 3: {out['recovered']} of {out['rerun_episodes']} failures recovered; lift success "
           f"{lift['success'][0]:+.1f} [{lift['success'][1]:+.1f}, {lift['success'][2]:+.1f}], SPL {lift['spl'][0]:+.1f} "
@@ -184,7 +180,8 @@ def main() -> int:
         if args.feedback:
             feedback = table3_of(api, data_dir, args, int(jobs["feudalnav"]["results"]["job_id"]))
         if args.paired_with is not None:
-            paired = paired_with(api, int(jobs["feudalnav"]["results"]["job_id"]), args.paired_with)
+            paired = paired_with(service_api(api, data_dir), int(jobs["feudalnav"]["results"]["job_id"]),
+                                 args.paired_with)
             for key, d in paired.items():
                 if isinstance(d, dict):
                     print(f"{key} - job {args.paired_with}: {d['difference']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}] "

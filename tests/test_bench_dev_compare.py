@@ -64,33 +64,19 @@ def test_an_unknown_run_or_one_without_outcomes_is_named(tmp_path: Path) -> None
         bench_dev.paired_lines(path, [["base", "bare"]], tmp_path)
 
 
-def test_the_test_bench_pairs_two_jobs_episode_by_episode(monkeypatch: pytest.MonkeyPatch) -> None:
-    """bench_test_standard --paired-with: the episodes of both jobs through the api's pages, paired by key."""
-    import httpx
-
+def test_the_test_bench_pairs_two_jobs_episode_by_episode() -> None:
+    """bench_test_standard --paired-with: the episodes of both jobs (paper_tables.Api.episodes), paired by key."""
     import bench_test_standard as bts
 
     def items(successes: list[int]) -> list[dict[str, Any]]:
         return [{"episode_key": k, "curvature": v[0], "difficulty": v[1], "success": v[2], "spl": v[3]}
                 for k, v in outcomes(successes).items()]
 
-    pages = {1: items([5] * 6), 2: items([7] * 6)}
+    class FakeApi:
+        def episodes(self, job_id: int) -> list[dict[str, Any]]:
+            return {1: items([5] * 6), 2: items([7] * 6)}[job_id]
 
-    class Reply:
-        def __init__(self, body: dict[str, Any]) -> None:
-            self.body = body
-
-        def json(self) -> dict[str, Any]:
-            return self.body
-
-    def get(url: str, params: dict[str, int], timeout: float) -> Reply:
-        job = int(url.rsplit("/", 2)[1])
-        off, lim = params["offset"], 25  # smaller pages than asked: the pages must be followed
-        rest = pages[job][off:off + lim]
-        return Reply({"items": rest, "next_offset": off + lim if off + lim < len(pages[job]) else None})
-
-    monkeypatch.setattr(httpx, "get", get)
-    got = bts.paired_with("http://api", 2, 1)
+    got = bts.paired_with(FakeApi(), 2, 1)
     assert got["both_success"]["difference"] == 20.0 and got["both_success"]["episodes"] == 60
     assert got["straight_success"]["better"] == 6 and got["curved_spl"]["difference"] == 10.0
     assert got["both_success"]["low"] > 0

@@ -381,14 +381,15 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
                 if m is not None:
                     decision = a._orb_decision(m, obs, wp)
             final = decision.waypoint
-            if (to := a.beacon.steer(a.home.pose)) is not None and a.home.relative() is None:
+            rel = a.home.relative()  # the goal estimate after this step's sighting, for the rules below
+            if (to := a.beacon.steer(a.home.pose)) is not None and rel is None:
                 final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
             if a.beacon.arrived:
                 a.look.start(a.home.pose)
             a._stop_run = a._stop_run + 1 if decision.stop else 0
-            actions[i] = a.close_in.step(a._stop_run >= a.options.stop_steps, a.home.relative(), a.unstuck.bumped)
+            actions[i] = a.close_in.step(a._stop_run >= a.options.stop_steps, rel, a.unstuck.bumped)
             if actions[i] is None and (a.look.active or (k in heads and a.options.homing)):
-                actions[i] = a.look.step(a.home.relative(), a.home.pose)
+                actions[i] = a.look.step(rel, a.home.pose)
                 if actions[i] is not None:
                     a.unstuck.hold()
             if actions[i] is None:
