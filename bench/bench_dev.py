@@ -87,6 +87,8 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         # agent_worker.feudalnav.unstuck: escapes started and forward moves that did not move the camera
         "mean_escapes": sum(r.get("agent_info", {}).get("escapes", 0) for r in results) / n,
         "mean_blocked_moves": sum(r.get("agent_info", {}).get("blocked_moves", 0) for r in results) / n,
+        # agent_worker.feudalnav.clearance: forward moves turned aside
+        "mean_clearance_turns": sum(r.get("agent_info", {}).get("clearance_turns", 0) for r in results) / n,
     }
 
 

@@ -164,6 +164,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "goal estimate (0: stop there)", minimum=0),
         OptionSpec("close_in_ahead", bool, False, "closing in without a usable goal estimate: straight ahead "
                    "(False: stop at once)"),
+        OptionSpec("clearance_m", float, 0.15, "turn a forward move aside when the depth image shows an obstacle "
+                   "in the corridor of this half-width it would sweep (m; 0: off)", minimum=0.0),
         OptionSpec("feedback_beacon", bool, True, "a partner's toward click also makes the node a place to go "
                    "(False: the paper's MPM edit alone)"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),

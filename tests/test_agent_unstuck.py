@@ -100,3 +100,16 @@ def test_window_helpers() -> None:
         float(frame(ahead=2.0, left=9.0, right=9.0)[2:, 3:7].mean()))
     assert freer_side(frame(left=1.0, right=2.0)) == Action.TURN_RIGHT
     assert freer_side(frame(left=2.0, right=2.0)) == Action.TURN_LEFT
+
+
+def test_last_change_is_the_mean_depth_change_of_a_forward_move_only() -> None:
+    u = Unstuck(window=4)
+    a, b = frame(ahead=2.0, left=1.0, right=1.0), frame(ahead=1.0, left=1.0, right=1.0)
+    step(u, a, Action.TURN_LEFT)
+    assert u.last_change is None  # no forward move before the first frame
+    step(u, b, Action.MOVE_FORWARD)  # the turn before changed the view: still no forward move to measure
+    assert u.last_change is None
+    u.observe(a)
+    assert u.last_change == pytest.approx(float(np.abs(a - b).mean()))
+    u.reset()
+    assert u.last_change is None

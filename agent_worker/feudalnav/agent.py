@@ -15,8 +15,9 @@ goal estimate where one leads (feudalnav.close_in). Otherwise the worker turns t
 The deviations from the paper, each kept because val said so (agent README): with a goal head that has a range
 output, sightings place the goal point in the dead-reckoned frame and the waypoint follows that estimate
 (``homing``), with a turn in place where it puts the goal within reach (``look_around``) and the closing in before a
-stop; and after ``unstuck_steps`` steps without a forward move that changed the view the agent escapes
-(feudalnav.unstuck).
+stop; after ``unstuck_steps`` steps without a forward move that changed the view the agent escapes
+(feudalnav.unstuck); and a forward move of the worker into an obstacle the depth image shows in the step's corridor,
+or after a bump, becomes a turn until the corridor is clear (``clearance_m``, feudalnav.clearance).
 
 Per-episode state (MPM, frame history, goal features) lives in the agent instance; networks are shared by all
 agents built from the same checkpoint and variant, and ``act_batch`` runs them once for many episodes.
@@ -39,6 +40,7 @@ from services.agent_options import DEFAULT_BACKEND, check_field_types, options_d
 from services.agents import Capabilities
 from services.det_rule import det_action
 from agent_worker.feudalnav.beacon import Beacon
+from agent_worker.feudalnav.clearance import Clearance
 from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
@@ -98,6 +100,9 @@ class AgentOptions:
     close_in_steps: int = 2
     # closing in without a usable estimate (none, within a step, off to the side): straight ahead (False: stop)
     close_in_ahead: bool = False
+    # a forward move of the hierarchy whose swept corridor (this half-width, m) holds an obstacle point of the depth
+    # image becomes a turn away from it (agent_worker.feudalnav.clearance, a deviation); 0 = off
+    clearance_m: float = 0.15
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
@@ -122,6 +127,8 @@ class AgentOptions:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
         if self.home_stop_m < 0:
             raise ValueError(f"home_stop_m must be >= 0 (0 = off), got {self.home_stop_m}")
+        if self.clearance_m < 0:
+            raise ValueError(f"clearance_m must be >= 0 (0 = off), got {self.clearance_m}")
         if self.close_in_steps < 0:
             raise ValueError(f"close_in_steps must be >= 0 (0 = off), got {self.close_in_steps}")
         if self.unstuck_steps < 0:
@@ -183,6 +190,7 @@ class FeudalNavAgent:
         self.look = LookAround(turns=23 if self.options.look_around else 0)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
+        self.clearance = Clearance(half_width_m=self.options.clearance_m)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -199,6 +207,7 @@ class FeudalNavAgent:
         self.look.reset()
         self.beacon.reset()
         self.close_in.reset()
+        self.clearance.reset()
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             self._goal_view = self.models.nets.views(arr[None])[0]
@@ -211,11 +220,13 @@ class FeudalNavAgent:
 
     def episode_info(self) -> dict[str, Any]:
         """Per-episode diagnostics for in-process results: escapes started, forward moves that were blocked, goal
-        sightings that placed the goal point, look-arounds, beacons reached, approaches closing in on a stop."""
+        sightings that placed the goal point, look-arounds, beacons reached, approaches closing in on a stop, forward
+        moves turned aside for clearance."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
                 "beacons_reached": self.beacon.arrivals,
-                "close_ins": self.close_in.started}
+                "close_ins": self.close_in.started, "clearance_turns": self.clearance.vetoes,
+                "bump_turns": self.clearance.bump_vetoes}
 
     @property
     def last_goal_confidence(self) -> float | None:
@@ -369,7 +380,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
                 out = nets.goal(*(t.numpy() for t in (*cur.parts(), *goal.parts())))[0]
                 p_stop, p_near, gx, grange = (t.tolist() for t in GoalNet.decode(torch.from_numpy(out)))
                 heads = {k: (p_stop[n], p_near[n], gx[n], grange[n]) for n, k in enumerate(learned)}
-        pending: list[tuple[int, tuple[float, float], np.ndarray]] = []
+        pending: list[tuple[int, tuple[float, float], np.ndarray, float | None]] = []
         for k, i in enumerate(idx):
             a, obs = agents[i], observations[i]
             wp = (float(way[k, 0]), float(way[k, 1]))
@@ -394,17 +405,23 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
                     a.unstuck.hold()
             if actions[i] is None:
                 actions[i] = a.unstuck.override(obs.depth)
+            if actions[i] is not None:
+                a.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
             if actions[i] is None and a.options.worker == "det":
-                actions[i] = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
+                actions[i] = a.clearance.check(
+                    det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height),
+                    obs.depth, final[0], a.unstuck.last_change, None if rel is None else rel[0])
             if actions[i] is None:
-                pending.append((i, final, _depth_grid(obs.depth, models.manifest.depth_grid)))
+                pending.append((i, final, _depth_grid(obs.depth, models.manifest.depth_grid),
+                                None if rel is None else rel[0]))
             a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, decision.confidence,
                               decision.area, decision.depth_m, actions[i] if actions[i] is not None else Action.STOP)
         if pending:
             assert nets.worker is not None  # built with need_worker for the classifier worker
             logits = nets.worker(np.stack([p[2] for p in pending]), np.array([p[1] for p in pending], dtype=np.float32))[0]
-            for (i, _, _), c in zip(pending, logits.argmax(1).tolist()):
-                actions[i] = WORKER_ACTIONS[c]
+            for (i, final, _, goal_m), c in zip(pending, logits.argmax(1).tolist()):
+                actions[i] = agents[i].clearance.check(WORKER_ACTIONS[c], observations[i].depth, final[0],
+                                                       agents[i].unstuck.last_change, goal_m)
                 agents[i].last = _replace_action(agents[i].last, actions[i])
     out = [a if a is not None else Action.STOP for a in actions]
     for a, act in zip(agents, out):

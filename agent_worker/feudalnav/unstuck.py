@@ -61,13 +61,16 @@ class Unstuck:
         self._turn = Action.TURN_LEFT
         self._count = 0
         self._bumped = False
+        self.last_change: float | None = None  # mean |depth change| of the last action, if a forward move
         self.escapes = self.bumps = 0
 
     def observe(self, depth: np.ndarray) -> None:
         """The new frame's depth, before the step decides: did the last forward move change the view?"""
         moved = False
+        self.last_change = None
         if self._last == Action.MOVE_FORWARD and self._prev is not None and self._prev.shape == depth.shape:
-            moved = float(np.abs(depth - self._prev).mean()) > BLOCKED_CHANGE_M
+            self.last_change = float(np.abs(depth - self._prev).mean())
+            moved = self.last_change > BLOCKED_CHANGE_M
             self._bumped = not moved
             self.bumps += int(self._bumped)
         else:
