@@ -4,7 +4,9 @@ Random poses on the free floor of the val houses (uniform over free cells within
 step can collide at all, random yaw): each pose is rendered, the clearance check is run at several corridor
 half-widths, and the world's own forward move (sim_worker.world.motion) says whether the step collided, and
 whether it was blocked (moved < 5 cm) or slid. Printed and recorded per half-width: the share of collisions
-foretold (all, blocked, sliding) and the share of free moves turned aside for nothing. Closed-loop figures (what a
+foretold (all, blocked, sliding) and the share of free moves turned aside for nothing; and how much each move
+changed the frame (mean |depth change|) against BUMP_CHANGE_M, the check's bump threshold: full moves (>= 0.2 m)
+should lie above it, moves of under 5 cm below. Closed-loop figures (what a
 half-width does to success, SPL and collisions per episode) come from bench_dev.py; this says what the check sees.
 
     python bench/bench_clearance.py [--poses 600] [--split val]
@@ -16,6 +18,7 @@ import argparse
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchlib import machine_info, record  # noqa: E402
-from agent_worker.feudalnav.clearance import corridor_obstacles  # noqa: E402
+from agent_worker.feudalnav.clearance import BUMP_CHANGE_M, corridor_obstacles  # noqa: E402
 from services.nav_types import Action, Pose  # noqa: E402
 from sim_worker.house.splits import house_for, split_house_names  # noqa: E402
 from sim_worker.world.env import HouseEnv  # noqa: E402
@@ -34,6 +37,20 @@ from sim_worker.world.motion import apply_action  # noqa: E402
 HALF_WIDTHS = (0.10, 0.12, 0.15, 0.20)
 REACH_M = 0.5  # free cells farther than this from any obstacle cannot collide in one 0.25 m step
 BLOCKED_M = 0.05
+
+
+@dataclass(frozen=True)
+class Probe:
+    """One pose's forward move: what the world did, and what the check foretold at each half-width."""
+
+    collided: bool
+    moved: float
+    change: float  # mean |depth change| between the frames before and after
+    foretold: dict[str, bool]
+
+    @property
+    def blocked(self) -> bool:
+        return self.collided and self.moved < BLOCKED_M
 
 
 def main() -> None:
@@ -47,7 +64,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     names = split_house_names(args.split)
     per_house = max(1, math.ceil(args.poses / len(names)))
-    rows: list[dict[str, object]] = []
+    rows: list[Probe] = []
     t0 = time.perf_counter()
     for name in names:
         with HouseEnv(house_for(name)) as env:
@@ -59,21 +76,32 @@ def main() -> None:
                 pose = Pose(x, y, float(rng.uniform(-math.pi, math.pi)))
                 out = apply_action(grid, pose, Action.MOVE_FORWARD)
                 depth = env.observe(pose).depth
-                rows.append({"collided": out.collided, "blocked": out.collided and out.moved < BLOCKED_M,
-                             **{f"{w:.2f}": bool(corridor_obstacles(depth, w).size) for w in HALF_WIDTHS}})
+                change = float(np.abs(env.observe(out.pose).depth - depth).mean())
+                rows.append(Probe(out.collided, out.moved, change,
+                                  {f"{w:.2f}": bool(corridor_obstacles(depth, w).size) for w in HALF_WIDTHS}))
     seconds = time.perf_counter() - t0
-    collided = [r for r in rows if r["collided"]]
-    free = [r for r in rows if not r["collided"]]
-    blocked = [r for r in collided if r["blocked"]]
-    slid = [r for r in collided if not r["blocked"]]
+    collided = [r for r in rows if r.collided]
+    free = [r for r in rows if not r.collided]
+    blocked = [r for r in collided if r.blocked]
+    slid = [r for r in collided if not r.blocked]
 
-    def share(group: list[dict[str, object]], key: str) -> float | None:
-        return round(100.0 * sum(bool(r[key]) for r in group) / len(group), 1) if group else None
+    def share(group: list[Probe], key: str) -> float | None:
+        return round(100.0 * sum(r.foretold[key] for r in group) / len(group), 1) if group else None
 
     table = {f"{w:.2f}": {"collisions_foretold_pct": share(collided, f"{w:.2f}"),
                           "blocked_foretold_pct": share(blocked, f"{w:.2f}"),
                           "sliding_foretold_pct": share(slid, f"{w:.2f}"),
                           "free_moves_turned_pct": share(free, f"{w:.2f}")} for w in HALF_WIDTHS}
+    full = np.array([r.change for r in rows if r.moved >= 0.2])
+    short = np.array([r.change for r in rows if r.moved < BLOCKED_M])
+
+    def spread(v: np.ndarray) -> dict[str, object]:
+        if not v.size:
+            return {"moves": 0}
+        return {"moves": int(v.size), "below_threshold_pct": round(100.0 * float((v < BUMP_CHANGE_M).mean()), 1),
+                "change_percentiles_m": {str(q): round(float(np.percentile(v, q)), 4) for q in (0, 1, 5, 50, 95, 100)}}
+
+    bumps = {"threshold_m": BUMP_CHANGE_M, "full_moves": spread(full), "moves_under_5cm": spread(short)}
     print(f"{len(rows)} poses in {len(names)} {args.split} houses: {len(collided)} forward moves collide "
           f"({len(blocked)} blocked, {len(slid)} sliding), {seconds:.0f} s")
     print("| half-width m | collisions foretold % | blocked % | sliding % | free moves turned aside % |")
@@ -81,7 +109,9 @@ def main() -> None:
     for w, t in table.items():
         print(f"| {w} | {t['collisions_foretold_pct']} | {t['blocked_foretold_pct']} | {t['sliding_foretold_pct']} "
               f"| {t['free_moves_turned_pct']} |")
-    path = record("clearance", {"split": args.split,
+    for kind in ("full_moves", "moves_under_5cm"):
+        print(f"{kind}: {bumps[kind]}")
+    path = record("clearance", {"bump_change": bumps, "split": args.split,
                                 "poses": len(rows), "seed": args.seed, "collided": len(collided),
                                 "blocked": len(blocked), "sliding": len(slid), "seconds": round(seconds, 1),
                                 "machine": machine_info(("pybullet",)), "by_half_width": table})

@@ -1,4 +1,4 @@
-"""Keeping clear: a deviation from the paper, kept only if val says so (agent README, "Keeping clear").
+"""Keeping clear: a deviation from the paper, kept because val said so (agent README, "Keeping clear").
 
 The worker's forward move is a 0.25 m step; the world counts a collision whenever the body touches an obstacle on
 the way, sliding or not. Before a forward move of the hierarchy the agent reads its own depth image as a range scan:
@@ -16,6 +16,8 @@ the hierarchy becomes a turn of at least ``bump_turns`` toward the waypoint's si
 where the waypoint is straight ahead), on until the corridor is clear.
 Near the estimated goal (within ``near_goal_m`` of the goal estimate) the hierarchy moves as it likes: goal views
 often face a wall or furniture at close range, and a turn away from it would take the view the stop rule waits for.
+The geometry is the service camera's (as homing's bearings are): observations from another camera need
+``clearance_m=0``.
 """
 
 from __future__ import annotations
