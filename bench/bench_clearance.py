@@ -9,7 +9,7 @@ changed the frame (mean |depth change|) against BUMP_CHANGE_M, the check's bump 
 should lie above it, moves of under 5 cm below. Closed-loop figures (what a
 half-width does to success, SPL and collisions per episode) come from bench_dev.py; this says what the check sees.
 
-    python bench/bench_clearance.py [--poses 600] [--split val]
+    python bench/bench_clearance.py [--poses 3000] [--split val] [--seed 0]
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class Probe:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--poses", type=int, default=600, help="poses in all, spread evenly over the split's houses")
+    ap.add_argument("--poses", type=int, default=3000, help="poses in all, spread evenly over the split's houses")
     ap.add_argument("--split", default="val")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -98,7 +98,8 @@ def main() -> None:
     def spread(v: np.ndarray) -> dict[str, object]:
         if not v.size:
             return {"moves": 0}
-        return {"moves": int(v.size), "below_threshold_pct": round(100.0 * float((v < BUMP_CHANGE_M).mean()), 1),
+        return {"moves": int(v.size), "below_threshold": int((v < BUMP_CHANGE_M).sum()),
+                "below_threshold_pct": round(100.0 * float((v < BUMP_CHANGE_M).mean()), 1),
                 "change_percentiles_m": {str(q): round(float(np.percentile(v, q)), 4) for q in (0, 1, 5, 50, 95, 100)}}
 
     bumps = {"threshold_m": BUMP_CHANGE_M, "full_moves": spread(full), "moves_under_5cm": spread(short)}
