@@ -302,6 +302,37 @@ class FeudalNavAgent:
             return None
         return self.matcher.match_features(self.matcher.features(obs.rgb), self._goal)
 
+    def _rules(self, obs: Observation, wp: tuple[float, float], head: tuple[float, float, float, float] | None
+               ) -> tuple[Action | None, tuple[float, float], float | None, _GoalDecision]:
+        """The rules above the worker, in priority order: (their action or None for the worker, the waypoint after
+        goal matching and the beacon, the goal estimate's distance or None, the goal decision)."""
+        decision = _GoalDecision(wp, 0.0, 0.0, None, False)
+        if head is not None:
+            decision = self._learned_decision(*head, wp)
+        elif (m := self._goal_match(obs)) is not None:
+            decision = self._orb_decision(m, obs, wp)
+        final = decision.waypoint
+        rel = self.home.relative()  # the goal estimate after this step's sighting, for the rules below
+        goal_m = None if rel is None else rel[0]
+        if (to := self.beacon.steer(self.home.pose)) is not None and rel is None:
+            final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
+        if self.beacon.arrived:
+            self.look.start(self.home.pose)
+        self._stop_run = self._stop_run + 1 if decision.stop else 0
+        action = self.close_in.step(self._stop_run >= self.options.stop_steps, rel, self.unstuck.bumped)
+        if action is None and (self.look.active or (head is not None and self.options.homing)):
+            action = self.look.step(rel, self.home.pose)
+            if action is not None:
+                self.unstuck.hold()
+        if action is None:
+            action = self.unstuck.override(obs.depth)
+        if action is not None:
+            self.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
+        elif self.options.worker == "det":
+            det = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
+            action = self.clearance.check(det, obs.depth, final[0], self.unstuck.last_change, goal_m)
+        return action, final, goal_m, decision
+
     def _orb_decision(self, m: MatchResult, obs: Observation, wp: tuple[float, float]) -> _GoalDecision:
         """The paper's rule on keypoints: the matched points' mean steers; confidence + near depth or area stops."""
         conf, area, gdepth = m.confidence, m.matched_area_fraction, None
@@ -384,36 +415,9 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
         for k, i in enumerate(idx):
             a, obs = agents[i], observations[i]
             wp = (float(way[k, 0]), float(way[k, 1]))
-            decision = _GoalDecision(wp, 0.0, 0.0, None, False)
-            if k in heads:
-                decision = a._learned_decision(*heads[k], wp)
-            else:
-                m = a._goal_match(obs)
-                if m is not None:
-                    decision = a._orb_decision(m, obs, wp)
-            final = decision.waypoint
-            rel = a.home.relative()  # the goal estimate after this step's sighting, for the rules below
-            if (to := a.beacon.steer(a.home.pose)) is not None and rel is None:
-                final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
-            if a.beacon.arrived:
-                a.look.start(a.home.pose)
-            a._stop_run = a._stop_run + 1 if decision.stop else 0
-            actions[i] = a.close_in.step(a._stop_run >= a.options.stop_steps, rel, a.unstuck.bumped)
-            if actions[i] is None and (a.look.active or (k in heads and a.options.homing)):
-                actions[i] = a.look.step(rel, a.home.pose)
-                if actions[i] is not None:
-                    a.unstuck.hold()
+            actions[i], final, goal_m, decision = a._rules(obs, wp, heads.get(k))
             if actions[i] is None:
-                actions[i] = a.unstuck.override(obs.depth)
-            if actions[i] is not None:
-                a.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
-            if actions[i] is None and a.options.worker == "det":
-                actions[i] = a.clearance.check(
-                    det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height),
-                    obs.depth, final[0], a.unstuck.last_change, None if rel is None else rel[0])
-            if actions[i] is None:
-                pending.append((i, final, _depth_grid(obs.depth, models.manifest.depth_grid),
-                                None if rel is None else rel[0]))
+                pending.append((i, final, _depth_grid(obs.depth, models.manifest.depth_grid), goal_m))
             a.last = StepInfo((float(latent[k, 0]), float(latent[k, 1])), wp, final, decision.confidence,
                               decision.area, decision.depth_m, actions[i] if actions[i] is not None else Action.STOP)
         if pending:
