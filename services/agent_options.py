@@ -166,6 +166,10 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "(False: stop at once)"),
         OptionSpec("clearance_m", float, 0.15, "turn a forward move aside when the depth image shows an obstacle "
                    "in the corridor of this half-width it would sweep (m; 0: off)", minimum=0.0),
+        OptionSpec("clearance_escapes", bool, False, "the escape's forward moves also wait for a clear corridor "
+                   "(clearance_m)"),
+        OptionSpec("clearance_near_goal_bumps", bool, False, "near the goal estimate, where the corridor check is "
+                   "off, a bump still turns the agent aside"),
         OptionSpec("feedback_beacon", bool, True, "a partner's toward click also makes the node a place to go "
                    "(False: the paper's MPM edit alone)"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),

@@ -147,3 +147,11 @@ def test_near_the_estimated_goal_the_hierarchy_moves_as_it_likes() -> None:
     assert c.check(Action.MOVE_FORWARD, wall, 0.5, goal_m=1.2) == Action.MOVE_FORWARD
     assert c.check(Action.TURN_LEFT, wall, 0.5) == Action.TURN_LEFT
     assert c.vetoes == 1
+
+
+def test_blocked_reports_the_corridor_without_starting_a_turn() -> None:
+    wall = with_box(floor_only(), 0.3, -5.0, 5.0)
+    c = Clearance(0.15)
+    assert c.blocked(wall) and not c.blocked(floor_only())
+    assert c.vetoes == 0 and c.check(Action.TURN_LEFT, wall, 0.5) == Action.TURN_LEFT
+    assert not Clearance(0.0).blocked(wall)

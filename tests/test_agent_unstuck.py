@@ -113,3 +113,20 @@ def test_last_change_is_the_mean_depth_change_of_a_forward_move_only() -> None:
     assert u.last_change == pytest.approx(float(np.abs(a - b).mean()))
     u.reset()
     assert u.last_change is None
+
+
+def test_a_blocked_corridor_keeps_the_escape_turning() -> None:
+    u = Unstuck(window=2, min_turns=1, max_turns=5, forward_steps=2)
+    clear = frame(ahead=3.0, left=4.0, right=1.0)
+
+    def blocked_step(depth: np.ndarray, corridor_blocked: bool) -> Action:
+        u.observe(depth)
+        action = u.override(depth, corridor_blocked) or Action.MOVE_FORWARD
+        u.record(action)
+        return action
+
+    assert [blocked_step(clear, False) for _ in range(2)] == [Action.MOVE_FORWARD, Action.TURN_LEFT]  # escape
+    assert blocked_step(clear, True) == Action.TURN_LEFT  # min_turns made and the view clear, the corridor not
+    assert blocked_step(clear, False) == Action.MOVE_FORWARD
+    # forward phase: the move changed the view, but the next step's corridor is blocked: turn again
+    assert blocked_step(frame(ahead=2.75, left=4.0, right=1.0), True) == Action.TURN_LEFT

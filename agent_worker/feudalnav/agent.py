@@ -103,6 +103,10 @@ class AgentOptions:
     # a forward move of the hierarchy whose swept corridor (this half-width, m) holds an obstacle point of the depth
     # image becomes a turn away from it (agent_worker.feudalnav.clearance, a deviation); 0 = off
     clearance_m: float = 0.15
+    # the escape's forward moves (unstuck_steps) also wait for a clear corridor: it turns on while one is blocked
+    clearance_escapes: bool = False
+    # within 1.5 m of the goal estimate, where the corridor check is off, a bump still turns the agent aside
+    clearance_near_goal_bumps: bool = False
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
@@ -190,7 +194,8 @@ class FeudalNavAgent:
         self.look = LookAround(turns=23 if self.options.look_around else 0)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
-        self.clearance = Clearance(half_width_m=self.options.clearance_m)
+        self.clearance = Clearance(half_width_m=self.options.clearance_m,
+                                   near_goal_bumps=self.options.clearance_near_goal_bumps)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -325,7 +330,8 @@ class FeudalNavAgent:
             if action is not None:
                 self.unstuck.hold()
         if action is None:
-            action = self.unstuck.override(obs.depth)
+            corridor_blocked = self.options.clearance_escapes and self.clearance.blocked(obs.depth)
+            action = self.unstuck.override(obs.depth, corridor_blocked)
         if action is not None:
             self.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
         elif self.options.worker == "det":

@@ -36,6 +36,7 @@ FLOOR_TOLERANCE_M = 0.03  # points this close to the floor are floor
 # blocked move or a slide of millimetres by less (bench_clearance.py measures both)
 BUMP_CHANGE_M = 0.025
 _CENTRED_M = 0.02  # corridor obstacles whose mean offset is this small lie straight ahead
+_NONE = np.zeros(0, np.float32)
 
 
 @lru_cache(maxsize=8)
@@ -45,8 +46,9 @@ def _rays(width: int, height: int, hfov_deg: float) -> tuple[int, np.ndarray, np
     top = height // 2
     u = (np.arange(width, dtype=np.float32) + 0.5 - width / 2.0) / f
     v = (np.arange(top, height, dtype=np.float32) + 0.5 - height / 2.0) / f
-    lateral, down = np.broadcast_to(u[None, :], (height - top, width)), np.broadcast_to(v[:, None], (height - top, width))
-    return top, np.ascontiguousarray(lateral), np.ascontiguousarray(down)
+    shape = (height - top, width)
+    lateral = np.ascontiguousarray(np.broadcast_to(u[None, :], shape))
+    return top, lateral, np.ascontiguousarray(np.broadcast_to(v[:, None], shape))
 
 
 def corridor_obstacles(depth: np.ndarray, half_width_m: float, *, hfov_deg: float = HFOV_DEG,
@@ -66,7 +68,8 @@ class Clearance:
     half_width_m: float = 0.0  # corridor half-width (body radius plus a margin); 0 = off
     max_turns: int = 6  # 90 deg
     bump_turns: int = 3  # 45 deg; 0 = bumps are left to the escape (feudalnav.unstuck)
-    near_goal_m: float = 1.5  # no check within this distance of the goal estimate (0: everywhere)
+    near_goal_m: float = 1.5  # no corridor check within this distance of the goal estimate (0: everywhere)
+    near_goal_bumps: bool = False  # a bump there still starts a turn
     vetoes: int = field(default=0, init=False)  # forward moves turned aside this episode, for diagnostics
     bump_vetoes: int = field(default=0, init=False)  # of those, after a bump
     _turn: Action | None = field(default=None, init=False)  # the turn under way
@@ -88,12 +91,15 @@ class Clearance:
         """The hierarchy's ``action``, or, for a forward move into the corridor's obstacles (or after a bump) and
         until the corridor is clear, the turn away from them. ``last_change``: the mean |depth change| the last
         action made if it was a forward move (None otherwise); ``goal_m``: the goal estimate's distance, if any."""
-        if goal_m is not None and goal_m < self.near_goal_m:
-            self._turn = None
+        if self.half_width_m <= 0:
             return action
-        if self.half_width_m <= 0 or (self._turn is None and action != Action.MOVE_FORWARD):
+        near = goal_m is not None and goal_m < self.near_goal_m
+        if near and (not self.near_goal_bumps or (self._turn is not None and self._min_turns == 0)):
+            self._turn = None  # near the goal a corridor turn under way ends; bumps count only with near_goal_bumps
             return action
-        xs = corridor_obstacles(depth, self.half_width_m)
+        if self._turn is None and action != Action.MOVE_FORWARD:
+            return action
+        xs = _NONE if near else corridor_obstacles(depth, self.half_width_m)
         if self._turn is not None:
             if xs.size == 0 and self._turns >= self._min_turns:
                 self._turn = None
@@ -119,6 +125,10 @@ class Clearance:
         else:
             self._turn = Action.TURN_LEFT if offset > 0 else Action.TURN_RIGHT
         return self._turn
+
+    def blocked(self, depth: np.ndarray) -> bool:
+        """The depth image shows an obstacle in the next forward move's corridor (False when the check is off)."""
+        return self.half_width_m > 0 and corridor_obstacles(depth, self.half_width_m).size > 0
 
     def cancel(self) -> None:
         """Another rule took this step (the stop, an escape, a look-around): the turn under way ends."""

@@ -78,12 +78,13 @@ class Unstuck:
         self._prev = np.array(depth, dtype=np.float32, copy=True)
         self._moved.append(moved)
 
-    def override(self, depth: np.ndarray) -> Action | None:
-        """The escape's action for this step, or None to let the hierarchy decide."""
+    def override(self, depth: np.ndarray, corridor_blocked: bool = False) -> Action | None:
+        """The escape's action for this step, or None to let the hierarchy decide. ``corridor_blocked``: another
+        check (feudalnav.clearance) sees an obstacle in the next step's way; the escape then turns on."""
         if self.window == 0:
             return None
         if self._phase == "forward":
-            if self._bumped or ahead_depth(depth) <= CLEAR_AHEAD_M / 2.5:
+            if self._bumped or ahead_depth(depth) <= CLEAR_AHEAD_M / 2.5 or corridor_blocked:
                 self._phase, self._count = "turn", 0  # blocked again: keep turning the same way
             elif self._count < self.forward_steps:
                 self._count += 1
@@ -93,7 +94,8 @@ class Unstuck:
                 self._moved.clear()
                 return None
         if self._phase == "turn":
-            if self._count >= self.max_turns or (self._count >= self.min_turns and ahead_depth(depth) >= CLEAR_AHEAD_M):
+            if self._count >= self.max_turns or (self._count >= self.min_turns and ahead_depth(depth) >= CLEAR_AHEAD_M
+                                                 and not corridor_blocked):
                 self._phase, self._count = "forward", 1
                 return Action.MOVE_FORWARD
             self._count += 1
