@@ -155,3 +155,13 @@ def test_blocked_reports_the_corridor_without_starting_a_turn() -> None:
     assert c.blocked(wall) and not c.blocked(floor_only())
     assert c.vetoes == 0 and c.check(Action.TURN_LEFT, wall, 0.5) == Action.TURN_LEFT
     assert not Clearance(0.0).blocked(wall)
+
+
+def test_near_goal_bumps_turn_where_the_corridor_check_is_off() -> None:
+    wall = with_box(floor_only(), 0.3, -5.0, 5.0)
+    c = Clearance(0.15, near_goal_bumps=True)
+    assert c.check(Action.MOVE_FORWARD, wall, 0.5, goal_m=1.0) == Action.MOVE_FORWARD  # no corridor veto near the goal
+    assert c.check(Action.MOVE_FORWARD, wall, 0.8, last_change=0.0, goal_m=1.0) == Action.TURN_RIGHT  # a bump
+    assert [c.check(Action.MOVE_FORWARD, wall, 0.8, goal_m=1.0) for _ in range(3)] == \
+        [Action.TURN_RIGHT, Action.TURN_RIGHT, Action.MOVE_FORWARD]  # bump_turns 3, then on (the corridor unchecked)
+    assert Clearance(0.15).check(Action.MOVE_FORWARD, wall, 0.8, last_change=0.0, goal_m=1.0) == Action.MOVE_FORWARD
