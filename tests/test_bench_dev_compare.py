@@ -80,3 +80,51 @@ def test_the_test_bench_pairs_two_jobs_episode_by_episode() -> None:
     assert got["both_success"]["difference"] == 20.0 and got["both_success"]["episodes"] == 60
     assert got["straight_success"]["better"] == 6 and got["curved_spl"]["difference"] == 10.0
     assert got["both_success"]["low"] > 0
+
+
+def test_the_test_bench_feedback_reruns_the_failures_and_makes_table3(monkeypatch: pytest.MonkeyPatch) -> None:
+    """bench_test_standard --feedback: a simulated-partner job over the base job's failures, then Table 3 of the two
+    (paper_tables.table3: cells without / with the partner, lift, failures by kind, interventions per rerun)."""
+    import argparse
+
+    import bench_test_standard as bts
+
+    base = outcomes([5] * 6)
+    failed = [k for k, v in base.items() if v[2] < 1.0]
+    fixed = set(failed[::3])  # the partner recovers every third failure
+    episodes = {1: [{"id": n, "episode_key": k, "curvature": v[0], "difficulty": v[1], "success": v[2], "spl": v[3]}
+                    for n, (k, v) in enumerate(base.items())],
+                2: [{"id": 1000 + n, "episode_key": k, "curvature": base[k][0], "difficulty": base[k][1],
+                     "success": float(k in fixed), "spl": 0.4 * (k in fixed)} for n, k in enumerate(failed)]}
+    by_id = {e["id"]: e for job in episodes.values() for e in job}
+
+    class FakeApi:
+        def episodes(self, job_id: int) -> list[dict[str, Any]]:
+            return episodes[job_id]
+
+        def get(self, path: str) -> dict[str, Any]:
+            e = by_id[int(path.rsplit("/", 1)[1])]
+            stopped = e["id"] % 2 == 0  # half the base failures stopped short, half never stopped
+            return {"interventions": [{}] * (3 if e["id"] >= 1000 else 0),
+                    "metrics": {"success": e["success"], "stopped": stopped, "reach": 0.0}}
+
+    submitted: list[tuple[str, ...]] = []
+
+    def fake_submit(api: str, data_dir: Path, split: str, subset: str, agent: str, variant: list[str],
+                    extra: tuple[str, ...] = ()) -> tuple[dict[str, Any], float]:
+        submitted.append((agent, split, subset, *extra))
+        return {"job_id": 2}, 1.5
+
+    monkeypatch.setattr(bts, "submit", fake_submit)
+    monkeypatch.setattr(bts, "service_api", lambda api, data_dir: FakeApi())
+    args = argparse.Namespace(split="test", subset="standard", variant=[])
+    got = bts.table3_of("http://api", Path("data"), args, 1)
+    assert submitted == [("feudalnav", "test", "standard", "--failures-of", "1", "--hf-mode", "simulated")]
+    assert got["base_job"] == 1 and got["feedback_job"] == 2 and got["seconds"] == 1.5
+    assert got["rerun_episodes"] == len(failed) == 30 and got["recovered"] == len(fixed) == 10
+    assert got["cells"]["easy"]["without"][0] == 50.0 and got["cells"]["easy"]["reruns"] == 10
+    assert got["cells"]["easy"]["with"][0] > 50.0 and got["cells"]["hard"]["interventions_per_trial"] == 3.0
+    kinds = got["failures"]
+    assert kinds["false_stop"]["episodes"] + kinds["never_near"]["episodes"] == 30 and kinds["passed"]["episodes"] == 0
+    assert kinds["false_stop"]["recovered"] + kinds["never_near"]["recovered"] == 10
+    assert got["lift"]["success"][0] == pytest.approx(100 * 10 / 60) and got["lift"]["success"][1] > 0
