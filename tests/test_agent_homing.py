@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent_worker.feudalnav.homing import GoalEstimate, bearing_of_x, x_of_bearing
+from agent_worker.feudalnav.homing import GoalEstimate, LookAround, bearing_of_x, x_of_bearing
 from agent_worker.training.goal import x_of_bearing as x_of_bearing_array
 from services.nav_types import Action
 
@@ -90,3 +90,11 @@ def test_look_around_turns_once_per_spot_where_the_goal_is_estimated_near() -> N
     look.reset()
     assert look.scans == 0 and look.step((0.1, 0.0), (0.0, 0.0, 0.0)) == Action.TURN_LEFT
     assert LookAround(turns=0).step((0.1, 0.0), (0.0, 0.0, 0.0)) is None  # off
+
+
+def test_look_around_scans_bound_the_scans_an_episode() -> None:
+    look = LookAround(turns=2, max_scans=1, spacing_m=0.5)
+    assert look.step((0.5, 0.0), (0.0, 0.0, 0.0)) == Action.TURN_LEFT
+    assert look.step((0.5, 0.0), (0.0, 0.0, 0.0)) == Action.TURN_LEFT  # the scan's second turn
+    assert look.step((0.5, 0.0), (5.0, 0.0, 0.0)) is None  # far from the first spot, but the one scan is spent
+    assert look.scans == 1

@@ -93,8 +93,9 @@ class AgentOptions:
     homing: bool = True
     home_stop_m: float = 0.0
     # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the
-    # goal only facing its way); at most 3 times an episode, 1 m apart
+    # goal only facing its way); at most look_around_scans times an episode, 1 m apart
     look_around: bool = True
+    look_around_scans: int = 3
     # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
     # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
     close_in_steps: int = 2
@@ -131,6 +132,8 @@ class AgentOptions:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
         if self.home_stop_m < 0:
             raise ValueError(f"home_stop_m must be >= 0 (0 = off), got {self.home_stop_m}")
+        if self.look_around_scans < 0:
+            raise ValueError(f"look_around_scans must be >= 0, got {self.look_around_scans}")
         if self.clearance_m < 0:
             raise ValueError(f"clearance_m must be >= 0 (0 = off), got {self.clearance_m}")
         if self.close_in_steps < 0:
@@ -191,7 +194,7 @@ class FeudalNavAgent:
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps)
         self.home = GoalEstimate()
-        self.look = LookAround(turns=23 if self.options.look_around else 0)
+        self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
         self.clearance = Clearance(half_width_m=self.options.clearance_m,
