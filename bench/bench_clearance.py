@@ -6,7 +6,9 @@ half-widths, and the world's own forward move (sim_worker.world.motion) says whe
 whether it was blocked (moved < 5 cm) or slid. Printed and recorded per half-width: the share of collisions
 foretold (all, blocked, sliding) and the share of free moves turned aside for nothing; and how much each move
 changed the frame (mean |depth change|) against BUMP_CHANGE_M, the check's bump threshold: full moves (>= 0.2 m)
-should lie above it, moves of under 5 cm below. Closed-loop figures (what a
+should lie above it, moves of under 5 cm below. And the move's forward part as the frames show it
+(agent_worker.feudalnav.unstuck.forward_progress) against the world's: how often a full step reads as stalled at
+STALL_M, and how many of the moves that went under 10 cm along the heading read so. Closed-loop figures (what a
 half-width does to success, SPL and collisions per episode) come from bench_dev.py; this says what the check sees.
 
     python bench/bench_clearance.py [--poses 3000] [--split val] [--seed 0]
@@ -29,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchlib import machine_info, record  # noqa: E402
 from agent_worker.feudalnav.clearance import BUMP_CHANGE_M, corridor_obstacles  # noqa: E402
+from agent_worker.feudalnav.unstuck import forward_progress  # noqa: E402
 from services.nav_types import Action, Pose  # noqa: E402
 from sim_worker.house.splits import house_for, split_house_names  # noqa: E402
 from sim_worker.world.env import HouseEnv  # noqa: E402
@@ -37,6 +40,7 @@ from sim_worker.world.motion import apply_action  # noqa: E402
 HALF_WIDTHS = (0.10, 0.12, 0.15, 0.20)
 REACH_M = 0.5  # free cells farther than this from any obstacle cannot collide in one 0.25 m step
 BLOCKED_M = 0.05
+STALL_M = 0.08  # the value clearance_stall_m was tried at
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,8 @@ class Probe:
     moved: float
     change: float  # mean |depth change| between the frames before and after
     foretold: dict[str, bool]
+    forward: float  # the move's displacement along the heading (m)
+    progress: float | None  # forward_progress of the two frames (None: no usable depth)
 
     @property
     def blocked(self) -> bool:
@@ -76,9 +82,12 @@ def main() -> None:
                 pose = Pose(x, y, float(rng.uniform(-math.pi, math.pi)))
                 out = apply_action(grid, pose, Action.MOVE_FORWARD)
                 depth = env.observe(pose).depth
-                change = float(np.abs(env.observe(out.pose).depth - depth).mean())
+                after = env.observe(out.pose).depth
+                change = float(np.abs(after - depth).mean())
+                forward = (out.pose.x - x) * math.cos(pose.yaw) + (out.pose.y - y) * math.sin(pose.yaw)
                 rows.append(Probe(out.collided, out.moved, change,
-                                  {f"{w:.2f}": bool(corridor_obstacles(depth, w).size) for w in HALF_WIDTHS}))
+                                  {f"{w:.2f}": bool(corridor_obstacles(depth, w).size) for w in HALF_WIDTHS},
+                                  forward, forward_progress(depth, after)))
     seconds = time.perf_counter() - t0
     collided = [r for r in rows if r.collided]
     free = [r for r in rows if not r.collided]
@@ -103,6 +112,14 @@ def main() -> None:
                 "change_percentiles_m": {str(q): round(float(np.percentile(v, q)), 4) for q in (0, 1, 5, 50, 95, 100)}}
 
     bumps = {"threshold_m": BUMP_CHANGE_M, "full_moves": spread(full), "moves_under_5cm": spread(short)}
+    known = [r for r in rows if r.progress is not None]
+    full_p = [r for r in known if r.forward >= 0.2]
+    stalled_p = [r for r in known if r.forward < 0.1]
+    stall = {"threshold_m": STALL_M, "moves": len(rows), "usable": len(known),
+             "full_moves": len(full_p), "full_moves_read_stalled": sum(r.progress < STALL_M for r in full_p),
+             "moves_under_10cm_forward": len(stalled_p),
+             "moves_under_10cm_read_stalled": sum(r.progress < STALL_M for r in stalled_p),
+             "median_abs_error_m": round(float(np.median([abs(r.progress - r.forward) for r in known])), 4) if known else None}
     print(f"{len(rows)} poses in {len(names)} {args.split} houses: {len(collided)} forward moves collide "
           f"({len(blocked)} blocked, {len(slid)} sliding), {seconds:.0f} s")
     print("| half-width m | collisions foretold % | blocked % | sliding % | free moves turned aside % |")
@@ -112,7 +129,8 @@ def main() -> None:
               f"| {t['free_moves_turned_pct']} |")
     for kind in ("full_moves", "moves_under_5cm"):
         print(f"{kind}: {bumps[kind]}")
-    path = record("clearance", {"bump_change": bumps, "split": args.split,
+    print(f"forward progress: {stall}")
+    path = record("clearance", {"bump_change": bumps, "forward_progress": stall, "split": args.split,
                                 "poses": len(rows), "seed": args.seed, "collided": len(collided),
                                 "blocked": len(blocked), "sliding": len(slid), "seconds": round(seconds, 1),
                                 "machine": machine_info(("pybullet",)), "by_half_width": table})

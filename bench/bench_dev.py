@@ -79,6 +79,7 @@ def diagnostics(results: list[dict[str, Any]], goals: dict[str, tuple[float, flo
         "dither_pct": 100 * sum(dither) / n,
         "forward_pct": 100 * sum(forward) / n,
         "mean_collisions": sum(coll) / n,
+        "max_collisions": max(coll, default=0),  # a few episodes pressing on an obstacle can carry the mean
         "failures": kinds,
         # per episode that came within 1 m and never stopped: the highest goal confidence it had there (against
         # alpha_m: how far the stop rule was from holding)

@@ -165,3 +165,19 @@ def test_near_goal_bumps_turn_where_the_corridor_check_is_off() -> None:
     assert [c.check(Action.MOVE_FORWARD, wall, 0.8, goal_m=1.0) for _ in range(3)] == \
         [Action.TURN_RIGHT, Action.TURN_RIGHT, Action.MOVE_FORWARD]  # bump_turns 3, then on (the corridor unchecked)
     assert Clearance(0.15).check(Action.MOVE_FORWARD, wall, 0.8, last_change=0.0, goal_m=1.0) == Action.MOVE_FORWARD
+
+
+def test_a_stall_counts_as_a_bump_only_when_enabled() -> None:
+    clear = floor_only()
+    # the frame changed as much as a full step's does (a slide), but the move's forward part was 2 cm
+    assert Clearance(0.15).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, last_progress=0.02) == \
+        Action.MOVE_FORWARD
+    c = Clearance(0.15, stall_m=0.08)
+    assert c.check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, last_progress=0.02) == Action.TURN_RIGHT
+    assert c.bump_vetoes == 1
+    # a full step's forward part, or none known, is no stall
+    for progress in (0.25, None):
+        assert Clearance(0.15, stall_m=0.08).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2,
+                                                   last_progress=progress) == Action.MOVE_FORWARD
+    with pytest.raises(ValueError, match="stall"):
+        Clearance(0.15, stall_m=-0.1)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent_worker.feudalnav.unstuck import Unstuck, ahead_depth, freer_side
+from agent_worker.feudalnav.unstuck import Unstuck, ahead_depth, forward_progress, freer_side
 from services.nav_types import Action
 
 
@@ -130,3 +130,26 @@ def test_a_blocked_corridor_keeps_the_escape_turning() -> None:
     assert blocked_step(clear, False) == Action.MOVE_FORWARD
     # forward phase: the move changed the view, but the next step's corridor is blocked: turn again
     assert blocked_step(frame(ahead=2.75, left=4.0, right=1.0), True) == Action.TURN_LEFT
+
+
+def test_forward_progress_is_the_drop_of_the_central_depth() -> None:
+    rng = np.random.default_rng(0)
+    scene = rng.uniform(1.0, 6.0, (90, 120)).astype(np.float32)
+    assert forward_progress(scene, scene - 0.25) == pytest.approx(0.25)
+    assert forward_progress(scene, scene) == pytest.approx(0.0)  # blocked, or a slide that changed only the sides
+    slid = scene.copy()
+    slid[:, :30] -= 0.5  # the near wall beside the body shifted in the view
+    assert forward_progress(scene, slid) == pytest.approx(0.0)
+    # a patch nearer than a step, or at the sensor's range, tells nothing
+    assert forward_progress(np.full((90, 120), 0.2, np.float32), np.full((90, 120), 0.1, np.float32)) is None
+    assert forward_progress(np.full((90, 120), 10.0, np.float32), np.full((90, 120), 10.0, np.float32)) is None
+
+
+def test_last_progress_is_measured_for_forward_moves_only() -> None:
+    u = Unstuck(window=4)
+    a = np.full((90, 120), 3.0, np.float32)
+    step(u, a, Action.TURN_LEFT)
+    step(u, a, Action.MOVE_FORWARD)
+    assert u.last_progress is None  # the turn before
+    u.observe(a - 0.25)
+    assert u.last_progress == pytest.approx(0.25)

@@ -128,3 +128,24 @@ def test_the_test_bench_feedback_reruns_the_failures_and_makes_table3(monkeypatc
     assert kinds["false_stop"]["episodes"] + kinds["never_near"]["episodes"] == 30 and kinds["passed"]["episodes"] == 0
     assert kinds["false_stop"]["recovered"] + kinds["never_near"]["recovered"] == 10
     assert got["lift"]["success"][0] == pytest.approx(100 * 10 / 60) and got["lift"]["success"][1] > 0
+
+
+def _result(key: str, success: float, stopped: bool, collisions: int, trajectory: list[list[float]]) -> dict[str, Any]:
+    end = trajectory[-1]
+    return {"episode_key": key, "trajectory": trajectory, "agent_info": {"escapes": 1, "clearance_turns": 2},
+            "metrics": {"success": success, "spl": 0.8 * success, "stopped": stopped, "collisions": collisions,
+                        "num_steps": len(trajectory) - 1, "reach": float(end[0] ** 2 + end[1] ** 2 <= 1.0),
+                        "euclidean_to_goal": (end[0] ** 2 + end[1] ** 2) ** 0.5}}
+
+
+def test_diagnostics_count_collisions_failures_and_stops() -> None:
+    walk = [[3.0, 0.0, 0.0, -1, 0], [2.0, 0.0, 0.0, 1, 0], [0.5, 0.0, 0.0, 1, 1]]
+    results = [_result("a", 1.0, True, 2, walk + [[0.5, 0.0, 0.0, 0, 0]]),
+               _result("b", 0.0, True, 30, [[3.0, 0.0, 0.0, -1, 0], [2.5, 0.0, 0.0, 1, 1], [2.5, 0.0, 0.0, 0, 0]]),
+               _result("c", 0.0, False, 4, walk)]
+    d = bench_dev.diagnostics(results, {k: (0.0, 0.0) for k in "abc"})
+    assert d["mean_collisions"] == pytest.approx(12.0) and d["max_collisions"] == 30
+    assert d["failures"] == {"false_stop": 1, "passed": 1, "never_near": 0}
+    assert d["stops"] == 2 and d["stop_precision_pct"] == pytest.approx(50.0)
+    assert d["reach_pct"] == pytest.approx(200 / 3)
+    assert d["mean_escapes"] == pytest.approx(1.0) and d["mean_clearance_turns"] == pytest.approx(2.0)

@@ -43,6 +43,7 @@ from agent_worker.feudalnav.beacon import Beacon
 from agent_worker.feudalnav.clearance import Clearance
 from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
+from agent_worker.feudalnav.novelty import VisitMemory
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.nn.inputs import rgbd_tensor_array
@@ -108,6 +109,14 @@ class AgentOptions:
     clearance_escapes: bool = False
     # within 1.5 m of the goal estimate, where the corridor check is off, a bump still turns the agent aside
     clearance_near_goal_bumps: bool = False
+    # the learned head's P(near) is taken as at least its P(stop): a goal within the stop radius is near too (the two
+    # outputs are trained apart, and P(near) is often the lower where P(stop) is high)
+    near_from_stop: bool = False
+    # WayNet's x bins weighted by 1 + this x the share of unwalked floor along their bearing (dead-reckoned visits;
+    # agent_worker.feudalnav.novelty, a deviation); 0 = off
+    novelty_gain: float = 0.0
+    # a forward move whose forward part (read from the frames) is under this many metres counts as a bump (0: off)
+    clearance_stall_m: float = 0.0
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
@@ -130,18 +139,10 @@ class AgentOptions:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
-        if self.home_stop_m < 0:
-            raise ValueError(f"home_stop_m must be >= 0 (0 = off), got {self.home_stop_m}")
-        if self.look_around_scans < 0:
-            raise ValueError(f"look_around_scans must be >= 0, got {self.look_around_scans}")
-        if self.clearance_m < 0:
-            raise ValueError(f"clearance_m must be >= 0 (0 = off), got {self.clearance_m}")
-        if self.close_in_steps < 0:
-            raise ValueError(f"close_in_steps must be >= 0 (0 = off), got {self.close_in_steps}")
-        if self.unstuck_steps < 0:
-            raise ValueError(f"unstuck_steps must be >= 0 (0 = off), got {self.unstuck_steps}")
-        if self.waypoint_hysteresis < 0:
-            raise ValueError(f"waypoint_hysteresis must be >= 0, got {self.waypoint_hysteresis}")
+        for name in ("home_stop_m", "look_around_scans", "clearance_m", "clearance_stall_m", "close_in_steps",
+                     "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("alpha_k", "alpha_m", "psi"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
@@ -196,9 +197,11 @@ class FeudalNavAgent:
         self.home = GoalEstimate()
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
+        self.visits = VisitMemory(gain=self.options.novelty_gain)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
         self.clearance = Clearance(half_width_m=self.options.clearance_m,
-                                   near_goal_bumps=self.options.clearance_near_goal_bumps)
+                                   near_goal_bumps=self.options.clearance_near_goal_bumps,
+                                   stall_m=self.options.clearance_stall_m)
         if self.options.threads > 0:
             torch.set_num_threads(self.options.threads)
 
@@ -216,6 +219,8 @@ class FeudalNavAgent:
         self.beacon.reset()
         self.close_in.reset()
         self.clearance.reset()
+        self.visits.reset()
+        self.visits.visit(self.home.pose)
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
             self._goal_view = self.models.nets.views(arr[None])[0]
@@ -339,7 +344,8 @@ class FeudalNavAgent:
             self.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
         elif self.options.worker == "det":
             det = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
-            action = self.clearance.check(det, obs.depth, final[0], self.unstuck.last_change, goal_m)
+            action = self.clearance.check(det, obs.depth, final[0], self.unstuck.last_change, goal_m,
+                                          self.unstuck.last_progress)
         return action, final, goal_m, decision
 
     def _orb_decision(self, m: MatchResult, obs: Observation, wp: tuple[float, float]) -> _GoalDecision:
@@ -363,6 +369,8 @@ class FeudalNavAgent:
         """The learned head: P(near) >= alpha_k steers to the goal's column; P(stop) >= alpha_m stops. With
         homing (and a head with a range output) a sighting places the goal point instead; the agent steers to the
         estimate while it lasts (and stops within home_stop_m of it when that is > 0)."""
+        if self.options.near_from_stop:
+            p_near = max(p_near, p_stop)  # a view within the stop radius is also near
         stop = p_stop >= self.alpha_m
         if not self.options.homing or not math.isfinite(range_m):
             return _GoalDecision((x, GOAL_WAYPOINT_Y) if p_near >= self.alpha_k else wp, p_stop, 0.0, None, stop)
@@ -409,7 +417,9 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             prev = [agents[i]._prev_waypoint_x() for i in idx]
             hyst = torch.tensor([agents[i].options.waypoint_hysteresis for i in idx])
             prev_x = torch.tensor([0.5 if p is None else p for p in prev])
-            way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst).numpy()
+            seek = [agents[i].visits.weights(agents[i].home.pose, observations[i].depth, models.waynet.nx) for i in idx]
+            x_w = torch.from_numpy(np.stack(seek)) if any(agents[i].visits.gain > 0 for i in idx) else None
+            way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst, x_w).numpy()
             learned = [k for k, i in enumerate(idx) if agents[i].options.goal_matching
                        and agents[i].options.matcher == "learned" and agents[i]._goal_view is not None]
             heads: dict[int, tuple[float, float, float, float]] = {}
@@ -434,13 +444,14 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             logits = nets.worker(np.stack([p[2] for p in pending]), np.array([p[1] for p in pending], dtype=np.float32))[0]
             for (i, final, _, goal_m), c in zip(pending, logits.argmax(1).tolist()):
                 actions[i] = agents[i].clearance.check(WORKER_ACTIONS[c], observations[i].depth, final[0],
-                                                       agents[i].unstuck.last_change, goal_m)
+                                                       agents[i].unstuck.last_change, goal_m, agents[i].unstuck.last_progress)
                 agents[i].last = _replace_action(agents[i].last, actions[i])
     out = [a if a is not None else Action.STOP for a in actions]
     for a, act in zip(agents, out):
         a.landmarks.advance(act)  # dead reckoning from the agent's own actions
         a.unstuck.record(act)
         a.home.advance(act)
+        a.visits.visit(a.home.pose)
     return out
 
 

@@ -70,6 +70,9 @@ class Clearance:
     bump_turns: int = 3  # 45 deg; 0 = bumps are left to the escape (feudalnav.unstuck)
     near_goal_m: float = 1.5  # no corridor check within this distance of the goal estimate (0: everywhere)
     near_goal_bumps: bool = False  # a bump there still starts a turn
+    # a forward move whose forward part, read from the frames (unstuck.forward_progress), is under this also counts
+    # as a bump: a slide along an obstacle beside the body, which changes the view; 0 = off
+    stall_m: float = 0.0
     vetoes: int = field(default=0, init=False)  # forward moves turned aside this episode, for diagnostics
     bump_vetoes: int = field(default=0, init=False)  # of those, after a bump
     _turn: Action | None = field(default=None, init=False)  # the turn under way
@@ -79,6 +82,8 @@ class Clearance:
     def __post_init__(self) -> None:
         if self.half_width_m < 0:
             raise ValueError(f"clearance half-width must be >= 0 (0 = off), got {self.half_width_m}")
+        if self.stall_m < 0:
+            raise ValueError(f"clearance stall threshold must be >= 0 (0 = off), got {self.stall_m}")
         if self.max_turns < 1 or not 0 <= self.bump_turns <= self.max_turns:
             raise ValueError(f"clearance needs max_turns >= 1 and 0 <= bump_turns <= max_turns, got "
                              f"max_turns={self.max_turns} bump_turns={self.bump_turns}")
@@ -87,10 +92,11 @@ class Clearance:
         self.vetoes, self.bump_vetoes, self._turn, self._turns, self._min_turns = 0, 0, None, 0, 0
 
     def check(self, action: Action, depth: np.ndarray, waypoint_x: float, last_change: float | None = None,
-              goal_m: float | None = None) -> Action:
+              goal_m: float | None = None, last_progress: float | None = None) -> Action:
         """The hierarchy's ``action``, or, for a forward move into the corridor's obstacles (or after a bump) and
         until the corridor is clear, the turn away from them. ``last_change``: the mean |depth change| the last
-        action made if it was a forward move (None otherwise); ``goal_m``: the goal estimate's distance, if any."""
+        action made if it was a forward move (None otherwise); ``goal_m``: the goal estimate's distance, if any;
+        ``last_progress``: that move's forward part (m) as the frames show it, if known."""
         if self.half_width_m <= 0:
             return action
         near = goal_m is not None and goal_m < self.near_goal_m
@@ -109,7 +115,8 @@ class Clearance:
                 return action
             self._turns += 1
             return self._turn
-        bumped = self.bump_turns > 0 and last_change is not None and last_change < BUMP_CHANGE_M
+        stalled = self.stall_m > 0 and last_progress is not None and last_progress < self.stall_m
+        bumped = self.bump_turns > 0 and ((last_change is not None and last_change < BUMP_CHANGE_M) or stalled)
         if xs.size == 0 and not bumped:
             return action
         self.vetoes += 1

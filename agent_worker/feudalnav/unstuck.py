@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.det_rule import ahead_window
-from services.nav_types import Action
+from services.nav_types import DEPTH_MAX_M, FORWARD_STEP_M, Action
 
 # mean |depth change| (m) below which a forward move did not move the camera (a blocked move renders the same view)
 BLOCKED_CHANGE_M = 0.005
@@ -29,6 +29,22 @@ def ahead_depth(depth: np.ndarray) -> float:
     """Mean depth of the window the Det rule looks at (services.det_rule.ahead_window)."""
     window = ahead_window(depth)
     return float(window.mean()) if window.size else 0.0
+
+
+def forward_progress(before: np.ndarray, after: np.ndarray) -> float | None:
+    """How far (m) a forward move took the camera along its heading, read from the depth near the image centre.
+
+    Moving forward by d lowers the planar depth of every static point ahead by d, and the points near the centre of
+    expansion stay near the centre: the drop of the central patch's median depth is the move's forward part. A
+    slide along an obstacle beside the body changes the view but makes little of it. None where the patch holds no
+    usable depth (nearer than the step, or at the sensor's range)."""
+    h, w = before.shape[:2]
+    rows, cols = slice(h // 2 - h // 8, h // 2 + h // 8 + 1), slice(w // 2 - w // 10, w // 2 + w // 10 + 1)
+    a, b = before[rows, cols], after[rows, cols]
+    usable = (a > FORWARD_STEP_M) & (a < DEPTH_MAX_M - 0.5) & (b > 0.0) & (b < DEPTH_MAX_M - 0.5)
+    if usable.mean() < 0.5:
+        return None
+    return float(np.median((a - b)[usable]))
 
 
 def freer_side(depth: np.ndarray) -> Action:
@@ -62,14 +78,16 @@ class Unstuck:
         self._count = 0
         self._bumped = False
         self.last_change: float | None = None  # mean |depth change| of the last action, if a forward move
+        self.last_progress: float | None = None  # its forward part read from the frames (forward_progress)
         self.escapes = self.bumps = 0
 
     def observe(self, depth: np.ndarray) -> None:
         """The new frame's depth, before the step decides: did the last forward move change the view?"""
         moved = False
-        self.last_change = None
+        self.last_change = self.last_progress = None
         if self._last == Action.MOVE_FORWARD and self._prev is not None and self._prev.shape == depth.shape:
             self.last_change = float(np.abs(depth - self._prev).mean())
+            self.last_progress = forward_progress(self._prev, depth)
             moved = self.last_change > BLOCKED_CHANGE_M
             self._bumped = not moved
             self.bumps += int(self._bumped)

@@ -140,12 +140,14 @@ class WayNet(nn.Module):
         return self.bins_head(f)
 
     def decode(self, logits: torch.Tensor, prev_x: torch.Tensor | None = None,
-               hysteresis: torch.Tensor | float = 0.0) -> torch.Tensor:
+               hysteresis: torch.Tensor | float = 0.0, x_weights: torch.Tensor | None = None) -> torch.Tensor:
         """Waypoints (B, 2) in [0, 1]; with ``prev_x`` (B,) the x mode keeps to the previous side (side_weights;
-        a previous x of 0.5 favours no side)."""
+        a previous x of 0.5 favours no side); ``x_weights`` (B, nx) also weight the x bins' choice."""
         if self.head_kind == "regression":
             return torch.sigmoid(logits)
         w = side_weights(self.nx, prev_x, hysteresis) if prev_x is not None else None
+        if x_weights is not None:
+            w = x_weights if w is None else w * x_weights
         return torch.stack([_decode_axis(logits[:, : self.nx], w), _decode_axis(logits[:, self.nx :])], dim=1)
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:

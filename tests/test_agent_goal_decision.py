@@ -1,0 +1,38 @@
+"""The learned head's decision (FeudalNavAgent._learned_decision): sightings, the stop, near_from_stop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from agent_worker.feudalnav.agent import make_agent
+
+WAYNET = (0.5, 0.6)
+
+
+@pytest.fixture(scope="module")
+def agents(tiny_weights: Path) -> dict[bool, object]:
+    return {flag: make_agent(checkpoint=str(tiny_weights), backend="torch", near_from_stop=flag, alpha_k=0.5,
+                             alpha_m=0.99) for flag in (False, True)}
+
+
+def test_a_confident_stop_view_with_a_low_near_output_places_the_goal_only_with_near_from_stop(agents) -> None:
+    for flag, agent in agents.items():
+        agent.home.reset()
+        d = agent._learned_decision(0.95, 0.04, 0.87, 0.9, WAYNET)
+        assert not d.stop  # 0.95 < alpha_m either way
+        if flag:
+            dist, bearing = agent.home.relative()
+            assert dist == pytest.approx(0.9) and bearing < 0  # the column right of centre: to the right
+            assert d.waypoint[0] > 0.5
+        else:
+            assert agent.home.relative() is None and d.waypoint == WAYNET
+
+
+def test_low_outputs_leave_the_waypoint_and_a_stop_is_a_stop_either_way(agents) -> None:
+    for agent in agents.values():
+        agent.home.reset()
+        assert agent._learned_decision(0.3, 0.1, 0.2, 2.0, WAYNET).waypoint == WAYNET
+        assert agent.home.relative() is None
+        assert agent._learned_decision(0.995, 0.2, 0.5, 0.5, WAYNET).stop
