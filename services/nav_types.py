@@ -21,6 +21,16 @@ CAMERA_HEIGHT_M = 1.25
 HFOV_DEG = 120.0
 
 
+def tan_half_fov(hfov_deg: float = HFOV_DEG) -> float:
+    """tan of half a pinhole camera's horizontal field of view: its image's half-width per metre of depth."""
+    return math.tan(math.radians(hfov_deg) / 2.0)
+
+
+def focal_px(width: float, hfov_deg: float = HFOV_DEG) -> float:
+    """The focal length in pixels of a pinhole camera ``width`` pixels wide (square pixels: also the vertical one)."""
+    return (width / 2.0) / tan_half_fov(hfov_deg)
+
+
 class Action(IntEnum):
     """The NRNS action space; values are stable on the wire and in stored results."""
 

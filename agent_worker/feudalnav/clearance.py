@@ -22,14 +22,13 @@ The geometry is the service camera's (as homing's bearings are): observations fr
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
 
 from agent_worker.feudalnav.unstuck import freer_side
-from services.nav_types import CAMERA_HEIGHT_M, FORWARD_STEP_M, HFOV_DEG, Action
+from services.nav_types import CAMERA_HEIGHT_M, FORWARD_STEP_M, HFOV_DEG, Action, focal_px
 
 FLOOR_TOLERANCE_M = 0.03  # points this close to the floor are floor
 # mean |depth change| (m) below which a forward move counts as a bump: a full step changes a frame by more, a
@@ -42,7 +41,7 @@ _NONE = np.zeros(0, np.float32)
 @lru_cache(maxsize=8)
 def _rays(width: int, height: int, hfov_deg: float) -> tuple[int, np.ndarray, np.ndarray]:
     """First row below the horizon, and per pixel of those rows the lateral and downward offset per metre of depth."""
-    f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    f = focal_px(width, hfov_deg)
     top = height // 2
     u = (np.arange(width, dtype=np.float32) + 0.5 - width / 2.0) / f
     v = (np.arange(top, height, dtype=np.float32) + 0.5 - height / 2.0) / f

@@ -16,9 +16,9 @@ import math
 from dataclasses import dataclass, field
 
 from agent_worker.feudalnav.landmarks import dead_reckon
-from services.nav_types import FORWARD_STEP_M, HFOV_DEG, Action
+from services.nav_types import FORWARD_STEP_M, HFOV_DEG, Action, tan_half_fov
 
-_TAN_HALF = math.tan(math.radians(HFOV_DEG / 2))
+_TAN_HALF = tan_half_fov()
 
 
 def bearing_of_x(x: float) -> float:

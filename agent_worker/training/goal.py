@@ -25,7 +25,7 @@ from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
 from agent_worker.nn.smog import Encoder
 from agent_worker.training.base import optimizer_step
 from services import metrics
-from services.nav_types import HFOV_DEG
+from services.nav_types import tan_half_fov
 
 log = logging.getLogger(__name__)
 
@@ -244,7 +244,7 @@ def group_features(encoder: Encoder, groups: Sequence[ViewGroup], batch: int = 1
 
 def x_of_bearing(bearing: np.ndarray) -> np.ndarray:
     """Normalised image column of a point at ``bearing`` (rad, + = left) for a pinhole camera of HFOV_DEG."""
-    return 0.5 - np.tan(np.clip(bearing, -1.5, 1.5)) / (2.0 * math.tan(math.radians(HFOV_DEG / 2)))
+    return 0.5 - np.tan(np.clip(bearing, -1.5, 1.5)) / (2.0 * tan_half_fov())
 
 
 @dataclass

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.nav_types import Pose
-from services.nav_types import CAMERA_HEIGHT_M, HFOV_DEG
+from services.nav_types import CAMERA_HEIGHT_M, HFOV_DEG, focal_px
 
 # Points closer than this along the optical axis count as behind the camera (the renderer's near plane is 0.05).
 _MIN_DEPTH_M = 1e-3
@@ -59,7 +59,7 @@ class PinholeCamera:
     @property
     def fx(self) -> float:
         """Focal length in pixels (square pixels, so also fy)."""
-        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+        return focal_px(self.width, self.hfov_deg)
 
     @property
     def fy(self) -> float:
