@@ -43,8 +43,8 @@ from agent_worker.feudalnav.beacon import Beacon
 from agent_worker.feudalnav.clearance import Clearance
 from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
-from agent_worker.feudalnav.novelty import VisitMemory
 from agent_worker.feudalnav.landmarks import LandmarkGraph
+from agent_worker.feudalnav.novelty import VisitMemory
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.perception.matching import Features, Matcher, MatchResult
@@ -417,8 +417,9 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             prev = [agents[i]._prev_waypoint_x() for i in idx]
             hyst = torch.tensor([agents[i].options.waypoint_hysteresis for i in idx])
             prev_x = torch.tensor([0.5 if p is None else p for p in prev])
-            seek = [agents[i].visits.weights(agents[i].home.pose, observations[i].depth, models.waynet.nx) for i in idx]
-            x_w = torch.from_numpy(np.stack(seek)) if any(agents[i].visits.gain > 0 for i in idx) else None
+            x_w = (torch.from_numpy(np.stack([agents[i].visits.weights(agents[i].home.pose, observations[i].depth,
+                                                                       models.waynet.nx) for i in idx]))
+                   if any(agents[i].visits.gain > 0 for i in idx) else None)
             way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst, x_w).numpy()
             learned = [k for k, i in enumerate(idx) if agents[i].options.goal_matching
                        and agents[i].options.matcher == "learned" and agents[i]._goal_view is not None]
