@@ -70,6 +70,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from agent_worker.feudalnav.models import load_state
     from agent_worker.nn.goalnet import save_goal_matcher
+    from agent_worker.nn.manifest import WeightsManifest
     from agent_worker.training.goal import (GoalTrainConfig, auc_table, balanced_subset, encode_goal_views,
                                             encode_training_views, judge, make_pairs, orb_scores, train_goalnet)
     from agent_worker.nn.smog import Encoder
@@ -80,9 +81,9 @@ def _run(args: argparse.Namespace) -> int:
     manifest_path = ck / "manifest.json"
     if not manifest_path.is_file():
         raise FileNotFoundError(f"{ck} is not a checkpoint (no manifest.json): run `feudalnav train` first")
-    manifest = json.loads(manifest_path.read_text())
-    size = tuple(int(v) for v in manifest["image_size"])
-    enc = Encoder(3, int(manifest["width"]))
+    manifest = WeightsManifest.load(manifest_path)
+    size = manifest.image_size
+    enc = Encoder(3, manifest.width)
     load_state(enc, ck / "encoder.pt")
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
@@ -107,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
     alpha_k = 0.5 if args.alpha_k is None else args.alpha_k
     j = judge(net, va_feats, va_pairs, alpha_m)
     sub = balanced_subset(va_pairs, args.orb_pairs)
-    orb = orb_scores(val_groups, va_off, va_pairs, sub, ck / "matcher_calibration.json", int(manifest.get("match_side", 320)))
+    orb = orb_scores(val_groups, va_off, va_pairs, sub, ck / "matcher_calibration.json", manifest.match_side)
     sub_pairs = type(va_pairs)(**{k: getattr(va_pairs, k)[sub] for k in va_pairs.__dataclass_fields__})
     sub_auc = auc_table({"learned": j["pred"]["stop"][sub], "smog_cosine": j["cos"][sub], "orb": orb}, sub_pairs)
     report = {
