@@ -18,7 +18,9 @@ from services.db import (
     Job,
     Result,
     alembic_config,
+    at_head,
     default_database_url,
+    head_revisions,
     make_engine,
     session_factory,
     upgrade_to_head,
@@ -47,6 +49,17 @@ def test_revisions_form_one_line_and_round_trip(tmp_path: Path) -> None:
     with engine.connect() as connection:
         head = ScriptDirectory.from_config(config).get_current_head()
         assert connection.execute(text("select version_num from alembic_version")).scalar() == head
+
+
+def test_a_database_at_head_is_known_without_alembic_and_only_then(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    config = alembic_config(engine)
+    assert head_revisions() == set(ScriptDirectory.from_config(config).get_heads())
+    assert not at_head(engine)  # no alembic_version table yet
+    command.upgrade(config, ScriptDirectory.from_config(config).get_base())
+    assert not at_head(engine)  # an older revision: upgrade_to_head runs the migrations
+    upgrade_to_head(engine)
+    assert at_head(engine)
 
 
 def test_upgrade_keeps_existing_rows(tmp_path: Path) -> None:

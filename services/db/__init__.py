@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import re
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
@@ -114,11 +116,45 @@ def alembic_config(engine: Engine | None = None) -> Any:
     return config
 
 
+_REVISION_LINE = re.compile(r"^(revision|down_revision)\s*(?::[^=\n]*)?=\s*(?:'([^']*)'|\"([^\"]*)\"|None)\s*$", re.M)
+
+
+def head_revisions() -> set[str] | None:
+    """The packaged revisions no other one builds on, read from the scripts' own lines (without importing Alembic,
+    whose import is most of an api start's migration cost); None when a script does not say both plainly."""
+    revisions, parents = set(), set()
+    for script in sorted((migrations_dir() / "versions").glob("*.py")):
+        found = {m.group(1): m.group(2) or m.group(3) for m in _REVISION_LINE.finditer(script.read_text())}
+        if not found.get("revision") or "down_revision" not in found:
+            return None
+        revisions.add(found["revision"])
+        if found["down_revision"]:
+            parents.add(found["down_revision"])
+    return (revisions - parents) or None
+
+
+def at_head(engine: Engine) -> bool:
+    """Whether the database already holds exactly the packaged head revisions (False when unsure)."""
+    heads = head_revisions()
+    if heads is None:
+        return False
+    try:
+        with engine.connect() as conn:
+            stored = {row[0] for row in conn.execute(text("SELECT version_num FROM alembic_version"))}
+    except SQLAlchemyError:
+        return False
+    return stored == heads
+
+
 def upgrade_to_head(target: str | Engine) -> None:
     """Apply every Alembic revision not yet applied to the database at `target` (a URL or an engine)."""
+    engine = make_engine(target) if isinstance(target, str) else target
+    if at_head(engine):
+        if isinstance(target, str):
+            engine.dispose()
+        return
     from alembic import command
 
-    engine = make_engine(target) if isinstance(target, str) else target
     alembic_log = logging.getLogger("alembic")
     if alembic_log.level == logging.NOTSET:
         alembic_log.setLevel(logging.WARNING)  # its INFO lines (plugins, each revision) drown the api's own log
