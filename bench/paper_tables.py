@@ -25,7 +25,9 @@ tables rewritten, as soon as its job ends: a run cut short keeps every row that 
 
 Resumable: the JSON is rewritten after every submission; a rerun reuses each row's job when the service still has
 it with the same options and the checkpoint's digest is unchanged, waiting for it when it is still running, and
-submits again only rows whose job failed, was cancelled, is gone or was made otherwise. A row whose job failed is
+submits again only rows whose job failed, was cancelled, is gone or was made otherwise. `--adopt ROW=JOB` takes a done
+job the service already holds as a row (another bench's, e.g. bench_test_standard.py's test job as Table 1's FeudalNav
+row), after checking that it has the row's agent, options, episodes and weights. A row whose job failed is
 reported as failed; a row the local checkpoint cannot build (no bc.pt; a WayNet variant it lacks) is reported as
 not run, with the reason, and not submitted. A run with `--rows` keeps the other rows' records: the tables show every
 row the JSON holds, each with the run of the script that made it (`runs`: command, machine, workers, checkpoints),
@@ -38,7 +40,7 @@ service with the random and oracle agents.
 
 Run: feudalnav up (or any deployment), then
   python bench/paper_tables.py [--api URL] [--data-dir DIR] [--subset standard] [--cut-per-cell 50]
-      [--rows ID ...] [--checkpoint DIR] [--bc-checkpoint DIR] [--out DIR] [--timeout S]
+      [--rows ID ...] [--adopt ROW=JOB ...] [--checkpoint DIR] [--bc-checkpoint DIR] [--out DIR] [--timeout S]
 """
 
 from __future__ import annotations
@@ -327,6 +329,39 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
     ledger.rows[row.id] = {**rec, "job_id": job["id"], "reused": False, "submitted": time.time()}
     ledger.save()
     return int(job["id"])
+
+
+def adopt_rows(api: Api, ledger: Ledger, plan: Plan, adopt: dict[str, int]) -> None:
+    """Record finished jobs the service already holds (another bench's, an earlier run's) as rows: each must have
+    the row's body (agent, options, episodes; for Table 3 the failures of Table 1's row as adopted or recorded) and
+    the local checkpoint's digest, and be done. A ValueError names what does not match; nothing is recorded then."""
+    by_id = {r.id: r for r in ROWS}
+    recs: dict[str, dict[str, Any]] = {}
+    job_ids = {rid: int(rec["job_id"]) for rid, rec in ledger.rows.items() if rec.get("job_id")}
+    for rid in sorted(adopt, key=RUN_ORDER.index):  # Table 1's row before Table 3's, which reruns its failures
+        row, job_id = by_id[rid], adopt[rid]
+        if row.failures_of is not None and row.failures_of not in job_ids:
+            raise ValueError(f"--adopt {rid}={job_id}: the row reruns the failures of row {row.failures_of}, which "
+                             "has no job: adopt that row's too")
+        job_ids[rid] = job_id
+        body = plan.body(row, job_ids)
+        job = api.get(f"/jobs/{job_id}")
+        if job is None:
+            raise ValueError(f"--adopt {rid}={job_id}: the service has no job {job_id}")
+        if not job_matches(job, body):
+            raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is not this row's (its agent, options, episodes: "
+                             f"{job['agent']} {job['variant']} {job['subset']} {job['hf_mode']}; the row's: {body})")
+        digest = plan.digests.get(row.agent)
+        if job.get("checkpoint_digest") != digest:
+            raise ValueError(f"--adopt {rid}={job_id}: job {job_id} ran weights {job.get('checkpoint_digest')}, "
+                             f"the local checkpoint is {digest}")
+        if job["state"] != "done":
+            raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is {job['state']}, not done")
+        recs[rid] = {"name": row.name, "table": row.table, "options": row.variant, "body": body, "digest": digest,
+                     "defaults": agent_defaults(row.agent), "run": ledger.run, "job_id": job_id, "reused": True,
+                     "adopted": True}
+    ledger.rows.update(recs)
+    ledger.save()
 
 
 def collect_row(api: Api, ledger: Ledger, row: Row, job: dict[str, Any]) -> None:
@@ -690,6 +725,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help=f"only these rows (default all): {', '.join(r.id for r in ROWS)}")
     ap.add_argument("--checkpoint", default=None, help="FeudalNav weights folder on the agent workers (default: theirs)")
     ap.add_argument("--bc-checkpoint", default=None, help="BC weights folder (bc.pt, bc.json) on the agent workers")
+    ap.add_argument("--adopt", nargs="+", default=None, type=_adoption, metavar="ROW=JOB",
+                    help="take these done jobs of the service as the rows (same agent, options, episodes and weights "
+                         "as the row would submit, checked), e.g. t1_feudalnav=28 from bench_test_standard.py")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR, help="where paper_tables.md/.json go (default bench/results)")
     ap.add_argument("--timeout", type=float, default=0.0, help="stop waiting after this many seconds (0: never)")
     ap.add_argument("--report-only", action="store_true",
@@ -697,6 +735,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                          "and wall times of rows recorded without them, again from their jobs when the service "
                          "still holds them)")
     return ap.parse_args(argv)
+
+
+def _adoption(text: str) -> tuple[str, int]:
+    row, sep, job = text.partition("=")
+    if not sep or row not in RUN_ORDER or not job.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected ROW=JOB with ROW one of {', '.join(RUN_ORDER)} and "
+                                         "JOB a job id")
+    return row, int(job)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -729,6 +775,11 @@ def main(argv: list[str] | None = None) -> int:
               "rows_spec": [asdict(r) for r in rows]}
     ledger = Ledger(args.out / "paper_tables.json", header)
     ledger.mark_other_episodes(plan)
+    if args.adopt:
+        try:
+            adopt_rows(api, ledger, plan, dict(args.adopt))
+        except ValueError as err:
+            raise SystemExit(str(err)) from None
 
     made: set[tuple[Any, ...]] = set()  # what this run has made already (Table 3: ~500 requests to the api)
 

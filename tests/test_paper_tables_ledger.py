@@ -207,3 +207,41 @@ def test_a_recorded_job_is_reused_only_under_the_same_agent_defaults(tmp_path: P
         got = pt.start_row(api, ledger, plan, row, {})  # type: ignore[arg-type]
         assert (got == 7) == reused and len(api.submitted) == (0 if reused else 1)
         assert ledger.rows["t1_feudalnav"]["defaults"] == defaults
+
+
+class _Jobs:
+    """An api that holds some jobs, as GET /jobs/N answers them."""
+
+    def __init__(self, jobs: dict[int, dict[str, Any]]) -> None:
+        self.jobs = jobs
+
+    def get(self, path: str) -> dict[str, Any] | None:
+        return self.jobs.get(int(path.rsplit("/", 1)[1]))
+
+
+def _job(job_id: int, hf_mode: str = "none", failures_of: int | None = None, state: str = "done",
+         digest: str | None = "d1", variant: dict[str, Any] | None = None) -> dict[str, Any]:
+    return {"id": job_id, "agent": "feudalnav", "variant": variant or {}, "split": "test", "subset": "standard",
+            "hf_mode": hf_mode, "seed": 0, "checkpoint": None, "state": state, "checkpoint_digest": digest,
+            "filters": {"failures_of": failures_of}}
+
+
+def test_adopted_jobs_become_rows_that_a_run_reuses_and_a_mismatch_is_refused(tmp_path: Path) -> None:
+    ledger = pt.Ledger(tmp_path / "paper_tables.json", header("python bench/paper_tables.py --adopt"))
+    p = pt.Plan("test", "standard", "standard_cut20", {}, {}, {"feudalnav": "d1"})
+    api = _Jobs({28: _job(28), 29: _job(29, "simulated", failures_of=28), 30: _job(30, "simulated", failures_of=7),
+                 31: _job(31, digest="other"), 32: _job(32, state="running"), 33: _job(33, variant={"worker": "det"})})
+    # Table 3's row reruns the failures of Table 1's: adopted in that order whatever the order given
+    pt.adopt_rows(api, ledger, p, {"t3_feedback": 29, "t1_feudalnav": 28})
+    assert ledger.rows["t1_feudalnav"]["job_id"] == 28 and ledger.rows["t3_feedback"]["body"]["failures_of"] == 28
+    assert ledger.rows["t1_feudalnav"]["defaults"] == pt.agent_defaults("feudalnav")
+    saved = json.loads((tmp_path / "paper_tables.json").read_text())["rows"]
+    assert saved["t3_feedback"]["job_id"] == 29 and saved["t3_feedback"]["adopted"]
+    for adopt, words in (({"t3_feedback": 29}, "adopt that row's too"),
+                         ({"t1_feudalnav": 28, "t3_feedback": 30}, "not this row's"), ({"t1_feudalnav": 31}, "weights other"),
+                         ({"t1_feudalnav": 32}, "running, not done"), ({"t1_feudalnav": 33}, "not this row's"),
+                         ({"t1_feudalnav": 99}, "no job 99")):
+        fresh = pt.Ledger(tmp_path / f"other{len(words)}.json", header("again"))
+        with pytest.raises(ValueError, match=words):
+            pt.adopt_rows(api, fresh, p, adopt)
+        assert "t1_feudalnav" not in fresh.rows and "t3_feedback" not in fresh.rows
