@@ -110,7 +110,7 @@ class AgentOptions:
     # within 1.5 m of the goal estimate, where the corridor check is off, a bump still turns the agent aside
     clearance_near_goal_bumps: bool = False
     # the learned head's P(near) is taken as at least its P(stop): a goal within the stop radius is near too (the two
-    # outputs are trained apart, and P(near) is often the lower where P(stop) is high)
+    # outputs are trained apart and need not agree)
     near_from_stop: bool = False
     # WayNet's x bins weighted by 1 + this x the share of unwalked floor along their bearing (dead-reckoned visits;
     # agent_worker.feudalnav.novelty, a deviation); 0 = off

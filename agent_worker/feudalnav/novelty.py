@@ -1,14 +1,12 @@
-"""Seeking the unvisited: a deviation from the paper (agent README, "Seeking the unvisited").
+"""Seeking the unvisited: a deviation from the paper, an option that is off (agent README, "Tried on val").
 
-The memory proxy map is the paper's memory of where the agent has been, and WayNet is to read it; in this world the
-WayNet trained without it does as well in closed loop (Table 2), and on val the agent's paths before it first sees
-the goal are the largest part of their excess length. The agent also remembers, in its own dead-reckoned frame,
-the floor it has walked over (a disk of ``mark_m`` around each pose, on a grid of ``cell_m``), and before WayNet's
-x bins are decoded it weights each bin by how unwalked the floor along that bin's bearing is: the fraction of the
-points every ``cell_m`` from ``near_m`` out to what the depth image shows there (at most ``reach_m``) whose cell
-holds no visit. A bin's weight is 1 + gain * that fraction; a bearing whose free floor ends before ``near_m`` gets
-no bonus. The geometry is the service camera's (HFOV_DEG, level): observations from another camera need
-``novelty_gain=0``.
+The memory proxy map is the paper's way of keeping the agent from going back where it has been; this is the same
+aim in the agent's dead-reckoned frame. The agent remembers the floor it has walked over (a disk of ``mark_m``
+around each pose, on a grid of ``cell_m``), and before WayNet's x bins are decoded it weights each bin by how
+unwalked the floor along that bin's bearing is: the fraction of the points every ``cell_m`` from ``near_m`` out to
+what the depth image shows there (at most ``reach_m``) whose cell holds no visit. A bin's weight is 1 + gain * that
+fraction; a bearing whose free floor ends before ``near_m`` gets no bonus. The geometry is the service camera's
+(HFOV_DEG, level): observations from another camera need ``novelty_gain=0``.
 """
 
 from __future__ import annotations
