@@ -35,9 +35,9 @@ def forward_progress(before: np.ndarray, after: np.ndarray) -> float | None:
     """How far (m) a forward move took the camera along its heading, read from the depth near the image centre.
 
     Moving forward by d lowers the planar depth of every static point ahead by d, and the points near the centre of
-    expansion stay near the centre: the median drop of the central patch's depth, pixel by pixel, is the move's forward part. A
-    slide along an obstacle beside the body changes the view but makes little of it. None where the patch holds no
-    usable depth (nearer than the step, or at the sensor's range)."""
+    expansion stay near the centre: the median drop of the central patch's depth, pixel by pixel, is the move's
+    forward part. A slide along an obstacle beside the body changes the view but makes little of it. None where the
+    patch holds no usable depth (nearer than the step, or at the sensor's range)."""
     h, w = before.shape[:2]
     rows, cols = slice(h // 2 - h // 8, h // 2 + h // 8 + 1), slice(w // 2 - w // 10, w // 2 + w // 10 + 1)
     a, b = before[rows, cols], after[rows, cols]
