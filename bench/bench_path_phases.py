@@ -109,7 +109,8 @@ def main() -> None:
             return {"successes": len(rows), "spl_per_success": mean("spl"),
                     "perfect_exploration": mean("perfect_exploration"), "perfect_homing": mean("perfect_homing"),
                     "before_m": mean("before_m"), "after_m": mean("after_m"), "left_at_sighting_m": mean("left_m"),
-                    "revisit_share": round(sum(r["revisits"] for r in rows) / max(sum(r["forward"] for r in rows), 1), 3)}
+                    "revisit_share": round(sum(r["revisits"] for r in rows)
+                                           / max(sum(r["forward"] for r in rows), 1), 3)}
 
         cells = {c: summary(rows) for c, rows in per_cell.items()}
         cells["all"] = summary([r for rows in per_cell.values() for r in rows])
