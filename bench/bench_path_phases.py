@@ -9,7 +9,7 @@ it made ("perfect exploration"), or the path after it as short as the geodesic l
 of forward moves that come back within 0.5 m of a place left more than 12 steps before (revisits). It says which
 part of the agent a path-length lever should work on; closed-loop changes are judged by bench_dev.py.
 
-    python bench/bench_path_phases.py LABEL [LABEL ...] [--sighting 0.5] [--split val] [--data-dir DIR]
+    python bench/bench_path_phases.py [LABEL ...] [--sighting 0.5] [--split val] [--data-dir DIR]
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from sim_worker.house.splits import house_for  # noqa: E402
 from sim_worker.world.geodesic import distance_field, sample_field  # noqa: E402
 from sim_worker.world.navgrid import NavGrid  # noqa: E402
 
+# the defaults' runs on the three val samples, and seeking the unvisited's (the agent README quotes both)
+DEFAULT_LABELS = ("clear15_goal", "val2_clear15_goal", "val3_clear15_goal", "nov2", "val2_nov2", "val3_nov2")
 CELLS = [f"{c}/{d}" for c in ("straight", "curved") for d in ("easy", "medium", "hard")]
 REVISIT_M, REVISIT_GAP = 0.5, 12
 
@@ -69,7 +71,8 @@ def episode_phases(row: dict[str, Any], geodesic: list[float], sighting: float) 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("labels", nargs="+", help="bench_dev.py run labels (their dev_<label>.jsonl files)")
+    ap.add_argument("labels", nargs="*", help="bench_dev.py run labels (their dev_<label>.jsonl files; default: "
+                    f"{' '.join(DEFAULT_LABELS)}, those of them recorded here)")
     ap.add_argument("--sighting", type=float, default=0.5, help="goal confidence that counts as recognised")
     ap.add_argument("--split", default="val")
     ap.add_argument("--data-dir", type=Path, default=None)
@@ -77,11 +80,16 @@ def main() -> None:
     if not 0.0 < args.sighting < 1.0:
         raise SystemExit(f"--sighting must be in (0, 1), got {args.sighting}")
     data_dir = args.data_dir or CommonSettings().data_dir
+    labels = args.labels or [lab for lab in DEFAULT_LABELS if (data_dir / "runs" / f"dev_{lab}.jsonl").is_file()]
+    if not labels:
+        print(f"no run files of {', '.join(DEFAULT_LABELS)} in {data_dir / 'runs'}: nothing to read (bench_dev.py "
+              "makes them)")
+        return
     episodes = {e.key: e for subset in ("standard", "dev")  # bench_dev's samples come from these
                 for e in load_episodes(args.split, subset, episodes_dir=data_dir / "episodes")}
     grids: dict[str, NavGrid] = {}
     out: dict[str, Any] = {}
-    for label in args.labels:
+    for label in labels:
         path = data_dir / "runs" / f"dev_{label}.jsonl"
         if not path.is_file():
             raise SystemExit(f"no run file {path}: run `python bench/bench_dev.py --label {label}` first")
