@@ -36,3 +36,20 @@ def test_low_outputs_leave_the_waypoint_and_a_stop_is_a_stop_either_way(agents) 
         assert agent._learned_decision(0.3, 0.1, 0.2, 2.0, WAYNET).waypoint == WAYNET
         assert agent.home.relative() is None
         assert agent._learned_decision(0.995, 0.2, 0.5, 0.5, WAYNET).stop
+
+
+def test_start_scan_turns_in_place_first_and_counts_as_a_look_around(tiny_weights: Path) -> None:
+    import numpy as np
+
+    from services.nav_types import Action, Observation
+
+    rng = np.random.default_rng(0)
+    obs = Observation(rng.integers(0, 255, (90, 120, 3), dtype=np.uint8), np.full((90, 120), 3.0, np.float32))
+    for flag in (False, True):
+        agent = make_agent(checkpoint=str(tiny_weights), backend="torch", start_scan=flag, alpha_m=1.0)
+        agent.reset(obs, seed=0)
+        actions = [agent.act(obs) for _ in range(23)]
+        if flag:
+            assert actions == [Action.TURN_LEFT] * 23 and agent.look.scans == 1
+        else:
+            assert agent.look.scans == 0 and actions[0] != Action.STOP

@@ -97,6 +97,9 @@ class AgentOptions:
     # goal only facing its way); at most look_around_scans times an episode, 1 m apart
     look_around: bool = True
     look_around_scans: int = 3
+    # with homing: the episode starts with a turn in place (one of the look-arounds), so that a goal in sight from the
+    # start is placed before the first move
+    start_scan: bool = False
     # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
     # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
     close_in_steps: int = 2
@@ -329,8 +332,8 @@ class FeudalNavAgent:
         goal_m = None if rel is None else rel[0]
         if (to := self.beacon.steer(self.home.pose)) is not None and rel is None:
             final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
-        if self.beacon.arrived:
-            self.look.start(self.home.pose)
+        if self.beacon.arrived or (self.options.start_scan and self.last is None):
+            self.look.start(self.home.pose)  # the partner's landmark reached, or the episode's first step
         self._stop_run = self._stop_run + 1 if decision.stop else 0
         action = self.close_in.step(self._stop_run >= self.options.stop_steps, rel, self.unstuck.bumped)
         if action is None and (self.look.active or (head is not None and self.options.homing)):
