@@ -299,6 +299,13 @@ def agent_defaults(agent: str) -> dict[str, Any]:
     return {o.name: o.default for o in agent_spec(agent).options}
 
 
+def row_spec(plan: Plan, row: Row, body: dict[str, Any]) -> dict[str, Any]:
+    """What a recorded job must match to stand for the row: its body, the checkpoint's digest and the agent's option
+    defaults (a job's variant names only what differs from them: a job made under other defaults, an option whose
+    default changed since or one added since, is not this row's)."""
+    return {"body": body, "digest": plan.digests.get(row.agent), "defaults": agent_defaults(row.agent)}
+
+
 def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str, int]) -> int | None:
     """The row's job: the recorded one when the service still has it as specified and it did not fail, else a new
     one; None (recorded as not run) when the local checkpoint cannot build it or its source row has no job."""
@@ -309,9 +316,7 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
     folder = plan.local.get(row.agent)
     reason = unavailable(row, folder) if folder is not None else None
     body = plan.body(row, job_ids)
-    # a job's variant names only what differs from the agent's defaults: a job made under other defaults (an option
-    # whose default changed since) is not this row's
-    spec = {"body": body, "digest": plan.digests.get(row.agent), "defaults": agent_defaults(row.agent)}
+    spec = row_spec(plan, row, body)
     rec = {"name": row.name, "table": row.table, "options": row.variant, **spec, "run": ledger.run}
     if reason is not None:
         ledger.rows[row.id] = {**rec, "not_run": reason}
@@ -351,15 +356,14 @@ def adopt_rows(api: Api, ledger: Ledger, plan: Plan, adopt: dict[str, int]) -> N
         if not job_matches(job, body):
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is not this row's (its agent, options, episodes: "
                              f"{job['agent']} {job['variant']} {job['subset']} {job['hf_mode']}; the row's: {body})")
-        digest = plan.digests.get(row.agent)
-        if job.get("checkpoint_digest") != digest:
+        spec = row_spec(plan, row, body)
+        if job.get("checkpoint_digest") != spec["digest"]:
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} ran weights {job.get('checkpoint_digest')}, "
-                             f"the local checkpoint is {digest}")
+                             f"the local checkpoint is {spec['digest']}")
         if job["state"] != "done":
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is {job['state']}, not done")
-        recs[rid] = {"name": row.name, "table": row.table, "options": row.variant, "body": body, "digest": digest,
-                     "defaults": agent_defaults(row.agent), "run": ledger.run, "job_id": job_id, "reused": True,
-                     "adopted": True}
+        recs[rid] = {"name": row.name, "table": row.table, "options": row.variant, **spec, "run": ledger.run,
+                     "job_id": job_id, "reused": True, "adopted": True}
     ledger.rows.update(recs)
     ledger.save()
 

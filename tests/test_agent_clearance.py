@@ -170,14 +170,19 @@ def test_near_goal_bumps_turn_where_the_corridor_check_is_off() -> None:
 def test_a_stall_counts_as_a_bump_only_when_enabled() -> None:
     clear = floor_only()
     # the frame changed as much as a full step's does (a slide), but the move's forward part was 2 cm
-    assert Clearance(0.15).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, last_progress=0.02) == \
+    assert Clearance(0.15).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, progress=lambda: 0.02) == \
         Action.MOVE_FORWARD
     c = Clearance(0.15, stall_m=0.08)
-    assert c.check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, last_progress=0.02) == Action.TURN_RIGHT
+    assert c.check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, progress=lambda: 0.02) == Action.TURN_RIGHT
     assert c.bump_vetoes == 1
     # a full step's forward part, or none known, is no stall
     for progress in (0.25, None):
         assert Clearance(0.15, stall_m=0.08).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2,
-                                                   last_progress=progress) == Action.MOVE_FORWARD
+                                                   progress=lambda: progress) == Action.MOVE_FORWARD
+    def never() -> float:
+        raise AssertionError("the frames' progress was read without stall_m")
+
+    assert Clearance(0.15).check(Action.MOVE_FORWARD, clear, 0.8, last_change=0.2, progress=never) == \
+        Action.MOVE_FORWARD  # off: the per-step cost is not paid
     with pytest.raises(ValueError, match="stall"):
         Clearance(0.15, stall_m=-0.1)

@@ -145,11 +145,11 @@ def test_forward_progress_is_the_drop_of_the_central_depth() -> None:
     assert forward_progress(np.full((90, 120), 10.0, np.float32), np.full((90, 120), 10.0, np.float32)) is None
 
 
-def test_last_progress_is_measured_for_forward_moves_only() -> None:
+def test_progress_is_measured_for_forward_moves_only() -> None:
     u = Unstuck(window=4)
     a = np.full((90, 120), 3.0, np.float32)
     step(u, a, Action.TURN_LEFT)
     step(u, a, Action.MOVE_FORWARD)
-    assert u.last_progress is None  # the turn before
+    assert u.progress() is None  # the turn before
     u.observe(a - 0.25)
-    assert u.last_progress == pytest.approx(0.25)
+    assert u.progress() == pytest.approx(0.25)

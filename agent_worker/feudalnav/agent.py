@@ -348,7 +348,7 @@ class FeudalNavAgent:
         elif self.options.worker == "det":
             det = det_action((final[0] * obs.width, final[1] * obs.height), obs.depth, obs.width, obs.height)
             action = self.clearance.check(det, obs.depth, final[0], self.unstuck.last_change, goal_m,
-                                          self.unstuck.last_progress)
+                                          self.unstuck.progress)
         return action, final, goal_m, decision
 
     def _orb_decision(self, m: MatchResult, obs: Observation, wp: tuple[float, float]) -> _GoalDecision:
@@ -448,7 +448,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             logits = nets.worker(np.stack([p[2] for p in pending]), np.array([p[1] for p in pending], dtype=np.float32))[0]
             for (i, final, _, goal_m), c in zip(pending, logits.argmax(1).tolist()):
                 actions[i] = agents[i].clearance.check(WORKER_ACTIONS[c], observations[i].depth, final[0],
-                                                       agents[i].unstuck.last_change, goal_m, agents[i].unstuck.last_progress)
+                                                       agents[i].unstuck.last_change, goal_m, agents[i].unstuck.progress)
                 agents[i].last = _replace_action(agents[i].last, actions[i])
     out = [a if a is not None else Action.STOP for a in actions]
     for a, act in zip(agents, out):

@@ -22,6 +22,7 @@ The geometry is the service camera's (as homing's bearings are): observations fr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -91,11 +92,11 @@ class Clearance:
         self.vetoes, self.bump_vetoes, self._turn, self._turns, self._min_turns = 0, 0, None, 0, 0
 
     def check(self, action: Action, depth: np.ndarray, waypoint_x: float, last_change: float | None = None,
-              goal_m: float | None = None, last_progress: float | None = None) -> Action:
+              goal_m: float | None = None, progress: Callable[[], float | None] | None = None) -> Action:
         """The hierarchy's ``action``, or, for a forward move into the corridor's obstacles (or after a bump) and
         until the corridor is clear, the turn away from them. ``last_change``: the mean |depth change| the last
         action made if it was a forward move (None otherwise); ``goal_m``: the goal estimate's distance, if any;
-        ``last_progress``: that move's forward part (m) as the frames show it, if known."""
+        ``progress``: gives that move's forward part (m) as the frames show it, or None (asked only with stall_m)."""
         if self.half_width_m <= 0:
             return action
         near = goal_m is not None and goal_m < self.near_goal_m
@@ -114,7 +115,7 @@ class Clearance:
                 return action
             self._turns += 1
             return self._turn
-        stalled = self.stall_m > 0 and last_progress is not None and last_progress < self.stall_m
+        stalled = self.stall_m > 0 and progress is not None and (p := progress()) is not None and p < self.stall_m
         bumped = self.bump_turns > 0 and ((last_change is not None and last_change < BUMP_CHANGE_M) or stalled)
         if xs.size == 0 and not bumped:
             return action

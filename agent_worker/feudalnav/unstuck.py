@@ -78,16 +78,16 @@ class Unstuck:
         self._count = 0
         self._bumped = False
         self.last_change: float | None = None  # mean |depth change| of the last action, if a forward move
-        self.last_progress: float | None = None  # its forward part read from the frames (forward_progress)
+        self._before: np.ndarray | None = None  # the frame before the last forward move, for progress()
         self.escapes = self.bumps = 0
 
     def observe(self, depth: np.ndarray) -> None:
         """The new frame's depth, before the step decides: did the last forward move change the view?"""
         moved = False
-        self.last_change = self.last_progress = None
+        self.last_change, self._before = None, None
         if self._last == Action.MOVE_FORWARD and self._prev is not None and self._prev.shape == depth.shape:
             self.last_change = float(np.abs(depth - self._prev).mean())
-            self.last_progress = forward_progress(self._prev, depth)
+            self._before = self._prev
             moved = self.last_change > BLOCKED_CHANGE_M
             self._bumped = not moved
             self.bumps += int(self._bumped)
@@ -95,6 +95,11 @@ class Unstuck:
             self._bumped = False
         self._prev = np.array(depth, dtype=np.float32, copy=True)
         self._moved.append(moved)
+
+    def progress(self) -> float | None:
+        """The last forward move's forward part read from its two frames (forward_progress), None if the last action
+        was no forward move; computed only when asked for (only clearance_stall_m asks)."""
+        return None if self._before is None or self._prev is None else forward_progress(self._before, self._prev)
 
     def override(self, depth: np.ndarray, corridor_blocked: bool = False) -> Action | None:
         """The escape's action for this step, or None to let the hierarchy decide. ``corridor_blocked``: another

@@ -149,16 +149,14 @@ def at_head(engine: Engine) -> bool:
 def upgrade_to_head(target: str | Engine) -> None:
     """Apply every Alembic revision not yet applied to the database at `target` (a URL or an engine)."""
     engine = make_engine(target) if isinstance(target, str) else target
-    if at_head(engine):
-        if isinstance(target, str):
-            engine.dispose()
-        return
-    from alembic import command
-
-    alembic_log = logging.getLogger("alembic")
-    if alembic_log.level == logging.NOTSET:
-        alembic_log.setLevel(logging.WARNING)  # its INFO lines (plugins, each revision) drown the api's own log
     try:
+        if at_head(engine):
+            return
+        from alembic import command
+
+        alembic_log = logging.getLogger("alembic")
+        if alembic_log.level == logging.NOTSET:
+            alembic_log.setLevel(logging.WARNING)  # its INFO lines (plugins, each revision) drown the api's own log
         command.upgrade(alembic_config(engine), "head")
     finally:
         if isinstance(target, str):
