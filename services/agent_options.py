@@ -175,6 +175,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("near_from_stop", bool, False, "the learned head's P(near) is taken as at least its P(stop)"),
         OptionSpec("clearance_stall_m", float, 0.0, "a forward move whose forward part, as the frames show it, is "
                    "under this (m) counts as a bump: the next forward move turns aside (0: off)", minimum=0.0),
+        OptionSpec("escape_stall_m", float, 0.0, "a forward move whose forward part is under this (m) counts as "
+                   "blocked for the escape (unstuck_steps; 0: off)", minimum=0.0),
         OptionSpec("novelty_gain", float, 0.0, "weight WayNet's x bins by 1 + this x the share of unwalked floor "
                    "along their bearing (0: off)", minimum=0.0),
         OptionSpec("feedback_beacon", bool, True, "a partner's toward click also makes the node a place to go "

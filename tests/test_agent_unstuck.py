@@ -153,3 +153,65 @@ def test_progress_is_measured_for_forward_moves_only() -> None:
     assert u.progress() is None  # the turn before
     u.observe(a - 0.25)
     assert u.progress() == pytest.approx(0.25)
+
+
+def slide(scene: np.ndarray, k: int) -> np.ndarray:
+    """The view after a slide along an obstacle: the sides shift (a view that changed), the centre comes 2 cm nearer."""
+    out = scene - 0.02
+    out[:, :30] -= 0.3 * ((k % 2) * 2 - 1)
+    return out
+
+
+def test_with_stall_m_a_slide_that_changes_the_view_counts_as_blocked_and_starts_the_escape() -> None:
+    rng = np.random.default_rng(1)
+    scene = rng.uniform(2.0, 6.0, (90, 120)).astype(np.float32)
+    frames = [slide(scene, k) - 0.02 * k for k in range(8)]
+    for stall_m, escapes in ((0.0, 0), (0.08, 1)):
+        u = Unstuck(window=4, min_turns=2, max_turns=6, forward_steps=2, stall_m=stall_m)
+        taken = [step(u, f, Action.MOVE_FORWARD) for f in frames]
+        assert u.escapes == escapes, (stall_m, taken)
+        # the moves after the first, up to the escape's first turn; none is a bump (homing reads those)
+        assert u.bumps == 0 and u.stalls == (0 if stall_m == 0 else 4)
+        if stall_m:
+            assert u.bumped is False and taken[4] in (Action.TURN_LEFT, Action.TURN_RIGHT)
+            assert u.progress() is None  # the last action was the escape's turn
+
+
+def test_with_stall_m_a_full_step_still_moves_and_an_unreadable_patch_leaves_it_to_the_change() -> None:
+    u = Unstuck(window=2, stall_m=0.08)
+    scene = np.full((90, 120), 3.0, np.float32)
+    step(u, scene, Action.MOVE_FORWARD)
+    u.observe(scene - 0.25)
+    assert not u.bumped and u.progress() == pytest.approx(0.25)
+    near = np.full((90, 120), 0.2, np.float32)  # the centre nearer than a step: no forward part to read
+    step(u, near, Action.MOVE_FORWARD)
+    u.observe(near - 0.1)
+    assert not u.bumped and u.progress() is None
+    with pytest.raises(ValueError, match="stall_m"):
+        Unstuck(stall_m=-0.1)
+
+
+def test_with_stall_m_a_slide_during_the_escape_turns_again() -> None:
+    rng = np.random.default_rng(2)
+    scene = rng.uniform(2.0, 6.0, (90, 120)).astype(np.float32)
+    views = [scene, slide(scene, 1), slide(scene, 1), slide(scene, 2) - 0.02]  # a turn leaves the view as it was
+    u = Unstuck(window=2, min_turns=1, max_turns=4, forward_steps=3, stall_m=0.08)
+    taken = [step(u, v, Action.MOVE_FORWARD) for v in views]
+    turn = taken[1]
+    # the hierarchy's move slides: the window of 2 is full, the escape turns once, moves, slides again: turns again
+    assert turn in (Action.TURN_LEFT, Action.TURN_RIGHT)
+    assert taken == [Action.MOVE_FORWARD, turn, Action.MOVE_FORWARD, turn]
+    assert u.escapes == 1 and u.stalls == 2 and u.bumps == 0
+
+
+def test_near_the_goal_a_stall_counts_as_a_move() -> None:
+    rng = np.random.default_rng(3)
+    scene = rng.uniform(2.0, 6.0, (90, 120)).astype(np.float32)
+    u = Unstuck(window=2, stall_m=0.08)
+    views = [scene, slide(scene, 1), slide(scene, 2) - 0.02]
+    taken = []
+    for v in views:
+        u.observe(v)
+        taken.append(u.override(v, near_goal=True) or Action.MOVE_FORWARD)
+        u.record(taken[-1])
+    assert taken == [Action.MOVE_FORWARD] * 3 and u.escapes == 0

@@ -120,6 +120,8 @@ class AgentOptions:
     novelty_gain: float = 0.0
     # a forward move whose forward part (read from the frames) is under this many metres counts as a bump (0: off)
     clearance_stall_m: float = 0.0
+    # the same for the escape (unstuck_steps): such a move counts as one that did not move (0: off)
+    escape_stall_m: float = 0.0
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
@@ -142,8 +144,8 @@ class AgentOptions:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
-        for name in ("home_stop_m", "look_around_scans", "clearance_m", "clearance_stall_m", "close_in_steps",
-                     "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
+        for name in ("home_stop_m", "look_around_scans", "clearance_m", "clearance_stall_m", "escape_stall_m",
+                     "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("alpha_k", "alpha_m", "psi"):
@@ -196,7 +198,7 @@ class FeudalNavAgent:
         self._stride = max(1, self.models.manifest.frame_stride)
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
-        self.unstuck = Unstuck(window=self.options.unstuck_steps)
+        self.unstuck = Unstuck(window=self.options.unstuck_steps, stall_m=self.options.escape_stall_m)
         self.home = GoalEstimate()
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
@@ -342,7 +344,8 @@ class FeudalNavAgent:
                 self.unstuck.hold()
         if action is None:
             corridor_blocked = self.options.clearance_escapes and self.clearance.blocked(obs.depth)
-            action = self.unstuck.override(obs.depth, corridor_blocked)
+            near_goal = goal_m is not None and goal_m < self.clearance.near_goal_m
+            action = self.unstuck.override(obs.depth, corridor_blocked, near_goal)
         if action is not None:
             self.clearance.cancel()  # the stop, the closing in, a look-around or an escape took this step
         elif self.options.worker == "det":

@@ -8,6 +8,10 @@ depth image unchanged did not move. After ``window`` steps without a single forw
 view, the agent turns toward the side with more free depth (at least ``min_turns`` steps, until the view ahead is
 clear or ``max_turns``) and then moves forward ``forward_steps`` times; a move that is blocked again sends it
 back to turning the same way. The hierarchy decides every other step, and the stop rule always has priority.
+A slide along an obstacle the body catches changes the view by more than a blocked move and takes the camera a few
+centimetres: with ``stall_m`` set, a forward move whose forward part (forward_progress) is under it counts as blocked
+too, for the window and for the escape's own moves (not for ``bumped``, which homing's dead reckoning reads: a slide
+near the goal still moves the agent there, and undoing it sends the agent on into what it slid along).
 """
 
 from __future__ import annotations
@@ -60,13 +64,16 @@ class Unstuck:
     min_turns: int = 4  # 60 deg
     max_turns: int = 12  # 180 deg
     forward_steps: int = 4
+    stall_m: float = 0.0  # a forward move with a smaller forward part (m) counts as blocked; 0 = off
     escapes: int = field(default=0, init=False)  # per episode, for diagnostics
     bumps: int = field(default=0, init=False)  # forward moves that did not move the camera
+    stalls: int = field(default=0, init=False)  # forward moves that changed the view and went under stall_m
 
     def __post_init__(self) -> None:
-        if self.window < 0 or self.min_turns < 1 or self.max_turns < self.min_turns or self.forward_steps < 1:
+        if (self.window < 0 or self.min_turns < 1 or self.max_turns < self.min_turns or self.forward_steps < 1
+                or self.stall_m < 0):
             raise ValueError(f"bad Unstuck settings: window={self.window} min_turns={self.min_turns} "
-                             f"max_turns={self.max_turns} forward_steps={self.forward_steps}")
+                             f"max_turns={self.max_turns} forward_steps={self.forward_steps} stall_m={self.stall_m}")
         self.reset()
 
     def reset(self) -> None:
@@ -76,21 +83,28 @@ class Unstuck:
         self._phase: str | None = None  # None | "turn" | "forward"
         self._turn = Action.TURN_LEFT
         self._count = 0
-        self._bumped = False
+        self._bumped = self._stalled = False
         self.last_change: float | None = None  # mean |depth change| of the last action, if a forward move
         self._before: np.ndarray | None = None  # the frame before the last forward move, for progress()
-        self.escapes = self.bumps = 0
+        self._progress: float | None = None
+        self._progress_known = False  # progress() computed for the last forward move
+        self.escapes = self.bumps = self.stalls = 0
 
     def observe(self, depth: np.ndarray) -> None:
         """The new frame's depth, before the step decides: did the last forward move change the view?"""
-        moved = False
-        self.last_change, self._before = None, None
+        moved = self._stalled = False
+        self.last_change, self._before, self._progress_known = None, None, False
         if self._last == Action.MOVE_FORWARD and self._prev is not None and self._prev.shape == depth.shape:
             self.last_change = float(np.abs(depth - self._prev).mean())
             self._before = self._prev
             moved = self.last_change > BLOCKED_CHANGE_M
             self._bumped = not moved
             self.bumps += int(self._bumped)
+            if moved and self.stall_m > 0:
+                self._progress, self._progress_known = forward_progress(self._before, depth), True
+                moved = self._progress is None or self._progress >= self.stall_m  # unreadable: the change decides
+                self._stalled = not moved
+                self.stalls += int(self._stalled)
         else:
             self._bumped = False
         self._prev = np.array(depth, dtype=np.float32, copy=True)
@@ -98,16 +112,25 @@ class Unstuck:
 
     def progress(self) -> float | None:
         """The last forward move's forward part read from its two frames (forward_progress), None if the last action
-        was no forward move; computed only when asked for (only clearance_stall_m asks)."""
-        return None if self._before is None or self._prev is None else forward_progress(self._before, self._prev)
+        was no forward move; computed only when asked for (stall_m here, or clearance_stall_m)."""
+        if self._before is None or self._prev is None:
+            return None
+        if not self._progress_known:
+            self._progress, self._progress_known = forward_progress(self._before, self._prev), True
+        return self._progress
 
-    def override(self, depth: np.ndarray, corridor_blocked: bool = False) -> Action | None:
+    def override(self, depth: np.ndarray, corridor_blocked: bool = False, near_goal: bool = False) -> Action | None:
         """The escape's action for this step, or None to let the hierarchy decide. ``corridor_blocked``: another
-        check (feudalnav.clearance) sees an obstacle in the next step's way; the escape then turns on."""
+        check (feudalnav.clearance) sees an obstacle in the next step's way; the escape then turns on. ``near_goal``:
+        the goal estimate is close; a stall (stall_m) there counts as a move (homing slides along furniture to its goal
+        point, and an escape there takes it away only to come back)."""
         if self.window == 0:
             return None
+        if near_goal and self._stalled:
+            self._stalled = False
+            self._moved[-1] = True
         if self._phase == "forward":
-            if self._bumped or ahead_depth(depth) <= CLEAR_AHEAD_M / 2.5 or corridor_blocked:
+            if self._bumped or self._stalled or ahead_depth(depth) <= CLEAR_AHEAD_M / 2.5 or corridor_blocked:
                 self._phase, self._count = "turn", 0  # blocked again: keep turning the same way
             elif self._count < self.forward_steps:
                 self._count += 1
