@@ -112,7 +112,7 @@ def test_side_weights_keep_the_previous_side():
     assert kept[0, 0] < 0.1  # the previous waypoint was on the left: stay there
     centre = net.decode(torch.cat([logits, torch.zeros(1, 24)], 1), torch.tensor([0.5]), 1.0)
     assert centre[0, 0] > 0.9  # a centred previous waypoint favours no side
-    w = side_weights(4, torch.tensor([0.9, 0.5]), torch.tensor([1.0, 1.0]))
+    w = side_weights(4, np.array([0.9, 0.5], np.float32), np.array([1.0, 1.0], np.float32))
     assert w.tolist() == [[1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0]]
 
 

@@ -1,5 +1,10 @@
+from __future__ import annotations
+
+import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent_worker.perception.isomap import Imitator
 from agent_worker.nn.resnet import ResNet18
@@ -120,3 +125,34 @@ def test_worker_and_imitator_shapes():
     imi = Imitator(128, 32)
     assert imi(torch.rand(4, 128)).shape == (4, 2)
     assert sum(isinstance(m, torch.nn.Linear) for m in imi.modules()) == 2
+
+
+def _torch_decode_axis(logits: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """The decode as it was written in torch before it moved to NumPy: the reference it must equal bit for bit."""
+    n = logits.shape[1]
+    p = logits.softmax(1)
+    k = (p if weights is None else p * weights).argmax(1, keepdim=True)
+    idx = (k + torch.arange(-1, 2)[None]).clamp(0, n - 1)
+    w = p.gather(1, idx)
+    w = torch.where(torch.cat([torch.ones_like(k, dtype=torch.bool), idx[:, 1:] != idx[:, :-1]], 1), w, torch.zeros_like(w))
+    return ((w * (idx.to(p.dtype) + 0.5)).sum(1) / w.sum(1).clamp_min(1e-12)) / n
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3), st.floats(0.3, 8.0), st.sampled_from([0.0, 1.0, 2.5]), st.booleans())
+def test_decode_equals_the_torch_reference_bit_for_bit(seed: int, batch: int, scale: float, hyst: float, weighted: bool) -> None:
+    from agent_worker.nn.waynet import decode_bins
+
+    rng = np.random.default_rng(seed)
+    logits = (rng.normal(size=(batch, X_BINS + Y_BINS)) * scale).astype(np.float32)
+    prev = rng.uniform(0, 1, batch).astype(np.float32)
+    x_w = rng.uniform(1, 3, (batch, X_BINS)) if weighted else None
+    sign = torch.sign(torch.from_numpy(prev) - 0.5) * (torch.abs(torch.from_numpy(prev) - 0.5) > 0.1)
+    same = torch.sign((torch.arange(X_BINS, dtype=torch.float32) + 0.5) / X_BINS - 0.5)[None] == sign[:, None]
+    w = 1.0 + hyst * same.to(torch.float32)
+    if x_w is not None:
+        w = w * torch.from_numpy(x_w)
+    t = torch.from_numpy(logits)
+    ref = torch.stack([_torch_decode_axis(t[:, :X_BINS], w), _torch_decode_axis(t[:, X_BINS:], None)], 1).numpy()
+    out = decode_bins(logits, X_BINS, prev, np.full(batch, hyst, np.float32), x_w)
+    assert out.dtype == np.float32 and np.array_equal(out, ref)

@@ -419,12 +419,12 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             for k, i in enumerate(idx):
                 agents[i].mpm.add((float(latent[k, 0]), float(latent[k, 1])))
                 agents[i].landmarks.observe((float(latent[k, 0]), float(latent[k, 1])))
-            way_logits = torch.from_numpy(nets.waynet(np.stack([agents[i]._waynet_input() for i in idx]))[0])
+            way_logits = nets.waynet(np.stack([agents[i]._waynet_input() for i in idx]))[0]
             prev = [agents[i]._prev_waypoint_x() for i in idx]
-            hyst = torch.tensor([agents[i].options.waypoint_hysteresis for i in idx])
-            prev_x = torch.tensor([0.5 if p is None else p for p in prev])
-            x_w = (torch.from_numpy(np.stack([agents[i].visits.weights(agents[i].home.pose, observations[i].depth,
-                                                                       models.waynet.nx) for i in idx]))
+            hyst = np.array([agents[i].options.waypoint_hysteresis for i in idx], dtype=np.float32)
+            prev_x = np.array([0.5 if p is None else p for p in prev], dtype=np.float32)
+            x_w = (np.stack([agents[i].visits.weights(agents[i].home.pose, observations[i].depth, models.waynet.nx)
+                             for i in idx])
                    if any(agents[i].visits.gain > 0 for i in idx) else None)
             way = models.waynet.decode(way_logits, prev_x if bool((hyst > 0).any()) else None, hyst, x_w).numpy()
             learned = [k for k, i in enumerate(idx) if agents[i].options.goal_matching

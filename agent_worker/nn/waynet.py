@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -83,7 +84,7 @@ def bin_targets(xy: torch.Tensor, nx: int = X_BINS, ny: int = Y_BINS, sigma: flo
     return out[0], out[1]
 
 
-def side_weights(n: int, prev: torch.Tensor, hysteresis: torch.Tensor | float, dead_zone: float = 0.1) -> torch.Tensor:
+def side_weights(n: int, prev: np.ndarray, hysteresis: np.ndarray | float, dead_zone: float = 0.1) -> np.ndarray:
     """(B, n) weights that favour the bins on the side of the previous waypoint ``prev`` (B,) in [0, 1].
 
     The bins head is often bimodal, one mode at each border ("turn toward a target out of view" is clicked at
@@ -91,24 +92,40 @@ def side_weights(n: int, prev: torch.Tensor, hysteresis: torch.Tensor | float, d
     previous side by 1 + hysteresis means the other side must be that much more likely before the agent turns
     back; a previous waypoint within ``dead_zone`` of the centre favours no side.
     """
-    centres = (torch.arange(n, dtype=prev.dtype, device=prev.device) + 0.5) / n
-    side = torch.sign(prev - 0.5) * (torch.abs(prev - 0.5) > dead_zone)
-    same = torch.sign(centres[None] - 0.5) == side[:, None]
-    h = torch.as_tensor(hysteresis, dtype=prev.dtype).reshape(-1, 1)
-    return 1.0 + h * same.to(prev.dtype)
+    centres = (np.arange(n, dtype=prev.dtype) + 0.5) / n
+    side = np.sign(prev - 0.5) * (np.abs(prev - 0.5) > dead_zone)
+    same = np.sign(centres[None] - 0.5) == side[:, None]
+    h = np.asarray(hysteresis, dtype=prev.dtype).reshape(-1, 1)
+    return 1.0 + h * same.astype(prev.dtype)
 
 
-def _decode_axis(logits: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def _decode_axis(logits: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Most likely bin (after ``weights``, if any), refined by the probability-weighted mean over it and its
-    neighbours -> [0, 1]."""
+    neighbours -> [0, 1]. NumPy but for the softmax: on the agent's few bins torch's per-op dispatch costs more than
+    the work; torch's softmax keeps the probabilities (and so the waypoints) bit for bit what they were."""
     n = logits.shape[1]
-    p = logits.softmax(1)
-    k = (p if weights is None else p * weights).argmax(1, keepdim=True)
-    idx = (k + torch.arange(-1, 2, device=logits.device)[None]).clamp(0, n - 1)  # (B, 3), edges repeat
-    w = p.gather(1, idx)
-    w = torch.where(torch.cat([torch.ones_like(k, dtype=torch.bool), idx[:, 1:] != idx[:, :-1]], 1), w,
-                    torch.zeros_like(w))
-    return ((w * (idx.to(p.dtype) + 0.5)).sum(1) / w.sum(1).clamp_min(1e-12)) / n
+    p = torch.from_numpy(np.ascontiguousarray(logits)).softmax(1).numpy()
+    k = (p if weights is None else p * weights).argmax(1)[:, None]
+    idx = np.clip(k + np.arange(-1, 2)[None], 0, n - 1)  # (B, 3), edges repeat
+    w = np.take_along_axis(p, idx, 1)
+    w = np.where(np.concatenate([np.ones_like(k, dtype=bool), idx[:, 1:] != idx[:, :-1]], 1), w, 0)
+    return ((w * (idx.astype(p.dtype) + 0.5)).sum(1) / np.maximum(w.sum(1), 1e-12)) / n
+
+
+def decode_bins(logits: np.ndarray, nx: int, prev_x: np.ndarray | None = None,
+                hysteresis: np.ndarray | float = 0.0, x_weights: np.ndarray | None = None) -> np.ndarray:
+    """Waypoints (B, 2) in [0, 1] from the bins head's logits (B, nx + ny); with ``prev_x`` (B,) the x mode keeps to
+    the previous side (side_weights; a previous x of 0.5 favours no side); ``x_weights`` (B, nx) also weight the x
+    bins' choice."""
+    logits = np.asarray(logits, dtype=np.float32)
+    w = side_weights(nx, np.asarray(prev_x, dtype=np.float32), hysteresis) if prev_x is not None else None
+    if x_weights is not None:
+        w = x_weights if w is None else w * x_weights
+    return np.stack([_decode_axis(logits[:, :nx], w), _decode_axis(logits[:, nx:])], axis=1).astype(np.float32)
+
+
+def _numpy(t: torch.Tensor | np.ndarray | float | None) -> np.ndarray | float | None:
+    return t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else t
 
 
 class WayNet(nn.Module):
@@ -139,16 +156,16 @@ class WayNet(nn.Module):
             f = F.adaptive_avg_pool2d(f, (self.grid[1], self.grid[0]))
         return self.bins_head(f)
 
-    def decode(self, logits: torch.Tensor, prev_x: torch.Tensor | None = None,
-               hysteresis: torch.Tensor | float = 0.0, x_weights: torch.Tensor | None = None) -> torch.Tensor:
+    def decode(self, logits: torch.Tensor | np.ndarray, prev_x: torch.Tensor | np.ndarray | None = None,
+               hysteresis: torch.Tensor | np.ndarray | float = 0.0,
+               x_weights: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         """Waypoints (B, 2) in [0, 1]; with ``prev_x`` (B,) the x mode keeps to the previous side (side_weights;
         a previous x of 0.5 favours no side); ``x_weights`` (B, nx) also weight the x bins' choice."""
         if self.head_kind == "regression":
-            return torch.sigmoid(logits)
-        w = side_weights(self.nx, prev_x, hysteresis) if prev_x is not None else None
-        if x_weights is not None:
-            w = x_weights if w is None else w * x_weights
-        return torch.stack([_decode_axis(logits[:, : self.nx], w), _decode_axis(logits[:, self.nx :])], dim=1)
+            return torch.sigmoid(torch.as_tensor(logits))
+        out = decode_bins(_numpy(logits), self.nx, _numpy(prev_x), _numpy(hysteresis),  # type: ignore[arg-type]
+                          _numpy(x_weights))  # type: ignore[arg-type]
+        return torch.from_numpy(out)
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
         """Training loss against normalised clicks (B, 2)."""
