@@ -90,3 +90,18 @@ def test_render_crop_has_no_subnormal_values() -> None:
     img = m.render_crop((128, 96))
     nonzero = np.abs(img[img != 0])
     assert nonzero.size and nonzero.min() >= np.finfo(np.float32).tiny
+
+
+def test_a_visit_stamps_the_truncated_gaussian_at_every_pixel_around_it() -> None:
+    m = MemoryProxyMap()
+    latent = (0.37, -1.21)
+    m.add(latent)
+    px, py = m.to_pixels(latent)
+    r = 3  # ceil(3 sigma), sigma = 1
+    cx, cy = int(round(px)), int(round(py))
+    yy, xx = np.mgrid[cy - r : cy + r + 1, cx - r : cx + r + 1].astype(np.float32)
+    expected = np.exp(-((xx - px) ** 2 + (yy - py) ** 2) / 2.0)
+    assert np.array_equal(m.density[cy - r : cy + r + 1, cx - r : cx + r + 1], expected)
+    outside = m.density.copy()
+    outside[cy - r : cy + r + 1, cx - r : cx + r + 1] = 0
+    assert not outside.any()  # nothing beyond 3 sigma

@@ -59,7 +59,7 @@ class MemoryProxyMap:
         x0, x1, y0, y1 = max(cx - r, 0), min(cx + r + 1, g), max(cy - r, 0), min(cy + r + 1, g)
         if x0 >= x1 or y0 >= y1:
             return  # entirely off the map
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+        xx, yy = np.arange(x0, x1, dtype=np.float32)[None], np.arange(y0, y1, dtype=np.float32)[:, None]  # broadcast
         target[y0:y1, x0:x1] += value * np.exp(-((xx - px[0]) ** 2 + (yy - px[1]) ** 2) / (2 * s * s))
 
     def add(self, latent_xy: tuple[float, float]) -> None:
@@ -91,7 +91,8 @@ class MemoryProxyMap:
         cur = np.zeros_like(dens)
         if self.position is not None:
             s = c.sigma
-            yy, xx = np.mgrid[0 : c.crop, 0 : c.crop].astype(np.float32)
+            xx = np.arange(c.crop, dtype=np.float32)[None]
+            yy = xx.reshape(-1, 1)
             off = (centre[0] - round(centre[0]), centre[1] - round(centre[1]))
             cur = np.exp(-((xx - c.crop // 2 - off[0]) ** 2 + (yy - c.crop // 2 - off[1]) ** 2) / (2 * s * s))
         img = np.stack([dens, rec, cur.astype(np.float32)])
