@@ -88,6 +88,7 @@ def main() -> None:
     episodes = {e.key: e for subset in ("standard", "dev")  # bench_dev's samples come from these
                 for e in load_episodes(args.split, subset, episodes_dir=data_dir / "episodes")}
     grids: dict[str, NavGrid] = {}
+    geodesics: dict[str, np.ndarray] = {}  # per episode: the runs of every label share their episodes
     out: dict[str, Any] = {}
     for label in labels:
         path = data_dir / "runs" / f"dev_{label}.jsonl"
@@ -104,8 +105,9 @@ def main() -> None:
             if row["metrics"]["success"] < 1.0:
                 continue
             grid = grids.setdefault(e.scene_id, NavGrid.from_house(house_for(e.scene_id)))
-            field = distance_field(grid, (e.goal.x, e.goal.y))
-            geo = [sample_field(grid, field, (p[0], p[1])) for p in row["trajectory"]]
+            if e.key not in geodesics:
+                geodesics[e.key] = distance_field(grid, (e.goal.x, e.goal.y))
+            geo = [sample_field(grid, geodesics[e.key], (p[0], p[1])) for p in row["trajectory"]]
             ph = episode_phases(row, geo, args.sighting)
             if ph is not None:
                 per_cell[f"{row['curvature']}/{row['difficulty']}"].append(ph)

@@ -121,7 +121,8 @@ def decode_bins(logits: np.ndarray, nx: int, prev_x: np.ndarray | None = None,
     w = side_weights(nx, np.asarray(prev_x, dtype=np.float32), hysteresis) if prev_x is not None else None
     if x_weights is not None:
         w = x_weights if w is None else w * x_weights
-    return np.stack([_decode_axis(logits[:, :nx], w), _decode_axis(logits[:, nx:])], axis=1).astype(np.float32)
+    out = np.stack([_decode_axis(logits[:, :nx], w), _decode_axis(logits[:, nx:])], axis=1)
+    return out.astype(np.float32, copy=False)
 
 
 def _numpy(t: torch.Tensor | np.ndarray | float | None) -> np.ndarray | float | None:
