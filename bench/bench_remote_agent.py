@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "remote_agent"))
 from harness import isolated_argv  # noqa: E402
 from benchlib import machine_info, record  # noqa: E402
-from service_tree import HEADERS, SPLIT, TOKEN, api, cli, make_data, run_job, spawn, stop  # noqa: E402
+from service_tree import HEADERS, SPLIT, TOKEN, api, cli, http, make_data, run_job, spawn, stop  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "remote_agent"
@@ -53,7 +53,7 @@ with zenoh.open(bus.client_config(settings.connect)) as session:
 def wait_served(url: str, worker: str, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        agents = httpx.get(f"{url}/agents", timeout=5).json()
+        agents = http().get(f"{url}/agents", timeout=5).json()
         if any(a["name"] == "depth_walker" and worker in a["served_by"] for a in agents):
             return
         time.sleep(0.2)

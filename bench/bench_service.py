@@ -46,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import cpu_times, machine_info, steal_fraction  # noqa: E402
-from service_tree import cli, free_port, spawn  # noqa: E402
+from service_tree import cli, free_port, http, spawn  # noqa: E402
 
 from services import bus  # noqa: E402
 from services.agent_registry import make_agent  # noqa: E402
@@ -284,7 +284,7 @@ def service_run(data_dir: Path, env: dict[str, str], logs: Path, sims: int, conc
         deadline = time.monotonic() + 60
         while True:
             try:
-                if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                if http().get(f"{url}/health", timeout=2).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass

@@ -29,14 +29,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import machine_info, record  # noqa: E402
-from service_tree import SPLIT, TOKEN, make_data, start_up, stop, tree_cpu_s  # noqa: E402
+from service_tree import SPLIT, TOKEN, http, make_data, start_up, stop, tree_cpu_s  # noqa: E402
 
 from services.agent_options import INFERENCE_BACKENDS  # noqa: E402
 
@@ -66,11 +65,11 @@ def cpu(parts: dict[str, int]) -> dict[str, float]:
 def run_job(url: str, body: dict[str, Any]) -> tuple[float, int]:
     headers = {"Authorization": f"Bearer {TOKEN}"}
     t0 = time.perf_counter()
-    job = httpx.post(f"{url}/jobs", json=body, headers=headers, timeout=30).json()
-    while httpx.get(f"{url}/jobs/{job['id']}", timeout=30).json()["state"] not in ("done", "failed", "cancelled"):
+    job = http().post(f"{url}/jobs", json=body, headers=headers, timeout=30).json()
+    while http().get(f"{url}/jobs/{job['id']}", timeout=30).json()["state"] not in ("done", "failed", "cancelled"):
         time.sleep(0.2)
     wall = time.perf_counter() - t0
-    text = httpx.get(f"{url}/jobs/{job['id']}/results.csv", timeout=30).text
+    text = http().get(f"{url}/jobs/{job['id']}/results.csv", timeout=30).text
     return wall, sum(int(row["num_steps"]) for row in csv.DictReader(io.StringIO(text)))
 
 

@@ -25,9 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 
-from service_tree import SPLIT, cli, start_up, stop
+from service_tree import SPLIT, cli, http, start_up, stop
 
 
 def _steps(out: Path) -> int:
@@ -90,11 +89,11 @@ def up_runs(data_dir: Path, env: dict[str, str], logs: Path, token: str) -> list
     try:
         for tag in ("cold", "warm"):
             t0 = time.perf_counter()
-            job = httpx.post(f"{url}/jobs", json={"agent": "feudalnav", "split": SPLIT}, headers=headers, timeout=30).json()
-            while (state := httpx.get(f"{url}/jobs/{job['id']}", timeout=30).json())["state"] not in ("done", "failed", "cancelled"):
+            job = http().post(f"{url}/jobs", json={"agent": "feudalnav", "split": SPLIT}, headers=headers, timeout=30).json()
+            while (state := http().get(f"{url}/jobs/{job['id']}", timeout=30).json())["state"] not in ("done", "failed", "cancelled"):
                 time.sleep(0.2)
             wall = time.perf_counter() - t0
-            text = httpx.get(f"{url}/jobs/{job['id']}/results.csv", headers=headers, timeout=30).text
+            text = http().get(f"{url}/jobs/{job['id']}/results.csv", headers=headers, timeout=30).text
             steps = sum(int(row["num_steps"]) for row in csv.DictReader(io.StringIO(text)))
             out.append({"run": f"service {tag}", "state": state["state"], "wall_s": wall, "steps": steps, "steps_per_s": steps / wall})
     finally:

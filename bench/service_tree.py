@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import signal
 import socket
 import sqlite3
@@ -127,12 +128,19 @@ class Api:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
 
+@functools.cache
+def http() -> httpx.Client:
+    """One client for the benches' polling loops: a new httpx client (what `httpx.get` makes) builds an SSL context,
+    some 30 ms of CPU, which in a 0.2 s loop takes 15 % of a core from the service being measured."""
+    return httpx.Client(timeout=30)
+
+
 def wait_http(url: str, proc: subprocess.Popen[bytes], log: Path, what: str, timeout_s: float = 90.0) -> None:
     """Until GET `url` answers 200; raises naming `what` and its log if `proc` exits or `timeout_s` passes."""
     deadline = time.monotonic() + timeout_s
     while True:
         with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(url, timeout=2).status_code == 200:
+            if http().get(url, timeout=2).status_code == 200:
                 return
         if proc.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"{what} did not start; see {log}")
@@ -165,7 +173,7 @@ def start_workers(a: Api, tag: str, *, agent_connect: str, sim_connect: str, con
     deadline = time.monotonic() + 90
     names = {f"a-{tag}", *(f"s-{tag}.{i}" for i in range(processes))} if processes > 1 else {f"a-{tag}", f"s-{tag}"}
     while True:
-        alive = {w["id"] for w in httpx.get(f"{a.url}/workers", timeout=10).json() if w["alive"]}
+        alive = {w["id"] for w in http().get(f"{a.url}/workers", timeout=10).json() if w["alive"]}
         if names <= alive:
             return
         if time.monotonic() > deadline or any(p.poll() is not None for p in a.workers):
@@ -216,7 +224,7 @@ def start_up(data_dir: Path, env: dict[str, str], log: Path, token: str, *extra:
     deadline = time.monotonic() + 120
     while True:
         with contextlib.suppress(httpx.HTTPError):
-            if {w["kind"] for w in httpx.get(f"{url}/workers", timeout=5).json() if w["alive"]} >= {"sim", "agent"}:
+            if {w["kind"] for w in http().get(f"{url}/workers", timeout=5).json() if w["alive"]} >= {"sim", "agent"}:
                 return proc, url
         if proc.poll() is not None or time.monotonic() > deadline:
             stop([proc])

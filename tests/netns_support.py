@@ -26,7 +26,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from tests.test_service_support import Proc, Service, wait_for
+from tests.test_service_support import Proc, Service, tls, wait_for
 
 SUBSET = "smoke"
 SPLIT = "test"
@@ -167,7 +167,7 @@ class NetnsService(Service):
             if not p.alive():
                 raise RuntimeError(f"api exited:\n{p.log()}")
             with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                if httpx.get(f"{self.url}/health", timeout=2, verify=tls()).status_code == 200:
                     return p
             time.sleep(0.2)
         raise RuntimeError(f"api did not come up:\n{p.log()}")

@@ -14,7 +14,7 @@ import httpx
 
 from services.signals import parent_death_preexec
 from tests.test_api_support import make_split
-from tests.test_service_support import clean_env
+from tests.test_service_support import clean_env, tls
 
 
 def _free_port() -> int:
@@ -41,7 +41,7 @@ def test_api_command_serves_and_stops(tmp_path: Path) -> None:
         deadline = time.monotonic() + 30
         while True:
             try:
-                if httpx.get(f"{base}/health", timeout=1).json()["database"] == "ok":
+                if httpx.get(f"{base}/health", timeout=1, verify=tls()).json()["database"] == "ok":
                     break
             except httpx.TransportError:
                 pass
@@ -51,8 +51,8 @@ def test_api_command_serves_and_stops(tmp_path: Path) -> None:
         token_file = tmp_path / "api_token"
         assert (token_file.stat().st_mode & 0o777) == 0o600
         body = {"agent": "random", "split": "test"}
-        assert httpx.post(f"{base}/jobs", json=body, timeout=5).status_code == 401
-        ok = httpx.post(f"{base}/jobs", json=body, headers={"Authorization": f"Bearer {token_file.read_text().strip()}"}, timeout=5)
+        assert httpx.post(f"{base}/jobs", json=body, timeout=5, verify=tls()).status_code == 401
+        ok = httpx.post(f"{base}/jobs", json=body, headers={"Authorization": f"Bearer {token_file.read_text().strip()}"}, timeout=5, verify=tls())
         assert ok.status_code == 201 and ok.json()["total"] == 1
         assert (tmp_path / "feudalnav.sqlite").is_file()
     finally:

@@ -29,7 +29,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from tests.test_service_support import TOKEN, Service, make_data
+from tests.test_service_support import TOKEN, Service, make_data, tls
 
 pytestmark = pytest.mark.slow
 
@@ -135,7 +135,7 @@ def test_every_dashboard_page_answers_any_parameters_without_a_server_error(live
             "/dashboard/leaderboard"} <= {r[0] for r in routes}, routes
     failures: list[str] = []
     seen: dict[str, set[int]] = {}
-    with httpx.Client(base_url=live.url, timeout=30.0) as client:
+    with httpx.Client(base_url=live.url, timeout=30.0, verify=tls()) as client:
         for path, path_params, query_params in routes:
             names = st.sampled_from([*query_params, "x", "jobs", "offset"]) if query_params else st.sampled_from(["x", "offset"])
 

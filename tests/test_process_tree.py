@@ -1,7 +1,8 @@
 """Every process a test or a bench starts dies with it, also when the harness itself is SIGKILLed.
 
 Each harness below runs in an interpreter of its own, starts a service tree the way the tests or the benches do
-(tests.test_service_support.Service; bench/service_tree.spawn of `feudalnav up`), with a sim worker of two runner
+(tests.test_service_support.Service, its processes forked from the tests' zygote or, once more, started by Popen;
+bench/service_tree.spawn of `feudalnav up`), with a sim worker of two runner
 processes, prints "ready" and waits. The test lists the harness's descendants, SIGKILLs the harness (no handler
 runs, no `finally`), and every descendant must be gone within the deadline: the parent-death signal
 (services.signals) reaches the children in their own sessions, and they take their own children with them.
@@ -93,10 +94,11 @@ def wait_for_tree(pid: int, want: int, timeout_s: float) -> set[int]:
     raise AssertionError(f"only {len(tree)} of {want} processes came up: {[command_of(p) for p in tree]}")
 
 
-@pytest.mark.parametrize("harness", ["tests", "bench"])
+@pytest.mark.parametrize("harness", ["tests", "tests-plain", "bench"])
 def test_the_service_tree_dies_with_its_harness_even_when_sigkilled(harness: str, tmp_path: Path) -> None:
-    code, args = (TEST_HARNESS, []) if harness == "tests" else (BENCH_HARNESS, [str(free_port()), str(free_port())])
-    env = clean_env()
+    """`tests`: the harness's processes forked from its zygote (tests/zygote.py), `tests-plain`: started by Popen."""
+    code, args = (TEST_HARNESS, []) if harness.startswith("tests") else (BENCH_HARNESS, [str(free_port()), str(free_port())])
+    env = {**clean_env(), "FEUDALNAV_TEST_ZYGOTE": "0"} if harness == "tests-plain" else clean_env()
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path), *args], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     tree: set[int] = set()
@@ -105,7 +107,7 @@ def test_the_service_tree_dies_with_its_harness_even_when_sigkilled(harness: str
         line = proc.stdout.readline()
         assert line == b"ready\n", line + proc.stdout.read(4000)
         # api, agent worker, sim worker and its two runners (and multiprocessing's helpers); `up` adds itself
-        tree = wait_for_tree(proc.pid, 5 if harness == "tests" else 6, timeout_s=60)
+        tree = wait_for_tree(proc.pid, 5 if harness.startswith("tests") else 6, timeout_s=60)
         proc.kill()
         proc.wait(timeout=10)
         deadline = time.monotonic() + 30

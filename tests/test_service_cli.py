@@ -17,7 +17,7 @@ import pytest
 from services.cli import build_parser
 from services.service_cli import UP_CONCURRENCY, job_body, parse_variant, table_text, up_commands
 from services.signals import parent_death_preexec
-from tests.test_service_support import ROOT, SPLIT, clean_env, free_port, make_data
+from tests.test_service_support import ROOT, SPLIT, clean_env, free_port, make_data, tls
 
 pytestmark = pytest.mark.slow
 
@@ -128,7 +128,7 @@ def test_up_then_submit_wait_then_sigterm(tmp_path: Path) -> None:
         bad = subprocess.run([sys.executable, "-m", "services.cli", "submit", "--agent", "random", "--split", SPLIT, "--api", f"http://127.0.0.1:{port}",
                               "--token", "wrong"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
         assert bad.returncode == 2 and "invalid bearer token: unknown token" in bad.stderr
-        workers = httpx.get(f"http://127.0.0.1:{port}/workers", timeout=10).json()
+        workers = httpx.get(f"http://127.0.0.1:{port}/workers", timeout=10, verify=tls()).json()
         kinds = sorted(w["kind"] for w in workers if w["alive"])
         assert kinds == ["agent"] + ["sim"] * len(os.sched_getaffinity(0))  # the default: one sim runner per core
     finally:
@@ -181,7 +181,7 @@ def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, sig
             while True:
                 assert up.poll() is None and time.monotonic() < deadline, (tmp_path / "up.log").read_text()
                 try:
-                    alive = [w for w in httpx.get(f"http://127.0.0.1:{port}/workers", timeout=5).json() if w["alive"]]
+                    alive = [w for w in httpx.get(f"http://127.0.0.1:{port}/workers", timeout=5, verify=tls()).json() if w["alive"]]
                 except httpx.HTTPError:
                     alive = []
                 if len(alive) == 3:  # the agent worker and both sim runners
@@ -223,9 +223,9 @@ def test_sigterm_mid_job_stops_the_tree_in_reverse_order_of_dependence_within_5_
             # job is mid-flight at the signal however fast the machine (random's steps render nothing: a plain job of
             # 8 x 500 steps ended within the second the test waits, on a fast VM)
             job = httpx.post(f"{url}/jobs", json={"agent": "random", "split": SPLIT, "variant": {"stop_probability": 0},
-                                                  "hf_mode": "human"}, headers=auth, timeout=10).json()
+                                                  "hf_mode": "human"}, headers=auth, timeout=10, verify=tls()).json()
             while True:
-                counts = httpx.get(f"{url}/jobs/{job['id']}", timeout=10).json()["counts"]
+                counts = httpx.get(f"{url}/jobs/{job['id']}", timeout=10, verify=tls()).json()["counts"]
                 assert time.monotonic() < deadline + 60, counts
                 if counts["leased"] >= 4:  # both runner processes are running two episodes each
                     break

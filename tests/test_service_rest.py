@@ -6,7 +6,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from tests.test_service_support import SPLIT, TOKEN, Service, make_data
+from tests.test_service_support import SPLIT, TOKEN, Service, make_data, tls
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def service(tmp_path_factory: pytest.TempPathFactory):
 
 def post(svc: Service, body: dict, token: str | None = TOKEN) -> httpx.Response:
     headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
-    return httpx.post(f"{svc.url}/jobs", json=body, headers=headers, timeout=30)
+    return httpx.post(f"{svc.url}/jobs", json=body, headers=headers, timeout=30, verify=tls())
 
 
 def test_missing_and_wrong_token_are_refused(service: Service) -> None:
@@ -32,9 +32,9 @@ def test_missing_and_wrong_token_are_refused(service: Service) -> None:
     assert r.status_code == 401 and "token" in r.text
     r = post(service, body, token="not-the-token")
     assert r.status_code == 401 and "invalid bearer token: unknown token" in r.text
-    r = httpx.delete(f"{service.url}/jobs/1", timeout=30)
+    r = httpx.delete(f"{service.url}/jobs/1", timeout=30, verify=tls())
     assert r.status_code == 401
-    assert httpx.get(f"{service.url}/jobs", timeout=30).status_code == 200  # reading needs no token
+    assert httpx.get(f"{service.url}/jobs", timeout=30, verify=tls()).status_code == 200  # reading needs no token
 
 
 @pytest.mark.parametrize(
@@ -57,6 +57,6 @@ def test_bad_job_input_names_the_field(service: Service, body: dict, field: str)
 
 
 def test_unknown_ids_are_404(service: Service) -> None:
-    assert httpx.get(f"{service.url}/jobs/999999", timeout=30).status_code == 404
-    assert httpx.get(f"{service.url}/episodes/999999", timeout=30).status_code == 404
-    assert httpx.get(f"{service.url}/jobs/0", timeout=30).status_code == 422
+    assert httpx.get(f"{service.url}/jobs/999999", timeout=30, verify=tls()).status_code == 404
+    assert httpx.get(f"{service.url}/episodes/999999", timeout=30, verify=tls()).status_code == 404
+    assert httpx.get(f"{service.url}/jobs/0", timeout=30, verify=tls()).status_code == 422

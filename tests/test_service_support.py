@@ -8,9 +8,11 @@ The api runs under uvicorn (`feudalnav api`) with its embedded Zenoh router; sim
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -23,6 +25,7 @@ import httpx
 
 from services.episodes import Episode
 from services.signals import parent_death_preexec
+from tests import zygote
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "svc"
@@ -34,6 +37,13 @@ def clean_env() -> dict[str, str]:
     """This process's environment without FEUDALNAV_ settings, but for the suite's shared ONNX export cache
     (conftest.py), so that the processes a test starts export the agents' networks once per test run."""
     return {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_") or k == "FEUDALNAV_ONNX_CACHE"}
+
+
+@functools.cache
+def tls() -> ssl.SSLContext:
+    """One SSL context for every httpx client of the tests (`verify=tls()`): httpx builds a new one for each client
+    otherwise, some 30 ms of CPU, and the tests' polling loops make many clients."""
+    return ssl.create_default_context()
 
 
 def free_port() -> int:
@@ -54,9 +64,13 @@ class Proc:
     name: str
     argv: list[str]
     log_path: Path
-    proc: subprocess.Popen[bytes] | None = None
+    proc: "subprocess.Popen[bytes] | zygote.ZygoteChild | None" = None
 
     def start(self, env: dict[str, str]) -> None:
+        # `python -m services.cli ...` is forked from the pre-imported zygote (tests/zygote.py), anything else run
+        if self.argv[:3] == [sys.executable, "-m", zygote.MODULE] and zygote.serves(env, clean_env()):
+            self.proc = zygote.shared(clean_env()).spawn(self.argv[3:], env, self.log_path)
+            return
         fh = open(self.log_path, "ab")
         # a session of its own (tests signal it alone), and SIGTERM if the test process dies, however it dies
         self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=ROOT, start_new_session=True,
@@ -122,7 +136,7 @@ class Service:
             if not p.alive():
                 raise RuntimeError(f"api exited:\n{p.log()}")
             try:
-                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                if httpx.get(f"{self.url}/health", timeout=2, verify=tls()).status_code == 200:
                     return p
             except httpx.HTTPError:
                 pass
@@ -159,7 +173,7 @@ class Service:
 
     # ---------------------------------------------------------------------------------------- REST
     def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"})
+        return httpx.Client(base_url=self.url, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"}, verify=tls())
 
     def submit(self, **body: Any) -> dict[str, Any]:
         body.setdefault("split", SPLIT)
