@@ -110,13 +110,15 @@ def _reap(proto: IO[str]) -> None:
 
 def _become(request: dict[str, Any]) -> None:
     """Turn this forked child into `python -m services.cli ARGV`."""
-    devnull = os.open(os.devnull, os.O_RDONLY)
-    os.dup2(devnull, 0)
+    devnull = os.open(os.devnull, os.O_RDONLY)  # fd 0 itself, the zygote's stdin being closed
+    if devnull != 0:
+        os.dup2(devnull, 0)
+        os.close(devnull)
     log = os.open(request["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(log, 1)
     os.dup2(log, 2)
-    os.close(log)
-    os.close(devnull)
+    if log > 2:
+        os.close(log)
     os.chdir(request["cwd"])
     os.environ.clear()
     os.environ.update(request["env"])
@@ -129,15 +131,17 @@ def enabled() -> bool:
 
 
 class ZygoteChild:
-    """The parts of subprocess.Popen the tests use, for a process the zygote forked (and reaps)."""
+    """The parts of subprocess.Popen the tests use, for a process the zygote forked (and reaps). The exit code is
+    kept on this object, not by pid: a pid the kernel hands out again later belongs to another child."""
 
     def __init__(self, zygote: "Zygote", pid: int) -> None:
         self._zygote = zygote
         self.pid = pid
+        self._code: int | None = None
 
     @property
     def returncode(self) -> int | None:
-        return self._zygote.exits.get(self.pid)
+        return self._code
 
     def poll(self) -> int | None:
         return self.returncode
@@ -145,14 +149,14 @@ class ZygoteChild:
     def wait(self, timeout: float | None = None) -> int:
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._zygote.changed:
-            while self.pid not in self._zygote.exits:
+            while self._code is None:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     raise subprocess.TimeoutExpired(f"{MODULE} (pid {self.pid})", timeout or 0.0)
                 if not self._zygote.alive():
                     raise RuntimeError(f"the test zygote died while pid {self.pid} ran")
                 self._zygote.changed.wait(0.5 if left is None else min(left, 0.5))
-            return self._zygote.exits[self.pid]
+            return self._code
 
     def send_signal(self, sig: int) -> None:
         if self.returncode is None:  # a reaped pid may be another process's by now
@@ -166,14 +170,14 @@ class ZygoteChild:
 
 
 class Zygote:
-    """The test process's side: starts the zygote, sends requests, keeps the children's exit codes."""
+    """The test process's side: starts the zygote, sends requests, hands each child its exit code."""
 
     def __init__(self, env: dict[str, str]) -> None:
         self._proc = subprocess.Popen([sys.executable, "-m", "tests.zygote"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                       stderr=None, env=env, cwd=ROOT, start_new_session=True, preexec_fn=parent_death_preexec())
-        self.exits: dict[int, int] = {}
         self.changed = threading.Condition()
-        self._replies: list[dict[str, Any]] = []
+        self._running: dict[int, ZygoteChild] = {}
+        self._replies: list[ZygoteChild | str] = []
         self._lock = threading.Lock()  # one request at a time: replies come in order
         ready = json.loads(self._proc.stdout.readline() or b'{"error": "the zygote exited before it was ready"}')  # type: ignore[union-attr]
         if "ready" not in ready:
@@ -186,11 +190,16 @@ class Zygote:
     def _read(self) -> None:
         for line in self._proc.stdout:  # type: ignore[union-attr]
             msg = json.loads(line)
-            with self.changed:
+            with self.changed:  # an exit always comes after the reply that named its pid
                 if "exit" in msg:
-                    self.exits[msg["exit"]] = msg["code"]
+                    child = self._running.pop(msg["exit"], None)
+                    if child is not None:
+                        child._code = msg["code"]
+                elif "pid" in msg:
+                    child = self._running[msg["pid"]] = ZygoteChild(self, msg["pid"])
+                    self._replies.append(child)
                 else:
-                    self._replies.append(msg)
+                    self._replies.append(str(msg.get("error")))
                 self.changed.notify_all()
         with self.changed:
             self.changed.notify_all()
@@ -207,9 +216,9 @@ class Zygote:
                         raise RuntimeError("tests.zygote exited")
                     self.changed.wait(0.5)
                 reply = self._replies.pop(0)
-        if "pid" not in reply:
-            raise RuntimeError(f"tests.zygote: {reply.get('error')}")
-        return ZygoteChild(self, int(reply["pid"]))
+        if isinstance(reply, str):
+            raise RuntimeError(f"tests.zygote: {reply}")
+        return reply
 
 
 # what the interpreter and the native libraries read when they start (sys.path, buffering, hash seed, OpenMP's
