@@ -56,8 +56,9 @@ def _serve() -> dict[str, Any]:
     # touching their headers, copy) the whole inherited heap
     gc.collect()
     gc.freeze()
-    if threading.active_count() != 1 or len(os.listdir("/proc/self/task")) != 1:
-        proto.write(json.dumps({"error": f"a preloaded module started a thread: {os.listdir('/proc/self/task')}"}) + "\n")
+    native = os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else []
+    if threading.active_count() != 1 or len(native) > 1:
+        proto.write(json.dumps({"error": f"a preloaded module started a thread (native threads {native})"}) + "\n")
         sys.exit(1)
     r, w = os.pipe()
     os.set_blocking(w, False)
