@@ -123,8 +123,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--torch-threads", type=int, default=None, metavar="N",
                    help="threads of the agent's networks (torch's, and ONNX Runtime's on the onnx backend) per process "
                         "(0: every usable core). Default: every usable core for one process (OMP_NUM_THREADS, when set, "
-                        "decides), one each with --processes: on the 2-core VM one FeudalNav process ran 1.11x faster "
-                        "on two threads than on one, and two evaluations side by side with two threads each took as "
-                        "long as one after the other (bench/eval_peer.py; bench/results/service.json, 'peer')")
+                        "decides), one each with --processes, which on 2 cores runs faster than processes of two "
+                        "threads each (bench/eval_peer.py; its figures in bench/results/service.json, 'peer')")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run_eval)
