@@ -130,8 +130,8 @@ class Api:
 
 @functools.cache
 def http() -> httpx.Client:
-    """One client for the benches' polling loops: a new httpx client (what `httpx.get` makes) builds an SSL context,
-    some 30 ms of CPU, which in a 0.2 s loop takes 15 % of a core from the service being measured."""
+    """One client for the benches' polling loops: a new httpx client (what `httpx.get` makes) builds an SSL context
+    (its cost: bench/bench_process_start.py), which in a 0.2 s loop takes CPU from the service being measured."""
     return httpx.Client(timeout=30)
 
 

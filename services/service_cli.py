@@ -193,7 +193,7 @@ def wait_healthy(url: str, timeout: float, proc: subprocess.Popen[bytes] | None 
     import httpx
 
     deadline = time.monotonic() + timeout
-    # one client for every poll: each new httpx client builds an SSL context, some 30 ms of CPU
+    # one client for every poll: each new httpx client builds an SSL context (bench/bench_process_start.py)
     with httpx.Client(timeout=2.0) as client:
         while time.monotonic() < deadline:
             if proc is not None and proc.poll() is not None:

@@ -42,7 +42,7 @@ def clean_env() -> dict[str, str]:
 @functools.cache
 def tls() -> ssl.SSLContext:
     """One SSL context for every httpx client of the tests (`verify=tls()`): httpx builds a new one for each client
-    otherwise, some 30 ms of CPU, and the tests' polling loops make many clients."""
+    otherwise, at a cost bench/bench_process_start.py measures, and the tests' polling loops make many clients."""
     return ssl.create_default_context()
 
 
@@ -67,7 +67,7 @@ class Proc:
     proc: "subprocess.Popen[bytes] | zygote.ZygoteChild | None" = None
 
     def start(self, env: dict[str, str]) -> None:
-        # `python -m services.cli ...` is forked from the pre-imported zygote (tests/zygote.py), anything else run
+        # `python -m services.cli ...` is forked from the pre-imported zygote (tests/zygote.py), the rest started here
         if self.argv[:3] == [sys.executable, "-m", zygote.MODULE] and zygote.serves(env, clean_env()):
             self.proc = zygote.shared(clean_env()).spawn(self.argv[3:], env, self.log_path)
             return
