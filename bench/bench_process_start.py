@@ -29,7 +29,7 @@ import httpx  # noqa: E402
 
 from benchlib import machine_info, record  # noqa: E402
 from tests import zygote  # noqa: E402
-from tests.test_service_support import Service, make_data, tls  # noqa: E402
+from tests.test_service_support import Service, clean_env, make_data, tls  # noqa: E402
 
 
 def one_round(data: Path, logs: Path, forked: bool) -> dict[str, float]:
@@ -77,7 +77,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench-start-"))
     make_data(tmp / "data", houses=1, per_cell=1)
     t0 = time.perf_counter()
-    zygote.shared({k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_")})
+    zygote.shared(clean_env())
     zygote_start = time.perf_counter() - t0
     rows: dict[str, list[dict[str, float]]] = {"forked": [], "plain": []}
     for r in range(args.rounds):

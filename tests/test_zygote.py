@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -79,7 +78,4 @@ def test_a_request_with_another_start_environment_runs_as_a_plain_process(tmp_pa
     p = Proc("plain", [sys.executable, "-m", "services.cli", "--help"], tmp_path / "plain.log")
     p.start({**clean_env(), **zygote.ZYGOTE_START, "PYTHONPATH": str(tmp_path)})
     assert isinstance(p.proc, subprocess.Popen)
-    deadline = time.monotonic() + 60
-    while p.alive() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert p.proc.returncode == 0 and "usage: feudalnav" in p.log()
+    assert p.proc.wait(timeout=60) == 0 and "usage: feudalnav" in p.log()
