@@ -124,3 +124,22 @@ def test_the_committed_agent_at_the_goal_view_stops_or_closes_in_as_its_options_
     assert got["off"] == ([Action.STOP], 0)
     assert got["estimate"] == ([Action.STOP], 0)
     assert got["ahead"] == ([Action.MOVE_FORWARD, Action.MOVE_FORWARD, Action.STOP], 1)
+
+
+def test_with_confirm_an_approach_whose_last_view_does_not_confirm_is_given_up() -> None:
+    from agent_worker.feudalnav.close_in import MAX_UNCONFIRMED
+
+    c = CloseIn(steps=1, confirm=True)
+    assert c.step(True, AHEAD, False, confirmed=True) == Action.MOVE_FORWARD
+    assert c.step(False, (0.75, 0.0), False, confirmed=True) == Action.STOP  # the second view agrees: stop
+    c.reset()
+    for k in range(MAX_UNCONFIRMED):
+        assert c.step(True, AHEAD, False, confirmed=True) == Action.MOVE_FORWARD
+        assert c.step(False, (0.75, 0.0), False, confirmed=False) is None  # it does not: the hierarchy goes on
+        assert not c.active and c.unconfirmed == k + 1
+    assert c.step(True, AHEAD, False) == Action.MOVE_FORWARD
+    assert c.step(False, (0.75, 0.0), False, confirmed=False) == Action.STOP  # the episode's allowance is spent
+    # without confirm the view at the end does not matter
+    plain = CloseIn(steps=1)
+    assert plain.step(True, AHEAD, False) == Action.MOVE_FORWARD
+    assert plain.step(False, (0.75, 0.0), False, confirmed=False) == Action.STOP

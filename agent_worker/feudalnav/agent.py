@@ -105,6 +105,9 @@ class AgentOptions:
     close_in_steps: int = 2
     # closing in without a usable estimate (none, within a step, off to the side): straight ahead (False: stop)
     close_in_ahead: bool = False
+    # closing in ends in a stop only where the view there has P(stop) >= this (else the hierarchy goes on; at most
+    # close_in.MAX_UNCONFIRMED times an episode); 0 = stop regardless
+    close_in_confirm: float = 0.0
     # a forward move of the hierarchy whose swept corridor (this half-width, m) holds an obstacle point of the depth
     # image becomes a turn away from it (agent_worker.feudalnav.clearance, a deviation); 0 = off
     clearance_m: float = 0.15
@@ -148,7 +151,7 @@ class AgentOptions:
                      "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("alpha_k", "alpha_m", "psi"):
+        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -203,7 +206,8 @@ class FeudalNavAgent:
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.visits = VisitMemory(gain=self.options.novelty_gain)
-        self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead)
+        self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead,
+                                confirm=self.options.close_in_confirm > 0)
         self.clearance = Clearance(half_width_m=self.options.clearance_m,
                                    near_goal_bumps=self.options.clearance_near_goal_bumps,
                                    stall_m=self.options.clearance_stall_m)
@@ -337,7 +341,8 @@ class FeudalNavAgent:
         if self.beacon.arrived or (self.options.start_scan and self.last is None):
             self.look.start(self.home.pose)  # the partner's landmark reached, or the episode's first step
         self._stop_run = self._stop_run + 1 if decision.stop else 0
-        action = self.close_in.step(self._stop_run >= self.options.stop_steps, rel, self.unstuck.bumped)
+        action = self.close_in.step(self._stop_run >= self.options.stop_steps, rel, self.unstuck.bumped,
+                                    decision.confidence >= self.options.close_in_confirm)
         if action is None and (self.look.active or (head is not None and self.options.homing)):
             action = self.look.step(rel, self.home.pose)
             if action is not None:

@@ -5,7 +5,9 @@ goal, looks much the same, so many false stops end just beyond the success radiu
 agent can first take a few steps toward the goal estimate (agent_worker.feudalnav.homing): it turns to the
 estimate's bearing and moves forward, and stops once the steps are made, the estimate is within a step or gone, or
 a forward move was blocked. Without an estimate that leads (none, within a step, off to the side) it stops at once,
-or, with ``ahead``, moves straight on instead.
+or, with ``ahead``, moves straight on instead. With ``confirm``, the view at the approach's end must confirm the
+goal (the caller says whether it does) or the approach is given up and the hierarchy goes on, at most
+MAX_UNCONFIRMED times an episode.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from services.nav_types import FORWARD_STEP_M, TURN_STEP_DEG, Action
 
 _HALF_TURN = math.radians(TURN_STEP_DEG / 2)
 MAX_TURNS = 6  # an approach makes at most its forward moves and this many turns
+MAX_UNCONFIRMED = 3  # approaches given up for want of a confirming view, an episode; the next one stops regardless
 
 
 @dataclass
@@ -26,22 +29,34 @@ class CloseIn:
     # without such an estimate (none, within a step, off to the side: the stop rule held during a turn in place)
     # move straight ahead instead, the way the view that matched the goal faces; False: stop at once
     ahead: bool = False
+    confirm: bool = False  # an approach ends in a stop only where its last view confirms the goal
     _left: int = field(default=0, init=False)  # forward moves still to make
     _moves: int = field(default=0, init=False)  # actions of this approach so far (turns included)
     _blind: bool = field(default=False, init=False)  # straight ahead, not on the estimate
     active: bool = field(default=False, init=False)
     started: int = field(default=0, init=False)  # approaches this episode
+    unconfirmed: int = field(default=0, init=False)  # approaches given up this episode
 
     def reset(self) -> None:
         self._left, self._moves, self._blind, self.active, self.started = 0, 0, False, False, 0
+        self.unconfirmed = 0
+
+    def _end(self, confirmed: bool) -> Action | None:
+        self.active = False
+        if not self.confirm or confirmed or self.unconfirmed >= MAX_UNCONFIRMED:
+            return Action.STOP
+        self.unconfirmed += 1
+        return None
 
     def _usable(self, relative: tuple[float, float] | None) -> bool:
         return (relative is not None and relative[0] > FORWARD_STEP_M
                 and abs(relative[1]) <= math.radians(self.max_bearing_deg))
 
-    def step(self, stop_rule: bool, relative: tuple[float, float] | None, bumped: bool) -> Action | None:
+    def step(self, stop_rule: bool, relative: tuple[float, float] | None, bumped: bool,
+             confirmed: bool = True) -> Action | None:
         """STOP, an action of the approach under way or starting now, or None (no stop: the hierarchy decides).
-        ``relative``: the goal estimate's (distance m, bearing rad); ``bumped``: the last forward move was blocked."""
+        ``relative``: the goal estimate's (distance m, bearing rad); ``bumped``: the last forward move was blocked;
+        ``confirmed``: this step's view confirms the goal (read where an approach ends, with ``confirm``)."""
         if not self.active:
             if not stop_rule:
                 return None
@@ -50,10 +65,10 @@ class CloseIn:
             self.active, self._left, self._moves, self._blind = True, self.steps, 0, not self._usable(relative)
             self.started += 1
         elif bumped or self._left <= 0 or (not self._blind and (relative is None or relative[0] <= FORWARD_STEP_M)):
-            return Action.STOP
+            return self._end(confirmed)
         self._moves += 1
         if self._moves > self.steps + MAX_TURNS:  # turns that never line up (an estimate that keeps moving)
-            return Action.STOP
+            return self._end(confirmed)
         bearing = 0.0 if self._blind or relative is None else relative[1]
         if bearing > _HALF_TURN:
             return Action.TURN_LEFT
