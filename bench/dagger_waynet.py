@@ -62,7 +62,7 @@ def explorer_class() -> type:
     random until it gets there; shadowing an agent that does not follow it, that target is mostly behind the agent
     (two thirds of its clicks say "turn round", round 1), which no view or map can tell WayNet."""
     from sim_worker.demos.paths import comfort_field, path_ahead
-    from sim_worker.demos.teleop import Teleoperator, _Target
+    from sim_worker.demos.teleop import Teleoperator
     from sim_worker.world.follower import descent_pointers
     from sim_worker.world.motion import wrap_angle
 
@@ -102,10 +102,7 @@ def explorer_class() -> type:
 
         def _set_room(self, k: int, pose: Any) -> None:
             fld, ptr = self._fields[k]
-            xy = self._room_points[k]
-            self.target = _Target(xy=(float(xy[0]), float(xy[1])), kind=f"room:{self.house.rooms[k].name}", field=fld,
-                                  pointers=ptr, best=self._field_at(fld, pose), best_frame=self.state.frame)
-            self.state.targets.append((float(xy[0]), float(xy[1]), self.target.kind))
+            self.aim_at(self._room_points[k], f"room:{self.house.rooms[k].name}", fld, ptr, pose)
 
         def _new_target(self, pose: Any) -> None:
             best = self._best_room(pose, exclude=self.target.xy if self.target is not None else None)

@@ -153,6 +153,13 @@ class Teleoperator:
         """Every target picked so far: (x, y, kind)."""
         return list(self.state.targets)
 
+    def aim_at(self, xy: tuple[float, float], kind: str, fld: np.ndarray, pointers: np.ndarray, pose: Pose) -> None:
+        """Make `xy` the target, with its comfortable field (paths.comfort_field) and descent pointers, progress
+        counted from `pose`: for an operator that chooses its targets its own way (bench/dagger_waynet.py)."""
+        self.target = _Target(xy=(float(xy[0]), float(xy[1])), kind=kind, field=fld, pointers=pointers,
+                              best=self._field_at(fld, pose), best_frame=self.state.frame)
+        self.state.targets.append((float(xy[0]), float(xy[1]), kind))
+
     def decide(self, pose: Pose, depth: np.ndarray) -> Decision:
         """The click on this frame (depth: metres, as stored) and the action it leads to."""
         st, cfg = self.state, self.cfg
@@ -392,9 +399,7 @@ class Teleoperator:
             choice = (self._far_point(from_here), "far")
         xy, kind = choice
         fld = comfort_field(self.grid, xy, self._clearance, cfg.comfort_clearance_m)
-        self.target = _Target(xy=(float(xy[0]), float(xy[1])), kind=kind, field=fld, pointers=descent_pointers(fld),
-                              best=self._field_at(fld, pose), best_frame=self.state.frame)
-        self.state.targets.append((float(xy[0]), float(xy[1]), kind))
+        self.aim_at(xy, kind, fld, descent_pointers(fld), pose)
 
     def _far_point(self, from_here: np.ndarray) -> tuple[float, float]:
         """A random free point at least far_min_m (path cost) away, else the farthest of a few samples."""
