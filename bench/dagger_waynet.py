@@ -117,7 +117,8 @@ def explorer_class() -> type:
                 cur = next((k for k, p in enumerate(self._room_points)
                             if self.target is not None and (float(p[0]), float(p[1])) == self.target.xy), None)
                 here = self._room_of((pose.x, pose.y))
-                stale = cur is None or cur == here or cur in self.state.visited_rooms and best[0] not in self.state.visited_rooms
+                visited = self.state.visited_rooms
+                stale = cur is None or cur == here or (cur in visited and best[0] not in visited)
                 if cur != best[0] and (stale or best[1] < self._room_cost(cur, pose) - self.SWITCH_MARGIN_M):
                     self._set_room(best[0], pose)
             return super().decide(pose, depth)
@@ -126,7 +127,7 @@ def explorer_class() -> type:
 
 
 # ---- collect ------------------------------------------------------------------------------------------------
-def _collect_house(job: tuple[str, list[Episode], str, str, int, dict[str, Any]]) -> str:
+def _collect_house(job: tuple[str, list[Episode], str, str, int, dict[str, Any], str]) -> str:
     """Run the agent on one house's episodes; write its shard (npz) atomically."""
     scene_id, episodes, houses_dir, out, every, options, expert_kind = job
     from agent_worker.feudalnav.agent import make_agent
