@@ -213,7 +213,8 @@ def collect(args: argparse.Namespace) -> None:
                                                    initargs=(os.getpid(),)) as pool:
         for n, h in enumerate(pool.imap_unordered(_collect_house, jobs), 1):
             print(f"  {h} done ({n}/{len(jobs)}, {time.perf_counter() - t0:.0f} s)", flush=True)
-    meta = {"expert": args.expert, "episodes": len(chosen), "houses": len(by_house), "per_cell": args.per_cell, "step": args.step, "offset": args.offset, "every": args.every,
+    meta = {"expert": args.expert, "episodes": len(chosen), "houses": len(by_house), "per_cell": args.per_cell,
+            "step": args.step, "offset": args.offset, "every": args.every,
             "options": options, "seconds_this_call": round(time.perf_counter() - t0, 1), "machine": machine_info()}
     (out / "collect.json").write_text(json.dumps(meta, indent=1) + "\n")
     record_round(out)
@@ -348,7 +349,8 @@ def train(args: argparse.Namespace) -> None:
                out / f"waynet_{VARIANT}.pt")
     report = {"data": [str(p) for p in args.data], "pairs": int(len(d["click"])), "train_pairs": int(len(train_idx)),
               "held_out_pairs": int(len(val_idx)), "held_out_every": HELD_OUT_EVERY, "from": str(src),
-              "recipe": {"reasons": args.reasons, "epochs": args.epochs, "lr": args.lr, "batch": args.batch, "seed": args.seed, "flip": True},
+              "recipe": {"reasons": args.reasons, "epochs": args.epochs, "lr": args.lr, "batch": args.batch,
+                         "seed": args.seed, "flip": True},
               "held_out_before": before, "agent_waypoint_median_px": float(np.median(agent_err)), "epochs": curve,
               "seconds": round(time.perf_counter() - t0, 1), "machine": machine_info()}
     (out / "dagger.json").write_text(json.dumps(report, indent=1) + "\n")
