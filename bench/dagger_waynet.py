@@ -247,7 +247,9 @@ def _load(data: Path) -> dict[str, np.ndarray]:
     shards = sorted(p for p in data.glob("*.npz") if not p.name.endswith(".tmp.npz"))
     if not shards:
         raise SystemExit(f"no shards in {data}: run `collect` first")
-    parts = [dict(np.load(p)) | {"house": np.full(len(np.load(p)["click"]), p.stem)} for p in shards]
+    parts = [dict(np.load(p)) for p in shards]
+    for p, part in zip(shards, parts):
+        part["house"] = np.full(len(part["click"]), p.stem)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -291,8 +293,11 @@ def train(args: argparse.Namespace) -> None:
     from agent_worker.feudalnav.models import load_state
     from agent_worker.nn.manifest import MANIFEST, WeightsManifest
     from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant
+    from agent_worker.training.base import optimizer_step
+    from agent_worker.training.policy import PolicyStages
 
     torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)  # WayNet's dropout
     src = Path(args.checkpoint)
     manifest = WeightsManifest.load(src / MANIFEST)
     head = manifest.waynet_head
@@ -319,7 +324,7 @@ def train(args: argparse.Namespace) -> None:
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     clicks = torch.from_numpy(d["click"])
-    w = d["depth"].shape[2]
+    widths = torch.full((args.batch,), float(d["depth"].shape[2]))
     curve, t0 = [], time.perf_counter()
     for epoch in range(args.epochs):
         net.train()
@@ -327,16 +332,9 @@ def train(args: argparse.Namespace) -> None:
         total, n = 0.0, 0
         for s in range(0, len(perm) - args.batch + 1, args.batch):
             b = perm[s:s + args.batch]
-            x, y = torch.from_numpy(_inputs(d, b, size)), clicks[b].clone()
             flip = torch.rand(len(b), generator=gen) < 0.5  # left-right symmetry, as stage_waynet trains
-            x = torch.where(flip[:, None, None, None], x.flip(3), x)
-            y[:, 0] = torch.where(flip, (1 - y[:, 0] - 1 / w).clamp(0, 1), y[:, 0])
-            loss = net.loss(net.logits(x), y)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total, n = total + loss.item(), n + 1
+            x, y = PolicyStages._flip(torch.from_numpy(_inputs(d, b, size)), clicks[b], widths[:len(b)], flip)
+            total, n = total + optimizer_step(net.loss(net.logits(x), y), opt, sched), n + 1
         ev = _median_px(net, d, val_idx, size)
         curve.append({"epoch": epoch + 1, "loss": total / max(n, 1), **ev})
         print(f"epoch {epoch + 1}: loss {total / max(n, 1):.3f}, held out {ev} ({time.perf_counter() - t0:.0f} s)",
