@@ -7,10 +7,18 @@ BIN := $(VENV)/bin
 
 setup: $(VENV)/.installed
 
+# pip byte-compiles every file it installs, one at a time: over half of the set-up's time. The packages are installed
+# without that and compiled here on every core, less what no process of the project or its tests imports (the test
+# suites of the packages, torch's optional sympy / networkx, pybullet's examples); a file that does not compile (one
+# of torch's test helpers is Python 3.12 syntax) is left as pip leaves it
+NOT_IMPORTED := /(tests?|sympy|mpmath|networkx|pybullet_envs|pybullet_examples|pybullet_data|pybullet_utils|pybullet_robots|testing/_internal)/
+
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/python -m compileall -q -j 0 -x '$(NOT_IMPORTED)' "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+		|| echo "(files above that did not compile, as with pip, are compiled where imported)"
 	touch $@
 
 demo: setup
