@@ -2,10 +2,10 @@
 
 A random-agent job with many short episodes (40 steps: results come in bursts) runs on a sim worker with two runner
 processes; each round waits for a fresh result to be stored, SIGKILLs the api, reads what the file holds, and
-restarts the api. After each
-restart `PRAGMA integrity_check` is "ok", the journal is WAL, every result stored before the kill is still
-there (count and ids never decrease) and no episode has two results; at the end every job is done with exactly
-one result per episode (a small job is submitted whenever the last one runs out of episodes before the last kill).
+restarts the api. After each restart `PRAGMA integrity_check` is "ok", the journal is WAL, every result stored
+before the kill is still there (count and ids never decrease) and no episode has two results; at the end every job
+is done with exactly one result per episode (a small job is submitted whenever the last one runs out of episodes
+before the last kill).
 
 The issue asks for 20 kills, which is the default here;
 FEUDALNAV_DB_CRASH_ROUNDS sets another number (e.g. 3 for a quick run, 100 for a soak).
