@@ -172,7 +172,7 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "in the corridor of this half-width it would sweep (m; 0: off)", minimum=0.0),
         OptionSpec("clearance_escapes", bool, False, "the escape's forward moves also wait for a clear corridor "
                    "(clearance_m)"),
-        OptionSpec("clearance_near_goal_bumps", bool, False, "near the goal estimate, where the corridor check is "
+        OptionSpec("clearance_near_goal_bumps", bool, True, "near the goal estimate, where the corridor check is "
                    "off, a bump still turns the agent aside"),
         OptionSpec("near_from_stop", bool, False, "the learned head's P(near) is taken as at least its P(stop)"),
         OptionSpec("clearance_stall_m", float, 0.0, "a forward move whose forward part, as the frames show it, is "

@@ -114,7 +114,7 @@ class AgentOptions:
     # the escape's forward moves (unstuck_steps) also wait for a clear corridor: it turns on while one is blocked
     clearance_escapes: bool = False
     # within 1.5 m of the goal estimate, where the corridor check is off, a bump still turns the agent aside
-    clearance_near_goal_bumps: bool = False
+    clearance_near_goal_bumps: bool = True
     # the learned head's P(near) is taken as at least its P(stop): a goal within the stop radius is near too (the two
     # outputs are trained apart and need not agree)
     near_from_stop: bool = False
