@@ -294,7 +294,7 @@ def train(args: argparse.Namespace) -> None:
     from agent_worker.nn.manifest import MANIFEST, WeightsManifest
     from agent_worker.nn.waynet import X_BINS, Y_BINS, WayNet, WayNetVariant
     from agent_worker.training.base import optimizer_step
-    from agent_worker.training.policy import PolicyStages
+    from agent_worker.training.policy import mirror_batch
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # WayNet's dropout
@@ -333,7 +333,7 @@ def train(args: argparse.Namespace) -> None:
         for s in range(0, len(perm) - args.batch + 1, args.batch):
             b = perm[s:s + args.batch]
             flip = torch.rand(len(b), generator=gen) < 0.5  # left-right symmetry, as stage_waynet trains
-            x, y = PolicyStages._flip(torch.from_numpy(_inputs(d, b, size)), clicks[b], widths[:len(b)], flip)
+            x, y = mirror_batch(torch.from_numpy(_inputs(d, b, size)), clicks[b], widths[:len(b)], flip)
             total, n = total + optimizer_step(net.loss(net.logits(x), y), opt, sched), n + 1
         ev = _median_px(net, d, val_idx, size)
         curve.append({"epoch": epoch + 1, "loss": total / max(n, 1), **ev})

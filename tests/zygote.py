@@ -3,10 +3,10 @@
 Every `feudalnav api`, `sim-worker` and `agent-worker` a test starts would import FastAPI, SQLAlchemy, Alembic,
 pybullet or torch anew, over a hundred starts a suite (what that costs: bench/bench_process_start.py). The zygote
 imports them once (`python -m tests.zygote`, one per test process, started at the first request) and forks a child
-per request. The child becomes what `python -m services.cli ARGS` would be: a session of its own, the request's environment, working folder and log file on stdout and stderr, the
-command's argv, then `services.cli` run as `__main__`, so it leaves through the interpreter's own shutdown
-(non-daemon threads joined, atexit handlers, exit status). Only the interpreter start differs; the code run and
-its arguments are those of the real command.
+per request. The child becomes what `python -m services.cli ARGS` would be: a session of its own, the request's
+environment, working folder and log file on stdout and stderr, the command's argv, then `services.cli` run as
+`__main__`, so it leaves through the interpreter's own shutdown (non-daemon threads joined, atexit handlers, exit
+status). Only the interpreter start differs; the code run and its arguments are those of the real command.
 
 Parent death: the zygote gets SIGTERM when the test process dies (however it dies), and each child gets
 SIGTERM when the zygote dies, so a SIGKILLed harness takes the whole tree with it (tests/test_process_tree.py).

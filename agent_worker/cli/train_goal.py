@@ -11,6 +11,9 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 REPORT_BEGIN, REPORT_END = "<!-- goal-matcher:begin -->", "<!-- goal-matcher:end -->"
+# stored with the head when --alpha-k is not given: the committed head's value, chosen in closed loop on val
+# (agent README, "Homing from less certain sightings"); a new head is judged again in closed loop
+DEFAULT_ALPHA_K = 0.3
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -38,7 +41,9 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="train P(stop) on goal poses within this many metres (default 1.0, the success radius)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
-    p.add_argument("--alpha-k", type=float, default=None, help="waypoint-override threshold (default 0.5)")
+    p.add_argument("--alpha-k", type=float, default=None,
+                   help="P(near) from which a view places the goal point for homing (without homing: steers the "
+                   f"waypoint); default {DEFAULT_ALPHA_K}, the committed head's, chosen in closed loop on val")
     p.add_argument("--mirror", action="store_true",
                    help="add every house mirrored (left-right) to the training pairs (off by default: see REPORT.md)")
     p.add_argument("--orb-pairs", type=int, default=300, help="val pairs per class for the ORB comparison (slow)")
@@ -105,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
     pos = (va_pairs.stop > 0.5)
     first = judge(net, va_feats, va_pairs, 0.5)
     alpha_m = args.alpha_m if args.alpha_m is not None else choose_alpha_m(first["pred"]["stop"][within4], pos[within4])
-    alpha_k = 0.5 if args.alpha_k is None else args.alpha_k
+    alpha_k = DEFAULT_ALPHA_K if args.alpha_k is None else args.alpha_k
     j = judge(net, va_feats, va_pairs, alpha_m)
     sub = balanced_subset(va_pairs, args.orb_pairs)
     orb = orb_scores(val_groups, va_off, va_pairs, sub, ck / "matcher_calibration.json", manifest.match_side)

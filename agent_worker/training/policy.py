@@ -18,6 +18,16 @@ from agent_worker.training.config import versioned
 from services.nav_types import DEPTH_MAX_M
 
 
+def mirror_batch(x: torch.Tensor, y: torch.Tensor, widths: torch.Tensor,
+                 mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mirror the masked samples of a WayNet batch left-right: every image channel (RGB, depth, MPM crop) and the
+    click x (pixel column c of a W-wide image -> W - 1 - c, i.e. x -> 1 - x - 1/W normalised)."""
+    x = torch.where(mask[:, None, None, None], x.flip(3), x)
+    y = y.clone()
+    y[:, 0] = torch.where(mask, (1 - y[:, 0] - 1 / widths).clamp(0, 1), y[:, 0])
+    return x, y
+
+
 class PolicyStages(TrainerBase):
     # ---- WayNet -----------------------------------------------------------------------------------------
     def _clicks(self) -> tuple[np.ndarray, np.ndarray]:
@@ -63,15 +73,6 @@ class PolicyStages(TrainerBase):
             m = np.stack([np.stack([cv2.resize(ch, (w, h), interpolation=cv2.INTER_LINEAR) for ch in x]) for x in m])
             parts.append(m)
         return torch.from_numpy(np.concatenate(parts, axis=1))
-
-    @staticmethod
-    def _flip(x: torch.Tensor, y: torch.Tensor, widths: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mirror the masked samples left-right: every image channel (RGB, depth, MPM crop) and the click x
-        (pixel column c of a W-wide image -> W - 1 - c, i.e. x -> 1 - x - 1/W normalised)."""
-        x = torch.where(mask[:, None, None, None], x.flip(3), x)
-        y = y.clone()
-        y[:, 0] = torch.where(mask, (1 - y[:, 0] - 1 / widths).clamp(0, 1), y[:, 0])
-        return x, y
 
     def stage_waynet(self, variant: WayNetVariant) -> None:
         d = self._data()
@@ -122,7 +123,7 @@ class PolicyStages(TrainerBase):
                     continue  # BatchNorm needs two samples
                 x, y = self.waynet_input(variant, b, crops, hist), y_all[b]
                 if self.p.waynet_flip:
-                    x, y = self._flip(x, y, widths[b], mask)
+                    x, y = mirror_batch(x, y, widths[b], mask)
                 loss = net.loss(net.logits(x), y)
                 total += optimizer_step(loss, opt, sched)
                 n += 1
