@@ -218,10 +218,16 @@ class Api:
         return out
 
 
-def job_matches(job: dict[str, Any], body: dict[str, Any]) -> bool:
-    """Whether a job the service holds was made with exactly the body's agent, options and episodes."""
+def job_matches(job: dict[str, Any], body: dict[str, Any], defaults: dict[str, Any] | None = None) -> bool:
+    """Whether a job the service holds was made with the body's agent, options and episodes: exactly its options,
+    or, given the agent's option defaults, options that resolve over them to the same values (a job that named as
+    options what are the defaults now: e.g. a bench's --variant run before the default changed)."""
     filters = job.get("filters") or {}
-    return (job["agent"] == body["agent"] and job["variant"] == body["variant"] and job["split"] == body["split"]
+    if defaults is None:
+        same_options = job["variant"] == body["variant"]
+    else:
+        same_options = {**defaults, **job["variant"]} == {**defaults, **body["variant"]}
+    return (job["agent"] == body["agent"] and same_options and job["split"] == body["split"]
             and job["subset"] == body["subset"] and job["hf_mode"] == body["hf_mode"] and job["seed"] == body["seed"]
             and job["checkpoint"] == body.get("checkpoint") and filters.get("failures_of") == body.get("failures_of"))
 
@@ -325,7 +331,7 @@ def start_row(api: Api, ledger: Ledger, plan: Plan, row: Row, job_ids: dict[str,
     prev = ledger.rows.get(row.id, {})
     if prev.get("job_id") and all(prev.get(k) == v for k, v in spec.items()):
         job = api.get(f"/jobs/{prev['job_id']}")
-        if job is not None and job_matches(job, body) and job["state"] not in ("failed", "cancelled"):
+        if job is not None and job_matches(job, body, spec["defaults"]) and job["state"] not in ("failed", "cancelled"):
             print(f"[{row.id}] reusing job {job['id']} ({job['state']})", flush=True)
             ledger.rows[row.id] = {**prev, "reused": True, "run": ledger.run}
             return int(job["id"])
@@ -353,10 +359,10 @@ def adopt_rows(api: Api, ledger: Ledger, plan: Plan, adopt: dict[str, int]) -> N
         job = api.get(f"/jobs/{job_id}")
         if job is None:
             raise ValueError(f"--adopt {rid}={job_id}: the service has no job {job_id}")
-        if not job_matches(job, body):
+        spec = row_spec(plan, row, body)
+        if not job_matches(job, body, spec["defaults"]):
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is not this row's (its agent, options, episodes: "
                              f"{job['agent']} {job['variant']} {job['subset']} {job['hf_mode']}; the row's: {body})")
-        spec = row_spec(plan, row, body)
         if job.get("checkpoint_digest") != spec["digest"]:
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} ran weights {job.get('checkpoint_digest')}, "
                              f"the local checkpoint is {spec['digest']}")
@@ -364,6 +370,8 @@ def adopt_rows(api: Api, ledger: Ledger, plan: Plan, adopt: dict[str, int]) -> N
             raise ValueError(f"--adopt {rid}={job_id}: job {job_id} is {job['state']}, not done")
         recs[rid] = {"name": row.name, "table": row.table, "options": row.variant, **spec, "run": ledger.run,
                      "job_id": job_id, "reused": True, "adopted": True}
+        if job["variant"] != body["variant"]:  # named as options what are the defaults now (a bench's --variant)
+            recs[rid]["job_variant"] = job["variant"]
     ledger.rows.update(recs)
     ledger.save()
 
@@ -498,7 +506,7 @@ def same_episodes(api: Api, ledger: Ledger) -> dict[str, Any] | None:
     if not all(rec.get("state") == "done" for rec in recs):
         return None
     jobs = [api.get(f"/jobs/{rec['job_id']}") for rec in recs]
-    if not all(j is not None and job_matches(j, rec["body"]) for j, rec in zip(jobs, recs)):
+    if not all(j is not None and job_matches(j, rec["body"], rec.get("defaults")) for j, rec in zip(jobs, recs)):
         return None
     full, cut = ({e["episode_key"]: e for e in api.episodes(rec["job_id"])} for rec in recs)
     keys = [k for k in cut if k in full]
@@ -681,12 +689,14 @@ def refresh_from_service(api: Api, ledger: Ledger) -> None:
     wall times of rows recorded without them, Table 3 and the determinism check."""
     for rec in ledger.rows.values():  # rows recorded before the ledger kept per-episode outcomes and wall times
         if rec.get("state") == "done" and ("per_episode" not in rec or "wall_s" not in rec) and (
-                (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"])):
+                (job := api.get(f"/jobs/{rec['job_id']}")) is not None
+                and job_matches(job, rec["body"], rec.get("defaults"))):
             rec["per_episode"] = per_episode(api.episodes(rec["job_id"]))
             rec["wall_s"] = _span_s(job.get("started_at"), job.get("finished_at"))
     base, hf = ledger.rows.get("t1_feudalnav", {}), ledger.rows.get("t3_feedback", {})
     if base.get("state") == hf.get("state") == "done" and all(
-            (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"]) for rec in (base, hf)):
+            (job := api.get(f"/jobs/{rec['job_id']}")) is not None and job_matches(job, rec["body"], rec.get("defaults"))
+            for rec in (base, hf)):
         ledger.extra["table3"] = table3(api, base["job_id"], hf["job_id"])
     ledger.extra["same_episodes"] = same_episodes(api, ledger) or ledger.extra.get("same_episodes")
 

@@ -245,3 +245,23 @@ def test_adopted_jobs_become_rows_that_a_run_reuses_and_a_mismatch_is_refused(tm
         with pytest.raises(ValueError, match=words):
             pt.adopt_rows(api, fresh, p, adopt)
         assert "t1_feudalnav" not in fresh.rows and "t3_feedback" not in fresh.rows
+
+
+def test_a_job_that_named_todays_defaults_as_options_is_adopted_and_reused(tmp_path: Path) -> None:
+    """A bench's --variant run before the default changed names as options what the defaults are now: its options
+    resolve over today's defaults to the row's, so it stands for the row (and the job's own variant is recorded);
+    one whose named option differs from today's default does not."""
+    defaults = pt.agent_defaults("feudalnav")
+    assert defaults["clearance_near_goal_bumps"] is True and defaults["close_in_steps"] == 2
+    p = pt.Plan("test", "standard", "standard_cut20", {}, {}, {"feudalnav": "d1"})
+    api = _Jobs({62: _job(62, variant={"clearance_near_goal_bumps": True}),
+                 63: _job(63, variant={"clearance_near_goal_bumps": False})})
+    ledger = pt.Ledger(tmp_path / "paper_tables.json", header("python bench/paper_tables.py --adopt"))
+    pt.adopt_rows(api, ledger, p, {"t1_feudalnav": 62})
+    rec = ledger.rows["t1_feudalnav"]
+    assert rec["job_id"] == 62 and rec["body"]["variant"] == {} and rec["job_variant"] == {"clearance_near_goal_bumps": True}
+    row = next(r for r in pt.ROWS if r.id == "t1_feudalnav")
+    assert pt.start_row(api, ledger, p, row, {}) == 62  # type: ignore[arg-type]  # a later run reuses it
+    with pytest.raises(ValueError, match="not this row's"):
+        pt.adopt_rows(api, pt.Ledger(tmp_path / "other.json", header("again")), p, {"t1_feudalnav": 63})
+    assert not pt.job_matches(api.jobs[62], rec["body"])  # without the defaults: only the exact options match
