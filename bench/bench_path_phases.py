@@ -6,7 +6,10 @@ confidence (P(stop)) exceeds --sighting (the goal recognised), and the geodesic 
 marching on the navigation grid) is read at that pose. Printed and recorded per cell and over all: SPL / success
 as run; the SPL the episode would have had had the path before the sighting been as short as the geodesic progress
 it made ("perfect exploration"), or the path after it as short as the geodesic left ("perfect homing"); and the share
-of forward moves that come back within 0.5 m of a place left more than 12 steps before (revisits). It says which
+of forward moves that come back within 0.5 m of a place left more than 12 steps before (revisits); the path walked
+after the first step begun within 1 m of the goal (the success radius: "after arrival") and the SPL had the agent
+stopped on arrival (what a stop rule that knew the distance would give). Each label's entry replaces its own in the
+record and keeps the others'. It says which
 part of the agent a path-length lever should work on; closed-loop changes are judged by bench_dev.py.
 
     python bench/bench_path_phases.py [LABEL ...] [--sighting 0.5] [--split val] [--data-dir DIR]
@@ -18,6 +21,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +30,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchlib import machine_info, record  # noqa: E402
+from benchlib import RESULTS_DIR, machine_info, record  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
 from sim_worker.episodes.splits import load_episodes  # noqa: E402
 from sim_worker.house.splits import house_for  # noqa: E402
 from sim_worker.world.geodesic import distance_field, sample_field  # noqa: E402
 from sim_worker.world.navgrid import NavGrid  # noqa: E402
 
-# the defaults' runs on the three val samples, and seeking the unvisited's (the agent README quotes both)
-DEFAULT_LABELS = ("clear15_goal", "val2_clear15_goal", "val3_clear15_goal", "nov2", "val2_nov2", "val3_nov2")
+# today's defaults' runs on the three val samples, the defaults' before alpha_k 0.3, and seeking the unvisited's
+# (the READMEs quote all three)
+DEFAULT_LABELS = ("ak03_ngb", "val2_ak03_ngb", "val3_ak03_ngb", "clear15_goal", "val2_clear15_goal", "val3_clear15_goal",
+                  "nov2", "val2_nov2", "val3_nov2")
 CELLS = [f"{c}/{d}" for c in ("straight", "curved") for d in ("easy", "medium", "hard")]
 REVISIT_M, REVISIT_GAP = 0.5, 12
 
@@ -62,11 +68,27 @@ def episode_phases(row: dict[str, Any], geodesic: list[float], sighting: float) 
     after = sum(steps[seen:]) if seen is not None else 0.0
     left = geodesic[seen] if seen is not None else 0.0
     spl = lambda path: g0 / max(g0, path)  # noqa: E731
+    within = (row.get("goal_trace") or {}).get("within") or []
+    arrived = next((i for i, w in enumerate(within) if w), None)  # first step that began within 1 m of the goal
+    inside = sum(steps[arrived:]) if arrived is not None else 0.0
     xy = np.array([p[:2] for p in traj])
     hits, moves = revisit_share(xy, [i for i in range(1, len(traj)) if int(traj[i][3]) == 1])
     return {"spl": spl(before + after), "perfect_exploration": spl(max(g0 - left, 0.0) + after),
             "perfect_homing": spl(before + min(left, after)), "revisits": hits, "forward": moves,
-            "before_m": before, "after_m": after, "left_m": left}
+            "before_m": before, "after_m": after, "left_m": left, "after_arrival_m": inside,
+            "stop_on_arrival": spl(before + after - inside)}
+
+
+def earlier_runs(split: str, sighting: float) -> dict[str, Any]:
+    """The runs bench/results/path_phases.json already holds for this split and sighting threshold: a run of other
+    labels adds to them (a label read again replaces its entry), so the figures the docs quote stay on file."""
+    path = RESULTS_DIR / "path_phases.json"
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())
+    if old.get("split") != split or old.get("sighting") != sighting:
+        return {}
+    return {label: {"when": old.get("when"), **run} if "when" not in run else run for label, run in old["runs"].items()}
 
 
 def main() -> None:
@@ -119,23 +141,24 @@ def main() -> None:
             return {"successes": len(rows), "spl_per_success": mean("spl"),
                     "perfect_exploration": mean("perfect_exploration"), "perfect_homing": mean("perfect_homing"),
                     "before_m": mean("before_m"), "after_m": mean("after_m"), "left_at_sighting_m": mean("left_m"),
+                    "after_arrival_m": mean("after_arrival_m"), "stop_on_arrival": mean("stop_on_arrival"),
                     "revisit_share": round(sum(r["revisits"] for r in rows)
                                            / max(sum(r["forward"] for r in rows), 1), 3)}
 
         cells = {c: summary(rows) for c, rows in per_cell.items()}
         cells["all"] = summary([r for rows in per_cell.values() for r in rows])
-        out[label] = {"episodes": n, "cells": cells}
+        out[label] = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": n, "cells": cells}
         print(f"{label}: {n} episodes, {cells['all']['successes']} successes")
         print("| cell | successes | SPL / success | perfect exploration | perfect homing | path before / after m "
-              "| geodesic left m | revisits |")
-        print("|---|---|---|---|---|---|---|---|")
+              "| geodesic left m | revisits | after arrival m | stop on arrival |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for c, s in cells.items():
             if s["successes"]:
                 print(f"| {c} | {s['successes']} | {s['spl_per_success']} | {s['perfect_exploration']} | "
                       f"{s['perfect_homing']} | {s['before_m']} / {s['after_m']} | {s['left_at_sighting_m']} | "
-                      f"{s['revisit_share']} |")
-    path = record("path_phases", {"split": args.split, "sighting": args.sighting, "runs": out,
-                                  "machine": machine_info()})
+                      f"{s['revisit_share']} | {s.get('after_arrival_m', '-')} | {s.get('stop_on_arrival', '-')} |")
+    path = record("path_phases", {"split": args.split, "sighting": args.sighting,
+                                  "runs": {**earlier_runs(args.split, args.sighting), **out}, "machine": machine_info()})
     print(f"recorded in {path}")
 
 
