@@ -38,3 +38,16 @@ def test_revisits_count_forward_moves_back_near_a_place_left_long_before() -> No
     assert moves == len(out_and_back) - 1 and hits > 0
     straight = np.array([[float(x), 0.0] for x in range(30)])
     assert bench_path_phases.revisit_share(straight, list(range(1, 30))) == (0, 29)
+
+
+def test_the_path_after_arrival_within_the_success_radius_and_the_spl_of_stopping_there() -> None:
+    # 3 m straight to a goal at x = 3, into the radius at x = 2.0 (the step that begins there), on to x = 3.5, back
+    xs = [0.0, 1.0, 2.0, 3.0, 3.5, 3.0]
+    row = _row(1.0, xs, [0.0] * 6, 3.0)
+    row["goal_trace"]["within"] = [0, 0, 1, 1, 1, 1]
+    ph = bench_path_phases.episode_phases(row, [3.0 - x for x in xs], 0.5)
+    assert ph["after_arrival_m"] == pytest.approx(2.0)  # 2 -> 3 -> 3.5 -> 3
+    assert ph["spl"] == pytest.approx(3.0 / 4.0) and ph["stop_on_arrival"] == pytest.approx(1.0)
+    row["goal_trace"]["within"] = []  # a record without the trace: nothing after arrival
+    ph = bench_path_phases.episode_phases(row, [3.0 - x for x in xs], 0.5)
+    assert ph["after_arrival_m"] == 0.0 and ph["stop_on_arrival"] == pytest.approx(ph["spl"])
