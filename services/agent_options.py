@@ -162,6 +162,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
         OptionSpec("look_around_scans", int, 3, "at most this many look-arounds an episode", minimum=0),
         OptionSpec("start_scan", bool, False, "start the episode with a look-around (one of look_around_scans)"),
+        OptionSpec("start_scan_best", bool, False, "start the episode with a full turn in place whose best sighting "
+                   "alone places the goal point"),
         OptionSpec("close_in_steps", int, 2, "where the stop rule holds, first this many forward steps toward the "
                    "goal estimate (0: stop there)", minimum=0),
         OptionSpec("close_in_ahead", bool, False, "closing in without a usable goal estimate: straight ahead "

@@ -53,3 +53,42 @@ def test_start_scan_turns_in_place_first_and_counts_as_a_look_around(tiny_weight
             assert actions == [Action.TURN_LEFT] * 23 and agent.look.scans == 1
         else:
             assert agent.look.scans == 0 and actions[0] != Action.STOP
+
+
+def test_start_scan_best_turns_a_full_circle_then_places_only_its_best_sighting(tiny_weights: Path) -> None:
+    import math
+
+    import numpy as np
+
+    from agent_worker.feudalnav.start_scan import FULL_TURN, StartScan
+    from services.nav_types import Action, Observation
+
+    scan = StartScan(enabled=True)
+    scan.reset()
+    assert scan.active and FULL_TURN == 24
+    scan.sighting(0.6, 0.2, 2.0, (0.0, 0.0, 0.0))
+    scan.sighting(0.9, 0.7, 3.0, (0.0, 0.0, 1.0))
+    scan.sighting(0.5, 0.5, 1.0, (0.0, 0.0, 2.0))
+    assert [scan.turned() for _ in range(FULL_TURN - 1)] == [None] * (FULL_TURN - 1)
+    assert scan.turned() == (0.9, 0.7, 3.0, (0.0, 0.0, 1.0)) and not scan.active
+    scan.reset()
+    assert scan.active and scan.best is None
+    off = StartScan()
+    off.reset()
+    assert not off.active
+
+    rng = np.random.default_rng(0)
+    obs = Observation(rng.integers(0, 255, (90, 120, 3), dtype=np.uint8), np.full((90, 120), 3.0, np.float32))
+    # alpha_k 0: every view of the turn is a sighting; alpha_m 1: no stop
+    agent = make_agent(checkpoint=str(tiny_weights), backend="torch", start_scan_best=True, alpha_k=0.0, alpha_m=1.0)
+    agent.reset(obs, seed=0)
+    actions = [agent.act(obs) for _ in range(FULL_TURN)]
+    assert actions == [Action.TURN_LEFT] * FULL_TURN and agent.look.scans == 0  # not one of the look-arounds
+    assert agent.home.sightings == 1 and agent.home.relative() is not None  # the best view alone, once complete
+    assert math.isclose(math.cos(agent.home.pose[2]), 1.0, abs_tol=1e-9)  # back to the start heading
+    assert agent.act(obs) != Action.TURN_LEFT or agent.home.sightings == 2  # the hierarchy again, sightings as before
+    # the turn only looks: a view that passes alpha_m stops the agent once the turn is complete, not before
+    stopper = make_agent(checkpoint=str(tiny_weights), backend="torch", start_scan_best=True, alpha_m=0.0,
+                         close_in_steps=0)
+    stopper.reset(obs, seed=0)
+    assert [stopper.act(obs) for _ in range(FULL_TURN + 1)] == [Action.TURN_LEFT] * FULL_TURN + [Action.STOP]

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -45,6 +45,7 @@ from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.novelty import VisitMemory
+from agent_worker.feudalnav.start_scan import StartScan
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.perception.matching import Features, Matcher, MatchResult
@@ -100,6 +101,7 @@ class AgentOptions:
     # with homing: the episode starts with a turn in place (one of the look-arounds), so that a goal in sight from the
     # start is placed before the first move
     start_scan: bool = False
+    start_scan_best: bool = False  # a full turn first, whose best sighting alone places the goal (start_scan.py)
     # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
     # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
     close_in_steps: int = 2
@@ -204,6 +206,7 @@ class FeudalNavAgent:
         self.unstuck = Unstuck(window=self.options.unstuck_steps, stall_m=self.options.escape_stall_m)
         self.home = GoalEstimate()
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
+        self.start = StartScan(enabled=self.options.start_scan_best)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.visits = VisitMemory(gain=self.options.novelty_gain)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead,
@@ -225,6 +228,7 @@ class FeudalNavAgent:
         self.unstuck.reset()
         self.home.reset()
         self.look.reset()
+        self.start.reset()
         self.beacon.reset()
         self.close_in.reset()
         self.clearance.reset()
@@ -341,8 +345,14 @@ class FeudalNavAgent:
         if self.beacon.arrived or (self.options.start_scan and self.last is None):
             self.look.start(self.home.pose)  # the partner's landmark reached, or the episode's first step
         self._stop_run = self._stop_run + 1 if decision.stop else 0
-        action = self.close_in.step(self._stop_run >= self.options.stop_steps, rel, self.unstuck.bumped,
+        stop_rule = self._stop_run >= self.options.stop_steps and not self.start.active  # the start scan only looks
+        action = self.close_in.step(stop_rule, rel, self.unstuck.bumped,
                                     decision.confidence >= self.options.close_in_confirm)
+        if action is None and self.start.active:
+            action = Action.TURN_LEFT
+            self.unstuck.hold()
+            if (best := self.start.turned()) is not None:  # the turn is complete: its best sighting places the goal
+                self.home.measure(best[1], best[2], best[0], pose=best[3])
         if action is None and (self.look.active or (head is not None and self.options.homing)):
             action = self.look.step(rel, self.home.pose)
             if action is not None:
@@ -386,7 +396,10 @@ class FeudalNavAgent:
         if not self.options.homing or not math.isfinite(range_m):
             return _GoalDecision((x, GOAL_WAYPOINT_Y) if p_near >= self.alpha_k else wp, p_stop, 0.0, None, stop)
         if p_near >= self.alpha_k:
-            self.home.measure(x, range_m, p_near)
+            if self.start.active:
+                self.start.sighting(p_near, x, range_m, self.home.pose)  # placed once the start scan is complete
+            else:
+                self.home.measure(x, range_m, p_near)
         rel = self.home.relative()
         if rel is None:
             return _GoalDecision(wp, p_stop, 0.0, None, stop)
@@ -457,7 +470,7 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
             for (i, final, _, goal_m), c in zip(pending, logits.argmax(1).tolist()):
                 actions[i] = agents[i].clearance.check(WORKER_ACTIONS[c], observations[i].depth, final[0],
                                                        agents[i].unstuck.last_change, goal_m, agents[i].unstuck.progress)
-                agents[i].last = _replace_action(agents[i].last, actions[i])
+                agents[i].last = replace(agents[i].last, action=actions[i])  # set just above for this agent
     out = [a if a is not None else Action.STOP for a in actions]
     for a, act in zip(agents, out):
         a.landmarks.advance(act)  # dead reckoning from the agent's own actions
@@ -465,13 +478,6 @@ def act_batch(agents: Sequence[FeudalNavAgent], observations: Sequence[Observati
         a.home.advance(act)
         a.visits.visit(a.home.pose)
     return out
-
-
-def _replace_action(info: StepInfo | None, action: Action) -> StepInfo | None:
-    if info is None:
-        return None
-    return StepInfo(info.latent_xy, info.waynet_waypoint, info.waypoint, info.goal_confidence,
-                    info.goal_area_fraction, info.goal_depth_m, action)
 
 
 def _depth_grid(depth: np.ndarray, grid: tuple[int, int]) -> np.ndarray:

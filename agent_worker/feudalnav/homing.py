@@ -61,11 +61,13 @@ class GoalEstimate:
         x, y, yaw = self.pose
         self.pose = (x - FORWARD_STEP_M * math.cos(yaw), y - FORWARD_STEP_M * math.sin(yaw), yaw)
 
-    def measure(self, x: float, range_m: float, confidence: float) -> None:
-        """A sighting: the goal point at image column ``x``, ``range_m`` away, seen with ``confidence``."""
+    def measure(self, x: float, range_m: float, confidence: float,
+                pose: tuple[float, float, float] | None = None) -> None:
+        """A sighting: the goal point at image column ``x``, ``range_m`` away, seen with ``confidence`` from the
+        current pose (or from ``pose``, an earlier one of the same frame)."""
         if not (math.isfinite(range_m) and math.isfinite(x)) or confidence <= 0:
             return
-        px, py, yaw = self.pose
+        px, py, yaw = self.pose if pose is None else pose
         b = yaw + bearing_of_x(x)
         pt = (px + range_m * math.cos(b), py + range_m * math.sin(b))
         if self.xy is None:
