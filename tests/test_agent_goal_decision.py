@@ -86,7 +86,8 @@ def test_start_scan_best_turns_a_full_circle_then_places_only_its_best_sighting(
     assert actions == [Action.TURN_LEFT] * FULL_TURN and agent.look.scans == 0  # not one of the look-arounds
     assert agent.home.sightings == 1 and agent.home.relative() is not None  # the best view alone, once complete
     assert math.isclose(math.cos(agent.home.pose[2]), 1.0, abs_tol=1e-9)  # back to the start heading
-    assert agent.act(obs) != Action.TURN_LEFT or agent.home.sightings == 2  # the hierarchy again, sightings as before
+    agent.act(obs)
+    assert agent.home.sightings == 2 and not agent.start.active  # the hierarchy again, sightings placed as before
     # the turn only looks: a view that passes alpha_m stops the agent once the turn is complete, not before
     stopper = make_agent(checkpoint=str(tiny_weights), backend="torch", start_scan_best=True, alpha_m=0.0,
                          close_in_steps=0)

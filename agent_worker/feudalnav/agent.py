@@ -352,7 +352,7 @@ class FeudalNavAgent:
             action = Action.TURN_LEFT
             self.unstuck.hold()
             if (best := self.start.turned()) is not None:  # the turn is complete: its best sighting places the goal
-                self.home.measure(best[1], best[2], best[0], pose=best[3])
+                self.home.measure(best.x, best.range_m, best.p_near, pose=best.pose)
         if action is None and (self.look.active or (head is not None and self.options.homing)):
             action = self.look.step(rel, self.home.pose)
             if action is not None:

@@ -1,32 +1,37 @@
 """A full turn in place at the episode's start that places the goal from its best sighting only (`start_scan_best`,
-an option; agent README, "Tried on val").
+an option; what it did on val: agent README, "Tried on val").
 
-On curved episodes the goal is often near but out of the first view, and the path before its first sighting is
-most of the SPL lost (bench/bench_path_phases.py). The plain start scan (`start_scan`) is a look-around: 23 turns
-that end 15 deg off the start heading and use up one of the episode's look-arounds, and every view of it that
-passes alpha_k places the goal point, so false sightings facing elsewhere pull the estimate's mean away. This scan
-turns 24 times, back to the start heading, is not one of the look-arounds, and keeps the single view with the
-highest P(near) at or above alpha_k; once the turn is complete that view alone places the goal point (at the pose
-it was seen from), and homing steers to it. The turn only looks: the stop rule waits until it is complete (an
-episode starts at least 1.5 m from its goal in the NRNS protocol, and on val dev the turn's 24 views gave P(stop)
-its chance to fire far from the goal: two stops 2.2 m away in the first form of this scan, which let it).
+On curved episodes the goal is often near but out of the first view. The plain start scan (`start_scan`) is a
+look-around: 23 turns that end 15 deg off the start heading and use up one of the episode's look-arounds, and every
+view of it that passes alpha_k places the goal point, so false sightings facing elsewhere pull the estimate's mean
+away. This scan turns 24 times, back to the start heading, is not one of the look-arounds, and keeps the single view
+with the highest P(near) at or above alpha_k; once the turn is complete that view alone places the goal point (at
+the pose it was seen from), and homing steers to it. The turn only looks: the stop rule waits until it is complete
+(an NRNS episode starts at least 1.5 m from its goal, so a stop during the turn would be a false one).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from services.nav_types import TURN_STEP_DEG
 
 FULL_TURN = round(360 / TURN_STEP_DEG)  # 24 turns of 15 deg: every heading seen, the start heading again
 
 
+class Sighting(NamedTuple):
+    p_near: float
+    x: float  # the goal point's normalised image column
+    range_m: float
+    pose: tuple[float, float, float]  # the dead-reckoned pose it was seen from
+
+
 @dataclass
 class StartScan:
     enabled: bool = False
     turns_left: int = field(default=0, init=False)
-    # the best sighting so far: (P(near), image column, range m, dead-reckoned pose it was seen from)
-    best: tuple[float, float, float, tuple[float, float, float]] | None = field(default=None, init=False)
+    best: Sighting | None = field(default=None, init=False)  # the best sighting so far
 
     def reset(self) -> None:
         self.turns_left = FULL_TURN if self.enabled else 0
@@ -38,10 +43,10 @@ class StartScan:
 
     def sighting(self, p_near: float, x: float, range_m: float, pose: tuple[float, float, float]) -> None:
         """A view of the turn whose P(near) passed alpha_k: kept when it is the best so far."""
-        if self.best is None or p_near > self.best[0]:
-            self.best = (p_near, x, range_m, pose)
+        if self.best is None or p_near > self.best.p_near:
+            self.best = Sighting(p_near, x, range_m, pose)
 
-    def turned(self) -> tuple[float, float, float, tuple[float, float, float]] | None:
+    def turned(self) -> Sighting | None:
         """One turn of the scan made; when it was the last, the best sighting to place (or None)."""
         self.turns_left -= 1
         return self.best if self.turns_left == 0 else None
