@@ -264,8 +264,9 @@ class BusBridge:
             max_steps=self.max_steps,
             hf_mode=getattr(grant, "hf_mode", HfMode.NONE),
             attempt=int(getattr(grant, "attempt", 1)),
-            # result_extras: this api stores landmark nodes and kept frames (ResultReport schema 3)
-            options=dataclasses.replace(self.run_options, result_extras=True,
+            # result_extras: this api stores landmark nodes and kept frames (ResultReport schema 3); live_extras: it
+            # shows the human partner the agent's goal confidence (LiveView schema 5)
+            options=dataclasses.replace(self.run_options, result_extras=True, live_extras=True,
                                         keep_frames=int(getattr(grant, "keep_frames", 0)) or None).as_options(),
         )
 

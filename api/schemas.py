@@ -149,6 +149,9 @@ class LiveViewOut(BaseModel):
     current_node: int | None
     view_jpeg: str = Field(description="the current first-person RGB view, JPEG, base64")
     goal_jpeg: str = Field(description="the goal image, JPEG, base64")
+    goal_confidence: float | None = Field(
+        default=None, description="the agent's goal-match confidence behind its last action (FeudalNav: P(stop), "
+                                  "which stops it at alpha_m); null where the agent gives none")
 
 
 class CellOut(BaseModel):

@@ -146,11 +146,11 @@ def paired_lines(path: Path, pairs: list[list[str]], runs_dir: Path) -> list[str
     return lines
 
 
-def _parse_options(items: list[str]) -> dict[str, Any]:
+def parse_options(items: list[str], flag: str = "--option") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
-            raise SystemExit(f"--option needs KEY=VALUE, got {item!r}")
+            raise SystemExit(f"{flag} needs KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         try:
             out[k] = json.loads(v)
@@ -242,7 +242,7 @@ def main() -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
-    options = _parse_options(args.option)
+    options = parse_options(args.option)
     if args.checkpoint:
         options["checkpoint"] = str(Path(args.checkpoint).resolve())
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()

@@ -39,21 +39,23 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def _shard(job: tuple[list[Episode], dict[str, Any], str, str, str]) -> list[dict[str, Any]]:
+def _shard(job: tuple[list[Episode], dict[str, Any], str, str, str, dict[str, Any] | None]) -> list[dict[str, Any]]:
     from sim_worker.evaluation.in_process import EvalConfig, evaluate
 
-    episodes, options, houses_dir, hf_mode, agent = job
+    episodes, options, houses_dir, hf_mode, agent, partner = job
     threads = {} if agent == "random" else {"threads": 1}
-    config = EvalConfig(agent=agent, options={**options, **threads}, houses_dir=Path(houses_dir), hf_mode=hf_mode)
+    config = EvalConfig(agent=agent, options={**options, **threads}, houses_dir=Path(houses_dir), hf_mode=hf_mode,
+                        partner=partner)
     return [r.result_dict() for r in evaluate(episodes, config)]
 
 
 def run_variant(episodes: list[Episode], options: dict[str, Any], houses_dir: Path, processes: int,
-                hf_mode: str = "none", agent: str = "feudalnav") -> tuple[list[dict[str, Any]], float]:
+                hf_mode: str = "none", agent: str = "feudalnav", partner: dict[str, Any] | None = None
+                ) -> tuple[list[dict[str, Any]], float]:
     shards = [episodes[i::processes] for i in range(processes) if episodes[i::processes]]
     t0 = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(len(shards), initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-        parts = pool.map(_shard, [(s, options, str(houses_dir), hf_mode, agent) for s in shards])
+        parts = pool.map(_shard, [(s, options, str(houses_dir), hf_mode, agent, partner) for s in shards])
     seconds = time.perf_counter() - t0
     by_key = {r["episode_key"]: r for part in parts for r in part}
     return [by_key[e.key] for e in episodes], seconds

@@ -159,8 +159,12 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    minimum=0),
         OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
+        OptionSpec("home_decay", float, 0.85, "the weight an earlier sighting keeps per step in the goal estimate",
+                   minimum=0.0, maximum=1.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
         OptionSpec("look_around_scans", int, 3, "at most this many look-arounds an episode", minimum=0),
+        OptionSpec("look_around_m", float, 0.75, "a look-around starts where the estimate puts the goal point within "
+                   "this (m)", minimum=0.0),
         OptionSpec("start_scan", bool, False, "start the episode with a look-around (one of look_around_scans)"),
         OptionSpec("start_scan_best", bool, False, "start the episode with a full turn in place whose best sighting "
                    "alone places the goal point"),
@@ -185,6 +189,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "along their bearing (0: off)", minimum=0.0),
         OptionSpec("feedback_beacon", bool, True, "a partner's toward click also makes the node a place to go "
                    "(False: the paper's MPM edit alone)"),
+        OptionSpec("feedback_not_here", bool, True, "a partner's away click on the node the agent is at also says "
+                   "the goal is not here: no stop within 1 m of that place"),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
         BACKEND_OPTION,
     )

@@ -7,6 +7,7 @@ optional capabilities an agent declares (`Capabilities`). Agents are found by na
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -69,6 +70,19 @@ def capabilities(agent: object) -> Capabilities:
     if not isinstance(declared, Capabilities):
         raise TypeError(f"{agent!r}: `capabilities` must be a services.agents.Capabilities, got {type(declared).__name__}")
     return declared
+
+
+def reported_confidence(agent: object) -> float | None:
+    """The agent's ``last_goal_confidence`` where it declares the goal_confidence capability and it is a finite number
+    (not a bool); None otherwise: what step replies, live views and the simulated partner read."""
+    value = getattr(agent, "last_goal_confidence", None) if capabilities(agent).goal_confidence else None
+    if value is None or isinstance(value, bool):
+        return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
 
 
 def check_agent(agent: object) -> Capabilities:

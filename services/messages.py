@@ -13,8 +13,10 @@ an in-process agent sees, and service results equal in-process results.
 Decoding rejects, with a MessageError naming the problem: a wrong magic, an unknown schema version, an unknown
 or unexpected kind, a missing / extra / mistyped field, an observation whose body does not match its header.
 
-Versions: 4 adds the kind agent_catalog (V4_KINDS), always encoded as version 4. 3 adds optional fields (V3_FIELDS: the step request's ``want_waypoint``, the step reply's ``waypoint``, the
-result report's ``landmarks`` and ``frames``). A message is encoded as version 2 unless it sets one of them, so a
+Versions: 5 adds the live view's ``goal_confidence`` (V5_FIELDS), sent where the lease's ``live_extras`` option says
+the api reads it; a live view without it is encoded as before. 4 adds the kind agent_catalog (V4_KINDS), always
+encoded as version 4. 3 adds optional fields (V3_FIELDS: the step request's ``want_waypoint``, the step reply's
+``waypoint``, the result report's ``landmarks`` and ``frames``). A message is encoded as version 2 unless it sets one of them, so a
 peer of this build that uses none of them talks to a version-2 peer as before; a peer asks for them only where the
 other side said it reads them (the lease's ``result_extras`` option, a reset with ``want_waypoint`` that a version-2
 agent worker refuses, after which the sim worker resets again without it).
@@ -40,14 +42,16 @@ MAGIC = b"FNAV"
 # 2: the step messages name the lease `lease_id` (1 called it episode_id, which the REST api uses for its episode ids)
 # 3: optional waypoint in step replies, landmark nodes and first-person frames in result reports (V3_FIELDS)
 # 4: the agent worker's catalog (AgentCatalog, V4_KINDS), the agents it serves; the other kinds are as in 3
-SCHEMA_VERSION = 4
-SUPPORTED_VERSIONS = (2, 3, 4)
+# 5: the agent's goal confidence in the live view a human partner sees (V5_FIELDS)
+SCHEMA_VERSION = 5
+SUPPORTED_VERSIONS = (2, 3, 4, 5)
 V3_FIELDS: dict[str, frozenset[str]] = {
     "step_request": frozenset({"want_waypoint"}),
     "step_reply": frozenset({"waypoint"}),
     "result_report": frozenset({"landmarks", "frames"}),
 }
 V4_KINDS = frozenset({"agent_catalog"})
+V5_FIELDS: dict[str, frozenset[str]] = {"live_view": frozenset({"goal_confidence"})}
 MAX_KEEP_FRAMES = 32  # first-person frames a job may keep per episode (the job option keep_frames)
 _PREFIX = struct.Struct("<4sHI")
 MAX_HEADER_BYTES = 4 << 20
@@ -100,6 +104,7 @@ class RunOptions:
     human_step_ms: float | None = None  # in human-feedback jobs, at most one step per this many ms
     # the api reads ResultReport's version-3 fields (landmarks, frames): send them; None: it does not
     result_extras: bool | None = None
+    live_extras: bool | None = None  # the api reads LiveView's version-5 field (goal_confidence): send it
     keep_frames: int | None = None  # the job's option: first-person frames to keep per episode (0 or None: none)
 
     def __post_init__(self) -> None:
@@ -113,8 +118,10 @@ class RunOptions:
         k = self.keep_frames
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= MAX_KEEP_FRAMES):
             raise MessageError(f"run option keep_frames: must be an integer in 0..{MAX_KEEP_FRAMES}, got {k!r}")
-        if self.result_extras is not None and not isinstance(self.result_extras, bool):
-            raise MessageError(f"run option result_extras: must be true or false, got {self.result_extras!r}")
+        for name in ("result_extras", "live_extras"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, bool):
+                raise MessageError(f"run option {name}: must be true or false, got {value!r}")
 
     def as_options(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -204,6 +211,9 @@ class LiveView(Message):
     landmark_current: int | None = None
     view_jpeg: str = Field(min_length=1, max_length=1 << 20)
     goal_jpeg: str = Field(min_length=1, max_length=1 << 20)
+    # version 5 (sent where the lease's live_extras says the api reads it): the agent's goal confidence behind its
+    # last action, as its step reply gave it
+    goal_confidence: float | None = Field(default=None, allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------------------------------------- sim <-> agent
@@ -285,17 +295,19 @@ KINDS: dict[str, type[Message]] = {
 
 # ---------------------------------------------------------------------------------------------- codec
 def _versioned_header(msg: Message) -> tuple[int, dict[str, Any]]:
-    """The header and the version it needs: 4 for a kind of version 4, else 2 unless a version-3 field is set (those
-    at their default are left out)."""
+    """The header and the version it needs: 4 for a kind of version 4, 5 where a version-5 field is set, else 2
+    unless a version-3 field is set (optional fields at their default are left out)."""
     header = msg.model_dump(mode="json")
-    newer = V3_FIELDS.get(msg.KIND, frozenset())
-    for name in newer:
+    v3, v5 = V3_FIELDS.get(msg.KIND, frozenset()), V5_FIELDS.get(msg.KIND, frozenset())
+    for name in v3 | v5:
         if header.get(name) == type(msg).model_fields[name].get_default(call_default_factory=True):
             header.pop(name, None)
     header["type"] = msg.KIND
+    if v5 & header.keys():
+        return 5, header
     if msg.KIND in V4_KINDS:
         return 4, header
-    return (3 if newer & header.keys() else 2), header
+    return (3 if v3 & header.keys() else 2), header
 
 
 def encode(msg: Message) -> bytes | bytearray:
@@ -361,6 +373,8 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | tuple
     too_new = sorted(V3_FIELDS.get(kind, frozenset()) & header.keys()) if version < 3 else []
     if too_new:
         raise MessageError(f"a version {version} {kind} message carries {too_new}, which need schema version 3")
+    if version < 5 and (too_new := sorted(V5_FIELDS.get(kind, frozenset()) & header.keys())):
+        raise MessageError(f"a version {version} {kind} message carries {too_new}, which need schema version 5")
     allowed = (expected,) if isinstance(expected, type) else expected
     if allowed is not None and cls not in allowed:
         raise MessageError(f"unexpected message kind {kind!r} here (expected {[c.KIND for c in allowed]})")

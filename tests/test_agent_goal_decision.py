@@ -93,3 +93,12 @@ def test_start_scan_best_turns_a_full_circle_then_places_only_its_best_sighting(
                          close_in_steps=0)
     stopper.reset(obs, seed=0)
     assert [stopper.act(obs) for _ in range(FULL_TURN + 1)] == [Action.TURN_LEFT] * FULL_TURN + [Action.STOP]
+
+
+def test_the_homing_options_reach_the_estimate_and_the_look_around(tiny_weights: Path) -> None:
+    agent = make_agent(checkpoint=str(tiny_weights), backend="torch", home_decay=0.95, look_around_m=1.25)
+    assert agent.home.decay == 0.95 and agent.look.near_m == 1.25
+    default = make_agent(checkpoint=str(tiny_weights), backend="torch")
+    assert default.home.decay == 0.85 and default.look.near_m == 0.75
+    with pytest.raises(ValueError, match="home_decay"):
+        make_agent(checkpoint=str(tiny_weights), backend="torch", home_decay=1.5)

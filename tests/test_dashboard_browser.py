@@ -336,6 +336,9 @@ def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, 
     assert page.locator("#live-view").get_attribute("src").startswith("data:image/jpeg;base64,")  # type: ignore[union-attr]
     assert page.locator("#live-goal").get_attribute("src").startswith("data:image/jpeg;base64,")  # type: ignore[union-attr]
     assert page.locator("#live-status").inner_text().startswith("step ")
+    # FeudalNav's goal confidence behind its last action, which the simulated partner reads too
+    page.wait_for_function("document.getElementById('live-status').textContent.includes('goal confidence 0.')"
+                           " || document.getElementById('live-status').textContent.includes('goal confidence 1.')")
     node_id = int(node.get_attribute("data-node"))  # type: ignore[arg-type]
     node.click()
     assert page.locator("#live-node").input_value() == str(node_id)

@@ -204,5 +204,5 @@ def test_the_lease_tells_the_sim_worker_what_the_api_stores(tmp_path: Path) -> N
     bridge.watcher = types.SimpleNamespace(alive=lambda kind: ["agent-1"])  # type: ignore[assignment]
     first = bridge._lease(m.LeaseRequest(sim_worker_id="sim-1"))
     second = bridge._lease(m.LeaseRequest(sim_worker_id="sim-1"))
-    assert first.options == {"width": 64, "result_extras": True, "keep_frames": 5}
-    assert second.options == {"width": 64, "result_extras": True}
+    assert first.options == {"width": 64, "result_extras": True, "live_extras": True, "keep_frames": 5}
+    assert second.options == {"width": 64, "result_extras": True, "live_extras": True}

@@ -27,9 +27,9 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 JPEG = jpeg_b64(np.full((6, 8, 3), 128, np.uint8))
 
 
-def view(lease_id: str, step: int = 0, nodes: int = 2) -> bytes:
+def view(lease_id: str, step: int = 0, nodes: int = 2, confidence: float | None = None) -> bytes:
     return bytes(m.encode(m.LiveView(lease_id=lease_id, step_index=step, landmarks=[[float(i), 0.5 * i, 0.0] for i in range(nodes)],
-                                     landmark_current=nodes - 1, view_jpeg=JPEG, goal_jpeg=JPEG)))
+                                     landmark_current=nodes - 1, view_jpeg=JPEG, goal_jpeg=JPEG, goal_confidence=confidence)))
 
 
 class QuietBridge(BusBridge):
@@ -85,9 +85,10 @@ def test_live_endpoint_dashboard_and_node_check(tmp_path: Path) -> None:
         assert grant is not None and grant.job_id == job["id"]
         assert client.get(f"/episodes/{episode['id']}/live").status_code == 404  # running, no view yet
         holder["bridge"].track(grant.lease_id, "sim-1", "human")  # as the bridge does when it grants a lease over the bus
-        assert holder["bridge"].store_live(bus.Keys.live_view("sim-1", grant.lease_id), view(grant.lease_id, step=7, nodes=2))
+        assert holder["bridge"].store_live(bus.Keys.live_view("sim-1", grant.lease_id), view(grant.lease_id, step=7, nodes=2, confidence=0.5))
         live = client.get(f"/episodes/{episode['id']}/live").json()
         assert live["step_index"] == 7 and [n["node_id"] for n in live["landmarks"]] == [0, 1] and live["current_node"] == 1
+        assert live["goal_confidence"] == 0.5
         img = cv2.imdecode(np.frombuffer(base64.b64decode(live["view_jpeg"]), np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (6, 8, 3)
         body = {"episode_key": grant.episode_key, "kind": "away"}
@@ -135,3 +136,30 @@ def test_publisher_sends_views_and_paces_the_episode() -> None:
     assert [len(v.landmarks) for v in views] == [1, 2, 3] and views[-1].landmark_current == 2
     img = cv2.imdecode(np.frombuffer(base64.b64decode(views[0].view_jpeg), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (24, 32, 3)
+
+
+class ConfidentAgent(GraphAgent):
+    capabilities = Capabilities(landmarks=True, goal_confidence=True)
+    last_goal_confidence: float | None = 0.93
+
+
+def test_the_goal_confidence_travels_as_schema_5_only_where_the_api_reads_it() -> None:
+    obs = Observation(np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32))
+    session, agent = FakeSession(), ConfidentAgent()
+    LivePublisher(session, "s", "l", obs, agent, step_s=0.0, with_confidence=True).on_step(0, obs)
+    LivePublisher(session, "s", "l", obs, agent, step_s=0.0).on_step(1, obs)  # an api that does not read it
+    agent.last_goal_confidence = float("nan")  # not a number: shown as none
+    LivePublisher(session, "s", "l", obs, agent, step_s=0.0, with_confidence=True).on_step(2, obs)
+    versions = [int.from_bytes(p[4:6], "little") for _, p in session.puts]
+    views = [m.decode(p, m.LiveView) for _, p in session.puts]
+    assert versions == [5, 2, 2] and [v.goal_confidence for v in views] == [0.93, None, None]
+    # an older peer's version cannot carry it, and the field takes finite numbers only
+    downgraded = bytearray(session.puts[0][1])
+    downgraded[4:6] = (4).to_bytes(2, "little")
+    with pytest.raises(m.MessageError, match="goal_confidence.*need schema version 5"):
+        m.decode(bytes(downgraded), m.LiveView)
+    with pytest.raises(ValueError):
+        m.LiveView(lease_id="l", step_index=0, view_jpeg=JPEG, goal_jpeg=JPEG, goal_confidence=float("inf"))
+    assert m.RunOptions.from_options({"live_extras": True}).live_extras is True
+    with pytest.raises(m.MessageError, match="live_extras"):
+        m.RunOptions(live_extras="yes")  # type: ignore[arg-type]

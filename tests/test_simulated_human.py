@@ -111,3 +111,39 @@ def test_an_agent_at_the_goal_that_does_not_stop_is_told_to_look_here_again(env)
                                                    {"step": 80, "node_id": 0, "kind": "toward"}]
     far = _episode(env, start, (10.5, 3.2))  # the same agent far from the goal: nothing to point at
     assert run_episode(env, far, Lingerer(), seed=0, max_steps=100, hf_mode="simulated").agent_info["interventions"] == []
+
+
+class Doubter(Spinner):
+    """Turns in place, sure it sees the goal (its reported goal confidence is high)."""
+
+    capabilities = Capabilities(observes=False, landmarks=True, interventions=True, goal_confidence=True)
+
+    def __init__(self, confidence: float = 0.95) -> None:
+        super().__init__((0.0, 0.0))
+        self.nodes = {0: (0.0, 0.0)}
+        self.last_goal_confidence = confidence
+
+
+def test_not_here_an_agent_sure_of_a_look_alike_far_from_the_goal_is_told_so_once_per_place(env):
+    start = Pose(1.0, 4.0, 0.0)
+    far = _episode(env, start, (10.5, 3.2))
+    run = run_episode(env, far, Doubter(), seed=0, max_steps=100, hf_mode="simulated")  # the partner's default
+    log = run.agent_info["interventions"]
+    assert log[0] == {"step": 1, "node_id": 0, "kind": "away"}
+    assert [e for e in log if e["step"] % 40] == [log[0]]  # turning in place: not again at the same place
+    # the partner without it, or a low confidence: no such click
+    assert all(e["step"] % 40 == 0 for e in run_episode(env, far, Doubter(), seed=0, max_steps=100, hf_mode="simulated",
+                                                         partner={"not_here": False}).agent_info["interventions"])
+    assert all(e["step"] % 40 == 0 for e in
+               run_episode(env, far, Doubter(0.5), seed=0, max_steps=100, hf_mode="simulated").agent_info["interventions"])
+    # 1.4 m from the goal (within not_here_m), a node at the goal: no "not here", and the look's "away" from the
+    # agent's node is held back too
+    near = _episode(env, start, (2.4, 4.0))
+    logs = {}
+    for flag in (False, True):
+        agent = Doubter()
+        agent.nodes[1] = (1.4, 0.0)
+        logs[flag] = run_episode(env, near, agent, seed=0, max_steps=41, hf_mode="simulated",
+                                 partner={"not_here": flag}).agent_info["interventions"]
+    assert logs[False] == [{"step": 40, "node_id": 1, "kind": "toward"}, {"step": 40, "node_id": 0, "kind": "away"}]
+    assert logs[True] == [{"step": 40, "node_id": 1, "kind": "toward"}]

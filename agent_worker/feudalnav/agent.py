@@ -44,6 +44,7 @@ from agent_worker.feudalnav.clearance import Clearance
 from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
 from agent_worker.feudalnav.landmarks import LandmarkGraph
+from agent_worker.feudalnav.not_here import NotHere
 from agent_worker.feudalnav.novelty import VisitMemory
 from agent_worker.feudalnav.start_scan import StartScan
 from agent_worker.feudalnav.unstuck import Unstuck
@@ -94,10 +95,12 @@ class AgentOptions:
     # within home_stop_m of the estimate (0 = P(stop) alone stops, which val dev chose: agent README)
     homing: bool = True
     home_stop_m: float = 0.0
-    # with homing: turn in place once where the estimate puts the goal point within 0.75 m (the stop rule sees the
-    # goal only facing its way); at most look_around_scans times an episode, 1 m apart
+    home_decay: float = 0.85  # the weight an earlier sighting keeps per step in the goal estimate
+    # with homing: turn in place once where the estimate puts the goal point within look_around_m (the stop rule sees
+    # the goal only facing its way); at most look_around_scans times an episode, 1 m apart
     look_around: bool = True
     look_around_scans: int = 3
+    look_around_m: float = 0.75
     # with homing: the episode starts with a turn in place (one of the look-arounds), so that a goal in sight from the
     # start is placed before the first move
     start_scan: bool = False
@@ -130,6 +133,8 @@ class AgentOptions:
     # a partner's "toward" click also makes the node the waypoint's target until reached, then a turn in place
     # (agent_worker.feudalnav.beacon, a deviation from the paper's MPM edit alone, kept because val said so)
     feedback_beacon: bool = True
+    # a partner's "away" on the agent's own node also says "not here" (agent_worker.feudalnav.not_here, a deviation)
+    feedback_not_here: bool = True
     threads: int = 0  # torch threads; 0 = leave torch's default
     # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
     # same weights into the data folder's cache at first use
@@ -149,11 +154,11 @@ class AgentOptions:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
-        for name in ("home_stop_m", "look_around_scans", "clearance_m", "clearance_stall_m", "escape_stall_m",
+        for name in ("home_stop_m", "look_around_scans", "look_around_m", "clearance_m", "clearance_stall_m", "escape_stall_m",
                      "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm"):
+        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -204,10 +209,12 @@ class FeudalNavAgent:
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps, stall_m=self.options.escape_stall_m)
-        self.home = GoalEstimate()
-        self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans)
+        self.home = GoalEstimate(decay=self.options.home_decay)
+        self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans,
+                               near_m=self.options.look_around_m)
         self.start = StartScan(enabled=self.options.start_scan_best)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
+        self.not_here = NotHere(enabled=self.options.feedback_not_here)
         self.visits = VisitMemory(gain=self.options.novelty_gain)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead,
                                 confirm=self.options.close_in_confirm > 0)
@@ -225,14 +232,9 @@ class FeudalNavAgent:
         self._history.clear()
         self.last = None
         self._stop_run = 0
-        self.unstuck.reset()
-        self.home.reset()
-        self.look.reset()
-        self.start.reset()
-        self.beacon.reset()
-        self.close_in.reset()
-        self.clearance.reset()
-        self.visits.reset()
+        for part in (self.unstuck, self.home, self.look, self.start, self.beacon, self.not_here, self.close_in,
+                     self.clearance, self.visits):
+            part.reset()
         self.visits.visit(self.home.pose)
         if self.options.matcher == "learned":
             arr = rgbd_tensor_array(goal.rgb, goal.depth, self.models.image_size)
@@ -246,11 +248,11 @@ class FeudalNavAgent:
 
     def episode_info(self) -> dict[str, Any]:
         """Per-episode diagnostics for in-process results: escapes started, forward moves that were blocked, goal
-        sightings that placed the goal point, look-arounds, beacons reached, approaches closing in on a stop, forward
-        moves turned aside for clearance."""
+        sightings that placed the goal point, look-arounds, beacons reached, places the partner ruled out, approaches
+        closing in on a stop, forward moves turned aside for clearance."""
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
-                "beacons_reached": self.beacon.arrivals,
+                "beacons_reached": self.beacon.arrivals, "not_here": len(self.not_here.places),
                 "close_ins": self.close_in.started, "clearance_turns": self.clearance.vetoes,
                 "bump_turns": self.clearance.bump_vetoes}
 
@@ -285,6 +287,10 @@ class FeudalNavAgent:
             self.beacon.point_to(node_id, node.position_m, self.landmarks.pose, self.home.pose)
         else:
             self.beacon.leave(node_id)
+            if node_id == self.landmarks.current and self.not_here.mark(self.home.pose[:2]):
+                self.close_in.cancel()
+                if self.home.xy is not None and self.not_here.covers(self.home.xy):
+                    self.home.drop()
 
     def feedback(self, kind: str, latent_xy: tuple[float, float], radius_px: float = FEEDBACK_RADIUS_PX) -> None:
         """"toward": forget visits around a landmark (explore it again); "away": fill it in (avoid it)."""
@@ -345,7 +351,8 @@ class FeudalNavAgent:
         if self.beacon.arrived or (self.options.start_scan and self.last is None):
             self.look.start(self.home.pose)  # the partner's landmark reached, or the episode's first step
         self._stop_run = self._stop_run + 1 if decision.stop else 0
-        stop_rule = self._stop_run >= self.options.stop_steps and not self.start.active  # the start scan only looks
+        stop_rule = (self._stop_run >= self.options.stop_steps and not self.start.active  # the start scan only looks
+                     and not self.not_here.covers(self.home.pose[:2]))
         action = self.close_in.step(stop_rule, rel, self.unstuck.bumped,
                                     decision.confidence >= self.options.close_in_confirm)
         if action is None and self.start.active:
@@ -399,7 +406,7 @@ class FeudalNavAgent:
             if self.start.active:
                 self.start.sighting(p_near, x, range_m, self.home.pose)  # placed once the start scan is complete
             else:
-                self.home.measure(x, range_m, p_near)
+                self.home.measure(x, range_m, p_near, veto=self.not_here.covers)
         rel = self.home.relative()
         if rel is None:
             return _GoalDecision(wp, p_stop, 0.0, None, stop)

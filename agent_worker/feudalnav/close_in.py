@@ -41,6 +41,10 @@ class CloseIn:
         self._left, self._moves, self._blind, self.active, self.started = 0, 0, False, False, 0
         self.unconfirmed = 0
 
+    def cancel(self) -> None:
+        """Give up an approach under way (the partner said the goal is not here)."""
+        self.active = False
+
     def _end(self, confirmed: bool) -> Action | None:
         self.active = False
         if not self.confirm or confirmed or self.unconfirmed >= MAX_UNCONFIRMED:

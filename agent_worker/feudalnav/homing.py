@@ -13,6 +13,7 @@ agent's own actions; a forward move that did not change the view (agent_worker.f
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from agent_worker.feudalnav.landmarks import dead_reckon
@@ -54,7 +55,7 @@ class GoalEstimate:
             self.weight *= self.decay
             self.age += 1
             if self.age > self.max_age:
-                self.xy, self.weight = None, 0.0
+                self.drop()
 
     def undo_forward(self) -> None:
         """The last forward move was blocked: the agent did not move."""
@@ -62,14 +63,17 @@ class GoalEstimate:
         self.pose = (x - FORWARD_STEP_M * math.cos(yaw), y - FORWARD_STEP_M * math.sin(yaw), yaw)
 
     def measure(self, x: float, range_m: float, confidence: float,
-                pose: tuple[float, float, float] | None = None) -> None:
+                pose: tuple[float, float, float] | None = None,
+                veto: Callable[[tuple[float, float]], bool] | None = None) -> None:
         """A sighting: the goal point at image column ``x``, ``range_m`` away, seen with ``confidence`` from the
-        current pose (or from ``pose``, an earlier one of the same frame)."""
+        current pose (or from ``pose``, an earlier one of the same frame); ignored where ``veto`` rules its point out."""
         if not (math.isfinite(range_m) and math.isfinite(x)) or confidence <= 0:
             return
         px, py, yaw = self.pose if pose is None else pose
         b = yaw + bearing_of_x(x)
         pt = (px + range_m * math.cos(b), py + range_m * math.sin(b))
+        if veto is not None and veto(pt):
+            return
         if self.xy is None:
             self.xy, self.weight = pt, confidence
         else:
@@ -78,6 +82,10 @@ class GoalEstimate:
             self.weight = w
         self.age = 0
         self.sightings += 1
+
+    def drop(self) -> None:
+        """Forget the goal point (the pose stays)."""
+        self.xy, self.weight = None, 0.0
 
     def relative(self) -> tuple[float, float] | None:
         """(distance m, bearing rad, + = left) of the estimated goal point from the current pose, or None."""

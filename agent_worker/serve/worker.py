@@ -33,7 +33,7 @@ from services import bus
 from services import messages as m
 from services.agent_options import INFERENCE_BACKENDS, option_json
 from services.agent_registry import agent_spec, agents, make_agent, resolve_factory
-from services.agents import Agent, AgentSpec, capabilities
+from services.agents import Agent, AgentSpec, capabilities, reported_confidence
 from services.nav_types import Action
 
 log = logging.getLogger(__name__)
@@ -167,14 +167,7 @@ class AgentServer:
     @staticmethod
     def _goal_confidence(agent: Agent) -> float | None:
         """The agent's ``last_goal_confidence`` after its step; None when it has none (or not a finite number)."""
-        value = agent.last_goal_confidence if capabilities(agent).goal_confidence else None  # type: ignore[attr-defined]
-        if value is None or isinstance(value, bool):
-            return None
-        try:
-            value = float(value)
-        except (TypeError, ValueError):
-            return None
-        return value if math.isfinite(value) else None
+        return reported_confidence(agent)
 
     @staticmethod
     def _new_landmarks(ep: _Episode) -> tuple[list[list[float]], int | None] | None:

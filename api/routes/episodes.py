@@ -97,4 +97,5 @@ def get_live(episode_id: EpisodeId, request: Request, scheduler: SchedulerDep) -
         episode_id=episode_id, job_id=current.job_id, episode_key=current.episode_key, step_index=view.step_index,
         age_s=age, landmarks=[LandmarkOut(node_id=int(n[0]), x_m=n[1], y_m=n[2]) for n in view.landmarks],
         current_node=view.landmark_current, view_jpeg=view.view_jpeg, goal_jpeg=view.goal_jpeg,
+        goal_confidence=view.goal_confidence,
     )

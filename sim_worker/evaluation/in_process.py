@@ -34,6 +34,7 @@ class EvalConfig:
     seed: int = 0
     max_steps: int = MAX_EPISODE_STEPS
     hf_mode: str = "none"  # or "simulated": a SimulatedHuman nudges the agent (sim_worker.evaluation.simulated_human)
+    partner: Mapping[str, Any] | None = None  # the SimulatedHuman's parameters other than its defaults
 
 
 def evaluate(
@@ -53,7 +54,7 @@ def evaluate(
             env = cache.env(ep.scene_id)
             agent = build_agent(config.agent, config.options, env, ep)
             run = run_episode(env, ep, agent, seed=episode_seed(config.seed, ep.key), max_steps=config.max_steps,
-                              hf_mode=config.hf_mode)
+                              hf_mode=config.hf_mode, partner=config.partner)
             runs[i] = run
             if on_episode is not None:
                 on_episode(i, run)

@@ -77,6 +77,7 @@ def run_episode(
     on_step: Callable[[int, Observation], None] | None = None,
     hf_mode: str = "none",
     after_act: Callable[[int, Observation | None], None] | None = None,
+    partner: Mapping[str, Any] | None = None,
 ) -> EpisodeRun:
     """Run `agent` from the episode's start until it stops or takes `max_steps` actions.
 
@@ -85,7 +86,8 @@ def run_episode(
     before the agent does (interventions, live views); `after_act` sees it again once the agent acted on it (frames
     kept with the agent's waypoint, sim_worker.service.frames). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
     agent (sim_worker.evaluation.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
-    interventions come from outside (the service forwards them); "none" runs the agent alone.
+    interventions come from outside (the service forwards them); "none" runs the agent alone. ``partner``: the
+    SimulatedHuman's parameters other than its defaults (benches compare partners; the service uses the defaults).
 
     After each action the agent's ``last_goal_confidence`` (None, or no such capability: no confidence) is recorded with the
     distance to the goal of the pose the observation was taken at: the run's goal trace (AUC diagnostics).
@@ -96,7 +98,7 @@ def run_episode(
     if hf_mode == "simulated":
         from sim_worker.evaluation.simulated_human import SimulatedHuman
 
-        human = SimulatedHuman(env, episode, agent)  # looks at poses and the landmark graph, never at images
+        human = SimulatedHuman(env, episode, agent, **(partner or {}))  # looks at poses and the landmark graph, never at images
 
     if env.house.name != episode.scene_id:
         raise ValueError(f"episode {episode.key} is for scene {episode.scene_id!r}, env holds {env.house.name!r}")

@@ -219,7 +219,7 @@ class SimWorker:
 
                     pace_ms = run_options.human_step_ms if run_options.human_step_ms is not None else DEFAULT_HUMAN_STEP_MS
                     on_step = LivePublisher(self.session, self.settings.worker_id, lease.lease_id, env.observe(episode.goal), agent,
-                                            pace_ms / 1000.0).on_step
+                                            pace_ms / 1000.0, bool(run_options.live_extras)).on_step
                 keeper = FrameKeeper(run_options.keep_frames, agent) if _keeps_frames(run_options) else None
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,

@@ -36,7 +36,8 @@
       const r = await fetch(`/episodes/${EP}/live`); const v = await r.json();
       if (r.ok) {
         running = true;
-        $('live-status').textContent = `step ${v.step_index} · ${v.landmarks.length} landmark nodes · at node ${v.current_node ?? '-'}`;
+        const conf = v.goal_confidence == null ? '' : ` · goal confidence ${v.goal_confidence.toFixed(2)}`;
+        $('live-status').textContent = `step ${v.step_index} · ${v.landmarks.length} landmark nodes · at node ${v.current_node ?? '-'}${conf}`;
         $('live-view').src = 'data:image/jpeg;base64,' + v.view_jpeg; $('live-goal').src = 'data:image/jpeg;base64,' + v.goal_jpeg;
         draw(v.landmarks, v.current_node);
       } else {

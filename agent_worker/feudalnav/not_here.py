@@ -1,0 +1,35 @@
+"""Places the human partner said the goal is not at (a deviation from the paper's MPM edit alone; option
+feedback_not_here, kept because val said so: agent README, "Not here").
+
+In the paper an "away" click on a landmark fills its MPM region in, so that exploration leaves it. The largest kind
+of FeudalNav's failures here is the false stop: the goal head takes a look-alike view for the goal and the episode ends
+before any click can change the way there. An "away" click on the node the agent is at also says "not here": the
+agent's dead-reckoned position becomes a place it does not stop within ``radius_m`` of, a closing in under way is
+given up, and a goal estimate there (placed by the look-alike) is dropped, as are later sightings that would place
+the goal point there again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass
+class NotHere:
+    enabled: bool = True
+    radius_m: float = 1.0
+    places: list[tuple[float, float]] = field(default_factory=list, init=False)
+
+    def reset(self) -> None:
+        self.places = []
+
+    def mark(self, xy: tuple[float, float]) -> bool:
+        """The partner said "not here" where the agent is, at dead-reckoned ``xy``; False when disabled."""
+        if self.enabled:
+            self.places.append((float(xy[0]), float(xy[1])))
+        return self.enabled
+
+    def covers(self, xy: tuple[float, float]) -> bool:
+        """``xy`` lies within ``radius_m`` of a place the partner ruled out."""
+        return any(math.hypot(xy[0] - p[0], xy[1] - p[1]) < self.radius_m for p in self.places)
