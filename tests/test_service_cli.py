@@ -187,7 +187,7 @@ def test_a_signal_to_the_whole_group_stops_the_tree_in_order(tmp_path: Path, sig
                 if len(alive) == 3:  # the agent worker and both sim runners
                     break
                 time.sleep(0.3)
-            time.sleep(5.0)  # the runners idle, polling for leases
+            time.sleep(1.5)  # the runners idle, polling for leases (every idle_poll_s, 0.5 s)
             os.killpg(up.pid, signum)
             rc = up.wait(timeout=60)
         finally:
