@@ -135,7 +135,7 @@ def create_app(
 
     app = FastAPI(
         title="feudalnav",
-        version="0.2.0",  # 0.2.0: users (a wrong token is 401, 403 is a refusal by role or owner), owner, GET /me, GET /audit
+        version="0.3.0",  # 0.3.0: a job's `partner` and GET /partner; 0.2.0: users (a wrong token is 401, 403 is a refusal by role or owner), owner, GET /me, GET /audit
         description=(
             "Distributed evaluation of FeudalNav image-goal navigation agents. Submit a job (an agent x a set "
             "of episodes), follow its progress, read its results in the paper's Table 1 layout or as CSV. "

@@ -267,7 +267,8 @@ class BusBridge:
             # result_extras: this api stores landmark nodes and kept frames (ResultReport schema 3); live_extras: it
             # shows the human partner the agent's goal confidence (LiveView schema 5)
             options=dataclasses.replace(self.run_options, result_extras=True, live_extras=True,
-                                        keep_frames=int(getattr(grant, "keep_frames", 0)) or None).as_options(),
+                                        keep_frames=int(getattr(grant, "keep_frames", 0)) or None,
+                                        partner=dict(getattr(grant, "partner", None) or {}) or None).as_options(),
         )
 
     def _holder_gone(self, sim_worker_id: str, lease_id: str) -> bool:

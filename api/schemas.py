@@ -6,7 +6,7 @@ import math
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
 
 from api.episode_selection import NAME_PATTERN
 from services.agent_registry import NAME_PATTERN as AGENT_NAME_PATTERN
@@ -51,6 +51,11 @@ class JobIn(BaseModel):
                     "(JPEG, 1 to 5 kB each, up to the api's frames_max_bytes_per_job per job); 0: none. Agents that ignore "
                     "images keep none",
     )
+    partner: dict[str, StrictBool | StrictInt | StrictFloat] = Field(
+        default_factory=dict, max_length=32,
+        description="the simulated partner's parameters (hf_mode simulated only), as GET /partner lists them; the rest "
+                    "keep their defaults",
+    )
 
 
 class JobOut(BaseModel):
@@ -69,6 +74,7 @@ class JobOut(BaseModel):
     seed: int
     priority: int
     keep_frames: int = Field(default=0, description="first-person frames kept per episode (0: none)")
+    partner: dict[str, Any] = Field(default_factory=dict, description="the simulated partner's parameters the job set")
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None

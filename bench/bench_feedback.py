@@ -20,7 +20,6 @@ Run: python bench/bench_feedback.py [--subset dev] [--per-cell A:B] [--processes
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -96,14 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.processes < 1:
         ap.error("--processes must be >= 1")
-    from sim_worker.evaluation.simulated_human import SimulatedHuman
+    from services.partner_options import PARTNER_DEFAULTS, check_partner
 
     overrides = parse_options(args.partner, "--partner")
-    partner_defaults = {f.name: f.default for f in dataclasses.fields(SimulatedHuman)
-                        if f.init and f.name not in ("env", "episode", "agent", "log")}
-    known = set(partner_defaults)
-    if unknown := sorted(set(overrides) - known):
-        ap.error(f"--partner: no such parameter {unknown}; the partner's are {sorted(known)}")
+    try:
+        check_partner(overrides)
+    except ValueError as err:
+        ap.error(f"--partner: {err}")
+    partner_defaults = PARTNER_DEFAULTS
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sim_worker.episodes.splits import build_episodes, load_episodes
 

@@ -120,12 +120,14 @@ def _json_type(value: Any) -> str:
 
 
 class OptionError(ValueError):
-    """Options an agent cannot be built with; `problems` maps each option at fault to why."""
+    """Options an agent cannot be built with; `problems` maps each option at fault to why. `field` is the job field
+    they came in: "variant" (an agent's options) or "partner" (services.partner_options)."""
 
-    def __init__(self, agent: str, problems: Mapping[str, str]) -> None:
+    def __init__(self, agent: str, problems: Mapping[str, str], field: str = "variant") -> None:
         self.agent = agent
         self.problems = dict(problems)
-        super().__init__("; ".join(f"variant.{name}: {why}" for name, why in self.problems.items()))
+        self.field = field
+        super().__init__("; ".join(f"{field}.{name}: {why}" for name, why in self.problems.items()))
 
 
 # where a learned agent's networks run (agent_worker/nn/backends.py); the api checks a job's choice without torch

@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.agent_options import AGENT_NAME_PATTERN
 from services.nav_types import Action, Observation
+from services.partner_options import check_partner
 from services.states import HF_MODES, HfMode, InterventionSource  # noqa: F401  (HF_MODES re-exported)
 
 
@@ -106,6 +107,9 @@ class RunOptions:
     result_extras: bool | None = None
     live_extras: bool | None = None  # the api reads LiveView's version-5 field (goal_confidence): send it
     keep_frames: int | None = None  # the job's option: first-person frames to keep per episode (0 or None: none)
+    # the job's option: the simulated partner's parameters (services.partner_options; None: its defaults). A sim
+    # worker of a build before it ignores the option (from_options) and runs the default partner
+    partner: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -122,6 +126,13 @@ class RunOptions:
             value = getattr(self, name)
             if value is not None and not isinstance(value, bool):
                 raise MessageError(f"run option {name}: must be true or false, got {value!r}")
+        if self.partner is not None:
+            if not isinstance(self.partner, Mapping):
+                raise MessageError(f"run option partner: must be an object, got {self.partner!r}")
+            try:
+                check_partner(self.partner)
+            except ValueError as err:
+                raise MessageError(f"run option {err}") from None
 
     def as_options(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}

@@ -79,6 +79,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     s.add_argument("--max-episodes", type=int, help="cap on the number of episodes")
     s.add_argument("--failures-of", type=int, metavar="JOB", help="only the episodes job JOB did not succeed on")
     s.add_argument("--hf-mode", choices=HF_MODES, default=HfMode.NONE.value, help="human-feedback mode")
+    s.add_argument("--partner", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter of the simulated partner, with --hf-mode simulated (repeatable; GET /partner lists them)")
     s.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
     s.add_argument("--priority", type=int, default=0, help="higher runs first")
     s.add_argument("--api", default=os.environ.get("FEUDALNAV_API_URL", DEFAULT_API), help=f"api base URL (default {DEFAULT_API})")
@@ -314,6 +316,9 @@ def job_body(args: argparse.Namespace) -> dict[str, Any]:
     variant = parse_variant(args.variant)
     if variant:
         body["variant"] = variant
+    partner = parse_key_values(getattr(args, "partner", []), "--partner")
+    if partner:
+        body["partner"] = partner
     for key, value in (("checkpoint", args.checkpoint), ("subset", args.subset), ("curvatures", args.curvature),
                        ("difficulties", args.difficulty), ("max_episodes", args.max_episodes),
                        ("failures_of", args.failures_of)):

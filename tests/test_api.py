@@ -233,6 +233,11 @@ def test_auth_missing_and_wrong_token(client: TestClient) -> None:
         ({"difficulties": ["hard"], "split": "partial"}, "difficulties", "no episode file for 'hard'"),
         ({"colour": "red"}, "colour", "Extra inputs"),
         ({"agent": None}, "agent", "string"),
+        ({"partner": {"check_every": 5}}, "partner", "need hf_mode 'simulated', got 'none'"),
+        ({"partner": {"patience": 3}, "hf_mode": "simulated"}, "partner", "has no parameter 'patience'; its parameters are: check_every"),
+        ({"partner": {"not_here_confidence": 1.5}, "hf_mode": "simulated"}, "partner", "expected a finite number in [0, 1], got 1.5"),
+        ({"partner": {"check_every": 0}, "hf_mode": "simulated"}, "partner", "expected an integer in [1, 100000], got 0"),
+        ({"partner": {"not_here": "yes"}, "hf_mode": "simulated"}, "partner", "not_here.bool: Input should be a valid boolean"),
     ],
 )
 def test_bad_inputs_name_the_field(
@@ -373,3 +378,14 @@ def test_what_the_fuzzer_found_is_refused_cleanly(client: TestClient) -> None:
     assert "400" in responses
     r = client.post("/jobs", json={"agent": "random", "split": "test"})
     assert r.status_code == 401 and r.json()["message"].startswith("missing bearer token") and r.headers["WWW-Authenticate"] == "Bearer"
+
+
+def test_a_simulated_partners_parameters_are_listed_stored_and_leased(client: TestClient) -> None:
+    listed = client.get("/partner", headers=AUTH).json()
+    assert {p["name"]: p["default"] for p in listed}["not_here_confidence"] == 0.9
+    job = submit(client, hf_mode="simulated", partner={"not_here_confidence": 0.5, "check_every": 10})
+    assert job["partner"] == {"not_here_confidence": 0.5, "check_every": 10}
+    assert client.get(f"/jobs/{job['id']}", headers=AUTH).json()["partner"] == job["partner"]
+    assert submit(client)["partner"] == {}
+    grant = scheduler_of(client).request_lease("sim-1", ["agent-1"])
+    assert grant is not None and grant.job_id == job["id"] and grant.partner == job["partner"]

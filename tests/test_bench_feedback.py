@@ -42,4 +42,7 @@ def test_the_reruns_replace_the_failures_per_difficulty_with_their_interventions
 def test_an_unknown_partner_parameter_is_refused_by_name(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         bench_feedback.main(["--partner", "patience=3"])
-    assert "no such parameter ['patience']" in capsys.readouterr().err
+    assert "partner.patience: the simulated partner has no parameter 'patience'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench_feedback.main(["--partner", "not_here_confidence=2"])
+    assert "partner.not_here_confidence: expected a finite number in [0, 1], got 2" in capsys.readouterr().err

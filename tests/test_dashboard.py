@@ -92,6 +92,12 @@ def test_values_are_escaped(client: TestClient) -> None:
         assert "<script>alert" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page, url
 
 
+def test_the_job_page_shows_the_partner_parameters_a_job_set(client: TestClient) -> None:
+    job_id = submit(client, hf_mode="simulated", partner={"not_here_confidence": 0.8})["id"]
+    assert "(partner not_here_confidence=0.8)" in client.get(f"/dashboard/jobs/{job_id}").text
+    assert "(partner" not in client.get(f"/dashboard/jobs/{submit(client)['id']}").text
+
+
 def test_jobs_page_issues_a_constant_number_of_queries(client: TestClient) -> None:
     s = scheduler_of(client)
     engine = s._sessions.kw["bind"]

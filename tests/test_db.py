@@ -100,6 +100,7 @@ def test_upgrade_keeps_existing_rows(tmp_path: Path) -> None:
         job = s.get(Job, 1)
         assert job is not None and (job.state, job.last_served_seq) == ("running", 3)
         assert job.owner == "admin"  # revision 0006: the jobs of the one token of then are the first admin's
+        assert job.partner == {}  # revision 0007: the simulated partner's defaults
         assert job.created_at == datetime(2026, 1, 1, tzinfo=timezone.utc)
         task = s.scalars(select(EpisodeTask)).one()
         assert task.record == {"scene_id": "a"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import struct
 
 import numpy as np
@@ -123,6 +124,12 @@ def test_run_options_round_trip_ignore_unknown_and_name_bad_values() -> None:
     assert isinstance(reply, m.LeaseReply) and m.RunOptions.from_options(reply.options) == options
     assert m.RunOptions().as_options() == {}  # unset: the sim worker's own settings
     assert m.RunOptions.from_options({"width": 64, "from_a_newer_api": 1}) == m.RunOptions(width=64)
+    partner = m.RunOptions(partner={"not_here_confidence": 0.5, "check_every": 10})
+    assert m.RunOptions.from_options(partner.as_options()) == partner
+    for bad, text in (({"patience": 3}, "partner.patience: the simulated partner has no parameter"),
+                      ({"check_every": 0}, "partner.check_every: expected an integer in [1, 100000]"), ([1], "must be an object")):
+        with pytest.raises(m.MessageError, match=re.escape(text)):
+            m.RunOptions(partner=bad)  # type: ignore[arg-type]
     with pytest.raises(m.MessageError, match="width"):
         m.RunOptions.from_options({"width": "wide"})
     with pytest.raises(m.MessageError, match="human_step_ms"):

@@ -85,6 +85,9 @@ def test_submit_body_and_table() -> None:
                                       "--max-episodes", "5", "--variant", "mpm=true", "--variant", "waynet=rgbd", "--wait"])
     assert job_body(args) == {"agent": "oracle", "split": "test", "hf_mode": "none", "seed": 0, "priority": 0, "subset": "smoke",
                               "curvatures": ["curved"], "difficulties": ["easy"], "max_episodes": 5, "variant": {"mpm": True, "waynet": "rgbd"}}
+    args = build_parser().parse_args(["submit", "--agent", "feudalnav", "--hf-mode", "simulated", "--partner", "not_here=false",
+                                      "--partner", "check_every=20"])
+    assert job_body(args)["partner"] == {"not_here": False, "check_every": 20}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_variant(["novalue"])
     text = table_text({"job_id": 1, "state": "done", "episodes": 2, "table": [

@@ -75,6 +75,27 @@ def test_feudalnav_with_simulated_human_through_the_service(weights: Path, servi
     assert results["goal_steps"] == sum(ref["metrics"]["num_steps"] for ref in reference.values())
 
 
+def test_a_jobs_partner_parameters_reach_the_simulated_partner(weights: Path, service: tuple[Service, list]) -> None:
+    """The job's `partner`: the tiny head's goal confidence never reaches the default 0.9, so a partner that says
+    "not here" from any confidence on, a step apart, clicks "away" on the agent's node from the first step: as many
+    clicks as it may make, every one an "away", the same as the in-process loop with the same parameters."""
+    svc, episodes = service
+    partner = {"not_here_confidence": 0.0, "not_here_m": 0.0, "not_here_spacing_m": 0.0, "max_interventions": 3}
+    job = svc.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="simulated", seed=4, max_episodes=1,
+                     variant=NO_STOP, partner=partner)
+    assert job["partner"] == partner
+    done = svc.wait_job(job["id"], timeout=240)
+    assert done["state"] == "done", svc.logs()
+    (row,) = svc.episodes(job["id"])
+    (ref,) = in_process_results(svc.data_dir, [e for e in episodes if e.key == row["episode_key"]], "feudalnav", seed=4,
+                                options={"checkpoint": str(weights), **NO_STOP}, hf_mode="simulated",
+                                max_steps=MAX_STEPS, partner=partner).values()
+    clicks = [(i["node_id"], i["kind"]) for i in svc.episode_detail(row["id"])["interventions"]]
+    assert clicks == [(i["node_id"], i["kind"]) for i in ref["agent_info"]["interventions"]]
+    assert len(clicks) == 3 and {kind for _, kind in clicks} == {"away"}, clicks
+    assert ref["agent_info"]["not_here"] >= 1  # FeudalNav took them as "not here"
+
+
 def test_human_partner_sees_the_episode_and_steps_in(weights: Path, service: tuple[Service, list]) -> None:
     """hf_mode human: the sim worker publishes the live view, paced; the partner reads it over REST, names a node
     of the graph it shows, and the intervention reaches the agent and is stored with the episode."""

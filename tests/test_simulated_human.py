@@ -94,6 +94,18 @@ def test_agents_without_a_landmark_graph_and_bad_modes(env):
         SimulatedHuman(env, ep, agent=object(), check_every=0)
 
 
+def test_the_services_partner_parameters_are_the_partners_own():
+    # the api checks a job's `partner` against services.partner_options, which is written by hand (no pybullet there)
+    from dataclasses import fields
+
+    from services.partner_options import PARTNER_OPTIONS
+
+    own = {f.name: f for f in fields(SimulatedHuman) if f.init and f.name not in ("env", "episode", "agent", "log")}
+    assert [s.name for s in PARTNER_OPTIONS] == list(own)
+    for spec in PARTNER_OPTIONS:
+        assert spec.default == own[spec.name].default and spec.type.__name__ == own[spec.name].type, spec.name
+
+
 class Lingerer(Spinner):
     """Turns in place at the goal: its only node, where it is, is the one nearest the goal."""
 

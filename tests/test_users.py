@@ -225,7 +225,7 @@ def test_permission_matrix(caller: str, client: TestClient, people: dict[str, st
 
 def test_the_rest_version_says_users_came(client: TestClient) -> None:
     schema = client.get("/openapi.json").json()
-    assert schema["info"]["version"] == "0.2.0" and {"/me", "/audit"} <= set(schema["paths"])
+    assert schema["info"]["version"] == "0.3.0" and {"/me", "/audit"} <= set(schema["paths"])
     assert "owner" in schema["components"]["schemas"]["JobOut"]["properties"]
 
 

@@ -65,9 +65,11 @@ def error(status_code: int, field: str | None, message: str) -> JSONResponse:
 
 
 def option_error(exc: OptionError) -> JSONResponse:
-    """422 for job options the agent cannot be built with: one detail per option, at body.variant.<option>."""
-    detail = [{"loc": ["body", "variant", name], "msg": why, "type": "value_error"} for name, why in exc.problems.items()]
-    return JSONResponse({"detail": detail, "message": f"agent {exc.agent}: {exc}"}, status_code=422)
+    """422 for job options the agent (or the simulated partner) cannot be built with: one detail per option, at
+    body.variant.<option> (body.partner.<parameter>)."""
+    detail = [{"loc": ["body", exc.field, name], "msg": why, "type": "value_error"} for name, why in exc.problems.items()]
+    message = f"agent {exc.agent}: {exc}" if exc.field == "variant" else str(exc)  # "partner.<parameter>: why"
+    return JSONResponse({"detail": detail, "message": message}, status_code=422)
 
 
 SchedulerDep = Annotated[Scheduler, Depends(get_scheduler)]

@@ -57,6 +57,7 @@ def post_job(body: JobIn, response: Response, scheduler: SchedulerDep, user: Use
             hf_mode=body.hf_mode,
             seed=body.seed,
             keep_frames=body.keep_frames,
+            partner=body.partner,
             priority=body.priority,
             failures_of=body.failures_of,
         ))

@@ -12,6 +12,7 @@ from api.scheduler.base import SchedulerBase
 from api.audit import record
 from api.scheduler.records import JobSpec, JobStatus, QueueLimit, eta_seconds
 from services.messages import MAX_KEEP_FRAMES
+from services.partner_options import check_partner
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
 from services.states import JOB_ACTIVE, TASK_OPEN, AuditAction, HfMode, JobState, TaskState
 
@@ -41,6 +42,10 @@ class JobsMixin(SchedulerBase):
             raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
         if isinstance(spec.keep_frames, bool) or not isinstance(spec.keep_frames, int) or not 0 <= spec.keep_frames <= MAX_KEEP_FRAMES:
             raise SelectionError("keep_frames", f"must be an integer in 0..{MAX_KEEP_FRAMES}, got {spec.keep_frames!r}")
+        if spec.partner:
+            if spec.hf_mode != HfMode.SIMULATED:
+                raise SelectionError("partner", f"the simulated partner's parameters need hf_mode 'simulated', got {str(spec.hf_mode)!r}")
+            check_partner(spec.partner)  # OptionError: 422 naming each parameter at fault
         cap = None if spec.failures_of is not None else spec.max_episodes  # the cap counts the failures kept
         selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, cap)
         episodes = select_episodes(self._settings.episodes_dir, selection)
@@ -71,6 +76,7 @@ class JobsMixin(SchedulerBase):
                 seed=spec.seed,
                 priority=spec.priority,
                 keep_frames=spec.keep_frames,
+                partner=dict(spec.partner),
                 total_episodes=len(episodes),
                 last_served_seq=0,
             )
@@ -166,6 +172,7 @@ class JobsMixin(SchedulerBase):
             progress=finished / total if total else 1.0,
             eta_s=eta,
             keep_frames=job.keep_frames,
+            partner=dict(job.partner or {}),
             checkpoint_digest=job.checkpoint_digest,
             owner=job.owner,
             waiting_for=self._waiting_for(s, job.agent, job.checkpoint_digest) if job.state in JOB_ACTIVE and counts[TaskState.QUEUED] else None,  # type: ignore[attr-defined]

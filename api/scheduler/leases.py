@@ -97,6 +97,7 @@ class LeasesMixin(SchedulerBase):
                     deadline=deadline,
                     sim_worker_id=sim_worker_id,
                     keep_frames=job.keep_frames,
+                    partner=dict(job.partner or {}),
                 )
             return None
 

@@ -50,6 +50,7 @@ class JobSpec:
     priority: int = 0
     failures_of: int | None = None  # only the episodes that job failed (the paper's human-feedback protocol)
     keep_frames: int = 0  # first-person frames kept per episode for the episode page (0: none)
+    partner: Mapping[str, Any] = field(default_factory=dict)  # the simulated partner's parameters (hf_mode simulated)
     owner: str | None = None  # the user who submits it (api/auth.py); recorded, and its fair share of the workers
 
 
@@ -81,6 +82,7 @@ class LeaseGrant:
     deadline: datetime  # UTC; renew_lease extends it
     sim_worker_id: str
     keep_frames: int = 0  # the job's option: first-person frames to keep (0: none)
+    partner: Mapping[str, Any] = field(default_factory=dict)  # the job's simulated partner parameters
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,7 @@ class JobStatus:
     progress: float  # finished episodes / total, in [0, 1]
     eta_s: float | None  # from the rate of finished episodes since the job started; None until one finished
     keep_frames: int = 0  # first-person frames kept per episode (0: none)
+    partner: Mapping[str, Any] = field(default_factory=dict)  # the simulated partner's parameters it set
     waiting_for: str | None = None  # why its queued episodes get no lease: no live worker serves its agent
     checkpoint_digest: str | None = None  # the default weights it runs on, as its agent workers announced them
     owner: str | None = None  # the user who submitted it

@@ -104,6 +104,7 @@ class Job(Base):
     seed: Mapped[int] = mapped_column(default=0)
     priority: Mapped[int] = mapped_column(default=0)
     keep_frames: Mapped[int] = mapped_column(default=0)  # first-person frames kept per episode (revision 0004; 0 = none)
+    partner: Mapped[dict[str, Any]] = mapped_column(default=dict)  # the simulated partner's parameters (revision 0007)
     # the digest of the default weights its first lease's agent worker announced (revision 0005; None: a checkpoint
     # of its own, or an agent without weights); later leases go only to workers with the same weights
     checkpoint_digest: Mapped[str | None] = mapped_column(String(128), default=None)

@@ -12,6 +12,7 @@ from services.agent_registry import agent_spec
 from services.cli import agent_name, parse_key_values, processes_or_auto, usable_cores
 from services.episodes import GENERATED_SPLITS, SPLIT_NAME_PATTERN, parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
+from services.partner_options import check_partner
 from services.settings import CommonSettings
 
 
@@ -72,10 +73,15 @@ def run_eval(args: argparse.Namespace) -> int:
     settings = settings_from(args)
     options = parse_key_values(args.option or [], "--option")
     agent_spec(args.agent).check_options(options)  # an OptionError names each option at fault, before any episode runs
+    partner = parse_key_values(args.partner or [], "--partner")
+    if partner and args.hf_mode != "simulated":
+        raise ValueError("--partner: the simulated partner's parameters need --hf-mode simulated")
+    check_partner(partner)
     episodes = select_episodes(args, settings)
     config = EvalConfig(
         agent=args.agent, options=options, houses_dir=settings.houses_dir,
         width=args.width, height=args.height, renderer=args.renderer, seed=args.seed, hf_mode=args.hf_mode,
+        partner=partner or None,
     )
     t0 = time.perf_counter()
 
@@ -115,6 +121,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.add_argument("--seed", type=int, default=0, help="job seed; per-episode seeds derive from it")
     p.add_argument("--hf-mode", default="none", choices=("none", "simulated"),
                    help="simulated: a simulated human partner nudges the agent through its landmark graph")
+    p.add_argument("--partner", action="append", metavar="KEY=VALUE",
+                   help="a parameter of the simulated partner (repeatable; services.partner_options lists them)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: <data>/runs/eval_...)")
     p.add_argument("--no-pictures", action="store_true", help="skip the per-episode top-down pictures")
     p.add_argument("--processes", type=processes_or_auto("--processes"), default=1, metavar="N|auto",

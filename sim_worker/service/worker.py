@@ -224,6 +224,7 @@ class SimWorker:
                 run = self._run_episode(
                     env, episode, agent, seed=lease.seed, max_steps=lease.max_steps, should_stop=should_stop,
                     on_step=on_step, hf_mode=lease.hf_mode, after_act=keeper.after_act if keeper else None,
+                    partner=run_options.partner,
                 )
             except Exception as err:
                 self.report_failure(lease, f"{type(err).__name__}: {err}")
