@@ -8,7 +8,6 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from sklearn.metrics import roc_auc_score
 
 from agent_worker.training.goal import (GoalTrainConfig, ViewGroup, group_features, labels_from_poses,
                                         lavn_floor_pose, make_pairs, pair_classes, roc_auc, stop_weights,
@@ -51,6 +50,8 @@ def test_make_pairs_labels_and_ambiguous_band():
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.integers(0, 5), min_size=2, max_size=40), st.lists(st.integers(0, 5), min_size=2, max_size=40))
 def test_roc_auc_equals_sklearn_with_ties(pos, neg):
+    from sklearn.metrics import roc_auc_score  # here, not at the top: every xdist worker collects this file (1.7 s)
+
     p, n = np.array(pos, float), np.array(neg, float)
     y = np.r_[np.ones(len(p)), np.zeros(len(n))]
     assert roc_auc(p, n) == pytest.approx(roc_auc_score(y, np.r_[p, n]))
