@@ -157,6 +157,11 @@ def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: A
     assert "greater than or equal to 1" in error, error
     assert "422" in page.locator("#submit-msg").inner_text()
     form.locator("input[name=max_episodes]").fill("")
+    form.locator("[name=partner]").fill("check_every=5")  # the simulated partner's parameters need hf_mode simulated
+    form.locator("#submit").click()
+    page.wait_for_function("document.querySelector('[data-field=partner] .err').textContent.length > 0")
+    assert "need hf_mode 'simulated', got 'none'" in form.locator("[data-field=partner] .err").inner_text()
+    form.locator("[name=partner]").fill("")
     with service.client() as c:
         assert c.get("/jobs").json() == []
 

@@ -23,17 +23,23 @@
   function value(v) {  // KEY=VALUE values are JSON when they parse as JSON, else strings (as feudalnav submit)
     try { return JSON.parse(v); } catch (e) { return v; }
   }
+  function keyValues(f, field) {  // a textarea of KEY=VALUE lines (or comma-separated) as an object
+    const out = {};
+    const lines = (f.get(field) || '').split(/[\n,]/).map(s => s.trim()).filter(Boolean);
+    for (const line of lines) {
+      const i = line.indexOf('=');
+      if (i < 1) throw { field, message: `${JSON.stringify(line)}: expected KEY=VALUE` };
+      out[line.slice(0, i).trim()] = value(line.slice(i + 1).trim());
+    }
+    return out;
+  }
   function body() {
     const f = new FormData(form);
     const out = { agent: f.get('agent'), split: (f.get('split') || '').trim(), hf_mode: f.get('hf_mode') };
-    const variant = {};
-    const lines = (f.get('variant') || '').split(/[\n,]/).map(s => s.trim()).filter(Boolean);
-    for (const line of lines) {
-      const i = line.indexOf('=');
-      if (i < 1) throw { field: 'variant', message: `${JSON.stringify(line)}: expected KEY=VALUE` };
-      variant[line.slice(0, i).trim()] = value(line.slice(i + 1).trim());
+    for (const field of ['variant', 'partner']) {
+      const kv = keyValues(f, field);
+      if (Object.keys(kv).length) out[field] = kv;
     }
-    if (Object.keys(variant).length) out.variant = variant;
     for (const name of ['checkpoint', 'subset']) { const v = (f.get(name) || '').trim(); if (v) out[name] = v; }
     for (const name of ['max_episodes', 'failures_of', 'seed', 'priority', 'keep_frames']) {
       const v = (f.get(name) || '').trim();
