@@ -268,7 +268,7 @@ class BusBridge:
             # shows the human partner the agent's goal confidence (LiveView schema 5)
             options=dataclasses.replace(self.run_options, result_extras=True, live_extras=True,
                                         keep_frames=int(getattr(grant, "keep_frames", 0)) or None,
-                                        partner=dict(getattr(grant, "partner", None) or {}) or None).as_options(),
+                                        partner=dict(getattr(grant, "partner", {})) or None).as_options(),
         )
 
     def _holder_gone(self, sim_worker_id: str, lease_id: str) -> bool:

@@ -30,6 +30,7 @@ from benchlib import RESULTS_DIR, machine_info  # noqa: E402
 from paper_paired import BOTH, compare, per_episode  # noqa: E402
 from paper_tables import FAILURE_KINDS, failure_kind  # noqa: E402
 
+from services.cli import parse_key_values  # noqa: E402
 from services.episodes import parse_per_cell, per_cell_range  # noqa: E402
 from services.metrics import format_table, pooled_goal_auc, summarize  # noqa: E402
 from services.nav_types import SUCCESS_DISTANCE_M  # noqa: E402
@@ -146,19 +147,6 @@ def paired_lines(path: Path, pairs: list[list[str]], runs_dir: Path) -> list[str
     return lines
 
 
-def parse_options(items: list[str], flag: str = "--option") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"{flag} needs KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
-
-
 def markdown_table(path: Path) -> str:
     """The recorded runs as the markdown table REPORT.md quotes."""
     runs = json.loads(path.read_text())["runs"]
@@ -242,7 +230,10 @@ def main() -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
-    options = parse_options(args.option)
+    try:
+        options = parse_key_values(args.option, "--option")
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     if args.checkpoint:
         options["checkpoint"] = str(Path(args.checkpoint).resolve())
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()

@@ -28,7 +28,6 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_dev import parse_options  # noqa: E402
 from bench_feudalnav import run_variant  # noqa: E402
 from benchlib import machine_info, record  # noqa: E402
 from paper_paired import lift  # noqa: E402
@@ -95,14 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.processes < 1:
         ap.error("--processes must be >= 1")
+    from services.cli import parse_key_values
     from services.partner_options import PARTNER_DEFAULTS, check_partner
 
-    overrides = parse_options(args.partner, "--partner")
     try:
+        overrides = parse_key_values(args.partner, "--partner")
         check_partner(overrides)
     except ValueError as err:
         ap.error(f"--partner: {err}")
-    partner_defaults = PARTNER_DEFAULTS
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
@@ -121,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         options, partner = VARIANTS[name][0], {**VARIANTS[name][1], **overrides}
         reruns, seconds = run_variant([e for e, _ in failed], options, settings.houses_dir, args.processes,
                                       hf_mode="simulated", partner=partner)
-        f = figures[name] = {"options": options, "partner": {**partner_defaults, **partner}, "rerun_episodes": len(reruns),
+        f = figures[name] = {"options": options, "partner": {**PARTNER_DEFAULTS, **partner}, "rerun_episodes": len(reruns),
                              "rerun_seconds": seconds, **_variant_figures(base, reruns, kinds)}
         print(f"{name}: success {f['success_pct']:.1f} %, SPL {f['spl_pct']:.1f} %; lift "
               + "; ".join(f"{m} {v[0]:+.1f} [{v[1]:+.1f}, {v[2]:+.1f}]" for m, v in f["lift_points"].items())

@@ -165,11 +165,6 @@ class AgentServer:
         return xy if xy is not None and all(math.isfinite(v) for v in xy) else None
 
     @staticmethod
-    def _goal_confidence(agent: Agent) -> float | None:
-        """The agent's ``last_goal_confidence`` after its step; None when it has none (or not a finite number)."""
-        return reported_confidence(agent)
-
-    @staticmethod
     def _new_landmarks(ep: _Episode) -> tuple[list[list[float]], int | None] | None:
         """Nodes the agent's landmark graph (its ``landmark_view()``) made since the last reply, and its current node."""
         if not capabilities(ep.agent).landmarks:
@@ -347,7 +342,7 @@ class AgentServer:
                     reply = self._error(req, f"agent failed: {action}")
                 else:
                     reply = self._reply(req, Action.parse(action), landmarks=self._new_landmarks(ep),
-                                        goal_confidence=self._goal_confidence(ep.agent), waypoint=self._waypoint(ep))
+                                        goal_confidence=reported_confidence(ep.agent), waypoint=self._waypoint(ep))
                     ep.last_index, ep.last_reply = req.step_index, reply
                     self.steps += 1
                 out[slot] = reply

@@ -87,7 +87,8 @@ def run_episode(
     kept with the agent's waypoint, sim_worker.service.frames). ``hf_mode`` "simulated" lets a SimulatedHuman nudge the
     agent (sim_worker.evaluation.simulated_human); its interventions end up in ``agent_info["interventions"]``. "human"
     interventions come from outside (the service forwards them); "none" runs the agent alone. ``partner``: the
-    SimulatedHuman's parameters other than its defaults (benches compare partners; the service uses the defaults).
+    SimulatedHuman's parameters other than its defaults (services.partner_options: a job's `partner`, the benches' and
+    `feudalnav eval`'s `--partner`).
 
     After each action the agent's ``last_goal_confidence`` (None, or no such capability: no confidence) is recorded with the
     distance to the goal of the pose the observation was taken at: the run's goal trace (AUC diagnostics).
