@@ -7,9 +7,6 @@
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
 - FEUDALNAV_ONNX_CACHE: one export cache of the agents' ONNX graphs for the whole run (below).
-- `-n auto` starts two xdist workers a usable core: the service tests spend much of their time waiting on the
-  processes they start (start-up, leases, Zenoh sessions, polling), and with one worker a core the cores sat idle a
-  quarter of the time (README, "Set-up").
 """
 
 from __future__ import annotations
@@ -25,11 +22,6 @@ from filelock import FileLock
 # the agents' ONNX exports (agent_worker/nn/backends.py), shared by every test and the processes they start: the
 # files are named by the weights' digest and the versions that shape them, so one test run exports each network once
 os.environ.setdefault("FEUDALNAV_ONNX_CACHE", str(Path(tempfile.gettempdir()) / f"feudalnav-test-onnx-{os.getuid()}"))
-
-
-@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: a run without the plugin does not know it
-def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    return 2 * len(os.sched_getaffinity(0))
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:

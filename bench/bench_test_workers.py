@@ -1,0 +1,82 @@
+"""The test suite at one and at two xdist workers a usable core, side by side: wall time and how busy the cores were.
+
+Each turn runs `pytest -q -n N --dist loadfile --no-loadscope-reorder` (the README's test command's pytest part) and
+samples /proc/stat every second meanwhile: the busy fraction is 1 - (idle + iowait) / all jiffies over the run. This
+is what chose `-n auto` = two workers a core (tests/conftest.py). Linux only; nothing else should run meanwhile.
+
+Run: python bench/bench_test_workers.py [--per-core 1 2] [--turns 1]
+Records bench/results/test_workers.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from benchlib import machine_info, record  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cpu_jiffies() -> tuple[int, int]:
+    """(all, idle + iowait) jiffies of the machine since boot."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return sum(fields), fields[3] + fields[4]
+
+
+def run_suite(workers: int) -> dict[str, Any]:
+    """One run of the suite at `workers` xdist workers: wall seconds, busy fraction, pytest's summary line."""
+    samples: list[tuple[int, int]] = [_cpu_jiffies()]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(1.0):
+            samples.append(_cpu_jiffies())
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", str(workers), "--dist", "loadfile",
+                           "--no-loadscope-reorder", "-p", "no:cacheprovider", "-rfE"], cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    done.set()
+    sampler.join()
+    samples.append(_cpu_jiffies())
+    (all0, idle0), (all1, idle1) = samples[0], samples[-1]
+    summary = next((line for line in reversed(proc.stdout.splitlines()) if re.search(r"\d+ (passed|failed)", line)), "")
+    failed = [line.split()[1] for line in proc.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+    return {"workers": workers, "wall_s": round(wall, 1), "busy": round(1 - (idle1 - idle0) / max(1, all1 - all0), 3),
+            "returncode": proc.returncode, "summary": summary.strip("= "), "failed": failed}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--per-core", type=int, nargs="+", default=[1, 2], help="xdist workers a usable core, one run each")
+    ap.add_argument("--turns", type=int, default=1, help="rounds over --per-core, interleaved")
+    args = ap.parse_args(argv)
+    if not Path("/proc/stat").is_file():
+        ap.error("needs /proc/stat (Linux)")
+    cores = len(os.sched_getaffinity(0))
+    runs = []
+    for turn in range(args.turns):
+        for k in args.per_core:
+            r = {"turn": turn, "per_core": k, **run_suite(k * cores)}
+            print(f"turn {turn}: {r['workers']} workers ({k} a core): {r['wall_s']:.0f} s, cores {100 * r['busy']:.0f} % "
+                  f"busy; {r['summary']}" + "".join(f"\n  failed: {t}" for t in r["failed"]), flush=True)
+            runs.append(r)
+    path = record("test_workers", {"machine": machine_info(("pytest", "pytest-xdist")), "usable_cores": cores, "runs": runs})
+    print(f"recorded {path}")
+    return 0 if all(r["returncode"] == 0 for r in runs) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
