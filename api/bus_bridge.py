@@ -75,6 +75,7 @@ class BusBridge:
         self.listen: list[str] = list(getattr(settings, "zenoh_listen", None) or [bus.DEFAULT_ENDPOINT])
         self.connect: list[str] = list(getattr(settings, "zenoh_connect", None) or [])
         self.shared_memory = bool(getattr(settings, "shared_memory", True))
+        self.lease_s: float | None = getattr(settings, "zenoh_lease_s", None)
         self.auth = BusAuth.from_settings(settings)  # checked here: a bad credentials file fails before serving
         if self.auth.bind_worker_ids:
             if self.connect:
@@ -102,7 +103,7 @@ class BusBridge:
     # ------------------------------------------------------------------------------------ life cycle
     def start(self) -> "BusBridge":
         if self.embedded_router:
-            conf = bus.router_config(self.listen, shared_memory=self.shared_memory, auth=self.auth)
+            conf = bus.router_config(self.listen, shared_memory=self.shared_memory, auth=self.auth, lease_s=self.lease_s)
             log.info("embedded Zenoh router listening on %s (%s)", ", ".join(self.listen),
                      f"authentication: {self.auth.dictionary_file}" if self.auth.dictionary_file else "no authentication")
             warning = open_listen_warning(self.listen, self.auth)
@@ -110,7 +111,7 @@ class BusBridge:
                 log.warning("%s", warning)
                 print(f"feudalnav api: {warning}", file=sys.stderr, flush=True)
         else:
-            conf = bus.client_config(self.connect, shared_memory=self.shared_memory, auth=self.auth)
+            conf = bus.client_config(self.connect, shared_memory=self.shared_memory, auth=self.auth, lease_s=self.lease_s)
             log.info("api connecting to the Zenoh router at %s", ", ".join(self.connect))
         self.session = zenoh.open(conf)
         self._stop.clear()

@@ -4,8 +4,10 @@ The scenario of tests/test_service_netns.py (tests/netns_support.py): api + rout
 worker in three network namespaces joined by veth links; a smoke job of the random agent (12 episodes of at
 most 60 steps) whose sim link goes down (`ip link set ... down`) once it is under way, for `--cut` seconds, and
 comes back. Run with the api's lease timeout at its default (900 s), where it is
-Zenoh's transport lease (10 s) that notices the worker has gone (the test runs with 30 s: the same path), and
-short (8 s), where the lease timeout comes first, at the price of leases of running episodes timing out. Needs root.
+Zenoh's link lease (10 s unless `--zenoh-lease`, FEUDALNAV_ZENOH_LEASE_S, says otherwise) that notices the worker
+has gone (the test runs with 30 s and a 4 s link lease: the same path), and short (8 s), where the lease timeout
+comes first, at the price of leases of running episodes timing out. Needs root. Turns recorded before with another
+pair of lease timeout and link lease are kept.
 Then, on loopback with the default lease timeout, the same job with its sim worker or its agent worker SIGKILLed
 once it is under way (`--kills` turns each), as tests/test_service_faults.py does, timing the requeue.
 Records bench/results/netns_cut.json: per turn, each lease's time from the cut (or kill) to the api listing it
@@ -31,14 +33,18 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchlib import RESULTS_DIR, machine_info, record  # noqa: E402
 
 from tests.netns_support import (  # noqa: E402
-    CUT_S, MAX_STEPS, SEED, SPLIT, SUBSET, NetnsService, build_smoke, netns_lab, netns_unavailable, run_cut_scenario,
+    MAX_STEPS, SEED, SPLIT, SUBSET, NetnsService, build_smoke, netns_lab, netns_unavailable, run_cut_scenario,
 )
+
+from services.bus_auth import BusAuthSettings  # noqa: E402
+
+ZENOH_DEFAULT_LEASE_S: float = BusAuthSettings.model_fields["zenoh_lease_s"].default  # Zenoh's own
 from tests.test_service_support import Service  # noqa: E402
 
 
-def one_turn(data_dir: Path, log_dir: Path, lease_timeout_s: float, cut_s: float) -> dict[str, Any]:
+def one_turn(data_dir: Path, log_dir: Path, lease_timeout_s: float, cut_s: float, zenoh_lease_s: float) -> dict[str, Any]:
     with netns_lab() as lab:
-        svc = NetnsService(data_dir=data_dir, log_dir=log_dir, lab=lab, lease_timeout_s=lease_timeout_s)
+        svc = NetnsService(data_dir=data_dir, log_dir=log_dir, lab=lab, lease_timeout_s=lease_timeout_s, zenoh_lease_s=zenoh_lease_s)
         try:
             job, fig = run_cut_scenario(svc, cut_s)
             rows = svc.episodes(job)
@@ -47,7 +53,14 @@ def one_turn(data_dir: Path, log_dir: Path, lease_timeout_s: float, cut_s: float
             assert stored == len(rows) and all(r["state"] == "done" for r in rows), (job, rows)
         finally:
             svc.stop()
-    return {"lease_timeout_s": lease_timeout_s, "cut_s": cut_s, **fig.as_json()}
+    return {"lease_timeout_s": lease_timeout_s, "zenoh_lease_s": zenoh_lease_s, "cut_s": cut_s, **fig.as_json()}
+
+
+def turn_key(turn: dict[str, Any]) -> str:
+    """The summary's key of a turn: its lease timeout, and its link lease where not Zenoh's 10 s (older records
+    have none: they ran at 10 s)."""
+    zenoh_lease = turn.get("zenoh_lease_s", ZENOH_DEFAULT_LEASE_S)
+    return f"{turn['lease_timeout_s']:g}" + (f", zenoh lease {zenoh_lease:g}" if zenoh_lease != ZENOH_DEFAULT_LEASE_S else "")
 
 
 def kill_turn(data_dir: Path, log_dir: Path, victim: str) -> dict[str, Any]:
@@ -89,7 +102,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=2, help="turns per lease timeout (0: none, keep the cuts recorded)")
     p.add_argument("--lease-timeouts", type=float, nargs="+", default=[900.0, 8.0])
-    p.add_argument("--cut", type=float, default=CUT_S, help="seconds the link stays down")
+    p.add_argument("--cut", type=float, default=15.0, help="seconds the link stays down (default 15: beyond Zenoh's lease)")
+    p.add_argument("--zenoh-lease", type=float, default=ZENOH_DEFAULT_LEASE_S,
+                   help="the processes' link lease, FEUDALNAV_ZENOH_LEASE_S (default Zenoh's 10 s)")
     p.add_argument("--kills", type=int, default=3, help="turns of SIGKILL of each worker kind on loopback (0: none)")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args()
@@ -98,8 +113,9 @@ def main() -> int:
         print(f"bench_netns_cut: skipped: {why}", file=sys.stderr)
         return 0
     turns: list[dict[str, Any]] = []
-    if args.repeats == 0 and (RESULTS_DIR / "netns_cut.json").is_file():  # kills only: keep the recorded cuts
-        turns = json.loads((RESULTS_DIR / "netns_cut.json").read_text())["turns"]
+    recorded = json.loads((RESULTS_DIR / "netns_cut.json").read_text()) if (RESULTS_DIR / "netns_cut.json").is_file() else {}
+    rerun = {turn_key({"lease_timeout_s": t, "zenoh_lease_s": args.zenoh_lease}) for t in args.lease_timeouts} if args.repeats else set()
+    turns = [t for t in recorded.get("turns", []) if turn_key(t) not in rerun]  # the other pairs' turns are kept
     with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
         data_dir = Path(tmp) / "data"
         build_smoke(data_dir)
@@ -107,8 +123,8 @@ def main() -> int:
             for k in range(args.repeats):
                 log_dir = Path(tmp) / f"logs-{lease_timeout:g}-{k}"
                 log_dir.mkdir()
-                turns.append(one_turn(data_dir, log_dir, lease_timeout, args.cut))
-        kills = []
+                turns.append(one_turn(data_dir, log_dir, lease_timeout, args.cut, args.zenoh_lease))
+        kills = [] if args.kills else recorded.get("kills", [])  # no kill turns: keep the recorded ones
         for victim in ("sim-0", "agent-0") if args.kills else ():
             for k in range(args.kills):
                 log_dir = Path(tmp) / f"logs-kill-{victim}-{k}"
@@ -116,15 +132,16 @@ def main() -> int:
                 kills.append(kill_turn(data_dir, log_dir, victim))
                 print(kills[-1])
     summary = {}
-    for lease_timeout in args.lease_timeouts:
-        times = [t for turn in turns if turn["lease_timeout_s"] == lease_timeout for t in turn["cut_to_requeue_s"].values()]
-        back = [turn["restore_to_first_new_result_s"] for turn in turns if turn["lease_timeout_s"] == lease_timeout]
+    for key in dict.fromkeys(turn_key(t) for t in turns):
+        group = [turn for turn in turns if turn_key(turn) == key]
+        times = [t for turn in group for t in turn["cut_to_requeue_s"].values()]
+        back = [turn["restore_to_first_new_result_s"] for turn in group]
         if not times:
             continue
-        summary[f"{lease_timeout:g}"] = {
+        summary[key] = {
             "leases": len(times), "cut_to_requeue_s_min": min(times), "cut_to_requeue_s_median": statistics.median(times),
             "cut_to_requeue_s_max": max(times), "restore_to_first_new_result_s_max": max(b for b in back if b is not None),
-            "leases_redone": [turn["leases_redone"] for turn in turns if turn["lease_timeout_s"] == lease_timeout],
+            "leases_redone": [turn["leases_redone"] for turn in group],
         }
     for victim in ("sim-0", "agent-0"):
         times = [t for k in kills if k["victim"] == victim for t in k["kill_to_requeue_s"].values()]

@@ -188,7 +188,7 @@ def check_endpoints(endpoints: Sequence[str], what: str) -> list[str]:
 
 
 def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (), shared_memory: bool = True,
-            auth: BusAuth | None = None) -> zenoh.Config:
+            auth: BusAuth | None = None, lease_s: float | None = None) -> zenoh.Config:
     conf = zenoh.Config()
     # No auth given: the credentials / dictionary of the environment (FEUDALNAV_ZENOH_*), so that every process
     # started with them authenticates, whichever module opens its session.
@@ -201,6 +201,9 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
+    if lease_s is not None:
+        # the lease this process announces: its peer drops the link after that long without a message from it
+        conf.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000)))
     if mode == "client":
         # Keep retrying the router forever, so that a worker started before the api (or across an api restart)
         # waits for it instead of failing.
@@ -212,20 +215,25 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     return conf
 
 
-def router_config(listen: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None) -> zenoh.Config:
+def router_config(listen: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None,
+                  lease_s: float | None = None) -> zenoh.Config:
     """A router (the api embeds one by default): listens on `listen`, no multicast scouting; with
-    `auth.dictionary_file` only the users it lists may connect (None: from the environment)."""
-    return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory, auth=auth)
+    `auth.dictionary_file` only the users it lists may connect (None: from the environment); `lease_s`: the link
+    lease it announces (None: Zenoh's)."""
+    return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory, auth=auth,
+                   lease_s=lease_s)
 
 
 # a client's tries to reach its router: the first 0.25 s after it went, then doubling up to 1 s
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-def client_config(connect: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None) -> zenoh.Config:
+def client_config(connect: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None,
+                  lease_s: float | None = None) -> zenoh.Config:
     """A client (workers, a remote api): connects to the router endpoints, no scouting; authenticates with
-    `auth`'s user/password (None: from the environment)."""
-    return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory, auth=auth)
+    `auth`'s user/password (None: from the environment); `lease_s`: the link lease it announces (None: Zenoh's)."""
+    return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory, auth=auth,
+                   lease_s=lease_s)
 
 
 def default_worker_id(kind: str) -> str:

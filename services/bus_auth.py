@@ -55,6 +55,12 @@ class BusAuthSettings(CommonSettings):
     zenoh_tls_ca: Path | None = Field(default=None, description="client: CA certificate (PEM) the router's TLS certificate is checked against")
     zenoh_tls_cert: Path | None = Field(default=None, description="router: TLS certificate (PEM) of its tls/ listen endpoints")
     zenoh_tls_key: Path | None = Field(default=None, description="router: the certificate's private key (PEM)")
+    # not authentication, but read by every process on the bus as the fields above are (api, sim and agent workers)
+    zenoh_lease_s: float = Field(
+        default=10.0, ge=1.0, le=3600.0,
+        description="Zenoh link lease: a peer not heard from for this long is dropped (a sim worker's leases are requeued "
+                    "when its session goes); keep-alives go four times a lease. Zenoh's default, 10 s",
+    )
 
 
 def read_credentials(path: Path, what: str = "zenoh credentials file") -> tuple[str, str]:

@@ -7,6 +7,7 @@
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
 - FEUDALNAV_ONNX_CACHE: one export cache of the agents' ONNX graphs for the whole run (below).
+- Each xdist worker's own torch runs on one thread (`pytest_configure`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,16 @@ from filelock import FileLock
 # the agents' ONNX exports (agent_worker/nn/backends.py), shared by every test and the processes they start: the
 # files are named by the weights' digest and the versions that shape them, so one test run exports each network once
 os.environ.setdefault("FEUDALNAV_ONNX_CACHE", str(Path(tempfile.gettempdir()) / f"feudalnav-test-onnx-{os.getuid()}"))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # `make test` runs one xdist worker a usable core: torch's default of a thread a core in every worker would put
+    # two threads on each core, whose spinning and hand-offs cost more than they gain. One worker's in-process torch
+    # keeps to one thread; the processes the tests start choose their own (the service ones run with one, as `up`'s).
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -36,9 +36,11 @@ MAX_STEPS = 60  # random walks of at most 60 steps: 1-12 s an episode on a busy 
 # 2-core VM (12 s: the house is set up at each lease), since a shorter one expires leases of running episodes and
 # has them redone (in one run at load average 7.5, 8 s expired the leases of 5 running episodes besides the 2 cut off).
 LEASE_TIMEOUT_S = 30.0
-# What notices a cut link is Zenoh's transport lease (10 s, its default): the router drops the session and with it
-# the worker's liveliness token, and the api requeues the worker's leases. The cut outlasts it.
-CUT_S = 15.0
+# What notices a cut link is Zenoh's link lease (FEUDALNAV_ZENOH_LEASE_S; Zenoh's default 10 s, 4 s here): the router
+# drops the session and with it the worker's liveliness token, and the api requeues the worker's leases. The cut
+# outlasts it, and is shorter than Zenoh's default, so that a requeue within the cut shows the setting was applied.
+ZENOH_LEASE_S = 4.0
+CUT_S = 8.0
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -137,6 +139,7 @@ class NetnsService(Service):
 
     lab: NetnsLab = field(default_factory=NetnsLab)
     lease_timeout_s: float = LEASE_TIMEOUT_S
+    zenoh_lease_s: float | None = ZENOH_LEASE_S  # None: Zenoh's own (10 s)
 
     @property
     def url(self) -> str:
@@ -148,6 +151,8 @@ class NetnsService(Service):
     def env(self) -> dict[str, str]:
         env = super().env()
         env["FEUDALNAV_LEASE_TIMEOUT_S"] = str(self.lease_timeout_s)
+        if self.zenoh_lease_s is not None:
+            env["FEUDALNAV_ZENOH_LEASE_S"] = str(self.zenoh_lease_s)
         return env
 
     def _spawn_in(self, role: str, name: str, *args: str) -> Proc:

@@ -66,6 +66,13 @@ def test_configs() -> None:
     c = bus.client_config(["tcp/10.0.0.2:7447"])
     assert get(c, "mode") == "client" and get(c, "connect/endpoints") == ["tcp/10.0.0.2:7447"]
     assert get(c, "scouting/multicast/enabled") is False
+    # the link lease: Zenoh's own unless set, in milliseconds in its config; a setting of every bus process
+    assert get(c, "transport/link/tx/lease") == get(zenoh.Config(), "transport/link/tx/lease") == 10000
+    assert get(bus.client_config(["tcp/10.0.0.2:7447"], lease_s=2.5), "transport/link/tx/lease") == 2500
+    assert get(bus.router_config(["tcp/127.0.0.1:7447"], lease_s=4), "transport/link/tx/lease") == 4000
+    assert bus.BusSettings(_env_file=None).zenoh_lease_s == 10.0
+    with pytest.raises(ValueError, match="zenoh_lease_s"):
+        bus.BusSettings(_env_file=None, zenoh_lease_s=0.2)
     with pytest.raises(ValueError, match="at least one endpoint"):
         bus.client_config([])
     with pytest.raises(ValueError, match="must look like tcp/HOST:PORT"):

@@ -12,6 +12,7 @@ import argparse
 import os
 import stat
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -115,6 +116,20 @@ def _attacker_config(endpoint: str, auth: BusAuth) -> zenoh.Config:
     return conf
 
 
+def _open_all(cases: list[tuple[str, zenoh.Config]]) -> dict[str, str]:
+    """Open every session at once (each waits out its connect timeout when refused): {what: "connected" or the
+    error}. At once, since a refused session waits its whole timeout and the cases do not depend on one another."""
+    def attempt(conf: zenoh.Config) -> str:
+        try:
+            with zenoh.open(conf):
+                return "connected"
+        except zenoh.ZError as e:
+            return str(e)
+
+    with ThreadPoolExecutor(len(cases)) as pool:
+        return dict(zip([what for what, _ in cases], pool.map(attempt, [conf for _, conf in cases])))
+
+
 def _stored(service: Service, job_id: int) -> list[tuple[str, str]]:
     return sorted((e["episode_key"], e["state"]) for e in service.episodes(job_id))
 
@@ -144,15 +159,10 @@ def test_without_the_credentials_a_session_cannot_connect_lease_or_report(tmp_pa
         assert all(state == "queued" for _, state in before[1])
         forged = m.ResultReport(lease_id="f" * 32, job_id=job2["id"], episode_key=before[1][0][0], sim_worker_id="intruder",
                                 metrics=metrics(), trajectory=[])  # complete: refused for its lease, not its metrics
-        for auth, what in ((BusAuth(), "no credentials"), (BusAuth(user, "wrong-password"), "a wrong password"),
-                           (BusAuth("intruder", password), "an unknown user")):
-            with pytest.raises(zenoh.ZError, match="Unable to connect"):
-                with zenoh.open(_attacker_config(service.endpoint, auth)) as s:  # pragma: no cover - must not open
-                    s.get(bus.Keys.api_key("lease", "intruder"), payload=m.encode(m.LeaseRequest(sim_worker_id="intruder")), timeout=2.0)
-                    s.get(bus.Keys.api_key("result", "intruder"), payload=m.encode(forged), timeout=2.0)
-                    s.put(bus.Keys.episode_intervention("f" * 32), m.encode(m.Intervention(
-                        lease_id="f" * 32, intervention_id="x", node_id=0, kind="toward")))
-                pytest.fail(f"a session with {what} connected")
+        outcomes = _open_all([(what, _attacker_config(service.endpoint, auth)) for auth, what in (
+            (BusAuth(), "no credentials"), (BusAuth(user, "wrong-password"), "a wrong password"),
+            (BusAuth("intruder", password), "an unknown user"))])
+        assert all("Unable to connect" in outcome for outcome in outcomes.values()), outcomes
         time.sleep(1.0)
         assert (_stored(service, job["id"]), _stored(service, job2["id"])) == before  # nothing leased, nothing stored
         with service.client() as c:
@@ -247,13 +257,11 @@ def test_tls_bus_with_credentials_runs_a_job_and_refuses_sessions_without_the_ca
         done = service.wait_job(job["id"], timeout=180)
         assert done["state"] == "done" and done["counts"].get("done") == 2, service.logs()
         tcp = f"tcp/localhost:{service.zenoh_port}"
-        for endpoint, auth, what in ((service.endpoint, BusAuth(user, password), "the credentials but not the CA"),
-                                     (service.endpoint, BusAuth(tls_ca=ca), "the CA but no credentials"),
-                                     (tcp, BusAuth(user, password), "plain TCP to the TLS port")):
-            with pytest.raises(zenoh.ZError, match="Unable to connect"):
-                with zenoh.open(_attacker_config(endpoint, auth)):
-                    pass
-                pytest.fail(f"a session with {what} connected")
+        outcomes = _open_all([(what, _attacker_config(endpoint, auth)) for endpoint, auth, what in (
+            (service.endpoint, BusAuth(user, password), "the credentials but not the CA"),
+            (service.endpoint, BusAuth(tls_ca=ca), "the CA but no credentials"),
+            (tcp, BusAuth(user, password), "plain TCP to the TLS port"))])
+        assert all("Unable to connect" in outcome for outcome in outcomes.values()), outcomes
         with zenoh.open(_attacker_config(service.endpoint, BusAuth(user, password, tls_ca=ca))) as s:  # both: answered
             reply = m.decode(bus.get_one(s, bus.Keys.api_key("lease", "probe"), m.encode(m.LeaseRequest(sim_worker_id="probe")), 10.0) or b"",
                              m.LeaseReply)

@@ -439,7 +439,7 @@ def serve(session: zenoh.Session, settings: AgentWorkerSettings, stop: threading
 def main(settings: AgentWorkerSettings, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     names = ", ".join(s.name for s in served_agents(settings.agents))  # an unknown agent fails here, before connecting
-    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory)
+    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory, lease_s=settings.zenoh_lease_s)
     log.info("agent worker %s connecting to %s", settings.worker_id, ", ".join(settings.connect))
     with zenoh.open(conf) as session:
         log.info("agent worker %s serving %s on %s", settings.worker_id, names, bus.Keys.agent_serve(settings.worker_id))

@@ -431,7 +431,8 @@ def main(settings: SimWorkerSettings, stop: threading.Event | None = None, on_re
         return supervise(settings, stop)
     if settings.nice:
         os.nice(settings.nice)  # the runner's process (each supervised runner comes through here too)
-    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory, auth=BusAuth.from_settings(settings))
+    conf = bus.client_config(settings.connect, shared_memory=settings.shared_memory, auth=BusAuth.from_settings(settings),
+                             lease_s=settings.zenoh_lease_s)
     log.info("sim worker %s (concurrency %d) connecting to %s", settings.worker_id, settings.concurrency, ", ".join(settings.connect))
     with zenoh.open(conf) as session:
         token = bus.declare_worker_token(session, "sim", settings.worker_id)
