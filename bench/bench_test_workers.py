@@ -1,10 +1,11 @@
-"""The test suite at one and at two xdist workers a usable core, side by side: wall time and how busy the cores were.
+"""The test suite at one, one and a half or two xdist workers a usable core, side by side: wall time and how busy the
+cores were.
 
 Each turn runs `pytest -q -n N --dist loadfile --no-loadscope-reorder` (the README's test command's pytest part) and
 samples /proc/stat every second meanwhile: the busy fraction is 1 - (idle + iowait) / all jiffies over the run. This
-is what chose `-n auto` = two workers a core (tests/conftest.py). Linux only; nothing else should run meanwhile.
+is what keeps `make test` at `-n auto`, one worker a usable core. Linux only; nothing else should run meanwhile.
 
-Run: python bench/bench_test_workers.py [--per-core 1 2] [--turns 1]
+Run: python bench/bench_test_workers.py [--per-core 1 1.5 2] [--turns 1]
 Records bench/results/test_workers.json.
 """
 
@@ -60,7 +61,8 @@ def run_suite(workers: int) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--per-core", type=int, nargs="+", default=[1, 2], help="xdist workers a usable core, one run each")
+    ap.add_argument("--per-core", type=float, nargs="+", default=[1, 2],
+                    help="xdist workers a usable core (rounded to a whole number of workers), one run each")
     ap.add_argument("--turns", type=int, default=1, help="rounds over --per-core, interleaved")
     args = ap.parse_args(argv)
     if not Path("/proc/stat").is_file():
@@ -69,8 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for turn in range(args.turns):
         for k in args.per_core:
-            r = {"turn": turn, "per_core": k, **run_suite(k * cores)}
-            print(f"turn {turn}: {r['workers']} workers ({k} a core): {r['wall_s']:.0f} s, cores {100 * r['busy']:.0f} % "
+            r = {"turn": turn, "per_core": k, **run_suite(max(1, round(k * cores)))}
+            print(f"turn {turn}: {r['workers']} workers ({k:g} a core): {r['wall_s']:.0f} s, cores {100 * r['busy']:.0f} % "
                   f"busy; {r['summary']}" + "".join(f"\n  failed: {t}" for t in r["failed"]), flush=True)
             runs.append(r)
     path = record("test_workers", {"machine": machine_info(("pytest", "pytest-xdist")), "usable_cores": cores, "runs": runs})

@@ -16,6 +16,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from services.signals import freeze_heap_for_exit
+
 ROOM_CLIS = ("sim_worker.cli", "agent_worker.cli", "api.cli", "api.users_cli", "services.service_cli", "services.demo_cli", "services.agents_cli")
 
 
@@ -129,5 +131,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+def run() -> int:
+    """The `feudalnav` command (its console script, `python -m services.cli`): main(), then a quick exit
+    (services.signals.freeze_heap_for_exit). Not in main(), which tests and scripts call in-process."""
+    code = main()
+    freeze_heap_for_exit()
+    return code
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run())

@@ -8,11 +8,15 @@ Children often sit in sessions of their own (so that a terminal's Ctrl-C reaches
 in order), where a signal to the parent's group would not reach them: the parent-death signal does. It fires when
 the *thread* that started the child ends, so children are started from a thread that lives as long as its process
 (the main thread everywhere here).
+
+And a quick exit: `freeze_heap_for_exit` at the end of each entry point (the command, a sim runner, a parallel
+evaluation's child).
 """
 
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -80,3 +84,14 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
 
 
 __all__ = ["die_with_parent", "parent_death_preexec", "stop_on_signals"]
+
+
+def freeze_heap_for_exit() -> None:
+    """Collect once, then move what is left out of the collector's reach, as the process is about to exit.
+
+    Module teardown at exit sets off collections that each walk the whole heap, which is large once torch (or
+    pybullet) is imported; after this they skip it (bench/bench_process_exit.py). The collection here runs the
+    finalizers of the garbage cycles there are, as the exit's own would. For entry points only: a process that goes
+    on running keeps what is frozen for good."""
+    gc.collect()
+    gc.freeze()

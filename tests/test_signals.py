@@ -101,3 +101,36 @@ def test_a_burst_of_signals_ends_the_process_at_once() -> None:
                 proc.wait()
             if proc.stdout is not None:
                 proc.stdout.close()
+
+
+def test_the_exit_freeze_finalizes_the_garbage_first_and_the_command_goes_through_it() -> None:
+    # a garbage cycle with a finalizer, made before the freeze: collected (its finalizer run) before what is left
+    # is frozen, as the interpreter's own exit would have done
+    code = (
+        "import gc, sys\n"
+        "from services.signals import freeze_heap_for_exit\n"
+        "class Node:\n"
+        "    def __del__(self):\n"
+        "        print('finalized', flush=True)\n"
+        "a, b = Node(), Node()\n"
+        "a.other, b.other = b, a\n"
+        "del a, b\n"
+        "gc.disable()\n"  # only the freeze's own collection may find the cycle
+        "freeze_heap_for_exit()\n"
+        "print('frozen', gc.get_freeze_count() > 1000, flush=True)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.splitlines() == ["finalized", "finalized", "frozen True"], out
+    # `python -m services.cli` and the console script end through run(), which freezes after main()
+    probe = ("import gc, runpy, sys\n"
+             "sys.argv = ['feudalnav', 'agents', '--json']\n"
+             "try:\n"
+             "    runpy.run_module('services.cli', run_name='__main__')\n"
+             "except SystemExit as e:\n"
+             "    print('exit', e.code, 'frozen', gc.get_freeze_count() > 0, file=sys.stderr)\n")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120, check=True)
+    assert done.stderr.strip().splitlines()[-1] == "exit 0 frozen True", done.stderr
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["feudalnav"] == "services.cli:run"

@@ -18,6 +18,7 @@ from typing import Any
 
 from services.cli import usable_cores
 from services.episodes import Episode
+from services.signals import freeze_heap_for_exit
 from sim_worker.evaluation.in_process import EvalConfig, evaluate
 from sim_worker.evaluation.loop import EpisodeRun
 
@@ -48,6 +49,7 @@ def _child(indices: list[int], episodes: list[Episode], config: EvalConfig, thre
         out.put(("error", -1, traceback.format_exc()))
     finally:
         out.put(("done", -1, None))
+    freeze_heap_for_exit()
 
 
 def evaluate_parallel(

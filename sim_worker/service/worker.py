@@ -44,7 +44,7 @@ from services.agent_registry import agent_spec
 from services.agents import capabilities
 from services.episodes import Episode
 from services.bus_auth import BusAuth
-from services.signals import die_with_parent, stop_on_signals
+from services.signals import die_with_parent, freeze_heap_for_exit, stop_on_signals
 from services.states import HfMode
 from sim_worker.service.frames import FrameKeeper, landmark_nodes
 from sim_worker.service.remote_agent import AgentWorkerError, RemoteAgent
@@ -379,7 +379,9 @@ def _runner_process(settings_json: str, supervisor_pid: int) -> None:
     die_with_parent(supervisor_pid)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = stop_on_signals()
-    raise SystemExit(main(SimWorkerSettings.model_validate_json(settings_json), stop))
+    code = main(SimWorkerSettings.model_validate_json(settings_json), stop)
+    freeze_heap_for_exit()
+    raise SystemExit(code)
 
 
 def supervise(settings: SimWorkerSettings, stop: threading.Event, restart_delay_s: float = 1.0) -> int:
