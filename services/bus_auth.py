@@ -42,6 +42,9 @@ CREDENTIALS_FILE_NAME = "zenoh_credentials"  # what `feudalnav up --bus-auth` wr
 DEFAULT_USER = "feudalnav"
 
 
+ZENOH_LEASE_RANGE_S = (1.0, 3600.0)  # the link lease's bounds: keep-alives four times a lease, 250 ms apart at the least
+
+
 class BusAuthSettings(CommonSettings):
     zenoh_user: str | None = Field(default=None, description="Zenoh user this client authenticates as")
     zenoh_password: str | None = Field(default=None, repr=False, description="its password (or zenoh_credentials_file)")
@@ -57,7 +60,7 @@ class BusAuthSettings(CommonSettings):
     zenoh_tls_key: Path | None = Field(default=None, description="router: the certificate's private key (PEM)")
     # not authentication, but read by every process on the bus as the fields above are (api, sim and agent workers)
     zenoh_lease_s: float = Field(
-        default=10.0, ge=1.0, le=3600.0,
+        default=10.0, ge=ZENOH_LEASE_RANGE_S[0], le=ZENOH_LEASE_RANGE_S[1],
         description="Zenoh link lease: a peer not heard from for this long is dropped (a sim worker's leases are requeued "
                     "when its session goes); keep-alives go four times a lease. Zenoh's default, 10 s",
     )
@@ -227,6 +230,7 @@ CLI_FLAGS = {  # flag -> environment variable the settings read
     "zenoh_tls_cert": "FEUDALNAV_ZENOH_TLS_CERT",
     "zenoh_tls_key": "FEUDALNAV_ZENOH_TLS_KEY",
     "zenoh_bind_worker_ids": "FEUDALNAV_ZENOH_BIND_WORKER_IDS",
+    "zenoh_lease": "FEUDALNAV_ZENOH_LEASE_S",
 }
 
 
@@ -237,6 +241,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser, *, router: bool) -> None:
                              "(FEUDALNAV_ZENOH_CREDENTIALS_FILE; or FEUDALNAV_ZENOH_USER and FEUDALNAV_ZENOH_PASSWORD)")
     parser.add_argument("--zenoh-tls-ca", type=Path, metavar="PEM",
                         help="CA certificate that signed the router's TLS certificate, for tls/ connect endpoints (FEUDALNAV_ZENOH_TLS_CA)")
+    parser.add_argument("--zenoh-lease", type=float, metavar="SECONDS",
+                        help="Zenoh link lease this process announces: its peer drops the link after that long without a "
+                             "message from it (FEUDALNAV_ZENOH_LEASE_S; default 10, Zenoh's)")
     if router:
         parser.add_argument("--zenoh-auth-dictionary", type=Path, metavar="FILE",
                             help="the embedded router admits only the user:password lines of FILE (FEUDALNAV_ZENOH_AUTH_DICTIONARY)")
@@ -261,7 +268,11 @@ def export_cli_arguments(args: argparse.Namespace) -> None:
                                  "--zenoh-auth-dictionary FILE too")
             os.environ[env] = "1"
             continue
-        if name == "zenoh_credentials":
+        if name == "zenoh_lease":
+            low, high = ZENOH_LEASE_RANGE_S
+            if not low <= value <= high:
+                raise ValueError(f"--zenoh-lease must be between {low:g} and {high:g} seconds, got {value:g}")
+        elif name == "zenoh_credentials":
             read_credentials(value)
         elif name == "zenoh_auth_dictionary":
             check_dictionary(value)

@@ -1,13 +1,16 @@
 """What the whole suite shares: the order files run in, and trained weights built once per run.
 
 - Files with `slow` tests run first. `make test` hands whole files to the pytest-xdist workers (`--dist
-  loadfile`) in collection order; a long file that starts last keeps one worker busy while the other has nothing
+  loadfile`) in collection order; a long file that starts last keeps one worker busy while the others have nothing
   left, so the long ones go first and the many short files fill in at the end.
 - `tiny_weights`: FeudalNav (and BC) weights of `feudalnav train --preset tiny` on the synthetic LAVN fixture,
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
 - FEUDALNAV_ONNX_CACHE: one export cache of the agents' ONNX graphs for the whole run (below).
-- Each xdist worker's own torch runs on one thread (`pytest_configure`).
+- Each xdist worker's own torch runs on one thread (`pytest_configure`), and `-n auto` starts one and a half workers a
+  usable core, rounded (three on two cores): the service tests wait part of the time on the processes they
+  start, and a third worker fills that (bench/bench_test_workers.py; two a core overloaded the cores until a
+  test's 5 s stop budget was missed).
 """
 
 from __future__ import annotations
@@ -25,10 +28,18 @@ from filelock import FileLock
 os.environ.setdefault("FEUDALNAV_ONNX_CACHE", str(Path(tempfile.gettempdir()) / f"feudalnav-test-onnx-{os.getuid()}"))
 
 
+WORKERS_PER_CORE = 1.5
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: a run without the plugin does not know it
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    return max(1, round(WORKERS_PER_CORE * len(os.sched_getaffinity(0))))
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    # `make test` runs one xdist worker a usable core: torch's default of a thread a core in every worker would put
-    # two threads on each core, whose spinning and hand-offs cost more than they gain. One worker's in-process torch
-    # keeps to one thread; the processes the tests start choose their own (the service ones run with one, as `up`'s).
+    # `make test` runs more than one xdist worker a usable core: torch's default of a thread a core in every worker
+    # would put several threads on each core, whose spinning and hand-offs cost more than they gain. A worker's
+    # in-process torch keeps to one thread; the processes the tests start choose their own (the service ones one).
     if os.environ.get("PYTEST_XDIST_WORKER"):
         import torch
 

@@ -73,6 +73,13 @@ def test_cli_flags_check_the_files_and_reach_the_settings(tmp_path: Path, capsys
     export_cli_arguments(argparse.Namespace(zenoh_credentials=creds, zenoh_auth_dictionary=creds))
     auth = BusAuth.from_environment()
     assert (auth.user, auth.password) == read_credentials(creds) and auth.dictionary_file == creds.resolve()
+    # the link lease: every bus command takes it, checks its range before connecting, and its settings read it
+    monkeypatch.setenv("FEUDALNAV_ZENOH_LEASE_S", "10")
+    for command in ("sim-worker", "agent-worker", "api"):
+        assert cli_main([command, "--zenoh-lease", "0.1"]) == 2
+        assert f"feudalnav {command}: error: --zenoh-lease must be between 1 and 3600 seconds, got 0.1" in capsys.readouterr().err
+    export_cli_arguments(argparse.Namespace(zenoh_lease=3.5))
+    assert bus.BusSettings(_env_file=None).zenoh_lease_s == 3.5
 
 
 def test_up_with_bus_auth_hands_the_dictionary_to_the_api_and_the_credentials_to_the_workers(tmp_path: Path) -> None:
