@@ -117,9 +117,22 @@ def add_user(service: Service, name: str, role: str) -> str:
     return out.stdout.strip()
 
 
+def goto(page: Any, url: str) -> Any:
+    """page.goto(url), again when the page's own reload interrupts it: the jobs page reloads itself after a
+    submission and every few seconds while a job runs, and one of those can start just as the test navigates."""
+    for attempt in range(3):
+        try:
+            return page.goto(url)
+        except playwright_api.Error as err:
+            if "interrupted by another navigation" not in str(err) or attempt == 2:
+                raise
+            page.wait_for_load_state()
+    return None
+
+
 def submit_through_form(page: Any, service: Service, **fields: str) -> int:
     """Fill the jobs page's form (agent, split, subset, variant, ...) and submit it; returns the new job's id."""
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     if page.locator("#signin-out").is_hidden():
         assert sign_in(page) == "signed in as admin (admin)"
     form = page.locator("#submit-form")
@@ -136,7 +149,7 @@ def submit_through_form(page: Any, service: Service, **fields: str) -> int:
 
 def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: Any, service: Service) -> None:
     # a bad value first: the api's field error shows beside the field, and nothing is submitted
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     form = page.locator("#submit-form")
     form.locator("input[name=split]").fill(SPLIT)
     form.locator("input[name=subset]").fill("")
@@ -169,7 +182,7 @@ def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: A
     job_id = submit_through_form(page, service, variant="goal_radius=1.1")
     done = service.wait_job(job_id, timeout=180)
     assert done["state"] == "done", service.logs()
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     row = page.locator(f"#jobs tr[data-job='{job_id}']")
     table = results(service, job_id)["table"]
     assert row.locator("td[data-col=success]").inner_text() == f"{episode_weighted(table, 'success'):.1f}"
@@ -197,7 +210,7 @@ def test_a_job_submitted_through_the_form_is_listed_with_the_api_numbers(page: A
 def test_cancel_button_cancels_a_queued_job(page: Any, service: Service) -> None:
     with service.client() as c:  # the random agent runs on agent workers, and this service has none: it stays queued
         job = c.post("/jobs", json={"agent": "random", "split": SPLIT}).json()
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     # another submitter may not cancel it: the reason shows, and the job stays queued
     assert sign_in(page, add_user(service, "sam", "submitter")) == "signed in as sam (submitter)"
     row = page.locator(f"#jobs tr[data-job='{job['id']}']")
@@ -223,7 +236,7 @@ def test_compare_page_shows_the_difference_between_two_jobs(page: Any, service: 
         second = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "variant": {"goal_radius": 2.0}}).json()
     for j in (first, second):
         assert service.wait_job(j["id"], timeout=180)["state"] == "done", service.logs()
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     page.locator(f"#jobs input[name=jobs][value='{first['id']}']").check()
     page.locator(f"#jobs input[name=jobs][value='{second['id']}']").check()
     page.locator("#compare").click()
@@ -251,7 +264,7 @@ def test_leaderboard_ranks_agents_with_intervals_and_links_their_jobs(page: Any,
         short = c.post("/jobs", json={"agent": "oracle", "split": SPLIT, "subset": "smoke", "variant": {"goal_radius": 2.0}}).json()
     for j in (good, short):
         assert service.wait_job(j["id"], timeout=180)["state"] == "done", service.logs()
-    page.goto(f"{service.url}/dashboard")
+    goto(page, f"{service.url}/dashboard")
     page.locator("nav a", has_text="leaderboard").click()
     page.wait_for_url("**/dashboard/leaderboard")
     page.locator("a", has_text=f"{SPLIT}/smoke").click()
@@ -276,7 +289,7 @@ def test_episode_page_draws_the_floor_plan_and_the_slider_moves_the_robot(page: 
     episode = service.episodes(job["id"])[0]
     detail = service.episode_detail(episode["id"])
     house = json.loads((service.data_dir / "houses" / SPLIT / f"{episode['scene_id']}.json").read_text())
-    page.goto(f"{service.url}/dashboard/jobs/{job['id']}")
+    goto(page, f"{service.url}/dashboard/jobs/{job['id']}")
     page.locator(f"a[href='/dashboard/episodes/{episode['id']}']").click()
     page.wait_for_url(f"**/dashboard/episodes/{episode['id']}")
     svg = page.locator("svg#map")
@@ -334,7 +347,7 @@ def test_live_panel_shows_the_view_and_a_click_sends_an_intervention(page: Any, 
     job = service.submit(agent="feudalnav", checkpoint=str(weights), hf_mode="human", seed=2, max_episodes=1,
                          variant={"stop_steps": 1000}, keep_frames=4)
     episode = service.episodes(job["id"])[0]
-    page.goto(f"{service.url}/dashboard/episodes/{episode['id']}")
+    goto(page, f"{service.url}/dashboard/episodes/{episode['id']}")
     assert sign_in(page) == "signed in as admin (admin)"
     node = page.locator("#live-graph g.node").first
     node.wait_for(timeout=120_000)  # the first live view with a landmark node
