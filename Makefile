@@ -25,10 +25,10 @@ demo: setup
 	$(BIN)/feudalnav demo
 
 # compileall first: where PYTHONDONTWRITEBYTECODE is set (CI's images set it), every process a test starts would
-# otherwise compile the project's modules again
+# otherwise compile the project's modules again (and every xdist worker the test files it collects)
 test: setup browser
 	$(BIN)/lint-imports
-	$(BIN)/python -m compileall -q services sim_worker agent_worker api migrations
+	$(BIN)/python -m compileall -q services sim_worker agent_worker api migrations tests bench
 	$(BIN)/pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
 # the browser tests drive Debian's chromium (Playwright's own browser download is not used); installed when absent
