@@ -83,9 +83,6 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
         os._exit(1)
 
 
-__all__ = ["die_with_parent", "parent_death_preexec", "stop_on_signals"]
-
-
 def freeze_heap_for_exit() -> None:
     """Collect once, then move what is left out of the collector's reach, as the process is about to exit.
 
@@ -95,3 +92,6 @@ def freeze_heap_for_exit() -> None:
     on running keeps what is frozen for good."""
     gc.collect()
     gc.freeze()
+
+
+__all__ = ["die_with_parent", "freeze_heap_for_exit", "parent_death_preexec", "stop_on_signals"]
