@@ -33,9 +33,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from benchlib import machine_info, record  # noqa: E402
 
-TMP = Path(tempfile.mkdtemp(prefix="bench-exit-"))
-COMMANDS = {"agents --json": ["agents", "--json"],
-            "map --house test_000": ["map", "--house", "test_000", "--data-dir", str(TMP), "--out", str(TMP / "map.png")]}
+def commands(tmp: Path) -> dict[str, list[str]]:
+    return {"agents --json": ["agents", "--json"],
+            "map --house test_000": ["map", "--house", "test_000", "--data-dir", str(tmp), "--out", str(tmp / "map.png")]}
 # both ways print the clock as main() returns, then leave as their way does; the first through services.cli.run itself
 WAYS = {
     "run (collect + freeze)": "import sys, time\nfrom services import cli\nsys.argv = ['feudalnav', *ARGS]\noriginal = cli.main\n"
@@ -62,15 +62,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
-    samples: dict[str, dict[str, list[dict[str, float]]]] = {c: {w: [] for w in WAYS} for c in COMMANDS}
-    for argv in COMMANDS.values():  # untimed: the house is generated at the first map
-        one("main alone", argv)
-    for _ in range(args.rounds):
-        for name, argv in COMMANDS.items():
-            for way in WAYS:
-                samples[name][way].append(one(way, argv))
+    with tempfile.TemporaryDirectory(prefix="bench-exit-") as tmp:
+        cmds = commands(Path(tmp))
+        samples: dict[str, dict[str, list[dict[str, float]]]] = {c: {w: [] for w in WAYS} for c in cmds}
+        for argv in cmds.values():  # untimed: the house is generated at the first map
+            one("main alone", argv)
+        for _ in range(args.rounds):
+            for name, argv in cmds.items():
+                for way in WAYS:
+                    samples[name][way].append(one(way, argv))
     summary: dict[str, Any] = {}
-    for name in COMMANDS:
+    for name in cmds:
         summary[name] = {}
         for way in WAYS:
             rows = samples[name][way]

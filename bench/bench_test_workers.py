@@ -6,12 +6,13 @@ samples /proc/stat every second meanwhile: the busy fraction is 1 - (idle + iowa
 is what keeps `make test` at `-n auto`, one worker a usable core. Linux only; nothing else should run meanwhile.
 
 Run: python bench/bench_test_workers.py [--per-core 1 1.5 2] [--turns 1]
-Records bench/results/test_workers.json.
+Records bench/results/test_workers.json; the runs of the records before it are kept in its `earlier` list.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import subprocess
@@ -23,7 +24,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import machine_info, record  # noqa: E402
+from benchlib import RESULTS_DIR, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,6 +60,16 @@ def run_suite(workers: int) -> dict[str, Any]:
             "returncode": proc.returncode, "summary": summary.strip("= "), "failed": failed}
 
 
+def earlier_records() -> list[dict[str, Any]]:
+    """The runs of the record this run replaces, and those it kept, newest first: a new run adds to the record."""
+    path = RESULTS_DIR / "test_workers.json"
+    if not path.is_file():
+        return []
+    last = json.loads(path.read_text())
+    kept = {k: last[k] for k in ("when", "machine", "usable_cores", "runs") if k in last}
+    return [kept, *last.get("earlier", [])]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-core", type=float, nargs="+", default=[1, 2],
@@ -75,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"turn {turn}: {r['workers']} workers ({k:g} a core): {r['wall_s']:.0f} s, cores {100 * r['busy']:.0f} % "
                   f"busy; {r['summary']}" + "".join(f"\n  failed: {t}" for t in r["failed"]), flush=True)
             runs.append(r)
-    path = record("test_workers", {"machine": machine_info(("pytest", "pytest-xdist")), "usable_cores": cores, "runs": runs})
+    path = record("test_workers", {"machine": machine_info(("pytest", "pytest-xdist")), "usable_cores": cores, "runs": runs,
+                                   "earlier": earlier_records()})
     print(f"recorded {path}")
     return 0 if all(r["returncode"] == 0 for r in runs) else 1
 

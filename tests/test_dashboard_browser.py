@@ -120,14 +120,14 @@ def add_user(service: Service, name: str, role: str) -> str:
 def goto(page: Any, url: str) -> Any:
     """page.goto(url), again when the page's own reload interrupts it: the jobs page reloads itself after a
     submission and every few seconds while a job runs, and one of those can start just as the test navigates."""
-    for attempt in range(3):
+    for _ in range(2):
         try:
             return page.goto(url)
         except playwright_api.Error as err:
-            if "interrupted by another navigation" not in str(err) or attempt == 2:
+            if "interrupted by another navigation" not in str(err):
                 raise
             page.wait_for_load_state()
-    return None
+    return page.goto(url)
 
 
 def submit_through_form(page: Any, service: Service, **fields: str) -> int:
