@@ -13,10 +13,19 @@ setup: $(VENV)/.installed
 # of torch's test helpers is Python 3.12 syntax) is left as pip leaves it
 NOT_IMPORTED := /(tests?|sympy|mpmath|networkx|pybullet_envs|pybullet_examples|pybullet_data|pybullet_utils|pybullet_robots|testing/_internal)/
 
+# uv unpacks the wheels on every core, pip one at a time (bench/bench_setup.py); tools/uv_install.py gives uv the
+# sources pip is configured with, and uv puts pip into the venv too. Where uv cannot be installed or used, the venv's
+# own pip installs, as before; INSTALLER=pip forces that
+INSTALLER ?= uv
+UV := uv==0.13.15
+
 $(VENV)/.installed: pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
+	test -x $(BIN)/python || $(PYTHON) -m venv --without-pip $(VENV)
+	{ test "$(INSTALLER)" = uv && \
+		$(PYTHON) -m pip install --quiet --disable-pip-version-check --root-user-action=ignore --prefix $(VENV) '$(UV)' && \
+		$(BIN)/python tools/uv_install.py --venv $(VENV) --pip-python $(PYTHON) -- pip -e '.[dev]'; } || \
+	{ $(BIN)/python -m ensurepip --default-pip >/dev/null && $(BIN)/pip install --quiet --upgrade pip && \
+		$(BIN)/pip install --quiet --no-compile -e '.[dev]'; }
 	$(BIN)/python -m compileall -q -j 0 -x '$(NOT_IMPORTED)' "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
 		|| echo "(files above that did not compile, as with pip, are compiled where imported)"
 	touch $@
