@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchlib import machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+INSTALLERS = frozenset({"pip", "uv"})
 
 
 def packages(venv: Path) -> dict[str, str]:
@@ -64,16 +65,22 @@ def main() -> None:
                 run = {"turn": turn, **one(installer, Path(tmp))}
             print(f"turn {turn} {installer:>3} (used {run['used']}): {run['wall_s']:.1f} s", flush=True)
             runs.append(run)
-    same = all(run["packages"] == runs[0]["packages"] for run in runs)
+    # the installers themselves differ by design (uv, and the newest pip, are in the uv way's venv)
+    def project(run: dict[str, Any]) -> dict[str, str]:
+        return {k: v for k, v in run["packages"].items() if k not in INSTALLERS}
+
+    same = all(project(run) == project(runs[0]) for run in runs)
     walls = {name: [r["wall_s"] for r in runs if r["installer"] == name] for name in ("uv", "pip")}
     ratio = sum(walls["uv"]) / sum(walls["pip"])
     print(f"uv / pip wall: {ratio:.2f} (uv {walls['uv']}, pip {walls['pip']}); same packages: {same}")
     for run in runs[1:]:
-        diff = {k: (runs[0]["packages"].get(k), v) for k, v in run["packages"].items() if runs[0]["packages"].get(k) != v}
+        first, this = project(runs[0]), project(run)
+        diff = {k: (first.get(k), this.get(k)) for k in first.keys() | this.keys() if first.get(k) != this.get(k)}
         if diff:
-            print(f"  {run['installer']} turn {run['turn']} differs: {diff}")
+            print(f"  {run['installer']} turn {run['turn']} differs from the first run: {diff}")
     payload = {"machine": machine_info(("pip", "uv")), "runs": [{k: v for k, v in r.items() if k != "packages"} for r in runs],
-               "uv_over_pip_wall": round(ratio, 3), "same_packages": same, "packages": runs[0]["packages"]}
+               "uv_over_pip_wall": round(ratio, 3), "same_packages": same, "packages": project(runs[0]),
+               "installers": {r["installer"]: {k: r["packages"].get(k) for k in sorted(INSTALLERS)} for r in runs}}
     print(record("setup", payload))
 
 
