@@ -52,12 +52,15 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
 
 
 @pytest.fixture(scope="session")
-def tiny_weights(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
+def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A checkpoint folder of `feudalnav train --preset tiny` (synthetic demonstrations, seed 3). Read only."""
     from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
     from services.cli import main
 
-    shared = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+    # xdist workers share one checkpoint in their common base folder; the environment, not xdist's worker_id
+    # fixture, tells a worker, so the file also runs where xdist is off (`-p no:xdist`) or not installed
+    in_worker = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+    shared = tmp_path_factory.getbasetemp().parent if in_worker else tmp_path_factory.getbasetemp()
     out, demos = shared / "tiny-weights", shared / "tiny-demos"
     done = shared / "tiny-weights.done"
     with FileLock(str(shared / "tiny-weights.lock")):
