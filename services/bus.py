@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 from pydantic import Field
 
-from services.bus_auth import BusAuth, BusAuthSettings
+from services.bus_auth import BusAuth, BusAuthSettings, lease_from_environment
 from services.states import WORKER_KINDS
 
 log = logging.getLogger(__name__)
@@ -201,6 +201,9 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
+    # No lease given: the environment's, as for auth, so that a bench's or a user's own session keeps the same lease
+    # as the workers of the service it talks to
+    lease_s = lease_s if lease_s is not None else lease_from_environment()
     if lease_s is not None:
         # the lease this process announces: its peer drops the link after that long without a message from it
         conf.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000)))
@@ -219,7 +222,7 @@ def router_config(listen: Sequence[str], *, shared_memory: bool = True, auth: Bu
                   lease_s: float | None = None) -> zenoh.Config:
     """A router (the api embeds one by default): listens on `listen`, no multicast scouting; with
     `auth.dictionary_file` only the users it lists may connect (None: from the environment); `lease_s`: the link
-    lease it announces (None: Zenoh's)."""
+    lease it announces (None: FEUDALNAV_ZENOH_LEASE_S, else Zenoh's)."""
     return _config("router", listen=check_endpoints(listen, "router listen endpoints"), shared_memory=shared_memory, auth=auth,
                    lease_s=lease_s)
 
@@ -231,7 +234,8 @@ RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_fact
 def client_config(connect: Sequence[str], *, shared_memory: bool = True, auth: BusAuth | None = None,
                   lease_s: float | None = None) -> zenoh.Config:
     """A client (workers, a remote api): connects to the router endpoints, no scouting; authenticates with
-    `auth`'s user/password (None: from the environment); `lease_s`: the link lease it announces (None: Zenoh's)."""
+    `auth`'s user/password (None: from the environment); `lease_s`: the link lease it announces (None:
+    FEUDALNAV_ZENOH_LEASE_S, else Zenoh's)."""
     return _config("client", connect=check_endpoints(connect, "connect endpoints"), shared_memory=shared_memory, auth=auth,
                    lease_s=lease_s)
 

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from services.agent_options import OptionError, OptionSpec
+from services.states import HfMode
 
 PARTNER_OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec("check_every", int, 40, "steps between the partner's looks at the agent's progress", minimum=1,
@@ -46,3 +47,11 @@ def check_partner(partner: Mapping[str, Any]) -> None:
             problems[name] = why
     if problems:
         raise OptionError("the simulated partner", problems, field="partner")
+
+
+def partner_mode_problem(partner: Mapping[str, Any], hf_mode: str) -> str | None:
+    """Why a job's or an evaluation's partner parameters cannot go with its hf_mode (only the simulated partner
+    takes them); None where they can. The api and `feudalnav eval` each raise it as their own error."""
+    if partner and str(hf_mode) != HfMode.SIMULATED:
+        return f"the simulated partner's parameters need hf_mode {HfMode.SIMULATED.value!r}, got {str(hf_mode)!r}"
+    return None

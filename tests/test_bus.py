@@ -88,6 +88,23 @@ def _wait(pred, timeout: float = 5.0) -> bool:
     return pred()
 
 
+def test_a_session_opened_without_a_lease_takes_the_environments(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A bench's or a user's own session (bus.client_config without lease_s) announces the same lease as the
+    service's workers started with FEUDALNAV_ZENOH_LEASE_S; an explicit lease_s still wins; a bad value is refused."""
+
+    def lease(conf: zenoh.Config) -> int:
+        return json.loads(conf.get_json("transport/link/tx/lease"))
+
+    monkeypatch.setenv("FEUDALNAV_ZENOH_LEASE_S", "4")
+    assert lease(bus.client_config(["tcp/10.0.0.2:7447"])) == lease(bus.router_config(["tcp/127.0.0.1:7447"])) == 4000
+    assert lease(bus.client_config(["tcp/10.0.0.2:7447"], lease_s=2.5)) == 2500
+    monkeypatch.setenv("FEUDALNAV_ZENOH_LEASE_S", "0.1")
+    with pytest.raises(ValueError, match="zenoh_lease_s"):
+        bus.client_config(["tcp/10.0.0.2:7447"])
+    monkeypatch.delenv("FEUDALNAV_ZENOH_LEASE_S")
+    assert lease(bus.client_config(["tcp/10.0.0.2:7447"])) == 10000
+
+
 def test_liveliness_watcher_sees_workers_come_and_go() -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     events: list[bus.WorkerEvent] = []

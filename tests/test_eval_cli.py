@@ -60,7 +60,7 @@ def test_bad_selection_is_refused_with_the_flag_named(data_dir, capsys):
     assert "--max-episodes" in capsys.readouterr().err
     # the simulated partner's parameters: only with --hf-mode simulated, each checked by name before any episode runs
     code = main(["eval", "--agent", "random", "--subset", "smoke", "--data-dir", str(data_dir), "--partner", "check_every=3"])
-    assert code == 2 and "need --hf-mode simulated" in capsys.readouterr().err
+    assert code == 2 and "need hf_mode 'simulated', got 'none' (--hf-mode)" in capsys.readouterr().err
     code = main(["eval", "--agent", "random", "--subset", "smoke", "--data-dir", str(data_dir), "--hf-mode", "simulated",
                  "--partner", "check_every=0"])
     assert code == 2 and "partner.check_every: expected an integer in [1, 100000], got 0" in capsys.readouterr().err

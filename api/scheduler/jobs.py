@@ -12,7 +12,7 @@ from api.scheduler.base import SchedulerBase
 from api.audit import record
 from api.scheduler.records import JobSpec, JobStatus, QueueLimit, eta_seconds
 from services.messages import MAX_KEEP_FRAMES
-from services.partner_options import check_partner
+from services.partner_options import check_partner, partner_mode_problem
 from services.db.models import HF_MODES, JOB_TERMINAL, TASK_TERMINAL, EpisodeTask, Job, Result
 from services.states import JOB_ACTIVE, TASK_OPEN, AuditAction, HfMode, JobState, TaskState
 
@@ -42,10 +42,9 @@ class JobsMixin(SchedulerBase):
             raise SelectionError("hf_mode", f"agent {spec.agent!r} is privileged and takes no human feedback")
         if isinstance(spec.keep_frames, bool) or not isinstance(spec.keep_frames, int) or not 0 <= spec.keep_frames <= MAX_KEEP_FRAMES:
             raise SelectionError("keep_frames", f"must be an integer in 0..{MAX_KEEP_FRAMES}, got {spec.keep_frames!r}")
-        if spec.partner:
-            if spec.hf_mode != HfMode.SIMULATED:
-                raise SelectionError("partner", f"the simulated partner's parameters need hf_mode 'simulated', got {str(spec.hf_mode)!r}")
-            check_partner(spec.partner)  # OptionError: 422 naming each parameter at fault
+        if (why := partner_mode_problem(spec.partner, spec.hf_mode)) is not None:
+            raise SelectionError("partner", why)
+        check_partner(spec.partner or {})  # OptionError: 422 naming each parameter at fault
         cap = None if spec.failures_of is not None else spec.max_episodes  # the cap counts the failures kept
         selection = EpisodeSelection(spec.split, spec.subset, spec.curvatures, spec.difficulties, cap)
         episodes = select_episodes(self._settings.episodes_dir, selection)

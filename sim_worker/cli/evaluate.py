@@ -12,7 +12,7 @@ from services.agent_registry import agent_spec
 from services.cli import agent_name, parse_key_values, processes_or_auto, usable_cores
 from services.episodes import GENERATED_SPLITS, SPLIT_NAME_PATTERN, parse_per_cell, per_cell_range
 from services.metrics import CURVATURES, DIFFICULTIES, format_table
-from services.partner_options import check_partner
+from services.partner_options import check_partner, partner_mode_problem
 from services.settings import CommonSettings
 
 
@@ -74,8 +74,8 @@ def run_eval(args: argparse.Namespace) -> int:
     options = parse_key_values(args.option or [], "--option")
     agent_spec(args.agent).check_options(options)  # an OptionError names each option at fault, before any episode runs
     partner = parse_key_values(args.partner or [], "--partner")
-    if partner and args.hf_mode != "simulated":
-        raise ValueError("--partner: the simulated partner's parameters need --hf-mode simulated")
+    if (why := partner_mode_problem(partner, args.hf_mode)) is not None:
+        raise ValueError(f"--partner: {why} (--hf-mode)")
     check_partner(partner)
     episodes = select_episodes(args, settings)
     config = EvalConfig(
