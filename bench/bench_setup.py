@@ -3,9 +3,9 @@
 Each turn clones this repository's HEAD into a temporary folder and runs `make setup INSTALLER=uv` and
 `make setup INSTALLER=pip` there (alternating which goes first, as this VM's speed drifts within minutes), each
 with an empty uv cache of its own (UV_CACHE_DIR in the temporary folder: a fresh machine has none; pip's wheels come
-from the registry or the machine's local wheel folder as in CI). Per run: wall seconds of the whole target, of
-its steps as the Makefile prints them, the installer that did the work (the uv path falls back to pip where uv
-cannot be used) and the packages installed, which must be the same both ways.
+from the registry or the machine's local wheel folder as in CI). Per run: wall seconds of the whole target (venv,
+packages, bytecode), the installer that did the work (the uv way falls back to pip where uv cannot be used) and the
+packages installed, which must be the same both ways (the installers themselves apart).
 
     python bench/bench_setup.py [--turns 2]
 

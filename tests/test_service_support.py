@@ -140,7 +140,7 @@ class Service:
                     return p
             except httpx.HTTPError:
                 pass
-            time.sleep(0.05)  # a refused connection costs next to nothing; each api start waited 0.1 s more on average at 0.2
+            time.sleep(0.05)  # a refused connection costs next to nothing: look often, so a start is seen soon after it is up
         raise RuntimeError(f"api did not come up:\n{p.log()}")
 
     def start_sim(self, name: str = "sim-0", concurrency: int = 2, *extra: str) -> Proc:
