@@ -161,6 +161,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    minimum=0),
         OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
+        OptionSpec("home_stop_confidence", float, 0.0, "that stop also needs P(stop) >= this (0: the estimate alone)",
+                   minimum=0.0, maximum=1.0),
         OptionSpec("home_decay", float, 0.85, "the weight an earlier sighting keeps per step in the goal estimate",
                    minimum=0.0, maximum=1.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),

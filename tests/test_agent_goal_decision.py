@@ -102,3 +102,18 @@ def test_the_homing_options_reach_the_estimate_and_the_look_around(tiny_weights:
     assert default.home.decay == 0.85 and default.look.near_m == 0.75
     with pytest.raises(ValueError, match="home_decay"):
         make_agent(checkpoint=str(tiny_weights), backend="torch", home_decay=1.5)
+
+
+def test_the_estimates_stop_with_a_confidence_needs_both_cues(tiny_weights: Path) -> None:
+    """home_stop_m with home_stop_confidence: within the distance of the estimate, a P(stop) below alpha_m but at
+    least the confidence stops; a lower one, or the same view farther from the estimate, does not."""
+    agent = make_agent(checkpoint=str(tiny_weights), backend="torch", alpha_k=0.5, alpha_m=0.99, home_stop_m=1.0,
+                       home_stop_confidence=0.5)
+    agent.home.reset()
+    assert not agent._learned_decision(0.6, 0.9, 0.5, 2.5, WAYNET).stop  # the goal placed 2.5 m ahead: too far
+    agent.home.reset()
+    assert agent._learned_decision(0.6, 0.9, 0.5, 0.8, WAYNET).stop  # placed 0.8 m ahead, P(stop) 0.6 >= 0.5
+    agent.home.reset()
+    assert not agent._learned_decision(0.4, 0.9, 0.5, 0.8, WAYNET).stop  # 0.4 < 0.5
+    with pytest.raises(ValueError, match="home_stop_confidence"):
+        make_agent(checkpoint=str(tiny_weights), backend="torch", home_stop_confidence=1.5)

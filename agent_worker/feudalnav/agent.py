@@ -95,6 +95,9 @@ class AgentOptions:
     # within home_stop_m of the estimate (0 = P(stop) alone stops, which val dev chose: agent README)
     homing: bool = True
     home_stop_m: float = 0.0
+    # the stop within home_stop_m of the estimate also needs P(stop) >= this (two cues agreeing: the head's view of
+    # the goal, not confident enough to stop alone, and the estimate); 0 = the estimate alone
+    home_stop_confidence: float = 0.0
     home_decay: float = 0.85  # the weight an earlier sighting keeps per step in the goal estimate
     # with homing: turn in place once where the estimate puts the goal point within look_around_m (the stop rule sees
     # the goal only facing its way); at most look_around_scans times an episode, 1 m apart
@@ -158,7 +161,7 @@ class AgentOptions:
                      "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay"):
+        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay", "home_stop_confidence"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -411,7 +414,7 @@ class FeudalNavAgent:
         if rel is None:
             return _GoalDecision(wp, p_stop, 0.0, None, stop)
         dist, bearing = rel
-        stop = stop or dist < self.options.home_stop_m
+        stop = stop or (dist < self.options.home_stop_m and p_stop >= self.options.home_stop_confidence)
         return _GoalDecision((x_of_bearing(bearing), GOAL_WAYPOINT_Y), p_stop, 0.0, None, stop)
 
 
