@@ -90,14 +90,11 @@ class AgentOptions:
     # after this many steps without a forward move that changed the view, turn to the freer side and move on
     # (agent_worker.feudalnav.unstuck, a deviation from the paper); 0 = never
     unstuck_steps: int = 12
-    # learned matcher with a range output: place the goal point in the dead-reckoned frame from the head's column
-    # and range and steer to it while the estimate lasts (agent_worker.feudalnav.homing, a deviation); also stop
-    # within home_stop_m of the estimate (0 = P(stop) alone stops, which val dev chose: agent README)
+    # learned matcher with a range output: place the goal point in the dead-reckoned frame from the head's column and
+    # range, steer to it while it lasts (feudalnav.homing, a deviation); also stop within home_stop_m of it (0: off)
     homing: bool = True
     home_stop_m: float = 0.0
-    # the stop within home_stop_m of the estimate also needs P(stop) >= this (two cues agreeing: the head's view of
-    # the goal, not confident enough to stop alone, and the estimate); 0 = the estimate alone
-    home_stop_confidence: float = 0.0
+    home_stop_confidence: float = 0.0  # and that stop also needs P(stop) >= this; 0 = the estimate alone
     home_decay: float = 0.85  # the weight an earlier sighting keeps per step in the goal estimate
     # with homing: turn in place once where the estimate puts the goal point within look_around_m (the stop rule sees
     # the goal only facing its way); at most look_around_scans times an episode, 1 m apart
