@@ -13,7 +13,7 @@ setup: $(VENV)/.installed
 # of torch's test helpers is Python 3.12 syntax) is left as pip leaves it
 NOT_IMPORTED := /(tests?|sympy|mpmath|networkx|pybullet_envs|pybullet_examples|pybullet_data|pybullet_utils|pybullet_robots|testing/_internal)/
 
-# uv unpacks the wheels on every core, pip one at a time (bench/bench_setup.py); tools/uv_install.py gives uv the
+# uv installs the packages in about two thirds of pip's time (bench/bench_setup.py); tools/uv_install.py gives uv the
 # sources pip is configured with, and uv puts pip into the venv too. Where uv cannot be installed or used, the venv's
 # own pip installs, as before; INSTALLER=pip forces that
 INSTALLER ?= uv

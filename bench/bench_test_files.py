@@ -24,25 +24,19 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import machine_info, record  # noqa: E402
+from benchlib import all_and_idle_jiffies, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 HZ = os.sysconf("SC_CLK_TCK")
 
 
-def _jiffies() -> tuple[int, int]:
-    """(all, idle + iowait) jiffies of the machine since boot."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    return sum(fields), fields[3] + fields[4]
-
-
 def run_file(path: str) -> dict[str, Any]:
-    all0, idle0 = _jiffies()
+    all0, idle0 = all_and_idle_jiffies()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider", path],
                           cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    all1, idle1 = _jiffies()
+    all1, idle1 = all_and_idle_jiffies()
     cpu_s = ((all1 - all0) - (idle1 - idle0)) / HZ  # /proc/stat's first line sums every CPU's jiffies
     summary = next((line for line in reversed(proc.stdout.splitlines()) if re.search(r"\d+ (passed|failed|skipped)", line)), "")
     return {"file": path, "wall_s": round(wall, 2), "cpu_s": round(cpu_s, 2),

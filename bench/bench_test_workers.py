@@ -24,25 +24,19 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import RESULTS_DIR, machine_info, record  # noqa: E402
+from benchlib import all_and_idle_jiffies, RESULTS_DIR, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cpu_jiffies() -> tuple[int, int]:
-    """(all, idle + iowait) jiffies of the machine since boot."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    return sum(fields), fields[3] + fields[4]
-
-
 def run_suite(workers: int) -> dict[str, Any]:
     """One run of the suite at `workers` xdist workers: wall seconds, busy fraction, pytest's summary line."""
-    samples: list[tuple[int, int]] = [_cpu_jiffies()]
+    samples: list[tuple[float, float]] = [all_and_idle_jiffies()]
     done = threading.Event()
 
     def sample() -> None:
         while not done.wait(1.0):
-            samples.append(_cpu_jiffies())
+            samples.append(all_and_idle_jiffies())
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
@@ -52,7 +46,7 @@ def run_suite(workers: int) -> dict[str, Any]:
     wall = time.perf_counter() - t0
     done.set()
     sampler.join()
-    samples.append(_cpu_jiffies())
+    samples.append(all_and_idle_jiffies())
     (all0, idle0), (all1, idle1) = samples[0], samples[-1]
     summary = next((line for line in reversed(proc.stdout.splitlines()) if re.search(r"\d+ (passed|failed)", line)), "")
     failed = [line.split()[1] for line in proc.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]

@@ -62,6 +62,14 @@ def cpu_times() -> tuple[float, float, float] | None:
     return sum(values), values[7] if len(values) > 7 else 0.0, values[3] + (values[4] if len(values) > 4 else 0.0)
 
 
+def all_and_idle_jiffies() -> tuple[float, float]:
+    """(all, idle + iowait) jiffies of the machine since boot, for benches that only run on Linux."""
+    times = cpu_times()
+    if times is None:
+        raise SystemExit("this bench reads /proc/stat: Linux only")
+    return times[0], times[2]
+
+
 def idle_fraction(before: tuple[float, ...] | None, after: tuple[float, ...] | None) -> float | None:
     """Share of the machine's CPU time left idle between two cpu_times() readings."""
     if before is None or after is None or after[0] <= before[0]:

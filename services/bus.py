@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 from pydantic import Field
 
-from services.bus_auth import BusAuth, BusAuthSettings, lease_from_environment
+from services.bus_auth import BusAuth, BusAuthSettings
 from services.states import WORKER_KINDS
 
 log = logging.getLogger(__name__)
@@ -190,9 +190,12 @@ def check_endpoints(endpoints: Sequence[str], what: str) -> list[str]:
 def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (), shared_memory: bool = True,
             auth: BusAuth | None = None, lease_s: float | None = None) -> zenoh.Config:
     conf = zenoh.Config()
-    # No auth given: the credentials / dictionary of the environment (FEUDALNAV_ZENOH_*), so that every process
-    # started with them authenticates, whichever module opens its session.
-    auth = auth if auth is not None else BusAuth.from_environment()
+    # No auth or lease given: those of the environment (FEUDALNAV_ZENOH_*), so that every process started with them
+    # authenticates and keeps the service's link lease, whichever module opens its session (a bench's, a user's own)
+    env = BusAuthSettings() if auth is None or lease_s is None else None
+    auth = auth if auth is not None else BusAuth.from_settings(env)
+    if lease_s is None and env is not None and "zenoh_lease_s" in env.model_fields_set:
+        lease_s = env.zenoh_lease_s
     auth.check_endpoints(listen, mode)
     auth.apply(conf, mode)
     conf.insert_json5("mode", json.dumps(mode))
@@ -201,9 +204,6 @@ def _config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
-    # No lease given: the environment's, as for auth, so that a bench's or a user's own session keeps the same lease
-    # as the workers of the service it talks to
-    lease_s = lease_s if lease_s is not None else lease_from_environment()
     if lease_s is not None:
         # the lease this process announces: its peer drops the link after that long without a message from it
         conf.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000)))

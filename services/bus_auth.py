@@ -66,12 +66,6 @@ class BusAuthSettings(CommonSettings):
     )
 
 
-def lease_from_environment() -> float | None:
-    """The link lease FEUDALNAV_ZENOH_LEASE_S (or the .env file) sets, checked; None where neither sets it."""
-    settings = BusAuthSettings()
-    return settings.zenoh_lease_s if "zenoh_lease_s" in settings.model_fields_set else None
-
-
 def read_credentials(path: Path, what: str = "zenoh credentials file") -> tuple[str, str]:
     """(user, password) from the first non-empty line `user:password` of `path`; a clear error otherwise."""
     path = Path(path)

@@ -1,7 +1,7 @@
 """Install the project's packages into a venv with uv, from the package sources pip is configured with.
 
-`make setup` calls this when uv could be installed: uv unpacks the wheels on every core where pip unpacks them one
-at a time (`python bench/bench_setup.py` measures both). uv does not read pip's configuration, so the sources pip
+`make setup` calls this when uv could be installed: uv installs faster than pip (`python bench/bench_setup.py`
+measures both from clean clones). uv does not read pip's configuration, so the sources pip
 would use on this machine (its config files and PIP_* variables: find-links, index-url, extra-index-url,
 constraint, no-index, cert) are passed to uv as arguments. A pip setting this script cannot translate is not
 guessed at: it exits with status 3, naming it, and the Makefile installs with pip instead, as it always did.
