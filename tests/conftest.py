@@ -7,6 +7,9 @@
   trained once per test run and shared by every worker (a file lock in the run's base temporary folder): the
   tests that only need some trained weights use these; the training tests train their own.
 - FEUDALNAV_ONNX_CACHE: one export cache of the agents' ONNX graphs for the whole run (below).
+- FEUDALNAV_TEXTURE_CACHE: one texture cache for the run's data folders (`shared_texture_cache`): each fresh data
+  folder would otherwise generate the textures of every house it renders (bench/bench_textures.py). The textures are
+  a pure function of their material and named by its hash; tests of the cache itself give their own folder.
 - Each xdist worker's own torch runs on one thread (`pytest_configure`), and `-n auto` starts one and a half workers a
   usable core, rounded (three on two cores): the service tests wait part of the time on the processes they
   start, and a third worker fills that (bench/bench_test_workers.py; two a core overloaded the cores until a
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,16 +55,37 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within each group is kept
 
 
+def run_shared_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder every xdist worker of this run shares (their common base folder), or this run's own without xdist.
+
+    The environment, not xdist's worker_id fixture, tells a worker, so that a file also runs where xdist is off
+    (`-p no:xdist`) or not installed."""
+    in_worker = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+    return tmp_path_factory.getbasetemp().parent if in_worker else tmp_path_factory.getbasetemp()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_texture_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """FEUDALNAV_TEXTURE_CACHE for this process and the ones its tests start (tests.test_service_support.clean_env
+    passes it on), unless the environment names one already."""
+    if os.environ.get("FEUDALNAV_TEXTURE_CACHE"):
+        yield Path(os.environ["FEUDALNAV_TEXTURE_CACHE"])
+        return
+    path = run_shared_dir(tmp_path_factory) / "textures"
+    os.environ["FEUDALNAV_TEXTURE_CACHE"] = str(path)
+    try:
+        yield path
+    finally:
+        os.environ.pop("FEUDALNAV_TEXTURE_CACHE", None)
+
+
 @pytest.fixture(scope="session")
 def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A checkpoint folder of `feudalnav train --preset tiny` (synthetic demonstrations, seed 3). Read only."""
     from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
     from services.cli import main
 
-    # xdist workers share one checkpoint in their common base folder; the environment, not xdist's worker_id
-    # fixture, tells a worker, so the file also runs where xdist is off (`-p no:xdist`) or not installed
-    in_worker = bool(os.environ.get("PYTEST_XDIST_WORKER"))
-    shared = tmp_path_factory.getbasetemp().parent if in_worker else tmp_path_factory.getbasetemp()
+    shared = run_shared_dir(tmp_path_factory)  # xdist workers share one checkpoint
     out, demos = shared / "tiny-weights", shared / "tiny-demos"
     done = shared / "tiny-weights.done"
     with FileLock(str(shared / "tiny-weights.lock")):

@@ -28,7 +28,7 @@ from sim_worker.house.splits import (
     load_split,
     split_house_names,
 )
-from sim_worker.house.textures import texture_file, texture_image
+from sim_worker.house.textures import default_texture_dir, texture_dir_of, texture_file, texture_image
 from sim_worker.house.topdown import draw_map, map_frame, save_map_png, world_to_pixel
 
 SAMPLE = [f"test_{i:03d}" for i in range(14)] + [f"train_{i:03d}" for i in range(0, 72, 9)]
@@ -297,6 +297,19 @@ def test_texture_cache_keyed_by_content(tmp_path: Path) -> None:
     assert texture_file(m.model_copy(update={"scale": 3.0}), tmp_path) == p  # scale only changes the repeat
     assert texture_file(m.model_copy(update={"seed": 4}), tmp_path) != p
     assert not list(tmp_path.glob("*.tmp"))
+    from PIL import Image
+
+    assert np.array_equal(np.asarray(Image.open(p).convert("RGB")), texture_image(m))  # the file holds the pixels
+
+
+def test_texture_cache_folder_is_the_data_folders_unless_the_environment_names_one(tmp_path: Path,
+                                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("FEUDALNAV_TEXTURE_CACHE", raising=False)
+    monkeypatch.setenv("FEUDALNAV_DATA_DIR", str(tmp_path / "data"))
+    assert default_texture_dir() == tmp_path / "data" / "cache" / "textures"
+    assert texture_dir_of(tmp_path / "other") == tmp_path / "other" / "cache" / "textures"
+    monkeypatch.setenv("FEUDALNAV_TEXTURE_CACHE", str(tmp_path / "shared"))
+    assert default_texture_dir() == texture_dir_of(tmp_path / "other") == tmp_path / "shared"
 
 
 # --- top-down map -------------------------------------------------------------------------------------------
@@ -335,7 +348,7 @@ def test_top_down_map(tmp_path: Path) -> None:
 # --- command line -----------------------------------------------------------------------------------------
 
 
-def test_cli_houses_map_and_view(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_houses_map_and_view(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     from PIL import Image
 
     from services.cli import main
@@ -349,6 +362,7 @@ def test_cli_houses_map_and_view(tmp_path: Path, capsys: pytest.CaptureFixture[s
     h = load_house(tmp_path / "houses" / "test" / "test_002.json")
     r = h.rooms[0]
     x, y = (r.min[0] + r.max[0]) / 2, (r.min[1] + r.max[1]) / 2
+    monkeypatch.delenv("FEUDALNAV_TEXTURE_CACHE", raising=False)  # not the suite's shared one (conftest.py)
     args = ["view", "--house", "test_002", "--data-dir", str(tmp_path), "--x", str(x), "--y", str(y), "--yaw", "0.5",
             "--width", "64", "--height", "48", "--out-prefix", str(tmp_path / "v" / "first")]
     assert main(args) == 0

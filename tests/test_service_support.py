@@ -33,10 +33,14 @@ TOKEN = "test-token-0123456789"
 WIDTH, HEIGHT = 64, 48
 
 
+SHARED_CACHES = ("FEUDALNAV_ONNX_CACHE", "FEUDALNAV_TEXTURE_CACHE")
+
+
 def clean_env() -> dict[str, str]:
-    """This process's environment without FEUDALNAV_ settings, but for the suite's shared ONNX export cache
-    (conftest.py), so that the processes a test starts export the agents' networks once per test run."""
-    return {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_") or k == "FEUDALNAV_ONNX_CACHE"}
+    """This process's environment without FEUDALNAV_ settings, but for the suite's shared ONNX export and texture
+    caches (conftest.py), so that the processes a test starts export the agents' networks and write each texture once
+    per test run."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("FEUDALNAV_") or k in SHARED_CACHES}
 
 
 @functools.cache

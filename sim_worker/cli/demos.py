@@ -75,6 +75,7 @@ def _train_houses(houses_dir: Path) -> list[Any]:
 
 def run_demos_cli(args: argparse.Namespace) -> int:
     from sim_worker.demos.record import DEMO_RESOLUTION, PRESETS, DemoConfig, plan_trajectories, run_demos
+    from sim_worker.house.textures import texture_dir_of
 
     if args.split != "train":
         raise ValueError(f"--split {args.split!r}: demonstrations are made only in the train houses "
@@ -101,7 +102,7 @@ def run_demos_cli(args: argparse.Namespace) -> int:
     cfg = DemoConfig(width=width, height=height, seed=args.seed)
     out = Path(args.out).expanduser().resolve()
     report = run_demos(out, houses, specs, cfg, processes=args.processes, max_seconds=args.max_seconds,
-                       progress=not args.no_progress, texture_dir=settings.data_dir / "cache" / "textures")
+                       progress=not args.no_progress, texture_dir=texture_dir_of(settings.data_dir))
     print(report.summary())
     if report.done:
         reasons: dict[str, int] = {}

@@ -97,6 +97,7 @@ def run_goal_views_cli(args: argparse.Namespace) -> int:
     from services.settings import CommonSettings
     from sim_worker.goal_views.around_goals import GoalViewsConfig
     from sim_worker.house import splits
+    from sim_worker.house.textures import texture_dir_of
 
     if args.processes < 1:
         raise ValueError(f"--processes must be >= 1, got {args.processes}")
@@ -114,7 +115,7 @@ def run_goal_views_cli(args: argparse.Namespace) -> int:
     houses = list(splits.load_split(args.split, settings.houses_dir))[: args.houses]
     out = Path(args.out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
-    textures = settings.data_dir / "cache" / "textures"
+    textures = texture_dir_of(settings.data_dir)
     if args.from_runs:
         return run_mined_views(args, settings, houses, out, textures)
     tasks = [(h, out, cfg, textures) for h in houses]

@@ -140,6 +140,7 @@ def run_view(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from services.nav_types import DEPTH_MAX_M, Pose
+    from sim_worker.house.textures import texture_dir_of
     from sim_worker.world.render import HouseRenderer
 
     house = _resolve_house(args)
@@ -147,7 +148,7 @@ def run_view(args: argparse.Namespace) -> int:
     x = args.x if args.x is not None else (room.min[0] + room.max[0]) / 2
     y = args.y if args.y is not None else (room.min[1] + room.max[1]) / 2
     pose = Pose(x, y, args.yaw)
-    textures = _settings(args).data_dir / "cache" / "textures"
+    textures = texture_dir_of(_settings(args).data_dir)
     with HouseRenderer(house, args.width, args.height, renderer=args.renderer, texture_dir=textures) as r:
         obs = r.render(pose)
     prefix = args.out_prefix.expanduser().resolve()

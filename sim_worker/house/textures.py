@@ -263,7 +263,9 @@ def texture_file(material: Material, cache_dir: Path, size: int = TEXTURE_PX) ->
     fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".png.tmp", dir=cache_dir)
     try:
         with os.fdopen(fd, "wb") as fh:
-            Image.fromarray(texture_image(material, size)).save(fh, format="PNG")
+            # zlib level 1: the same pixels (PNG is lossless), encoded faster than at the default level for slightly
+            # larger files; every fresh data folder writes the textures of each house it renders (bench_render.py)
+            Image.fromarray(texture_image(material, size)).save(fh, format="PNG", compress_level=1)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -271,8 +273,15 @@ def texture_file(material: Material, cache_dir: Path, size: int = TEXTURE_PX) ->
     return path
 
 
+def texture_dir_of(data_dir: Path) -> Path:
+    """The texture cache of a data folder: FEUDALNAV_TEXTURE_CACHE where set (one cache for several data folders, as
+    the test suite shares), else `<data_dir>/cache/textures`."""
+    override = os.environ.get("FEUDALNAV_TEXTURE_CACHE")
+    return Path(override) if override else Path(data_dir) / "cache" / "textures"
+
+
 def default_texture_dir() -> Path:
-    """`<data_dir>/cache/textures`, from the shared settings."""
+    """`texture_dir_of` the data folder of the shared settings."""
     from services.settings import CommonSettings
 
-    return CommonSettings().data_dir / "cache" / "textures"
+    return texture_dir_of(CommonSettings().data_dir)
