@@ -9,9 +9,12 @@ setup: $(VENV)/.installed
 
 # pip byte-compiles every file it installs, one at a time: over half of the set-up's time. The packages are installed
 # without that and compiled here on every core, less what no process of the project or its tests imports (the test
-# suites of the packages, torch's optional sympy / networkx, pybullet's examples); a file that does not compile (one
-# of torch's test helpers is Python 3.12 syntax) is left as pip leaves it
-NOT_IMPORTED := /(tests?|sympy|mpmath|networkx|pybullet_envs|pybullet_examples|pybullet_data|pybullet_utils|pybullet_robots|testing/_internal)/
+# suites of the packages, torch's optional sympy / networkx, pybullet's examples, and the subpackages no process of a
+# test run imported when every process's site-packages modules were listed on 2026-12-25: ONNX's reference
+# evaluator, ONNX Runtime's model tools, graphql, torch's inductor code generators, elastic and checkpoint
+# packages, ...); a file that does not compile (one of torch's test helpers is Python 3.12 syntax) is left as pip
+# leaves it. A module left out is compiled where it is imported, as without this step
+NOT_IMPORTED := /(tests?|sympy|mpmath|networkx|pybullet_envs|pybullet_examples|pybullet_data|pybullet_utils|pybullet_robots|testing/_internal)/|site-packages/(onnx/reference|onnxruntime/(transformers|tools|quantization)|graphql|hypothesis_graphql|numpy/distutils|markdown_it|fsspec|functorch|torch/distributed/(elastic|checkpoint)|torch/_export/db|torch/_inductor/(codegen|fx_passes|kernel)|schemathesis/cli|hypothesis/extra|(sqlalchemy|alembic)/testing)/
 
 # uv installs the packages in about two thirds of pip's time (bench/bench_setup.py); tools/uv_install.py gives uv the
 # sources pip is configured with, and uv puts pip into the venv too. Where uv cannot be installed or used, the venv's
