@@ -37,10 +37,12 @@ demo: setup
 	$(BIN)/feudalnav demo
 
 # compileall first: where PYTHONDONTWRITEBYTECODE is set (CI's images set it), every process a test starts would
-# otherwise compile the project's modules again (and every xdist worker the test files it collects)
+# otherwise compile the project's modules again (and every xdist worker the test files it collects); for the same
+# reason pytest's assertion rewrite of the test modules is cached once, not by each worker (tools/rewrite_tests.py)
 test: setup browser
 	$(BIN)/lint-imports
 	$(BIN)/python -m compileall -q services sim_worker agent_worker api migrations tests bench
+	$(BIN)/python tools/rewrite_tests.py tests
 	$(BIN)/pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
 # the browser tests drive Debian's chromium (Playwright's own browser download is not used); installed when absent
