@@ -264,7 +264,7 @@ def texture_file(material: Material, cache_dir: Path, size: int = TEXTURE_PX) ->
     try:
         with os.fdopen(fd, "wb") as fh:
             # zlib level 1: the same pixels (PNG is lossless), encoded faster than at the default level for slightly
-            # larger files; every fresh data folder writes the textures of each house it renders (bench_render.py)
+            # larger files; every fresh data folder writes the textures of each house it renders (bench_textures.py)
             Image.fromarray(texture_image(material, size)).save(fh, format="PNG", compress_level=1)
         os.replace(tmp, path)
     except BaseException:
