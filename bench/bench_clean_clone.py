@@ -57,7 +57,7 @@ def one(commit: str, workdir: Path) -> dict[str, Any]:
         "before_pytest_s": round(wall - pytest_s, 1) if pytest_s is not None else None,
         "passed": int(found.group(2)) if found else None, "failed": int(found.group(1) or 0) if found else None,
         "busy": round(1 - idle / total, 3) if total else None,
-        "tail": proc.stdout[-600:] if proc.returncode != 0 else "",
+        "tail": proc.stdout[-8000:] if proc.returncode != 0 else "",  # a failure's report, before its clone goes
     }
 
 
