@@ -10,7 +10,7 @@ setup: $(VENV)/.installed
 # pip byte-compiles every file it installs, one at a time: over half of the set-up's time. The packages are installed
 # without that and compiled here on every core, less what no process of the project or its tests imports (the test
 # suites of the packages, torch's optional sympy / networkx, pybullet's examples, and the subpackages no process of a
-# test run imported when every process's site-packages modules were listed on 2026-12-25: ONNX's reference
+# test run imported when the processes listed their site-packages modules at exit on 2026-12-25: ONNX's reference
 # evaluator, ONNX Runtime's model tools, graphql, torch's inductor code generators, elastic and checkpoint
 # packages, ...); a file that does not compile (one of torch's test helpers is Python 3.12 syntax) is left as pip
 # leaves it. A module left out is compiled where it is imported, as without this step
