@@ -8,9 +8,9 @@ or the machine's local wheel folder as in CI, and chromium is what the machine h
 whole command, pytest's own seconds from its summary line, the seconds before pytest started, the tests passed and
 the machine's busy fraction meanwhile.
 
-    python bench/bench_clean_clone.py --commits BEFORE AFTER [--turns 1]
+    python bench/bench_clean_clone.py --commits BEFORE AFTER [--turns 1] [--name clean_clone]
 
-Records bench/results/clean_clone.json. Nothing else should run meanwhile.
+Records bench/results/<name>.json (clean_clone.json by default). Nothing else should run meanwhile.
 """
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--commits", nargs="+", required=True, help="commits (or refs) of this repository to time")
     parser.add_argument("--turns", type=int, default=1)
+    parser.add_argument("--name", default="clean_clone", help="the record's name under bench/results/")
     options = parser.parse_args()
     if options.turns < 1:
         parser.error("--turns must be >= 1")
@@ -78,7 +79,7 @@ def main() -> None:
             runs.append(run)
             print(f"turn {turn} {commit[:10]}: {run['wall_s']:.0f} s (pytest {run['pytest_s']} s, before it "
                   f"{run['before_pytest_s']} s), {run['passed']} passed, {run['failed']} failed, busy {run['busy']}", flush=True)
-    path = record("clean_clone", {"machine": machine_info(("numpy",)), "commits": commits, "runs": runs})
+    path = record(options.name, {"machine": machine_info(("numpy",)), "commits": commits, "runs": runs})
     print(f"-> {path}")
 
 
