@@ -69,6 +69,8 @@ def main() -> None:
     options = parser.parse_args()
     if options.turns < 1:
         parser.error("--turns must be >= 1")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", options.name) or options.name.startswith("."):
+        parser.error(f"--name {options.name!r}: letters, digits, '_', '-' and '.' only (a file name under bench/results/)")
     commits = [resolve(c) for c in options.commits]
     runs: list[dict[str, Any]] = []
     for turn in range(options.turns):
