@@ -289,6 +289,8 @@ def test_textures_have_the_expected_amount_of_detail() -> None:
 
 
 def test_texture_cache_keyed_by_content(tmp_path: Path) -> None:
+    from PIL import Image
+
     m = Material(kind="tiles", color=[0.8, 0.8, 0.8], seed=3)
     p = texture_file(m, tmp_path)
     assert p.is_file() and p.parent == tmp_path
@@ -297,8 +299,6 @@ def test_texture_cache_keyed_by_content(tmp_path: Path) -> None:
     assert texture_file(m.model_copy(update={"scale": 3.0}), tmp_path) == p  # scale only changes the repeat
     assert texture_file(m.model_copy(update={"seed": 4}), tmp_path) != p
     assert not list(tmp_path.glob("*.tmp"))
-    from PIL import Image
-
     assert np.array_equal(np.asarray(Image.open(p).convert("RGB")), texture_image(m))  # the file holds the pixels
 
 
