@@ -27,7 +27,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import all_and_idle_jiffies, machine_info, record  # noqa: E402
+from benchlib import cpu_times, idle_fraction, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = re.compile(r"(?:(\d+) failed, )?(\d+) passed.* in ([\d.]+)s")
@@ -46,17 +46,16 @@ def one(commit: str, workdir: Path) -> dict[str, Any]:
     subprocess.run(["git", "checkout", "-q", commit], cwd=clone, check=True)
     env = {**os.environ, "UV_CACHE_DIR": str(workdir / f"uv-{commit[:10]}"),
            "FEUDALNAV_ONNX_CACHE": str(workdir / f"onnx-{commit[:10]}")}
-    busy0, t0 = all_and_idle_jiffies(), time.perf_counter()
+    before, t0 = cpu_times(), time.perf_counter()
     proc = subprocess.run(["make", "test"], cwd=clone, env=env, capture_output=True, text=True)
-    wall, busy1 = time.perf_counter() - t0, all_and_idle_jiffies()
+    wall, idle = time.perf_counter() - t0, idle_fraction(before, cpu_times())
     found = SUMMARY.search(proc.stdout.splitlines()[-1] if proc.stdout.strip() else "")
     pytest_s = float(found.group(3)) if found else None
-    total, idle = busy1[0] - busy0[0], busy1[1] - busy0[1]
     return {
         "commit": commit, "returncode": proc.returncode, "wall_s": round(wall, 1), "pytest_s": pytest_s,
         "before_pytest_s": round(wall - pytest_s, 1) if pytest_s is not None else None,
         "passed": int(found.group(2)) if found else None, "failed": int(found.group(1) or 0) if found else None,
-        "busy": round(1 - idle / total, 3) if total else None,
+        "busy": None if idle is None else round(1 - idle, 3),
         "tail": proc.stdout[-8000:] if proc.returncode != 0 else "",  # a failure's report, before its clone goes
     }
 

@@ -2,8 +2,8 @@
 cores were.
 
 Each turn runs `pytest -q -n N --dist loadfile --no-loadscope-reorder` (the README's test command's pytest part) and
-samples /proc/stat every second meanwhile: the busy fraction is 1 - (idle + iowait) / all jiffies over the run. This
-is what keeps `make test` at `-n auto`, one worker a usable core. Linux only; nothing else should run meanwhile.
+reads /proc/stat before and after: the busy fraction is 1 - (idle + iowait) / all jiffies over the run. This
+is what chose `make test`'s `-n auto`: one and a half workers a usable core (tests/conftest.py). Linux only; nothing else should run meanwhile.
 
 Run: python bench/bench_test_workers.py [--per-core 1 1.5 2] [--turns 1]
 Records bench/results/test_workers.json; the runs of the records before it are kept in its `earlier` list.
@@ -17,40 +17,26 @@ import os
 import re
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import all_and_idle_jiffies, RESULTS_DIR, machine_info, record  # noqa: E402
+from benchlib import RESULTS_DIR, cpu_times, idle_fraction, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_suite(workers: int) -> dict[str, Any]:
     """One run of the suite at `workers` xdist workers: wall seconds, busy fraction, pytest's summary line."""
-    samples: list[tuple[float, float]] = [all_and_idle_jiffies()]
-    done = threading.Event()
-
-    def sample() -> None:
-        while not done.wait(1.0):
-            samples.append(all_and_idle_jiffies())
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    t0 = time.perf_counter()
+    before, t0 = cpu_times(), time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", str(workers), "--dist", "loadfile",
                            "--no-loadscope-reorder", "-p", "no:cacheprovider", "-rfE"], cwd=ROOT, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    done.set()
-    sampler.join()
-    samples.append(all_and_idle_jiffies())
-    (all0, idle0), (all1, idle1) = samples[0], samples[-1]
+    wall, idle = time.perf_counter() - t0, idle_fraction(before, cpu_times())
     summary = next((line for line in reversed(proc.stdout.splitlines()) if re.search(r"\d+ (passed|failed)", line)), "")
     failed = [line.split()[1] for line in proc.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
-    return {"workers": workers, "wall_s": round(wall, 1), "busy": round(1 - (idle1 - idle0) / max(1, all1 - all0), 3),
+    return {"workers": workers, "wall_s": round(wall, 1), "busy": None if idle is None else round(1 - idle, 3),
             "returncode": proc.returncode, "summary": summary.strip("= "), "failed": failed}
 
 

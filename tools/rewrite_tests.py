@@ -3,8 +3,7 @@
 pytest rewrites the asserts of every test module it imports and caches the result beside it
 (`__pycache__/<module>.<tag>-pytest-<version>.pyc`, checked against the source's hash), but not where
 PYTHONDONTWRITEBYTECODE is set, as in CI's images: there every xdist worker, each of which collects the whole suite,
-rewrote all the test modules itself (a third of a worker's collection, `pytest --collect-only`). This writes the
-cache pytest itself reads, with pytest's own rewrite.
+rewrote all the test modules itself. This writes the cache pytest itself reads, with pytest's own rewrite.
 
 pytest has no public interface for it, so this uses its `_pytest.assertion.rewrite` helpers; where they are
 missing or changed it writes nothing, says so, and exits 0: the workers rewrite as before. A cached file that is
