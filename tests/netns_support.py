@@ -31,9 +31,9 @@ from tests.test_service_support import Proc, Service, tls, wait_for
 SUBSET = "smoke"
 SPLIT = "test"
 SEED = 3
-MAX_STEPS = 60  # random walks of at most 60 steps: 1-12 s an episode on a busy 2-core VM, the house set-up included
-# The api's lease timeout (FEUDALNAV_LEASE_TIMEOUT_S; default 900 s): kept above the longest episode seen on a busy
-# 2-core VM (12 s: the house is set up at each lease), since a shorter one expires leases of running episodes and
+MAX_STEPS = 60  # random walks of at most 60 steps, each rendered (start_tree)
+# The api's lease timeout (FEUDALNAV_LEASE_TIMEOUT_S; default 900 s): kept well above the longest episode on a busy
+# 2-core VM (the first of each house builds its renderer), since a shorter one expires leases of running episodes and
 # has them redone (in one run at load average 7.5, 8 s expired the leases of 5 running episodes besides the 2 cut off).
 LEASE_TIMEOUT_S = 30.0
 # What notices a cut link is Zenoh's link lease (FEUDALNAV_ZENOH_LEASE_S; Zenoh's default 10 s, 4 s here): the router
@@ -220,13 +220,15 @@ class CutFigures:
 def start_tree(svc: NetnsService) -> None:
     """api + router in the api namespace, agent-0 and sim-0 (2 runner threads) in theirs.
 
-    The random agent takes no images, so nothing is rendered: an episode is its house's set-up and its round trips.
+    The sim worker renders and sends every image (--always-render) although the random agent ignores them, so that
+    episodes last long enough for the cut to find some done and some running (unrendered, a random walk's episode
+    is over in a few tens of milliseconds).
     """
     from tests.test_service_support import HEIGHT, WIDTH
 
     svc.start_api(60.0, "--max-steps", str(MAX_STEPS), "--width", str(WIDTH), "--height", str(HEIGHT))
     svc.start_agent("agent-0")
-    svc.start_sim("sim-0", 2)
+    svc.start_sim("sim-0", 2, "--always-render")
 
 
 def run_cut_scenario(svc: NetnsService, cut_s: float = CUT_S) -> tuple[int, CutFigures]:

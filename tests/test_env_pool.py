@@ -1,6 +1,7 @@
 """The runner process's pool of house environments (sim_worker/world/env.py, EnvPool): a thread has its env to itself
 until it gives it back, the next episode of that house reuses it on any thread, and the pool keeps no more than
-its share, closing the least recently used idle ones (and never hands out a closed one)."""
+its share, closing the least recently used idle ones (and never hands out a closed one). A house env builds its
+renderer at its first observation, never for an agent that takes no images."""
 
 from __future__ import annotations
 
@@ -104,3 +105,29 @@ def test_threads_share_real_house_envs(tmp_path: Path) -> None:
         t.join()
     assert pool.built == 1 and len({id(e) for e in seen}) == 1
     pool.close()
+
+
+def test_the_renderer_is_built_at_the_first_observation_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An episode of an agent that takes no images (random) loads no renderer: no texture is written to a fresh
+    cache; a FeudalNav-like first observation builds it; a bad camera is still refused when the env is made."""
+    from sim_worker.episodes.splits import make_custom_split
+    from sim_worker.evaluation.loop import run_episode
+    from sim_worker.house.schema import load_house
+    from services.agent_registry import make_agent
+    from sim_worker.world.env import house_file
+
+    episodes = make_custom_split(tmp_path, "lazy", houses=1, per_cell=1, name_prefix="lazy", first_seed=7)
+    textures = tmp_path / "textures"
+    monkeypatch.setenv("FEUDALNAV_TEXTURE_CACHE", str(textures))
+    house = load_house(house_file(tmp_path / "houses", episodes[0].scene_id))
+    with HouseEnv(house, width=32, height=24) as env:
+        run = run_episode(env, episodes[0], make_agent("random", {}), seed=1, max_steps=20)
+        assert run.metrics.num_steps >= 1 and not textures.exists()  # stepped, never rendered
+        env.reset(episodes[0].start)
+        assert env.observe().rgb.shape == (24, 32, 3) and any(textures.iterdir())
+    with pytest.raises(RuntimeError, match="closed"):
+        env.observe()
+    with pytest.raises(ValueError, match="resolution"):
+        HouseEnv(house, width=4000, height=24)
+    with pytest.raises(ValueError, match="renderer"):
+        HouseEnv(house, renderer="opengl")

@@ -2,7 +2,8 @@
 
 Motion and collisions are decided on the inflated navigation grid, not by pybullet physics: that makes
 every step deterministic and cheap, and guarantees the agent never ends up inside an obstacle. pybullet is
-used only to render what the camera sees from the current pose.
+used only to render what the camera sees from the current pose, and the renderer is built at the first
+observation: agents that take no images never pay for it.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from sim_worker.world.geodesic import distance_field, geodesic_at
 from sim_worker.house.schema import House, load_house
 from sim_worker.world.motion import MoveOutcome, apply_action
 from sim_worker.world.navgrid import NavGrid
-from sim_worker.world.render import DEFAULT_RESOLUTION, HouseRenderer
+from sim_worker.world.render import DEFAULT_RESOLUTION, HouseRenderer, check_camera
 
 
 class Camera(Protocol):
@@ -52,9 +53,24 @@ class HouseEnv:
         w, h = DEFAULT_RESOLUTION
         self.house = house
         self.grid = grid if grid is not None else NavGrid.from_house(house)
-        self.camera: Camera = camera or HouseRenderer(house, width=width or w, height=height or h, renderer=renderer)
+        self._camera_spec = (width or w, height or h, renderer)
+        if camera is None:
+            check_camera(*self._camera_spec)  # a bad resolution is refused here, not at the first observation
+        self._camera: Camera | None = camera
+        self._closed = False
         self._pose: Pose | None = None
         self._fields: dict[tuple[float, float], np.ndarray] = {}
+
+    @property
+    def camera(self) -> Camera:
+        """The camera, built at the first observation: an episode of an agent that takes no images (oracle, random)
+        never loads the house's meshes and textures into a renderer."""
+        if self._camera is None:
+            if self._closed:
+                raise RuntimeError(f"the environment of house {self.house.name!r} is closed")
+            width, height, renderer = self._camera_spec
+            self._camera = HouseRenderer(self.house, width=width, height=height, renderer=renderer)
+        return self._camera
 
     @property
     def pose(self) -> Pose:
@@ -90,7 +106,9 @@ class HouseEnv:
         return geodesic_at(self.grid, self.field_to(xy), xy, (p.x, p.y))
 
     def close(self) -> None:
-        self.camera.close()
+        self._closed = True
+        if self._camera is not None:
+            self._camera.close()
 
     def __enter__(self) -> "HouseEnv":
         return self
@@ -109,7 +127,7 @@ def house_file(houses_dir: Path, scene_id: str) -> Path:
 
 
 class EnvCache:
-    """Keeps the most recently used house environments of one thread (building one costs ~a second)."""
+    """Keeps the most recently used house environments of one thread (a house's grid, and its renderer once observed)."""
 
     def __init__(
         self, houses_dir: Path, width: int | None = None, height: int | None = None,

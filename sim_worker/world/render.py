@@ -320,6 +320,16 @@ def probe_egl(timeout_s: float = 60.0) -> bool:
 # --- the renderer -----------------------------------------------------------------------------------------------
 
 
+def check_camera(width: int, height: int, renderer: str) -> None:
+    """ValueError naming what is wrong with a camera's resolution or renderer name (before anything is built)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer must be one of {list(RENDERERS)}, got {renderer!r}")
+    if not (isinstance(width, int) and isinstance(height, int)) or not (
+        8 <= width <= MAX_RESOLUTION[0] and 8 <= height <= MAX_RESOLUTION[1]
+    ):
+        raise ValueError(f"resolution must be integers within 8x8 .. {MAX_RESOLUTION[0]}x{MAX_RESOLUTION[1]}, got {width}x{height}")
+
+
 class HouseRenderer:
     """A house built in its own pybullet DIRECT client; render(pose) gives one RGB-D Observation.
 
@@ -338,12 +348,7 @@ class HouseRenderer:
         texture_dir: Path | None = None,
         culling: bool = True,
     ) -> None:
-        if renderer not in RENDERERS:
-            raise ValueError(f"renderer must be one of {list(RENDERERS)}, got {renderer!r}")
-        if not (isinstance(width, int) and isinstance(height, int)) or not (
-            8 <= width <= MAX_RESOLUTION[0] and 8 <= height <= MAX_RESOLUTION[1]
-        ):
-            raise ValueError(f"resolution must be integers within 8x8 .. {MAX_RESOLUTION[0]}x{MAX_RESOLUTION[1]}, got {width}x{height}")
+        check_camera(width, height, renderer)
         if renderer == "egl" and not probe_egl():
             raise RuntimeError("renderer 'egl' is not available here: pybullet's EGL plugin failed to start "
                                "(probe_egl() is False); use renderer='tiny'")
