@@ -1,8 +1,9 @@
 """Time from a cut network link to the requeue of the cut-off sim worker's leases (issue 11, "Across hosts").
 
 The scenario of tests/test_service_netns.py (tests/netns_support.py): api + router, a sim worker and an agent
-worker in three network namespaces joined by veth links; a smoke job of the random agent (12 episodes of at
-most 60 steps) whose sim link goes down (`ip link set ... down`) once it is under way, for `--cut` seconds, and
+worker in three network namespaces joined by veth links; a job of the random agent (16 episodes in two generated
+houses, at most 200 steps each, every step rendered; turns recorded before 2026-12-25 ran the test split's 12 smoke
+episodes of at most 60 steps) whose sim link goes down (`ip link set ... down`) once it is under way, for `--cut` seconds, and
 comes back. Run with the api's lease timeout at its default (900 s), where it is
 Zenoh's link lease (10 s unless `--zenoh-lease`, FEUDALNAV_ZENOH_LEASE_S, says otherwise) that notices the worker
 has gone (the test runs with 30 s and a 4 s link lease: the same path), and short (8 s), where the lease timeout
@@ -33,7 +34,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from benchlib import RESULTS_DIR, machine_info, record  # noqa: E402
 
 from tests.netns_support import (  # noqa: E402
-    MAX_STEPS, SEED, SPLIT, SUBSET, NetnsService, build_smoke, netns_lab, netns_unavailable, run_cut_scenario,
+    MAX_STEPS, SEED, SPLIT, NetnsService, build_job, netns_lab, netns_unavailable, run_cut_scenario,
 )
 
 from services.bus_auth import BusAuthSettings  # noqa: E402
@@ -70,8 +71,8 @@ def kill_turn(data_dir: Path, log_dir: Path, victim: str) -> dict[str, Any]:
     try:
         svc.start_api(60.0, "--max-steps", str(MAX_STEPS))
         svc.start_agent("agent-0")
-        svc.start_sim("sim-0", 2)
-        job = svc.submit(agent="random", split=SPLIT, subset=SUBSET, seed=SEED)["id"]
+        svc.start_sim("sim-0", 2, "--always-render")  # as start_tree: episodes long enough to kill mid-job
+        job = svc.submit(agent="random", split=SPLIT, seed=SEED)["id"]
         deadline = time.monotonic() + 120
         while not ((c := svc.job(job)["counts"]).get("done", 0) >= 1 and c.get("leased", 0) >= 1):
             assert time.monotonic() < deadline, svc.logs()
@@ -118,7 +119,7 @@ def main() -> int:
     turns = [t for t in recorded.get("turns", []) if turn_key(t) not in rerun]  # the other pairs' turns are kept
     with tempfile.TemporaryDirectory(prefix="bench-netns-") as tmp:
         data_dir = Path(tmp) / "data"
-        build_smoke(data_dir)
+        build_job(data_dir)
         for lease_timeout in args.lease_timeouts if args.repeats else ():
             for k in range(args.repeats):
                 log_dir = Path(tmp) / f"logs-{lease_timeout:g}-{k}"

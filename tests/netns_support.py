@@ -28,10 +28,9 @@ from typing import Any
 
 from tests.test_service_support import Proc, Service, tls, wait_for
 
-SUBSET = "smoke"
-SPLIT = "test"
+SPLIT = "svc"  # two generated houses, 16 episodes (build_job)
 SEED = 3
-MAX_STEPS = 60  # random walks of at most 60 steps, each rendered (start_tree)
+MAX_STEPS = 200  # random walks of at most 200 steps, each rendered (start_tree)
 # The api's lease timeout (FEUDALNAV_LEASE_TIMEOUT_S; default 900 s): kept well above the longest episode on a busy
 # 2-core VM (the first of each house builds its renderer), since a shorter one expires leases of running episodes and
 # has them redone (in one run at load average 7.5, 8 s expired the leases of 5 running episodes besides the 2 cut off).
@@ -185,12 +184,12 @@ class NetnsService(Service):
         return self._spawn_in("agent", name, "agent-worker", "--connect", self.router(2), "--id", name, *extra)
 
 
-def build_smoke(data_dir: Path) -> list[Any]:
-    """The test split's houses and its smoke subset (12 episodes, 2 per cell) in data_dir; the episodes."""
-    from sim_worker.episodes.splits import build_episodes, load_episodes
+def build_job(data_dir: Path) -> list[Any]:
+    """The job's split in data_dir: two generated houses (those of tests.test_service_support.make_data, whose
+    textures the suite's other service tests share), two episodes in each of their cells; the episodes."""
+    from tests.test_service_support import make_data
 
-    build_episodes(SPLIT, data_dir / "houses", data_dir / "episodes", subset=SUBSET, workers=1)
-    return load_episodes(SPLIT, subset=SUBSET, episodes_dir=data_dir / "episodes")
+    return make_data(data_dir, houses=2, per_cell=2)
 
 
 def _parse_time(text: str | None) -> float | None:
@@ -232,13 +231,13 @@ def start_tree(svc: NetnsService) -> None:
 
 
 def run_cut_scenario(svc: NetnsService, cut_s: float = CUT_S) -> tuple[int, CutFigures]:
-    """A smoke job across the links whose sim link is cut for `cut_s` once the job is under way, then restored.
+    """A random-agent job across the links whose sim link is cut for `cut_s` once the job is under way, then restored.
 
     Returns (the job id, figures); the caller checks the job's results.
     """
     start_tree(svc)
     t0 = time.monotonic()
-    job = svc.submit(agent="random", split=SPLIT, subset=SUBSET, seed=SEED)["id"]
+    job = svc.submit(agent="random", split=SPLIT, seed=SEED)["id"]
 
     def under_way() -> bool:
         counts = svc.job(job)["counts"]

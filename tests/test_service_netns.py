@@ -1,6 +1,6 @@
 """Across hosts: the api + router, a sim worker and an agent worker in three network namespaces joined by veth
-links (tests/netns_support.py): a smoke job over the links, whose sim worker's link is cut mid-job for longer
-than the lease that notices it (Zenoh's transport lease, 10 s; the api's lease_timeout_s is kept above the longest
+links (tests/netns_support.py): a random-agent job over the links, whose sim worker's link is cut mid-job for longer
+than the lease that notices it (Zenoh's link lease, 4 s here; the api's lease_timeout_s is kept above the longest
 episode, see netns_support) and restored. The job completes with one result per episode, equal to the in-process
 run, and the same sim worker process serves again.
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.netns_support import CUT_S, LEASE_TIMEOUT_S, MAX_STEPS, SEED, NetnsService, build_smoke, netns_lab, netns_unavailable, run_cut_scenario
+from tests.netns_support import CUT_S, LEASE_TIMEOUT_S, MAX_STEPS, SEED, NetnsService, build_job, netns_lab, netns_unavailable, run_cut_scenario
 from tests.test_service_faults import check_exactly_once
 from tests.test_service_support import in_process_results
 
@@ -22,14 +22,14 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(_WHY_NOT is not None, reason=
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory: pytest.TempPathFactory):
+def job_data(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("svc-netns")
-    episodes = build_smoke(d)
+    episodes = build_job(d)
     return d, in_process_results(d, episodes, "random", seed=SEED, max_steps=MAX_STEPS)
 
 
-def test_a_cut_sim_link_requeues_its_leases_and_the_reconnected_worker_serves_again(smoke, tmp_path: Path) -> None:
-    data_dir, reference = smoke
+def test_a_cut_sim_link_requeues_its_leases_and_the_reconnected_worker_serves_again(job_data, tmp_path: Path) -> None:
+    data_dir, reference = job_data
     with netns_lab() as lab:
         svc = NetnsService(data_dir=data_dir, log_dir=tmp_path, lab=lab)
         try:
