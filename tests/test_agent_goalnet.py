@@ -45,6 +45,10 @@ def test_make_pairs_labels_and_ambiguous_band():
     assert list(ps.stop_w) == [1, 0, 0, 1]  # 1.1 m and 35 deg are too close to the boundary to teach either way
     assert list(ps.near) == [1, 1, 1, 0]  # the goal point ahead, in sight, within 3 m
     assert ps.x[0] == pytest.approx(0.5) and ps.x[2] > 0.5  # turned left: the goal lies right of centre
+    wide = make_pairs([group], [10], stop_yaw_deg=60.0)  # 35 deg off within 0.5 m: a positive at 60
+    assert list(wide.stop) == [1, 0, 1, 0] and list(wide.stop_w) == [1, 0, 1, 1]
+    with pytest.raises(ValueError, match="stop_yaw_deg"):
+        GoalTrainConfig(stop_yaw_deg=2.0)
 
 
 @settings(max_examples=50, deadline=None)

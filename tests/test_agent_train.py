@@ -335,6 +335,10 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     assert rep["pairs_mined"] * 2 == rep["pairs_train"] and rep["mined_weight"] == 2 and rep["stop_radius_m"] == 0.8
     assert rep["positives_train"] < 2 * cfg["report"]["positives_train"]  # a smaller radius: fewer positives
     assert main([*base, "--mined-weight", "0"]) == 2 and main([*base, "--stop-radius", "0"]) == 2
+    assert main([*base, "--stop-yaw", "1"]) == 2
+    assert main([*base, "--stop-yaw", "90"]) == 0  # wider: more positives (the mined pairs double them)
+    wide = json.loads((ck / "goal_matcher.json").read_text())["report"]
+    assert wide["stop_yaw_deg"] == 90 and wide["positives_train"] > 2 * cfg["report"]["positives_train"]
     traj = read_demonstrations(trained[0])[0]
     agent.reset(_obs(traj.frames[0]), seed=0)
     assert isinstance(agent.act(_obs(traj.frames[1])), Action)

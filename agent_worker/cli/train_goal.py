@@ -39,6 +39,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="how the head compares the two views (agent_worker.nn.goalnet.pair_features; default basic)")
     p.add_argument("--stop-radius", type=float, default=None,
                    help="train P(stop) on goal poses within this many metres (default 1.0, the success radius)")
+    p.add_argument("--stop-yaw", type=float, default=None,
+                   help="and within this heading difference, deg (default 30; success asks for none)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None,
@@ -93,11 +95,12 @@ def _run(args: argparse.Namespace) -> int:
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
     given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight),
-                               ("stop_radius_m", args.stop_radius), ("pairing", args.pairing),
+                               ("stop_radius_m", args.stop_radius), ("stop_yaw_deg", args.stop_yaw), ("pairing", args.pairing),
                                ("seed", args.seed)) if v is not None}
     cfg = GoalTrainConfig(**given)
     tv = encode_training_views([args.views], args.mined_views, enc, size, mirror=args.mirror,  # type: ignore[arg-type]
-                               mined_weight=args.mined_weight, stop_radius_m=cfg.stop_radius_m)
+                               mined_weight=args.mined_weight, stop_radius_m=cfg.stop_radius_m,
+                               stop_yaw_deg=cfg.stop_yaw_deg)
     tr_feats, tr_pairs = tv.feats, tv.pairs
     print(f"train: {len(tr_pairs)} pairs ({int(tv.mined.sum())} mined), {int(tr_pairs.stop.sum())} positives; "
           f"features {time.perf_counter() - t0:.0f} s")
@@ -121,7 +124,8 @@ def _run(args: argparse.Namespace) -> int:
         "houses_train": tv.groups, "pairs_mined": int(tv.mined.sum()),
         "positives_mined": int(tr_pairs.stop[tv.mined].sum()), "mined_views": [str(m) for m in args.mined_views],
         "mined_weight": args.mined_weight, "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
-        "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m, "pairing": cfg.pairing,
+        "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m,
+        "stop_yaw_deg": cfg.stop_yaw_deg, "pairing": cfg.pairing,
         "seed": cfg.seed, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc,
         "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
@@ -166,8 +170,9 @@ def _pairing_sentence(r: dict[str, Any]) -> str:
 
 
 def _radius_sentence(r: dict[str, Any]) -> str:
-    radius = r.get("stop_radius_m", 1.0)
-    return "" if radius == 1.0 else f" (P(stop) trained on goal poses within {radius:g} m, judged at 1 m)"
+    radius, yaw = r.get("stop_radius_m", 1.0), r.get("stop_yaw_deg", 30.0)
+    return "" if (radius, yaw) == (1.0, 30.0) else (f" (P(stop) trained on goal poses within {radius:g} m and {yaw:g} deg, "
+                                                    "judged at 1 m and 30 deg)")
 
 
 def report_section(r: dict[str, Any], alpha_m: float, alpha_k: float) -> str:

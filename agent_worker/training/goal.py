@@ -204,7 +204,7 @@ class TrainingViews:
 
 def encode_training_views(folders: Sequence[Path], mined_folders: Sequence[Path], encoder: Encoder,
                           image_size: tuple[int, int], *, mirror: bool = False, mined_weight: float = 1.0,
-                          stop_radius_m: float = STOP_RADIUS_M) -> TrainingViews:
+                          stop_radius_m: float = STOP_RADIUS_M, stop_yaw_deg: float = STOP_YAW_DEG) -> TrainingViews:
     """Every folder's views encoded and paired within its houses; the stop loss of the pairs of ``mined_folders``
     (`feudalnav goal-views --from-runs`: the agent's own states) is weighted by ``mined_weight``."""
     if not (math.isfinite(mined_weight) and mined_weight > 0):
@@ -215,7 +215,7 @@ def encode_training_views(folders: Sequence[Path], mined_folders: Sequence[Path]
     n = groups = 0
     for folder, is_mined in [(f, False) for f in folders] + [(f, True) for f in mined_folders]:
         vf, off, gs = encode_goal_views(folder, encoder, image_size, mirror=mirror)
-        ps = make_pairs(gs, [o + n for o in off], stop_radius_m)
+        ps = make_pairs(gs, [o + n for o in off], stop_radius_m, stop_yaw_deg)
         if is_mined and mined_weight != 1.0:
             ps = replace(ps, stop_w=(ps.stop_w * mined_weight).astype(np.float32))
         feats.append(vf)
@@ -264,9 +264,11 @@ class PairSet:
         return len(self.cur)
 
 
-def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_m: float = STOP_RADIUS_M) -> PairSet:
-    """Every (view, goal) pair of each group with its targets. ``stop_radius_m`` is where the stop label ends
-    (then 0.25 m that count for nothing, then negatives); the judging classes (pair_classes) stay at 1 m."""
+def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_m: float = STOP_RADIUS_M,
+               stop_yaw_deg: float = STOP_YAW_DEG) -> PairSet:
+    """Every (view, goal) pair of each group with its targets. ``stop_radius_m`` and ``stop_yaw_deg`` are where the
+    stop label ends (then 0.25 m and 15 deg that count for nothing, then negatives); the judging classes
+    (pair_classes) stay at 1 m and 30 deg."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in PairSet.__dataclass_fields__}
     for g, off in zip(groups, offsets):
         lab = g.labels
@@ -275,8 +277,8 @@ def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_
         keep = v_idx != g.goal_index[g_idx]
         e, dy, b, los = lab.euclid[keep], np.degrees(np.abs(lab.dyaw[keep])), lab.bearing[keep], lab.los[keep]
         ab = np.degrees(np.abs(b))
-        stop = (e <= stop_radius_m) & (dy <= STOP_YAW_DEG)
-        stop_amb = ~stop & (e <= stop_radius_m + 0.25) & (dy <= STOP_YAW_DEG + 15)
+        stop = (e <= stop_radius_m) & (dy <= stop_yaw_deg)
+        stop_amb = ~stop & (e <= stop_radius_m + 0.25) & (dy <= stop_yaw_deg + 15)
         near = los & (e <= NEAR_RADIUS_M) & (ab <= NEAR_BEARING_DEG)
         near_amb = ~near & los & (e <= NEAR_RADIUS_M + 0.5) & (ab <= NEAR_BEARING_DEG + 5)
         cols["cur"].append(off + v_idx[keep])
@@ -306,11 +308,15 @@ class GoalTrainConfig:
     hard_weight: float = 1.0
     # where the stop label ends (success: within 1 m); a smaller radius makes the agent stop deeper inside
     stop_radius_m: float = STOP_RADIUS_M
+    # the heading difference within which P(stop) is trained positive (success asks for none: the goal pose within 1 m)
+    stop_yaw_deg: float = STOP_YAW_DEG
     pairing: str = "basic"  # agent_worker.nn.goalnet.PAIRINGS
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.stop_radius_m) and 0.1 <= self.stop_radius_m <= 3.0):
             raise ValueError(f"stop_radius_m must be within 0.1-3.0 m, got {self.stop_radius_m!r}")
+        if not (math.isfinite(self.stop_yaw_deg) and 5.0 <= self.stop_yaw_deg <= 180.0):
+            raise ValueError(f"stop_yaw_deg must be within 5-180 deg, got {self.stop_yaw_deg!r}")
 
 
 def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_weight: float) -> torch.Tensor:
