@@ -195,6 +195,9 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "(False: the paper's MPM edit alone)"),
         OptionSpec("feedback_not_here", bool, True, "a partner's away click on the node the agent is at also says "
                    "the goal is not here: no stop within 1 m of that place"),
+        OptionSpec("look_rule_out", float, 0.0, "a look-around whose best P(stop) stays below this rules its goal "
+                   "estimate's place out: the estimate dropped, later sightings there ignored (0: off)",
+                   minimum=0.0, maximum=1.0),
         OptionSpec("threads", int, 0, "torch threads (0 or less: torch's default)"),
         BACKEND_OPTION,
     )

@@ -76,3 +76,47 @@ def test_an_away_click_on_the_agents_node_holds_off_the_stop_there(tiny_weights:
     other.landmarks.current = None
     other.intervene({"node_id": 0, "kind": "away"})
     assert other.not_here.places == [] and other.act(obs) == Action.STOP
+
+
+def test_a_look_around_reports_its_best_confidence_over_every_view_and_the_estimate_it_started_on() -> None:
+    from agent_worker.feudalnav.homing import LookAround
+
+    look = LookAround(turns=3, spacing_m=0.5)
+    assert look.step((0.5, 0.0), (0.0, 0.0, 0.0), 0.1, (0.5, 0.0)) == Action.TURN_LEFT and look.finished is None
+    assert [look.step((0.5, 0.0), (0.0, 0.0, 0.0), c, (9.0, 9.0)) for c in (0.4, 0.2)] == [Action.TURN_LEFT] * 2
+    assert look.finished is None  # the view after the last turn is still to come
+    assert look.step((0.5, 0.0), (0.0, 0.0, 0.0), 0.7) is None  # the same spot: no second scan
+    assert look.finished == (0.7, (0.5, 0.0))  # the last view counts; the estimate is the one the scan started on
+    assert look.step((0.5, 0.0), (0.0, 0.0, 0.0)) is None and look.finished is None  # reported once
+    look.start((3.0, 0.0, 0.0))  # the partner's beacon: no estimate behind it
+    for _ in range(3):
+        look.step(None, (3.0, 0.0, 0.0))
+    look.step(None, (3.0, 0.0, 0.0), 0.05)
+    assert look.finished == (0.05, None)
+    look.step((0.5, 0.0), (6.0, 0.0, 0.0), 0.0, (6.5, 0.0))
+    look.cancel()
+    assert look.step(None, (6.0, 0.0, 0.0)) is None and look.finished is None  # cut short: no verdict
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.01, 1.0), st.floats(-3, 3), st.floats(-3, 3))
+def test_a_scan_below_rule_out_rules_its_estimate_out_for_sightings_but_not_for_stops(
+        peak: float, rule_out: float, x: float, y: float) -> None:
+    n = NotHere(rule_out=rule_out)
+    dropped = n.after_scan((peak, (1.0, 1.0)), (x, y))
+    ruled_out = peak < rule_out
+    assert n.unseen == ([(1.0, 1.0)] if ruled_out else [])
+    assert dropped == (ruled_out and math.hypot(x - 1.0, y - 1.0) < n.radius_m)
+    assert n.covers_sighting((1.2, 0.9)) == ruled_out
+    assert not n.covers((1.0, 1.0))  # the partner's places alone forbid a stop
+    assert not n.after_scan(None, (1.0, 1.0)) and not n.after_scan((0.0, None), (1.0, 1.0))
+    assert not NotHere().after_scan((0.0, (1.0, 1.0)), (1.0, 1.0))  # rule_out 0: never
+    n.reset()
+    assert n.unseen == [] and not n.covers_sighting((1.0, 1.0))
+
+
+def test_look_rule_out_is_checked() -> None:
+    import pytest
+
+    with pytest.raises(ValueError, match="look_rule_out"):
+        make_agent(look_rule_out=1.5)

@@ -135,6 +135,8 @@ class AgentOptions:
     feedback_beacon: bool = True
     # a partner's "away" on the agent's own node also says "not here" (agent_worker.feudalnav.not_here, a deviation)
     feedback_not_here: bool = True
+    # a look-around whose best P(stop) stays below this rules its goal estimate's place out (feudalnav.not_here); 0 = off
+    look_rule_out: float = 0.0
     threads: int = 0  # torch threads; 0 = leave torch's default
     # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
     # same weights into the data folder's cache at first use
@@ -142,23 +144,16 @@ class AgentOptions:
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.stop_depth_m < 0:
-            raise ValueError(f"stop_depth_m must be >= 0, got {self.stop_depth_m}")
-        if self.waynet_input not in INPUTS:
-            raise ValueError(f"waynet_input must be one of {INPUTS}, got {self.waynet_input!r}")
-        if self.worker not in WORKERS:
-            raise ValueError(f"worker must be one of {WORKERS}, got {self.worker!r}")
-        if self.matcher not in MATCHERS:
-            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        for name, allowed in (("backend", BACKENDS), ("waynet_input", INPUTS), ("worker", WORKERS), ("matcher", MATCHERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
-        for name in ("home_stop_m", "look_around_scans", "look_around_m", "clearance_m", "clearance_stall_m", "escape_stall_m",
-                     "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
+        for name in ("stop_depth_m", "home_stop_m", "look_around_scans", "look_around_m", "clearance_m", "clearance_stall_m",
+                     "escape_stall_m", "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay", "home_stop_confidence"):
+        for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay", "home_stop_confidence", "look_rule_out"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -214,7 +209,7 @@ class FeudalNavAgent:
                                near_m=self.options.look_around_m)
         self.start = StartScan(enabled=self.options.start_scan_best)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
-        self.not_here = NotHere(enabled=self.options.feedback_not_here)
+        self.not_here = NotHere(enabled=self.options.feedback_not_here, rule_out=self.options.look_rule_out)
         self.visits = VisitMemory(gain=self.options.novelty_gain)
         self.close_in = CloseIn(steps=self.options.close_in_steps, ahead=self.options.close_in_ahead,
                                 confirm=self.options.close_in_confirm > 0)
@@ -253,6 +248,7 @@ class FeudalNavAgent:
         return {"escapes": self.unstuck.escapes, "blocked_moves": self.unstuck.bumps,
                 "goal_sightings": self.home.sightings, "look_arounds": self.look.scans,
                 "beacons_reached": self.beacon.arrivals, "not_here": len(self.not_here.places),
+                "ruled_out": len(self.not_here.unseen),
                 "close_ins": self.close_in.started, "clearance_turns": self.clearance.vetoes,
                 "bump_turns": self.clearance.bump_vetoes}
 
@@ -361,7 +357,9 @@ class FeudalNavAgent:
             if (best := self.start.turned()) is not None:  # the turn is complete: its best sighting places the goal
                 self.home.measure(best.x, best.range_m, best.p_near, pose=best.pose)
         if action is None and (self.look.active or (head is not None and self.options.homing)):
-            action = self.look.step(rel, self.home.pose)
+            action = self.look.step(rel, self.home.pose, decision.confidence, self.home.xy)
+            if self.not_here.after_scan(self.look.finished, self.home.xy):
+                self.home.drop()
             if action is not None:
                 self.unstuck.hold()
         if action is None:
@@ -406,7 +404,7 @@ class FeudalNavAgent:
             if self.start.active:
                 self.start.sighting(p_near, x, range_m, self.home.pose)  # placed once the start scan is complete
             else:
-                self.home.measure(x, range_m, p_near, veto=self.not_here.covers)
+                self.home.measure(x, range_m, p_near, veto=self.not_here.covers_sighting)
         rel = self.home.relative()
         if rel is None:
             return _GoalDecision(wp, p_stop, 0.0, None, stop)

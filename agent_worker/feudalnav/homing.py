@@ -108,6 +108,9 @@ class LookAround:
     max_scans: int = 3  # per episode
     spacing_m: float = 1.0  # never twice within this distance (dead-reckoned)
     scans: int = field(default=0, init=False)
+    # (the highest stop confidence over a scan's views, the goal estimate it started on) of the scan that has just
+    # ended; None otherwise. Read by the agent, which may rule the estimate's place out (option look_rule_out)
+    finished: tuple[float, tuple[float, float] | None] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.reset()
@@ -116,31 +119,43 @@ class LookAround:
         self._left = 0
         self._spots: list[tuple[float, float]] = []
         self.scans = 0
+        self._scanning, self._peak, self._target = False, 0.0, None
+        self.finished = None
 
-    def step(self, relative: tuple[float, float] | None, pose: tuple[float, float, float]) -> Action | None:
-        """The turn of a scan under way or starting now, or None to let the hierarchy decide."""
+    def step(self, relative: tuple[float, float] | None, pose: tuple[float, float, float], confidence: float = 0.0,
+             estimate: tuple[float, float] | None = None) -> Action | None:
+        """The turn of a scan under way or starting now, or None to let the hierarchy decide. ``confidence``: this
+        step's stop confidence; ``estimate``: the goal estimate's point (dead-reckoned), kept with a scan it starts."""
+        self.finished = None
         if self._left > 0:
+            self._peak = max(self._peak, confidence)
             self._left -= 1
             return Action.TURN_LEFT
+        if self._scanning:  # this step's view is the scan's last
+            self._scanning = False
+            self.finished = (max(self._peak, confidence), self._target)
         if relative is None or relative[0] >= self.near_m or self.scans >= self.max_scans or self.turns <= 0:
             return None
         if any(math.hypot(pose[0] - x, pose[1] - y) < self.spacing_m for x, y in self._spots):
             return None
-        self._spots.append((pose[0], pose[1]))
-        self.scans += 1
+        self._begin(pose, confidence, estimate)
         self._left = self.turns - 1
         return Action.TURN_LEFT
 
     def start(self, pose: tuple[float, float, float]) -> None:
         """A scan here now, whatever the estimate says (the partner's beacon reached: agent_worker.feudalnav.beacon);
-        counted, and its spot kept, like the others."""
+        counted, and its spot kept, like the others; it rules no estimate out."""
         if self.turns > 0 and self._left == 0:
-            self._spots.append((pose[0], pose[1]))
-            self.scans += 1
+            self._begin(pose, 0.0, None)
             self._left = self.turns
 
+    def _begin(self, pose: tuple[float, float, float], confidence: float, estimate: tuple[float, float] | None) -> None:
+        self._spots.append((pose[0], pose[1]))
+        self.scans += 1
+        self._scanning, self._peak, self._target = True, confidence, estimate
+
     def cancel(self) -> None:
-        self._left = 0
+        self._left, self._scanning = 0, False  # a scan cut short says nothing of its place
 
     @property
     def active(self) -> bool:
