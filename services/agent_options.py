@@ -165,6 +165,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    minimum=0.0, maximum=1.0),
         OptionSpec("home_decay", float, 0.85, "the weight an earlier sighting keeps per step in the goal estimate",
                    minimum=0.0, maximum=1.0),
+        OptionSpec("home_min_weight", float, 0.0, "the goal estimate steers once its sightings' summed, decayed "
+                   "confidence has reached this (0: from the first sighting)", minimum=0.0),
         OptionSpec("look_around", bool, True, "turn in place once where the estimate puts the goal"),
         OptionSpec("look_around_scans", int, 3, "at most this many look-arounds an episode", minimum=0),
         OptionSpec("look_around_m", float, 0.75, "a look-around starts where the estimate puts the goal point within "

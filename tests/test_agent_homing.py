@@ -98,3 +98,22 @@ def test_look_around_scans_bound_the_scans_an_episode() -> None:
     assert look.step((0.5, 0.0), (0.0, 0.0, 0.0)) == Action.TURN_LEFT  # the scan's second turn
     assert look.step((0.5, 0.0), (5.0, 0.0, 0.0)) is None  # far from the first spot, but the one scan is spent
     assert look.scans == 1
+
+
+def test_an_estimate_steers_once_its_weight_reaches_min_weight_and_until_it_is_dropped() -> None:
+    g = GoalEstimate(min_weight=0.5)
+    g.measure(0.5, 2.0, 0.3)
+    assert g.xy is not None and g.relative() is None  # placed, not trusted yet
+    g.advance(Action.TURN_LEFT)
+    g.measure(0.5, 2.0, 0.3)  # 0.3 x 0.85 + 0.3 = 0.555
+    assert g.relative() is not None
+    for _ in range(5):
+        g.advance(Action.TURN_LEFT)  # the weight decays below 0.5: still trusted
+    assert g.weight < 0.5 and g.relative() is not None
+    g.drop()
+    g.measure(0.5, 2.0, 0.3)
+    assert g.relative() is None  # a new estimate earns its trust again
+    assert GoalEstimate().relative() is None
+    first = GoalEstimate()
+    first.measure(0.5, 2.0, 0.01)
+    assert first.relative() is not None  # min_weight 0: from the first sighting, as before

@@ -96,6 +96,7 @@ class AgentOptions:
     home_stop_m: float = 0.0
     home_stop_confidence: float = 0.0  # and that stop also needs P(stop) >= this; 0 = the estimate alone
     home_decay: float = 0.85  # the weight an earlier sighting keeps per step in the goal estimate
+    home_min_weight: float = 0.0  # the estimate steers once its sightings' weight has reached this (0: at the first)
     # with homing: turn in place once where the estimate puts the goal point within look_around_m (the stop rule sees
     # the goal only facing its way); at most look_around_scans times an episode, 1 m apart
     look_around: bool = True
@@ -150,7 +151,7 @@ class AgentOptions:
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
         for name in ("stop_depth_m", "home_stop_m", "look_around_scans", "look_around_m", "clearance_m", "clearance_stall_m",
-                     "escape_stall_m", "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain"):
+                     "escape_stall_m", "close_in_steps", "unstuck_steps", "waypoint_hysteresis", "novelty_gain", "home_min_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay", "home_stop_confidence", "look_rule_out"):
@@ -204,7 +205,7 @@ class FeudalNavAgent:
         self._history: deque[np.ndarray] = deque(maxlen=2 * self._stride + 1)
         self._goal: Features | None = None
         self.unstuck = Unstuck(window=self.options.unstuck_steps, stall_m=self.options.escape_stall_m)
-        self.home = GoalEstimate(decay=self.options.home_decay)
+        self.home = GoalEstimate(decay=self.options.home_decay, min_weight=self.options.home_min_weight)
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans,
                                near_m=self.options.look_around_m)
         self.start = StartScan(enabled=self.options.start_scan_best)

@@ -40,14 +40,18 @@ def x_of_bearing(bearing: float) -> float:
 class GoalEstimate:
     decay: float = 0.85  # the weight an old placement keeps per step
     max_age: int = 40  # steps without a sighting after which the estimate is dropped
+    # an estimate is trusted (relative() gives it) once its weight has reached this; then until it is dropped
+    min_weight: float = 0.0
     pose: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), init=False)  # dead-reckoned x, y, yaw
     xy: tuple[float, float] | None = field(default=None, init=False)
     weight: float = field(default=0.0, init=False)
     age: int = field(default=0, init=False)  # steps since the last sighting
     sightings: int = field(default=0, init=False)
+    trusted: bool = field(default=False, init=False)
 
     def reset(self) -> None:
         self.pose, self.xy, self.weight, self.age, self.sightings = (0.0, 0.0, 0.0), None, 0.0, 0, 0
+        self.trusted = False
 
     def advance(self, action: Action) -> None:
         self.pose = dead_reckon(self.pose, action)
@@ -82,14 +86,16 @@ class GoalEstimate:
             self.weight = w
         self.age = 0
         self.sightings += 1
+        self.trusted = self.trusted or self.weight >= self.min_weight
 
     def drop(self) -> None:
         """Forget the goal point (the pose stays)."""
-        self.xy, self.weight = None, 0.0
+        self.xy, self.weight, self.trusted = None, 0.0, False
 
     def relative(self) -> tuple[float, float] | None:
-        """(distance m, bearing rad, + = left) of the estimated goal point from the current pose, or None."""
-        if self.xy is None:
+        """(distance m, bearing rad, + = left) of the estimated goal point from the current pose, or None (none, or
+        not trusted yet)."""
+        if self.xy is None or not self.trusted:
             return None
         px, py, yaw = self.pose
         dx, dy = self.xy[0] - px, self.xy[1] - py
