@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +51,15 @@ def _shard(job: tuple[list[Episode], dict[str, Any], str, str, str, dict[str, An
 
 
 def run_variant(episodes: list[Episode], options: dict[str, Any], houses_dir: Path, processes: int,
-                hf_mode: str = "none", agent: str = "feudalnav", partner: dict[str, Any] | None = None
+                hf_mode: str = "none", agent: str = "feudalnav", partner: dict[str, Any] | None = None,
+                shard: Callable[[tuple[Any, ...]], list[dict[str, Any]]] = _shard,
                 ) -> tuple[list[dict[str, Any]], float]:
+    """The episodes' results in their order and the seconds taken, on ``processes`` spawned processes that die with
+    this one; ``shard`` runs one process's share (a module-level function: the pool pickles it)."""
     shards = [episodes[i::processes] for i in range(processes) if episodes[i::processes]]
     t0 = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(len(shards), initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-        parts = pool.map(_shard, [(s, options, str(houses_dir), hf_mode, agent, partner) for s in shards])
+        parts = pool.map(shard, [(s, options, str(houses_dir), hf_mode, agent, partner) for s in shards])
     seconds = time.perf_counter() - t0
     by_key = {r["episode_key"]: r for part in parts for r in part}
     return [by_key[e.key] for e in episodes], seconds

@@ -20,11 +20,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -38,13 +39,17 @@ _WRAPPED = ((("close_in", "step"), "close_in"), (("look", "step"), "look"), (("u
             (("clearance", "check"), "clearance"))
 
 
-def tag_steps() -> None:
-    """Wrap FeudalNavAgent._rules so that each step appends {tags, p_stop, estimate} to agent._steps (once a process)."""
+@contextmanager
+def tagged_steps() -> Iterator[None]:
+    """While open, FeudalNavAgent._rules appends {tags, p_stop, estimate_m} to agent._steps each step and
+    episode_info() returns them as "steps"; the class is restored on exit. Nested, only the outer one wraps."""
     from agent_worker.feudalnav import agent as feudal
 
-    if getattr(feudal.FeudalNavAgent, "_steps_tagged", False):
+    cls = feudal.FeudalNavAgent
+    if getattr(cls, "_steps_tagged", False):
+        yield
         return
-    rules, reset, info = feudal.FeudalNavAgent._rules, feudal.FeudalNavAgent.reset, feudal.FeudalNavAgent.episode_info
+    rules, reset, info = cls._rules, cls.reset, cls.episode_info
 
     def tagged_rules(self: Any, obs: Any, wp: Any, head: Any) -> Any:
         tags: list[str] = []
@@ -75,19 +80,19 @@ def tag_steps() -> None:
     def tagged_info(self: Any) -> dict[str, Any]:
         return {**info(self), "steps": self._steps}
 
-    feudal.FeudalNavAgent._rules = tagged_rules
-    feudal.FeudalNavAgent.reset = tagged_reset
-    feudal.FeudalNavAgent.episode_info = tagged_info
-    feudal.FeudalNavAgent._steps_tagged = True
+    cls._rules, cls.reset, cls.episode_info, cls._steps_tagged = tagged_rules, tagged_reset, tagged_info, True
+    try:
+        yield
+    finally:
+        cls._rules, cls.reset, cls.episode_info, cls._steps_tagged = rules, reset, info, False
 
 
-def _shard(job: tuple[list[Any], dict[str, Any], str]) -> list[dict[str, Any]]:
-    tag_steps()
-    from sim_worker.evaluation.in_process import EvalConfig, evaluate
+def _tagged_shard(job: tuple[Any, ...]) -> list[dict[str, Any]]:
+    """bench_feudalnav's shard with every step tagged (run_variant's shard, in its spawned process)."""
+    from bench_feudalnav import _shard
 
-    episodes, options, houses_dir = job
-    config = EvalConfig(agent="feudalnav", options={**options, "threads": 1}, houses_dir=Path(houses_dir))
-    return [r.result_dict() for r in evaluate(episodes, config)]
+    with tagged_steps():
+        return _shard(job)
 
 
 def step_rule(step: dict[str, Any]) -> str:
@@ -143,6 +148,7 @@ def main() -> int:
     args = p.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from bench_dev import per_cell
+    from bench_feudalnav import run_variant
 
     from services.cli import parse_key_values
     from services.settings import CommonSettings
@@ -155,12 +161,7 @@ def main() -> int:
     settings = CommonSettings(data_dir=args.data_dir) if args.data_dir else CommonSettings()
     build_episodes("val", settings.houses_dir, settings.episodes_dir, subset=args.subset)
     episodes = per_cell(load_episodes("val", subset=args.subset, episodes_dir=settings.episodes_dir), args.per_cell)
-    shards = [episodes[i::args.processes] for i in range(args.processes) if episodes[i::args.processes]]
-    t0 = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(len(shards)) as pool:
-        parts = pool.map(_shard, [(s, options, str(settings.houses_dir)) for s in shards])
-    seconds = time.perf_counter() - t0
-    results = [r for part in parts for r in part]
+    results, seconds = run_variant(episodes, options, settings.houses_dir, args.processes, shard=_tagged_shard)
     out = figures(results, {e.key: (e.goal.x, e.goal.y) for e in episodes})
     out.update(when=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), subset=args.subset, per_cell=args.per_cell,
                options=options, seconds=round(seconds, 1))

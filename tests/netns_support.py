@@ -26,9 +26,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from tests.test_service_support import Proc, Service, tls, wait_for
+from tests.test_service_support import SPLIT, Proc, Service, tls, wait_for  # SPLIT: build_job's two houses
 
-SPLIT = "svc"  # two generated houses, 16 episodes (build_job)
 SEED = 3
 MAX_STEPS = 200  # random walks of at most 200 steps, each rendered (start_tree)
 # The api's lease timeout (FEUDALNAV_LEASE_TIMEOUT_S; default 900 s): kept well above the longest episode on a busy

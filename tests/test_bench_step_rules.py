@@ -40,8 +40,6 @@ def test_every_step_of_a_real_agent_is_tagged(tiny_weights: Path) -> None:
     from agent_worker.feudalnav.agent import make_agent
     from services.nav_types import Observation
 
-    bench_step_rules.tag_steps()
-    bench_step_rules.tag_steps()  # once a process: a second call wraps nothing twice
     agent = make_agent(checkpoint=str(tiny_weights), backend="torch")
     rng = np.random.default_rng(0)
 
@@ -49,10 +47,12 @@ def test_every_step_of_a_real_agent_is_tagged(tiny_weights: Path) -> None:
         return Observation(rgb=rng.integers(0, 255, (90, 120, 3), dtype=np.uint8),
                            depth=rng.uniform(0.5, 3.0, (90, 120)).astype(np.float32))
 
-    agent.reset(obs(), seed=0)
-    for _ in range(5):
-        agent.act(obs())
-    steps = agent.episode_info()["steps"]
+    with bench_step_rules.tagged_steps(), bench_step_rules.tagged_steps():  # nested: wraps nothing twice
+        agent.reset(obs(), seed=0)
+        for _ in range(5):
+            agent.act(obs())
+        steps = agent.episode_info()["steps"]
+    assert "steps" not in agent.episode_info()  # the class is restored on exit
     assert len(steps) == 5 and all(bench_step_rules.step_rule(s) in
                                    {"waynet", "homing", "close_in", "look", "escape", "clearance"} for s in steps)
     assert "step" not in agent.look.__dict__  # the wrappers are gone between steps

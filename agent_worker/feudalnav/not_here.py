@@ -38,11 +38,14 @@ class NotHere:
 
     def covers(self, xy: tuple[float, float]) -> bool:
         """``xy`` lies within ``radius_m`` of a place the partner ruled out."""
-        return any(math.hypot(xy[0] - p[0], xy[1] - p[1]) < self.radius_m for p in self.places)
+        return self._near(xy, self.places)
 
     def covers_sighting(self, xy: tuple[float, float]) -> bool:
         """A sighting that would place the goal point at ``xy`` is ignored: the partner or a look-around ruled it out."""
-        return self.covers(xy) or any(math.hypot(xy[0] - p[0], xy[1] - p[1]) < self.radius_m for p in self.unseen)
+        return self._near(xy, self.places) or self._near(xy, self.unseen)
+
+    def _near(self, xy: tuple[float, float], places: list[tuple[float, float]]) -> bool:
+        return any(math.hypot(xy[0] - p[0], xy[1] - p[1]) < self.radius_m for p in places)
 
     def after_scan(self, finished: tuple[float, tuple[float, float] | None] | None,
                    estimate: tuple[float, float] | None) -> bool:
