@@ -8,6 +8,7 @@ On rendered views along random walks of a few test episodes (120x90, the evaluat
 - a bare ResNet-18 forward at the same size, the guide's reference unit;
 - the same act() with `backend=onnx` (agent_worker/nn/backends.py: ONNX Runtime on graphs exported from the same
   weights) and its networks' forward passes through ONNX Runtime: act_onnx / act is issue 27's figure (<= 0.6);
+- the same act() with `backend=onnx-int8` (WayNet quantized from the weights' int8 ranges: agent_worker/nn/int8.py);
 - act_batch over 1..3 episodes at once on each backend (batchB_BACKEND, ms per step): what the agent worker's
   batches cost per step at the sizes the service reaches (bench_service_backends.py: about 2.3).
 Interleaves the measurements in rounds so that this VM's drifting speed affects each alike; medians over rounds.
@@ -32,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_feudalnav import walk_views  # noqa: E402
 from benchlib import machine_info, record  # noqa: E402
 
+from services.agent_options import INFERENCE_BACKENDS as BACKENDS  # noqa: E402
 from services.settings import CommonSettings  # noqa: E402
 
 
@@ -61,6 +63,7 @@ def main() -> int:
     extra = {"checkpoint": args.checkpoint} if args.checkpoint else {}
     agent = make_agent(**extra, threads=1, backend="torch")
     onnx_agent = make_agent(**extra, threads=1, backend="onnx")
+    int8_agent = make_agent(**extra, threads=1, backend="onnx-int8")
     m, mo = agent.models, onnx_agent.models.nets
     size = m.image_size
     bare = ResNet18(3, 0, m.manifest.width).eval().to(memory_format=torch.channels_last)
@@ -97,9 +100,9 @@ def main() -> int:
         return 1000 * (time.perf_counter() - t0) / len(views)
 
     rounds: dict[str, list[float]] = {k: [] for k in ("act", "encoder", "waynet", "goal_head", "worker", "orb_match",
-                                                      "bare_resnet18", "act_onnx", "onnx_networks")}
+                                                      "bare_resnet18", "act_onnx", "act_onnx_int8", "onnx_networks")}
     for b in range(1, len(streams) + 1):
-        for backend in ("torch", "onnx"):
+        for backend in BACKENDS:
             rounds[f"batch{b}_{backend}"] = []
     np_arrs = [a.numpy() for a in arrs]
     np_way, np_depth = [w.numpy() for w in way_in], [d.numpy() for d in depth]
@@ -117,8 +120,9 @@ def main() -> int:
             rounds["orb_match"].append(timed(lambda k: orb.match_features(orb.features(views[k].rgb), goal_feats[0])))
             rounds["bare_resnet18"].append(timed(lambda k: bare(arrs[k][:, :3])))
             rounds["act_onnx"].append(act_all(onnx_agent))
+            rounds["act_onnx_int8"].append(act_all(int8_agent))
             for b in range(1, len(streams) + 1):
-                for backend in ("torch", "onnx"):
+                for backend in BACKENDS:
                     rounds[f"batch{b}_{backend}"].append(batched(backend, b))
             goal_np = [t.numpy() for t in goal_view.parts()]
             rounds["onnx_networks"].append(timed(lambda k: (
@@ -129,6 +133,7 @@ def main() -> int:
     nets = sum(med.get(k, 0.0) for k in ("encoder", "waynet", "goal_head", "worker"))
     figures = {"ms": med, "networks_ms": nets, "act_over_networks": med["act"] / nets,
                "act_onnx_over_act": med["act_onnx"] / med["act"],
+               "act_onnx_int8_over_act": med["act_onnx_int8"] / med["act"],
                "act_onnx_over_onnx_networks": med["act_onnx"] / med["onnx_networks"],
                "act_over_bare_resnet18": med["act"] / med["bare_resnet18"], "rounds": rounds,
                "options": {**extra, "matcher": agent.options.matcher, "worker": agent.options.worker}}
@@ -138,6 +143,7 @@ def main() -> int:
           f"act / bare ResNet-18 = {figures['act_over_bare_resnet18']:.2f}")
     print(f"backend onnx: act_onnx / act = {figures['act_onnx_over_act']:.2f}; act_onnx / its networks = "
           f"{figures['act_onnx_over_onnx_networks']:.2f}")
+    print(f"backend onnx-int8: act_onnx_int8 / act = {figures['act_onnx_int8_over_act']:.2f}")
     path = record("agent_step", {"machine": machine_info(("torch", "onnxruntime")), "views": len(views), **figures})
     print(f"recorded {path}")
     return 0

@@ -1,11 +1,13 @@
-"""The same answers from both inference backends (issue 27, item 3): each agent's episodes run in process with
-`backend=torch` and `backend=onnx` on the same episodes and seeds, compared step by step: how many episodes took
+"""The same answers from the inference backends (issue 27, item 3): each agent's episodes run in process with
+`backend=torch`, `onnx` and `onnx-int8` (--backends) on the same episodes and seeds, each compared with torch step by
+step: how many episodes took
 another action anywhere, at which step they first parted, how far the goal confidences were apart before that (as the goal traces keep them: rounded to
 services.metrics.CONFIDENCE_DECIMALS, 3; tests/test_agent_backends.py compares the networks' raw outputs), and
 success / SPL of both with 95 % intervals (Wilson; normal approximation), with each backend's wall time.
 
 Run: python bench/bench_backends.py [--targets feudalnav:test/smoke,feudalnav:val/dev,bc:test/smoke] [--processes 2]
-Records bench/results/backends.json.
+    [--backends torch,onnx,onnx-int8] [--out backends]
+Records bench/results/<out>.json.
 """
 
 from __future__ import annotations
@@ -66,8 +68,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--targets", default=TARGETS, help="AGENT:SPLIT/SUBSET,...")
     ap.add_argument("--processes", type=int, default=max(1, len(os.sched_getaffinity(0))))
+    ap.add_argument("--backends", default=",".join(INFERENCE_BACKENDS), help="torch first, then those compared with it")
     ap.add_argument("--out", default="backends")
     args = ap.parse_args()
+    backends = args.backends.split(",")
+    if backends[0] != "torch" or len(backends) < 2 or not set(backends) <= set(INFERENCE_BACKENDS):
+        ap.error(f"--backends: torch, then one or more of {INFERENCE_BACKENDS[1:]}")
     from sim_worker.episodes.splits import build_episodes, load_episodes
 
     settings = CommonSettings()
@@ -78,20 +84,24 @@ def main() -> int:
         build_episodes(split, settings.houses_dir, settings.episodes_dir, subset=subset)
         episodes = load_episodes(split, subset=subset, episodes_dir=settings.episodes_dir)
         runs = {}
-        for backend in INFERENCE_BACKENDS:
+        for backend in backends:
             results, seconds = run_variant(episodes, {"backend": backend}, settings.houses_dir, args.processes, agent=agent)
             runs[backend] = (results, seconds)
             f = figures(results, seconds)
             print(f"{agent} {split}/{subset} {backend:5s}: success {f['success_pct']:.1f} % "
                   f"[{f['success_ci_pct'][0]:.1f}, {f['success_ci_pct'][1]:.1f}], SPL {f['spl_pct']:.1f} %, "
                   f"{f['steps']} steps in {seconds:.0f} s", flush=True)
-        c = compare(runs["torch"][0], runs["onnx"][0])
-        print(f"  {c['episodes_with_another_action']} of {c['episodes']} episodes took another action "
-              f"(first at steps {c['first_other_action_at_step']}); goal confidences within "
-              f"{c['max_goal_confidence_difference_before_parting']:.3f} (3 decimals kept) over {c['steps_compared_before_parting']} steps", flush=True)
-        out.append({"agent": agent, "split": split, "subset": subset, "comparison": c,
-                    **{b: figures(*runs[b]) for b in INFERENCE_BACKENDS},
-                    "onnx_over_torch_wall": runs["onnx"][1] / runs["torch"][1]})
+        comparisons = {b: compare(runs["torch"][0], runs[b][0]) for b in backends[1:]}
+        for b, c in comparisons.items():
+            print(f"  {b}: {c['episodes_with_another_action']} of {c['episodes']} episodes took another action than torch "
+                  f"(first at steps {c['first_other_action_at_step']}); goal confidences within "
+                  f"{c['max_goal_confidence_difference_before_parting']:.3f} (3 decimals kept) over "
+                  f"{c['steps_compared_before_parting']} steps", flush=True)
+        out.append({"agent": agent, "split": split, "subset": subset,
+                    # "comparison": onnx against torch, as in the records before onnx-int8
+                    **({"comparison": comparisons["onnx"]} if "onnx" in comparisons else {}),
+                    "comparisons": comparisons, **{b: figures(*runs[b]) for b in backends},
+                    **{f"{b}_over_torch_wall": runs[b][1] / runs["torch"][1] for b in backends[1:]}})
     path = record(args.out, {"targets": out, "processes": args.processes, "machine": machine_info(("torch", "onnxruntime"))})
     print(f"recorded {path}")
     return 0

@@ -1,6 +1,6 @@
 """The service on each inference backend (issue 27): `feudalnav up` at its defaults, FeudalNav with the committed
-weights, every step rendering, the same job with the agent workers on `--agent-backend torch` and on `onnx`, in
-turns (this VM's speed drifts within minutes: the ratio of each turn is taken side by side, the summary is the median).
+weights, every step rendering, the same job with the agent workers on `--agent-backend torch`, `onnx` and
+`onnx-int8`, in turns (this VM's speed drifts within minutes: the ratio of each turn is taken side by side, the summary is the median).
 
 Per run: steps/s from submit to done (after a one-episode warm-up job that loads the weights and exports the graphs),
 the agent worker's mean batch (its steps / batches, from its own count), and the CPU seconds per step of each part
@@ -9,7 +9,7 @@ service on this machine: cores / (CPU per step) steps/s if every core did only t
 fraction of that bound says how much of the machine it leaves idle. (The parts are measured in the running service,
 not each alone: what they cost there, contention included.)
 
-Run: python bench/bench_service_backends.py [--houses 2] [--per-cell 2] [--rounds 2]
+Run: python bench/bench_service_backends.py [--houses 2] [--per-cell 2] [--rounds 2] [--backends torch,onnx,onnx-int8]
      python bench/bench_service_backends.py --concurrency 3,4,5,6   (the onnx backend at each `up -k K`)
 Records bench/results/service_backends.json (or service_backends_concurrency.json).
 """
@@ -116,11 +116,17 @@ def main() -> int:
     ap.add_argument("--per-cell", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--out", default="service_backends")
+    ap.add_argument("--backends", default=",".join(INFERENCE_BACKENDS),
+                    help="comma-separated, in turn order; ratios are taken to the first")
     ap.add_argument("--concurrency", default="",
                     help="K,K,...: instead, the onnx backend at each of these episodes in flight per sim runner (`up -k`), "
                          "in turns; recorded as <out>_concurrency")
     args = ap.parse_args()
     shapes = [int(k) for k in args.concurrency.split(",") if k]
+    backends = args.backends.split(",")
+    if len(backends) < 2 or not set(backends) <= set(INFERENCE_BACKENDS):
+        ap.error(f"--backends: two or more of {INFERENCE_BACKENDS}")
+    base = backends[0]
     turns: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench-backends-") as tmp:
         data, logs = Path(tmp) / "data", Path(tmp) / "logs"
@@ -131,19 +137,22 @@ def main() -> int:
         if shapes:
             return concurrency_turns(data, env, logs, shapes, args.rounds, f"{args.out}_concurrency")
         for turn in range(args.rounds):
-            runs = {b: service_run(data, env, logs, b, f"{b}-{turn}") for b in INFERENCE_BACKENDS}
+            runs = {b: service_run(data, env, logs, b, f"{b}-{turn}") for b in backends}
             for r in runs.values():
                 print(f"turn {turn + 1} {r['backend']:5s}: {r['steps_per_s']:.1f} steps/s ({r['steps']} steps, {r['wall_s']:.0f} s); "
                       f"CPU ms/step " + ", ".join(f"{k} {1000 * v:.1f}" for k, v in r["cpu_s_per_step"].items())
                       + f"; mean batch {r['agent_mean_batch'] or float('nan'):.2f}; {r['fraction_of_bound']:.2f} of the CPU bound "
                       f"{r['cpu_bound_steps_per_s']:.1f}", flush=True)
-            turns.append({"runs": runs, "onnx_over_torch": runs["onnx"]["steps_per_s"] / runs["torch"]["steps_per_s"]})
-    summary = {"onnx_over_torch": statistics.median(t["onnx_over_torch"] for t in turns),
-               "per_turn": [t["onnx_over_torch"] for t in turns],
-               "fraction_of_bound": {b: statistics.median(t["runs"][b]["fraction_of_bound"] for t in turns) for b in INFERENCE_BACKENDS}}
+            turns.append({"runs": runs, **{f"{b}_over_{base}": runs[b]["steps_per_s"] / runs[base]["steps_per_s"]
+                                           for b in backends[1:]}})
+    summary = {**{f"{b}_over_{base}": statistics.median(t[f"{b}_over_{base}"] for t in turns) for b in backends[1:]},
+               "per_turn": [{b: t[f"{b}_over_{base}"] for b in backends[1:]} for t in turns],
+               "fraction_of_bound": {b: statistics.median(t["runs"][b]["fraction_of_bound"] for t in turns) for b in backends}}
     path = record(args.out, {"turns": turns, "summary": summary, "machine": machine_info(("torch", "onnxruntime", "eclipse-zenoh"))})
-    print(f"service onnx / torch: {summary['onnx_over_torch']:.2f} (median of {', '.join(f'{x:.2f}' for x in summary['per_turn'])}); "
-          f"fraction of the CPU bound: {summary['fraction_of_bound']}")
+    for b in backends[1:]:
+        print(f"service {b} / {base}: {summary[f'{b}_over_{base}']:.2f} "
+              f"(median of {', '.join(f'{t[b]:.2f}' for t in summary['per_turn'])})")
+    print(f"fraction of the CPU bound: {summary['fraction_of_bound']}")
     print(f"recorded {path}")
     return 0
 

@@ -10,7 +10,8 @@ from services.signals import parent_death_preexec
 
 
 # the arguments the README's figures were recorded with
-ARGS = {"bench_service.py": ["--feudalnav"]}
+# bench_int8.py times the committed ranges' graphs; --calibrate would rewrite the committed ranges
+ARGS = {"bench_service.py": ["--feudalnav"], "bench_int8.py": ["--time"]}
 
 
 def main() -> int:

@@ -131,10 +131,13 @@ class OptionError(ValueError):
 
 
 # where a learned agent's networks run (agent_worker/nn/backends.py); the api checks a job's choice without torch
-INFERENCE_BACKENDS = ("torch", "onnx")
+INFERENCE_BACKENDS = ("torch", "onnx", "onnx-int8")
 DEFAULT_BACKEND = "onnx"  # verified against torch: bench/results/backends.json (no action differed on smoke and val dev)
+# onnx-int8 is as good on val and test, but no faster in the service at `up`'s defaults, and its int8 kernels differ by
+# CPU: not a default (docs/agents.md, "Inference backends")
 BACKEND_OPTION = OptionSpec("backend", str, DEFAULT_BACKEND, "where the networks run: ONNX Runtime on graphs "
-                            "exported from the same weights, or torch", choices=INFERENCE_BACKENDS)
+                            "exported from the same weights, or torch; onnx-int8: as onnx, but the networks the "
+                            "weights have int8 ranges for (FeudalNav's WayNet) run quantized", choices=INFERENCE_BACKENDS)
 
 
 def _feudalnav() -> tuple[OptionSpec, ...]:

@@ -105,7 +105,7 @@ def load_bc(path: Path, backend: str = DEFAULT_BACKEND, threads: int = 0) -> BcM
     net.eval()
     net.to(memory_format=torch.channels_last)
     w, h = (int(v) for v in config["image_size"])
-    key = export_key(bc_digest(str(path)) or str(path), "bc", f"{w}x{h}") if backend == "onnx" else ""
+    key = export_key(bc_digest(str(path)) or str(path), "bc", f"{w}x{h}") if backend != "torch" else ""
     goal = np.zeros((1, 4, h, w), np.float32)
     with torch.no_grad():
         code = net.goal_code(torch.from_numpy(goal)).numpy()

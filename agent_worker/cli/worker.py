@@ -26,7 +26,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                         "fewer: OpenMP threads spin while they wait, and oversubscribed cores slow every step")
     p.add_argument("--backend", choices=INFERENCE_BACKENDS,
                    help="where the agents' networks run, for jobs whose options name no backend (default: each agent's "
-                        "own, onnx); onnx exports the weights once into DATA_DIR/cache/onnx")
+                        "own, onnx); onnx and onnx-int8 export the weights once into DATA_DIR/cache/onnx")
     p.add_argument("--data-dir", type=Path, help="data folder whose cache/onnx holds the exported networks "
                    "(default: FEUDALNAV_DATA_DIR or ./data)")
     p.set_defaults(func=run)

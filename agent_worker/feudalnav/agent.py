@@ -140,7 +140,7 @@ class AgentOptions:
     look_rule_out: float = 0.0
     threads: int = 0  # torch threads; 0 = leave torch's default
     # where the networks run (agent_worker.nn.backends): torch eager, or ONNX Runtime on graphs exported from the
-    # same weights into the data folder's cache at first use
+    # same weights into the data folder's cache at first use; onnx-int8: WayNet quantized (agent_worker.nn.int8)
     backend: str = DEFAULT_BACKEND
 
     def __post_init__(self) -> None:

@@ -15,6 +15,7 @@ from torch import nn
 from agent_worker.nn.backends import Net, compile_net, export_key
 from agent_worker.nn.checkpoints import feudalnav_digest
 from agent_worker.nn.goalnet import GoalNet, ViewFeatures, encode_views
+from agent_worker.nn.int8 import read_ranges
 from agent_worker.nn.smog import Encoder
 from agent_worker.nn.waynet import WayNet
 from agent_worker.nn.worker import WorkerNet
@@ -72,13 +73,16 @@ class Networks:
 def build_networks(encoder: Encoder, imitator: Imitator, waynet: WayNet, goal_net: GoalNet | None,
                    worker: WorkerNet | None, *, image_size: tuple[int, int], depth_grid: tuple[int, int],
                    weights: Path, variant: str, backend: str, threads: int = 0) -> Networks:
-    """``weights``: the checkpoint folder, whose digest names the exports (read only for the onnx backend)."""
+    """``weights``: the checkpoint folder, whose digest names the exports and whose int8 ranges onnx-int8 reads
+    (neither is read for torch)."""
     w, h = image_size
     key = export_key(feudalnav_digest(str(weights)) or str(weights), variant, f"{w}x{h}", f"depth={depth_grid}") \
-        if backend == "onnx" else ""
+        if backend != "torch" else ""
+    ranges = read_ranges(weights) if backend == "onnx-int8" else {}
 
     def net(module: nn.Module, examples: list[np.ndarray], name: str, outputs: tuple[str, ...]) -> Net:
-        return compile_net(module.eval(), examples, backend=backend, key=key, name=name, outputs=outputs, threads=threads)
+        return compile_net(module.eval(), examples, backend=backend, key=key, name=name, outputs=outputs, threads=threads,
+                           int8_ranges=ranges.get(name))
 
     rgbd = np.zeros((1, 4, h, w), np.float32)
     view = net(ViewNet(encoder, imitator), [rgbd], "view", VIEW_OUTPUTS)

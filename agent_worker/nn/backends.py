@@ -5,22 +5,23 @@ Torch stays the training framework; at inference a network is a function of nump
 batch axis dynamic) into the data folder's cache, <data_dir>/cache/onnx/<key>/<name>.onnx, where the key names the
 weights' digest, the variant and the versions that shape the graph, so a checkpoint is exported once per machine
 and never committed twice; later agents and processes load the file. An export that fails says which network and
-why, and names backend=torch as the way around it.
+why, and names backend=torch as the way around it. ``backend="onnx-int8"`` runs the same exports, but for the
+networks the checkpoint has int8 ranges for (agent_worker/nn/int8.py), whose quantized graphs are cached beside them.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 import torch
 
+from agent_worker.nn.atomic import written_atomically
 from services.agent_options import INFERENCE_BACKENDS
 
 BACKENDS = INFERENCE_BACKENDS  # one definition, in services (the api checks a job's backend without torch)
@@ -89,35 +90,34 @@ def export(module: torch.nn.Module, examples: Sequence[np.ndarray], path: Path, 
     if path.is_file():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     names = [f"in{i}" for i in range(len(examples))]
     axes = {n: {0: "batch"} for n in [*names, *outputs]}
-    try:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks frozen at the traced size: as meant
-            # the TorchScript exporter is deprecated since torch 2.9; the dynamo one needs onnxscript, which this
-            # project does not install (docs/agents.md, "Inference backends")
-            warnings.simplefilter("ignore", DeprecationWarning)
-            # about GRUs traced at another batch size: the hidden state is an input here, so any batch runs
-            warnings.filterwarnings("ignore", message=".*batch_size other than 1.*", category=UserWarning)
-            torch.onnx.export(module, tuple(torch.from_numpy(x) for x in examples), str(tmp), input_names=names,
-                              output_names=list(outputs), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
-        os.replace(tmp, path)
-    except Exception as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise RuntimeError(f"exporting {path.stem} to ONNX ({path}) failed: {type(err).__name__}: {err}; "
-                           f"backend=torch runs without it") from err
+    with written_atomically(path, f"exporting {path.stem} to ONNX", "backend=torch") as tmp, torch.no_grad(), \
+            warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks frozen at the traced size: as meant
+        # the TorchScript exporter is deprecated since torch 2.9; the dynamo one needs onnxscript, which this
+        # project does not install (docs/agents.md, "Inference backends")
+        warnings.simplefilter("ignore", DeprecationWarning)
+        # about GRUs traced at another batch size: the hidden state is an input here, so any batch runs
+        warnings.filterwarnings("ignore", message=".*batch_size other than 1.*", category=UserWarning)
+        torch.onnx.export(module, tuple(torch.from_numpy(x) for x in examples), str(tmp), input_names=names,
+                          output_names=list(outputs), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
     return path
 
 
 def compile_net(module: torch.nn.Module, examples: Sequence[np.ndarray], *, backend: str, key: str, name: str,
-                outputs: Sequence[str], threads: int = 0) -> Net:
+                outputs: Sequence[str], threads: int = 0,
+                int8_ranges: Mapping[str, tuple[float, float]] | None = None) -> Net:
     """The network on ``backend``; ``examples``: one input of each (batch of 1), for the export's trace.
-    ``threads``: ONNX Runtime's intra-op threads (0: torch's current setting, which the agent worker sets)."""
+    ``threads``: ONNX Runtime's intra-op threads (0: torch's current setting, which the agent worker sets).
+    ``int8_ranges``: with backend onnx-int8, the network's tensor ranges; without them it runs as on onnx."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "torch":
         return TorchNet(module)
     path = export(module, examples, cache_dir() / key / f"{name}.onnx", outputs)
+    if backend == "onnx-int8" and int8_ranges:
+        from agent_worker.nn.int8 import quantize
+
+        path = quantize(path, dict(int8_ranges), path.with_name(f"{name}.int8.onnx"))
     return OrtNet(path, threads or torch.get_num_threads())
