@@ -6,7 +6,7 @@ episodes are built when missing) in this process; every 4th call of each network
 the checkpoint's int8_ranges.json. Train houses only: val chooses, test reports.
 
 Then, and alone with --time: each listed network fp32 against int8 at batch 1 and 3, one ONNX Runtime thread,
-interleaved rounds (medians), on the recorded inputs. Records bench/results/int8.json.
+interleaved rounds (medians), on the recorded inputs. Records bench/results/int8.json (--out).
 
 Run: python bench/bench_int8.py --calibrate [--checkpoint DIR] [--nets waynet_rgbd_mpm]   |   --time
 """
@@ -117,6 +117,7 @@ def main() -> int:
     ap.add_argument("--nets", nargs="+", default=["waynet_rgbd_mpm"], help="networks to quantize (export names)")
     ap.add_argument("--samples", type=int, default=400, help="inputs kept per network")
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--out", default="int8", help="bench/results/<out>.json")
     args = ap.parse_args()
     if not (args.calibrate or args.time):
         ap.error("say --calibrate or --time")
@@ -141,7 +142,7 @@ def main() -> int:
     # the graphs timed are those the capture ran (the ranges file has since changed the weights' digest, so the
     # agents' exports get a new key: the same graph, exported again)
     figures = time_nets(kept, graphs, read_ranges(folder), args.rounds)
-    path = record("int8", {"networks": figures, "checkpoint": str(folder),
+    path = record(args.out, {"networks": figures, "checkpoint": str(folder),
                            "machine": machine_info(("torch", "onnxruntime"))})
     print(f"recorded {path}")
     return 0
