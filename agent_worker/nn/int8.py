@@ -13,24 +13,27 @@ from __future__ import annotations
 
 import json
 import logging
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agent_worker.nn.atomic import written_atomically
+
+if TYPE_CHECKING:
+    import onnx
 
 RANGES_FILE = "int8_ranges.json"
 RANGES_FORMAT = 1
 Ranges = dict[str, tuple[float, float]]
 
 
-def float_tensors(model: "object") -> list[str]:
+def float_tensors(model: "onnx.ModelProto") -> list[str]:
     """The graph's float inputs and the outputs of its nodes: what the quantizer may ask a range for."""
     import onnx
 
-    graph = model.graph  # type: ignore[attr-defined]
+    graph = model.graph
     weights = {init.name for init in graph.initializer}
     inferred = onnx.shape_inference.infer_shapes(model)
     floats = {v.name for v in [*inferred.graph.value_info, *inferred.graph.input, *inferred.graph.output]
@@ -118,11 +121,8 @@ def quantize(fp32_path: Path, ranges: Ranges, out_path: Path) -> Path:
     level = root.level
     root.setLevel(logging.ERROR)
     try:
-        with written_atomically(out_path, f"quantizing {fp32_path.stem} to int8", "backend=onnx") as tmp, \
-                tempfile.TemporaryDirectory() as work:
-            staged = Path(work) / "model.onnx"
-            onnx.save(model, str(staged))
-            quantize_static(str(staged), str(tmp), OneZeroInput(), quant_format=QuantFormat.QDQ, per_channel=True,
+        with written_atomically(out_path, f"quantizing {fp32_path.stem} to int8", "backend=onnx") as tmp:
+            quantize_static(str(fp32_path), str(tmp), OneZeroInput(), quant_format=QuantFormat.QDQ, per_channel=True,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                             calibrate_method=CalibrationMethod.MinMax,
                             extra_options={"TensorQuantOverrides": overrides})
