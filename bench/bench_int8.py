@@ -17,6 +17,7 @@ import argparse
 import os
 import statistics
 import sys
+import tempfile
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -75,7 +76,8 @@ def capture(nets: list[str], samples: int, checkpoint: str | None,
     return kept, graphs
 
 
-def time_nets(kept: dict[str, list[Any]], graphs: dict[str, Path], ranges: dict[str, Any], rounds: int) -> dict[str, Any]:
+def time_nets(kept: dict[str, list[Any]], graphs: dict[str, Path], ranges: dict[str, Any], rounds: int,
+              work: Path) -> dict[str, Any]:
     from agent_worker.nn.backends import OrtNet
     from agent_worker.nn.int8 import quantize
 
@@ -84,7 +86,8 @@ def time_nets(kept: dict[str, list[Any]], graphs: dict[str, Path], ranges: dict[
         if name not in ranges:
             raise SystemExit(f"the checkpoint has no int8 ranges for {name}: run with --calibrate")
         src = graphs[name]
-        q = quantize(src, ranges[name], src.with_name(f"{name}.int8.onnx"))
+        # quantized anew into this run's folder: a file beside src may be of other ranges (src's key predates them)
+        q = quantize(src, ranges[name], work / f"{name}.int8.onnx")
         nets = {"fp32": OrtNet(src, 1), "int8": OrtNet(q, 1)}
         times: dict[str, list[float]] = defaultdict(list)
         for _ in range(rounds):
@@ -141,7 +144,8 @@ def main() -> int:
         print(f"wrote {path}")
     # the graphs timed are those the capture ran (the ranges file has since changed the weights' digest, so the
     # agents' exports get a new key: the same graph, exported again)
-    figures = time_nets(kept, graphs, read_ranges(folder), args.rounds)
+    with tempfile.TemporaryDirectory(prefix="bench-int8-") as work:
+        figures = time_nets(kept, graphs, read_ranges(folder), args.rounds, Path(work))
     path = record(args.out, {"networks": figures, "checkpoint": str(folder),
                            "machine": machine_info(("torch", "onnxruntime"))})
     print(f"recorded {path}")
