@@ -169,10 +169,9 @@ def test_int8_ranges_are_each_tensors_extremes_and_an_incomplete_set_is_refused(
     with torch.no_grad():
         hidden = [net[0](torch.from_numpy(x)).numpy() for x in xs]
         out = [net(torch.from_numpy(x)).numpy() for x in xs]
-    by_extremes = {name: r for name, r in ranges.items()}
-    assert (min(x.min() for x in xs), max(x.max() for x in xs)) == pytest.approx(by_extremes["in0"])
+    assert (min(x.min() for x in xs), max(x.max() for x in xs)) == pytest.approx(ranges["in0"])
     assert (min(v.min() for v in hidden), max(v.max() for v in hidden)) in [pytest.approx(r) for r in ranges.values()]
-    assert (min(v.min() for v in out), max(v.max() for v in out)) == pytest.approx(by_extremes["y"], abs=1e-6)
+    assert (min(v.min() for v in out), max(v.max() for v in out)) == pytest.approx(ranges["y"], abs=1e-6)
     q = quantize(graph, ranges, data_dir / "k" / "tiny.int8.onnx")
     assert q.is_file()
     short = dict(ranges)

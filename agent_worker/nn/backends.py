@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from agent_worker.nn.atomic import written_atomically
+from agent_worker.nn.int8 import quantize
 from services.agent_options import INFERENCE_BACKENDS
 
 BACKENDS = INFERENCE_BACKENDS  # one definition, in services (the api checks a job's backend without torch)
@@ -117,7 +118,5 @@ def compile_net(module: torch.nn.Module, examples: Sequence[np.ndarray], *, back
         return TorchNet(module)
     path = export(module, examples, cache_dir() / key / f"{name}.onnx", outputs)
     if backend == "onnx-int8" and int8_ranges:
-        from agent_worker.nn.int8 import quantize
-
-        path = quantize(path, dict(int8_ranges), path.with_name(f"{name}.int8.onnx"))
+        path = quantize(path, int8_ranges, path.with_name(f"{name}.int8.onnx"))
     return OrtNet(path, threads or torch.get_num_threads())

@@ -92,7 +92,7 @@ def write_ranges(folder: Path, nets: Mapping[str, Ranges], about: Mapping[str, o
     return path
 
 
-def quantize(fp32_path: Path, ranges: Ranges, out_path: Path) -> Path:
+def quantize(fp32_path: Path, ranges: Mapping[str, tuple[float, float]], out_path: Path) -> Path:
     """The int8 graph of ``fp32_path`` (made once: an existing file is reused), written atomically."""
     if out_path.is_file():
         return out_path
