@@ -187,6 +187,8 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
                    "(False: stop at once)"),
         OptionSpec("close_in_confirm", float, 0.0, "closing in ends in a stop only where that view's P(stop) is at "
                    "least this, else the agent goes on (0: stop regardless)", minimum=0.0, maximum=1.0),
+        OptionSpec("close_in_min_m", float, 0.25, "closing in leads only to a goal estimate farther than this, and "
+                   "ends once the estimate is this near (m)", minimum=0.0),
         OptionSpec("clearance_m", float, 0.15, "turn a forward move aside when the depth image shows an obstacle "
                    "in the corridor of this half-width it would sweep (m; 0: off)", minimum=0.0),
         OptionSpec("clearance_escapes", bool, False, "the escape's forward moves also wait for a clear corridor "

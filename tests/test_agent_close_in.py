@@ -46,6 +46,18 @@ def test_it_stops_at_once_without_an_estimate_on_one_behind_or_one_within_a_step
         assert not c.active and c.started == 0
 
 
+def test_min_m_stops_at_once_near_the_estimate_and_ends_the_approach_there() -> None:
+    c = CloseIn(steps=2, min_m=0.5)
+    assert c.step(True, (0.45, 0.0), False) == Action.STOP  # a step away, but within min_m: no approach
+    assert c.started == 0
+    assert c.step(True, (0.8, 0.0), False) == Action.MOVE_FORWARD
+    assert c.step(False, (0.55, 0.0), False) == Action.MOVE_FORWARD
+    c.reset()
+    assert c.step(True, (0.7, 0.0), False) == Action.MOVE_FORWARD
+    assert c.step(False, (0.48, 0.0), False) == Action.STOP  # one step was enough to come within min_m
+    assert CloseIn(steps=2).step(True, (0.45, 0.0), False) == Action.MOVE_FORWARD  # the default: within a step
+
+
 def test_a_blocked_move_or_a_lost_estimate_ends_it() -> None:
     c = CloseIn(steps=4)
     assert c.step(True, AHEAD, False) == Action.MOVE_FORWARD

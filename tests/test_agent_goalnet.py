@@ -49,6 +49,11 @@ def test_make_pairs_labels_and_ambiguous_band():
     assert list(wide.stop) == [1, 0, 1, 0] and list(wide.stop_w) == [1, 0, 1, 1]
     with pytest.raises(ValueError, match="stop_yaw_deg"):
         GoalTrainConfig(stop_yaw_deg=2.0)
+    far = make_pairs([group], [10], near_radius_m=5.0)  # the view 5 m behind the goal point, facing it: near at 5 m
+    assert list(far.near) == [1, 1, 1, 1] and list(far.near_w) == [1, 1, 1, 1]
+    assert list(make_pairs([group], [10], near_radius_m=4.7).near_w) == [1, 1, 1, 0]  # within the 0.5 m band
+    with pytest.raises(ValueError, match="near_radius_m"):
+        GoalTrainConfig(near_radius_m=0.5)
 
 
 @settings(max_examples=50, deadline=None)

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from agent_worker.bc import agent as bc_agent
-from agent_worker.feudalnav import agent as feudalnav
+from agent_worker.feudalnav import options as feudalnav
 from agent_worker.nn.backends import BACKENDS
 from agent_worker.nn.waynet import INPUTS
 from services.agent_options import OptionSpec

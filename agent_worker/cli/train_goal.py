@@ -41,6 +41,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="train P(stop) on goal poses within this many metres (default 1.0, the success radius)")
     p.add_argument("--stop-yaw", type=float, default=None,
                    help="and within this heading difference, deg (default 30; success asks for none)")
+    p.add_argument("--near-radius", type=float, default=None,
+                   help="train P(near) on goal points in sight and in view within this many metres (default 3.0)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None,
@@ -95,12 +97,13 @@ def _run(args: argparse.Namespace) -> int:
     enc.to(memory_format=torch.contiguous_format)
     t0 = time.perf_counter()
     given = {k: v for k, v in (("epochs", args.epochs), ("hard_weight", args.hard_weight),
-                               ("stop_radius_m", args.stop_radius), ("stop_yaw_deg", args.stop_yaw), ("pairing", args.pairing),
+                               ("stop_radius_m", args.stop_radius), ("stop_yaw_deg", args.stop_yaw),
+                               ("near_radius_m", args.near_radius), ("pairing", args.pairing),
                                ("seed", args.seed)) if v is not None}
     cfg = GoalTrainConfig(**given)
     tv = encode_training_views([args.views], args.mined_views, enc, size, mirror=args.mirror,  # type: ignore[arg-type]
                                mined_weight=args.mined_weight, stop_radius_m=cfg.stop_radius_m,
-                               stop_yaw_deg=cfg.stop_yaw_deg)
+                               stop_yaw_deg=cfg.stop_yaw_deg, near_radius_m=cfg.near_radius_m)
     tr_feats, tr_pairs = tv.feats, tv.pairs
     print(f"train: {len(tr_pairs)} pairs ({int(tv.mined.sum())} mined), {int(tr_pairs.stop.sum())} positives; "
           f"features {time.perf_counter() - t0:.0f} s")
@@ -125,7 +128,7 @@ def _run(args: argparse.Namespace) -> int:
         "positives_mined": int(tr_pairs.stop[tv.mined].sum()), "mined_views": [str(m) for m in args.mined_views],
         "mined_weight": args.mined_weight, "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
         "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m,
-        "stop_yaw_deg": cfg.stop_yaw_deg, "pairing": cfg.pairing,
+        "stop_yaw_deg": cfg.stop_yaw_deg, "near_radius_m": cfg.near_radius_m, "pairing": cfg.pairing,
         "seed": cfg.seed, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc,
         "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],

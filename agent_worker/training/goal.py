@@ -204,7 +204,8 @@ class TrainingViews:
 
 def encode_training_views(folders: Sequence[Path], mined_folders: Sequence[Path], encoder: Encoder,
                           image_size: tuple[int, int], *, mirror: bool = False, mined_weight: float = 1.0,
-                          stop_radius_m: float = STOP_RADIUS_M, stop_yaw_deg: float = STOP_YAW_DEG) -> TrainingViews:
+                          stop_radius_m: float = STOP_RADIUS_M, stop_yaw_deg: float = STOP_YAW_DEG,
+                          near_radius_m: float = NEAR_RADIUS_M) -> TrainingViews:
     """Every folder's views encoded and paired within its houses; the stop loss of the pairs of ``mined_folders``
     (`feudalnav goal-views --from-runs`: the agent's own states) is weighted by ``mined_weight``."""
     if not (math.isfinite(mined_weight) and mined_weight > 0):
@@ -215,7 +216,7 @@ def encode_training_views(folders: Sequence[Path], mined_folders: Sequence[Path]
     n = groups = 0
     for folder, is_mined in [(f, False) for f in folders] + [(f, True) for f in mined_folders]:
         vf, off, gs = encode_goal_views(folder, encoder, image_size, mirror=mirror)
-        ps = make_pairs(gs, [o + n for o in off], stop_radius_m, stop_yaw_deg)
+        ps = make_pairs(gs, [o + n for o in off], stop_radius_m, stop_yaw_deg, near_radius_m)
         if is_mined and mined_weight != 1.0:
             ps = replace(ps, stop_w=(ps.stop_w * mined_weight).astype(np.float32))
         feats.append(vf)
@@ -265,10 +266,10 @@ class PairSet:
 
 
 def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_m: float = STOP_RADIUS_M,
-               stop_yaw_deg: float = STOP_YAW_DEG) -> PairSet:
+               stop_yaw_deg: float = STOP_YAW_DEG, near_radius_m: float = NEAR_RADIUS_M) -> PairSet:
     """Every (view, goal) pair of each group with its targets. ``stop_radius_m`` and ``stop_yaw_deg`` are where the
-    stop label ends (then 0.25 m and 15 deg that count for nothing, then negatives); the judging classes
-    (pair_classes) stay at 1 m and 30 deg."""
+    stop label ends (then 0.25 m and 15 deg that count for nothing, then negatives), ``near_radius_m`` where the near
+    label ends (then 0.5 m that count for nothing); the judging classes (pair_classes) stay at 1 m and 30 deg."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in PairSet.__dataclass_fields__}
     for g, off in zip(groups, offsets):
         lab = g.labels
@@ -279,8 +280,8 @@ def make_pairs(groups: Sequence[ViewGroup], offsets: Sequence[int], stop_radius_
         ab = np.degrees(np.abs(b))
         stop = (e <= stop_radius_m) & (dy <= stop_yaw_deg)
         stop_amb = ~stop & (e <= stop_radius_m + 0.25) & (dy <= stop_yaw_deg + 15)
-        near = los & (e <= NEAR_RADIUS_M) & (ab <= NEAR_BEARING_DEG)
-        near_amb = ~near & los & (e <= NEAR_RADIUS_M + 0.5) & (ab <= NEAR_BEARING_DEG + 5)
+        near = los & (e <= near_radius_m) & (ab <= NEAR_BEARING_DEG)
+        near_amb = ~near & los & (e <= near_radius_m + 0.5) & (ab <= NEAR_BEARING_DEG + 5)
         cols["cur"].append(off + v_idx[keep])
         cols["goal"].append(off + g.goal_index[g_idx[keep]])
         cols["stop"].append(stop.astype(np.float32))
@@ -310,6 +311,9 @@ class GoalTrainConfig:
     stop_radius_m: float = STOP_RADIUS_M
     # the heading difference within which P(stop) is trained positive (success asks for none: the goal pose within 1 m)
     stop_yaw_deg: float = STOP_YAW_DEG
+    # where P(near) is trained positive (the goal point in sight and in view within this distance); a sighting
+    # places the goal point for homing, so a longer radius starts homing from farther away
+    near_radius_m: float = NEAR_RADIUS_M
     pairing: str = "basic"  # agent_worker.nn.goalnet.PAIRINGS
 
     def __post_init__(self) -> None:
@@ -317,6 +321,8 @@ class GoalTrainConfig:
             raise ValueError(f"stop_radius_m must be within 0.1-3.0 m, got {self.stop_radius_m!r}")
         if not (math.isfinite(self.stop_yaw_deg) and 5.0 <= self.stop_yaw_deg <= 180.0):
             raise ValueError(f"stop_yaw_deg must be within 5-180 deg, got {self.stop_yaw_deg!r}")
+        if not (math.isfinite(self.near_radius_m) and 1.0 <= self.near_radius_m <= 8.0):
+            raise ValueError(f"near_radius_m must be within 1-8 m, got {self.near_radius_m!r}")
 
 
 def _loss(net: GoalNet, feats: ViewFeatures, ps: PairSet, idx: np.ndarray, pos_weight: float) -> torch.Tensor:
