@@ -195,6 +195,39 @@ def test_cross_pairing_reads_where_goal_cells_appear_and_survives_save_and_load(
         load_goal_matcher(tmp_path)
 
 
+def test_an_ensemble_averages_its_members_outputs_and_names_what_it_lacks(tmp_path):
+    from agent_worker.nn.goalnet import ViewFeatures, load_goal_matcher, save_goal_matcher
+
+    torch.manual_seed(0)
+    a, b = (ViewFeatures(torch.nn.functional.normalize(torch.randn(3, 128), dim=1),
+                         torch.nn.functional.normalize(torch.randn(3, 8, 4), dim=1), torch.randn(3, 8),
+                         torch.rand(3, 48)) for _ in range(2))
+    heads = [GoalNet(128, 4, 16, pairing="cross").eval() for _ in range(3)]
+    for n, (net, where) in enumerate(zip(heads, ("one", "two", "three"))):
+        (tmp_path / where).mkdir()
+        save_goal_matcher(net, tmp_path / where, alpha_m=0.9, alpha_k=0.3, report={})
+        if n:
+            (tmp_path / where / "goal_matcher.pt").rename(tmp_path / "one" / f"goal_matcher_m{n}.pt")
+    cfg = json.loads((tmp_path / "one" / "goal_matcher.json").read_text())
+    (tmp_path / "one" / "goal_matcher.json").write_text(json.dumps({**cfg, "members": ["goal_matcher_m1.pt", "goal_matcher_m2.pt"]}))
+    ensemble, _ = load_goal_matcher(tmp_path / "one")
+    with torch.no_grad():
+        mean = torch.stack([h(a, b) for h in heads]).mean(0)
+        assert len(ensemble.members) == 2 and not ensemble.training
+        assert torch.allclose(ensemble(a, b), mean, atol=1e-2)  # weights stored as float16
+        assert not torch.allclose(ensemble(a, b), heads[0](a, b), atol=1e-2)
+        (tmp_path / "saved").mkdir()
+        save_goal_matcher(ensemble, tmp_path / "saved", alpha_m=0.9, alpha_k=0.3, report={})
+        again, _ = load_goal_matcher(tmp_path / "saved")
+        assert len(again.members) == 2 and torch.allclose(again(a, b), ensemble(a, b), atol=1e-3)
+    (tmp_path / "one" / "goal_matcher_m2.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="goal_matcher_m2.pt"):
+        load_goal_matcher(tmp_path / "one")
+    (tmp_path / "one" / "goal_matcher.json").write_text(json.dumps({**cfg, "members": ["../elsewhere.pt"]}))
+    with pytest.raises(ValueError, match="members"):
+        load_goal_matcher(tmp_path / "one")
+
+
 def test_train_goal_offers_every_pairing_the_head_knows():
     """The CLI lists its choices without importing torch; they must be GoalNet's."""
     from agent_worker.nn.goalnet import PAIRINGS

@@ -11,6 +11,7 @@ import torch
 from agent_worker.feudalnav.agent import act_batch, make_agent
 from agent_worker.data.lavn import read_demonstrations
 from agent_worker.data.synthetic_lavn import SyntheticSpec, write_synthetic_lavn
+from agent_worker.nn.goalnet import load_goal_matcher
 from agent_worker.training.pipeline import TimeBudgetExceeded, Trainer, versioned
 from services.cli import main
 from services.nav_types import Action, Observation
@@ -336,6 +337,11 @@ def test_goal_views_then_train_goal_on_a_checkpoint(trained, tmp_path):
     assert rep["positives_train"] < 2 * cfg["report"]["positives_train"]  # a smaller radius: fewer positives
     assert main([*base, "--mined-weight", "0"]) == 2 and main([*base, "--stop-radius", "0"]) == 2
     assert main([*base, "--stop-yaw", "1"]) == 2
+    assert main([*base, "--ensemble", "0"]) == 2
+    assert main([*base, "--ensemble", "2", "--near-radius", "4"]) == 0  # two seeds' heads, P(near) out to 4 m
+    two = json.loads((ck / "goal_matcher.json").read_text())
+    assert two["members"] == ["goal_matcher_m1.pt"] and two["report"]["ensemble"] == 2
+    assert two["report"]["near_radius_m"] == 4 and len(load_goal_matcher(ck)[0].members) == 1
     assert main([*base, "--stop-yaw", "90"]) == 0  # wider: more positives (the mined pairs double them)
     wide = json.loads((ck / "goal_matcher.json").read_text())["report"]
     assert wide["stop_yaw_deg"] == 90 and wide["positives_train"] > 2 * cfg["report"]["positives_train"]

@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                    help="and within this heading difference, deg (default 30; success asks for none)")
     p.add_argument("--near-radius", type=float, default=None,
                    help="train P(near) on goal points in sight and in view within this many metres (default 3.0)")
+    p.add_argument("--ensemble", type=int, default=1, metavar="N",
+                   help="train N heads (seeds seed .. seed + N - 1) whose outputs the agent averages (default 1)")
     p.add_argument("--alpha-m", type=float, default=None,
                    help="stop threshold stored with the weights (default: chosen on the val views, see REPORT.md)")
     p.add_argument("--alpha-k", type=float, default=None,
@@ -84,6 +87,8 @@ def _run(args: argparse.Namespace) -> int:
                                             encode_training_views, judge, make_pairs, orb_scores, train_goalnet)
     from agent_worker.nn.smog import Encoder
 
+    if args.ensemble < 1:
+        raise ValueError(f"--ensemble must be at least 1, got {args.ensemble}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     ck = args.checkpoint.expanduser().resolve()
@@ -109,6 +114,9 @@ def _run(args: argparse.Namespace) -> int:
           f"features {time.perf_counter() - t0:.0f} s")
     t1 = time.perf_counter()
     net, losses = train_goalnet(tr_feats, tr_pairs, cfg, progress=True)
+    for k in range(1, args.ensemble):  # the members: the same recipe from other seeds
+        member, _ = train_goalnet(tr_feats, tr_pairs, replace(cfg, seed=cfg.seed + k), progress=True)
+        net.members.append(member.net)
     train_s = time.perf_counter() - t1
     va_feats, va_off, val_groups = encode_goal_views(args.val_views, enc, size, keep_rgb=True)  # type: ignore[arg-type]
     va_pairs = make_pairs(val_groups, va_off)
@@ -129,7 +137,7 @@ def _run(args: argparse.Namespace) -> int:
         "mined_weight": args.mined_weight, "houses_val": len(va_off), "losses": losses, "train_seconds": round(train_s, 1),
         "epochs": cfg.epochs, "hard_weight": cfg.hard_weight, "stop_radius_m": cfg.stop_radius_m,
         "stop_yaw_deg": cfg.stop_yaw_deg, "near_radius_m": cfg.near_radius_m, "pairing": cfg.pairing,
-        "seed": cfg.seed, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc,
+        "seed": cfg.seed, "ensemble": args.ensemble, "mirrored": args.mirror, "auc_val": j["auc"], "auc_val_orb_subset": sub_auc,
         "orb_subset_pairs": int(len(sub)),
         "near_auc_val": j["near_auc"], "x_median_px_val": j["x_median_px"], "stop_by_distance_val": j["bins"],
         "range_median_rel_error_val": j["range_median_rel_error"],

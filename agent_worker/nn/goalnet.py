@@ -112,9 +112,16 @@ class GoalNet(nn.Module):
             nn.BatchNorm1d(d), nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs),
         )
+        # more heads of the same shape over the same pair features (an ensemble: goal_matcher.json's "members");
+        # the outputs are the mean of every head's
+        self.members = nn.ModuleList()
 
     def forward(self, cur: ViewFeatures, goal: ViewFeatures) -> torch.Tensor:
-        return self.net(pair_features(cur, goal, self.pairing))
+        f = pair_features(cur, goal, self.pairing)
+        out = self.net(f)
+        if len(self.members):
+            out = torch.stack([out, *(m(f) for m in self.members)]).mean(0)
+        return out
 
     @staticmethod
     def decode(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -128,14 +135,30 @@ GOAL_MATCHER_FILE = "goal_matcher.pt"
 GOAL_MATCHER_CONFIG = "goal_matcher.json"
 
 
+def _half(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+
+
 def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float, report: dict[str, Any]) -> None:
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, out / GOAL_MATCHER_FILE)
+    """The head's weights and config into ``out``; an ensemble's members each into a file of their own beside it."""
+    state = net.state_dict()
+    torch.save(_half({k: v for k, v in state.items() if not k.startswith("members.")}), out / GOAL_MATCHER_FILE)
+    members = [f"goal_matcher_m{n}.pt" for n in range(1, len(net.members) + 1)]
+    for name, member in zip(members, net.members):
+        torch.save(_half({f"net.{k}": v for k, v in member.state_dict().items()}), out / name)
     cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs, "pairing": net.pairing,
-           "alpha_m": alpha_m, "alpha_k": alpha_k, "report": report}
+           "alpha_m": alpha_m, "alpha_k": alpha_k, **({"members": members} if members else {}), "report": report}
     (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
 
 
+def _load_state(net: GoalNet, w_path: Path) -> None:
+    state = torch.load(w_path, map_location="cpu", weights_only=True)
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+
+
 def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
+    """The head of ``path``; where its config lists "members" (weight files beside it, heads of the same shape
+    trained apart), an ensemble that averages their outputs with the first head's."""
     cfg_path, w_path = path / GOAL_MATCHER_CONFIG, path / GOAL_MATCHER_FILE
     if not cfg_path.is_file() or not w_path.is_file():
         raise FileNotFoundError(f"{path} has no learned goal matcher ({GOAL_MATCHER_FILE}, {GOAL_MATCHER_CONFIG}): run "
@@ -147,7 +170,15 @@ def load_goal_matcher(path: Path) -> tuple[GoalNet, dict[str, Any]]:
         alpha = {"alpha_m": float(cfg["alpha_m"]), "alpha_k": float(cfg["alpha_k"])}
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path}: not a goal-matcher config ({err})") from None
-    state = torch.load(w_path, map_location="cpu", weights_only=True)
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    _load_state(net, w_path)
+    members = cfg.get("members", [])
+    if not isinstance(members, list) or not all(isinstance(m, str) and m and "/" not in m for m in members):
+        raise ValueError(f"{cfg_path}: \"members\" must be a list of weight file names beside it, got {members!r}")
+    for name in members:
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"{cfg_path} lists the member {name}, which {path} does not have")
+        member = GoalNet(net.emb_dim, net.cells, net.hidden, outputs=net.outputs, pairing=net.pairing)
+        _load_state(member, path / name)
+        net.members.append(member.net)
     net.eval()
     return net, alpha
