@@ -127,3 +127,28 @@ def test_look_around_also_starts_where_the_stop_confidence_reaches_confidence_at
     assert look.step(None, (0.3, 0.0, 0.0), confidence=0.9) is None  # the same spot: no second scan
     assert look.step(None, (2.0, 0.0, 0.0), confidence=0.9) == Action.TURN_LEFT
     assert LookAround(turns=2).step(None, (0.0, 0.0, 0.0), confidence=1.0) is None  # 0: off
+
+
+def test_walk_scan_starts_a_look_around_every_so_many_metres_without_an_estimate() -> None:
+    from agent_worker.feudalnav.start_scan import WalkScan
+
+    w = WalkScan(every_m=1.0, max_scans=2)
+    poses = [(0.25 * i, 0.0, 0.0) for i in range(20)]
+    due = [w.due(p, estimate=False, scanning=False) for p in poses[:5]]
+    assert due == [False, False, False, False, True]  # 1 m walked at the fifth pose
+    assert not w.due(poses[5], estimate=True, scanning=False)  # an estimate steers: homing, no scan
+    assert not w.due(poses[6], estimate=False, scanning=True)  # a look-around under way resets the count
+    assert [w.due(p, False, False) for p in poses[7:11]] == [False, False, False, True]
+    assert w.scans == 2 and not any(w.due(p, False, False) for p in poses[11:])  # max_scans reached
+    w.reset()
+    assert w.scans == 0 and not any(w.due((0.0, 0.0, 0.1 * k), False, False) for k in range(30))  # turning walks nowhere
+    assert not any(WalkScan().due(p, False, False) for p in poses)  # every_m 0: off
+
+
+def test_an_uncounted_look_around_leaves_the_episodes_scans_to_the_estimate() -> None:
+    look = LookAround(max_scans=1)
+    look.start((0.0, 0.0, 0.0), counted=False)
+    assert look.active and look.scans == 0
+    while look.active:
+        assert look.step(None, (0.0, 0.0, 0.0)) == Action.TURN_LEFT
+    assert look.step((0.5, 0.0), (3.0, 0.0, 0.0)) == Action.TURN_LEFT and look.scans == 1  # the estimate's own scan

@@ -48,7 +48,7 @@ from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.not_here import NotHere
 from agent_worker.feudalnav.options import AgentOptions
 from agent_worker.feudalnav.novelty import VisitMemory
-from agent_worker.feudalnav.start_scan import StartScan
+from agent_worker.feudalnav.start_scan import StartScan, WalkScan
 from agent_worker.feudalnav.unstuck import Unstuck
 from agent_worker.nn.inputs import rgbd_tensor_array
 from agent_worker.perception.matching import Features, Matcher
@@ -114,6 +114,7 @@ class FeudalNavAgent:
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans,
                                near_m=self.options.look_around_m, confidence_at=self.options.look_around_confidence)
         self.start = StartScan(enabled=self.options.start_scan_best, min_near=self.options.start_scan_near)
+        self.walk_scan = WalkScan(self.options.scan_every_m, self.options.scan_every_max)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.not_here = NotHere(enabled=self.options.feedback_not_here, rule_out=self.options.look_rule_out)
         self.visits = VisitMemory(gain=self.options.novelty_gain)
@@ -133,8 +134,8 @@ class FeudalNavAgent:
         self._history.clear()
         self.last = None
         self._stop_run = 0
-        for part in (self.unstuck, self.home, self.look, self.start, self.beacon, self.not_here, self.close_in,
-                     self.clearance, self.visits):
+        for part in (self.unstuck, self.home, self.look, self.start, self.walk_scan, self.beacon, self.not_here,
+                     self.close_in, self.clearance, self.visits):
             part.reset()
         self.visits.visit(self.home.pose)
         if self.options.matcher == "learned":
@@ -254,6 +255,8 @@ class FeudalNavAgent:
             final = (x_of_bearing(to[1]), GOAL_WAYPOINT_Y)  # the partner's landmark, while no goal estimate steers
         if self.beacon.arrived or (self.options.start_scan and self.last is None):
             self.look.start(self.home.pose)  # the partner's landmark reached, or the episode's first step
+        elif self.walk_scan.due(self.home.pose, rel is not None, self.look.active or self.start.active):
+            self.look.start(self.home.pose, counted=False)
         self._stop_run = self._stop_run + 1 if decision.stop else 0
         stop_rule = (self._stop_run >= self.options.stop_steps and not self.start.active  # the start scan only looks
                      and not self.not_here.covers(self.home.pose[:2]))

@@ -151,11 +151,13 @@ class LookAround:
         self._left = self.turns - 1
         return Action.TURN_LEFT
 
-    def start(self, pose: tuple[float, float, float]) -> None:
-        """A scan here now, whatever the estimate says (the partner's beacon reached: agent_worker.feudalnav.beacon);
-        counted, and its spot kept, like the others; it rules no estimate out."""
+    def start(self, pose: tuple[float, float, float], counted: bool = True) -> None:
+        """A scan here now, whatever the estimate says (the partner's beacon reached: agent_worker.feudalnav.beacon;
+        a walk scan: feudalnav.start_scan.WalkScan); its spot kept like the others' and, where ``counted``, one of
+        the episode's max_scans; it rules no estimate out."""
         if self.turns > 0 and self._left == 0:
             self._begin(pose, 0.0, None)
+            self.scans -= not counted
             self._left = self.turns
 
     def _begin(self, pose: tuple[float, float, float], confidence: float, estimate: tuple[float, float] | None) -> None:

@@ -55,6 +55,10 @@ class AgentOptions:
     start_scan: bool = False
     start_scan_best: bool = False  # a full turn first, whose best sighting alone places the goal (start_scan.py)
     start_scan_near: float = 0.0  # ... where its P(near) reaches this (0: any sighting that passed alpha_k)
+    # a look-around every this many metres walked while no goal estimate steers (feudalnav.start_scan.WalkScan), at
+    # most scan_every_max an episode, beside the look_around_scans; 0 = off
+    scan_every_m: float = 0.0
+    scan_every_max: int = 3
     # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
     # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
     close_in_steps: int = 2
@@ -109,7 +113,7 @@ class AgentOptions:
         if self.stop_steps < 1:
             raise ValueError(f"stop_steps must be >= 1, got {self.stop_steps}")
         for name in ("stop_depth_m", "home_stop_m", "look_around_scans", "look_around_m", "clearance_m", "clearance_stall_m",
-                     "escape_stall_m", "close_in_steps", "close_in_min_m", "unstuck_steps", "waypoint_hysteresis", "novelty_gain", "home_min_weight"):
+                     "escape_stall_m", "close_in_steps", "close_in_min_m", "scan_every_m", "scan_every_max", "unstuck_steps", "waypoint_hysteresis", "novelty_gain", "home_min_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("alpha_k", "alpha_m", "psi", "close_in_confirm", "home_decay", "home_stop_confidence", "look_rule_out",

@@ -1,5 +1,5 @@
 """A full turn in place at the episode's start that places the goal from its best sighting only (`start_scan_best`,
-an option; what it did on val: agent README, "Tried on val").
+an option; what it did on val: agent README, "Tried on val"), and look-arounds on the way (`scan_every_m`).
 
 On curved episodes the goal is often near but out of the first view. The plain start scan (`start_scan`) is a
 look-around: 23 turns that end 15 deg off the start heading and use up one of the episode's look-arounds, and every
@@ -12,6 +12,7 @@ the pose it was seen from), and homing steers to it. The turn only looks: the st
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -53,3 +54,34 @@ class StartScan:
         if self.turns_left > 0 or self.best is None:
             return None
         return self.best if self.best.p_near >= self.min_near else None
+
+
+@dataclass
+class WalkScan:
+    """A look-around every ``every_m`` metres walked (dead-reckoned) while no goal estimate steers, at most
+    ``max_scans`` an episode. Turns add no path length: an agent that passes within a metre of the goal facing
+    elsewhere, or walks by a room the goal is seen from, would otherwise go on without seeing it."""
+
+    every_m: float = 0.0  # 0 = off
+    max_scans: int = 3
+    scans: int = field(default=0, init=False)
+    walked: float = field(default=0.0, init=False)  # since the episode's start or the last scan
+    _xy: tuple[float, float] | None = field(default=None, init=False)
+
+    def reset(self) -> None:
+        self.scans, self.walked, self._xy = 0, 0.0, None
+
+    def due(self, pose: tuple[float, float, float], estimate: bool, scanning: bool) -> bool:
+        """Called once a step with the dead-reckoned pose: whether a scan should start here now. ``estimate``: a
+        goal estimate steers; ``scanning``: a look-around is under way (it resets the count too)."""
+        if self._xy is not None:
+            self.walked += math.hypot(pose[0] - self._xy[0], pose[1] - self._xy[1])
+        self._xy = (pose[0], pose[1])
+        if scanning:
+            self.walked = 0.0
+            return False
+        if self.every_m <= 0 or estimate or self.scans >= self.max_scans or self.walked < self.every_m:
+            return False
+        self.scans += 1
+        self.walked = 0.0
+        return True
