@@ -51,3 +51,10 @@ def test_the_path_after_arrival_within_the_success_radius_and_the_spl_of_stoppin
     row["goal_trace"]["within"] = []  # a record without the trace: nothing after arrival
     ph = bench_path_phases.episode_phases(row, [3.0 - x for x in xs], 0.5)
     assert ph["after_arrival_m"] == 0.0 and ph["stop_on_arrival"] == pytest.approx(ph["spl"])
+    assert ph["walk_away"] == 0.0
+    # in at x = 2, away to x = 5 and back: 5 m after arrival, a walk-away
+    away = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 4.0, 3.0]
+    row = _row(1.0, away, [0.0] * len(away), 3.0)
+    row["goal_trace"]["within"] = [0, 0, 1, 1, 0, 0, 0, 1]
+    ph = bench_path_phases.episode_phases(row, [abs(3.0 - x) for x in away], 0.5)
+    assert ph["after_arrival_m"] == pytest.approx(5.0) and ph["walk_away"] == 1.0
