@@ -179,7 +179,7 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("start_scan", bool, False, "start the episode with a look-around (one of look_around_scans)"),
         OptionSpec("start_scan_best", bool, False, "start the episode with a full turn in place whose best sighting "
                    "alone places the goal point"),
-        OptionSpec("scan_every_m", float, 0.0, "a look-around every this many metres walked while no goal estimate "
+        OptionSpec("scan_every_m", float, 2.0, "a look-around every this many metres walked while no goal estimate "
                    "steers (0: off)", minimum=0.0),
         OptionSpec("scan_every_max", int, 3, "at most this many of those an episode (beside look_around_scans)",
                    minimum=0),

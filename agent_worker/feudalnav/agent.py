@@ -14,8 +14,9 @@ The stop comes once the rule has held ``stop_steps`` steps in a row, after up to
 goal estimate where one leads (feudalnav.close_in). Otherwise the worker turns the waypoint (+ depth) into an action.
 Deviations from the paper, each kept because val said so (agent README): sightings place the goal point in the
 dead-reckoned frame and the waypoint follows it (``homing``), with a turn in place where it puts the goal within reach
-(``look_around``), the closing in before a stop, and a P(stop) of ``stop_orb_alpha`` or more stopping where ORB
-matches the goal image (feudalnav.goal_rules); after ``unstuck_steps`` steps without a view-changing forward move,
+(``look_around``) and every ``scan_every_m`` walked without an estimate (feudalnav.start_scan.WalkScan), the closing
+in before a stop, and a P(stop) of ``stop_orb_alpha`` or more stopping where ORB matches the goal image
+(feudalnav.goal_rules); after ``unstuck_steps`` steps without a view-changing forward move,
 an escape (feudalnav.unstuck); a forward move into an obstacle the depth image shows in the step's corridor, or after
 a bump, becomes a turn until the corridor is clear (``clearance_m``, feudalnav.clearance).
 

@@ -55,9 +55,10 @@ class AgentOptions:
     start_scan: bool = False
     start_scan_best: bool = False  # a full turn first, whose best sighting alone places the goal (start_scan.py)
     start_scan_near: float = 0.0  # ... where its P(near) reaches this (0: any sighting that passed alpha_k)
-    # a look-around every this many metres walked while no goal estimate steers (feudalnav.start_scan.WalkScan), at
-    # most scan_every_max an episode, beside the look_around_scans; 0 = off
-    scan_every_m: float = 0.0
+    # a look-around every this many metres walked while no goal estimate steers (feudalnav.start_scan.WalkScan, a
+    # deviation kept because val said so: agent README, "Looking around on the way"), at most scan_every_max an
+    # episode, beside the look_around_scans; 0 = off
+    scan_every_m: float = 2.0
     scan_every_max: int = 3
     # with homing: where the stop rule holds, first take up to this many forward steps toward the goal estimate
     # where one leads (agent_worker.feudalnav.close_in, a deviation); 0 = stop where the rule holds
