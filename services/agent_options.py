@@ -140,28 +140,10 @@ BACKEND_OPTION = OptionSpec("backend", str, DEFAULT_BACKEND, "where the networks
                             "weights have int8 ranges for (FeudalNav's WayNet) run quantized", choices=INFERENCE_BACKENDS)
 
 
-def _feudalnav() -> tuple[OptionSpec, ...]:
-    unit = {"minimum": 0.0, "maximum": 1.0}
+def _feudalnav_deviations() -> tuple[OptionSpec, ...]:
+    """FeudalNav's rules that the paper does not have: homing, looking around, closing in, keeping clear, escapes
+    (agent_worker/README.md, "Making it navigate")."""
     return (
-        OptionSpec("mpm", bool, True, "feed the memory proxy map to WayNet (False: the no-MPM ablation)"),
-        OptionSpec("waynet_input", str, "rgbd", "WayNet's input frames", choices=("rgb", "rgbd", "3rgbd")),
-        OptionSpec("worker", str, "classifier", "the low-level worker: learned classifier or the Det rule",
-                   choices=("classifier", "det")),
-        OptionSpec("goal_matching", bool, True, "match the view to the goal image"),
-        OptionSpec("matcher", str, "learned", "goal matcher: the learned goal head, or ORB keypoints (the paper)",
-                   choices=("learned", "orb")),
-        OptionSpec("alpha_k", float, None, "goal-match confidence that overrides the waypoint (null: the matcher's)",
-                   nullable=True, **unit),
-        OptionSpec("alpha_m", float, None, "goal-match confidence needed to stop (null: the matcher's)",
-                   nullable=True, **unit),
-        OptionSpec("psi", float, 0.85, "matched area fraction that allows a stop (orb)", **unit),
-        OptionSpec("stop_depth_m", float, 1.0, "median depth at the matched keypoints that allows a stop (orb)",
-                   minimum=0.0),
-        OptionSpec("waypoint_hysteresis", float, 1.0, "keep WayNet's x mode to the previous side (0: plain mode)",
-                   minimum=0.0),
-        OptionSpec("stop_steps", int, 1, "stop once the stop rule has held this many steps in a row", minimum=1),
-        OptionSpec("unstuck_steps", int, 12, "steps without progress before turning to the freer side (0: never)",
-                   minimum=0),
         OptionSpec("homing", bool, True, "steer to the goal point estimated from the goal head's range"),
         OptionSpec("home_stop_m", float, 0.0, "also stop within this distance of the estimate (0: off)", minimum=0.0),
         OptionSpec("home_stop_confidence", float, 0.0, "that stop also needs P(stop) >= this (0: the estimate alone)",
@@ -213,6 +195,32 @@ def _feudalnav() -> tuple[OptionSpec, ...]:
         OptionSpec("look_rule_out", float, 0.0, "a look-around whose best P(stop) stays below this rules its goal "
                    "estimate's place out: the estimate dropped, later sightings there ignored (0: off)",
                    minimum=0.0, maximum=1.0),
+    )
+
+
+def _feudalnav() -> tuple[OptionSpec, ...]:
+    unit = {"minimum": 0.0, "maximum": 1.0}
+    return (
+        OptionSpec("mpm", bool, True, "feed the memory proxy map to WayNet (False: the no-MPM ablation)"),
+        OptionSpec("waynet_input", str, "rgbd", "WayNet's input frames", choices=("rgb", "rgbd", "3rgbd")),
+        OptionSpec("worker", str, "classifier", "the low-level worker: learned classifier or the Det rule",
+                   choices=("classifier", "det")),
+        OptionSpec("goal_matching", bool, True, "match the view to the goal image"),
+        OptionSpec("matcher", str, "learned", "goal matcher: the learned goal head, or ORB keypoints (the paper)",
+                   choices=("learned", "orb")),
+        OptionSpec("alpha_k", float, None, "goal-match confidence that overrides the waypoint (null: the matcher's)",
+                   nullable=True, **unit),
+        OptionSpec("alpha_m", float, None, "goal-match confidence needed to stop (null: the matcher's)",
+                   nullable=True, **unit),
+        OptionSpec("psi", float, 0.85, "matched area fraction that allows a stop (orb)", **unit),
+        OptionSpec("stop_depth_m", float, 1.0, "median depth at the matched keypoints that allows a stop (orb)",
+                   minimum=0.0),
+        OptionSpec("waypoint_hysteresis", float, 1.0, "keep WayNet's x mode to the previous side (0: plain mode)",
+                   minimum=0.0),
+        OptionSpec("stop_steps", int, 1, "stop once the stop rule has held this many steps in a row", minimum=1),
+        OptionSpec("unstuck_steps", int, 12, "steps without progress before turning to the freer side (0: never)",
+                   minimum=0),
+        *_feudalnav_deviations(),
         OptionSpec("stop_orb", float, 0.0, "a stop also needs ORB's calibrated keypoint match confidence with the goal "
                    "image to reach this (0: off)", minimum=0.0, maximum=1.0),
         OptionSpec("stop_orb_alpha", float, 0.9, "a P(stop) of at least this, below alpha_m, also stops where ORB "
