@@ -161,8 +161,8 @@ def _feudalnav_deviations() -> tuple[OptionSpec, ...]:
         OptionSpec("start_scan", bool, False, "start the episode with a look-around (one of look_around_scans)"),
         OptionSpec("start_scan_best", bool, False, "start the episode with a full turn in place whose best sighting "
                    "alone places the goal point"),
-        OptionSpec("scan_every_m", float, 2.0, "a look-around every this many metres walked while no goal estimate "
-                   "steers (0: off)", minimum=0.0),
+        OptionSpec("scan_every_m", float, 2.0, "a look-around once this many metres have been walked since the last, "
+                   "where no goal estimate steers (0: off)", minimum=0.0),
         OptionSpec("scan_every_max", int, 3, "at most this many of those an episode (beside look_around_scans)",
                    minimum=0),
         OptionSpec("start_scan_near", float, 0.0, "with start_scan_best: the best sighting places the goal point only "
