@@ -8,9 +8,10 @@ as run; the SPL the episode would have had had the path before the sighting been
 it made ("perfect exploration"), or the path after it as short as the geodesic left ("perfect homing"); and the share
 of forward moves that come back within 0.5 m of a place left more than 12 steps before (revisits); the path walked
 after the first step begun within 1 m of the goal (the success radius: "after arrival") and the SPL had the agent
-stopped on arrival (what a stop rule that knew the distance would give), and how much of that walk the walk-aways
-make (successes that walked over WALK_AWAY_M after arriving: they left the goal and came back). Each label's entry
-replaces its own in the record and keeps the others'. It says which
+stopped on arrival (what a stop rule that knew the distance would give), how far from the goal (geodesic) the
+successes stopped, and how much of that walk the walk-aways make (successes that walked over WALK_AWAY_M after
+arriving: they left the goal and came back). Each label's entry replaces its own in the record and keeps the
+others'. It says which
 part of the agent a path-length lever should work on; closed-loop changes are judged by bench_dev.py.
 
     python bench/bench_path_phases.py [LABEL ...] [--sighting 0.5] [--split val] [--data-dir DIR]
@@ -78,7 +79,8 @@ def episode_phases(row: dict[str, Any], geodesic: list[float], sighting: float) 
     return {"spl": spl(before + after), "perfect_exploration": spl(max(g0 - left, 0.0) + after),
             "perfect_homing": spl(before + min(left, after)), "revisits": hits, "forward": moves,
             "before_m": before, "after_m": after, "left_m": left, "after_arrival_m": inside,
-            "stop_on_arrival": spl(before + after - inside), "walk_away": float(inside > WALK_AWAY_M)}
+            "stop_on_arrival": spl(before + after - inside), "walk_away": float(inside > WALK_AWAY_M),
+            "stop_m": geodesic[-1]}
 
 
 def earlier_runs(split: str, sighting: float) -> dict[str, Any]:
@@ -147,6 +149,7 @@ def main() -> None:
                     "revisit_share": round(sum(r["revisits"] for r in rows)
                                            / max(sum(r["forward"] for r in rows), 1), 3),
                     "walk_aways": int(sum(r["walk_away"] for r in rows)),
+                    "stop_m_median": round(float(np.median([r["stop_m"] for r in rows])), 3),
                     "walk_away_share": round(sum(r["after_arrival_m"] * r["walk_away"] for r in rows)
                                              / max(sum(r["after_arrival_m"] for r in rows), 1e-9), 3)}
 
@@ -155,14 +158,14 @@ def main() -> None:
         out[label] = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "episodes": n, "cells": cells}
         print(f"{label}: {n} episodes, {cells['all']['successes']} successes")
         print("| cell | successes | SPL / success | perfect exploration | perfect homing | path before / after m "
-              "| geodesic left m | revisits | after arrival m | stop on arrival | walk-aways (share of after arrival) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+              "| geodesic left m | revisits | after arrival m | stop on arrival | walk-aways (share of after arrival) | stop m (median) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for c, s in cells.items():
             if s["successes"]:
                 print(f"| {c} | {s['successes']} | {s['spl_per_success']} | {s['perfect_exploration']} | "
                       f"{s['perfect_homing']} | {s['before_m']} / {s['after_m']} | {s['left_at_sighting_m']} | "
                       f"{s['revisit_share']} | {s.get('after_arrival_m', '-')} | {s.get('stop_on_arrival', '-')} | "
-                      f"{s['walk_aways']} ({s['walk_away_share']}) |")
+                      f"{s['walk_aways']} ({s['walk_away_share']}) | {s['stop_m_median']} |")
     path = record("path_phases", {"split": args.split, "sighting": args.sighting,
                                   "runs": {**earlier_runs(args.split, args.sighting), **out}, "machine": machine_info()})
     print(f"recorded in {path}")

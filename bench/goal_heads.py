@@ -21,8 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchlib import RESULTS_DIR  # noqa: E402
 
 KEEP = ("pairs_train", "positives_train", "pairs_mined", "positives_mined", "mined_weight", "houses_train", "epochs",
-        "hard_weight", "stop_radius_m", "pairing", "seed", "mirrored", "train_seconds", "views", "auc_val",
-        "auc_val_orb_subset", "near_auc_val", "x_median_px_val", "range_median_rel_error_val")
+        "hard_weight", "stop_radius_m", "stop_yaw_deg", "near_radius_m", "ensemble", "pairing", "seed", "mirrored",
+        "train_seconds", "views", "auc_val", "auc_val_orb_subset", "near_auc_val", "x_median_px_val",
+        "range_median_rel_error_val")
 
 
 def head_record(checkpoint: Path) -> dict[str, Any]:

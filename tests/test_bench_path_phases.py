@@ -58,3 +58,4 @@ def test_the_path_after_arrival_within_the_success_radius_and_the_spl_of_stoppin
     row["goal_trace"]["within"] = [0, 0, 1, 1, 0, 0, 0, 1]
     ph = bench_path_phases.episode_phases(row, [abs(3.0 - x) for x in away], 0.5)
     assert ph["after_arrival_m"] == pytest.approx(5.0) and ph["walk_away"] == 1.0
+    assert ph["stop_m"] == pytest.approx(0.0)  # stopped on the goal

@@ -156,13 +156,13 @@ class LookAround:
         a walk scan: feudalnav.start_scan.WalkScan); its spot kept like the others' and, where ``counted``, one of
         the episode's max_scans; it rules no estimate out."""
         if self.turns > 0 and self._left == 0:
-            self._begin(pose, 0.0, None)
-            self.scans -= not counted
+            self._begin(pose, 0.0, None, counted)
             self._left = self.turns
 
-    def _begin(self, pose: tuple[float, float, float], confidence: float, estimate: tuple[float, float] | None) -> None:
+    def _begin(self, pose: tuple[float, float, float], confidence: float, estimate: tuple[float, float] | None,
+               counted: bool = True) -> None:
         self._spots.append((pose[0], pose[1]))
-        self.scans += 1
+        self.scans += counted
         self._scanning, self._peak, self._target = True, confidence, estimate
 
     def cancel(self) -> None:

@@ -59,8 +59,9 @@ class StartScan:
 @dataclass
 class WalkScan:
     """A look-around at the first step without a goal estimate once ``every_m`` metres (dead-reckoned) have been
-    walked since the episode's start or the last look-around, at most ``max_scans`` an episode. Turns add no path length: an agent that passes within a metre of the goal facing
-    elsewhere, or walks by a room the goal is seen from, would otherwise go on without seeing it."""
+    walked since the episode's start or the last look-around, at most ``max_scans`` an episode. Turns add no path
+    length: an agent that passes within a metre of the goal facing elsewhere, or walks by a room the goal is seen
+    from, would otherwise go on without seeing it."""
 
     every_m: float = 0.0  # 0 = off
     max_scans: int = 3
