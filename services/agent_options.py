@@ -167,8 +167,6 @@ def _feudalnav_deviations() -> tuple[OptionSpec, ...]:
                    minimum=0),
         OptionSpec("start_scan_near", float, 0.0, "with start_scan_best: the best sighting places the goal point only "
                    "where its P(near) reaches this (0: any that passed alpha_k)", minimum=0.0, maximum=1.0),
-        OptionSpec("start_scan_face", bool, False, "with start_scan_best: the agent turns on to face the best sighting "
-                   "instead of placing the goal point there"),
         OptionSpec("close_in_steps", int, 2, "where the stop rule holds, first this many forward steps toward the "
                    "goal estimate (0: stop there)", minimum=0),
         OptionSpec("close_in_ahead", bool, False, "closing in without a usable goal estimate: straight ahead "

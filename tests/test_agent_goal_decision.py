@@ -102,42 +102,6 @@ def test_start_scan_best_turns_a_full_circle_then_places_only_its_best_sighting(
     assert [stopper.act(obs) for _ in range(FULL_TURN + 1)] == [Action.TURN_LEFT] * FULL_TURN + [Action.STOP]
 
 
-def test_start_scan_face_turns_on_to_face_its_best_sighting_and_places_nothing(tiny_weights: Path) -> None:
-    import math
-
-    import numpy as np
-
-    from agent_worker.feudalnav.homing import bearing_of_x
-    from agent_worker.feudalnav.start_scan import FULL_TURN, Sighting, StartScan
-    from services.nav_types import Action, Observation
-
-    scan = StartScan(face=True)  # its full turn made: only the turns toward the best sighting are left
-    scan.aim(Sighting(0.9, 0.5, 2.0, (0.0, 0.0, math.radians(90))), (0.0, 0.0, 0.0))
-    assert scan.facing == 6 and scan.active  # 90 deg to the left: six turns
-    assert [scan.face_step() for _ in range(6)] == [Action.TURN_LEFT] * 6 and not scan.active
-    scan.aim(Sighting(0.9, 0.5, 2.0, (0.0, 0.0, math.radians(260))), (0.0, 0.0, 2 * math.pi))
-    assert scan.facing == -7  # 100 deg to the right is shorter than 260 to the left
-    assert {scan.face_step() for _ in range(7)} == {Action.TURN_RIGHT} and not scan.active
-    scan.aim(Sighting(0.9, 1.0, 2.0, (0.0, 0.0, 0.0)), (0.0, 0.0, 0.0))  # the image's right border: 60 deg right
-    assert scan.facing == round(math.degrees(bearing_of_x(1.0)) / 15) == -4
-
-    rng = np.random.default_rng(0)
-    obs = Observation(rng.integers(0, 255, (90, 120, 3), dtype=np.uint8), np.full((90, 120), 3.0, np.float32))
-    agent = make_agent(checkpoint=str(tiny_weights), backend="torch", start_scan_best=True, start_scan_face=True,
-                       alpha_k=0.0, alpha_m=1.0)
-    agent.reset(obs, seed=0)
-    assert [agent.act(obs) for _ in range(FULL_TURN)] == [Action.TURN_LEFT] * FULL_TURN
-    best = agent.start.best  # every view the same: the first one is the best
-    assert best is not None and best.pose[2] == 0.0 and agent.home.sightings == 0  # nothing placed
-    turns = agent.start.facing
-    assert turns == round(math.degrees(bearing_of_x(best.x)) / 15)
-    facing = [agent.act(obs) for _ in range(abs(turns))]
-    assert facing == [Action.TURN_LEFT if turns > 0 else Action.TURN_RIGHT] * abs(turns) and not agent.start.active
-    assert agent.home.sightings == 0  # the turn toward it only looked too
-    agent.act(obs)
-    assert agent.home.sightings == 1  # the hierarchy again
-
-
 def test_the_homing_options_reach_the_estimate_and_the_look_around(tiny_weights: Path) -> None:
     agent = make_agent(checkpoint=str(tiny_weights), backend="torch", home_decay=0.95, look_around_m=1.25)
     assert agent.home.decay == 0.95 and agent.look.near_m == 1.25

@@ -45,7 +45,7 @@ from agent_worker.feudalnav.clearance import Clearance
 from agent_worker.feudalnav.close_in import CloseIn
 from agent_worker.feudalnav.goal_rules import GoalDecision, mirrored, mirrored_p_stop, orb_decision, orb_second_look
 from agent_worker.feudalnav.homing import GoalEstimate, LookAround, x_of_bearing
-from agent_worker.feudalnav.landmarks import LandmarkGraph, dead_reckon
+from agent_worker.feudalnav.landmarks import LandmarkGraph
 from agent_worker.feudalnav.not_here import NotHere
 from agent_worker.feudalnav.options import AgentOptions
 from agent_worker.feudalnav.novelty import VisitMemory
@@ -114,8 +114,7 @@ class FeudalNavAgent:
         self.home = GoalEstimate(decay=self.options.home_decay, min_weight=self.options.home_min_weight)
         self.look = LookAround(turns=23 if self.options.look_around else 0, max_scans=self.options.look_around_scans,
                                near_m=self.options.look_around_m, confidence_at=self.options.look_around_confidence)
-        self.start = StartScan(enabled=self.options.start_scan_best, min_near=self.options.start_scan_near,
-                               face=self.options.start_scan_face)
+        self.start = StartScan(enabled=self.options.start_scan_best, min_near=self.options.start_scan_near)
         self.walk_scan = WalkScan(self.options.scan_every_m, self.options.scan_every_max)
         self.beacon = Beacon(enabled=self.options.feedback_beacon)
         self.not_here = NotHere(enabled=self.options.feedback_not_here, rule_out=self.options.look_rule_out)
@@ -265,16 +264,10 @@ class FeudalNavAgent:
         action = self.close_in.step(stop_rule, rel, self.unstuck.bumped,
                                     decision.confidence >= self.options.close_in_confirm)
         if action is None and self.start.active:
+            action = Action.TURN_LEFT
             self.unstuck.hold()
-            if self.start.facing:
-                action = self.start.face_step()
-            else:
-                action = Action.TURN_LEFT
-                best = self.start.turned()  # the turn is complete: its best sighting is faced, or places the goal
-                if best is not None and self.start.face:
-                    self.start.aim(best, dead_reckon(self.home.pose, action))
-                elif best is not None:
-                    self.home.measure(best.x, best.range_m, best.p_near, pose=best.pose)
+            if (best := self.start.turned()) is not None:  # the turn is complete: its best sighting places the goal
+                self.home.measure(best.x, best.range_m, best.p_near, pose=best.pose)
         if action is None and (self.look.active or (head is not None and self.options.homing)):
             action = self.look.step(rel, self.home.pose, decision.confidence, self.home.xy)
             if self.not_here.after_scan(self.look.finished, self.home.xy):

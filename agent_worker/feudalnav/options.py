@@ -55,7 +55,6 @@ class AgentOptions:
     start_scan: bool = False
     start_scan_best: bool = False  # a full turn first, whose best sighting alone places the goal (start_scan.py)
     start_scan_near: float = 0.0  # ... where its P(near) reaches this (0: any sighting that passed alpha_k)
-    start_scan_face: bool = False  # ... or, instead of placing it, the agent turns on to face it
     # a look-around once this many metres have been walked since the last, where no goal estimate steers (WalkScan, a
     # deviation kept because val said so: agent README, "Looking around on the way"), at most scan_every_max an
     # episode, beside the look_around_scans; 0 = off

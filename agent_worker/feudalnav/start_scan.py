@@ -8,9 +8,6 @@ away. This scan turns 24 times, back to the start heading, is not one of the loo
 with the highest P(near) at or above alpha_k; once the turn is complete that view alone places the goal point (at
 the pose it was seen from), and homing steers to it. The turn only looks: the stop rule waits until it is complete
 (an NRNS episode starts at least 1.5 m from its goal, so a stop during the turn would be a false one).
-
-With ``face`` (`start_scan_face`) the best sighting places nothing: the agent turns on to face it (the shorter way)
-and goes on from there as from any start, so a look-alike costs a start heading, not a homing run to it.
 """
 
 from __future__ import annotations
@@ -19,8 +16,7 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from services.nav_types import TURN_STEP_DEG, Action
-from agent_worker.feudalnav.homing import bearing_of_x
+from services.nav_types import TURN_STEP_DEG
 
 FULL_TURN = round(360 / TURN_STEP_DEG)  # 24 turns of 15 deg: every heading seen, the start heading again
 
@@ -36,31 +32,16 @@ class Sighting(NamedTuple):
 class StartScan:
     enabled: bool = False
     min_near: float = 0.0  # the best sighting places the goal only where its P(near) reaches this (0: any that passed alpha_k)
-    face: bool = False  # the best sighting is faced, not placed
     turns_left: int = field(default=0, init=False)
     best: Sighting | None = field(default=None, init=False)  # the best sighting so far
-    facing: int = field(default=0, init=False)  # turns still to make toward the best sighting (+ left, - right)
 
     def reset(self) -> None:
         self.turns_left = FULL_TURN if self.enabled else 0
         self.best = None
-        self.facing = 0
 
     @property
     def active(self) -> bool:
-        return self.turns_left > 0 or self.facing != 0
-
-    def aim(self, best: Sighting, pose: tuple[float, float, float]) -> None:
-        """Turns to face ``best`` from ``pose`` (dead-reckoned): its view's heading plus the bearing of its column."""
-        delta = best.pose[2] + bearing_of_x(best.x) - pose[2]
-        delta = math.atan2(math.sin(delta), math.cos(delta))
-        self.facing = round(math.degrees(delta) / TURN_STEP_DEG)
-
-    def face_step(self) -> Action:
-        """One of the turns toward the best sighting."""
-        left = self.facing > 0
-        self.facing += -1 if left else 1
-        return Action.TURN_LEFT if left else Action.TURN_RIGHT
+        return self.turns_left > 0
 
     def sighting(self, p_near: float, x: float, range_m: float, pose: tuple[float, float, float]) -> None:
         """A view of the turn whose P(near) passed alpha_k: kept when it is the best so far."""
