@@ -220,6 +220,11 @@ def test_an_ensemble_averages_its_members_outputs_and_names_what_it_lacks(tmp_pa
         save_goal_matcher(ensemble, tmp_path / "saved", alpha_m=0.9, alpha_k=0.3, report={})
         again, _ = load_goal_matcher(tmp_path / "saved")
         assert len(again.members) == 2 and torch.allclose(again(a, b), ensemble(a, b), atol=1e-3)
+        (tmp_path / "saved" / "goal_matcher_m1.pt.bak").write_bytes(b"not a member")
+        save_goal_matcher(heads[0], tmp_path / "saved", alpha_m=0.9, alpha_k=0.3, report={})  # one head replaces it
+        assert sorted(p.name for p in (tmp_path / "saved").glob("goal_matcher_m*")) == ["goal_matcher_m1.pt.bak"]
+        single, _ = load_goal_matcher(tmp_path / "saved")
+        assert not single.members and torch.allclose(single(a, b), heads[0](a, b), atol=1e-2)
     (tmp_path / "one" / "goal_matcher_m2.pt").unlink()
     with pytest.raises(FileNotFoundError, match="goal_matcher_m2.pt"):
         load_goal_matcher(tmp_path / "one")
