@@ -10,6 +10,10 @@
 - FEUDALNAV_TEXTURE_CACHE: one texture cache for the run's data folders (`shared_texture_cache`): each fresh data
   folder would otherwise generate the textures of every house it renders (bench/bench_textures.py). The textures are
   a pure function of their material and named by its hash; tests of the cache itself give their own folder.
+- `fast_scrypt`: the tokens the tests hash in their own process (users added, the api token of an in-process app)
+  use scrypt at N = 2^10 instead of the api's 2^14, 16x cheaper; verification reads the parameters from each stored
+  hash, so nothing else changes. tests/test_users.py checks the api's own parameters. The service processes the
+  tests start hash at the api's cost.
 - Each xdist worker's own torch runs on one thread (`pytest_configure`), and `-n auto` starts one and a half workers a
   usable core, rounded (three on two cores): the service tests wait part of the time on the processes they
   start, and a third worker fills that (bench/bench_test_workers.py; two a core overloaded the cores until a
@@ -77,6 +81,16 @@ def shared_texture_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[P
         yield path
     finally:
         os.environ.pop("FEUDALNAV_TEXTURE_CACHE", None)
+
+
+FAST_SCRYPT_N = 2**10
+
+
+@pytest.fixture(autouse=True)
+def fast_scrypt(monkeypatch: pytest.MonkeyPatch) -> None:
+    from api import tokens
+
+    monkeypatch.setattr(tokens, "SCRYPT_N", FAST_SCRYPT_N)
 
 
 @pytest.fixture(scope="session")

@@ -14,20 +14,12 @@ from hypothesis import given, settings as hsettings, strategies as st
 
 from api.app import create_app
 from api.settings import ApiSettings
-from api import tokens
 from api.tokens import TOKEN_PREFIX, hash_secret, new_token, parse_token, verify_secret
 from services.cli import main as cli
+from tests.conftest import FAST_SCRYPT_N
 from tests.test_api_support import TOKEN, api_settings, make_split
 
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
-FAST_N = 2**10  # scrypt's cost for the tests' own hashes: 16x cheaper than the api's; verify_secret reads it from the hash
-
-
-@pytest.fixture(autouse=True)
-def fast_kdf(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The module's many users (each added and checked through scrypt) hash at FAST_N; what the api stores by
-    default is checked once, in test_a_hash_keeps_scrypts_interactive_parameters."""
-    monkeypatch.setattr(tokens, "SCRYPT_N", FAST_N)
 
 
 def bearer(token: str) -> dict[str, str]:
@@ -74,7 +66,7 @@ def people(client: TestClient, settings: ApiSettings, capsys: pytest.CaptureFixt
 
 
 def test_a_hash_keeps_scrypts_interactive_parameters(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.undo()  # the api's own cost, not the module's FAST_N
+    monkeypatch.undo()  # the api's own cost, not the suite's FAST_SCRYPT_N (tests/conftest.py)
     stored = hash_secret("a secret")
     assert stored.split("$")[:4] == ["scrypt", "16384", "8", "1"] and verify_secret("a secret", stored)
 
@@ -85,7 +77,7 @@ def test_a_hash_verifies_its_secret_only(secret: str) -> None:
     stored = hash_secret(secret)
     assert verify_secret(secret, stored) and not verify_secret(secret + "x", stored)
     scheme, n, r, p, salt, digest = stored.split("$")  # nothing but the parameters, the salt and the hash is kept
-    assert (scheme, n, r, p) == ("scrypt", str(FAST_N), "8", "1") and len(bytes.fromhex(salt)) == 16 and len(bytes.fromhex(digest)) == 32
+    assert (scheme, n, r, p) == ("scrypt", str(FAST_SCRYPT_N), "8", "1") and len(bytes.fromhex(salt)) == 16 and len(bytes.fromhex(digest)) == 32
     assert hash_secret(secret) != stored  # salted: the same secret hashes differently each time
     assert not verify_secret(secret, "md5$" + stored.partition("$")[2]) and not verify_secret(secret, "garbage")
 
