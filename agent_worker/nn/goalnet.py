@@ -147,9 +147,11 @@ def save_goal_matcher(net: GoalNet, out: Path, *, alpha_m: float, alpha_k: float
     members = [f"goal_matcher_m{n}.pt" for n in range(1, len(net.members) + 1)]
     for name, member in zip(members, net.members):
         torch.save(_half({f"net.{k}": v for k, v in member.state_dict().items()}), out / name)
-    for stale in out.glob("goal_matcher_m*.pt"):  # members of an ensemble saved here before, which this head replaces:
-        if re.fullmatch(r"goal_matcher_m\d+\.pt", stale.name) and stale.name not in members:  # they would count in the
-            stale.unlink()  # folder's digest (its ONNX cache key) though no config lists them
+    # members of an ensemble saved here before, which this head replaces: no config lists them, yet they would count
+    # in the folder's digest (its ONNX cache key)
+    for stale in out.glob("goal_matcher_m*.pt"):
+        if re.fullmatch(r"goal_matcher_m\d+\.pt", stale.name) and stale.name not in members:
+            stale.unlink()
     cfg = {"emb_dim": net.emb_dim, "cells": net.cells, "hidden": net.hidden, "outputs": net.outputs, "pairing": net.pairing,
            "alpha_m": alpha_m, "alpha_k": alpha_k, **({"members": members} if members else {}), "report": report}
     (out / GOAL_MATCHER_CONFIG).write_text(json.dumps(cfg, indent=1, default=float) + "\n")
