@@ -8,7 +8,8 @@ xdist workers (the tests' own code), the tests' zygote and the service processes
 processes started by multiprocessing's spawn (sim runner processes, parallel evaluations, episode generation),
 other `python -m services.cli` commands by subcommand, the browser, the rest. Beside them, the machine's busy CPU
 seconds over the run (/proc/stat): what the sampling missed (processes shorter than a sample, other load) is the
-difference. Nothing else should run meanwhile. Linux only.
+difference. A process of this checkout's interpreter that started during the run counts even where it left the tree
+(the zygote's children are reparented to init). Nothing else should run meanwhile. Linux only.
 
     python bench/bench_test_cpu.py [-- PYTEST_ARGS ...]
 
@@ -113,7 +114,7 @@ def group(sampler: Sampler, root_pid: int) -> dict[str, dict[str, float]]:
         row = by_pid[pid]
         if pid == root_pid:
             k = "pytest controller"
-        elif descends(pid):
+        elif descends(pid) or sys.executable in row["cmdline"]:  # the zygote's children are reparented to init
             k = kind(row["cmdline"], kinds.get(row["ppid"]))
         else:
             continue
