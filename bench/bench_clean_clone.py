@@ -27,10 +27,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import cpu_times, idle_fraction, machine_info, record  # noqa: E402
+from benchlib import PYTEST_SUMMARY, cpu_times, idle_fraction, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARY = re.compile(r"(?:(\d+) failed, )?(\d+) passed.* in ([\d.]+)s")
 
 
 def resolve(commit: str) -> str:
@@ -49,7 +48,7 @@ def one(commit: str, workdir: Path) -> dict[str, Any]:
     before, t0 = cpu_times(), time.perf_counter()
     proc = subprocess.run(["make", "test"], cwd=clone, env=env, capture_output=True, text=True)
     wall, idle = time.perf_counter() - t0, idle_fraction(before, cpu_times())
-    found = SUMMARY.search(proc.stdout.splitlines()[-1] if proc.stdout.strip() else "")
+    found = PYTEST_SUMMARY.search(proc.stdout.splitlines()[-1] if proc.stdout.strip() else "")
     pytest_s = float(found.group(3)) if found else None
     return {
         "commit": commit, "returncode": proc.returncode, "wall_s": round(wall, 1), "pytest_s": pytest_s,

@@ -31,12 +31,11 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import all_and_idle_jiffies, machine_info, record  # noqa: E402
+from benchlib import PYTEST_SUMMARY, all_and_idle_jiffies, machine_info, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 HZ = os.sysconf("SC_CLK_TCK")
 MAKE_PYTEST = ["-q", "-n", "auto", "--dist", "loadfile", "--no-loadscope-reorder"]  # the Makefile's `test` target
-SUMMARY = re.compile(r"(?:(\d+) failed, )?(\d+) passed.* in ([\d.]+)s")
 
 
 def read_proc(pid: str) -> tuple[str, int, float, str] | None:
@@ -145,7 +144,7 @@ def main() -> None:
     sampled = sum(g["cpu_s"] for g in groups.values())
     busy = ((all1 - all0) - (idle1 - idle0)) / HZ
     lines = out.strip().splitlines()
-    found = SUMMARY.search(lines[-1]) if lines else None
+    found = PYTEST_SUMMARY.search(lines[-1]) if lines else None
     payload = {"machine": machine_info(), "pytest_args": args, "returncode": proc.returncode, "wall_s": round(wall, 1),
                "passed": int(found.group(2)) if found else None, "failed": int(found.group(1) or 0) if found else None,
                "machine_busy_cpu_s": round(busy, 1), "sampled_cpu_s": round(sampled, 1),

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import time
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+# pytest's last line: "[N failed, ]M passed[, ...] in S.SSs" (groups: failed, passed, seconds)
+PYTEST_SUMMARY = re.compile(r"(?:(\d+) failed, )?(\d+) passed.* in ([\d.]+)s")
 
 
 def _package_version(name: str) -> str | None:
